@@ -1,0 +1,16 @@
+"""softseg: an open design tool for pneumatic fabric soft-arm segments.
+
+Subpackages, with dependencies pointing one way only
+(``plant_fmu`` <- ``realtime`` <- ``design`` <- ``reports``):
+
+* :mod:`softseg.plant_fmu` -- the segment model (written once, symbolically)
+  and the portable plant FMU built from it;
+* :mod:`softseg.realtime` -- what runs on the rig's Raspberry Pis;
+* :mod:`softseg.design` -- identification, gain design, co-simulation;
+* :mod:`softseg.reports` -- the PDF report.
+"""
+
+from softseg.errors import SoftsegError
+
+__version__ = "0.1.0"
+__all__ = ["SoftsegError", "__version__"]

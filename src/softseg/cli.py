@@ -1,0 +1,97 @@
+"""The ``softseg`` command: a thin shell over the library functions.
+
+Every subcommand calls one library function that notebooks can call too;
+failures the user can fix are one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from softseg import SoftsegError, __version__
+
+__all__ = ["main", "build_parser"]
+
+
+def _fmu_build(args) -> int:
+    from softseg.plant_fmu.build import build_fmu
+
+    r = build_fmu(args.out, fmi_version=args.fmi_version, force=args.force)
+    state = "built" if r.rebuilt else "up to date (sources unchanged)"
+    print(f"{r.path}: FMI {r.fmi_version}.0 ME+CS FMU {state}; sha256 {r.sha256}")
+    return 0
+
+
+def _fmu_check(args) -> int:
+    from softseg.plant_fmu.check import check_fmu
+
+    report = check_fmu(args.file, run_seconds=args.run_seconds)
+    print(report.format())
+    return 0 if report.ok else 1
+
+
+def _fmu_generate(args) -> int:
+    try:
+        from softseg.plant_fmu import codegen
+    except ImportError as exc:
+        raise SoftsegError(f"code generation needs sympy: {exc}") from None
+    return codegen.main(["--check"] if args.check else [])
+
+
+def _free_response(args) -> int:
+    from softseg.plant_fmu.build import build_fmu
+    from softseg.plant_fmu.free_response import free_response
+
+    if args.fmu:
+        fmu = args.fmu
+    else:
+        built = build_fmu(None, fmi_version=2)
+        print(f"FMU: {built.path} ({'built' if built.rebuilt else 'cached'}, sha256 {built.sha256[:16]})")
+        fmu = built.path
+    r = free_response(fmu, theta0_deg=args.theta0_deg, stop_time_s=args.stop_time_s, step_s=args.step_s)
+    print(r.summary())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.")
+    ap.add_argument("--version", action="version", version=f"softseg {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    fmu = sub.add_parser("fmu", help="build, check or regenerate the segment FMU")
+    fsub = fmu.add_subparsers(dest="fmu_command", required=True, metavar="ACTION")
+    b = fsub.add_parser("build", help="build the ME+CS FMU from C source (skipped when up to date)")
+    b.add_argument("--out", help="FMU file to write (default ./softseg-out/softseg_segment[_fmi3].fmu)")
+    b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
+    b.add_argument("--force", action="store_true", help="rebuild even when the sources are unchanged")
+    b.set_defaults(func=_fmu_build)
+    c = fsub.add_parser("check", help="validate an FMU, list its symbols, run a short free response")
+    c.add_argument("file", help="the .fmu file")
+    c.add_argument("--run-seconds", type=float, default=2.0, help="free-response length [s] (0 = skip)")
+    c.set_defaults(func=_fmu_check)
+    g = fsub.add_parser("generate", help="regenerate the C and Python code from the symbolic model "
+                                         "(source checkout with sympy)")
+    g.add_argument("--check", action="store_true", help="only list stale generated files")
+    g.set_defaults(func=_fmu_generate)
+
+    fr = sub.add_parser("free-response", help="build the FMU and print a free-response summary")
+    fr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    fr.add_argument("--theta0-deg", type=float, default=10.0, help="initial bend [deg] (default 10)")
+    fr.add_argument("--stop-time-s", type=float, default=5.0, help="duration [s] (default 5)")
+    fr.add_argument("--step-s", type=float, default=0.01, help="communication step [s] (default 0.01)")
+    fr.set_defaults(func=_free_response)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except SoftsegError as exc:
+        print(f"softseg: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

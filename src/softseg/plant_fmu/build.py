@@ -1,0 +1,212 @@
+"""Build the segment FMU from its C sources (FMI 2.0 default, 3.0 on request).
+
+One FMU supports Model Exchange and Co-Simulation.  It carries the host
+binary and its sources (so that users elsewhere can recompile it), depends on
+libc and libm only, and needs no Python at run time.  A rebuild is skipped
+when the sources, the compiler and the flags have not changed: the build's
+hash is kept in the zip comment.
+
+Examples
+--------
+>>> from softseg.plant_fmu.build import build_fmu
+>>> result = build_fmu("out/segment.fmu")          # doctest: +SKIP
+>>> result.path, result.rebuilt                     # doctest: +SKIP
+(PosixPath('out/segment.fmu'), True)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from softseg.errors import SoftsegError
+from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_description, model_description
+
+__all__ = ["BuildResult", "build_fmu", "default_fmu_path", "find_compiler", "binary_platform", "C_DIR"]
+
+C_DIR = Path(__file__).resolve().parent / "c"
+COMMON_SOURCES = ("fmu_glue.c", "model.c", "model_config.c", "segment_equations.c")
+VERSION_SOURCES = {2: "fmi2_functions.c", 3: "fmi3_functions.c"}
+HEADERS = ("fmu_glue.h", "model.h", "model_config.h", "segment_equations.h")
+FMI_HEADERS = {
+    2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
+    3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
+}
+# -fno-math-errno lets the compiler share repeated sin/cos calls; visibility keeps
+# everything but the FMI API out of the dynamic symbol table.
+CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-fno-math-errno")
+LIBS = ("-lm",)  # fmpy's CMake template forgets libm: a C host then fails on 'sin'
+_HASH_PREFIX = b"softseg-build-sha256="
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: same inputs, same bytes
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """Where the FMU is, whether it was rebuilt, and its identity."""
+
+    path: Path
+    rebuilt: bool
+    build_hash: str
+    sha256: str
+    fmi_version: int
+
+
+def default_fmu_path(fmi_version: int = 2) -> Path:
+    """``./softseg-out/softseg_segment.fmu`` (``_fmi3`` suffix for FMI 3)."""
+    suffix = "" if fmi_version == 2 else "_fmi3"
+    return Path.cwd() / "softseg-out" / f"{MODEL_IDENTIFIER}{suffix}.fmu"
+
+
+def find_compiler() -> str:
+    """The C compiler: ``$CC``, else cc, gcc or clang on PATH."""
+    candidates = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
+    for c in candidates:
+        found = shutil.which(c)
+        if found:
+            return found
+    raise SoftsegError(
+        f"no C compiler found (looked for {', '.join(candidates)}): install one "
+        "(Debian / Raspberry Pi OS: apt-get install gcc) or set CC"
+    )
+
+
+def binary_platform(fmi_version: int) -> tuple[str, str]:
+    """(platform folder, shared-library suffix) of this host for the FMI version."""
+    machine = platform.machine().lower()
+    arch = {"x86_64": "x86_64", "amd64": "x86_64", "aarch64": "aarch64", "arm64": "aarch64",
+            "i386": "x86", "i686": "x86", "armv7l": "aarch32", "armv6l": "aarch32"}.get(machine)
+    if sys.platform.startswith("linux"):
+        system, ext = "linux", ".so"
+    elif sys.platform == "darwin":
+        system, ext = "darwin", ".dylib"
+    else:
+        raise SoftsegError(f"building the FMU on {sys.platform!r} is not supported (Linux and macOS are)")
+    if arch is None:
+        raise SoftsegError(f"unknown machine {platform.machine()!r}: cannot name the FMU platform folder")
+    if fmi_version == 2:
+        bits = "64" if sys.maxsize > 2**32 else "32"
+        return f"{system}{bits}", ext
+    return f"{arch}-{system}", ext
+
+
+def _token() -> str:
+    text = (C_DIR / "model_config.h").read_text()
+    match = re.search(r'#define INSTANTIATION_TOKEN "([^"]+)"', text)
+    if not match:
+        raise SoftsegError(f"{C_DIR / 'model_config.h'}: no INSTANTIATION_TOKEN (regenerate the code)")
+    return match.group(1)
+
+
+def _compiler_identity(cc: str) -> str:
+    try:
+        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+    except OSError as exc:
+        raise SoftsegError(f"C compiler {cc!r} does not run: {exc}") from None
+    return out.stdout.splitlines()[0] if out.stdout else cc
+
+
+def _read_build_hash(path: Path) -> str | None:
+    try:
+        with zipfile.ZipFile(path) as z:
+            comment = z.comment
+    except (OSError, zipfile.BadZipFile):
+        return None
+    return comment[len(_HASH_PREFIX):].decode() if comment.startswith(_HASH_PREFIX) else None
+
+
+def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force: bool = False) -> BuildResult:
+    """Build (or reuse) the segment FMU.
+
+    Parameters
+    ----------
+    out : path, optional
+        Where to write the ``.fmu``; default :func:`default_fmu_path`.
+    fmi_version : {2, 3}
+        FMI 2.0 (default) or 3.0.
+    force : bool
+        Rebuild even when the sources have not changed.
+
+    Returns
+    -------
+    BuildResult
+
+    Raises
+    ------
+    SoftsegError
+        No C compiler, a compile error (with the compiler's first lines), or
+        an unsupported platform.
+    """
+    if fmi_version not in (2, 3):
+        raise SoftsegError(f"--fmi-version must be 2 or 3, not {fmi_version!r}")
+    out = Path(out) if out is not None else default_fmu_path(fmi_version)
+    cc = find_compiler()
+    plat, ext = binary_platform(fmi_version)
+    sources = [*COMMON_SOURCES, VERSION_SOURCES[fmi_version]]
+    files = {name: (C_DIR / name).read_bytes() for name in [*sources, *HEADERS]}
+    files.update({name: (C_DIR / "include" / name).read_bytes() for name in FMI_HEADERS[fmi_version]})
+    md = model_description(fmi_version, _token(), sources).encode()
+
+    h = hashlib.sha256()
+    for name in sorted(files):
+        h.update(name.encode() + b"\0" + files[name])
+    h.update(md + " ".join([*CFLAGS, *LIBS, plat, _compiler_identity(cc)]).encode())
+    build_hash = h.hexdigest()
+
+    if not force and out.exists() and _read_build_hash(out) == build_hash:
+        return BuildResult(out, False, build_hash, _sha256(out), fmi_version)
+
+    with tempfile.TemporaryDirectory(prefix="softseg-fmu-") as tmp:
+        tmp = Path(tmp)
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        binary = f"{MODEL_IDENTIFIER}{ext}"
+        # relative names: the binary then does not depend on the temporary path
+        cmd = [cc, *CFLAGS, "-I.", *sources, "-o", binary, *LIBS]
+        proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
+        if proc.returncode != 0:
+            first = " | ".join(proc.stderr.strip().splitlines()[:3])
+            raise SoftsegError(f"compiling the FMU failed ({' '.join(cmd)}): {first}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        partial = out.with_name(out.name + ".partial")
+        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+            z.comment = _HASH_PREFIX + build_hash.encode()
+            _add(z, "modelDescription.xml", md)
+            _add(z, f"binaries/{plat}/{binary}", (tmp / binary).read_bytes())
+            for name in sorted(files):
+                _add(z, f"sources/{name}", files[name])
+            if fmi_version == 3:
+                _add(z, "sources/buildDescription.xml", build_description(sources).encode())
+            _add(z, "documentation/README.txt", _readme(cmd, plat).encode())
+        partial.replace(out)  # never leave a half-written FMU under the final name
+    return BuildResult(out, True, build_hash, _sha256(out), fmi_version)
+
+
+def _add(z: zipfile.ZipFile, name: str, data: bytes) -> None:
+    info = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
+    info.compress_type = zipfile.ZIP_DEFLATED
+    info.external_attr = 0o644 << 16
+    z.writestr(info, data)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _readme(cmd, plat) -> str:
+    return (
+        "softseg segment FMU\n\n"
+        f"Built for {plat} with:\n    {' '.join(Path(c).name if i == 0 else c for i, c in enumerate(cmd))}\n"
+        "run inside sources/.  To rebuild for another platform, run the same command there with\n"
+        "that platform's C compiler and put the library under binaries/<platform>/.\n"
+        "The model equations (segment_equations.c) are generated from softseg's symbolic model;\n"
+        "fmu_glue.c, fmi2_functions.c / fmi3_functions.c are the generic FMI glue.\n"
+    )

@@ -1,0 +1,49 @@
+/*
+ * The contract between the generic FMI glue (fmu_glue.c, fmi2_functions.c,
+ * fmi3_functions.c -- model-agnostic, written once) and one model
+ * (model.c plus the generated model_config.[ch] and segment_equations.[ch]).
+ *
+ * Every FMU variable is a Float64 (FMI 2: Real) held in one array v[] indexed
+ * by its value reference.  Value reference 0 is the independent variable
+ * "time"; the glue keeps v[0] equal to the instance time.
+ */
+#ifndef SOFTSEG_MODEL_H
+#define SOFTSEG_MODEL_H
+
+#include <stddef.h>
+
+/* When a variable may be set, as the FMI state machines allow it. */
+#define SET_NEVER 0       /* independent variable, calculated outputs, locals  */
+#define SET_BEFORE_INIT 1 /* fixed parameters, start values of states (initial="exact") */
+#define SET_ANYTIME 2     /* inputs: instantiated, initialization, step complete,
+                             event and continuous-time mode */
+
+#include "model_config.h" /* generated from softseg/plant_fmu/variables.py */
+
+/* model_config.h defines:
+ *   MODEL_IDENTIFIER, MODEL_IDENTIFIER_STRING, INSTANTIATION_TOKEN (string)
+ *   N_VARIABLES, N_STATES, N_EVENT_INDICATORS (0 for this model)
+ *   VR_<name> for every variable (VR_time == 0)
+ *   VR_H_MAX        value reference of the RK4 substep limit parameter [s]
+ * model_config.c (generated) defines the tables below and model_check().
+ */
+extern const char *const model_variable_names[N_VARIABLES];
+extern const double model_variable_start[N_VARIABLES];
+extern const unsigned char model_variable_settable[N_VARIABLES]; /* SET_* above */
+extern const unsigned int model_state_vr[N_STATES];      /* x[i] = v[model_state_vr[i]] */
+extern const unsigned int model_derivative_vr[N_STATES]; /* dx[i] = v[model_derivative_vr[i]] */
+
+/* Checks parameters and start values before the model leaves initialization.
+ * Returns NULL when valid; otherwise writes a one-line message naming the
+ * variable and its value into buf and returns buf. */
+const char *model_check(const double *v, char *buf, size_t size);
+
+/* Reads states, parameters and inputs from v and writes the derivative
+ * variables (model_derivative_vr) into v. */
+void model_derivatives(double *v);
+
+/* Computes every calculated output (tip position, contact torque, ...) from
+ * the states, parameters and inputs in v, and writes it into v. */
+void model_outputs(double *v);
+
+#endif

@@ -1,0 +1,227 @@
+"""The segment model, written once, symbolically (sympy).
+
+This module is the single source of truth for the physics.  ``codegen``
+turns the expressions built here into the C equations compiled into the FMU
+and into the Python functions (``math`` scalars and vectorised numpy) the
+controllers and the analysis use.  It is imported only to generate code:
+nothing at run time needs sympy.
+
+Conventions (docs/model.md has the derivation and the reasoning):
+
+* q = theta, the bending angle [rad] in the bending plane psi [rad].
+* Chamber pressures p [psi]; torque tau = alpha * R(psi) . p  (eqs 5-6).
+  With the draft's R(psi) a positive torque rotates the segment about
+  a = (sin psi, -cos psi, 0), so a positive bend moves the tip towards
+  azimuth psi + pi: psi is the azimuth of the convex (elongated) side.
+* Augmented RPPR chain gamma = [theta/2, b, b, theta/2] with
+  b(theta) = (L/theta - s(theta) r(theta)) sin(theta/2)  (eq 2), written as
+  (L/2) sinc(theta/2) - s r sin(theta/2) so that theta = 0 is regular, and
+  with the smooth sign s = tanh(theta/theta_s).
+* r from eq 1 at the tip's azimuth phi: psi + pi for theta > 0, psi for
+  theta < 0, blended with s so that r is smooth across theta = 0.
+* Point mass m at the chord midpoint (after the first prismatic joint),
+  m_tip and I_tip at the tip.  M = J^T B J, C from the chain's Christoffel
+  symbols plus J^T B Jdot, G = J^T G_xi.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+__all__ = ["SincD", "TriangleRadius", "SegmentExpressions", "build"]
+
+
+class SincD(sp.Function):
+    """n-th derivative of sin(x)/x, regular at x = 0.
+
+    Printed as a call to a helper (``sinc_d0`` ...) that switches to a Taylor
+    series near zero, where the closed forms cancel catastrophically.
+    """
+
+    nargs = 2
+
+    def fdiff(self, argindex=2):
+        if argindex != 2:
+            raise sp.ArgumentIndexError(self, argindex)
+        n, x = self.args
+        return SincD(n + 1, x)
+
+    def closed_form(self):
+        n, x = self.args
+        t = sp.Dummy("t")
+        return sp.diff(sp.sin(t) / t, t, int(n)).subs(t, x)
+
+    def _helper(self, printer):
+        return f"sinc_d{int(self.args[0])}({printer._print(self.args[1])})"
+
+    _ccode = _pythoncode = _numpycode = _helper
+
+
+class TriangleRadius(sp.Function):
+    """Eq 1: distance from the centre to the triangle of side l at azimuth phi.
+
+    r = l/sqrt(3) * cos(pi/3) / cos((phi mod 2pi/3) - pi/3).  Its arguments
+    are parameters only (constant in theta), so no derivative is needed.
+    """
+
+    nargs = 2
+
+    def _helper(self, printer):
+        return f"triangle_radius({printer._print(self.args[0])}, {printer._print(self.args[1])})"
+
+    _ccode = _pythoncode = _numpycode = _helper
+
+
+@dataclass
+class SegmentExpressions:
+    """Every expression the code generator prints, with its symbols."""
+
+    theta: sp.Symbol
+    theta_dot: sp.Symbol
+    params: dict[str, sp.Symbol]
+    inputs: dict[str, sp.Symbol]
+    pressures: tuple[sp.Symbol, sp.Symbol, sp.Symbol]
+    u: sp.Symbol
+    tau_ext_sym: sp.Symbol
+    b: sp.Expr
+    j_gamma: tuple[sp.Expr, ...]
+    mass: sp.Expr
+    coriolis: sp.Expr  # c(theta, theta_dot): Coriolis torque is c * theta_dot
+    gravity: sp.Expr
+    actuation_row: tuple[sp.Expr, sp.Expr, sp.Expr]
+    tip: tuple[sp.Expr, sp.Expr, sp.Expr]
+    tip_jacobian: tuple[sp.Expr, sp.Expr, sp.Expr]
+    tau_ext: sp.Expr
+    in_contact: sp.Expr
+    theta_ddot: sp.Expr  # in terms of u and tau_ext_sym
+    pressure_rates: tuple[sp.Expr, sp.Expr, sp.Expr]
+    theta_from_tip: sp.Expr
+
+
+def _planar_chain(gamma, m, m_tip, I_tip):
+    """Inertia matrix B(gamma) of the planar RPPR chain, coordinates (u, z)."""
+    g1, g2, g3, g4 = gamma
+    direction = sp.Matrix([sp.sin(g1), sp.cos(g1)])
+    p_mid = g2 * direction
+    p_tip = (g2 + g3) * direction
+    gvec = sp.Matrix(gamma)
+    J_mid = p_mid.jacobian(gvec)
+    J_tip = p_tip.jacobian(gvec)
+    J_rot = sp.Matrix([[1, 0, 0, 1]])
+    B = m * J_mid.T * J_mid + m_tip * J_tip.T * J_tip + I_tip * J_rot.T * J_rot
+    return B, p_mid, p_tip
+
+
+def _christoffel_matrix(B, gamma, gamma_dot):
+    """C(gamma, gamma_dot) with C_ij = sum_k c_ijk gamma_dot_k (first kind)."""
+    n = len(gamma)
+    C = sp.zeros(n, n)
+    for i in range(n):
+        for j in range(n):
+            C[i, j] = sum(
+                sp.Rational(1, 2)
+                * (sp.diff(B[i, j], gamma[k]) + sp.diff(B[i, k], gamma[j]) - sp.diff(B[j, k], gamma[i]))
+                * gamma_dot[k]
+                for k in range(n)
+            )
+    return C
+
+
+def build() -> SegmentExpressions:
+    """Derive every expression of the segment model.
+
+    Returns
+    -------
+    SegmentExpressions
+        Unsimplified sympy expressions; ``codegen`` applies common
+        subexpression elimination.
+    """
+    theta, theta_dot = sp.symbols("theta theta_dot", real=True)
+    names = ["L", "m", "m_tip", "I_tip", "l_rect", "k", "d", "alpha", "psi", "g", "gravity_angle_deg",
+             "tau_reg_s", "p_max_psi", "obstacle_deg", "contact_stiffness", "contact_damping", "theta_s"]
+    P = {n: sp.Symbol(n, real=True) for n in names}
+    p = sp.symbols("p_1_psi p_2_psi p_3_psi", real=True)
+    p_cmd = sp.symbols("p_cmd_1_psi p_cmd_2_psi p_cmd_3_psi", real=True)
+    obstacle_present = sp.Symbol("obstacle_present", real=True)
+    u_sym, tau_ext_sym = sp.symbols("u tau_ext", real=True)
+    L, psi = P["L"], P["psi"]
+
+    # -- geometry: smooth sign and the offset r (eqs 1-2) --------------------
+    s = sp.tanh(theta / P["theta_s"])
+    r_pos = TriangleRadius(P["l_rect"], psi + sp.pi)  # tip azimuth for theta > 0
+    r_neg = TriangleRadius(P["l_rect"], psi)          # tip azimuth for theta < 0
+    r = (r_pos + r_neg) / 2 + s * (r_pos - r_neg) / 2
+    half = theta / 2
+    b = L / 2 * SincD(0, half) - s * r * sp.sin(half)
+    gamma_of_theta = [half, b, b, half]
+    j_gamma = [sp.diff(gi, theta) for gi in gamma_of_theta]
+
+    # -- augmented chain, projected onto theta --------------------------------
+    gam = sp.symbols("g1:5", real=True)
+    gam_dot = sp.symbols("gd1:5", real=True)
+    B, p_mid_g, p_tip_g = _planar_chain(gam, P["m"], P["m_tip"], P["I_tip"])
+    Cxi = _christoffel_matrix(B, gam, gam_dot)
+    beta = P["gravity_angle_deg"] * sp.pi / 180
+    gvec = P["g"] * sp.Matrix([sp.sin(beta), sp.cos(beta)])
+    potential = -(P["m"] * gvec.dot(p_mid_g) + P["m_tip"] * gvec.dot(p_tip_g))
+    Gxi = sp.Matrix([sp.diff(potential, gi) for gi in gam])
+
+    J = sp.Matrix(j_gamma)
+    Jdot = sp.Matrix([sp.diff(ji, theta) for ji in j_gamma]) * theta_dot
+    on_theta = dict(zip(gam, gamma_of_theta))
+    on_theta.update({gd: ji * theta_dot for gd, ji in zip(gam_dot, j_gamma)})
+    B_t = B.subs(on_theta)
+    mass = (J.T * B_t * J)[0, 0]
+    coriolis_torque = (J.T * (B_t * Jdot + Cxi.subs(on_theta) * J * theta_dot))[0, 0]
+    # the torque is h(theta) * theta_dot^2, so c = h * theta_dot exactly
+    coriolis = coriolis_torque.subs(theta_dot, 1) * theta_dot
+    gravity = (J.T * Gxi.subs(on_theta))[0, 0]
+
+    # -- actuation (eqs 5-6) ------------------------------------------------------
+    A = sp.Matrix([[-sp.sin(sp.pi / 6), -sp.sin(sp.pi / 6), 1], [sp.cos(sp.pi / 6), -sp.cos(sp.pi / 6), 0]])
+    R = (sp.Matrix([[sp.sin(psi), -sp.cos(psi)]]) * A)
+    actuation_row = tuple(R[0, i] for i in range(3))
+
+    # -- tip kinematics in the base frame --------------------------------------
+    u_tip = 2 * b * sp.sin(half)
+    z_tip = 2 * b * sp.cos(half)
+    bend_dir = (-sp.cos(psi), -sp.sin(psi))  # where a positive bend takes the tip
+    tip = (u_tip * bend_dir[0], u_tip * bend_dir[1], z_tip)
+    tip_jacobian = tuple(sp.diff(c, theta) for c in tip)
+    # inverse: the chord leaves the base at theta/2 from the axis, whatever r is
+    tx, ty, tz = sp.symbols("tip_x tip_y tip_z", real=True)
+    theta_from_tip = 2 * sp.atan2(tx * bend_dir[0] + ty * bend_dir[1], tz)
+
+    # -- contact with the plate (eq 4, penalty, pushes only) ------------------------
+    theta_o = P["obstacle_deg"] * sp.pi / 180
+    planar = sp.Matrix([u_tip, z_tip])
+    t_planar = planar.diff(theta)
+    t_o = t_planar.subs(theta, theta_o)
+    side = sp.Piecewise((1, theta_o >= 0), (-1, True))
+    normal = side * t_o / sp.sqrt(t_o.dot(t_o))
+    penetration = normal.dot(planar - planar.subs(theta, theta_o))
+    penetration_rate = normal.dot(t_planar) * theta_dot
+    touching = sp.And(penetration > 0, obstacle_present > sp.Rational(1, 2))
+    push = sp.Max(0, P["contact_stiffness"] * penetration + P["contact_damping"] * penetration_rate)
+    force = sp.Piecewise((push, touching), (0, True))
+    tau_ext = -force * normal.dot(t_planar)
+    in_contact = sp.Piecewise((1, touching), (0, True))
+
+    # -- dynamics (eq 7) and the regulators ----------------------------------------
+    theta_ddot = (P["alpha"] * u_sym + tau_ext_sym - coriolis * theta_dot - gravity
+                  - P["k"] * theta - P["d"] * theta_dot) / mass
+    pressure_rates = tuple(
+        (sp.Min(sp.Max(pc, 0), P["p_max_psi"]) - pi) / P["tau_reg_s"] for pc, pi in zip(p_cmd, p)
+    )
+
+    return SegmentExpressions(
+        theta=theta, theta_dot=theta_dot, params=P,
+        inputs={**{str(pc): pc for pc in p_cmd}, "obstacle_present": obstacle_present},
+        pressures=p, u=u_sym, tau_ext_sym=tau_ext_sym,
+        b=b, j_gamma=tuple(j_gamma), mass=mass, coriolis=coriolis, gravity=gravity,
+        actuation_row=actuation_row, tip=tip, tip_jacobian=tip_jacobian,
+        tau_ext=tau_ext, in_contact=in_contact, theta_ddot=theta_ddot,
+        pressure_rates=pressure_rates, theta_from_tip=theta_from_tip,
+    )

@@ -1,0 +1,3 @@
+"""The PDF report (a later issue)."""
+
+__all__: list[str] = []
