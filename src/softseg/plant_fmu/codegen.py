@@ -455,17 +455,23 @@ def _segment_equations_h() -> str:
     ])
 
 
+#: Generated files, relative to the package directory.
+OUTPUTS = (
+    "generated/segment_math.py",
+    "generated/segment_numpy.py",
+    "c/segment_equations.c",
+    "c/segment_equations.h",
+    "c/model_config.h",
+    "c/model_config.c",
+)
+
+
 def generate() -> dict[Path, str]:
     """Return ``{path: text}`` of every generated file (nothing is written)."""
     e = symbolic.build()
-    return {
-        PACKAGE_DIR / "generated" / "segment_math.py": _python_module(e, numpy=False),
-        PACKAGE_DIR / "generated" / "segment_numpy.py": _python_module(e, numpy=True),
-        PACKAGE_DIR / "c" / "segment_equations.c": _segment_equations_c(e),
-        PACKAGE_DIR / "c" / "segment_equations.h": _segment_equations_h(),
-        PACKAGE_DIR / "c" / "model_config.h": _model_config_h(),
-        PACKAGE_DIR / "c" / "model_config.c": _model_config_c(),
-    }
+    texts = (_python_module(e, numpy=False), _python_module(e, numpy=True), _segment_equations_c(e),
+             _segment_equations_h(), _model_config_h(), _model_config_c())
+    return {PACKAGE_DIR / rel: text for rel, text in zip(OUTPUTS, texts)}
 
 
 def write() -> list[Path]:
@@ -478,17 +484,20 @@ def write() -> list[Path]:
     return changed
 
 
-def stale_files(compare_content: bool = True) -> list[str]:
+def stale_files(compare_content: bool = True, fresh: dict[Path, str] | None = None) -> list[str]:
     """Names of committed generated files that do not match their inputs.
 
     A file is stale when its header's inputs hash differs from the current
     inputs; with ``compare_content`` (and the same sympy version as recorded)
-    its whole text must also equal a fresh generation.
+    its whole text must also equal a fresh generation (``fresh``, computed
+    when not given).
     """
     expected = f"inputs-sha256: {inputs_hash()}"
+    if compare_content and fresh is None:
+        fresh = generate()
     stale = []
-    fresh = generate() if compare_content else {}
-    for path in (fresh or generate()):
+    for rel in OUTPUTS:
+        path = PACKAGE_DIR / rel
         if not path.exists():
             stale.append(f"{path.name}: missing")
             continue
