@@ -78,6 +78,8 @@ class _CPrinter(C99CodePrinter):
     def _print_Pow(self, expr):
         if expr.exp == sp.Rational(1, 2):
             return f"sqrt({self._print(expr.base)})"
+        if expr.exp == -sp.Rational(1, 2):  # pow() would tie the FMU to glibc >= 2.29
+            return f"(1.0/sqrt({self._print(expr.base)}))"
         return _int_power(self, expr, "*") or super()._print_Pow(expr)
 
     def _print_Pi(self, expr):  # M_PI is not C99

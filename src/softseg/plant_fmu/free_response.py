@@ -63,7 +63,8 @@ class FreeResponse:
             f"  released at rest from theta = {deg(self.theta_rad[0]):.3f} deg, chambers at 1 psi "
             f"(k = {self.params.k:g} N.m/rad, d = {self.params.d:g} N.m.s/rad)",
         ]
-        for t in (0.5, 1.0, 2.0, float(self.time_s[-1])):
+        end = float(self.time_s[-1])
+        for t in sorted({min(t, end) for t in (0.5, 1.0, 2.0, end)}):
             i = int(np.argmin(np.abs(self.time_s - t)))
             lines.append(f"  t = {self.time_s[i]:5.2f} s   theta = {deg(self.theta_rad[i]):8.4f} deg   "
                          f"tip_z = {self.tip_z_m[i] * 1000:7.2f} mm")
