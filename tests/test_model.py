@@ -11,7 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from softseg import SoftsegError
-from softseg.plant_fmu import Parameters, segment_math as S, segment_numpy as N, static_theta
+from softseg.plant_fmu import Parameters, static_theta
+from softseg.plant_fmu import segment_math as S
+from softseg.plant_fmu import segment_numpy as N
 
 from .conftest import simulate_python
 

@@ -211,7 +211,7 @@ def _c_helpers(used_in: str):
         lead = "x * " if parity else ""
         lines += [
             f"static double sinc_d{n}(double x) {{",
-            "    if (fabs(x) < %r) {" % SERIES_SWITCH,
+            f"    if (fabs(x) < {SERIES_SWITCH!r}) {{",
             "        const double x2 = x * x;",
             f"        return {lead}({series});",
             "    }",

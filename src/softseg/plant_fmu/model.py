@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import variables
@@ -47,7 +47,7 @@ class _ParametersBase:
     def __post_init__(self):
         _check(dataclasses.asdict(self), "Parameters")
 
-    def replace(self, **changes: float) -> "Parameters":
+    def replace(self, **changes: float) -> Parameters:
         """A copy with some values changed (checked like the original)."""
         unknown = set(changes) - set(variables.DEFAULT_PARAMETERS)
         if unknown:
@@ -55,7 +55,7 @@ class _ParametersBase:
         return dataclasses.replace(self, **{k: float(x) for k, x in changes.items()})
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, float], source: str = "parameters") -> "Parameters":
+    def from_mapping(cls, values: Mapping[str, float], source: str = "parameters") -> Parameters:
         """Defaults overridden by ``values``; unknown keys and bad values raise
         :class:`~softseg.SoftsegError` naming ``source`` and the key."""
         known = variables.DEFAULT_PARAMETERS

@@ -100,9 +100,11 @@ VARIABLES: tuple[Variable, ...] = (
     _out("in_contact", "1", "1 while the tip penetrates the plate in place, else 0"),
     # -- parameters -------------------------------------------------------------
     _p("L", "m", 0.22, "length of the inextensible arc", "assumed: fabric segments 0.2-0.25 m", ">0"),
-    _p("m", "kg", 0.08, "segment mass, a point at the chord midpoint", "assumed: segment 0.1-0.15 kg with plate", ">=0"),
+    _p("m", "kg", 0.08, "segment mass, a point at the chord midpoint",
+       "assumed: segment 0.1-0.15 kg with plate", ">=0"),
     _p("m_tip", "kg", 0.04, "top plate and markers, a point at the tip", "assumed", ">=0"),
-    _p("I_tip", "kg.m2", 2.5e-5, "top-plate inertia about the bending axis", "assumed: disc r=0.05 m, m_tip r^2/4", ">=0"),
+    _p("I_tip", "kg.m2", 2.5e-5, "top-plate inertia about the bending axis",
+       "assumed: disc r=0.05 m, m_tip r^2/4", ">=0"),
     _p("l_rect", "m", 0.06, "side of the triangle the inextensible arc moves on (eq 1)", "assumed", ">=0"),
     _p("k", "N.m/rad", 0.4897, "bending stiffness", "draft: k0", ">=0"),
     _p("d", "N.m.s/rad", 0.8616, "bending damping", "draft: d0", ">=0"),

@@ -1,0 +1,63 @@
+"""The softseg command line (softseg.cli), run as a user would."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from softseg import __version__
+
+
+def softseg(*args, cwd=None):
+    script = Path(sys.executable).with_name("softseg")
+    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "softseg.cli"]
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+def test_version_and_help():
+    r = softseg("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"softseg {__version__}"
+    r = softseg("--help")
+    assert r.returncode == 0 and "fmu" in r.stdout and "free-response" in r.stdout
+    r = softseg("fmu", "--help")
+    assert r.returncode == 0 and all(a in r.stdout for a in ("build", "check", "generate"))
+
+
+def test_main_job_builds_into_softseg_out_and_prints_the_free_response(tmp_path):
+    r = softseg("free-response", "--stop-time-s", "3", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "softseg-out" / "softseg_segment.fmu").is_file()
+    assert "time to theta0/e" in r.stdout
+    diff = float(r.stdout.split("largest |theta_FMU - theta_python| = ")[1].split()[0])
+    assert diff < 1e-6
+    again = softseg("free-response", "--stop-time-s", "1", cwd=tmp_path)
+    assert "cached" in again.stdout  # the second run reuses the FMU
+
+
+def test_fmu_build_and_check(tmp_path):
+    out = tmp_path / "seg3.fmu"
+    r = softseg("fmu", "build", "--out", str(out), "--fmi-version", "3")
+    assert r.returncode == 0, r.stderr
+    assert "FMI 3.0" in r.stdout and out.is_file()
+    r = softseg("fmu", "check", str(out), "--run-seconds", "1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "fmpy validation: passed" in r.stdout and "result: OK" in r.stdout
+
+
+@pytest.mark.parametrize("make", ["missing", "garbage"])
+def test_check_bad_file_is_a_one_line_error(tmp_path, make):
+    path = tmp_path / "bad.fmu"
+    if make == "garbage":
+        path.write_bytes(b"not a zip")
+    r = softseg("fmu", "check", str(path))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and lines[0].startswith("softseg: error:")
+
+
+def test_bad_free_response_argument_is_a_one_line_error(tmp_path):
+    r = softseg("free-response", "--stop-time-s", "-1", "--fmu", str(tmp_path / "none.fmu"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1

@@ -1,0 +1,84 @@
+"""Packaging and architecture rules: one import package, arrows one way, a Pi-safe realtime."""
+
+from __future__ import annotations
+
+import ast
+import importlib.metadata
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "softseg"
+LAYERS = ["plant_fmu", "realtime", "design", "reports"]  # each may import only those before it
+
+BLOCKER = """
+import importlib.abc, sys
+BLOCKED = {"fmpy", "scipy", "control", "matplotlib", "sympy", "libcosimpy"}
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"blocked on the Pi: {name}")
+sys.meta_path.insert(0, Block())
+"""
+
+
+def test_realtime_and_the_model_import_without_the_design_stack():
+    code = BLOCKER + """
+import softseg.realtime, softseg.plant_fmu
+from softseg.plant_fmu import Parameters, segment_math
+P = Parameters()
+print(segment_math.theta_from_tip(*segment_math.tip_position(0.2, P), P))
+assert not any(m.split(".")[0] in BLOCKED for m in sys.modules)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert float(r.stdout) == pytest.approx(0.2)
+
+
+def test_the_blocker_really_blocks():
+    r = subprocess.run([sys.executable, "-c", BLOCKER + "import scipy"], capture_output=True, text=True)
+    assert r.returncode != 0 and "blocked on the Pi" in r.stderr
+
+
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+    return names
+
+
+@pytest.mark.parametrize("layer", LAYERS)
+def test_dependencies_point_one_way(layer):
+    later = LAYERS[LAYERS.index(layer) + 1:]
+    for path in (SRC / layer).rglob("*.py"):
+        for name in _imports(path):
+            parts = name.split(".")
+            assert not (parts[0] == "softseg" and len(parts) > 1 and parts[1] in later), f"{path}: imports {name}"
+
+
+def test_realtime_uses_no_native_struct_formats():
+    pattern = re.compile(r"struct\.(?:pack|unpack|unpack_from|pack_into|calcsize|Struct)\(\s*['\"]([^'\"]*)")
+    for path in (SRC / "realtime").rglob("*.py"):
+        for fmt in pattern.findall(path.read_text()):
+            assert fmt[:1] in "<>!", f"{path}: struct format {fmt!r} uses native sizes"
+
+
+def test_installed_distribution_has_one_top_level_package():
+    try:
+        dist = importlib.metadata.distribution("softseg")
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip("softseg is not installed (running from the source tree)")
+    tops = {Path(str(f)).parts[0] for f in dist.files or [] if not str(f).startswith("..")}
+    tops = {t for t in tops if not t.endswith(".dist-info")}
+    assert tops == {"softseg"}, tops
+    if (dist.read_text("direct_url.json") or "").find('"editable": true') < 0:
+        # a non-editable install must carry the C sources the FMU is built from
+        names = {str(f) for f in dist.files}
+        assert "softseg/plant_fmu/c/segment_equations.c" in names
+        assert "softseg/plant_fmu/c/include/fmi2Functions.h" in names
