@@ -65,6 +65,10 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     type = fmuType == fmi2ModelExchange   ? GLUE_MODEL_EXCHANGE
            : fmuType == fmi2CoSimulation ? GLUE_CO_SIMULATION
                                          : -1;
+    if (type < 0) {
+        glue_log_to(&L, GLUE_ERROR, "fmi2Instantiate: unknown interface type %d requested", (int)fmuType);
+        return NULL;
+    }
     return glue_new("fmi2Instantiate", instanceName, fmuGUID, type, 2, loggingOn, &L);
 }
 

@@ -168,18 +168,31 @@ glue_status glue_setup(glue_instance *S, const char *fn, double start, int stop_
 }
 
 /* Brings every calculated variable up to date with states, time, inputs
- * and parameters, so that whatever an importer reads is consistent. */
-static void refresh(glue_instance *S) {
+ * and parameters, so that whatever an importer reads is consistent.
+ * Returns the value reference of the first value that is not finite, or -1. */
+static int refresh(glue_instance *S) {
+    unsigned int r;
     S->v[VR_time] = S->time;
     model_derivatives(S->v);
     model_outputs(S->v);
+    for (r = 0; r < N_VARIABLES; r++)
+        if (!isfinite(S->v[r])) return (int)r;
+    return -1;
+}
+
+/* The FMU never hands out NaN or infinity with an OK status. */
+static glue_status refresh_checked(glue_instance *S, const char *fn) {
+    const int bad = refresh(S);
+    if (bad < 0) return GLUE_OK;
+    return glue_fail(S, "%s: '%s' (vr %d) = %g at t=%.15g is not finite", fn, model_variable_names[bad], bad,
+                     S->v[bad], S->time);
 }
 
 glue_status glue_exit_init(glue_instance *S, const char *fn) {
     char buf[GLUE_MSG_MAX - 64];
     const char *msg = model_check(S->v, buf, sizeof buf);
     if (msg) return glue_fail(S, "%s: %s", fn, msg);
-    refresh(S);
+    if (refresh_checked(S, fn) != GLUE_OK) return GLUE_ERROR;
     S->state = S->type == GLUE_MODEL_EXCHANGE ? ST_EVENT : ST_STEP;
     glue_debug(S, "%s: initialized at t=%g, now in %s", fn, S->time, glue_state_name(S));
     return GLUE_OK;
@@ -198,7 +211,7 @@ glue_status glue_get_real(glue_instance *S, const char *fn, const unsigned int v
     if (!vr || !value) return glue_fail(S, "%s: vr[] or value[] is NULL", fn);
     for (i = 0; i < nvr; i++)
         if (!check_vr(S, fn, vr[i])) return GLUE_ERROR;
-    refresh(S);
+    if (refresh_checked(S, fn) != GLUE_OK) return GLUE_ERROR;
     for (i = 0; i < nvr; i++) value[i] = S->v[vr[i]];
     return GLUE_OK;
 }
@@ -370,7 +383,7 @@ glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h) {
                  * values an importer reads for diagnosis are meaningful. */
                 put_states(S, S->x0);
                 S->time = t;
-                refresh(S);
+                (void)refresh(S);
                 return glue_fail(S, "%s: state '%s' became %g at t=%.15g", fn,
                                  model_variable_names[model_state_vr[i]], bad, ts + dt);
             }
@@ -378,6 +391,16 @@ glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h) {
     }
     put_states(S, S->x);
     S->time = t + h;
-    refresh(S);
+    {
+        const int bad = refresh(S);
+        if (bad >= 0) {
+            const double value = S->v[bad];
+            put_states(S, S->x0);
+            S->time = t;
+            (void)refresh(S);
+            return glue_fail(S, "%s: '%s' (vr %d) became %g at t=%.15g", fn, model_variable_names[bad], bad,
+                             value, t + h);
+        }
+    }
     return GLUE_OK;
 }
