@@ -118,7 +118,7 @@ VARIABLES: tuple[Variable, ...] = (
     _p("tau_reg_s", "s", 0.1, "time constant of each pressure regulator", "assumed: proportional regulator", ">0"),
     _p("p_max_psi", "psi", 25.0, "chamber pressure limit (regulator output clamp)", "assumed", ">0"),
     _p("obstacle_deg", "deg", 10.0, "bending angle at which the tip first touches the plate", "assumed"),
-    _p("contact_stiffness", "N/m", 2000.0, "plate penalty stiffness", "assumed: about 50x the segment", ">=0"),
+    _p("contact_stiffness", "N/m", 10000.0, "plate penalty stiffness", "assumed: a wooden plate, 250x the segment", ">=0"),
     _p("contact_damping", "N.s/m", 5.0, "plate penalty damping (pushes only)", "assumed", ">=0"),
     _p("theta_s", "rad", 0.01, "width of the smooth sign tanh(theta/theta_s)", "assumed", ">0"),
     _p("h_max_s", "s", 1.0e-3, "largest RK4 substep inside a co-simulation step", "assumed: < 2.78 M/d", ">0"),

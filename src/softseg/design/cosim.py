@@ -1,0 +1,232 @@
+"""Co-simulation of the real-time controllers against the segment FMU (fmpy).
+
+The master steps the Co-Simulation FMU at the controller period (RK4
+substeps inside the FMU) and runs, between steps, exactly what the rig's
+high-level Pi runs: the motion-capture sample (delayed by the latency, with
+seeded noise), inverse kinematics and the filtered rate
+(:mod:`softseg.realtime.sensing`), the controller and the pressure
+allocation (:mod:`softseg.realtime.controllers`).  The FMU is loaded and
+instantiated once per :class:`CoSimulation` and reset between runs; the
+loop reuses ctypes arrays.
+
+Examples
+--------
+>>> from softseg.design.cosim import CoSimulation
+>>> from softseg.design.scenario import load_scenario
+>>> sim = CoSimulation()                                   # doctest: +SKIP
+>>> result = sim.run("smcwndos", load_scenario("object"))  # doctest: +SKIP
+>>> result.metrics["np"]                                    # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import csv
+import ctypes
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from softseg.design.metrics import compute_metrics
+from softseg.design.scenario import Scenario, scenario_to_dict
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters, variables
+from softseg.realtime.controllers import make_controller
+from softseg.realtime.gains import Gains, gains_hash
+from softseg.realtime.sensing import ThetaEstimator
+
+__all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "plant_parameters"]
+
+_VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
+_READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
+_WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
+
+#: Columns of trace.csv, one row per controller step (units in docs/controllers.md).
+TRACE_COLUMNS = ("t_s", "theta_ref_deg", "theta_target_deg", "theta_deg", "theta_meas_deg", "mode", "delta_hat",
+                 "u", "u_applied", "saturated", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi",
+                 "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present")
+
+
+def plant_parameters(nominal: Parameters, scenario: Scenario) -> Parameters:
+    """The true plant of a scenario: the nominal one with its [plant] overrides and the plate angle."""
+    changes = {k: v for k, v in dataclasses.asdict(scenario.plant).items() if v is not None}
+    if scenario.obstacle is not None:
+        changes["obstacle_deg"] = scenario.obstacle.angle_deg
+    return nominal.replace(**changes)
+
+
+@dataclass
+class CosimResult:
+    """One closed-loop run: the trace (numpy arrays by column), its metrics and provenance."""
+
+    controller: str
+    scenario: Scenario
+    trace: dict
+    metrics: dict
+    provenance: dict
+
+    def write(self, out_dir: str | Path) -> tuple[Path, Path]:
+        """Write ``trace.csv`` and ``metrics.json`` into ``out_dir``; return both paths."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        trace_path, metrics_path = out / "trace.csv", out / "metrics.json"
+        cols = [self.trace[c] for c in TRACE_COLUMNS]
+        with open(trace_path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(TRACE_COLUMNS)
+            for row in zip(*cols):
+                w.writerow([x if isinstance(x, str) else f"{x:.9g}" for x in row])
+        metrics_path.write_text(json.dumps({**self.metrics, "provenance": self.provenance}, indent=2) + "\n")
+        return trace_path, metrics_path
+
+
+class CoSimulation:
+    """Closed-loop runs of the rig's controllers against one loaded FMU.
+
+    Parameters
+    ----------
+    fmu : path, optional
+        FMI 2 Co-Simulation FMU of the segment; built (cached) under
+        ``./softseg-out/`` when omitted.
+    """
+
+    def __init__(self, fmu: str | Path | None = None):
+        import fmpy
+        from fmpy.fmi2 import FMU2Slave
+
+        if fmu is None:
+            from softseg.plant_fmu.build import build_fmu
+
+            fmu = build_fmu().path
+        self.fmu_path = Path(fmu)
+        if not self.fmu_path.is_file():
+            raise SoftsegError(f"{self.fmu_path}: no such FMU")
+        md = fmpy.read_model_description(str(self.fmu_path))
+        self._unzip = fmpy.extract(str(self.fmu_path))
+        self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier="softseg_segment",
+                              instanceName="segment")
+        self._fmu.instantiate()
+        self._instantiated_fresh = True
+        dll, comp = self._fmu.dll, self._fmu.component
+        self._c = comp
+        self._set, self._get, self._do = dll.fmi2SetReal, dll.fmi2GetReal, dll.fmi2DoStep
+        self._read_vr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
+        self._read_val = (ctypes.c_double * len(_READ))()
+        self._write_vr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
+        self._write_val = (ctypes.c_double * len(_WRITE))()
+
+    def close(self) -> None:
+        self._fmu.freeInstance()
+
+    def _initialize(self, plant: Parameters, stop_time: float) -> None:
+        f = self._fmu
+        if not self._instantiated_fresh:
+            f.reset()
+        self._instantiated_fresh = False
+        names = list(plant.as_dict())
+        f.setReal([_VR[n] for n in names], [getattr(plant, n) for n in names])
+        f.setupExperiment(startTime=0.0, stopTime=stop_time + 1.0)
+        f.enterInitializationMode()
+        f.exitInitializationMode()
+
+    def _read(self):
+        if self._get(self._c, self._read_vr, len(_READ), self._read_val) != 0:
+            raise SoftsegError("fmi2GetReal failed in the co-simulation loop")
+        return self._read_val
+
+    def _step(self, t: float, h: float) -> None:
+        if self._do(self._c, t, h, 1) != 0:
+            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s (diverged?)")
+
+    def run(self, controller: str, scenario: Scenario, gains: Gains | None = None,
+            nominal: Parameters | None = None, observer_input: str | None = None) -> CosimResult:
+        """Run one controller on one scenario.
+
+        Parameters
+        ----------
+        controller : {"smc", "smcndo", "smcwndos"}
+        scenario : Scenario
+            Reference, plate, true plant and sensor (:mod:`softseg.design.scenario`).
+        gains : Gains, optional
+            Controller file contents; the documented defaults when omitted.
+        nominal : Parameters, optional
+            The controller's model of the plant (the table's defaults when omitted).
+        observer_input : {"commanded", "applied"}, optional
+            Override the observer's input (the saturation-aware variant is "applied").
+        """
+        wall0 = time.perf_counter()
+        gains = gains or Gains()
+        if abs(gains.controller_rate_hz - scenario.controller_rate_hz) > 0:
+            gains = dataclasses.replace(gains, controller_rate_hz=scenario.controller_rate_hz)
+        nominal = nominal or Parameters()
+        plant = plant_parameters(nominal, scenario)
+        ctrl = make_controller(controller, nominal, gains, observer_input)
+        est = ThetaEstimator(nominal, scenario.controller_rate_hz, gains.sensing.velocity_cutoff_hz)
+
+        T = 1.0 / scenario.controller_rate_hz
+        n = int(round(scenario.duration_s / T)) + 1
+        latency = scenario.sensor.latency_s
+        delay_steps = int(latency // T)
+        frac = latency - delay_steps * T
+        if frac < 1e-12:
+            frac = 0.0
+        rng = np.random.default_rng(scenario.seed)
+        # the noise acts on the tip position, scaled so that theta's noise has the asked standard deviation
+        pos_sd = math.radians(scenario.sensor.noise_deg) * nominal.L / 2.0
+        noise = (rng.standard_normal((n + delay_steps + 2, 3)) * pos_sd).tolist()
+        ref_at = scenario.reference.at
+        remove_at = scenario.obstacle.remove_at_s if scenario.obstacle else -1.0
+        rad, deg = math.radians, math.degrees
+
+        self._initialize(plant, scenario.duration_s)
+        cols = {c: [] for c in TRACE_COLUMNS}
+        v = self._read()
+        samples = [(v[5], v[6], v[7])]  # tip samples at t_j - frac, newest last
+        wv = self._write_val
+        for k in range(n):
+            t = k * T
+            v = self._read()
+            if frac == 0.0 and k > 0:
+                samples.append((v[5], v[6], v[7]))
+            x, y, z = samples[max(0, len(samples) - 1 - delay_steps)]
+            nz = noise[k]
+            theta_m, theta_dot_m = est.update(x + nz[0], y + nz[1], z + nz[2])
+            r0, r1, r2 = ref_at(t)
+            cmd = ctrl.step(t, theta_m, theta_dot_m, (rad(r0), rad(r1), rad(r2)))
+            present = 1.0 if t < remove_at else 0.0
+            wv[0], wv[1], wv[2] = cmd.p_psi
+            wv[3] = present
+            if self._set(self._c, self._write_vr, len(_WRITE), wv) != 0:
+                raise SoftsegError("fmi2SetReal failed in the co-simulation loop")
+
+            row = (t, r0, deg(cmd.theta_target), deg(v[0]), deg(theta_m), cmd.mode, cmd.delta_hat_nm, cmd.u,
+                   cmd.u_applied, 1.0 if cmd.saturated else 0.0, *cmd.p_psi, v[2], v[3], v[4], v[8], v[9],
+                   present)
+            for c, val in zip(cols.values(), row):
+                c.append(val)
+            if k == n - 1:
+                break
+            if frac > 0.0:
+                self._step(t, T - frac)
+                v = self._read()
+                samples.append((v[5], v[6], v[7]))
+                self._step(t + T - frac, frac)
+            else:
+                self._step(t, T)
+            if len(samples) > delay_steps + 4:
+                del samples[0]
+
+        trace = {c: (np.array(vals, dtype=object if c == "mode" else float)) for c, vals in cols.items()}
+        trace["mode"] = trace["mode"].astype(str)
+        if not np.all(np.isfinite(np.array([trace[c] for c in TRACE_COLUMNS if c != "mode"], dtype=float))):
+            raise SoftsegError(f"{controller} on {scenario.name}: the run produced NaN or infinity")
+        metrics = compute_metrics(trace, scenario, plant.p_max_psi)
+        metrics["wall_time_s"] = time.perf_counter() - wall0
+        provenance = {"controller": controller, "observer_input": observer_input or getattr(
+            getattr(gains, controller, None), "observer_input", None), "scenario": scenario_to_dict(scenario),
+            "gains_sha256": gains_hash(gains), "fmu": str(self.fmu_path), "plant": plant.as_dict()}
+        return CosimResult(controller, scenario, trace, metrics, provenance)

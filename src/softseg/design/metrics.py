@@ -1,0 +1,307 @@
+"""Performance metrics of one closed-loop run, after the paper draft's Table 2.
+
+:func:`compute_metrics` reduces a trace sampled at every controller step to
+the draft's two criteria -- the normalised chamber pressure during contact
+(NP) and the maximum position overshoot after the contact (MPO) -- plus
+tracking error, contact timing, mode switches, saturation, recovery and
+chatter. :func:`metrics_table` prints several runs side by side.
+
+The trace is a mapping of equal-length arrays:
+
+============== ===========================================================
+key            meaning
+============== ===========================================================
+t_s            time [s] of each controller step (increasing)
+theta_ref_deg  the scenario's ORIGINAL reference [deg] (not a path the
+               controller augmented in compliant or recovery mode)
+theta_deg      bending angle [deg], plant truth (not the sensor reading)
+mode           "normal", "compliant" or "recovery" (all "normal" for a
+               controller without modes)
+p_1_psi ...    chamber pressures [psi], plant truth (``p_1_psi``,
+               ``p_2_psi``, ``p_3_psi``)
+in_contact     1 while the tip presses on the plate in place (plant truth)
+saturated      1 while a pressure command was clamped
+============== ===========================================================
+
+Examples
+--------
+>>> from softseg.design.metrics import compute_metrics, metrics_table
+>>> m = compute_metrics(trace, scenario, p_max_psi=25.0)        # doctest: +SKIP
+>>> print(metrics_table([{"controller": "smc", "scenario": "object", **m}]))  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+from softseg.design.scenario import Scenario
+from softseg.errors import SoftsegError
+
+__all__ = ["MODES", "TRACE_KEYS", "compute_metrics", "metrics_table"]
+
+#: The modes of the switching controller.
+MODES = ("normal", "compliant", "recovery")
+#: The keys :func:`compute_metrics` needs in a trace.
+TRACE_KEYS = ("t_s", "theta_ref_deg", "theta_deg", "mode", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
+              "saturated")
+
+_REF_TOLERANCE_DEG = 1e-3  # theta_ref_deg must be the scenario's reference to this
+_CHATTER_MIN_DEG = 0.01  # below this amplitude there is no chatter frequency
+_CHATTER_MIN_HZ = 0.5  # slowest frequency counted as chatter
+_CHATTER_MIN_SAMPLES = 8
+
+
+def _f(x) -> float | None:
+    return None if x is None else float(x)
+
+
+def _arrays(trace: Mapping[str, Any], scenario: Scenario) -> dict[str, np.ndarray]:
+    missing = [k for k in TRACE_KEYS if k not in trace]
+    if missing:
+        raise SoftsegError(f"trace: missing key {missing[0]!r} (needs {', '.join(TRACE_KEYS)})")
+    a = {k: np.asarray(trace[k]) for k in TRACE_KEYS}
+    n = a["t_s"].shape
+    if len(n) != 1 or n[0] == 0:
+        raise SoftsegError("trace: t_s must be a non-empty 1-d array")
+    for k in TRACE_KEYS:
+        if a[k].shape != n:
+            raise SoftsegError(f"trace: {k} has shape {a[k].shape}, t_s has {n}")
+    for k in TRACE_KEYS:
+        if k != "mode":
+            a[k] = a[k].astype(float)
+            if not np.all(np.isfinite(a[k])):
+                raise SoftsegError(f"trace: {k} has non-finite values")
+    if np.any(np.diff(a["t_s"]) <= 0):
+        raise SoftsegError("trace: t_s must be strictly increasing")
+    a["mode"] = a["mode"].astype(str)
+    bad = sorted({str(m) for m in np.unique(a["mode"])} - set(MODES))
+    if bad:
+        raise SoftsegError(f"trace: unknown mode {bad[0]!r} (expected one of {', '.join(MODES)})")
+    ref = scenario.reference.at(a["t_s"])[0]
+    diff = np.abs(a["theta_ref_deg"] - ref)
+    i = int(np.argmax(diff))
+    if diff[i] > _REF_TOLERANCE_DEG:
+        raise SoftsegError(f"trace: theta_ref_deg differs from scenario {scenario.name!r}'s reference by "
+                           f"{diff[i]:.3g} deg at t = {a['t_s'][i]:g} s; pass the original path, not the "
+                           f"augmented one")
+    a["in_contact"] = a["in_contact"] > 0.5
+    a["saturated"] = a["saturated"] > 0.5
+    return a
+
+
+def _chatter(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -> dict[str, Any]:
+    sel = (t >= window[0]) & (t <= window[1])
+    out: dict[str, Any] = {"amplitude_deg": None, "frequency_hz": None, "window_s": [window[0], window[1]]}
+    if np.count_nonzero(sel) < _CHATTER_MIN_SAMPLES:
+        return out
+    ts, x = t[sel], e[sel] - np.mean(e[sel])
+    p1, p99 = np.percentile(x, [1.0, 99.0])
+    amplitude = 0.5 * float(p99 - p1)
+    out["amplitude_deg"] = amplitude
+    if amplitude < _CHATTER_MIN_DEG:
+        return out
+    dt = float(np.median(np.diff(ts)))
+    n = len(x)
+    nfft = 8 * (1 << (n - 1).bit_length())  # zero padding: a fine frequency grid
+    spectrum = np.abs(np.fft.rfft(x * np.hanning(n), nfft))
+    freqs = np.fft.rfftfreq(nfft, dt)
+    above = np.nonzero(freqs > _CHATTER_MIN_HZ)[0]
+    if len(above) == 0:
+        return out
+    k = int(above[np.argmax(spectrum[above])])
+    f = freqs[k]
+    if 0 < k < len(spectrum) - 1:  # parabolic interpolation of the peak
+        y0, y1, y2 = spectrum[k - 1], spectrum[k], spectrum[k + 1]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            f += 0.5 * (y0 - y2) / den * (freqs[1] - freqs[0])
+    out["frequency_hz"] = float(f)
+    return out
+
+
+def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: float, *,
+                    recovery_band_deg: float = 0.5) -> dict[str, Any]:
+    """Metrics of one run.
+
+    Parameters
+    ----------
+    trace : mapping of str to array_like
+        Equal-length arrays sampled at every controller step (keys in the
+        module docstring).
+    scenario : Scenario
+        The scenario that was run; its reference must equal
+        ``trace["theta_ref_deg"]`` (to 1e-3 deg).
+    p_max_psi : float
+        The chamber pressure limit [psi] NP is normalised by, > 0.
+    recovery_band_deg : float
+        Band [deg] around the reference for ``recovered_s``.
+
+    Returns
+    -------
+    dict
+        JSON-ready (floats, None, lists, dicts):
+
+        ``np``
+            Mean over the samples from the first touch (first ``in_contact``)
+            until the plate's removal (``t < remove_at_s``) of
+            max(p_1, p_2, p_3)/`p_max_psi`; None without a plate or a touch.
+        ``mpo_deg``
+            Maximum position overshoot: over the window ``mpo_window_s`` =
+            [``remove_at_s``, ``t_hold_end_s``], the largest amount by which
+            theta passes *beyond* the reference, in the direction from the
+            plate towards the peak (for a peak above the plate
+            max(theta - theta_ref, 0)); 0 if it never passes it: the error
+            while theta is still short of the path does not count. Without a
+            plate the window starts at ``t_peak_s`` instead (overshoot after
+            reaching the peak) and the direction is from the start towards
+            the peak. None if no sample lies in the window.
+        ``mpo_window_s``
+            That window, [t0, t1] in s.
+        ``rmse_deg``
+            RMS of theta - theta_ref over the whole run.
+        ``max_pressure_psi``
+            Largest chamber pressure of the run.
+        ``contact_onset_s``, ``contact_end_s``
+            First and last sample with ``in_contact``; None without contact.
+        ``contact_detected_s``
+            First sample in "compliant" mode; None if never.
+        ``mode_switches``
+            [[t_s, mode], ...]: the first sample's mode, then every change.
+        ``saturation_fraction``
+            Fraction of samples with a clamped command.
+        ``recovered_s``
+            First sample time at or after ``remove_at_s`` from which
+            |theta - theta_ref| <= `recovery_band_deg` at every sample up to
+            ``t_hold_end_s`` (or the end of the trace if that comes first);
+            None without a plate or if never.
+        ``chatter``
+            ``{"amplitude_deg", "frequency_hz", "window_s"}`` of
+            theta - theta_ref (minus its mean) during the hold at the peak:
+            amplitude = half the range between the 1st and 99th percentiles;
+            frequency = the dominant peak above 0.5 Hz of the (Hann-windowed,
+            zero-padded) spectrum, None when the amplitude is below 0.01 deg.
+            The window is [``t_peak_s``, ``t_hold_end_s``]; with a plate it
+            starts at ``recovered_s`` (or at ``remove_at_s`` if the run never
+            recovers), if later than ``t_peak_s``, so that the contact and
+            recovery do not count as chatter. Both None with fewer than 8
+            samples in the window.
+
+        ``wall_time_s`` is not computed here; the caller adds it.
+
+    Raises
+    ------
+    SoftsegError
+        A trace key is missing, the arrays differ in length, hold non-finite
+        values or unknown modes, t_s is not increasing, or theta_ref_deg is
+        not the scenario's reference.
+    """
+    if isinstance(p_max_psi, bool) or not (isinstance(p_max_psi, int | float | np.integer) and math.isfinite(p_max_psi)
+                                           and p_max_psi > 0):
+        raise SoftsegError(f"compute_metrics: p_max_psi = {p_max_psi!r} must be a finite number > 0")
+    a = _arrays(trace, scenario)
+    t, theta, ref = a["t_s"], a["theta_deg"], a["theta_ref_deg"]
+    e = theta - ref
+    p = np.maximum(np.maximum(a["p_1_psi"], a["p_2_psi"]), a["p_3_psi"])
+    contact, mode = a["in_contact"], a["mode"]
+    r, ob = scenario.reference, scenario.obstacle
+
+    onset = t[np.argmax(contact)] if contact.any() else None
+    end = t[len(contact) - 1 - np.argmax(contact[::-1])] if contact.any() else None
+    compliant = mode == "compliant"
+    detected = t[np.argmax(compliant)] if compliant.any() else None
+
+    np_value = None
+    if ob is not None and onset is not None:
+        sel = (t >= onset) & (t < ob.remove_at_s)
+        if sel.any():
+            np_value = float(np.mean(p[sel])) / p_max_psi
+
+    def _sign(x: float) -> float:
+        return 1.0 if x > 0 else -1.0 if x < 0 else 0.0
+
+    if ob is not None:
+        t0 = ob.remove_at_s
+        direction = _sign(r.peak_deg - ob.angle_deg) or _sign(r.peak_deg - r.start_deg) or 1.0
+    else:
+        t0 = r.t_peak_s
+        direction = _sign(r.peak_deg - r.start_deg) or 1.0
+    window = (t >= t0) & (t <= r.t_hold_end_s)
+    mpo = float(max(np.max(direction * e[window]), 0.0)) if window.any() else None
+
+    recovered = None
+    if ob is not None and window.any():
+        idx = np.nonzero(window)[0]
+        outside = np.nonzero(np.abs(e[idx]) > recovery_band_deg)[0]
+        if len(outside) == 0:
+            recovered = t[idx[0]]
+        elif outside[-1] + 1 < len(idx):
+            recovered = t[idx[outside[-1] + 1]]
+
+    chatter_start = r.t_peak_s
+    if ob is not None:
+        chatter_start = max(chatter_start, recovered if recovered is not None else ob.remove_at_s)
+    chatter = _chatter(t, e, (float(chatter_start), float(r.t_hold_end_s)))
+
+    changes = np.nonzero(mode[1:] != mode[:-1])[0] + 1
+    switches = [[float(t[0]), str(mode[0])]] + [[float(t[i]), str(mode[i])] for i in changes]
+
+    return {
+        "np": np_value,
+        "mpo_deg": mpo,
+        "mpo_window_s": [float(t0), float(r.t_hold_end_s)],
+        "rmse_deg": float(np.sqrt(np.mean(e**2))),
+        "max_pressure_psi": float(np.max(p)),
+        "contact_onset_s": _f(onset),
+        "contact_detected_s": _f(detected),
+        "contact_end_s": _f(end),
+        "mode_switches": switches,
+        "saturation_fraction": float(np.mean(a["saturated"])),
+        "recovered_s": _f(recovered),
+        "chatter": chatter,
+    }
+
+
+def _cell(x, fmt: str) -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def metrics_table(rows: Iterable[Mapping[str, Any]]) -> str:
+    """A Table-2-like text table: one line per controller and scenario.
+
+    Parameters
+    ----------
+    rows : iterable of mappings
+        Each with ``controller`` and ``scenario`` (names) and the keys of
+        :func:`compute_metrics`, either flat or under ``metrics``.
+
+    Returns
+    -------
+    str
+        Columns: controller, scenario, NP (fraction of the pressure limit),
+        MPO [deg], RMSE [deg] and the detection delay
+        ``contact_detected_s - contact_onset_s`` [s]; "-" where a value is
+        None (no plate, no contact, no compliant mode). Rows are grouped by
+        scenario in order of first appearance.
+    """
+    rows = [{**row, **row.get("metrics", {})} for row in rows]
+    scenarios = list(dict.fromkeys(str(row["scenario"]) for row in rows))
+    head = ("controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "detect delay [s]")
+    body = []
+    for sc in scenarios:
+        for row in rows:
+            if str(row["scenario"]) != sc:
+                continue
+            onset, detected = row.get("contact_onset_s"), row.get("contact_detected_s")
+            delay = None if onset is None or detected is None else detected - onset
+            body.append((str(row["controller"]), sc, _cell(row.get("np"), ".3f"), _cell(row.get("mpo_deg"), ".3f"),
+                         _cell(row.get("rmse_deg"), ".3f"), _cell(delay, ".3f")))
+    widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
+
+    def line(cells):
+        return "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([line(head), "  ".join("-" * w for w in widths), *(line(r) for r in body)])

@@ -1,0 +1,476 @@
+"""Experiment scenarios: the reference path, the plate, plant overrides and the sensor.
+
+A :class:`Scenario` says everything a closed-loop run needs besides the
+controller: how long it lasts, how fast the controller samples, the trapezoid
+reference (:class:`Reference`), the wooden plate (:class:`Obstacle`, or None),
+deviations of the plant from its nominal parameters (:class:`PlantOverride`)
+and the motion-capture sensor (:class:`Sensor`).
+
+The two experiments of the paper draft (section 3) are built in:
+
+* ``"free"`` (:data:`FREE`) -- pre-inflated to 1 psi, a trapezoid from 0 to
+  15 deg at 1 deg/s starting at 2 s, held for 15 s: the peak is reached at
+  17 s, held until 32 s and the segment is back at 0 deg at 47 s; 50 s in all.
+* ``"object"`` (:data:`OBJECT`) -- the same path with the plate at 10 deg,
+  removed at 22 s: the tip touches it on the way up (at about 12 s, when the
+  reference passes 10 deg) and the plate goes while the reference holds its
+  peak.
+
+The draft does not describe its sensor. The built-ins use an OptiTrack-like
+sensor (:data:`OPTITRACK`): 5 ms latency and 0.01 deg of white noise.
+The 1 psi pre-inflation is the plant's start state (``p_*_psi`` in
+:mod:`softseg.plant_fmu.variables`), not a scenario key.
+
+Scenarios can also be read from TOML files (:func:`load_scenario`)::
+
+    name = "stiff plate"          # optional, default the file's stem
+    duration_s = 50.0
+    controller_rate_hz = 120.0
+    seed = 0
+
+    [reference]                   # trapezoid, see Reference
+    start_deg = 0.0
+    peak_deg = 15.0
+    rate_deg_s = 1.0
+    t_start_s = 2.0
+    hold_s = 15.0
+
+    [obstacle]                    # no table = no plate
+    angle_deg = 10.0
+    remove_at_s = 22.0
+
+    [plant]                       # no key = nominal value
+    k = 0.9                       # N.m/rad
+    d = 0.5                       # N.m.s/rad
+    alpha = 0.03                  # N.m/psi
+
+    [sensor]
+    latency_s = 0.005
+    noise_deg = 0.01
+
+Every key is optional and a missing key takes the built-in value (a file
+with no keys is the ``free`` scenario, one with an empty ``[obstacle]`` table
+is ``object``).
+
+Examples
+--------
+>>> from softseg.design.scenario import load_scenario
+>>> sc = load_scenario("object")
+>>> sc.reference.at(12.0)
+(10.0, 1.0, 0.0)
+>>> sc.reference.t_peak_s, sc.reference.t_hold_end_s, sc.reference.t_end_s
+(17.0, 32.0, 47.0)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softseg.errors import SoftsegError
+
+__all__ = [
+    "Reference",
+    "Obstacle",
+    "PlantOverride",
+    "Sensor",
+    "Scenario",
+    "OPTITRACK",
+    "FREE",
+    "OBJECT",
+    "BUILTIN_SCENARIOS",
+    "load_scenario",
+    "scenario_to_dict",
+]
+
+# --------------------------------------------------------------------------- checks
+# One rule table for the dataclasses and the TOML loader: key -> (kind, rule).
+# kind: "float" (int or float, not bool), "int" (not bool), "str"; a trailing "?" allows None.
+# rule: None (finite), ">0" or ">=0" (and finite).
+_RULES: dict[str, dict[str, tuple[str, str | None]]] = {
+    "": {"name": ("str", None), "duration_s": ("float", ">0"), "controller_rate_hz": ("float", ">0"),
+         "seed": ("int", ">=0")},
+    "reference": {"start_deg": ("float", None), "peak_deg": ("float", None), "rate_deg_s": ("float", ">0"),
+                  "t_start_s": ("float", ">=0"), "hold_s": ("float", ">=0")},
+    "obstacle": {"angle_deg": ("float", None), "remove_at_s": ("float", ">=0")},
+    "plant": {"k": ("float?", ">=0"), "d": ("float?", ">=0"), "alpha": ("float?", ">0")},
+    "sensor": {"latency_s": ("float", ">=0"), "noise_deg": ("float", ">=0")},
+}
+_TABLES = ("reference", "obstacle", "plant", "sensor")
+
+
+def _show(value: Any) -> str:
+    """A value as the user wrote it, on one short line."""
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, str):
+        text = '"' + value.encode("unicode_escape").decode("ascii").replace('"', '\\"') + '"'
+    else:
+        text = repr(value).replace("\n", " ")
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _check(value: Any, kind: str, rule: str | None, where: str) -> Any:
+    """Check one value against its rule; returns it (ints as floats for "float")."""
+    optional = kind.endswith("?")
+    kind = kind.rstrip("?")
+    if value is None and optional:
+        return None
+    raw = value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise SoftsegError(f"{where} = {_show(value)} must be a string")
+        if not value.strip():
+            raise SoftsegError(f"{where} = {_show(value)} must not be empty")
+        return value
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise SoftsegError(f"{where} = {_show(value)} must be an integer")
+        value = int(value)
+    else:
+        if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+            raise SoftsegError(f"{where} = {_show(value)} must be a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise SoftsegError(f"{where} = {_show(value)} must be finite")
+    if rule == ">0" and not value > 0:
+        raise SoftsegError(f"{where} = {_show(raw)} must be > 0")
+    if rule == ">=0" and not value >= 0:
+        raise SoftsegError(f"{where} = {_show(raw)} must be >= 0")
+    return value
+
+
+def _check_fields(obj: Any, table: str) -> None:
+    """``__post_init__`` of the frozen dataclasses: check and normalise every field."""
+    for key, (kind, rule) in _RULES[table].items():
+        where = f"{type(obj).__name__}: {key}"
+        object.__setattr__(obj, key, _check(getattr(obj, key), kind, rule, where))
+
+
+# --------------------------------------------------------------------------- dataclasses
+@dataclass(frozen=True)
+class Reference:
+    """The trapezoid reference path of the bending angle.
+
+    Holds `start_deg` until `t_start_s`, ramps at `rate_deg_s` to `peak_deg`,
+    holds the peak for `hold_s`, ramps back at the same rate and then holds
+    `start_deg` for good (also before t = 0).
+
+    Parameters
+    ----------
+    start_deg : float
+        Start (and end) angle [deg].
+    peak_deg : float
+        Peak angle [deg]; may lie below `start_deg` (a negative bend).
+    rate_deg_s : float
+        Ramp rate [deg/s], > 0, the same up and down.
+    t_start_s : float
+        Start of the first ramp [s], >= 0.
+    hold_s : float
+        Time at the peak [s], >= 0.
+    """
+
+    start_deg: float = 0.0
+    peak_deg: float = 15.0
+    rate_deg_s: float = 1.0
+    t_start_s: float = 2.0
+    hold_s: float = 15.0
+
+    def __post_init__(self):
+        _check_fields(self, "reference")
+
+    @property
+    def ramp_s(self) -> float:
+        """Duration of one ramp [s]."""
+        return abs(self.peak_deg - self.start_deg) / self.rate_deg_s
+
+    @property
+    def t_peak_s(self) -> float:
+        """Time the reference reaches the peak [s]."""
+        return self.t_start_s + self.ramp_s
+
+    @property
+    def t_hold_end_s(self) -> float:
+        """Time the reference leaves the peak [s]."""
+        return self.t_peak_s + self.hold_s
+
+    @property
+    def t_end_s(self) -> float:
+        """Time the reference is back at the start [s]."""
+        return self.t_hold_end_s + self.ramp_s
+
+    def at(self, t):
+        """Reference angle and its first two derivatives at time `t`.
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time [s]. A plain float (or numpy scalar) takes a fast scalar path.
+
+        Returns
+        -------
+        theta_deg, dtheta_deg_s, ddtheta_deg_s2 : float or ndarray
+            Angle [deg], rate [deg/s] and acceleration [deg/s^2], floats for a
+            scalar `t`, arrays of the shape of `t` otherwise.
+
+        Notes
+        -----
+        The derivatives are analytic and piecewise constant. At the four
+        corners the rate is taken from the right (it is ``+-rate_deg_s`` at the
+        start of a ramp and 0 at its end). The acceleration is a Dirac impulse
+        at each corner and 0 elsewhere; it is returned as 0 everywhere,
+        corners included, so a feed-forward term never sees an impulse.
+        """
+        s = 1.0 if self.peak_deg >= self.start_deg else -1.0
+        span = abs(self.peak_deg - self.start_deg)
+        rate = self.rate_deg_s
+        t0, t1, t2, t3 = self.t_start_s, self.t_peak_s, self.t_hold_end_s, self.t_end_s
+        if isinstance(t, int | float) and not isinstance(t, bool):
+            t = float(t)
+            up = min(max((t - t0) * rate, 0.0), span)
+            down = min(max((t - t2) * rate, 0.0), span)
+            if t0 <= t < t1:
+                dtheta = s * rate
+            elif t2 <= t < t3:
+                dtheta = -s * rate
+            else:
+                dtheta = 0.0
+            return self.start_deg + s * (up - down), dtheta, 0.0
+        t = np.asarray(t, dtype=float)
+        up = np.clip((t - t0) * rate, 0.0, span)
+        down = np.clip((t - t2) * rate, 0.0, span)
+        dtheta = s * rate * (((t >= t0) & (t < t1)).astype(float) - ((t >= t2) & (t < t3)).astype(float))
+        return self.start_deg + s * (up - down), dtheta + 0.0, np.zeros_like(t)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """The plate in the bending path.
+
+    Parameters
+    ----------
+    angle_deg : float
+        Bending angle [deg] at which the tip meets the plate (the plant's
+        ``obstacle_deg``).
+    remove_at_s : float
+        Time [s], >= 0, at which the plate is taken away (the plant's
+        ``obstacle_present`` goes to 0).
+    """
+
+    angle_deg: float
+    remove_at_s: float
+
+    def __post_init__(self):
+        _check_fields(self, "obstacle")
+
+
+@dataclass(frozen=True)
+class PlantOverride:
+    """Plant parameters that differ from the nominal ones (None = nominal).
+
+    Parameters
+    ----------
+    k : float or None
+        Stiffness [N.m/rad], >= 0.
+    d : float or None
+        Damping [N.m.s/rad], >= 0.
+    alpha : float or None
+        Actuation gain [N.m/psi], > 0 (a non-positive gain bends the wrong
+        way or not at all).
+    """
+
+    k: float | None = None
+    d: float | None = None
+    alpha: float | None = None
+
+    def __post_init__(self):
+        _check_fields(self, "plant")
+
+    def as_dict(self) -> dict[str, float]:
+        """The overridden parameters only, by plant parameter name."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """The angle sensor between the plant and the controller.
+
+    Parameters
+    ----------
+    latency_s : float
+        Transport delay [s], >= 0.
+    noise_deg : float
+        Standard deviation of white measurement noise [deg], >= 0.
+    """
+
+    latency_s: float = 0.0
+    noise_deg: float = 0.0
+
+    def __post_init__(self):
+        _check_fields(self, "sensor")
+
+
+#: OptiTrack-like motion capture, the built-ins' sensor (the draft states none).
+OPTITRACK = Sensor(latency_s=0.005, noise_deg=0.01)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment: duration, controller rate, reference, plate, plant and sensor.
+
+    Parameters
+    ----------
+    name : str
+        Label for reports.
+    duration_s : float
+        Length of the run [s], > 0.
+    controller_rate_hz : float
+        Controller sample rate [Hz], > 0.
+    seed : int
+        Seed of the sensor noise, >= 0.
+    reference : Reference
+        The trapezoid path.
+    obstacle : Obstacle or None
+        The plate, None for a free run.
+    plant : PlantOverride
+        Deviations from the nominal plant.
+    sensor : Sensor
+        The angle sensor; default :data:`OPTITRACK`, as in the built-ins.
+    """
+
+    name: str
+    duration_s: float
+    controller_rate_hz: float = 120.0
+    seed: int = 0
+    reference: Reference = field(default_factory=Reference)
+    obstacle: Obstacle | None = None
+    plant: PlantOverride = field(default_factory=PlantOverride)
+    sensor: Sensor = OPTITRACK
+
+    def __post_init__(self):
+        _check_fields(self, "")
+        for key, cls in (("reference", Reference), ("plant", PlantOverride), ("sensor", Sensor)):
+            if not isinstance(getattr(self, key), cls):
+                raise SoftsegError(f"Scenario: {key} must be a {cls.__name__}")
+        if self.obstacle is not None and not isinstance(self.obstacle, Obstacle):
+            raise SoftsegError("Scenario: obstacle must be an Obstacle or None")
+
+    @property
+    def controller_period_s(self) -> float:
+        """Controller sample period [s]."""
+        return 1.0 / self.controller_rate_hz
+
+
+FREE = Scenario(name="free", duration_s=50.0, reference=Reference(), obstacle=None, sensor=OPTITRACK)
+OBJECT = Scenario(name="object", duration_s=50.0, reference=Reference(),
+                  obstacle=Obstacle(angle_deg=10.0, remove_at_s=22.0), sensor=OPTITRACK)
+#: The draft's two experiments by name.
+BUILTIN_SCENARIOS: dict[str, Scenario] = {"free": FREE, "object": OBJECT}
+
+
+# --------------------------------------------------------------------------- TOML
+def _table_defaults(table: str) -> dict[str, Any]:
+    source = {"reference": OBJECT.reference, "obstacle": OBJECT.obstacle, "plant": OBJECT.plant,
+              "sensor": OBJECT.sensor}[table]
+    return {f.name: getattr(source, f.name) for f in fields(source)}
+
+
+def _from_mapping(data: dict[str, Any], label: str, default_name: str) -> Scenario:
+    top = {"name": default_name, "duration_s": FREE.duration_s, "controller_rate_hz": FREE.controller_rate_hz,
+           "seed": FREE.seed}
+    tables: dict[str, dict[str, Any] | None] = {"reference": _table_defaults("reference"), "obstacle": None,
+                                                "plant": _table_defaults("plant"),
+                                                "sensor": _table_defaults("sensor")}
+    for key, value in data.items():
+        if key in _TABLES:
+            if not isinstance(value, dict):
+                raise SoftsegError(f"{label}: {key} = {_show(value)} must be a table ([{key}])")
+            merged = _table_defaults(key)
+            for sub, subvalue in value.items():
+                if sub not in _RULES[key]:
+                    raise SoftsegError(f"{label}: unknown key {sub!r} in [{key}] "
+                                       f"(expected one of {', '.join(_RULES[key])})")
+                kind, rule = _RULES[key][sub]
+                merged[sub] = _check(subvalue, kind.rstrip("?"), rule, f"{label}: [{key}] {sub}")
+            tables[key] = merged
+        elif key in _RULES[""]:
+            kind, rule = _RULES[""][key]
+            top[key] = _check(value, kind, rule, f"{label}: {key}")
+        else:
+            raise SoftsegError(f"{label}: unknown key {key!r} at top level "
+                               f"(expected one of {', '.join([*_RULES[''], *_TABLES])})")
+    obstacle = tables["obstacle"]
+    return Scenario(**top, reference=Reference(**tables["reference"]),
+                    obstacle=None if obstacle is None else Obstacle(**obstacle),
+                    plant=PlantOverride(**tables["plant"]), sensor=Sensor(**tables["sensor"]))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or one read from a TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str or path-like
+        ``"free"`` or ``"object"`` (a string equal to a built-in name is
+        never read as a file; write ``./free`` for a file of that name), or
+        the path of a TOML file (layout in the module docstring).
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    SoftsegError
+        The file cannot be read or is not valid TOML; a key is unknown, has
+        the wrong type or an invalid value. The one-line message names the
+        file and the key, e.g. ``scenario.toml: [reference] rate_deg_s = -1
+        must be > 0``.
+    """
+    if isinstance(name_or_path, str) and name_or_path in BUILTIN_SCENARIOS:
+        return BUILTIN_SCENARIOS[name_or_path]
+    path = Path(name_or_path)
+    label = str(name_or_path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as exc:
+        hint = f"; built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}" if not path.exists() else ""
+        raise SoftsegError(f"{label}: cannot read scenario file ({exc.strerror or exc}){hint}") from None
+    except UnicodeDecodeError as exc:
+        raise SoftsegError(f"{label}: cannot read scenario file (not UTF-8: {exc.reason})") from None
+    except tomllib.TOMLDecodeError as exc:
+        msg = " ".join(str(exc).split())
+        raise SoftsegError(f"{label}: invalid TOML: {msg}") from None
+    return _from_mapping(data, label, default_name=path.stem or label)
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The scenario as plain data, laid out like the TOML file (for provenance).
+
+    Parameters
+    ----------
+    scenario : Scenario
+
+    Returns
+    -------
+    dict
+        Top-level keys ``name``, ``duration_s``, ``controller_rate_hz``,
+        ``seed`` and the tables ``reference``, ``plant`` (only the overridden
+        keys), ``sensor`` and -- only when there is a plate -- ``obstacle``,
+        so that writing it as TOML and reading it with :func:`load_scenario`
+        gives the same scenario back. JSON-ready.
+    """
+    out: dict[str, Any] = {"name": scenario.name, "duration_s": scenario.duration_s,
+                           "controller_rate_hz": scenario.controller_rate_hz, "seed": scenario.seed}
+    out["reference"] = {f.name: getattr(scenario.reference, f.name) for f in fields(Reference)}
+    if scenario.obstacle is not None:
+        out["obstacle"] = {f.name: getattr(scenario.obstacle, f.name) for f in fields(Obstacle)}
+    out["plant"] = scenario.plant.as_dict()
+    out["sensor"] = {f.name: getattr(scenario.sensor, f.name) for f in fields(Sensor)}
+    return out

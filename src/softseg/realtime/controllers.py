@@ -1,0 +1,262 @@
+"""SMC, SMCNDO and SMCWNDOS: the draft's three controllers, in discrete time.
+
+All three work on the model of eq 9,
+``x2' = f(x1, x2) + b(x1) u + Delta`` with ``b = alpha0 / m(x1)`` and
+``u = R(psi) . p`` [psi], using the generated scalar model
+(:mod:`softseg.plant_fmu.generated.segment_math`) with the nominal
+parameters.  Each step takes the measured theta, theta_dot and the original
+reference (value and two analytic derivatives), and returns the three
+chamber-pressure commands of the least-pressure allocation, with the
+saturation reported.  Plain floats only: this is the hot path on the Pi.
+
+docs/controllers.md derives the observer update and explains every choice
+the draft leaves open (the mode machine in particular).
+
+Examples
+--------
+>>> from softseg.plant_fmu import Parameters
+>>> from softseg.realtime.controllers import make_controller
+>>> c = make_controller("smcndo", Parameters())
+>>> cmd = c.step(0.0, 0.0, 0.0, (0.01, 0.0, 0.0))
+>>> cmd.mode, len(cmd.p_psi)
+('normal', 3)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from softseg.plant_fmu.generated import segment_math
+from softseg.realtime.allocation import PressureAllocator
+from softseg.realtime.gains import Gains
+
+__all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controller",
+           "NORMAL", "COMPLIANT", "RECOVERY"]
+
+NORMAL, COMPLIANT, RECOVERY = "normal", "compliant", "recovery"
+
+
+class Command(NamedTuple):
+    """One controller step's output."""
+
+    p_psi: tuple[float, float, float]  # chamber pressure commands [psi]
+    u: float                           # requested actuation R(psi).p [psi]
+    u_applied: float                   # what the allocation could apply [psi]
+    saturated: bool
+    mode: str
+    delta_hat_nm: float                # observer estimate as a torque, Delta_hat * m(theta) [N.m]
+    theta_target: float                # the path the law tracked this step [rad]
+    sigma: float                       # sliding variable [rad/s]
+
+
+def _sign(x: float) -> float:
+    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+
+
+def _sat(x: float) -> float:
+    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+class _SlidingMode:
+    """What the three share: the nominal model, the allocation, the period."""
+
+    name = ""
+
+    def __init__(self, params, gains: Gains | None = None, allocator: PressureAllocator | None = None):
+        self.P = params
+        self.gains = gains or Gains()
+        self.T = 1.0 / self.gains.controller_rate_hz
+        self.allocator = allocator or PressureAllocator(
+            segment_math.actuation_row(params), p_pre_psi=self.gains.sensing.p_pre_psi,
+            p_max_psi=params.p_max_psi)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the controller's state (observer, modes)."""
+
+    def _model(self, theta, theta_dot):
+        return segment_math.drift(theta, theta_dot, self.P), segment_math.input_gain(theta, self.P)
+
+
+class SMC(_SlidingMode):
+    """Conventional sliding-mode control, eq 14 with the corrected bound.
+
+    ``eta >= (alpha_m |lambda e' - xdd_d + f| + (Dk|x1| + Dd|x2| + tau_m)/m + eps) / (1 - alpha_m)``
+    with ``alpha_m = delta_alpha / alpha0 < 1`` (docs/model.md).
+    """
+
+    name = "smc"
+
+    def __init__(self, params, gains=None, allocator=None):
+        super().__init__(params, gains, allocator)
+        b = self.gains.bounds
+        self.alpha_m = b.delta_alpha / params.alpha
+        if not self.alpha_m < 1.0:
+            raise ValueError(f"delta_alpha = {b.delta_alpha} must be below alpha = {params.alpha} "
+                             "(relative bound alpha_m < 1), or the plant may reverse")
+
+    def step(self, t, theta, theta_dot, ref) -> Command:
+        g, bnd = self.gains.smc, self.gains.bounds
+        th_d, thd_d, thdd_d = ref
+        e, e_dot = theta - th_d, theta_dot - thd_d
+        sigma = e_dot + g.lambda_s * e
+        f, b = self._model(theta, theta_dot)
+        m = self.P.alpha / b
+        nominal = g.lambda_s * e_dot - thdd_d + f
+        eta = (self.alpha_m * abs(nominal) + (bnd.delta_k * abs(theta) + bnd.delta_d * abs(theta_dot)
+                                              + bnd.tau_m_nm) / m + g.epsilon) / (1.0 - self.alpha_m)
+        u = (thdd_d - g.lambda_s * e_dot - f - eta * _sign(sigma)) / b
+        a = self.allocator.allocate(u)
+        return Command(a.p_psi, u, a.u_applied, a.saturated, NORMAL, 0.0, th_d, sigma)
+
+
+class SMCNDO(_SlidingMode):
+    """SMC with the nonlinear disturbance observer, eqs 15-20.
+
+    ``u = -(f + lambda e' - xdd_d + k_sf sigma + eta sat(sigma/mu) + Delta_hat) / b`` and
+    ``Delta_hat = z + k_w sigma`` with ``z' = -k_w (lambda e' - xdd_d + f + b u_obs + Delta_hat)``,
+    which makes ``Delta_hat' = k_w (Delta - Delta_hat)`` (eq 20) exactly.  ``u_obs`` is the commanded
+    u (the draft) or, with ``observer_input = "applied"``, the u the allocation could apply.
+    """
+
+    name = "smcndo"
+    _section = "smcndo"
+
+    def reset(self) -> None:
+        self.z = 0.0
+
+    @property
+    def ndo(self):
+        return getattr(self.gains, self._section)
+
+    def _law(self, theta, theta_dot, target, f, b, compensation):
+        """(u, sigma, e_dot-term) for a target (value, rate, acceleration)."""
+        g = self.ndo
+        e, e_dot = theta - target[0], theta_dot - target[1]
+        sigma = e_dot + g.lambda_s * e
+        u = -(f + g.lambda_s * e_dot - target[2] + g.k_sf * sigma + g.eta * _sat(sigma / g.mu)
+              + compensation) / b
+        return u, sigma, g.lambda_s * e_dot - target[2]
+
+    def _observe(self, u, alloc, nominal, f, b, delta_hat):
+        g = self.ndo
+        u_obs = u if g.observer_input == "commanded" else alloc.u_applied
+        self.z += self.T * (-g.k_w * (nominal + f + b * u_obs + delta_hat))
+
+    def step(self, t, theta, theta_dot, ref) -> Command:
+        f, b = self._model(theta, theta_dot)
+        g = self.ndo
+        e, e_dot = theta - ref[0], theta_dot - ref[1]
+        delta_hat = self.z + g.k_w * (e_dot + g.lambda_s * e)
+        u, sigma, nominal = self._law(theta, theta_dot, ref, f, b, delta_hat)
+        a = self.allocator.allocate(u)
+        self._observe(u, a, nominal, f, b, delta_hat)
+        return Command(a.p_psi, u, a.u_applied, a.saturated, NORMAL, delta_hat * self.P.alpha / b, ref[0], sigma)
+
+
+class SMCWNDOS(SMCNDO):
+    """SMCNDO with the three-mode machine of section 2.5 (docs/controllers.md).
+
+    * Normal: track the original path; learn a slow baseline of Delta_hat (the model mismatch) while
+      the error is small.  Contact evidence ``D = -d (Delta_hat - baseline) m`` [N.m], with ``d`` the
+      direction from the arm to the path.  Normal -> Compliant when ``|e| > e_th`` and ``D > th1``.
+    * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest: a constant
+      gentle push that keeps the plate detectable (and, once it is gone, a creep towards the path); only the baseline is compensated,
+      not the contact.  Compliant -> Recovery when ``D < th2``.
+    * Recovery: a ramp at ``recovery_rate_deg_s`` from the position at the switch towards the path,
+      full compensation; -> Compliant when ``D > th1`` and the ramp's error exceeds ``e_th``;
+      -> Normal when the ramp meets the path.
+    * Every switch but "the ramp meets the path" waits ``dwell_s`` after the previous one.  At a switch
+      z is shifted so that Delta_hat stays continuous (bumpless).
+    """
+
+    name = "smcwndos"
+    _section = "smcwndos"
+
+    def reset(self) -> None:
+        super().reset()
+        self.mode = NORMAL
+        self.t_switch = -math.inf
+        self.baseline = 0.0
+        self.direction = 1.0
+        self.anchor = 0.0      # Compliant: contact position; Recovery: ramp start
+        self.t_anchor = 0.0
+
+    def _target(self, t, ref, theta, theta_dot):
+        if self.mode == COMPLIANT:
+            # the current position, a probe's width further towards the path: a constant gentle push
+            return (theta + self.direction * math.radians(self.gains.modes.probe_deg), 0.0, 0.0)
+        if self.mode == RECOVERY:
+            rate = math.radians(self.gains.modes.recovery_rate_deg_s) * self.direction
+            return (self.anchor + rate * (t - self.t_anchor), rate, 0.0)
+        return ref
+
+    def _switch(self, mode, t, theta, ref):
+        self.mode, self.t_switch = mode, t
+        self.anchor, self.t_anchor = theta, t
+        if mode != NORMAL:
+            self.direction = 1.0 if ref[0] >= theta else -1.0
+
+    def step(self, t, theta, theta_dot, ref) -> Command:
+        g, mg = self.ndo, self.gains.modes
+        f, b = self._model(theta, theta_dot)
+        m = self.P.alpha / b
+        target = self._target(t, ref, theta, theta_dot)
+        sigma = theta_dot - target[1] + g.lambda_s * (theta - target[0])
+        delta_hat = self.z + g.k_w * sigma
+
+        # -- the mode machine --------------------------------------------------------
+        e = theta - ref[0]
+        if self.mode == NORMAL:
+            direction = -1.0 if e > 0 else 1.0
+            evidence = -direction * (delta_hat - self.baseline) * m
+            if abs(e) < 0.5 * math.radians(mg.e_th_deg):
+                self.baseline += self.T / mg.baseline_tau_s * (delta_hat - self.baseline)
+        else:
+            evidence = -self.direction * (delta_hat - self.baseline) * m
+        settled = t - self.t_switch >= mg.dwell_s
+        new = self.mode
+        if self.mode == NORMAL and settled and abs(e) > math.radians(mg.e_th_deg) and evidence > mg.delta_th1_nm:
+            new = COMPLIANT
+        elif self.mode == COMPLIANT and settled and evidence < mg.delta_th2_nm:
+            new = RECOVERY
+        elif self.mode == RECOVERY:
+            if settled and evidence > mg.delta_th1_nm and abs(theta - target[0]) > math.radians(mg.e_th_deg):
+                new = COMPLIANT
+            elif self.direction * (target[0] - ref[0]) >= 0.0:
+                new = NORMAL
+        if new != self.mode:
+            self._switch(new, t, theta, ref)
+            target = self._target(t, ref, theta, theta_dot)
+            new_sigma = theta_dot - target[1] + g.lambda_s * (theta - target[0])
+            self.z -= g.k_w * (new_sigma - sigma)  # keeps Delta_hat continuous across the switch
+            sigma = new_sigma
+
+        compensation = self.baseline if self.mode == COMPLIANT else delta_hat
+        u, sigma, nominal = self._law(theta, theta_dot, target, f, b, compensation)
+        a = self.allocator.allocate(u)
+        self._observe(u, a, nominal, f, b, delta_hat)
+        return Command(a.p_psi, u, a.u_applied, a.saturated, self.mode, delta_hat * m, target[0], sigma)
+
+
+CONTROLLERS = {"smc": SMC, "smcndo": SMCNDO, "smcwndos": SMCWNDOS}
+
+
+def make_controller(name: str, params, gains: Gains | None = None, observer_input: str | None = None):
+    """The controller called ``name`` (smc, smcndo, smcwndos) on the nominal ``params``.
+
+    ``observer_input`` overrides the gains' choice ("commanded" or "applied").
+    """
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
+    gains = gains or Gains()
+    if observer_input is not None and cls is not SMC:
+        import dataclasses
+
+        section = cls._section
+        gains = dataclasses.replace(gains, **{section: dataclasses.replace(getattr(gains, section),
+                                                                            observer_input=observer_input)})
+    return cls(params, gains)

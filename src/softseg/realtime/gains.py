@@ -1,0 +1,180 @@
+"""Controller gains and thresholds: one TOML file (``controller.toml``).
+
+Every gain and threshold of the three controllers lives in :class:`Gains`;
+:func:`load_gains` reads a TOML file whose tables mirror its groups and
+refuses unknown keys, wrong types and out-of-range values with a one-line
+error naming the file and the key.  The defaults are the documented
+hand-tuned set (docs/controllers.md) until the design issue tunes them.
+
+Examples
+--------
+>>> from softseg.realtime.gains import Gains
+>>> g = Gains()
+>>> g.smcndo.observer_input
+'commanded'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from softseg.errors import SoftsegError
+
+__all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash"]
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Uncertainty bounds of eq 8 (absolute, in the plant's units; docs/model.md)."""
+
+    delta_k: float = 0.4345                            # N.m/rad (draft)
+    delta_d: float = 0.6600                            # N.m.s/rad (draft)
+    delta_alpha: float = 1.0183 * math.pi / 180.0      # N.m/psi (draft, read as absolute)
+    tau_m_nm: float = 0.05                             # bound on tau_ext in free motion [N.m] (assumed)
+
+
+@dataclass(frozen=True)
+class SMCGains:
+    """Conventional SMC, eq 14: u = m/alpha0 (xdd_d - lambda e_dot - f - eta sign(sigma))."""
+
+    lambda_s: float = 4.0      # sliding-surface slope [1/s]
+    epsilon: float = 20.0      # margin of the eta bound [rad/s^2]
+
+
+@dataclass(frozen=True)
+class NDOGains:
+    """SMC with the nonlinear disturbance observer, eqs 15-20."""
+
+    lambda_s: float = 4.0          # [1/s]
+    k_sf: float = 600.0            # sigma feedback [1/s]
+    eta: float = 60.0              # switching gain [rad/s^2]
+    mu: float = 0.05               # boundary layer [rad/s]
+    k_w: float = 15.0              # observer gain [1/s] (eq 20 pole; k_w T < 2)
+    observer_input: str = "commanded"  # "commanded" (the draft) or "applied" (after the pressure limits)
+
+
+@dataclass(frozen=True)
+class ModeGains:
+    """SMCWNDOS's three-mode machine (section 2.5 and docs/controllers.md)."""
+
+    e_th_deg: float = 0.25            # tracking-error threshold Normal -> Compliant
+    delta_th1_nm: float = 0.04        # contact evidence to enter Compliant [N.m]
+    delta_th2_nm: float = 0.015       # contact evidence below which the plate is gone [N.m]
+    dwell_s: float = 0.4              # least time in a mode before the next switch
+    probe_deg: float = 0.3            # Compliant target: the current position plus this, towards the path
+    recovery_rate_deg_s: float = 1.0  # Recovery ramp rate
+    baseline_tau_s: float = 2.0       # low-pass of the observer estimate kept as model-mismatch baseline
+
+
+@dataclass(frozen=True)
+class SensingGains:
+    """What the high-level loop makes of the motion capture."""
+
+    velocity_cutoff_hz: float = 12.0  # first-order low-pass on the backward difference of theta
+    p_pre_psi: float = 1.0            # pre-inflation floor of the allocation (draft: 1 psi)
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Every gain and threshold, grouped as the TOML tables are."""
+
+    bounds: Bounds = field(default_factory=Bounds)
+    smc: SMCGains = field(default_factory=SMCGains)
+    smcndo: NDOGains = field(default_factory=NDOGains)
+    smcwndos: NDOGains = field(default_factory=NDOGains)
+    modes: ModeGains = field(default_factory=ModeGains)
+    sensing: SensingGains = field(default_factory=SensingGains)
+    controller_rate_hz: float = 120.0
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# keys that may be zero; every other number must be > 0
+_MAY_BE_ZERO = {"tau_m_nm", "epsilon", "eta", "delta_k", "delta_d", "delta_alpha", "probe_deg", "dwell_s",
+                "delta_th2_nm", "p_pre_psi", "k_sf"}
+
+
+def _check_number(source, where, key, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SoftsegError(f"{source}: {where}{key} = {value!r} is not a number")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SoftsegError(f"{source}: {where}{key} = {value!r} is not finite")
+    if value < 0 or (value == 0 and key not in _MAY_BE_ZERO):
+        bound = ">= 0" if key in _MAY_BE_ZERO else "> 0"
+        raise SoftsegError(f"{source}: {where}{key} = {value!r} must be {bound}")
+    return value
+
+
+def _build(cls, data, source, where):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise SoftsegError(f"{source}: unknown key {key!r} in {where or 'the top level'}".rstrip())
+        default = getattr(cls(), key)
+        if dataclasses.is_dataclass(default):
+            if not isinstance(value, dict):
+                raise SoftsegError(f"{source}: [{key}] must be a table")
+            kwargs[key] = _build(type(default), value, source, f"[{key}] ")
+        elif isinstance(default, str):
+            if value not in ("commanded", "applied"):
+                raise SoftsegError(f"{source}: {where}{key} = {value!r} must be 'commanded' or 'applied'")
+            kwargs[key] = value
+        else:
+            kwargs[key] = _check_number(source, where, key, value)
+    return cls(**kwargs)
+
+
+def _check_relations(g: Gains, source: str) -> None:
+    if g.modes.delta_th2_nm >= g.modes.delta_th1_nm:
+        raise SoftsegError(f"{source}: [modes] delta_th2_nm = {g.modes.delta_th2_nm} must be below "
+                           f"delta_th1_nm = {g.modes.delta_th1_nm} (hysteresis)")
+    for name in ("smcndo", "smcwndos"):
+        ndo = getattr(g, name)
+        if ndo.k_w / g.controller_rate_hz >= 2.0:
+            raise SoftsegError(f"{source}: [{name}] k_w = {ndo.k_w} makes the discrete observer unstable at "
+                               f"{g.controller_rate_hz} Hz (needs k_w / rate < 2)")
+
+
+def load_gains(path: str | Path | None = None) -> Gains:
+    """Read ``controller.toml``; ``None`` gives the documented defaults.
+
+    Raises
+    ------
+    SoftsegError
+        Unreadable file, invalid TOML, unknown key, wrong type or range.
+    """
+    if path is None:
+        return Gains()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the controller file: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
+    gains = _build(Gains, data, str(path), "")
+    _check_relations(gains, str(path))
+    return gains
+
+
+def gains_hash(gains: Gains) -> str:
+    """SHA-256 of the gains' canonical form (what the rig reports it runs)."""
+    return hashlib.sha256(repr(sorted(_flatten(gains.as_dict()).items())).encode()).hexdigest()
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
