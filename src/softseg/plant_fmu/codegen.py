@@ -323,7 +323,7 @@ def _c_header_comment() -> list[str]:
     return ["/*"] + [" * " + h for h in header_lines()] + [" */"]
 
 
-def _model_config_h() -> str:
+def _model_config_h(e) -> str:
     V = variables.VARIABLES
     n_states = len(variables.STATES)
     lines = _c_header_comment() + [
@@ -334,6 +334,8 @@ def _model_config_h() -> str:
         '#define MODEL_IDENTIFIER_STRING "softseg_segment"',
         f'#define INSTANTIATION_TOKEN "{instantiation_token()}"',
         f"#define N_VARIABLES {len(V)}",
+        f"#define N_CACHE {n_cached(e)}  /* parameter-only subexpressions kept after the variables */",
+        "#define N_VALUES (N_VARIABLES + N_CACHE)",
         f"#define N_STATES {n_states}",
         "#define N_EVENT_INDICATORS 0",
         "",
@@ -409,40 +411,99 @@ def _names_in(expr: str) -> list[str]:
     return [w for w in re.findall(r"[A-Za-z_][A-Za-z_0-9]*", expr) if w in known]
 
 
+def _c_functions(e):
+    """(name, doc, output variable names, expressions) of the C functions on the value array."""
+    funcs = {f[0]: f for f in _functions(e)}
+    derivs = funcs["derivatives"]
+    outputs = list(funcs["tip_position"][2]) + list(funcs["contact"][2])
+    return [
+        ("derivatives", derivs[3], [f"der({s.name})" for s in variables.STATES], list(derivs[2])),
+        ("outputs", "Calculated outputs: tip position and contact.",
+         ["tip_x", "tip_y", "tip_z", "tau_ext", "in_contact"], outputs),
+    ]
+
+
+_SPLIT_CACHE: dict[int, tuple] = {}
+
+
+def _split_cse(e):
+    key = id(e)
+    if key not in _SPLIT_CACHE:
+        _SPLIT_CACHE.clear()
+        _SPLIT_CACHE[key] = (e, _split_cse_uncached(e))
+    return _SPLIT_CACHE[key][1]
+
+
+def _split_cse_uncached(e):
+    """One CSE over every C function; the subexpressions that depend on parameters only are
+    hoisted into segment_precompute() (run once per initialization), the rest stay per call."""
+    specs = _c_functions(e)
+    exprs = [x for *_, outs in specs for x in outs]
+    reps, reduced = _cse(exprs)
+    params = set(e.params.values())
+    constant = {}
+    for sym, val in reps:
+        constant[sym] = all(s in params or constant.get(s, False) for s in val.free_symbols)
+    cached = [sym for sym, _ in reps if constant[sym]]
+    out, i = [], 0
+    for name, doc, targets, outs in specs:
+        out.append((name, doc, targets, reduced[i:i + len(outs)]))
+        i += len(outs)
+    return reps, constant, cached, out
+
+
+def _needed(exprs, reps_by_sym):
+    """Subexpression symbols an expression list depends on, transitively."""
+    seen, todo = set(), [s for x in exprs for s in x.free_symbols]
+    while todo:
+        s = todo.pop()
+        if s in reps_by_sym and s not in seen:
+            seen.add(s)
+            todo.extend(reps_by_sym[s].free_symbols)
+    return seen
+
+
 def _segment_equations_c(e) -> str:
     pr = _CPrinter()
-    funcs = {f[0]: f for f in _functions(e)}
+    reps, constant, cached, specs = _split_cse(e)
+    reps_by_sym = dict(reps)
+    slot = {sym: i for i, sym in enumerate(cached)}
     lines = _c_header_comment() + [
         "#include <math.h>",
         '#include "model.h"',
         '#include "segment_equations.h"',
         "",
     ]
-    code = []
 
-    def body(name, targets):
-        _, args, outs, doc = funcs[name]
-        syms = sorted(set().union(*(o.free_symbols for o in outs)), key=str)
-        out = [f"/* {doc} */", f"void segment_{name}(double *v) {{"]
-        for s in syms:
-            out.append(f"    const double {s} = v[VR_{c_identifier(str(s))}];")
-        reps, reduced = _cse(outs)
-        for sym, val in reps:
-            out.append(f"    const double {sym} = {pr.doprint(val)};")
-        for t, r in zip(targets, reduced):
-            out.append(f"    v[VR_{c_identifier(t)}] = {pr.doprint(r)};")
-        out += ["}", ""]
-        return out
+    def reads(exprs):
+        syms = sorted(set().union(*(x.free_symbols for x in exprs)) - set(reps_by_sym), key=str)
+        return [f"    const double {s} = v[VR_{c_identifier(str(s))}];" for s in syms]
 
-    der_names = [f"der({s.name})" for s in variables.STATES]
-    code += body("derivatives", der_names)
-    # outputs: tip position and contact in one function
-    tip = funcs["tip_position"]
-    con = funcs["contact"]
-    merged = ("outputs", None, list(tip[2]) + list(con[2]), "Calculated outputs: tip position and contact.")
-    funcs["outputs"] = merged
-    code += body("outputs", ["tip_x", "tip_y", "tip_z", "tau_ext", "in_contact"])
+    code = ["/* Subexpressions of the parameters alone: once per initialization, not per call. */",
+            "void segment_precompute(double *v) {"]
+    code += reads([reps_by_sym[s] for s in cached])
+    for sym in cached:
+        code.append(f"    const double {sym} = {pr.doprint(reps_by_sym[sym])};")
+        code.append(f"    v[N_VARIABLES + {slot[sym]}] = {sym};")
+    code += ["}", ""]
+    for name, doc, targets, outs in specs:
+        need = _needed(outs, reps_by_sym)
+        used = [sym for sym, _ in reps if sym in need]
+        code += [f"/* {doc} */", f"void segment_{name}(double *v) {{"]
+        code += reads([reps_by_sym[s] for s in used if not constant[s]] + list(outs))
+        for sym in used:
+            if constant[sym]:
+                code.append(f"    const double {sym} = v[N_VARIABLES + {slot[sym]}];")
+            else:
+                code.append(f"    const double {sym} = {pr.doprint(reps_by_sym[sym])};")
+        for t, r in zip(targets, outs):
+            code.append(f"    v[VR_{c_identifier(t)}] = {pr.doprint(r)};")
+        code += ["}", ""]
     return "\n".join(lines + _c_helpers("\n".join(code)) + code)
+
+
+def n_cached(e) -> int:
+    return len(_split_cse(e)[2])
 
 
 def _segment_equations_h() -> str:
@@ -450,6 +511,7 @@ def _segment_equations_h() -> str:
         "#ifndef SOFTSEG_SEGMENT_EQUATIONS_H",
         "#define SOFTSEG_SEGMENT_EQUATIONS_H",
         "/* Read states, parameters and inputs from v[] (by value reference) and write results into it. */",
+        "void segment_precompute(double *v); /* fills v[N_VARIABLES ...] from the parameters */",
         "void segment_derivatives(double *v);",
         "void segment_outputs(double *v);",
         "#endif",
@@ -472,7 +534,7 @@ def generate() -> dict[Path, str]:
     """Return ``{path: text}`` of every generated file (nothing is written)."""
     e = symbolic.build()
     texts = (_python_module(e, numpy=False), _python_module(e, numpy=True), _segment_equations_c(e),
-             _segment_equations_h(), _model_config_h(), _model_config_c())
+             _segment_equations_h(), _model_config_h(e), _model_config_c())
     return {PACKAGE_DIR / rel: text for rel, text in zip(OUTPUTS, texts)}
 
 

@@ -81,7 +81,9 @@ int glue_require_type(glue_instance *S, const char *fn, glue_interface type) {
 }
 
 void glue_reset(glue_instance *S) {
-    memcpy(S->v, model_variable_start, sizeof S->v);
+    memcpy(S->v, model_variable_start, sizeof model_variable_start);
+    S->cache_valid = 0;
+    S->fresh = 0;
     S->time = S->v[VR_time];
     S->stop_time = 0.0;
     S->stop_time_defined = 0;
@@ -162,6 +164,7 @@ glue_status glue_setup(glue_instance *S, const char *fn, double start, int stop_
     if (stop_defined && !(stop >= start))
         return glue_fail(S, "%s: stopTime = %g is before startTime = %g", fn, stop, start);
     S->time = S->v[VR_time] = start;
+    S->fresh = 0;
     S->stop_time_defined = stop_defined != 0;
     S->stop_time = stop;
     return GLUE_OK;
@@ -170,13 +173,21 @@ glue_status glue_setup(glue_instance *S, const char *fn, double start, int stop_
 /* Brings every calculated variable up to date with states, time, inputs
  * and parameters, so that whatever an importer reads is consistent.
  * Returns the value reference of the first value that is not finite, or -1. */
+static void ensure_cache(glue_instance *S) {
+    if (S->cache_valid) return;
+    model_precompute(S->v);
+    S->cache_valid = 1;
+}
+
 static int refresh(glue_instance *S) {
     unsigned int r;
+    ensure_cache(S);
     S->v[VR_time] = S->time;
     model_derivatives(S->v);
     model_outputs(S->v);
     for (r = 0; r < N_VARIABLES; r++)
         if (!isfinite(S->v[r])) return (int)r;
+    S->fresh = 1;
     return -1;
 }
 
@@ -211,7 +222,8 @@ glue_status glue_get_real(glue_instance *S, const char *fn, const unsigned int v
     if (!vr || !value) return glue_fail(S, "%s: vr[] or value[] is NULL", fn);
     for (i = 0; i < nvr; i++)
         if (!check_vr(S, fn, vr[i])) return GLUE_ERROR;
-    if (refresh_checked(S, fn) != GLUE_OK) return GLUE_ERROR;
+    /* right after a step everything is already current: no second evaluation */
+    if (!S->fresh && refresh_checked(S, fn) != GLUE_OK) return GLUE_ERROR;
     for (i = 0; i < nvr; i++) value[i] = S->v[vr[i]];
     return GLUE_OK;
 }
@@ -242,7 +254,11 @@ glue_status glue_set_real(glue_instance *S, const char *fn, const unsigned int v
             return glue_fail(S, "%s: '%s' (vr %u) = %g is not finite", fn, model_variable_names[r], r,
                              value[i]);
     }
-    for (i = 0; i < nvr; i++) S->v[vr[i]] = value[i];
+    for (i = 0; i < nvr; i++) {
+        S->v[vr[i]] = value[i];
+        if (model_variable_settable[vr[i]] == SET_BEFORE_INIT) S->cache_valid = 0;
+    }
+    S->fresh = 0;
     return GLUE_OK;
 }
 
@@ -263,6 +279,7 @@ glue_status glue_unsupported(glue_instance *S, const char *fn, const char *why) 
 glue_status glue_set_time(glue_instance *S, const char *fn, double t) {
     if (!isfinite(t)) return glue_fail(S, "%s: time = %g is not finite", fn, t);
     S->time = S->v[VR_time] = t;
+    S->fresh = 0;
     return GLUE_OK;
 }
 
@@ -286,6 +303,7 @@ glue_status glue_set_states(glue_instance *S, const char *fn, const double x[], 
             return glue_fail(S, "%s: state '%s' (vr %u) = %g is not finite", fn,
                              model_variable_names[model_state_vr[i]], model_state_vr[i], x[i]);
     for (i = 0; i < nx; i++) S->v[model_state_vr[i]] = x[i];
+    S->fresh = 0;
     return GLUE_OK;
 }
 
@@ -299,6 +317,7 @@ glue_status glue_get_states(glue_instance *S, const char *fn, double x[], size_t
 glue_status glue_get_derivatives(glue_instance *S, const char *fn, double dx[], size_t nx) {
     size_t i;
     if (!check_nx(S, fn, dx, nx, N_STATES)) return GLUE_ERROR;
+    ensure_cache(S);
     S->v[VR_time] = S->time;
     model_derivatives(S->v);
     for (i = 0; i < nx; i++) {
@@ -362,6 +381,8 @@ glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h) {
     dt = h / (double)n;
     glue_debug(S, "%s: t=%.15g h=%g in %zu RK4 substeps of %g", fn, t, h, n, dt);
 
+    ensure_cache(S);
+    S->fresh = 0;
     for (i = 0; i < N_STATES; i++) S->x0[i] = S->x[i] = S->v[model_state_vr[i]];
     for (step = 0; step < n; step++) {
         /* From t each time, not accumulated, so rounding does not drift. */

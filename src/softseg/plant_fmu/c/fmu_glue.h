@@ -69,7 +69,9 @@ struct glue_logger {
 };
 
 typedef struct glue_instance {
-    double v[N_VARIABLES]; /* every variable, indexed by value reference */
+    double v[N_VALUES];    /* every variable, indexed by value reference, then the model's cache */
+    int cache_valid;       /* v[N_VARIABLES..] matches the parameters */
+    int fresh;             /* calculated variables match states, inputs and time */
     double time;           /* instance time; v[VR_time] mirrors it */
     double stop_time;
     int stop_time_defined;

@@ -7,6 +7,10 @@
 #include "model.h"
 #include "segment_equations.h"
 
+void model_precompute(double *v) {
+    segment_precompute(v);
+}
+
 void model_derivatives(double *v) {
     segment_derivatives(v);
 }

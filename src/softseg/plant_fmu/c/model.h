@@ -23,6 +23,8 @@
 /* model_config.h defines:
  *   MODEL_IDENTIFIER, MODEL_IDENTIFIER_STRING, INSTANTIATION_TOKEN (string)
  *   N_VARIABLES, N_STATES, N_EVENT_INDICATORS (0 for this model)
+ *   N_VALUES        length of v[]: the variables, then N_CACHE slots that
+ *                   model_precompute() fills from the parameters
  *   VR_<name> for every variable (VR_time == 0)
  *   VR_H_MAX        value reference of the RK4 substep limit parameter [s]
  * model_config.c (generated) defines the tables below and model_check().
@@ -37,6 +39,10 @@ extern const unsigned int model_derivative_vr[N_STATES]; /* dx[i] = v[model_deri
  * Returns NULL when valid; otherwise writes a one-line message naming the
  * variable and its value into buf and returns buf. */
 const char *model_check(const double *v, char *buf, size_t size);
+
+/* Fills v[N_VARIABLES .. N_VALUES) from the parameters; the glue calls it
+ * whenever a parameter may have changed, before the next evaluation. */
+void model_precompute(double *v);
 
 /* Reads states, parameters and inputs from v and writes the derivative
  * variables (model_derivative_vr) into v. */
