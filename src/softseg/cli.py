@@ -54,6 +54,27 @@ def _free_response(args) -> int:
     return 0
 
 
+def _cosim(args) -> int:
+    from softseg.design.cosim import run_cosim, run_table
+    from softseg.design.metrics import metrics_table
+
+    if args.all:
+        if args.controller or args.scenario or args.observer_input:
+            raise SoftsegError("--all runs every controller on both scenarios: drop --controller/--scenario")
+        rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print)
+        print()
+        print(metrics_table(rows))
+        return 0
+    if not (args.controller and args.scenario):
+        raise SoftsegError("cosim needs --controller and --scenario (or --all)")
+    result, folder = run_cosim(args.controller, args.scenario, args.gains, args.out, fmu=args.fmu,
+                               observer_input=args.observer_input)
+    m = result.metrics
+    print(f"{args.controller} on {result.scenario.name}: wrote {folder / 'trace.csv'} and {folder / 'metrics.json'}")
+    print(metrics_table([{"controller": args.controller, "scenario": result.scenario.name, "metrics": m}]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.")
     ap.add_argument("--version", action="version", version=f"softseg {__version__}")
@@ -74,6 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
                                          "(source checkout with sympy)")
     g.add_argument("--check", action="store_true", help="only list stale generated files")
     g.set_defaults(func=_fmu_generate)
+
+    cs = sub.add_parser("cosim", help="co-simulate a controller against the FMU on a scenario")
+    cs.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), help="the controller")
+    cs.add_argument("--scenario", help="free, object, or a scenario TOML file")
+    cs.add_argument("--gains", help="controller.toml (default: the documented hand-tuned set)")
+    cs.add_argument("--observer-input", choices=("commanded", "applied"),
+                    help="SMCNDO/SMCWNDOS observer input: commanded (the draft) or applied (saturation-aware)")
+    cs.add_argument("--out", help="output folder (default ./softseg-out/cosim/...)")
+    cs.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    cs.add_argument("--all", action="store_true", help="every controller on both scenarios: the Table 2 analogue")
+    cs.set_defaults(func=_cosim)
 
     fr = sub.add_parser("free-response", help="build the FMU and print a free-response summary")
     fr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")

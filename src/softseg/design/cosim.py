@@ -39,7 +39,8 @@ from softseg.realtime.controllers import make_controller
 from softseg.realtime.gains import Gains, gains_hash
 from softseg.realtime.sensing import ThetaEstimator
 
-__all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "plant_parameters"]
+__all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "TABLE_RUNS", "plant_parameters", "run_cosim", "run_table",
+           "default_cosim_dir"]
 
 _VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
@@ -230,3 +231,80 @@ class CoSimulation:
             getattr(gains, controller, None), "observer_input", None), "scenario": scenario_to_dict(scenario),
             "gains_sha256": gains_hash(gains), "fmu": str(self.fmu_path), "plant": plant.as_dict()}
         return CosimResult(controller, scenario, trace, metrics, provenance)
+
+
+#: The rows of the Table 2 analogue: (label, controller, observer input).
+TABLE_RUNS = (("smc", "smc", None), ("smcndo", "smcndo", "commanded"),
+              ("smcndo-sat", "smcndo", "applied"), ("smcwndos", "smcwndos", None))
+
+
+def default_cosim_dir() -> Path:
+    """``./softseg-out/cosim``."""
+    return Path.cwd() / "softseg-out" / "cosim"
+
+
+def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Path | Gains | None = None,
+              out_dir: str | Path | None = None, fmu: str | Path | None = None,
+              observer_input: str | None = None, sim: CoSimulation | None = None) -> tuple[CosimResult, Path]:
+    """Run one controller on one scenario and write ``trace.csv`` and ``metrics.json``.
+
+    Parameters
+    ----------
+    controller : {"smc", "smcndo", "smcwndos"}
+    scenario : "free", "object", a TOML path or a Scenario
+    gains : controller.toml path or Gains, optional
+    out_dir : path, optional
+        Default ``./softseg-out/cosim/<controller>_<scenario>``.
+    fmu : path, optional
+        The segment FMU; built (cached) when omitted.
+    observer_input : {"commanded", "applied"}, optional
+
+    Returns
+    -------
+    (CosimResult, Path)
+        The result and the folder written.
+    """
+    from softseg.design.scenario import load_scenario
+    from softseg.realtime.controllers import CONTROLLERS
+    from softseg.realtime.gains import load_gains
+
+    if controller not in CONTROLLERS:
+        raise SoftsegError(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
+    if observer_input not in (None, "commanded", "applied"):
+        raise SoftsegError(f"observer input must be 'commanded' or 'applied', not {observer_input!r}")
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    g = gains if isinstance(gains, Gains) else load_gains(gains)
+    sim = sim or CoSimulation(fmu)
+    result = sim.run(controller, sc, g, observer_input=observer_input)
+    label = controller + ("-sat" if observer_input == "applied" else "")
+    out = Path(out_dir) if out_dir is not None else default_cosim_dir() / f"{label}_{sc.name}"
+    result.write(out)
+    return result, out
+
+
+def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | None = None,
+              fmu: str | Path | None = None, scenarios=("free", "object"), progress=None) -> list[dict]:
+    """Every controller (and the saturation-aware SMCNDO) on every scenario: the Table 2 analogue.
+
+    Writes one folder per run under ``out_dir`` (default ``./softseg-out/cosim``) and
+    ``table2.json``; returns the rows (label, controller, scenario, metrics, folder).
+    """
+    from softseg.design.scenario import load_scenario
+    from softseg.realtime.gains import load_gains
+
+    root = Path(out_dir) if out_dir is not None else default_cosim_dir()
+    g = gains if isinstance(gains, Gains) else load_gains(gains)
+    loaded = [load_scenario(s) for s in scenarios]  # bad files fail before any run
+    sim = CoSimulation(fmu)
+    rows = []
+    for sc in loaded:
+        for label, controller, observer in TABLE_RUNS:
+            result, folder = run_cosim(controller, sc, g, root / f"{label}_{sc.name}", observer_input=observer,
+                                       sim=sim)
+            rows.append({"controller": label, "scenario": sc.name, "metrics": result.metrics,
+                         "folder": str(folder)})
+            if progress:
+                progress(f"{label:<11} {sc.name:<8} done in {result.metrics['wall_time_s']:.2f} s -> {folder}")
+    sim.close()
+    (root / "table2.json").write_text(json.dumps(rows, indent=2) + "\n")
+    return rows
