@@ -117,6 +117,8 @@ class CoSimulation:
         self._set, self._get, self._do = dll.fmi2SetReal, dll.fmi2GetReal, dll.fmi2DoStep
         self._read_vr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
         self._read_val = (ctypes.c_double * len(_READ))()
+        self._tip_vr = (ctypes.c_uint * 3)(_VR["tip_x"], _VR["tip_y"], _VR["tip_z"])
+        self._tip_val = (ctypes.c_double * 3)()
         self._write_vr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
         self._write_val = (ctypes.c_double * len(_WRITE))()
 
@@ -138,6 +140,12 @@ class CoSimulation:
         if self._get(self._c, self._read_vr, len(_READ), self._read_val) != 0:
             raise SoftsegError("fmi2GetReal failed in the co-simulation loop")
         return self._read_val
+
+    def _read_tip(self):
+        if self._get(self._c, self._tip_vr, 3, self._tip_val) != 0:
+            raise SoftsegError("fmi2GetReal failed in the co-simulation loop")
+        v = self._tip_val
+        return (v[0], v[1], v[2])
 
     def _step(self, t: float, h: float) -> None:
         if self._do(self._c, t, h, 1) != 0:
@@ -179,12 +187,15 @@ class CoSimulation:
         # the noise acts on the tip position, scaled so that theta's noise has the asked standard deviation
         pos_sd = math.radians(scenario.sensor.noise_deg) * nominal.L / 2.0
         noise = (rng.standard_normal((n + delay_steps + 2, 3)) * pos_sd).tolist()
-        ref_at = scenario.reference.at
+        # the reference is known in advance: evaluate it once, vectorised, in radians
+        times = np.arange(n) * T
+        ref_deg = scenario.reference.at(times)
+        refs = list(zip(*(np.radians(r).tolist() for r in ref_deg)))
+        ref_col = np.asarray(ref_deg[0], dtype=float).tolist()
         remove_at = scenario.obstacle.remove_at_s if scenario.obstacle else -1.0
-        rad, deg = math.radians, math.degrees
 
         self._initialize(plant, scenario.duration_s)
-        cols = {c: [] for c in TRACE_COLUMNS}
+        rows = []
         v = self._read()
         samples = [(v[5], v[6], v[7])]  # tip samples at t_j - frac, newest last
         wv = self._write_val
@@ -196,33 +207,30 @@ class CoSimulation:
             x, y, z = samples[max(0, len(samples) - 1 - delay_steps)]
             nz = noise[k]
             theta_m, theta_dot_m = est.update(x + nz[0], y + nz[1], z + nz[2])
-            r0, r1, r2 = ref_at(t)
-            cmd = ctrl.step(t, theta_m, theta_dot_m, (rad(r0), rad(r1), rad(r2)))
+            cmd = ctrl.step(t, theta_m, theta_dot_m, refs[k])
             present = 1.0 if t < remove_at else 0.0
             wv[0], wv[1], wv[2] = cmd.p_psi
             wv[3] = present
             if self._set(self._c, self._write_vr, len(_WRITE), wv) != 0:
                 raise SoftsegError("fmi2SetReal failed in the co-simulation loop")
 
-            row = (t, r0, deg(cmd.theta_target), deg(v[0]), deg(theta_m), cmd.mode, cmd.delta_hat_nm, cmd.u,
-                   cmd.u_applied, 1.0 if cmd.saturated else 0.0, *cmd.p_psi, v[2], v[3], v[4], v[8], v[9],
-                   present)
-            for c, val in zip(cols.values(), row):
-                c.append(val)
+            rows.append((t, ref_col[k], cmd.theta_target, v[0], theta_m, cmd.mode, cmd.delta_hat_nm, cmd.u,
+                         cmd.u_applied, cmd.saturated, *cmd.p_psi, v[2], v[3], v[4], v[8], v[9], present))
             if k == n - 1:
                 break
             if frac > 0.0:
                 self._step(t, T - frac)
-                v = self._read()
-                samples.append((v[5], v[6], v[7]))
+                samples.append(self._read_tip())
                 self._step(t + T - frac, frac)
             else:
                 self._step(t, T)
             if len(samples) > delay_steps + 4:
                 del samples[0]
 
-        trace = {c: (np.array(vals, dtype=object if c == "mode" else float)) for c, vals in cols.items()}
-        trace["mode"] = trace["mode"].astype(str)
+        # columns once at the end: appending 19 lists per step would cost more than the controller
+        trace = {c: np.array(vals, dtype=str if c == "mode" else float) for c, vals in zip(TRACE_COLUMNS, zip(*rows))}
+        for c in ("theta_target_deg", "theta_deg", "theta_meas_deg"):
+            trace[c] = np.degrees(trace[c])
         if not np.all(np.isfinite(np.array([trace[c] for c in TRACE_COLUMNS if c != "mode"], dtype=float))):
             raise SoftsegError(f"{controller} on {scenario.name}: the run produced NaN or infinity")
         metrics = compute_metrics(trace, scenario, plant.p_max_psi)

@@ -155,6 +155,8 @@ def _functions(e: symbolic.SegmentExpressions):
         ("drift", [th, thd], [drift], "f(x1, x2) of eq 9 [rad/s^2], with the nominal k and d of P."),
         ("input_gain", [th], [e.params["alpha"] / e.mass],
          "alpha / m(theta) [rad/s^2 per psi]: x2' = f + input_gain * u + Delta (eq 9)."),
+        ("drift_and_gain", [th, thd], [drift, e.params["alpha"] / e.mass],
+         "(drift, input_gain) in one evaluation: what a controller needs each step."),
         ("theta_ddot", [th, thd, e.u, e.tau_ext_sym], [e.theta_ddot],
          "Bending acceleration [rad/s^2] for actuation u = R(psi).p [psi] and external torque [N m]."),
         ("actuation_row", [], list(e.actuation_row), "R(psi) of eq 6 (3 entries): u = R(psi) . p."),
@@ -291,23 +293,53 @@ def _python_module(e, numpy: bool) -> str:
     lines += ["__all__ = [" + ", ".join(repr(n) for n in names) + "]", "", ""]
     lines += _py_helpers(numpy)
     for name, args, outs, doc in _functions(e):
-        params = _param_symbols(outs, e)
-        sig = ", ".join([str(a) for a in args] + ["P"])
-        lines.append(f"def {name}({sig}):")
-        lines.append(f'    """{doc}"""')
-        for p in params:
-            lines.append(f"    {p} = P.{p}")
-        reps, reduced = _cse(outs)
-        for sym, val in reps:
-            lines.append(f"    {sym} = {pr.doprint(val)}")
-        printed = [pr.doprint(r) for r in reduced]
-        if numpy:
-            # a constant output (e.g. 1/2 of J_gamma) must still broadcast like theta
-            printed = [p if any(s in r.free_symbols for s in args) or not args
-                       else f"{p} + 0.0 * {args[0]}" for p, r in zip(printed, reduced)]
-        lines.append("    return " + (printed[0] if len(printed) == 1 else "(" + ", ".join(printed) + ")"))
-        lines += ["", ""]
+        lines += _python_function(pr, e, name, args, outs, doc, hoist=not numpy)
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _python_function(pr, e, name, args, outs, doc, hoist):
+    """One generated function.  With ``hoist`` the subexpressions of the parameters alone are computed
+    once per parameter object (a one-entry memo keyed by identity: Parameters is frozen)."""
+    sig = ", ".join([str(a) for a in args] + ["P"])
+    reps, reduced = _cse(outs)
+    params = set(e.params.values())
+    constant = {}
+    for sym, val in reps:
+        constant[sym] = all(s in params or constant.get(s, False) for s in val.free_symbols)
+    hoisted = [sym for sym, _ in reps if constant[sym]] if hoist else []
+    body_reps = [(sym, val) for sym, val in reps if sym not in hoisted]
+    used_params = [p for p in _param_symbols(list(outs), e)
+                   if any(p in val.free_symbols for _, val in body_reps) or any(p in r.free_symbols for r in reduced)]
+    lines = []
+    if hoisted:
+        const_params = _param_symbols([val for sym, val in reps if sym in hoisted], e)
+        lines.append(f"def _constants_{name}(P):")
+        lines += [f"    {p} = P.{p}" for p in const_params]
+        lines += [f"    {sym} = {pr.doprint(val)}" for sym, val in reps if sym in hoisted]
+        lines.append("    return (" + ", ".join(str(s) for s in hoisted) + ",)")
+        lines += ["", "", f"_memo_{name} = [(None, None)]", "", ""]
+    lines.append(f"def {name}({sig}):")
+    lines.append(f'    """{doc}"""')
+    if hoisted:
+        lines += [
+            f"    key, consts = _memo_{name}[0]",
+            "    if key is not P:",
+            f"        consts = _constants_{name}(P)",
+            f"        _memo_{name}[0] = (P, consts)  # one reference swap: safe across threads",
+            "    " + ", ".join(str(s) for s in hoisted) + ", = consts",
+        ]
+    for p in used_params:
+        lines.append(f"    {p} = P.{p}")
+    for sym, val in body_reps:
+        lines.append(f"    {sym} = {pr.doprint(val)}")
+    printed = [pr.doprint(r) for r in reduced]
+    if not hoist:
+        # a constant output (e.g. 1/2 of J_gamma) must still broadcast like theta
+        printed = [p if any(s in r.free_symbols for s in args) or not args
+                   else f"{p} + 0.0 * {args[0]}" for p, r in zip(printed, reduced)]
+    lines.append("    return " + (printed[0] if len(printed) == 1 else "(" + ", ".join(printed) + ")"))
+    lines += ["", ""]
+    return lines
 
 
 def c_identifier(name: str) -> str:

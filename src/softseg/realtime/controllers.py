@@ -76,7 +76,7 @@ class _SlidingMode:
         """Forget the controller's state (observer, modes)."""
 
     def _model(self, theta, theta_dot):
-        return segment_math.drift(theta, theta_dot, self.P), segment_math.input_gain(theta, self.P)
+        return segment_math.drift_and_gain(theta, theta_dot, self.P)
 
 
 class SMC(_SlidingMode):
@@ -124,11 +124,8 @@ class SMCNDO(_SlidingMode):
     _section = "smcndo"
 
     def reset(self) -> None:
+        self.ndo = getattr(self.gains, self._section)
         self.z = 0.0
-
-    @property
-    def ndo(self):
-        return getattr(self.gains, self._section)
 
     def _law(self, theta, theta_dot, target, f, b, compensation):
         """(u, sigma, e_dot-term) for a target (value, rate, acceleration)."""
@@ -176,6 +173,11 @@ class SMCWNDOS(SMCNDO):
 
     def reset(self) -> None:
         super().reset()
+        mg = self.gains.modes
+        # thresholds in the units of the loop, once (this runs at 120 Hz on a Pi)
+        self.e_th = math.radians(mg.e_th_deg)
+        self.probe = math.radians(mg.probe_deg)
+        self.ramp_rate = math.radians(mg.recovery_rate_deg_s)
         self.mode = NORMAL
         self.t_switch = -math.inf
         self.baseline = 0.0
@@ -186,9 +188,9 @@ class SMCWNDOS(SMCNDO):
     def _target(self, t, ref, theta, theta_dot):
         if self.mode == COMPLIANT:
             # the current position, a probe's width further towards the path: a constant gentle push
-            return (theta + self.direction * math.radians(self.gains.modes.probe_deg), 0.0, 0.0)
+            return (theta + self.direction * self.probe, 0.0, 0.0)
         if self.mode == RECOVERY:
-            rate = math.radians(self.gains.modes.recovery_rate_deg_s) * self.direction
+            rate = self.ramp_rate * self.direction
             return (self.anchor + rate * (t - self.t_anchor), rate, 0.0)
         return ref
 
@@ -211,18 +213,18 @@ class SMCWNDOS(SMCNDO):
         if self.mode == NORMAL:
             direction = -1.0 if e > 0 else 1.0
             evidence = -direction * (delta_hat - self.baseline) * m
-            if abs(e) < 0.5 * math.radians(mg.e_th_deg):
+            if abs(e) < 0.5 * self.e_th:
                 self.baseline += self.T / mg.baseline_tau_s * (delta_hat - self.baseline)
         else:
             evidence = -self.direction * (delta_hat - self.baseline) * m
         settled = t - self.t_switch >= mg.dwell_s
         new = self.mode
-        if self.mode == NORMAL and settled and abs(e) > math.radians(mg.e_th_deg) and evidence > mg.delta_th1_nm:
+        if self.mode == NORMAL and settled and abs(e) > self.e_th and evidence > mg.delta_th1_nm:
             new = COMPLIANT
         elif self.mode == COMPLIANT and settled and evidence < mg.delta_th2_nm:
             new = RECOVERY
         elif self.mode == RECOVERY:
-            if settled and evidence > mg.delta_th1_nm and abs(theta - target[0]) > math.radians(mg.e_th_deg):
+            if settled and evidence > mg.delta_th1_nm and abs(theta - target[0]) > self.e_th:
                 new = COMPLIANT
             elif self.direction * (target[0] - ref[0]) >= 0.0:
                 new = NORMAL
