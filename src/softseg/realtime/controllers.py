@@ -158,9 +158,9 @@ class SMCWNDOS(SMCNDO):
     * Normal: track the original path; learn a slow baseline of Delta_hat (the model mismatch) while
       the error is small.  Contact evidence ``D = -d (Delta_hat - baseline) m`` [N.m], with ``d`` the
       direction from the arm to the path.  Normal -> Compliant when ``|e| > e_th`` and ``D > th1``.
-    * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest: a constant
-      gentle push that keeps the plate detectable (and, once it is gone, a creep towards the path); only the baseline is compensated,
-      not the contact.  Compliant -> Recovery when ``D < th2``.
+    * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest: a
+      constant gentle push that keeps the plate detectable (and, once it is gone, a creep towards the
+      path); only the baseline is compensated, not the contact.  Compliant -> Recovery when ``D < th2``.
     * Recovery: a ramp at ``recovery_rate_deg_s`` from the position at the switch towards the path,
       full compensation; -> Compliant when ``D > th1`` and the ramp's error exceeds ``e_th``;
       -> Normal when the ramp meets the path.
