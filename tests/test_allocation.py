@@ -6,9 +6,6 @@ from __future__ import annotations
 import ast
 import doctest
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -20,6 +17,8 @@ from hypothesis import strategies as st
 from softseg.plant_fmu.generated import segment_math as S
 from softseg.realtime import allocation
 from softseg.realtime.allocation import Allocation, PressureAllocator
+
+from .blocked import PI_BLOCKED, run_blocked
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 PRE, PMAX = 1.0, 25.0
@@ -267,25 +266,10 @@ def test_module_imports_only_stdlib_math():
 
 def test_imports_and_runs_with_the_design_stack_and_numpy_blocked():
     code = """
-import importlib.abc, sys
-BLOCKED = {"numpy", "scipy", "fmpy", "control", "matplotlib", "sympy"}
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED:
-            raise ImportError(f"blocked on the Pi: {name}")
-sys.meta_path.insert(0, Block())
 from softseg.realtime.allocation import PressureAllocator
 print(PressureAllocator((-0.5, -0.5, 1.0)).allocate(5.0).p_psi)
-assert not any(m.split(".")[0] in BLOCKED for m in sys.modules)
-try:
-    import numpy
-except ImportError:
-    pass
-else:
-    raise SystemExit("the blocker did not block")
 """
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    r = run_blocked(code, PI_BLOCKED | {"numpy"})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "(1.0, 1.0, 6.0)"
 

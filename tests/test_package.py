@@ -5,41 +5,30 @@ from __future__ import annotations
 import ast
 import importlib.metadata
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from .blocked import run_blocked
+
 SRC = Path(__file__).resolve().parents[1] / "src" / "softseg"
 LAYERS = ["plant_fmu", "realtime", "design", "reports"]  # each may import only those before it
 
-BLOCKER = """
-import importlib.abc, sys
-BLOCKED = {"fmpy", "scipy", "control", "matplotlib", "sympy", "libcosimpy"}
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED:
-            raise ImportError(f"blocked on the Pi: {name}")
-sys.meta_path.insert(0, Block())
-"""
-
 
 def test_realtime_and_the_model_import_without_the_design_stack():
-    code = BLOCKER + """
+    code = """
 import softseg.realtime, softseg.plant_fmu
 from softseg.plant_fmu import Parameters, segment_math
 P = Parameters()
 print(segment_math.theta_from_tip(*segment_math.tip_position(0.2, P), P))
-assert not any(m.split(".")[0] in BLOCKED for m in sys.modules)
 """
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    r = run_blocked(code)
     assert r.returncode == 0, r.stderr
     assert float(r.stdout) == pytest.approx(0.2)
 
 
 def test_the_blocker_really_blocks():
-    r = subprocess.run([sys.executable, "-c", BLOCKER + "import scipy"], capture_output=True, text=True)
+    r = run_blocked("import scipy")
     assert r.returncode != 0 and "blocked on the Pi" in r.stderr
 
 

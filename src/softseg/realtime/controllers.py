@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 from softseg.plant_fmu.generated import segment_math
 from softseg.realtime.allocation import PressureAllocator
-from softseg.realtime.gains import Gains
+from softseg.realtime.gains import Gains, check_gains
 
 __all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controller",
            "NORMAL", "COMPLIANT", "RECOVERY"]
@@ -116,16 +116,25 @@ class SMCNDO(_SlidingMode):
 
     ``u = -(f + lambda e' - xdd_d + k_sf sigma + eta sat(sigma/mu) + Delta_hat) / b`` and
     ``Delta_hat = z + k_w sigma`` with ``z' = -k_w (lambda e' - xdd_d + f + b u_obs + Delta_hat)``,
-    which makes ``Delta_hat' = k_w (Delta - Delta_hat)`` (eq 20) exactly.  ``u_obs`` is the commanded
-    u (the draft) or, with ``observer_input = "applied"``, the u the allocation could apply.
+    which makes ``Delta_hat' = k_w (Delta - Delta_hat)`` (eq 20) in continuous time; z is updated by
+    forward Euler at the controller period.  ``u_obs`` is the commanded u (the draft) or, with
+    ``observer_input = "applied"``, the u the allocation could apply.  z starts so that Delta_hat = 0.
     """
 
     name = "smcndo"
     _section = "smcndo"
 
     def reset(self) -> None:
+        """Forget the observer (and modes); re-read the gains."""
         self.ndo = getattr(self.gains, self._section)
         self.z = 0.0
+        self._started = False
+
+    def _start(self, sigma) -> None:
+        # bumpless start: Delta_hat = z + k_w sigma begins at 0, not at k_w sigma0
+        if not self._started:
+            self.z = -self.ndo.k_w * sigma
+            self._started = True
 
     def _law(self, theta, theta_dot, target, f, b, compensation):
         """(u, sigma, e_dot-term) for a target (value, rate, acceleration)."""
@@ -145,6 +154,7 @@ class SMCNDO(_SlidingMode):
         f, b = self._model(theta, theta_dot)
         g = self.ndo
         e, e_dot = theta - ref[0], theta_dot - ref[1]
+        self._start(e_dot + g.lambda_s * e)
         delta_hat = self.z + g.k_w * (e_dot + g.lambda_s * e)
         u, sigma, nominal = self._law(theta, theta_dot, ref, f, b, delta_hat)
         a = self.allocator.allocate(u)
@@ -206,6 +216,7 @@ class SMCWNDOS(SMCNDO):
         m = self.P.alpha / b
         target = self._target(t, ref, theta, theta_dot)
         sigma = theta_dot - target[1] + g.lambda_s * (theta - target[0])
+        self._start(sigma)
         delta_hat = self.z + g.k_w * sigma
 
         # -- the mode machine --------------------------------------------------------
@@ -237,6 +248,8 @@ class SMCWNDOS(SMCNDO):
 
         compensation = self.baseline if self.mode == COMPLIANT else delta_hat
         u, sigma, nominal = self._law(theta, theta_dot, target, f, b, compensation)
+        if self.mode == COMPLIANT:
+            nominal = 0.0  # the target moves with theta: e is constant, so sigma' = theta'' (eq 20 holds)
         a = self.allocator.allocate(u)
         self._observe(u, a, nominal, f, b, delta_hat)
         return Command(a.p_psi, u, a.u_applied, a.saturated, self.mode, delta_hat * m, target[0], sigma)
@@ -255,6 +268,7 @@ def make_controller(name: str, params, gains: Gains | None = None, observer_inpu
     except KeyError:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}") from None
     gains = gains or Gains()
+    check_gains(gains, "gains")
     if observer_input is not None and cls is not SMC:
         import dataclasses
 

@@ -25,7 +25,8 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 
-__all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash"]
+__all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
+           "check_gains"]
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,15 @@ def _build(cls, data, source, where):
         else:
             kwargs[key] = _check_number(source, where, key, value)
     return cls(**kwargs)
+
+
+def check_gains(g: Gains, source: str = "gains") -> None:
+    """Relations between gains that single values cannot show (raises SoftsegError naming ``source``)."""
+    for name in ("smcndo", "smcwndos"):
+        value = getattr(g, name).observer_input
+        if value not in ("commanded", "applied"):
+            raise SoftsegError(f"{source}: [{name}] observer_input = {value!r} must be 'commanded' or 'applied'")
+    _check_relations(g, source)
 
 
 def _check_relations(g: Gains, source: str) -> None:

@@ -1,0 +1,841 @@
+"""Identification experiments: the sum-of-sines excitation of eq 21 and its plans.
+
+The draft excites the segment with (eq 21)
+
+    u(t) = sum_{j=1..10} Amp sin(2 pi f_j t + phi_j) + b_off,
+
+ten frequencies f_j evenly spaced in [0.001, 0.1] Hz, random phases phi_j,
+nine trials of 60 s.  Here u is the net actuation R(psi) . p [psi] (eq 6);
+the three chamber-pressure commands that realise it come from the rig's
+allocation (:class:`softseg.realtime.allocation.PressureAllocator`, every
+chamber in [p_pre, p_max]).
+
+A *plan* is what the rig plays: per trial a CSV of the commands over time
+(``trial_01.csv``: ``t_s, p_cmd_1_psi, p_cmd_2_psi, p_cmd_3_psi, u_psi``) and
+a ``plan.toml`` that describes it (frequencies, seeded phases, amplitude and
+offset per trial, the parameters used, the files' SHA-256).  Two kinds:
+
+* ``"draft"`` -- eq 21 as written: Amp = b_off = 1.25 psi for every trial;
+* ``"coverage"`` -- per trial, amplitude and offset chosen so that the static
+  bend (k theta + g(theta) = alpha u, which is alpha u / k without gravity)
+  sweeps exactly ``theta_range_deg`` (default 0..20 deg, the range the
+  controller uses) on the sample grid, without leaving [p_pre, p_max].
+
+:func:`plan_coverage` reports the range of u, of the static bend and of the
+bend the reduced model predicts, against the task's 0..15 deg, and says
+when k and alpha would be extrapolated.
+
+Examples
+--------
+>>> from softseg.design.excitation import make_plan
+>>> plan = make_plan("draft", n_trials=2, duration_s=20.0, seed=1)
+>>> plan.n_trials, plan.trials[0].p_cmd_psi.shape
+(2, (2001, 3))
+>>> bool(plan.trials[0].u_psi.max() <= plan.u_max_floor_psi)
+True
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import math
+import os
+import shutil
+import tempfile
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters, segment_math, static_theta
+from softseg.plant_fmu import variables as _variables
+from softseg.realtime.allocation import PressureAllocator
+
+__all__ = [
+    "FREQUENCIES_HZ",
+    "TASK_RANGE_DEG",
+    "PLAN_COLUMNS",
+    "PlanTrial",
+    "ExcitationPlan",
+    "Coverage",
+    "sum_of_sines",
+    "make_plan",
+    "write_plan",
+    "load_plan",
+    "plan_coverage",
+    "static_u_psi",
+]
+
+#: Eq 21's ten frequencies, evenly spaced in [0.001, 0.1] Hz.
+FREQUENCIES_HZ: tuple[float, ...] = tuple(float(f) for f in np.linspace(0.001, 0.1, 10))
+
+#: The bend the controller is asked for in the experiments: a 15 deg trapezoid from straight.
+TASK_RANGE_DEG: tuple[float, float] = (0.0, 15.0)
+
+#: Columns of a plan's trial CSV.
+PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
+
+_KINDS = ("draft", "coverage")
+_DRAFT_AMP_PSI = 1.25
+_DRAFT_OFFSET_PSI = 1.25
+MIN_TRIAL_S = 10.0   # the shortest trial load_trials accepts [s]
+MIN_TRIAL_ROWS = 100  # the fewest rows load_trials accepts
+
+
+# ---------------------------------------------------------------------------------------------------- the signal
+
+
+def sum_of_sines(t_s, amp_psi: float, offset_psi: float, frequencies_hz: Sequence[float],
+                 phases_rad: Sequence[float]) -> np.ndarray:
+    """Eq 21: ``sum_j amp sin(2 pi f_j t + phi_j) + offset`` [psi].
+
+    Parameters
+    ----------
+    t_s : array_like
+        Times [s].
+    amp_psi, offset_psi : float
+        Amplitude of every sine and the offset b_off [psi].
+    frequencies_hz, phases_rad : sequence of float
+        f_j [Hz] and phi_j [rad], of equal length.
+
+    Returns
+    -------
+    ndarray
+        u(t) [psi], the shape of ``t_s``.
+
+    Examples
+    --------
+    >>> float(sum_of_sines(0.0, 1.0, 0.5, [0.1, 0.2], [0.0, 0.0]))
+    0.5
+    """
+    t = np.asarray(t_s, dtype=float)
+    f = np.asarray(frequencies_hz, dtype=float)
+    ph = np.asarray(phases_rad, dtype=float)
+    if f.shape != ph.shape:
+        raise SoftsegError(f"sum_of_sines: {f.size} frequencies but {ph.size} phases")
+    arg = 2.0 * np.pi * f.reshape((-1,) + (1,) * t.ndim) * t + ph.reshape((-1,) + (1,) * t.ndim)
+    return offset_psi + amp_psi * np.sin(arg).sum(axis=0)
+
+
+def static_u_psi(theta_rad: float, params: Parameters) -> float:
+    """The net actuation u [psi] that holds the bend ``theta_rad`` at rest: (k theta + g(theta)) / alpha.
+
+    Examples
+    --------
+    >>> from softseg.plant_fmu import Parameters
+    >>> round(static_u_psi(0.0, Parameters()), 12)
+    0.0
+    """
+    P = params
+    if not P.alpha > 0:
+        raise SoftsegError(f"static_u_psi: alpha = {P.alpha!r} must be > 0")
+    return (P.k * theta_rad + segment_math.gravity(theta_rad, P)) / P.alpha
+
+
+# ---------------------------------------------------------------------------------------------------- the plan
+
+
+@dataclass(frozen=True, eq=False)
+class PlanTrial:
+    """One trial of a plan.
+
+    Attributes
+    ----------
+    index : int
+        1-based trial number.
+    file : str
+        Its CSV's name in the plan folder (``trial_01.csv``).
+    amp_psi, offset_psi : float
+        Amp and b_off of eq 21 [psi].
+    phases_rad : tuple of float
+        phi_j [rad], one per frequency.
+    t_s : ndarray
+        Sample times [s], from 0 to the duration inclusive.
+    u_psi : ndarray
+        Net actuation per sample [psi].
+    p_cmd_psi : ndarray, shape (n, 3)
+        The allocated chamber-pressure commands [psi].
+    """
+
+    index: int
+    file: str
+    amp_psi: float
+    offset_psi: float
+    phases_rad: tuple[float, ...]
+    t_s: np.ndarray
+    u_psi: np.ndarray
+    p_cmd_psi: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ExcitationPlan:
+    """A set of eq-21 trials, ready to be written (:func:`write_plan`) and played.
+
+    Attributes
+    ----------
+    kind : {"draft", "coverage"}
+    seed : int
+        Seed of the phases (``numpy.random.default_rng(seed)``, trial by trial).
+    duration_s, sample_rate_hz : float
+    frequencies_hz : tuple of float
+    p_pre_psi : float
+        Pre-inflation floor of the allocation [psi].
+    params : Parameters
+        The plant parameters the plan was made for (R(psi), p_max and, for
+        ``"coverage"``, k, alpha and gravity).
+    trials : tuple of PlanTrial
+    theta_range_deg : (float, float) or None
+        The static bend a ``"coverage"`` plan sweeps; None for ``"draft"``.
+    provenance : str
+    """
+
+    kind: str
+    seed: int
+    duration_s: float
+    sample_rate_hz: float
+    frequencies_hz: tuple[float, ...]
+    p_pre_psi: float
+    params: Parameters
+    trials: tuple[PlanTrial, ...]
+    theta_range_deg: tuple[float, float] | None = None
+    provenance: str = ""
+
+    @property
+    def n_trials(self) -> int:
+        return len(self.trials)
+
+    @property
+    def p_max_psi(self) -> float:
+        return self.params.p_max_psi
+
+    @property
+    def actuation_row(self) -> tuple[float, float, float]:
+        """R(psi) [1]: u = R . p."""
+        return tuple(float(r) for r in segment_math.actuation_row(self.params))
+
+    @property
+    def u_min_floor_psi(self) -> float:
+        """The smallest u with every chamber in [p_pre, p_max] [psi]."""
+        return self._allocator().u_min_floor
+
+    @property
+    def u_max_floor_psi(self) -> float:
+        """The largest u with every chamber in [p_pre, p_max] [psi]."""
+        return self._allocator().u_max_floor
+
+    def _allocator(self) -> PressureAllocator:
+        return _allocator(self.params, self.p_pre_psi)
+
+    def coverage(self, params: Parameters | None = None, task_deg=TASK_RANGE_DEG) -> Coverage:
+        """:func:`plan_coverage` of this plan."""
+        return plan_coverage(self, params, task_deg)
+
+    def plot(self, fig=None):
+        """Draw u(t) and the chamber commands of every trial; returns the matplotlib Figure."""
+        from matplotlib.figure import Figure
+
+        fig = fig or Figure(figsize=(10, 6), layout="constrained")
+        ax_u, ax_p = fig.subplots(2, 1, sharex=True)
+        for tr in self.trials:
+            ax_u.plot(tr.t_s, tr.u_psi, lw=0.8, label=f"trial {tr.index}")
+            ax_p.plot(tr.t_s, tr.p_cmd_psi, lw=0.6)
+        ax_u.axhline(self.u_max_floor_psi, color="k", ls=":", lw=0.8)
+        ax_u.axhline(self.u_min_floor_psi, color="k", ls=":", lw=0.8)
+        ax_u.set_ylabel("u = R(psi) p [psi]")
+        ax_u.set_title(f"{self.kind} plan (eq 21), seed {self.seed}")
+        ax_p.set_ylabel("commands p_cmd [psi]")
+        ax_p.set_xlabel("t [s]")
+        if self.n_trials <= 10:
+            ax_u.legend(fontsize="small", ncols=3)
+        return fig
+
+
+def _allocator(P: Parameters, p_pre_psi: float) -> PressureAllocator:
+    try:
+        return PressureAllocator(segment_math.actuation_row(P), p_pre_psi=p_pre_psi, p_max_psi=P.p_max_psi)
+    except ValueError as exc:
+        raise SoftsegError(str(exc)) from None
+
+
+def _positive(name: str, x) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or not x > 0:
+        raise SoftsegError(f"make_plan: {name} = {x!r} must be a finite number > 0")
+    return float(x)
+
+
+def make_plan(kind: str = "draft", *, n_trials: int = 9, duration_s: float = 60.0, sample_rate_hz: float = 100.0,
+              seed: int = 0, params: Parameters | None = None, theta_range_deg: tuple[float, float] = (0.0, 20.0),
+              amp_psi: float | None = None, offset_psi: float | None = None, p_pre_psi: float = 1.0,
+              frequencies_hz: Sequence[float] = FREQUENCIES_HZ) -> ExcitationPlan:
+    """Make an identification plan (eq 21).
+
+    Parameters
+    ----------
+    kind : {"draft", "coverage"}
+        ``"draft"``: Amp = b_off = 1.25 psi (or ``amp_psi``, ``offset_psi``).
+        ``"coverage"``: per trial, Amp and b_off such that the static bend of
+        u sweeps ``theta_range_deg`` exactly on the sample grid.
+    n_trials : int, optional
+        Number of trials (default 9, as the draft).
+    duration_s : float, optional
+        Length of each trial [s] (default 60; at least 10).
+    sample_rate_hz : float, optional
+        Rate of the commands [Hz] (default 100; above twice the top frequency).
+    seed : int, optional
+        Seed of the phases, drawn uniformly in [0, 2 pi) trial by trial.
+    params : Parameters, optional
+        The plant (defaults: ``Parameters()``): R(psi) and p_max for the
+        allocation; k, alpha and gravity for ``"coverage"``.
+    theta_range_deg : (float, float), optional
+        Static bend range of a ``"coverage"`` plan [deg] (default 0..20).
+    amp_psi, offset_psi : float, optional
+        Amp and b_off of a ``"draft"`` plan [psi] (default 1.25 each).
+    p_pre_psi : float, optional
+        Pre-inflation floor of the allocation [psi] (default 1, the draft's).
+    frequencies_hz : sequence of float, optional
+        f_j [Hz] (default :data:`FREQUENCIES_HZ`).
+
+    Returns
+    -------
+    ExcitationPlan
+
+    Raises
+    ------
+    SoftsegError
+        A bad argument, or u leaving the range the allocation reaches with
+        every chamber in [p_pre, p_max] (a one-line message with the numbers).
+
+    Examples
+    --------
+    >>> plan = make_plan("coverage", n_trials=1, duration_s=30.0)
+    >>> cov = plan.coverage()
+    >>> round(cov.theta_static_min_deg, 6), round(cov.theta_static_max_deg, 6)
+    (0.0, 20.0)
+    """
+    if kind not in _KINDS:
+        raise SoftsegError(f"make_plan: kind must be one of {', '.join(_KINDS)}, not {kind!r}")
+    if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
+        raise SoftsegError(f"make_plan: n_trials = {n_trials!r} must be an integer >= 1")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise SoftsegError(f"make_plan: seed = {seed!r} must be an integer >= 0")
+    duration_s = _positive("duration_s", duration_s)
+    fs = _positive("sample_rate_hz", sample_rate_hz)
+    freqs = tuple(_positive("frequency", float(f)) for f in frequencies_hz)
+    if not freqs:
+        raise SoftsegError("make_plan: no frequencies")
+    if fs <= 2.0 * max(freqs):
+        raise SoftsegError(f"make_plan: sample_rate_hz = {fs:g} must exceed twice the top frequency {max(freqs):g} Hz")
+    n = int(round(duration_s * fs)) + 1
+    if duration_s < MIN_TRIAL_S or n < MIN_TRIAL_ROWS:
+        raise SoftsegError(f"make_plan: a trial needs at least {MIN_TRIAL_S:g} s and {MIN_TRIAL_ROWS} samples, "
+                           f"got {duration_s:g} s at {fs:g} Hz")
+    P = params if params is not None else Parameters()
+    alloc = _allocator(P, p_pre_psi)
+    lo_ok, hi_ok = alloc.u_min_floor, alloc.u_max_floor
+    t = np.arange(n) / fs
+    rng = np.random.default_rng(seed)
+    phases = [tuple(float(x) for x in rng.uniform(0.0, 2.0 * np.pi, len(freqs))) for _ in range(n_trials)]
+
+    if kind == "draft":
+        amp = _DRAFT_AMP_PSI if amp_psi is None else _positive("amp_psi", amp_psi)
+        off = _DRAFT_OFFSET_PSI if offset_psi is None else float(offset_psi)
+        if not math.isfinite(off):
+            raise SoftsegError(f"make_plan: offset_psi = {offset_psi!r} is not finite")
+        levels = [(amp, off)] * n_trials
+        range_deg = None
+    else:
+        if amp_psi is not None or offset_psi is not None:
+            raise SoftsegError("make_plan: a coverage plan chooses amp_psi and offset_psi itself; give theta_range_deg")
+        lo_deg, hi_deg = (float(x) for x in theta_range_deg)
+        if not (math.isfinite(lo_deg) and math.isfinite(hi_deg) and -90.0 < lo_deg < hi_deg < 90.0):
+            raise SoftsegError(f"make_plan: theta_range_deg = {tuple(theta_range_deg)!r} must be increasing "
+                               "within (-90, 90)")
+        range_deg = (lo_deg, hi_deg)
+        u_lo, u_hi = static_u_psi(math.radians(lo_deg), P), static_u_psi(math.radians(hi_deg), P)
+        if u_hi < u_lo:
+            raise SoftsegError(f"make_plan: the static u decreases over {lo_deg:g}..{hi_deg:g} deg "
+                               "(k theta + g(theta) is not increasing there)")
+        levels = []
+        for ph in phases:
+            s = sum_of_sines(t, 1.0, 0.0, freqs, ph)
+            amp = (u_hi - u_lo) / (s.max() - s.min())
+            levels.append((float(amp), float(u_lo - amp * s.min())))
+
+    trials = []
+    for i, ((amp, off), ph) in enumerate(zip(levels, phases), start=1):
+        u = sum_of_sines(t, amp, off, freqs, ph)
+        tol = 1e-9 * max(1.0, abs(hi_ok), abs(lo_ok))
+        if u.max() > hi_ok + tol or u.min() < lo_ok - tol:
+            raise SoftsegError(
+                f"make_plan: trial {i}: u reaches [{u.min():.3f}, {u.max():.3f}] psi, beyond the "
+                f"[{lo_ok:.3f}, {hi_ok:.3f}] psi the chambers give within [{p_pre_psi:g}, {P.p_max_psi:g}] psi"
+                + (f" (theta_range_deg = {range_deg})" if range_deg else ""))
+        u = np.clip(u, lo_ok, hi_ok)
+        p = np.array([alloc.allocate(x).p_psi for x in u.tolist()])
+        trials.append(PlanTrial(i, f"trial_{i:02d}.csv", float(amp), float(off), ph, t.copy(), u, p))
+    from softseg import __version__
+
+    prov = (f"softseg {__version__} make_plan(kind={kind!r}, n_trials={n_trials}, duration_s={duration_s:g}, "
+            f"sample_rate_hz={fs:g}, seed={seed}" + (f", theta_range_deg={range_deg}" if range_deg else "") + ")")
+    return ExcitationPlan(kind, seed, duration_s, fs, freqs, float(p_pre_psi), P, tuple(trials), range_deg, prov)
+
+
+# ---------------------------------------------------------------------------------------------------- files
+
+
+def _csv_text(columns: Sequence[str], data: Sequence[np.ndarray]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(columns)
+    for row in zip(*(np.asarray(c, dtype=float).tolist() for c in data)):
+        w.writerow([f"{x:.12g}" for x in row])
+    return buf.getvalue()
+
+
+def _plan_csv(tr: PlanTrial) -> str:
+    return _csv_text(PLAN_COLUMNS, [tr.t_s, *tr.p_cmd_psi.T, tr.u_psi])
+
+
+def _toml_value(x) -> str:
+    if isinstance(x, bool):
+        return "true" if x else "false"
+    if isinstance(x, int):
+        return str(x)
+    if isinstance(x, float):
+        if not math.isfinite(x):
+            raise SoftsegError(f"cannot write the non-finite number {x!r} to TOML")
+        return repr(x)
+    if isinstance(x, str):
+        return '"' + x.replace("\\", "\\\\").replace('"', '\\"').replace("\n", " ") + '"'
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in x) + "]"
+    raise TypeError(f"no TOML form for {x!r}")
+
+
+def _toml_table(d: Mapping) -> str:
+    return "".join(f"{k} = {_toml_value(v)}\n" for k, v in d.items())
+
+
+def _atomic_dir(out_dir: Path, files: Mapping[str, str], overwrite: bool) -> Path:
+    """Write ``files`` (name -> text) as the folder ``out_dir``: all of them or nothing."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise SoftsegError(f"{out_dir}: already exists (pass overwrite=True to replace it)")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SoftsegError(f"{out_dir}: exists and is not a folder")
+    parent = out_dir.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
+    except OSError as exc:
+        raise SoftsegError(f"{out_dir}: cannot create: {exc.strerror or exc}") from None
+    old = None
+    try:
+        for name, text in files.items():
+            with open(tmp / name, "w", newline="") as fh:
+                fh.write(text)
+        if out_dir.exists():
+            old = parent / f".{out_dir.name}.old-{os.getpid()}"
+            os.replace(out_dir, old)
+        os.replace(tmp, out_dir)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.exists() and not out_dir.exists():
+            os.replace(old, out_dir)
+        raise SoftsegError(f"{out_dir}: cannot write: {exc.strerror or exc}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return out_dir
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def write_plan(out_dir: str | os.PathLike, plan: ExcitationPlan | None = None, *, overwrite: bool = False,
+               **make_plan_kwargs) -> Path:
+    """Write a plan folder: ``plan.toml`` and one ``trial_NN.csv`` of commands per trial.
+
+    Parameters
+    ----------
+    out_dir : path
+        The folder to create.  The files are written to a temporary folder
+        beside it and renamed into place: on any error nothing is left.
+    plan : ExcitationPlan, optional
+        The plan; made with ``make_plan(**make_plan_kwargs)`` when omitted.
+    overwrite : bool, optional
+        Replace an existing ``out_dir`` (default: refuse).
+    **make_plan_kwargs
+        Passed to :func:`make_plan` when ``plan`` is None.
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+
+    Raises
+    ------
+    SoftsegError
+        ``out_dir`` exists, cannot be written, or the plan is invalid.
+
+    Examples
+    --------
+    >>> write_plan("plan-draft", kind="draft")             # doctest: +SKIP
+    PosixPath('plan-draft')
+    """
+    if plan is None:
+        plan = make_plan(**make_plan_kwargs)
+    elif make_plan_kwargs:
+        raise SoftsegError(f"write_plan: give a plan or make_plan arguments, not both ({', '.join(make_plan_kwargs)})")
+    files = {tr.file: _plan_csv(tr) for tr in plan.trials}
+    head = {
+        "kind": plan.kind,
+        "equation": "u(t) = sum_j amp_psi sin(2 pi f_j t + phi_j) + offset_psi (draft eq 21); u = R(psi) . p",
+        "seed": plan.seed,
+        "n_trials": plan.n_trials,
+        "duration_s": plan.duration_s,
+        "sample_rate_hz": plan.sample_rate_hz,
+        "frequencies_hz": list(plan.frequencies_hz),
+        "p_pre_psi": plan.p_pre_psi,
+        "p_max_psi": plan.p_max_psi,
+        "actuation_row": list(plan.actuation_row),
+        "u_min_floor_psi": plan.u_min_floor_psi,
+        "u_max_floor_psi": plan.u_max_floor_psi,
+        "columns": list(PLAN_COLUMNS),
+    }
+    if plan.theta_range_deg is not None:
+        head["theta_range_deg"] = list(plan.theta_range_deg)
+    head["provenance"] = plan.provenance
+    text = "# softseg identification plan (softseg.design.excitation); the rig plays trial_NN.csv\n"
+    text += _toml_table(head)
+    text += "\n[parameters]  # the plant the plan was made for (units: docs/model.md)\n"
+    text += _toml_table(plan.params.as_dict())
+    for tr in plan.trials:
+        text += "\n[[trial]]\n" + _toml_table({
+            "index": tr.index, "file": tr.file, "amp_psi": tr.amp_psi, "offset_psi": tr.offset_psi,
+            "phases_rad": list(tr.phases_rad), "u_min_psi": float(tr.u_psi.min()),
+            "u_max_psi": float(tr.u_psi.max()), "sha256": _sha256(files[tr.file])})
+    files["plan.toml"] = text
+    return _atomic_dir(Path(out_dir), files, overwrite)
+
+
+# ---------------------------------------------------------------------------------------------------- reading
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
+
+
+def _decode(path: Path, data: bytes) -> str:
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise SoftsegError(f"{path}:{line}: not UTF-8 text (byte {data[exc.start]:#04x})") from None
+
+
+def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: bytes | None = None,
+                     min_rows: int = MIN_TRIAL_ROWS, min_duration_s: float = MIN_TRIAL_S,
+                     max_gap_factor: float = 10.0) -> tuple[dict[str, np.ndarray], str]:
+    """Read the ``required`` columns of a CSV with a header row, strictly.
+
+    Blank lines and lines starting with ``#`` are skipped; other columns are
+    ignored.  Every failure is a :class:`~softseg.SoftsegError` of one line,
+    ``<file>:<line>: <what>``: missing column, wrong number of cells,
+    non-numeric, empty, NaN or infinite cell, ``t_s`` not increasing or with a
+    gap of more than ``max_gap_factor`` median steps, fewer than ``min_rows``
+    rows or less than ``min_duration_s`` seconds.
+
+    Returns
+    -------
+    (dict, str)
+        Column name -> float array, and the file's SHA-256.
+    """
+    path = Path(path)
+    raw = _read_bytes(path) if data is None else data
+    text = _decode(path, raw)
+    reader = csv.reader(io.StringIO(text))
+    header, idx = None, None
+    cols: list[list[float]] = [[] for _ in required]
+    lines: list[int] = []
+    for cells in reader:
+        line = reader.line_num
+        if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#"):
+            continue
+        if header is None:
+            header = [c.strip() for c in cells]
+            dup = sorted({c for c in header if header.count(c) > 1})
+            if dup:
+                raise SoftsegError(f"{path}:{line}: column {dup[0]!r} appears twice in the header")
+            missing = [c for c in required if c not in header]
+            if missing:
+                raise SoftsegError(f"{path}:{line}: missing column{'s' if len(missing) > 1 else ''} "
+                                   f"{', '.join(missing)} (the header has {', '.join(header) or 'nothing'})")
+            idx = [header.index(c) for c in required]
+            continue
+        if len(cells) != len(header):
+            raise SoftsegError(f"{path}:{line}: {len(cells)} cells, the header has {len(header)}")
+        for j, (i, name) in enumerate(zip(idx, required)):
+            cell = cells[i].strip()
+            if not cell:
+                raise SoftsegError(f"{path}:{line}: empty cell in column {name}")
+            try:
+                x = float(cell)
+            except ValueError:
+                raise SoftsegError(f"{path}:{line}: {name} = {cell!r} is not a number") from None
+            if math.isnan(x):
+                raise SoftsegError(f"{path}:{line}: NaN in column {name}")
+            if not math.isfinite(x):
+                raise SoftsegError(f"{path}:{line}: {name} = {cell} is not finite")
+            cols[j].append(x)
+        lines.append(line)
+    if header is None:
+        raise SoftsegError(f"{path}:1: empty file, expected a header row with {', '.join(required)}")
+    out = {name: np.array(c, dtype=float) for name, c in zip(required, cols)}
+    last = lines[-1] if lines else reader.line_num
+    if "t_s" in out and len(lines) >= 2:
+        t = out["t_s"]
+        dt = np.diff(t)
+        bad = np.flatnonzero(dt <= 0)
+        if bad.size:
+            i = int(bad[0])
+            raise SoftsegError(f"{path}:{lines[i + 1]}: t_s = {t[i + 1]:.9g} does not increase "
+                               f"(t_s = {t[i]:.9g} at line {lines[i]})")
+        med = float(np.median(dt))
+        gap = np.flatnonzero(dt > max_gap_factor * med)
+        if gap.size:
+            i = int(gap[0])
+            raise SoftsegError(f"{path}:{lines[i + 1]}: t_s jumps by {dt[i]:.4g} s from line {lines[i]} "
+                               f"(median step {med:.4g} s): a gap in the data")
+    if len(lines) < min_rows:
+        raise SoftsegError(f"{path}:{last}: only {len(lines)} data rows, a trial needs at least {min_rows}")
+    if "t_s" in out:
+        span = float(out["t_s"][-1] - out["t_s"][0])
+        if span < min_duration_s:
+            raise SoftsegError(f"{path}:{last}: the data cover {span:.4g} s, a trial needs at least "
+                               f"{min_duration_s:g} s")
+    return out, hashlib.sha256(raw).hexdigest()
+
+
+def _load_toml(path: Path, what: str) -> dict:
+    text = _decode(path, _read_bytes(path))
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SoftsegError(f"{path}: invalid TOML ({what}): {exc}") from None
+
+
+_PLAN_KEYS = {"kind", "equation", "seed", "n_trials", "duration_s", "sample_rate_hz", "frequencies_hz", "p_pre_psi",
+              "p_max_psi", "actuation_row", "u_min_floor_psi", "u_max_floor_psi", "columns", "theta_range_deg",
+              "provenance", "parameters", "trial"}
+_PLAN_TRIAL_KEYS = {"index", "file", "amp_psi", "offset_psi", "phases_rad", "u_min_psi", "u_max_psi", "sha256"}
+
+
+def _need(d: Mapping, key: str, source: str, types, where: str = ""):
+    if key not in d:
+        raise SoftsegError(f"{source}: missing key {where}{key}")
+    v = d[key]
+    if isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise SoftsegError(f"{source}: {where}{key} = {v!r} has the wrong type")
+    if not isinstance(v, types):
+        raise SoftsegError(f"{source}: {where}{key} = {v!r} has the wrong type")
+    return v
+
+
+def load_plan(path: str | os.PathLike) -> ExcitationPlan:
+    """Read a plan folder written by :func:`write_plan` (``plan.toml`` and the trial CSVs).
+
+    The commands come from the CSVs, which must match the SHA-256 that
+    ``plan.toml`` records; unknown or missing keys, edited files and bad
+    cells are one-line :class:`~softseg.SoftsegError` messages.
+
+    Returns
+    -------
+    ExcitationPlan
+    """
+    folder = Path(path)
+    toml_path = folder / "plan.toml" if folder.is_dir() or not folder.suffix else folder
+    folder = toml_path.parent
+    if not toml_path.is_file():
+        raise SoftsegError(f"{toml_path}: no such plan file")
+    d = _load_toml(toml_path, "plan")
+    src = str(toml_path)
+    unknown = sorted(set(d) - _PLAN_KEYS)
+    if unknown:
+        raise SoftsegError(f"{src}: unknown key {unknown[0]!r}")
+    kind = _need(d, "kind", src, str)
+    if kind not in _KINDS:
+        raise SoftsegError(f"{src}: kind = {kind!r} must be one of {', '.join(_KINDS)}")
+    seed = _need(d, "seed", src, int)
+    duration = float(_need(d, "duration_s", src, (int, float)))
+    fs = float(_need(d, "sample_rate_hz", src, (int, float)))
+    freqs = tuple(float(f) for f in _need(d, "frequencies_hz", src, list))
+    pre = float(_need(d, "p_pre_psi", src, (int, float)))
+    P = Parameters.from_mapping(_need(d, "parameters", src, dict), f"{src}: [parameters]")
+    rng_deg = d.get("theta_range_deg")
+    rng_deg = None if rng_deg is None else tuple(float(x) for x in rng_deg)
+    trials = []
+    for i, td in enumerate(_need(d, "trial", src, list), start=1):
+        where = f"[[trial]] {i}: "
+        if not isinstance(td, dict):
+            raise SoftsegError(f"{src}: {where}must be a table")
+        unknown = sorted(set(td) - _PLAN_TRIAL_KEYS)
+        if unknown:
+            raise SoftsegError(f"{src}: {where}unknown key {unknown[0]!r}")
+        file = _need(td, "file", src, str, where)
+        if Path(file).name != file:
+            raise SoftsegError(f"{src}: {where}file = {file!r} must be a plain file name")
+        sha = _need(td, "sha256", src, str, where)
+        csv_path = folder / file
+        raw = _read_bytes(csv_path)
+        cols, digest = read_numeric_csv(csv_path, PLAN_COLUMNS, data=raw)
+        if digest != sha:
+            raise SoftsegError(f"{csv_path}: SHA-256 differs from the one {toml_path.name} records (edited?)")
+        phases = tuple(float(x) for x in _need(td, "phases_rad", src, list, where))
+        if len(phases) != len(freqs):
+            raise SoftsegError(f"{src}: {where}{len(phases)} phases for {len(freqs)} frequencies")
+        p = np.column_stack([cols["p_cmd_1_psi"], cols["p_cmd_2_psi"], cols["p_cmd_3_psi"]])
+        trials.append(PlanTrial(int(_need(td, "index", src, int, where)), file,
+                                float(_need(td, "amp_psi", src, (int, float), where)),
+                                float(_need(td, "offset_psi", src, (int, float), where)), phases,
+                                cols["t_s"], cols["u_psi"], p))
+    if len(trials) != _need(d, "n_trials", src, int):
+        raise SoftsegError(f"{src}: n_trials = {d['n_trials']} but {len(trials)} [[trial]] tables")
+    return ExcitationPlan(kind, seed, duration, fs, freqs, pre, P, tuple(trials), rng_deg,
+                          str(d.get("provenance", "")))
+
+
+# ---------------------------------------------------------------------------------------------------- coverage
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """What range of bend an experiment explores, against the task's.
+
+    Attributes
+    ----------
+    source : str
+        What was assessed ("draft plan", "coverage plan", "data").
+    u_min_psi, u_max_psi : float
+        Range of the net actuation u = R(psi) p [psi].
+    theta_static_min_deg, theta_static_max_deg : float
+        Static bend of that u range, k theta + g(theta) = alpha u [deg].
+    theta_min_deg, theta_max_deg : float
+        The bend actually reached: simulated (reduced model, regulator lag)
+        for a plan, measured for data [deg].
+    task_deg : (float, float)
+        The bend range the controller is asked for [deg].
+    dynamic : str
+        "simulated" or "measured".
+    """
+
+    source: str
+    u_min_psi: float
+    u_max_psi: float
+    theta_static_min_deg: float
+    theta_static_max_deg: float
+    theta_min_deg: float
+    theta_max_deg: float
+    task_deg: tuple[float, float] = TASK_RANGE_DEG
+    dynamic: str = "simulated"
+
+    @property
+    def covers_task(self) -> bool:
+        """True when the bend reached spans the task range."""
+        return self.theta_min_deg <= self.task_deg[0] + 1e-9 and self.theta_max_deg >= self.task_deg[1] - 1e-9
+
+    @property
+    def text(self) -> str:
+        """One paragraph for a report."""
+        lo, hi = self.task_deg
+        s = (f"{self.source}: u in [{self.u_min_psi:.2f}, {self.u_max_psi:.2f}] psi, static bend "
+             f"[{self.theta_static_min_deg:.1f}, {self.theta_static_max_deg:.1f}] deg, {self.dynamic} bend "
+             f"[{self.theta_min_deg:.1f}, {self.theta_max_deg:.1f}] deg; ")
+        if self.covers_task:
+            return s + f"this covers the task's {lo:g}..{hi:g} deg."
+        gaps = []
+        if self.theta_max_deg < hi:
+            gaps.append(f"above {self.theta_max_deg:.1f} deg")
+        if self.theta_min_deg > lo:
+            gaps.append(f"below {self.theta_min_deg:.1f} deg")
+        return (s + f"the task uses {lo:g}..{hi:g} deg, so the linear stiffness k and gain alpha identified from it "
+                f"are extrapolated {' and '.join(gaps)} (only gravity g(theta) is modelled as nonlinear).")
+
+
+def plan_coverage(plan: ExcitationPlan, params: Parameters | None = None,
+                  task_deg: tuple[float, float] = TASK_RANGE_DEG) -> Coverage:
+    """The range of u, of the static bend and of the simulated bend of a plan.
+
+    Parameters
+    ----------
+    plan : ExcitationPlan
+    params : Parameters, optional
+        The plant to assess it on (default: the plan's).
+    task_deg : (float, float), optional
+        The bend range the controller will use (default 0..15 deg).
+
+    Returns
+    -------
+    Coverage
+        Its ``text`` says whether k and alpha would be extrapolated to the task.
+
+    Notes
+    -----
+    The simulated bend passes the commands through the regulators' first-order
+    lag (``tau_reg_s``, from the pre-inflation) and the reduced model of
+    :mod:`softseg.design.identification`.
+    """
+    from softseg.design.identification import simulate_reduced
+
+    P = params if params is not None else plan.params
+    row = np.array(segment_math.actuation_row(P))
+    u_min = min(float(tr.u_psi.min()) for tr in plan.trials)
+    u_max = max(float(tr.u_psi.max()) for tr in plan.trials)
+    s_min = min((tr for tr in plan.trials), key=lambda tr: tr.u_psi.min())
+    s_max = max((tr for tr in plan.trials), key=lambda tr: tr.u_psi.max())
+    th_lo = static_theta(s_min.p_cmd_psi[int(np.argmin(s_min.u_psi))], P)
+    th_hi = static_theta(s_max.p_cmd_psi[int(np.argmax(s_max.u_psi))], P)
+    sim_lo, sim_hi = math.inf, -math.inf
+    for tr in plan.trials:
+        p = regulated_pressures(tr.t_s, tr.p_cmd_psi, P.tau_reg_s, _start_pressures(), P.p_max_psi)
+        th = simulate_reduced(tr.t_s, p, P)
+        sim_lo, sim_hi = min(sim_lo, float(th.min())), max(sim_hi, float(th.max()))
+    del row
+    return Coverage(f"{plan.kind} plan", u_min, u_max, math.degrees(th_lo), math.degrees(th_hi),
+                    math.degrees(sim_lo), math.degrees(sim_hi), tuple(float(x) for x in task_deg), "simulated")
+
+
+def _start_pressures() -> tuple[float, float, float]:
+    by = {v.name: v.start for v in _variables.STATES}
+    return (by["p_1_psi"], by["p_2_psi"], by["p_3_psi"])
+
+
+def regulated_pressures(t_s, p_cmd_psi, tau_reg_s: float, p0_psi=(1.0, 1.0, 1.0), p_max_psi: float = math.inf):
+    """Chamber pressures behind first-order regulators with commands held between samples.
+
+    Exact for zero-order-hold commands: p[n+1] = e^(-h/tau) p[n] + (1 - e^(-h/tau)) clip(c[n]).
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        Pressures at the sample times [psi].
+    """
+    t = np.asarray(t_s, dtype=float)
+    c = np.clip(np.asarray(p_cmd_psi, dtype=float), 0.0, p_max_psi)
+    p = np.empty_like(c)
+    p[0] = p0_psi
+    a = np.exp(-np.diff(t) / tau_reg_s)
+    for n in range(len(t) - 1):
+        p[n + 1] = a[n] * p[n] + (1.0 - a[n]) * c[n]
+    return p
