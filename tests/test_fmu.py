@@ -235,3 +235,11 @@ def test_libcosimpy_gives_the_same_trajectory_as_fmpy(fmu2):
         ref = np.interp(times, res["time"], res[name])
         assert len(values) >= stop / step
         np.testing.assert_allclose(values, ref, rtol=1e-12, atol=1e-15)
+
+
+def test_a_chamber_held_at_zero_reaches_zero_instead_of_subnormals(fmu2):
+    # exp(-80 s / tau_reg) is far below the smallest normal double: the pressure must be exactly 0,
+    # not a subnormal that makes every later step twice as slow
+    res = simulate_fmu_cs(fmu2, P, p_cmd=(0.0, 1.0, 1.0), stop_time=80.0, step=0.1, output=("p_1_psi",))
+    assert res["p_1_psi"][-1] == 0.0
+    assert np.all(res["p_1_psi"][res["p_1_psi"] != 0] >= np.finfo(float).tiny)

@@ -410,6 +410,10 @@ glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h) {
             }
         }
     }
+    /* A state decaying towards 0 (a chamber commanded to 0 psi) turns subnormal after about a
+     * minute and makes every later step twice as slow; below DBL_MIN it is 0 for any purpose. */
+    for (i = 0; i < N_STATES; i++)
+        if (fpclassify(S->x[i]) == FP_SUBNORMAL) S->x[i] = 0.0;
     put_states(S, S->x);
     S->time = t + h;
     {
