@@ -68,7 +68,12 @@ __all__ = [
     "write_plan",
     "load_plan",
     "plan_coverage",
+    "count_covering",
     "static_u_psi",
+    "regulated_pressures",
+    "read_numeric_csv",
+    "MIN_TRIAL_S",
+    "MIN_TRIAL_ROWS",
 ]
 
 #: Eq 21's ten frequencies, evenly spaced in [0.001, 0.1] Hz.
@@ -314,8 +319,8 @@ def make_plan(kind: str = "draft", *, n_trials: int = 9, duration_s: float = 60.
     --------
     >>> plan = make_plan("coverage", n_trials=1, duration_s=30.0)
     >>> cov = plan.coverage()
-    >>> round(cov.theta_static_min_deg, 6), round(cov.theta_static_max_deg, 6)
-    (0.0, 20.0)
+    >>> round(cov.theta_static_max_deg, 6), cov.covers_task
+    (20.0, True)
     """
     if kind not in _KINDS:
         raise SoftsegError(f"make_plan: kind must be one of {', '.join(_KINDS)}, not {kind!r}")
@@ -547,7 +552,8 @@ def _decode(path: Path, data: bytes) -> str:
 
 def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: bytes | None = None,
                      min_rows: int = MIN_TRIAL_ROWS, min_duration_s: float = MIN_TRIAL_S,
-                     max_gap_factor: float = 10.0) -> tuple[dict[str, np.ndarray], str]:
+                     max_gap_factor: float = 10.0,
+                     limits: Mapping[str, tuple[float, float, str]] | None = None) -> tuple[dict[str, np.ndarray], str]:
     """Read the ``required`` columns of a CSV with a header row, strictly.
 
     Blank lines and lines starting with ``#`` are skipped; other columns are
@@ -555,7 +561,8 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
     ``<file>:<line>: <what>``: missing column, wrong number of cells,
     non-numeric, empty, NaN or infinite cell, ``t_s`` not increasing or with a
     gap of more than ``max_gap_factor`` median steps, fewer than ``min_rows``
-    rows or less than ``min_duration_s`` seconds.
+    rows or less than ``min_duration_s`` seconds, a value outside
+    ``limits[name] = (lower, upper, hint)``.
 
     Returns
     -------
@@ -568,6 +575,7 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
     reader = csv.reader(io.StringIO(text))
     header, idx = None, None
     cols: list[list[float]] = [[] for _ in required]
+    lim = [(limits or {}).get(name) for name in required]
     lines: list[int] = []
     for cells in reader:
         line = reader.line_num
@@ -598,6 +606,9 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
                 raise SoftsegError(f"{path}:{line}: NaN in column {name}")
             if not math.isfinite(x):
                 raise SoftsegError(f"{path}:{line}: {name} = {cell} is not finite")
+            if lim[j] is not None and not lim[j][0] <= x <= lim[j][1]:
+                raise SoftsegError(f"{path}:{line}: {name} = {cell} is outside [{lim[j][0]:.6g}, {lim[j][1]:.6g}]"
+                                   + (f" ({lim[j][2]})" if lim[j][2] else ""))
             cols[j].append(x)
         lines.append(line)
     if header is None:
@@ -738,6 +749,8 @@ class Coverage:
         The bend range the controller is asked for [deg].
     dynamic : str
         "simulated" or "measured".
+    n_trials, n_trials_covering : int
+        How many trials there are, and how many span the task range on their own.
     """
 
     source: str
@@ -749,6 +762,8 @@ class Coverage:
     theta_max_deg: float
     task_deg: tuple[float, float] = TASK_RANGE_DEG
     dynamic: str = "simulated"
+    n_trials: int = 0
+    n_trials_covering: int = 0
 
     @property
     def covers_task(self) -> bool:
@@ -757,20 +772,30 @@ class Coverage:
 
     @property
     def text(self) -> str:
-        """One paragraph for a report."""
+        """One paragraph for a report: the ranges, and whether k and alpha are extrapolated to the task."""
         lo, hi = self.task_deg
-        s = (f"{self.source}: u in [{self.u_min_psi:.2f}, {self.u_max_psi:.2f}] psi, static bend "
-             f"[{self.theta_static_min_deg:.1f}, {self.theta_static_max_deg:.1f}] deg, {self.dynamic} bend "
-             f"[{self.theta_min_deg:.1f}, {self.theta_max_deg:.1f}] deg; ")
+
+        def f(x):
+            return f"{round(x, 1) + 0.0:.1f}"
+
+        s = (f"{self.source}: u in [{f(self.u_min_psi)}, {f(self.u_max_psi)}] psi, static bend "
+             f"[{f(self.theta_static_min_deg)}, {f(self.theta_static_max_deg)}] deg, {self.dynamic} bend "
+             f"[{f(self.theta_min_deg)}, {f(self.theta_max_deg)}] deg; ")
+        why = "(only the gravity torque g(theta) is modelled as nonlinear)"
+        if self.covers_task and self.n_trials_covering >= self.n_trials:
+            return s + f"this covers the task's {lo:g}..{hi:g} deg" + (" in every trial." if self.n_trials > 1
+                                                                       else ".")
         if self.covers_task:
-            return s + f"this covers the task's {lo:g}..{hi:g} deg."
+            return (s + f"together the trials cover the task's {lo:g}..{hi:g} deg, but only {self.n_trials_covering}"
+                    f" of {self.n_trials} on their own: the k and alpha of the others, whose spread makes the bounds, "
+                    f"are extrapolated to the task {why}.")
         gaps = []
         if self.theta_max_deg < hi:
-            gaps.append(f"above {self.theta_max_deg:.1f} deg")
+            gaps.append(f"above {f(self.theta_max_deg)} deg")
         if self.theta_min_deg > lo:
-            gaps.append(f"below {self.theta_min_deg:.1f} deg")
+            gaps.append(f"below {f(self.theta_min_deg)} deg")
         return (s + f"the task uses {lo:g}..{hi:g} deg, so the linear stiffness k and gain alpha identified from it "
-                f"are extrapolated {' and '.join(gaps)} (only gravity g(theta) is modelled as nonlinear).")
+                f"are extrapolated {' and '.join(gaps)} {why}.")
 
 
 def plan_coverage(plan: ExcitationPlan, params: Parameters | None = None,
@@ -799,21 +824,26 @@ def plan_coverage(plan: ExcitationPlan, params: Parameters | None = None,
     from softseg.design.identification import simulate_reduced
 
     P = params if params is not None else plan.params
-    row = np.array(segment_math.actuation_row(P))
     u_min = min(float(tr.u_psi.min()) for tr in plan.trials)
     u_max = max(float(tr.u_psi.max()) for tr in plan.trials)
     s_min = min((tr for tr in plan.trials), key=lambda tr: tr.u_psi.min())
     s_max = max((tr for tr in plan.trials), key=lambda tr: tr.u_psi.max())
     th_lo = static_theta(s_min.p_cmd_psi[int(np.argmin(s_min.u_psi))], P)
     th_hi = static_theta(s_max.p_cmd_psi[int(np.argmax(s_max.u_psi))], P)
-    sim_lo, sim_hi = math.inf, -math.inf
+    ranges = []
     for tr in plan.trials:
         p = regulated_pressures(tr.t_s, tr.p_cmd_psi, P.tau_reg_s, _start_pressures(), P.p_max_psi)
-        th = simulate_reduced(tr.t_s, p, P)
-        sim_lo, sim_hi = min(sim_lo, float(th.min())), max(sim_hi, float(th.max()))
-    del row
+        th = np.degrees(simulate_reduced(tr.t_s, p, P))
+        ranges.append((float(th.min()), float(th.max())))
+    task = tuple(float(x) for x in task_deg)
     return Coverage(f"{plan.kind} plan", u_min, u_max, math.degrees(th_lo), math.degrees(th_hi),
-                    math.degrees(sim_lo), math.degrees(sim_hi), tuple(float(x) for x in task_deg), "simulated")
+                    min(r[0] for r in ranges), max(r[1] for r in ranges), task, "simulated", len(ranges),
+                    count_covering(ranges, task))
+
+
+def count_covering(ranges_deg: Sequence[tuple[float, float]], task_deg: tuple[float, float]) -> int:
+    """How many (min, max) bend ranges [deg] span the task range on their own."""
+    return sum(1 for lo, hi in ranges_deg if lo <= task_deg[0] + 1e-9 and hi >= task_deg[1] - 1e-9)
 
 
 def _start_pressures() -> tuple[float, float, float]:
@@ -831,11 +861,19 @@ def regulated_pressures(t_s, p_cmd_psi, tau_reg_s: float, p0_psi=(1.0, 1.0, 1.0)
     ndarray, shape (n, 3)
         Pressures at the sample times [psi].
     """
+    from scipy.signal import lfilter
+
     t = np.asarray(t_s, dtype=float)
     c = np.clip(np.asarray(p_cmd_psi, dtype=float), 0.0, p_max_psi)
     p = np.empty_like(c)
     p[0] = p0_psi
-    a = np.exp(-np.diff(t) / tau_reg_s)
+    dt = np.diff(t)
+    if dt.size and np.ptp(dt) <= 1e-9 * dt.mean():  # uniform grid: one linear filter per chamber
+        a = math.exp(-dt.mean() / tau_reg_s)
+        for i in range(c.shape[1]):
+            p[1:, i], _ = lfilter([1.0 - a], [1.0, -a], c[:-1, i], zi=[a * p[0, i]])
+        return p
+    a = np.exp(-dt / tau_reg_s)
     for n in range(len(t) - 1):
         p[n + 1] = a[n] * p[n] + (1.0 - a[n]) * c[n]
     return p

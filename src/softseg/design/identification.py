@@ -1,0 +1,1062 @@
+"""Grey-box identification of k, d and alpha from sum-of-sines trials (draft section 3, Fig 5).
+
+The geometry (masses, lengths, offset r, gravity) is known; the stiffness
+k [N.m/rad], damping d [N.m.s/rad] and gain alpha [N.m/psi] are estimated per
+trial by simulating the model driven by the *measured* chamber pressures
+(so the regulators' lag need not be modelled) and fitting the measured bend
+with :func:`scipy.optimize.least_squares` (the draft's lsqnonlin).  The
+nominal values are the means over the trials and the bounds Delta the
+largest deviation of a trial from the mean, as in the draft (absolute, in
+the units of docs/model.md; ``delta_alpha`` too).
+
+The reduced model
+-----------------
+The full model (eq 7) is M(theta) theta'' + c theta'^2 + g(theta) + k theta +
+d theta' = alpha R(psi) p.  It is stiff (d/M ~ 1150 1/s) while the excitation
+stays below 0.1 Hz: at omega = 2 pi 0.1 rad/s the inertia term is
+M omega^2 / k ~ 6e-4 of the stiffness term and M omega / d ~ 5e-4 of the
+damping term, and the Coriolis term (~ theta'^2) is smaller still.  The fit
+therefore uses the first-order model
+
+    d theta' = alpha u(t) - k theta - g(theta),     u = R(psi) . p_measured,
+
+with g(theta) the known gravity torque (``segment_numpy.gravity``).  It is
+discretised by the trapezoidal rule on the data's own sample grid, the
+pressures linear between samples; the implicit equations of all samples are
+solved at once by Newton's method (a bidiagonal system per iteration,
+``scipy.linalg.solve_banded``), which keeps the time loop in LAPACK.  Against
+the full model (the FMU, regulators included) the bend differs by about 1e-4
+of its range on the draft's excitation (tests/test_identification.py).
+
+The Jacobian handed to least_squares is exact for the discrete model: by the
+implicit function theorem the sensitivities of all samples to (log k, log d,
+log alpha, theta0) are one more solve with the same bidiagonal matrix.  The
+search is in log k, log d, log alpha (so k, d, alpha > 0) within a box
+(:data:`DEFAULT_SEARCH_BOX`), plus the initial bend theta0 of each trial as a
+nuisance parameter.
+
+Identifiability.  Without gravity the model would fix only alpha/d and k/d;
+the known torque g(theta) -- its offset across theta = 0 from the smooth sign
+of eq 2 and its curvature -- is what separates k, d and alpha.  A trial whose
+Jacobian is numerically rank deficient is refused.
+
+Data
+----
+:func:`load_trials` reads the rig's telemetry (one CSV per trial, columns
+``t_s, p_1_psi, p_2_psi, p_3_psi, theta_rad`` at least);
+:func:`synthetic_trials` makes the same from a plan with the FMU.
+
+Examples
+--------
+>>> from softseg.design.excitation import make_plan
+>>> from softseg.design.identification import identify, synthetic_trials
+>>> plan = make_plan("draft")                                          # doctest: +SKIP
+>>> trials = synthetic_trials(plan, truth={"k": 0.6}, noise_deg=0.03)  # doctest: +SKIP
+>>> result = identify(trials)                                          # doctest: +SKIP
+>>> result.nominal["k"], result.bounds["delta_k"]                      # doctest: +SKIP
+>>> result.plot().savefig("fig5.png")                                  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import datetime
+import hashlib
+import math
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from softseg.design.excitation import (
+    TASK_RANGE_DEG,
+    Coverage,
+    ExcitationPlan,
+    _atomic_dir,
+    _csv_text,
+    _load_toml,
+    _toml_table,
+    _toml_value,
+    count_covering,
+    load_plan,
+    read_numeric_csv,
+)
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters, segment_math, segment_numpy, static_theta, variables
+
+__all__ = [
+    "TELEMETRY_COLUMNS",
+    "ESTIMATED",
+    "DEFAULT_SEARCH_BOX",
+    "Trial",
+    "IdentificationResult",
+    "load_trials",
+    "write_trials",
+    "synthetic_trials",
+    "simulate_reduced",
+    "identify",
+    "write_params",
+    "load_params",
+]
+
+#: Columns every telemetry file must have (others are ignored).
+TELEMETRY_COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_rad")
+#: Columns of the synthetic telemetry files (the required ones, then the commands).
+SYNTHETIC_COLUMNS = TELEMETRY_COLUMNS + ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
+#: The estimated parameters, in the order of :attr:`IdentificationResult.estimates`.
+ESTIMATED = ("k", "d", "alpha")
+#: Units of the estimated parameters (docs/model.md).
+UNITS = {"k": "N.m/rad", "d": "N.m.s/rad", "alpha": "N.m/psi"}
+#: The box the search stays in (lower, upper), in the units of :data:`UNITS`; all > 0.
+DEFAULT_SEARCH_BOX: dict[str, tuple[float, float]] = {"k": (1e-3, 20.0), "d": (1e-3, 50.0), "alpha": (1e-5, 1.0)}
+_SYNTHETIC_TOML = "synthetic.toml"
+_THETA_LIMIT = {"theta_rad": (-math.pi, math.pi, "degrees instead of radians?")}
+_COND_MAX = 1e8  # condition number of the column-scaled Jacobian above which a trial is refused
+
+
+# ---------------------------------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True, eq=False)
+class Trial:
+    """One identification trial: measured (or synthetic) pressures and bend.
+
+    Attributes
+    ----------
+    name : str
+        File name (``trial_01.csv``).
+    t_s : ndarray
+        Sample times [s], increasing.
+    p_psi : ndarray, shape (n, 3)
+        Measured chamber pressures [psi].
+    theta_rad : ndarray
+        Measured bend [rad].
+    source : str
+        The file read, or ``"synthetic"`` before it is written.
+    sha256 : str
+        SHA-256 of the CSV file (for synthetic trials: of the CSV they write).
+    truth : dict or None
+        Synthetic only: the parameters that override ``Parameters()`` in the FMU.
+    noise_deg : float or None
+        Synthetic only: standard deviation of the Gaussian noise on theta [deg].
+    p_cmd_psi : ndarray or None
+        Synthetic only: the commands played.
+    """
+
+    name: str
+    t_s: np.ndarray
+    p_psi: np.ndarray
+    theta_rad: np.ndarray
+    source: str
+    sha256: str
+    truth: dict | None = None
+    noise_deg: float | None = None
+    p_cmd_psi: np.ndarray | None = None
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0])
+
+    def u_psi(self, params: Parameters | None = None) -> np.ndarray:
+        """Net actuation R(psi) . p of the measured pressures [psi]."""
+        return self.p_psi @ np.array(segment_math.actuation_row(params or Parameters()))
+
+    def csv_text(self) -> str:
+        """The trial as a telemetry CSV (what :func:`write_trials` writes)."""
+        cols = [self.t_s, *self.p_psi.T, self.theta_rad]
+        names = TELEMETRY_COLUMNS
+        if self.p_cmd_psi is not None:
+            cols += list(self.p_cmd_psi.T)
+            names = SYNTHETIC_COLUMNS
+        return _csv_text(names, cols)
+
+
+_SYN_KEYS = {"noise_deg", "seed", "plan", "fmu", "provenance", "truth"}
+
+
+def _read_synthetic_toml(path: Path) -> tuple[dict, float]:
+    d = _load_toml(path, "synthetic data")
+    unknown = sorted(set(d) - _SYN_KEYS)
+    if unknown:
+        raise SoftsegError(f"{path}: unknown key {unknown[0]!r}")
+    truth = d.get("truth", {})
+    if not isinstance(truth, dict):
+        raise SoftsegError(f"{path}: [truth] must be a table")
+    Parameters.from_mapping(truth, f"{path}: [truth]")
+    noise = d.get("noise_deg", 0.0)
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise >= 0:
+        raise SoftsegError(f"{path}: noise_deg = {noise!r} must be a number >= 0")
+    return {k: float(v) for k, v in truth.items()}, float(noise)
+
+
+def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Trial]:
+    """Read the rig's telemetry: one CSV per trial.
+
+    Parameters
+    ----------
+    path : path or sequence of paths
+        A folder (every ``*.csv`` in it, by name), one file or several.  A
+        ``synthetic.toml`` in the folder (written by :func:`write_trials`)
+        attaches the truth and the noise to the trials.
+
+    Returns
+    -------
+    list of Trial
+
+    Raises
+    ------
+    SoftsegError
+        One line naming the file and the line: unreadable file, missing
+        column, non-numeric, empty, NaN or infinite cell, ``t_s`` not
+        increasing or with a gap, fewer than 100 rows or less than 10 s,
+        |theta_rad| > pi (degrees?); or a folder without CSV files.
+
+    Examples
+    --------
+    >>> trials = load_trials("rig-data/")                    # doctest: +SKIP
+    >>> [t.name for t in trials]                             # doctest: +SKIP
+    ['trial_01.csv', ...]
+    """
+    truth, noise = None, None
+    if isinstance(path, (str, os.PathLike)):
+        p = Path(path)
+        if p.is_dir():
+            files = sorted(p.glob("*.csv"))
+            if not files:
+                raise SoftsegError(f"{p}: no *.csv telemetry files in this folder")
+            if (p / _SYNTHETIC_TOML).is_file():
+                truth, noise = _read_synthetic_toml(p / _SYNTHETIC_TOML)
+        else:
+            files = [p]
+    else:
+        files = [Path(f) for f in path]
+        if not files:
+            raise SoftsegError("load_trials: no files given")
+    trials = []
+    for f in files:
+        cols, digest = read_numeric_csv(f, TELEMETRY_COLUMNS, limits=_THETA_LIMIT)
+        th = cols["theta_rad"]
+        p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
+        trials.append(Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise))
+    return trials
+
+
+def write_trials(out_dir: str | os.PathLike, trials: Sequence[Trial], *, overwrite: bool = False) -> Path:
+    """Write trials as telemetry CSVs (and ``synthetic.toml`` with the truth) into a new folder.
+
+    Written to a temporary folder and renamed into place: on error nothing is left.
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+    """
+    files = {}
+    for tr in trials:
+        if tr.name in files or Path(tr.name).name != tr.name or not tr.name.endswith(".csv"):
+            raise SoftsegError(f"write_trials: bad or repeated file name {tr.name!r}")
+        files[tr.name] = tr.csv_text()
+    syn = [tr for tr in trials if tr.truth is not None]
+    if syn:
+        tr = syn[0]
+        text = "# softseg synthetic telemetry: FMU runs of an identification plan\n"
+        text += _toml_table({"noise_deg": float(tr.noise_deg or 0.0), "provenance": _provenance("synthetic_trials")})
+        text += "\n[truth]  # overrides of Parameters() in the FMU (units: docs/model.md)\n" + _toml_table(tr.truth)
+        files[_SYNTHETIC_TOML] = text
+    return _atomic_dir(Path(out_dir), files, overwrite)
+
+
+def _provenance(what: str) -> str:
+    from softseg import __version__
+
+    now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    return f"softseg {__version__} {what}, {now}"
+
+
+class _FmuPlayer:
+    """Plays pressure commands into the Co-Simulation FMU (raw fmpy calls, as in design.cosim)."""
+
+    _READ = ("theta", "p_1_psi", "p_2_psi", "p_3_psi")
+    _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
+
+    def __init__(self, fmu: str | os.PathLike | None):
+        import fmpy
+        from fmpy.fmi2 import FMU2Slave
+
+        if fmu is None:
+            from softseg.plant_fmu.build import build_fmu
+
+            fmu = build_fmu().path
+        self.path = Path(fmu)
+        if not self.path.is_file():
+            raise SoftsegError(f"{self.path}: no such FMU")
+        md = fmpy.read_model_description(str(self.path))
+        self._unzip = fmpy.extract(str(self.path))
+        self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier=md.coSimulation.modelIdentifier,
+                              instanceName="identification")
+        self._fmu.instantiate()
+        self._fresh = True
+        vr = {v.name: i for i, v in enumerate(variables.VARIABLES)}
+        self._vr = vr
+        dll = self._fmu.dll
+        self._c = self._fmu.component
+        self._set, self._get, self._do = dll.fmi2SetReal, dll.fmi2GetReal, dll.fmi2DoStep
+        self._rvr = (ctypes.c_uint * 4)(*[vr[n] for n in self._READ])
+        self._rval = (ctypes.c_double * 4)()
+        self._wvr = (ctypes.c_uint * 4)(*[vr[n] for n in self._WRITE])
+        self._wval = (ctypes.c_double * 4)()
+
+    def close(self) -> None:
+        try:
+            self._fmu.terminate()
+        except Exception:  # best effort before freeing (the instance may not be initialised)
+            pass
+        self._fmu.freeInstance()
+        shutil.rmtree(self._unzip, ignore_errors=True)
+
+    def play(self, P: Parameters, t: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+        """Rows (theta, p_1, p_2, p_3) at the sample times; command n is held over [t_n, t_n+1)."""
+        f = self._fmu
+        if not self._fresh:
+            f.reset()
+        self._fresh = False
+        names = list(P.as_dict())
+        f.setReal([self._vr[n] for n in names], [getattr(P, n) for n in names])
+        f.setupExperiment(startTime=float(t[0]), stopTime=float(t[-1]) + 1.0)
+        f.enterInitializationMode()
+        f.exitInitializationMode()
+        n = len(t)
+        out = np.empty((n, 4))
+        rv, wv, c = self._rval, self._wval, self._c
+        rvr, wvr = self._rvr, self._wvr
+        cmds = cmd.tolist()
+        ts = t.tolist()
+        wv[3] = 0.0
+        for i in range(n):
+            if self._get(c, rvr, 4, rv) != 0:
+                raise SoftsegError("fmi2GetReal failed while playing the plan")
+            out[i] = rv[0], rv[1], rv[2], rv[3]
+            if i == n - 1:
+                break
+            wv[0], wv[1], wv[2] = cmds[i]
+            if self._set(c, wvr, 4, wv) != 0:
+                raise SoftsegError("fmi2SetReal failed while playing the plan")
+            if self._do(c, ts[i], ts[i + 1] - ts[i], 1) != 0:
+                raise SoftsegError(f"the FMU refused the step at t = {ts[i]:.4f} s")
+        if not np.all(np.isfinite(out)):
+            raise SoftsegError("the FMU produced NaN or infinity while playing the plan")
+        return out
+
+
+def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[str, float] | None = None, *,
+                     noise_deg: float = 0.0, seed: int = 0, fmu: str | os.PathLike | None = None,
+                     out_dir: str | os.PathLike | None = None, overwrite: bool = False) -> list[Trial]:
+    """Synthetic telemetry: a plan's commands played through the segment FMU.
+
+    Parameters
+    ----------
+    plan : ExcitationPlan or path
+        The plan, or its folder (:func:`~softseg.design.excitation.load_plan`).
+    truth : dict, optional
+        Parameters overriding ``Parameters()`` in the FMU, e.g.
+        ``{"k": 0.6, "d": 1.0, "alpha": 0.0243}`` (units: docs/model.md).
+    noise_deg : float, optional
+        Standard deviation of Gaussian noise added to theta [deg] (default 0).
+    seed : int, optional
+        Seed of the noise.
+    fmu : path, optional
+        FMI 2 Co-Simulation FMU of the segment; built (cached) under
+        ``./softseg-out/`` when omitted.
+    out_dir : path, optional
+        Also write the trials there (:func:`write_trials`).
+    overwrite : bool, optional
+        Replace an existing ``out_dir``.
+
+    Returns
+    -------
+    list of Trial
+        As :func:`load_trials` returns them: theta and the chamber pressures
+        (the regulators' outputs) at the plan's sample times, with the truth
+        and the noise attached.
+
+    Notes
+    -----
+    The FMU starts straight and at rest with the chambers at the 1 psi
+    pre-inflation; command n is held from sample n to n + 1 (RK4 substeps of
+    ``h_max_s`` inside the FMU).
+    """
+    if not isinstance(plan, ExcitationPlan):
+        plan = load_plan(plan)
+    truth = {k: float(v) for k, v in (truth or {}).items()}
+    P = Parameters.from_mapping(truth, "synthetic_trials: truth")
+    if isinstance(noise_deg, bool) or not isinstance(noise_deg, (int, float)) or not noise_deg >= 0:
+        raise SoftsegError(f"synthetic_trials: noise_deg = {noise_deg!r} must be a number >= 0")
+    rng = np.random.default_rng(seed)
+    player = _FmuPlayer(fmu)
+    trials = []
+    try:
+        for tr in plan.trials:
+            out = player.play(P, tr.t_s, tr.p_cmd_psi)
+            theta = out[:, 0]
+            if noise_deg > 0:
+                theta = theta + math.radians(noise_deg) * rng.standard_normal(theta.shape)
+            t = Trial(tr.file, tr.t_s.copy(), out[:, 1:].copy(), theta, "synthetic", "", dict(truth),
+                      float(noise_deg), tr.p_cmd_psi.copy())
+            trials.append(dataclasses.replace(t, sha256=hashlib.sha256(t.csv_text().encode()).hexdigest()))
+    finally:
+        player.close()
+    if out_dir is not None:
+        write_trials(out_dir, trials, overwrite=overwrite)
+        trials = [dataclasses.replace(t, source=str(Path(out_dir) / t.name)) for t in trials]
+    return trials
+
+
+# ---------------------------------------------------------------------------------------------------- the model
+
+
+class _Reduced:
+    """d theta' = alpha u - k theta - g(theta), trapezoidal on a uniform grid, for one trial.
+
+    ``solve`` returns theta at every sample and, on request, its exact
+    derivatives with respect to (log k, log d, log alpha, theta0).
+    """
+
+    def __init__(self, h: float, u: np.ndarray, P: Parameters, eps: float = 1e-6):
+        self.h, self.u, self.P, self.eps = float(h), np.asarray(u, dtype=float), P, eps
+        self.n = len(self.u)
+        self.ubar = 0.5 * (self.u[1:] + self.u[:-1])
+        self._warm: np.ndarray | None = None
+        self.newton_iterations = 0
+        self.fallbacks = 0
+
+    def _g(self, th: np.ndarray):
+        n, e = th.size, self.eps
+        g = segment_numpy.gravity(np.concatenate([th, th + e, th - e]), self.P)
+        return g[:n], (g[n:2 * n] - g[2 * n:]) / (2 * e)
+
+    def _matrix(self, k, d, gp):
+        ab = np.empty((2, self.n - 1))
+        ab[0] = d / self.h + 0.5 * (k + gp[1:])
+        ab[1, :-1] = -d / self.h + 0.5 * (k + gp[1:-1])
+        ab[1, -1] = 0.0
+        return ab
+
+    def _newton(self, k, d, alpha, theta0, tol, max_iter):
+        from scipy.linalg import LinAlgError, solve_banded
+
+        h, n = self.h, self.n
+        th = np.full(n, float(theta0)) if self._warm is None else self._warm.copy()
+        th[0] = theta0
+        au = alpha * self.ubar
+        for _ in range(max_iter):
+            g, gp = self._g(th)
+            r = d * np.diff(th) / h + 0.5 * (k * (th[1:] + th[:-1]) + g[1:] + g[:-1]) - au
+            try:
+                step = solve_banded((1, 0), self._matrix(k, d, gp), -r, check_finite=False)
+            except (LinAlgError, ValueError):
+                return None
+            self.newton_iterations += 1
+            if not np.all(np.isfinite(step)):
+                return None
+            th[1:] += step
+            if np.max(np.abs(th)) > 4.0 * math.pi:
+                return None
+            if np.max(np.abs(step)) < tol:
+                return th
+        return None
+
+    def solve(self, k: float, d: float, alpha: float, theta0: float, jacobian: bool = False,
+              tol: float = 1e-12, max_iter: int = 40):
+        """theta at every sample (and the Jacobian), or None when the bend leaves |theta| <= pi."""
+        from scipy.linalg import solve_banded
+
+        h, n = self.h, self.n
+        with np.errstate(all="ignore"):
+            th = self._newton(k, d, alpha, theta0, tol, max_iter)
+            if th is None:
+                self.fallbacks += 1
+                th = self._sequential(k, d, alpha, theta0)
+        if th is None or not np.all(np.isfinite(th)) or np.max(np.abs(th)) > math.pi:
+            return None
+        self._warm = th.copy()
+        if not jacobian:
+            return th
+        _, gp = self._g(th)
+        ab = self._matrix(k, d, gp)
+        rhs = np.empty((n - 1, 4))
+        rhs[:, 0] = -0.5 * (th[1:] + th[:-1]) * k          # -dR/dlog k
+        rhs[:, 1] = -np.diff(th) / h * d                    # -dR/dlog d
+        rhs[:, 2] = self.ubar * alpha                       # -dR/dlog alpha
+        rhs[:, 3] = 0.0
+        rhs[0, 3] = d / h - 0.5 * (k + gp[0])               # -dR_0/dtheta_0
+        sens = solve_banded((1, 0), ab, rhs, check_finite=False)
+        jac = np.empty((n, 4))
+        jac[0] = (0.0, 0.0, 0.0, 1.0)
+        jac[1:] = sens
+        return th, jac
+
+    def _sequential(self, k, d, alpha, theta0):
+        """Sample by sample (safeguarded scalar Newton), the fallback of the global Newton; None past |theta| = pi."""
+        h, P, grav = self.h, self.P, segment_math.gravity
+        th = np.empty(self.n)
+        x = th[0] = float(theta0)
+        gx = grav(x, P)
+        for i in range(self.n - 1):
+            c = d * x / h - 0.5 * (k * x + gx) + alpha * self.ubar[i]
+
+            def res(y, c=c):
+                return d * y / h + 0.5 * (k * y + grav(y, P)) - c
+
+            lo, hi = x - 0.05, x + 0.05
+            while res(lo) > 0 and lo > -2 * math.pi:
+                lo -= 2 * (hi - lo)
+            while res(hi) < 0 and hi < 2 * math.pi:
+                hi += 2 * (hi - lo)
+            y = x
+            for _ in range(100):
+                ry = res(y)
+                if ry > 0:
+                    hi = min(hi, y)
+                else:
+                    lo = max(lo, y)
+                e = 1e-7
+                dr = (res(y + e) - res(y - e)) / (2 * e)
+                y_new = y - ry / dr if dr > 0 else 0.5 * (lo + hi)
+                if not lo < y_new < hi:
+                    y_new = 0.5 * (lo + hi)
+                if abs(y_new - y) < 1e-14 or hi - lo < 1e-14:
+                    y = y_new
+                    break
+                y = y_new
+            if not abs(y) <= math.pi:
+                return None
+            x = th[i + 1] = y
+            gx = grav(x, P)
+        return th
+
+
+def _uniform(t: np.ndarray, *arrays: np.ndarray):
+    """The data on the uniform grid t0 + i h, h = (t_end - t0)/(n - 1) (linear interpolation if jittered)."""
+    n = len(t)
+    h = (t[-1] - t[0]) / (n - 1)
+    grid = t[0] + h * np.arange(n)
+    if np.max(np.abs(t - grid)) <= 1e-6 * h:
+        return h, grid, arrays, False
+    return h, grid, tuple(np.column_stack([np.interp(grid, t, a[:, j]) for j in range(a.shape[1])]) if a.ndim == 2
+                          else np.interp(grid, t, a) for a in arrays), True
+
+
+def simulate_reduced(t_s, p_psi, params: Parameters | None = None, theta0_rad: float = 0.0) -> np.ndarray:
+    """The bend of the reduced model driven by chamber pressures.
+
+    Solves d theta' = alpha R(psi) p - k theta - g(theta) with the trapezoidal
+    rule on the grid ``t_s`` (uniform; jittered grids are interpolated onto
+    a uniform one), p linear between samples.
+
+    Parameters
+    ----------
+    t_s : array_like
+        Sample times [s].
+    p_psi : array_like, shape (n, 3)
+        Chamber pressures at those times [psi].
+    params : Parameters, optional
+        k, d, alpha and the geometry (default ``Parameters()``).
+    theta0_rad : float, optional
+        Bend at the first sample [rad].
+
+    Returns
+    -------
+    ndarray
+        theta [rad] at the (uniform) sample times.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = np.linspace(0.0, 10.0, 1001)
+    >>> p = np.tile([1.0, 1.0, 6.0], (t.size, 1))   # u = 5 psi from t = 0
+    >>> theta = simulate_reduced(t, p)
+    >>> from softseg.plant_fmu import Parameters, static_theta
+    >>> bool(abs(theta[-1] - static_theta((1.0, 1.0, 6.0), Parameters())) < 1e-3)
+    True
+    """
+    P = params if params is not None else Parameters()
+    t = np.asarray(t_s, dtype=float)
+    p = np.asarray(p_psi, dtype=float)
+    if t.ndim != 1 or p.shape != (t.size, 3) or t.size < 2:
+        raise SoftsegError(f"simulate_reduced: need t_s of shape (n,) and p_psi of shape (n, 3), got {t.shape} "
+                           f"and {p.shape}")
+    if not np.all(np.diff(t) > 0):
+        raise SoftsegError("simulate_reduced: t_s must increase")
+    h, _, (p,), _ = _uniform(t, p)
+    return _Reduced(h, p @ np.array(segment_math.actuation_row(P)), P).solve(P.k, P.d, P.alpha, theta0_rad)
+
+
+# ---------------------------------------------------------------------------------------------------- identification
+
+
+@dataclass(frozen=True, eq=False)
+class IdentificationResult:
+    """Per-trial estimates of k, d, alpha, their nominal values and bounds (draft Fig 5).
+
+    Attributes
+    ----------
+    names : tuple of str
+        The trials, in order.
+    estimates : ndarray, shape (n_trials, 3)
+        k [N.m/rad], d [N.m.s/rad], alpha [N.m/psi] per trial (columns :data:`ESTIMATED`).
+    theta0_rad : ndarray
+        The fitted initial bend of every trial [rad].
+    nrmse : ndarray
+        Fit quality per trial: ||theta_meas - theta_sim|| / ||theta_meas - mean(theta_meas)||
+        (MATLAB's NRMSE; the fit in percent is 100 (1 - nrmse)).
+    std_rel : ndarray, shape (n_trials, 3)
+        Relative standard errors of the estimates from the Gauss-Newton covariance.
+    nominal : dict
+        k, d, alpha: the means over the trials.
+    bounds : dict
+        delta_k, delta_d, delta_alpha: largest |trial - nominal| (absolute).
+    params : Parameters
+        The known plant with the nominal k, d, alpha.
+    coverage : Coverage
+        The bend and actuation the data explore, against the task.
+    fits : tuple of (t_s, theta_meas_rad, theta_sim_rad)
+        Per trial, on the uniform grid the fit used.
+    trials : tuple of Trial
+    start, search_box : dict
+        Where the search started and the box it stayed in.
+    nfev : tuple of int
+        Model evaluations per trial.
+    elapsed_s : float
+        Wall time of the identification.
+    notes : tuple of str
+        Things to know (estimates on the box, resampled data, one trial only, ...).
+    model : str
+        The model fitted.
+    """
+
+    names: tuple[str, ...]
+    estimates: np.ndarray
+    theta0_rad: np.ndarray
+    nrmse: np.ndarray
+    std_rel: np.ndarray
+    nominal: dict
+    bounds: dict
+    params: Parameters
+    coverage: Coverage
+    fits: tuple
+    trials: tuple[Trial, ...]
+    start: dict
+    search_box: dict
+    nfev: tuple[int, ...]
+    elapsed_s: float
+    notes: tuple[str, ...] = ()
+    model: str = ""
+
+    @property
+    def n_trials(self) -> int:
+        return len(self.names)
+
+    @property
+    def truth(self) -> dict | None:
+        """The synthetic truth (None for rig data)."""
+        return self.trials[0].truth if self.trials and self.trials[0].truth is not None else None
+
+    @property
+    def noise_deg(self) -> float | None:
+        return self.trials[0].noise_deg if self.trials else None
+
+    @property
+    def per_trial(self) -> list[dict]:
+        """One row per trial: name, k, d, alpha, theta0_rad, nrmse, the bend range and the data hash."""
+        rows = []
+        for i, name in enumerate(self.names):
+            t, th, _ = self.fits[i]
+            rows.append({"name": name, "k": float(self.estimates[i, 0]), "d": float(self.estimates[i, 1]),
+                         "alpha": float(self.estimates[i, 2]), "theta0_rad": float(self.theta0_rad[i]),
+                         "nrmse": float(self.nrmse[i]), "std_rel_k": float(self.std_rel[i, 0]),
+                         "std_rel_d": float(self.std_rel[i, 1]), "std_rel_alpha": float(self.std_rel[i, 2]),
+                         "theta_min_deg": float(np.degrees(th.min())), "theta_max_deg": float(np.degrees(th.max())),
+                         "n_samples": int(t.size), "duration_s": float(t[-1] - t[0]),
+                         "sha256": self.trials[i].sha256, "file": self.trials[i].source})
+        return rows
+
+    def summary(self) -> str:
+        """A plain-text table of the estimates, the nominal values and the bounds."""
+        lines = [f"{'trial':<16} {'k [N.m/rad]':>12} {'d [N.m.s/rad]':>14} {'alpha [N.m/psi]':>16} {'NRMSE':>8}"]
+        for row in self.per_trial:
+            lines.append(f"{row['name']:<16} {row['k']:12.5g} {row['d']:14.5g} {row['alpha']:16.5g} "
+                         f"{row['nrmse']:8.2e}")
+        nom, b = self.nominal, self.bounds
+        lines.append(f"{'nominal':<16} {nom['k']:12.5g} {nom['d']:14.5g} {nom['alpha']:16.5g}")
+        lines.append(f"{'bound (+/-)':<16} {b['delta_k']:12.5g} {b['delta_d']:14.5g} {b['delta_alpha']:16.5g}")
+        if self.truth:
+            tr = self.params.replace(**self.truth) if self.truth else self.params
+            lines.append(f"{'truth':<16} {tr.k:12.5g} {tr.d:14.5g} {tr.alpha:16.5g}   "
+                         f"(noise {self.noise_deg or 0:g} deg)")
+        lines.append(self.coverage.text)
+        lines += list(self.notes)
+        lines.append(f"{self.n_trials} trials identified in {self.elapsed_s:.2f} s")
+        return "\n".join(lines)
+
+    def plot(self, fig=None):
+        """Draw the draft's Fig 5 analogue; returns the matplotlib Figure.
+
+        Left: measured and simulated bend of every trial.  Right: the
+        estimates of k, d, alpha per trial with the nominal value, the band
+        nominal +/- Delta and (synthetic data) the truth.
+        """
+        from matplotlib.figure import Figure
+
+        n = self.n_trials
+        fig = fig or Figure(figsize=(13, 7.5), layout="constrained")
+        left, right = fig.subfigures(1, 2, width_ratios=[2.3, 1.0])
+        cols = max(1, math.ceil(math.sqrt(n)))
+        rows = math.ceil(n / cols)
+        axes = np.atleast_1d(left.subplots(rows, cols, sharex=True, squeeze=False)).ravel()
+        for i, ax in enumerate(axes):
+            if i >= n:
+                ax.set_visible(False)
+                continue
+            t, meas, sim = self.fits[i]
+            ax.plot(t, np.degrees(meas), color="0.6", lw=0.8, label="measured")
+            ax.plot(t, np.degrees(sim), color="C0", lw=1.0, label="model")
+            ax.set_title(f"{self.names[i]}  fit {100 * (1 - self.nrmse[i]):.1f} %", fontsize="small")
+            if i % cols == 0:
+                ax.set_ylabel("theta [deg]")
+            if i >= n - cols:
+                ax.set_xlabel("t [s]")
+        axes[0].legend(fontsize="x-small")
+        left.suptitle("Fit per trial (reduced model driven by the measured pressures)")
+        truth = self.params.replace(**self.truth) if self.truth else None
+        idx = np.arange(1, n + 1)
+        for j, (ax, name) in enumerate(zip(right.subplots(3, 1, sharex=True), ESTIMATED)):
+            nom, dl = self.nominal[name], self.bounds[f"delta_{name}"]
+            ax.axhspan(nom - dl, nom + dl, color="C1", alpha=0.2, label="nominal +/- Delta")
+            ax.axhline(nom, color="C1", lw=1.2, label="nominal")
+            ax.plot(idx, self.estimates[:, j], "o", color="C0", label="trial")
+            if truth is not None:
+                ax.axhline(getattr(truth, name), color="k", ls="--", lw=1.0, label="truth")
+            ax.set_ylabel(f"{name} [{UNITS[name]}]")
+            if j == 0:
+                ax.legend(fontsize="x-small")
+        ax.set_xlabel("trial")
+        ax.set_xticks(idx)
+        right.suptitle("Estimates and bounds")
+        return fig
+
+
+def _check_box(box: Mapping[str, Sequence[float]]) -> dict[str, tuple[float, float]]:
+    out = dict(DEFAULT_SEARCH_BOX)
+    for name, pair in box.items():
+        if name not in ESTIMATED:
+            raise SoftsegError(f"identify: search_box has unknown parameter {name!r} (known: {', '.join(ESTIMATED)})")
+        lo, hi = (float(x) for x in pair)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise SoftsegError(f"identify: search_box {name} = {tuple(pair)!r} must satisfy 0 < lower < upper")
+        out[name] = (lo, hi)
+    return out
+
+
+def _label(tr: Trial) -> str:
+    return tr.source if tr.source != "synthetic" else f"{tr.name} (synthetic)"
+
+
+def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    from scipy.optimize import least_squares
+
+    h, grid, (p, meas), resampled = _uniform(tr.t_s, tr.p_psi, tr.theta_rad)
+    model = _Reduced(h, p @ row, P)
+    cache: dict = {}
+    invalid = (np.full(meas.size, np.nan), np.zeros((meas.size, 4)))
+
+    def evaluate(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            k, d, a = np.exp(x[:3])
+            cache[key] = model.solve(k, d, a, x[3], jacobian=True) or invalid
+        return cache[key]
+
+    x0 = x0.copy()
+    x0[3] = float(np.clip(meas[0], lo[3], hi[3]))
+    # a start whose bend leaves |theta| <= pi (alpha far too large for k) is brought back by lowering alpha
+    while not np.isfinite(evaluate(x0)[0][-1]) and x0[2] > lo[2]:
+        x0[2] = max(lo[2], x0[2] - math.log(10.0))
+    if not np.isfinite(evaluate(x0)[0][-1]):
+        raise SoftsegError(f"{_label(tr)}: the model leaves |theta| <= pi from the start values; give other start "
+                           "values")
+    sol = least_squares(lambda x: evaluate(x)[0] - meas, x0, jac=lambda x: evaluate(x)[1], bounds=(lo, hi),
+                        method="trf", x_scale=1.0, ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=300)
+    theta_sim = model.solve(*np.exp(sol.x[:3]), sol.x[3])
+    if theta_sim is None or not np.all(np.isfinite(sol.x)):
+        raise SoftsegError(f"{_label(tr)}: the fit diverged")
+    resid = theta_sim - meas
+    spread = np.linalg.norm(meas - meas.mean())
+    nrmse = float(np.linalg.norm(resid) / spread) if spread > 0 else math.inf
+    J = sol.jac
+    scale = np.linalg.norm(J, axis=0)
+    if np.any(scale == 0) or np.linalg.cond(J / np.where(scale == 0, 1.0, scale)) > _COND_MAX:
+        raise SoftsegError(f"{_label(tr)}: k, d and alpha are not separately identifiable from this trial (the model "
+                           "fixes only alpha/d and k/d without a gravity torque g(theta); is g = 0?)")
+    dof = max(1, meas.size - 4)
+    sigma2 = float(resid @ resid) / dof
+    try:
+        cov = sigma2 * np.linalg.inv(J.T @ J)
+        std = np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
+    except np.linalg.LinAlgError:
+        std = np.full(3, np.inf)
+    active = [ESTIMATED[i] for i in range(3) if sol.active_mask[i] != 0]
+    return (np.exp(sol.x[:3]), float(sol.x[3]), nrmse, std, sol.nfev, (grid, meas, theta_sim), resampled, active,
+            sol.status, model.fallbacks)
+
+
+def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | None = None, *,
+             start: Mapping[str, float] | None = None, search_box: Mapping[str, Sequence[float]] | None = None,
+             task_deg: tuple[float, float] = TASK_RANGE_DEG) -> IdentificationResult:
+    """Estimate k, d, alpha per trial and their nominal values and bounds.
+
+    Parameters
+    ----------
+    trials : sequence of Trial or path
+        From :func:`load_trials` or :func:`synthetic_trials`, or a folder /
+        file to load.
+    params : Parameters, optional
+        The known plant: geometry, masses, gravity, psi (default
+        ``Parameters()``); its k, d, alpha are the default start.
+    start : dict, optional
+        Start values of k, d, alpha (inside the box).
+    search_box : dict, optional
+        ``{name: (lower, upper)}`` overriding :data:`DEFAULT_SEARCH_BOX`.
+    task_deg : (float, float), optional
+        The bend range the controller will use, for the coverage report.
+
+    Returns
+    -------
+    IdentificationResult
+
+    Raises
+    ------
+    SoftsegError
+        Bad data (see :func:`load_trials`), a start outside the box, or a
+        trial from which k, d and alpha cannot be told apart.
+
+    Notes
+    -----
+    Each trial is fitted on its own (least_squares, trust-region reflective,
+    in log k, log d, log alpha and the initial bend) with the reduced model
+    and its exact sensitivity Jacobian (see the module's docstring).
+    Telemetry with jittered time stamps is interpolated onto a uniform grid.
+    """
+    wall0 = time.perf_counter()
+    if isinstance(trials, (str, os.PathLike)):
+        trials = load_trials(trials)
+    trials = tuple(trials)
+    if not trials:
+        raise SoftsegError("identify: no trials")
+    P = params if params is not None else Parameters()
+    box = _check_box(search_box or {})
+    st = {name: float(getattr(P, name)) for name in ESTIMATED}
+    for name, v in (start or {}).items():
+        if name not in ESTIMATED:
+            raise SoftsegError(f"identify: start has unknown parameter {name!r} (known: {', '.join(ESTIMATED)})")
+        st[name] = float(v)
+    for name in ESTIMATED:
+        lo_, hi_ = box[name]
+        if not lo_ <= st[name] <= hi_:
+            raise SoftsegError(f"identify: start {name} = {st[name]:g} is outside the search box [{lo_:g}, {hi_:g}]")
+    row = np.array(segment_math.actuation_row(P))
+    lo = np.array([math.log(box[n][0]) for n in ESTIMATED] + [-math.pi / 2])
+    hi = np.array([math.log(box[n][1]) for n in ESTIMATED] + [math.pi / 2])
+    x0 = np.clip(np.array([math.log(st[n]) for n in ESTIMATED] + [0.0]), lo, hi)
+
+    est, th0, nrmse, std, nfev, fits, notes = [], [], [], [], [], [], []
+    for tr in trials:
+        e, t0, q, s, nf, fit, resampled, active, status, fallbacks = _fit_trial(tr, P, row, x0, lo, hi)
+        est.append(e)
+        th0.append(t0)
+        nrmse.append(q)
+        std.append(s)
+        nfev.append(int(nf))
+        fits.append(fit)
+        if resampled:
+            notes.append(f"{tr.name}: time stamps not uniform; interpolated onto a uniform grid")
+        if active:
+            notes.append(f"{tr.name}: {', '.join(active)} on the search box boundary")
+        if status == 0:
+            notes.append(f"{tr.name}: least_squares stopped at its evaluation limit")
+        if fallbacks:
+            notes.append(f"{tr.name}: {fallbacks} model solves needed the sample-by-sample fallback")
+    E = np.array(est)
+    mean = E.mean(axis=0)
+    delta = np.abs(E - mean).max(axis=0)
+    if len(trials) == 1:
+        notes.append("one trial only: the bounds are zero")
+    nominal = {n: float(v) for n, v in zip(ESTIMATED, mean)}
+    bounds = {f"delta_{n}": float(v) for n, v in zip(ESTIMATED, delta)}
+    Pn = P.replace(**nominal)
+
+    # coverage of the data: measured bend, actuation, and its static bend with the nominal plant
+    u_all = [tr.u_psi(P) for tr in trials]
+    i_lo = int(np.argmin([u.min() for u in u_all]))
+    i_hi = int(np.argmax([u.max() for u in u_all]))
+    p_lo = trials[i_lo].p_psi[int(np.argmin(u_all[i_lo]))]
+    p_hi = trials[i_hi].p_psi[int(np.argmax(u_all[i_hi]))]
+    try:
+        s_lo, s_hi = math.degrees(static_theta(p_lo, Pn)), math.degrees(static_theta(p_hi, Pn))
+    except SoftsegError:
+        s_lo = s_hi = math.nan
+    ranges = [(float(np.degrees(tr.theta_rad.min())), float(np.degrees(tr.theta_rad.max()))) for tr in trials]
+    task = tuple(float(x) for x in task_deg)
+    cov = Coverage("data", float(min(u.min() for u in u_all)), float(max(u.max() for u in u_all)), s_lo, s_hi,
+                   min(r[0] for r in ranges), max(r[1] for r in ranges), task, "measured", len(ranges),
+                   count_covering(ranges, task))
+    model = ("reduced first-order model d theta' = alpha R(psi) p - k theta - g(theta) driven by the measured "
+             "pressures (inertia and Coriolis neglected), trapezoidal rule at the data's sample rate")
+    return IdentificationResult(
+        tuple(tr.name for tr in trials), E, np.array(th0), np.array(nrmse), np.array(std), nominal, bounds, Pn, cov,
+        tuple(fits), trials, st, box, tuple(nfev), time.perf_counter() - wall0, tuple(notes), model)
+
+
+# ---------------------------------------------------------------------------------------------------- params.toml
+
+_TOP_KEYS = ("k", "d", "alpha", "delta_k", "delta_d", "delta_alpha")
+_TOP_OPTIONAL = {"provenance", "fit", "model", "truth", "trial"}
+_FIT_KEYS = {"model", "method", "n_trials", "nrmse_max", "elapsed_s", "coverage", "covers_task", "task_deg",
+             "theta_min_deg", "theta_max_deg", "u_min_psi", "u_max_psi", "theta_static_min_deg",
+             "theta_static_max_deg", "start", "search_box_k", "search_box_d", "search_box_alpha", "notes"}
+_TRIAL_KEYS = {"name", "file", "sha256", "k", "d", "alpha", "theta0_rad", "nrmse", "std_rel_k", "std_rel_d",
+               "std_rel_alpha", "theta_min_deg", "theta_max_deg", "n_samples", "duration_s"}
+
+
+def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
+    """Write ``params.toml``: nominal k, d, alpha, their bounds, the per-trial table and the provenance.
+
+    Keys at the top: ``k`` [N.m/rad], ``d`` [N.m.s/rad], ``alpha`` [N.m/psi]
+    and ``delta_k``, ``delta_d``, ``delta_alpha`` (absolute, same units);
+    tables ``[fit]`` (model, method, coverage), ``[model]`` (the known plant
+    parameters the fit assumed), ``[truth]`` (synthetic data: the truth and
+    ``noise_deg``) and ``[[trial]]`` (estimates, NRMSE, data SHA-256).  The
+    file is written beside ``path`` and renamed into place (an existing file
+    is replaced; on error nothing changes).
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    r = result
+    nom, b = r.nominal, r.bounds
+    cov = r.coverage
+    files = ", ".join(r.names)
+    prov = _provenance(f"identify: {r.n_trials} trials ({files})")
+    text = "# softseg identified plant parameters (units: docs/model.md); read with load_params\n"
+    text += f"provenance = {_toml_value(prov)}\n"
+    text += f"k = {_toml_value(nom['k'])}  # N.m/rad, mean over the trials\n"
+    text += f"d = {_toml_value(nom['d'])}  # N.m.s/rad\n"
+    text += f"alpha = {_toml_value(nom['alpha'])}  # N.m/psi\n"
+    text += f"delta_k = {_toml_value(b['delta_k'])}  # N.m/rad, largest |trial - mean|\n"
+    text += f"delta_d = {_toml_value(b['delta_d'])}  # N.m.s/rad\n"
+    text += f"delta_alpha = {_toml_value(b['delta_alpha'])}  # N.m/psi, absolute (not relative to alpha)\n"
+    fit = {"model": r.model,
+           "method": "scipy.optimize.least_squares (trf) per trial in log k, log d, log alpha and theta0; "
+                     "exact sensitivity Jacobian",
+           "n_trials": r.n_trials, "nrmse_max": float(np.max(r.nrmse)), "elapsed_s": float(r.elapsed_s),
+           "coverage": cov.text, "covers_task": bool(cov.covers_task), "task_deg": list(cov.task_deg),
+           "theta_min_deg": cov.theta_min_deg, "theta_max_deg": cov.theta_max_deg, "u_min_psi": cov.u_min_psi,
+           "u_max_psi": cov.u_max_psi,
+           "start": [r.start[n] for n in ESTIMATED]}
+    if math.isfinite(cov.theta_static_min_deg):
+        fit.update(theta_static_min_deg=cov.theta_static_min_deg, theta_static_max_deg=cov.theta_static_max_deg)
+    for n in ESTIMATED:
+        fit[f"search_box_{n}"] = list(r.search_box[n])
+    fit["notes"] = list(r.notes)
+    text += "\n[fit]\n" + _toml_table(fit)
+    text += "\n[model]  # the known plant parameters the fit assumed\n"
+    text += _toml_table({k: v for k, v in r.params.as_dict().items() if k not in ESTIMATED})
+    if r.truth is not None:
+        text += "\n[truth]  # synthetic data: the FMU's overrides of Parameters() and the noise on theta\n"
+        text += _toml_table({**r.truth, "noise_deg": float(r.noise_deg or 0.0)})
+    for row in r.per_trial:
+        text += "\n[[trial]]\n" + _toml_table(row)
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+        raise SoftsegError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    return path
+
+
+def _number(src, where, key, v, positive: bool):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise SoftsegError(f"{src}: {where}{key} = {v!r} is not a finite number")
+    if positive and not v > 0 or not positive and not v >= 0:
+        raise SoftsegError(f"{src}: {where}{key} = {v!r} must be {'> 0' if positive else '>= 0'}")
+    return float(v)
+
+
+def load_params(path: str | os.PathLike) -> tuple[Parameters, dict[str, float]]:
+    """Read ``params.toml`` (:func:`write_params`) back.
+
+    Returns
+    -------
+    (Parameters, dict)
+        The plant: ``[model]`` with the nominal k, d, alpha; and the bounds
+        ``{"delta_k", "delta_d", "delta_alpha"}`` (absolute, docs/model.md units).
+
+    Raises
+    ------
+    SoftsegError
+        One line naming the file and the key: unreadable file, invalid TOML,
+        missing or unknown key, non-number, k, d, alpha not > 0 or a bound < 0.
+
+    Examples
+    --------
+    >>> P, bounds = load_params("params.toml")      # doctest: +SKIP
+    >>> P.k, bounds["delta_k"]                       # doctest: +SKIP
+    """
+    path = Path(path)
+    src = str(path)
+    d = _load_toml(path, "parameters")
+    for key in d:
+        if key not in _TOP_KEYS and key not in _TOP_OPTIONAL:
+            raise SoftsegError(f"{src}: unknown key {key!r}")
+    for key in _TOP_KEYS:
+        if key not in d:
+            raise SoftsegError(f"{src}: missing key {key!r}")
+    vals = {k: _number(src, "", k, d[k], k in ESTIMATED) for k in _TOP_KEYS}
+    for table, known in (("fit", _FIT_KEYS), ("truth", set(variables.DEFAULT_PARAMETERS) | {"noise_deg"})):
+        if table in d:
+            if not isinstance(d[table], dict):
+                raise SoftsegError(f"{src}: [{table}] must be a table")
+            for key in d[table]:
+                if key not in known:
+                    raise SoftsegError(f"{src}: unknown key {key!r} in [{table}]")
+    trials = d.get("trial", [])
+    if not isinstance(trials, list):
+        raise SoftsegError(f"{src}: trial must be an array of tables [[trial]]")
+    for i, t in enumerate(trials, start=1):
+        if not isinstance(t, dict):
+            raise SoftsegError(f"{src}: [[trial]] {i} must be a table")
+        for key in t:
+            if key not in _TRIAL_KEYS:
+                raise SoftsegError(f"{src}: unknown key {key!r} in [[trial]] {i}")
+    model = d.get("model", {})
+    if not isinstance(model, dict):
+        raise SoftsegError(f"{src}: [model] must be a table")
+    for key in ESTIMATED:
+        if key in model:
+            raise SoftsegError(f"{src}: [model] {key} belongs at the top level (the identified value)")
+    P = Parameters.from_mapping({**model, **{k: vals[k] for k in ESTIMATED}}, f"{src}: [model]")
+    return P, {k: vals[k] for k in _TOP_KEYS[3:]}
