@@ -61,3 +61,37 @@ def test_check_bad_file_is_a_one_line_error(tmp_path, make):
 def test_bad_free_response_argument_is_a_one_line_error(tmp_path):
     r = softseg("free-response", "--stop-time-s", "-1", "--fmu", str(tmp_path / "none.fmu"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_identify_synthetic_then_cosim_with_the_identified_params(tmp_path):
+    out = tmp_path / "params.toml"
+    r = softseg("identify", "--synthetic", "--truth", "k=0.6,d=1.0", "--trials", "3", "--duration-s", "30",
+                "--out", str(out), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    import tomllib
+
+    params = tomllib.loads(out.read_text())
+    assert params["k"] == pytest.approx(0.6, rel=0.01) and params["d"] == pytest.approx(1.0, rel=0.01)
+    r = softseg("cosim", "--controller", "smcwndos", "--scenario", "free", "--params", str(out), "--out",
+                str(tmp_path / "run"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "run" / "metrics.json").is_file()
+
+
+def test_identify_plan_writes_the_rig_files(tmp_path):
+    r = softseg("identify", "--plan", str(tmp_path / "plan"), "--kind", "coverage", "--trials", "2", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "plan" / "plan.toml").is_file() and len(list((tmp_path / "plan").glob("*.csv"))) == 2
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--synthetic", "--truth", "k=abc"], "k"),
+    (["--synthetic", "--truth", "stiffness=1"], "stiffness"),
+    (["--data", "missing-dir"], "missing-dir"),
+    ([], "exactly one"),
+])
+def test_identify_bad_input_is_a_one_line_error(tmp_path, args, word):
+    r = softseg("identify", *args, cwd=tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and word in lines[0], r.stderr
+    assert not (tmp_path / "softseg-out" / "params.toml").exists()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from softseg import SoftsegError, __version__
 
@@ -61,17 +62,61 @@ def _cosim(args) -> int:
     if args.all:
         if args.controller or args.scenario or args.observer_input:
             raise SoftsegError("--all runs every controller on both scenarios: drop --controller/--scenario")
-        rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print)
+        rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
         print()
         print(metrics_table(rows))
         return 0
     if not (args.controller and args.scenario):
         raise SoftsegError("cosim needs --controller and --scenario (or --all)")
     result, folder = run_cosim(args.controller, args.scenario, args.gains, args.out, fmu=args.fmu,
-                               observer_input=args.observer_input)
+                               observer_input=args.observer_input, params=args.params)
     m = result.metrics
     print(f"{args.controller} on {result.scenario.name}: wrote {folder / 'trace.csv'} and {folder / 'metrics.json'}")
     print(metrics_table([{"controller": args.controller, "scenario": result.scenario.name, "metrics": m}]))
+    return 0
+
+
+def _parse_truth(text: str | None) -> dict[str, float]:
+    """``k=0.6,d=1.0,alpha=0.02`` -> dict (one-line error naming the bad item)."""
+    truth = {}
+    for item in filter(None, (text or "").split(",")):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in ("k", "d", "alpha"):
+            raise SoftsegError(f"--truth: {item!r} is not k=..., d=... or alpha=...")
+        try:
+            truth[key] = float(value)
+        except ValueError:
+            raise SoftsegError(f"--truth: {key} = {value!r} is not a number") from None
+    return truth
+
+
+def _identify(args) -> int:
+    from softseg.design import excitation, identification
+
+    modes = [bool(args.plan), bool(args.data), bool(args.synthetic)]
+    if sum(modes) != 1:
+        raise SoftsegError("identify needs exactly one of --plan DIR, --data DIR or --synthetic")
+    params = identification.load_params(args.params)[0] if args.params else None
+    if args.plan:
+        out = excitation.write_plan(args.plan, kind=args.kind, n_trials=args.trials, duration_s=args.duration_s,
+                                    seed=args.seed, params=params, overwrite=args.overwrite)
+        plan = excitation.load_plan(out)
+        print(f"wrote the {args.kind} excitation plan ({args.trials} trials of {args.duration_s:g} s) to {out}")
+        print(plan.coverage().text)
+        return 0
+    out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "params.toml"
+    if args.data:
+        trials = identification.load_trials(args.data)
+    else:
+        plan = excitation.make_plan(args.kind, n_trials=args.trials, duration_s=args.duration_s, seed=args.seed,
+                                    params=params)
+        trials = identification.synthetic_trials(plan, _parse_truth(args.truth), noise_deg=args.noise_deg,
+                                                 seed=args.seed, fmu=args.fmu)
+    result = identification.identify(trials, params)
+    identification.write_params(out, result)
+    print(result.summary())
+    print(f"wrote {out}")
     return 0
 
 
@@ -96,10 +141,28 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--check", action="store_true", help="only list stale generated files")
     g.set_defaults(func=_fmu_generate)
 
+    idp = sub.add_parser("identify", help="grey-box identification of k, d, alpha (eq 21 sum of sines)")
+    idp.add_argument("--plan", metavar="DIR", help="write the excitation files for the rig into DIR")
+    idp.add_argument("--data", metavar="DIR", help="identify from the rig's telemetry CSV files in DIR")
+    idp.add_argument("--synthetic", action="store_true", help="identify from synthetic trials run on the FMU")
+    idp.add_argument("--truth", help="synthetic truth, e.g. k=0.6,d=1.0,alpha=0.024 (default: the documented plant)")
+    idp.add_argument("--noise-deg", type=float, default=0.0, help="synthetic motion-capture noise [deg]")
+    idp.add_argument("--kind", choices=("draft", "coverage"), default="draft",
+                     help="excitation: the draft's eq 21, or one covering the controller's range")
+    idp.add_argument("--trials", type=int, default=9, help="number of trials (default 9)")
+    idp.add_argument("--duration-s", type=float, default=60.0, help="trial length [s] (default 60)")
+    idp.add_argument("--seed", type=int, default=0, help="phases and noise seed (default 0)")
+    idp.add_argument("--params", help="known plant (geometry, masses, psi) from a params.toml")
+    idp.add_argument("--out", help="params.toml to write (default ./softseg-out/params.toml)")
+    idp.add_argument("--fmu", help="FMU for synthetic trials (default: build ./softseg-out/softseg_segment.fmu)")
+    idp.add_argument("--overwrite", action="store_true", help="with --plan: replace an existing folder")
+    idp.set_defaults(func=_identify)
+
     cs = sub.add_parser("cosim", help="co-simulate a controller against the FMU on a scenario")
     cs.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), help="the controller")
     cs.add_argument("--scenario", help="free, object, or a scenario TOML file")
     cs.add_argument("--gains", help="controller.toml (default: the documented hand-tuned set)")
+    cs.add_argument("--params", help="params.toml: the controller's nominal model (default: the documented plant)")
     cs.add_argument("--observer-input", choices=("commanded", "applied"),
                     help="SMCNDO/SMCWNDOS observer input: commanded (the draft) or applied (saturation-aware)")
     cs.add_argument("--out", help="output folder (default ./softseg-out/cosim/...)")

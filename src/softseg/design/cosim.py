@@ -253,7 +253,8 @@ def default_cosim_dir() -> Path:
 
 def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Path | Gains | None = None,
               out_dir: str | Path | None = None, fmu: str | Path | None = None,
-              observer_input: str | None = None, sim: CoSimulation | None = None) -> tuple[CosimResult, Path]:
+              observer_input: str | None = None, sim: CoSimulation | None = None,
+              params: str | Path | Parameters | None = None) -> tuple[CosimResult, Path]:
     """Run one controller on one scenario and write ``trace.csv`` and ``metrics.json``.
 
     Parameters
@@ -266,6 +267,9 @@ def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Pat
     fmu : path, optional
         The segment FMU; built (cached) when omitted.
     observer_input : {"commanded", "applied"}, optional
+    params : params.toml path or Parameters, optional
+        The controller's nominal model (and, with [plant] overrides, the true plant's base);
+        the documented defaults when omitted.
 
     Returns
     -------
@@ -282,16 +286,26 @@ def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Pat
         raise SoftsegError(f"observer input must be 'commanded' or 'applied', not {observer_input!r}")
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     g = gains if isinstance(gains, Gains) else load_gains(gains)
+    nominal = _nominal(params)
     sim = sim or CoSimulation(fmu)
-    result = sim.run(controller, sc, g, observer_input=observer_input)
+    result = sim.run(controller, sc, g, nominal=nominal, observer_input=observer_input)
     label = controller + ("-sat" if observer_input == "applied" else "")
     out = Path(out_dir) if out_dir is not None else default_cosim_dir() / f"{label}_{sc.name}"
     result.write(out)
     return result, out
 
 
+def _nominal(params) -> Parameters | None:
+    if params is None or isinstance(params, Parameters):
+        return params
+    from softseg.design.identification import load_params
+
+    return load_params(params)[0]
+
+
 def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | None = None,
-              fmu: str | Path | None = None, scenarios=("free", "object"), progress=None) -> list[dict]:
+              fmu: str | Path | None = None, scenarios=("free", "object"), progress=None,
+              params: str | Path | Parameters | None = None) -> list[dict]:
     """Every controller (and the saturation-aware SMCNDO) on every scenario: the Table 2 analogue.
 
     Writes one folder per run under ``out_dir`` (default ``./softseg-out/cosim``) and
@@ -303,12 +317,13 @@ def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | Non
     root = Path(out_dir) if out_dir is not None else default_cosim_dir()
     g = gains if isinstance(gains, Gains) else load_gains(gains)
     loaded = [load_scenario(s) for s in scenarios]  # bad files fail before any run
+    nominal = _nominal(params)
     sim = CoSimulation(fmu)
     rows = []
     for sc in loaded:
         for label, controller, observer in TABLE_RUNS:
             result, folder = run_cosim(controller, sc, g, root / f"{label}_{sc.name}", observer_input=observer,
-                                       sim=sim)
+                                       sim=sim, params=nominal)
             rows.append({"controller": label, "scenario": sc.name, "metrics": result.metrics,
                          "folder": str(folder)})
             if progress:
