@@ -61,7 +61,7 @@ from softseg.plant_fmu import Parameters, segment_math, segment_numpy, variables
 from softseg.realtime.allocation import PressureAllocator
 
 __all__ = ["STATES", "INPUTS", "NET_STATES", "OperatingPoint", "operating_point", "linearize_numpy",
-           "FMULinearizer", "linearize_fmu", "allocation_gain", "reduce_to_net", "net_plant"]
+           "FMULinearizer", "linearize_fmu", "allocation_gain", "with_net_input", "reduce_to_net", "net_plant"]
 
 #: State names of the full linear plant (the FMU's states).
 STATES = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi")
@@ -71,8 +71,6 @@ INPUTS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 NET_STATES = ("theta", "theta_dot", "p_net_psi")
 
 _VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
-# perturbation scales: rad, rad/s, psi (states) and psi (inputs)
-_SCALE = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -163,7 +161,7 @@ def operating_point(theta0: float, params: Parameters | None = None, *, p_pre_ps
     return OperatingPoint(theta0, u0, a.p_psi, a.u_applied, not a.saturated, P, p_pre_psi)
 
 
-def _as_ss(A, B, op: OperatingPoint, name: str):
+def _as_ss(A, B, name: str):
     import control
 
     C = np.zeros((1, 5))
@@ -185,7 +183,7 @@ def _central_jacobian(fun, z0: np.ndarray, steps: np.ndarray) -> np.ndarray:
 
 def _steps(op: OperatingPoint, rel_step: float) -> np.ndarray:
     z0 = np.concatenate([op.x0, op.inputs0])
-    return rel_step * np.maximum(np.abs(z0), _SCALE)
+    return rel_step * np.maximum(np.abs(z0), 1.0)  # rad, rad/s, psi: unit scales
 
 
 def linearize_numpy(op: OperatingPoint, *, rel_step: float = 1e-6):
@@ -210,8 +208,8 @@ def linearize_numpy(op: OperatingPoint, *, rel_step: float = 1e-6):
     Examples
     --------
     >>> sys5 = linearize_numpy(operating_point(0.1))
-    >>> bool(sys5.A[2, 2] == -10.0)   # regulator pole -1/tau_reg
-    True
+    >>> round(float(sys5.A[2, 2]), 6)   # regulator pole -1/tau_reg
+    -10.0
     """
     P = op.params
     z0 = np.concatenate([op.x0, op.inputs0])
@@ -222,7 +220,7 @@ def linearize_numpy(op: OperatingPoint, *, rel_step: float = 1e-6):
         return np.array([np.broadcast_to(np.asarray(o, dtype=float), Z.shape[1]) for o in out])
 
     J = _central_jacobian(fun, z0, steps)
-    return _as_ss(J[:, :5], J[:, 5:], op, "segment_numpy")
+    return _as_ss(J[:, :5], J[:, 5:], "segment_numpy")
 
 
 class FMULinearizer:
@@ -318,7 +316,7 @@ class FMULinearizer:
             return np.array([self.derivatives(Z[:5, j], Z[5:, j], op.params) for j in range(Z.shape[1])]).T
 
         J = _central_jacobian(fun, z0, steps)
-        return _as_ss(J[:, :5], J[:, 5:], op, "segment_fmu")
+        return _as_ss(J[:, :5], J[:, 5:], "segment_fmu")
 
 
 def linearize_fmu(op: OperatingPoint, fmu: str | Path | FMULinearizer | None = None, *, rel_step: float = 1e-6):
@@ -372,6 +370,36 @@ def allocation_gain(op: OperatingPoint, *, step: float = 1e-6) -> np.ndarray:
     hi = np.array(alloc.allocate(op.u0 + step).p_psi)
     lo = np.array(alloc.allocate(op.u0 - step).p_psi)
     return (hi - lo) / (2.0 * step)
+
+
+def with_net_input(sys5, op: OperatingPoint, dp_du: np.ndarray | None = None):
+    """The five-state plant driven by the net actuation u through the allocation's local gain.
+
+    Parameters
+    ----------
+    sys5 : control.StateSpace
+        From :func:`linearize_numpy` or :func:`linearize_fmu` (three command inputs).
+    op : OperatingPoint
+    dp_du : array_like of 3, optional
+        Default :func:`allocation_gain` of ``op``.
+
+    Returns
+    -------
+    control.StateSpace
+        States theta, theta_dot, p_1_psi, p_2_psi, p_3_psi; input u_psi; output theta.
+        Two pressure modes are unobservable (zero torque); :func:`reduce_to_net` drops them.
+
+    Examples
+    --------
+    >>> op = operating_point(0.2)
+    >>> with_net_input(linearize_numpy(op), op).input_labels
+    ['u_psi']
+    """
+    import control
+
+    g = allocation_gain(op) if dp_du is None else np.asarray(dp_du, dtype=float)
+    return control.ss(sys5.A, np.asarray(sys5.B) @ g[:, None], sys5.C, np.zeros((1, 1)), states=list(STATES),
+                      inputs=["u_psi"], outputs=["theta"], name=f"{sys5.name}_u")
 
 
 def reduce_to_net(sys5, op: OperatingPoint, dp_du: np.ndarray | None = None, *, tol: float = 1e-6):
@@ -447,9 +475,9 @@ def net_plant(theta0: float, params: Parameters | None = None, *, source: str = 
 
     Examples
     --------
-    >>> plant, op = net_plant(0.0)
-    >>> bool(abs(plant.dcgain() - Parameters().alpha / Parameters().k) < 1e-2)   # alpha/k without gravity lever
-    False
+    >>> plant, op = net_plant(0.2)
+    >>> round(float(plant.dcgain()), 4)   # alpha / (k + g'(theta0)) [rad/psi]
+    0.0406
     """
     op = operating_point(theta0, params, p_pre_psi=p_pre_psi)
     if source == "numpy":
