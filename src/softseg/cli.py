@@ -120,6 +120,41 @@ def _identify(args) -> int:
     return 0
 
 
+def _design(args) -> int:
+    import json
+
+    from softseg.design.tuning import design_gains, load_spec, write_controller
+    from softseg.realtime.gains import Bounds
+
+    spec = load_spec(args.spec)
+    nominal, bounds = None, None
+    if args.params:
+        from softseg.design.identification import load_params
+
+        nominal, b = load_params(args.params)
+        bounds = Bounds(**b)
+    out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "controller.toml"
+    result = design_gains(spec, nominal, bounds, fmu=args.fmu, verify=not args.no_verify, progress=print)
+    print(result.table())
+    g = result.gains
+    print(f"chosen: lambda = {g.smcwndos.lambda_s:g} 1/s, k_sf = {g.smcwndos.k_sf:g} 1/s, eta = {g.smcwndos.eta:g} "
+          f"rad/s2, mu = {g.smcwndos.mu:g} rad/s, k_w = {g.smcwndos.k_w:g} 1/s; e_th = {g.modes.e_th_deg:g} deg, "
+          f"delta_th1 = {g.modes.delta_th1_nm:g} N.m, delta_th2 = {g.modes.delta_th2_nm:g} N.m")
+    e = result.eta_check
+    print(f"eta = {e['eta']:.4g} rad/s2 against the corrected eq 14 bound along the reference "
+          f"(max {e['eq14_bound_max']:.4g}): {'covers it' if e['covers_bound'] else 'the observer carries the rest'}")
+    bad = [r for r in result.verification if r["status"] != "ok"]
+    if result.verification:
+        print(f"verification (object scenario): {len(result.verification) - len(bad)} runs ok, {len(bad)} diverged"
+              + "".join(f"\n  diverged: {r['controller']} at {r['plant']}" for r in bad))
+    write_controller(out, result, args.params)
+    print(f"wrote {out} in {result.elapsed_s:.1f} s")
+    if args.margins_json:
+        Path(args.margins_json).write_text(json.dumps(result.as_dict(), indent=2, default=str) + "\n")
+        print(f"wrote {args.margins_json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.")
     ap.add_argument("--version", action="version", version=f"softseg {__version__}")
@@ -157,6 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--fmu", help="FMU for synthetic trials (default: build ./softseg-out/softseg_segment.fmu)")
     idp.add_argument("--overwrite", action="store_true", help="with --plan: replace an existing folder")
     idp.set_defaults(func=_identify)
+
+    de = sub.add_parser("design", help="choose SMCNDO/SMCWNDOS gains with margins at every corner of the box")
+    de.add_argument("--params", help="params.toml from softseg identify (default: the documented plant, draft bounds)")
+    de.add_argument("--spec", help="spec TOML: phase_margin_deg, gain_margin_db, delay_margin_periods, angles_deg")
+    de.add_argument("--out", help="controller.toml to write (default ./softseg-out/controller.toml)")
+    de.add_argument("--margins-json", help="also write the margins and the verification table as JSON")
+    de.add_argument("--fmu", help="FMU for the free-motion thresholds and the verification")
+    de.add_argument("--no-verify", action="store_true", help="skip the co-simulated verification at the corners")
+    de.set_defaults(func=_design)
 
     cs = sub.add_parser("cosim", help="co-simulate a controller against the FMU on a scenario")
     cs.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), help="the controller")

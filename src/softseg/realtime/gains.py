@@ -170,6 +170,8 @@ def load_gains(path: str | Path | None = None) -> Gains:
         raise SoftsegError(f"{path}: cannot read the controller file: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
+    if isinstance(data.get("design"), dict):
+        data.pop("design")  # provenance written by softseg design, not gains
     gains = _build(Gains, data, str(path), "")
     _check_relations(gains, str(path))
     return gains

@@ -1,0 +1,433 @@
+"""Gain selection for SMCNDO / SMCWNDOS with margins over the uncertainty box (`softseg design`).
+
+Inside the boundary layer the law is linear (:mod:`softseg.design.loop`), so
+the gains can be chosen on loop margins: for every candidate (lambda,
+K = k_sf + eta/mu, k_w) the sampled loop, broken at the net actuation, is
+checked at every corner of the uncertainty box and at several operating
+points; the candidate that meets the spec everywhere with the widest
+nominal crossover (tracking bandwidth) wins.  The SMCWNDOS thresholds then
+come from a free-motion co-simulation at every corner: what the tracking
+error and the contact evidence reach without contact, times a margin.
+
+docs/design.md explains the loop, the margins and this rule.
+
+Examples
+--------
+>>> from softseg.design.tuning import design_gains, Spec
+>>> result = design_gains(Spec())            # doctest: +SKIP
+>>> print(result.table())                    # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import math
+import os
+import tempfile
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters, segment_math
+from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
+
+__all__ = ["Spec", "load_spec", "DesignResult", "design_gains", "write_controller", "eta_bound_along"]
+
+# candidate grid: K = k_sf + eta/mu [1/s], lambda [1/s], k_w [1/s]; eta/mu : k_sf = 2 : 1 as the hand-tuned set
+K_GRID = tuple(float(k) for k in np.round(np.geomspace(300.0, 6000.0, 10), 0))
+LAMBDA_GRID = (1.0, 2.0, 4.0)
+KW_GRID = (2.0, 4.0, 8.0, 15.0)
+MU = 0.05  # boundary layer [rad/s]: about 10x the rate noise of 0.03 deg at 120 Hz through the 12 Hz filter
+SPLIT = 1.0 / 3.0  # k_sf share of K
+PROBE_PUSH_NM = 0.03  # Compliant push against the plate: 2.5x delta_th2 of the hand-tuned set
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What the loop must meet at every feasible corner and operating point."""
+
+    phase_margin_deg: float = 45.0
+    gain_margin_db: float = 6.0
+    delay_margin_periods: float = 2.0
+    angles_deg: tuple[float, ...] = (5.0, 10.0, 15.0)
+    threshold_margin: float = 2.0  # SMCWNDOS thresholds = this x what free motion shows
+
+    def check(self, source: str = "spec") -> None:
+        for name in ("phase_margin_deg", "gain_margin_db", "delay_margin_periods", "threshold_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise SoftsegError(f"{source}: {name} = {v!r} must be a finite number >= 0")
+        if not self.angles_deg or any(not (0 < a < 90) for a in self.angles_deg):
+            raise SoftsegError(f"{source}: angles_deg = {list(self.angles_deg)} must be angles in (0, 90) deg "
+                               "(0 sits in the smooth-sign band, docs/design.md)")
+
+
+def load_spec(path: str | os.PathLike | None) -> Spec:
+    """Read a spec TOML (keys of :class:`Spec`); ``None`` gives the default spec."""
+    if path is None:
+        return Spec()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the spec: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
+    known = {f.name for f in dataclasses.fields(Spec)}
+    for key in data:
+        if key not in known:
+            raise SoftsegError(f"{path}: unknown key {key!r} (known: {', '.join(sorted(known))})")
+    if "angles_deg" in data:
+        data["angles_deg"] = tuple(float(a) for a in data["angles_deg"])
+    spec = Spec(**data)
+    spec.check(str(path))
+    return spec
+
+
+@dataclass
+class CornerCheck:
+    plant: str
+    theta0_deg: float
+    status: str
+    phase_margin_deg: float | None
+    gain_margin_db: float | None
+    delay_margin_s: float | None
+    crossover_hz: float | None
+
+    def shortfall(self, spec: Spec, T: float) -> tuple[str, float]:
+        """The worst (margin name, normalised deficit > 0) or ("", 0) when met."""
+        if self.status == "infeasible":
+            return "", 0.0
+        if self.status != "stable":
+            return "stability (closed loop unstable)", math.inf
+        gm = math.inf if self.gain_margin_db is None else self.gain_margin_db
+        deficits = [
+            ("phase margin", (spec.phase_margin_deg - self.phase_margin_deg) / max(spec.phase_margin_deg, 1e-9)),
+            ("gain margin", (spec.gain_margin_db - gm) / max(spec.gain_margin_db, 1e-9)),
+            ("delay margin", (spec.delay_margin_periods * T - self.delay_margin_s) / max(spec.delay_margin_periods * T,
+                                                                                          1e-12)),
+        ]
+        name, worst = max(deficits, key=lambda x: x[1])
+        return (name, worst) if worst > 0 else ("", 0.0)
+
+
+@dataclass
+class DesignResult:
+    """The chosen gains, the margin table per corner, and the co-simulated verification."""
+
+    gains: Gains
+    spec: Spec
+    checks: list[CornerCheck]
+    free_motion: dict
+    verification: list[dict] = field(default_factory=list)
+    eta_check: dict = field(default_factory=dict)
+    candidates_tried: int = 0
+    elapsed_s: float = 0.0
+
+    def table(self) -> str:
+        lines = [f"{'plant':<20} {'deg':>4} {'status':<10} {'PM deg':>7} {'GM dB':>6} {'DM ms':>6} {'wc Hz':>6}"]
+        for c in self.checks:
+            def f(x, spec):
+                return "-" if x is None else format(x, spec)
+            dm_ms = None if c.delay_margin_s is None else 1e3 * c.delay_margin_s
+            lines.append(f"{c.plant:<20} {c.theta0_deg:>4g} {c.status:<10} {f(c.phase_margin_deg, '7.1f')} "
+                         f"{f(c.gain_margin_db, '6.1f')} {f(dm_ms, '6.1f')} {f(c.crossover_hz, '6.2f')}")
+        return "\n".join(lines)
+
+    def as_dict(self) -> dict:
+        return {"spec": dataclasses.asdict(self.spec), "gains": self.gains.as_dict(),
+                "margins": [dataclasses.asdict(c) for c in self.checks], "free_motion": self.free_motion,
+                "eta_check": self.eta_check, "verification": self.verification,
+                "candidates_tried": self.candidates_tried, "elapsed_s": self.elapsed_s}
+
+
+def _ndo(K: float, lam: float, kw: float, base: NDOGains) -> NDOGains:
+    return dataclasses.replace(base, lambda_s=lam, k_sf=SPLIT * K, eta=(1 - SPLIT) * K * MU, mu=MU, k_w=kw)
+
+
+class _Loops:
+    """The plant-side loops at every corner and angle, built once; controllers swapped per candidate."""
+
+    def __init__(self, nominal: Parameters, bounds: Bounds, gains: Gains, spec: Spec):
+        from softseg.design.loop import linear_loop, uncertainty_corners
+
+        self.nominal = nominal
+        self.loops = {}
+        for name, plant in uncertainty_corners(nominal, bounds).items():
+            for deg in spec.angles_deg:
+                self.loops[name, deg] = linear_loop(math.radians(deg), plant, nominal=nominal, gains=gains,
+                                                    controller="smcwndos")
+        T = 1.0 / gains.controller_rate_hz
+        self.omega = np.logspace(-2, math.log10(0.999 * math.pi / T), 150)
+        self.order = list(self.loops)  # the corner that failed last is tried first
+
+    def one(self, key, ndo: NDOGains) -> CornerCheck:
+        from softseg.design.loop import controller_coefficients, loop_margins
+
+        loop = self.loops[key]
+        if not loop.op.feasible:
+            return CornerCheck(key[0], key[1], "infeasible", None, None, None, None)
+        coeffs = controller_coefficients(loop.op.theta0, loop.op.u_applied, self.nominal, ndo)
+        m = loop_margins(dataclasses.replace(loop, coefficients=coeffs), "discrete", omega=self.omega)
+        return CornerCheck(key[0], key[1], m.status, m.phase_margin_deg, m.gain_margin_db, m.delay_margin_s,
+                           m.crossover_hz)
+
+    def check(self, ndo: NDOGains, spec: Spec, T: float, stop_early: bool = True):
+        results = []
+        for key in list(self.order):
+            c = self.one(key, ndo)
+            results.append(c)
+            if stop_early and c.shortfall(spec, T)[1] > 0:
+                self.order.remove(key)
+                self.order.insert(0, key)
+                break
+        return results
+
+
+def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, lambda_s: float, duration_s: float,
+                    tau_m_nm: float, epsilon: float = 0.0, n: int = 2000) -> np.ndarray:
+    """The corrected eq 14 bound on eta along a reference, with the state on the reference [rad/s^2]."""
+    t = np.linspace(0.0, duration_s, n)
+    out = np.empty(n)
+    alpha_m = bounds.delta_alpha / nominal.alpha
+    for i, ti in enumerate(t):
+        th_deg, thd_deg, thdd_deg = reference.at(float(ti))
+        th, thd, thdd = math.radians(th_deg), math.radians(thd_deg), math.radians(thdd_deg)
+        f, b = segment_math.drift_and_gain(th, thd, nominal)
+        m = nominal.alpha / b
+        out[i] = (alpha_m * abs(-thdd + f) + (bounds.delta_k * abs(th) + bounds.delta_d * abs(thd) + tau_m_nm) / m
+                  + epsilon) / (1.0 - alpha_m)
+    return out
+
+
+def _free_motion_thresholds(gains: Gains, nominal: Parameters, bounds: Bounds, spec: Spec, sim) -> tuple[ModeGains,
+                                                                                                          dict]:
+    """SMCWNDOS thresholds from free motion at every corner (SMCNDO runs: the same law without modes)."""
+    from softseg.design.loop import uncertainty_corners
+    from softseg.design.scenario import PlantOverride, load_scenario
+
+    free = load_scenario("free")
+    worst_e, worst_d, per = 0.0, 0.0, {}
+    ndo_gains = dataclasses.replace(gains, smcndo=gains.smcwndos)
+    T = 1.0 / free.controller_rate_hz
+    for name, plant in uncertainty_corners(nominal, bounds).items():
+        if not plant.alpha > 0:
+            continue
+        sc = dataclasses.replace(free, plant=PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha))
+        try:
+            tr = sim.run("smcndo", sc, ndo_gains, nominal=nominal).trace
+        except SoftsegError as exc:
+            per[name] = {"error": str(exc)}
+            continue
+        if np.mean(tr["saturated"]) > 0.05:
+            per[name] = {"skipped": "saturates in free motion (the task is infeasible there)"}
+            continue
+        e = np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])
+        dh = tr["delta_hat"]
+        # the baseline the mode machine keeps: a first-order low-pass of delta_hat
+        a = T / gains.modes.baseline_tau_s
+        base = np.empty_like(dh)
+        acc = 0.0
+        for i, x in enumerate(dh):
+            acc += a * (x - acc)
+            base[i] = acc
+        settled = tr["t_s"] > 1.0
+        per[name] = {"max_error_deg": float(e[settled].max()),
+                     "max_evidence_nm": float(np.abs(dh - base)[settled].max())}
+        worst_e = max(worst_e, per[name]["max_error_deg"])
+        worst_d = max(worst_d, per[name]["max_evidence_nm"])
+    modes = dataclasses.replace(
+        gains.modes,
+        e_th_deg=round(max(spec.threshold_margin * worst_e, 8 * 0.03), 4),  # 8x the largest mocap noise considered
+        delta_th1_nm=round(max(spec.threshold_margin * worst_d, 0.02), 4),
+    )
+    modes = dataclasses.replace(modes, delta_th2_nm=round(0.4 * modes.delta_th1_nm, 4))
+    return modes, {"per_corner": per, "max_error_deg": worst_e, "max_evidence_nm": worst_d}
+
+
+def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bounds: Bounds | None = None,
+                 base: Gains | None = None, fmu=None, verify: bool = True, progress=None) -> DesignResult:
+    """Choose lambda, k_sf, eta, mu, k_w and the SMCWNDOS thresholds.
+
+    Parameters
+    ----------
+    spec : Spec, optional
+        Margins to meet (default: PM >= 45 deg, GM >= 6 dB, delay margin >= 2 periods).
+    nominal : Parameters, optional
+        The controller's model (e.g. from ``params.toml``).
+    bounds : Bounds, optional
+        The uncertainty box (default: the draft's bounds).
+    base : Gains, optional
+        Gains not chosen here (SMC, sensing, rate) are taken from it.
+    fmu : path, optional
+        For the free-motion thresholds and the verification runs.
+    verify : bool
+        Co-simulate the ``object`` scenario at every corner with the result.
+
+    Raises
+    ------
+    SoftsegError
+        When no candidate meets the spec: names the binding corner, angle and margin.
+    """
+    from softseg.design.cosim import CoSimulation
+
+    t0 = time.perf_counter()
+    spec = spec or Spec()
+    spec.check()
+    nominal = nominal or Parameters()
+    bounds = bounds or Bounds()
+    base = dataclasses.replace(base or Gains(), bounds=bounds)
+    T = 1.0 / base.controller_rate_hz
+    loops = _Loops(nominal, bounds, base, spec)
+
+    ref_key = ("nominal", spec.angles_deg[len(spec.angles_deg) // 2])
+    tried = 0
+    nearest = [math.inf, None, None, ""]  # worst deficit, candidate, check, margin: for the infeasible message
+
+    def search(candidates):
+        """The candidate with the widest nominal crossover that meets the spec everywhere, or None.
+
+        Candidates are ranked by their nominal crossover (one loop each) and checked in that order, so
+        the first that passes is the answer and most are never checked at every corner."""
+        nonlocal tried
+        ranked = []
+        for cand in candidates:
+            if cand[2] * T >= 2.0:
+                continue
+            c = loops.one(ref_key, _ndo(*cand, base.smcwndos))
+            if c.status == "stable" and c.crossover_hz is not None:
+                ranked.append((c.crossover_hz, cand))
+        for wc, cand in sorted(ranked, reverse=True):
+            tried += 1
+            checks = loops.check(_ndo(*cand, base.smcwndos), spec, T)
+            deficits = [c.shortfall(spec, T) for c in checks]
+            worst = max(range(len(checks)), key=lambda i: deficits[i][1])
+            if deficits[worst][1] <= 0:
+                return cand, wc
+            if deficits[worst][1] < 0.1:  # a near miss: its true worst corner decides where to refine
+                checks = loops.check(_ndo(*cand, base.smcwndos), spec, T, stop_early=False)
+                deficits = [c.shortfall(spec, T) for c in checks]
+                worst = max(range(len(checks)), key=lambda i: deficits[i][1])
+            if deficits[worst][1] < nearest[0]:
+                nearest[:] = [deficits[worst][1], cand, checks[worst], deficits[worst][0]]
+        return None, -1.0
+
+    best, best_wc = search(itertools.product(K_GRID, LAMBDA_GRID, KW_GRID))
+    around = best or nearest[1]
+    if around is not None:  # refine around the coarse answer (or the nearest miss)
+        K0, l0, w0 = around
+        fine = itertools.product([K0 * f for f in (0.8, 0.9, 1.0, 1.12, 1.25)], [l0 * f for f in (0.7, 1.0, 1.4)],
+                                 [w0 * f for f in (0.7, 1.0, 1.4)])
+        cand, wc = search(fine)
+        if cand is not None and wc > best_wc:
+            best, best_wc = cand, wc
+    if best is None:
+        _, cand, check, margin = nearest
+        raise SoftsegError(
+            f"no gains meet the spec (PM >= {spec.phase_margin_deg:g} deg, GM >= {spec.gain_margin_db:g} dB, "
+            f"delay margin >= {spec.delay_margin_periods:g} periods) over this uncertainty box: the closest "
+            f"candidate (K = {cand[0]:g}, lambda = {cand[1]:g}, k_w = {cand[2]:g}) fails the {margin} at corner "
+            f"{check.plant}, {check.theta0_deg:g} deg ({_describe(check)}); narrow the bounds (identify on more "
+            "data) or relax the spec")
+    K, lam, kw = best
+    ndo = _ndo(K, lam, kw, base.smcwndos)
+    checks = loops.check(ndo, spec, T, stop_early=False)
+    gains = dataclasses.replace(base, smcndo=dataclasses.replace(ndo, observer_input=base.smcndo.observer_input),
+                                smcwndos=ndo, smc=dataclasses.replace(base.smc, lambda_s=lam))
+    if progress:
+        progress(f"margins: {tried} candidates, chose K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s "
+                 f"(nominal crossover {best_wc:.2f} Hz)")
+    sim = CoSimulation(fmu)
+    modes, free = _free_motion_thresholds(gains, nominal, bounds, spec, sim)
+    # the Compliant probe pushes with about PROBE_PUSH_NM inside the boundary layer, whatever K and lambda are
+    m0 = nominal.alpha / segment_math.input_gain(math.radians(spec.angles_deg[0]), nominal)
+    probe_rad = PROBE_PUSH_NM / (m0 * lam * K)
+    modes = dataclasses.replace(modes, probe_deg=round(math.degrees(probe_rad), 4))
+    gains = dataclasses.replace(gains, modes=modes)
+    check_gains(gains, "designed gains")
+    from softseg.design.scenario import load_scenario
+
+    free_sc = load_scenario("free")
+    eta14 = eta_bound_along(free_sc.reference, nominal, bounds, lam, free_sc.duration_s, bounds.tau_m_nm)
+    eta_check = {"eta": ndo.eta, "eq14_bound_max": float(eta14.max()), "eq14_bound_median": float(np.median(eta14)),
+                 "covers_bound": bool(ndo.eta >= eta14.max()),
+                 "note": "inside the boundary layer the observer carries the disturbance; eta covers only "
+                         "what it has not estimated yet (docs/design.md)"}
+    result = DesignResult(gains, spec, checks, free, eta_check=eta_check, candidates_tried=tried)
+    if verify:
+        result.verification = _verify(gains, nominal, bounds, sim, progress)
+    sim.close()
+    result.elapsed_s = time.perf_counter() - t0
+    return result
+
+
+def _describe(c: CornerCheck) -> str:
+    if c.status != "stable":
+        return f"closed loop {c.status}"
+    return (f"PM {c.phase_margin_deg:.1f} deg, GM {c.gain_margin_db if c.gain_margin_db is not None else math.inf:.1f}"
+            f" dB, delay margin {1e3 * c.delay_margin_s:.1f} ms")
+
+
+def _verify(gains: Gains, nominal: Parameters, bounds: Bounds, sim, progress=None) -> list[dict]:
+    """The designed gains on the object scenario at every corner, every controller."""
+    from softseg.design.cosim import TABLE_RUNS
+    from softseg.design.loop import uncertainty_corners
+    from softseg.design.scenario import PlantOverride, load_scenario
+
+    obj = load_scenario("object")
+    rows = []
+    for name, plant in uncertainty_corners(nominal, bounds).items():
+        sc = dataclasses.replace(obj, plant=PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha))
+        # every corner for SMCWNDOS (the designed controller); the competitors at the nominal plant
+        runs = TABLE_RUNS if name == "nominal" else [r for r in TABLE_RUNS if r[0] == "smcwndos"]
+        for label, controller, observer in runs:
+            try:
+                m = sim.run(controller, sc, gains, nominal=nominal, observer_input=observer).metrics
+                rows.append({"plant": name, "controller": label, "status": "ok", "np": m["np"],
+                             "mpo_deg": m["mpo_deg"], "rmse_deg": m["rmse_deg"],
+                             "contact_detected_s": m["contact_detected_s"], "contact_onset_s": m["contact_onset_s"]})
+            except SoftsegError as exc:
+                rows.append({"plant": name, "controller": label, "status": "diverged", "error": str(exc)})
+        if progress:
+            progress(f"verified {name}")
+    return rows
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def write_controller(path: str | os.PathLike, result: DesignResult,
+                     params_file: str | os.PathLike | None = None) -> Path:
+    """Write ``controller.toml``: every gain, the spec, the params file hash and its own hash (atomic)."""
+    path = Path(path)
+    g = result.gains.as_dict()
+    lines = ["# softseg controller gains (softseg design); read with softseg.realtime.gains.load_gains", ""]
+    lines.append(f"controller_rate_hz = {_toml_value(g.pop('controller_rate_hz'))}")
+    for table, values in g.items():
+        lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    body = "\n".join(lines) + "\n"
+    params_hash = hashlib.sha256(Path(params_file).read_bytes()).hexdigest() if params_file else "defaults"
+    design = {"spec_" + k: v for k, v in dataclasses.asdict(result.spec).items()}
+    design.update({"params_sha256": params_hash, "gains_sha256": gains_hash(result.gains),
+                   "content_sha256": hashlib.sha256(body.encode()).hexdigest()})
+    body += "\n[design]  # provenance: not read as gains\n" + "".join(f"{k} = {_toml_value(v)}\n"
+                                                                       for k, v in design.items())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(body)
+    os.replace(tmp, path)
+    return path
