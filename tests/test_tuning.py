@@ -96,7 +96,7 @@ def test_eta_bound_is_the_corrected_eq_14(designed):
     from softseg.design.tuning import eta_bound_along
 
     ref = load_scenario("free").reference
-    b = eta_bound_along(ref, P, NARROW, 2.0, 1.0, NARROW.tau_m_nm, n=3)
+    b = eta_bound_along(ref, P, NARROW, 1.0, NARROW.tau_m_nm, n=3)
     alpha_m = NARROW.delta_alpha / P.alpha
     m0 = P.m * P.L**2 / 16 + P.m_tip * P.L**2 / 4 + P.I_tip
     assert b[0] == pytest.approx((NARROW.tau_m_nm / m0) / (1 - alpha_m), rel=1e-9)

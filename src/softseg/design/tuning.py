@@ -190,9 +190,10 @@ class _Loops:
         return results
 
 
-def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, lambda_s: float, duration_s: float,
+def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, duration_s: float,
                     tau_m_nm: float, epsilon: float = 0.0, n: int = 2000) -> np.ndarray:
-    """The corrected eq 14 bound on eta along a reference, with the state on the reference [rad/s^2]."""
+    """The corrected eq 14 bound on eta along a reference, with the state on the reference (e = 0, so
+    lambda drops out) [rad/s^2]."""
     t = np.linspace(0.0, duration_s, n)
     out = np.empty(n)
     alpha_m = bounds.delta_alpha / nominal.alpha
@@ -354,7 +355,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     from softseg.design.scenario import load_scenario
 
     free_sc = load_scenario("free")
-    eta14 = eta_bound_along(free_sc.reference, nominal, bounds, lam, free_sc.duration_s, bounds.tau_m_nm)
+    eta14 = eta_bound_along(free_sc.reference, nominal, bounds, free_sc.duration_s, bounds.tau_m_nm)
     eta_check = {"eta": ndo.eta, "eq14_bound_max": float(eta14.max()), "eq14_bound_median": float(np.median(eta14)),
                  "covers_bound": bool(ndo.eta >= eta14.max()),
                  "note": "inside the boundary layer the observer carries the disturbance; eta covers only "
