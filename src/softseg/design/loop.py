@@ -207,8 +207,25 @@ def _phi_gamma(A, B, h):
     return E[:n, :n], E[:n, n:]
 
 
+_SAMPLED_MEMO: dict = {}
+
+
 def _sampled_matrices(plant, T: float, latency_s: float):
-    """(A, B, Cm, Cy): the ZOH-sampled plant with the measurement theta_m,k = theta(t_k - latency)."""
+    """(A, B, Cm, Cy): the ZOH-sampled plant with the measurement theta_m,k = theta(t_k - latency).
+
+    Memoised on the plant object: gain searches swap controllers on the same plants."""
+    key = (id(plant), T, latency_s)
+    hit = _SAMPLED_MEMO.get(key)
+    if hit is not None and hit[0] is plant:
+        return hit[1]
+    if len(_SAMPLED_MEMO) > 256:
+        _SAMPLED_MEMO.clear()
+    out = _sampled_matrices_uncached(plant, T, latency_s)
+    _SAMPLED_MEMO[key] = (plant, out)
+    return out
+
+
+def _sampled_matrices_uncached(plant, T: float, latency_s: float):
     Ap, Bp, Cp = (np.asarray(M, dtype=float) for M in (plant.A, plant.B, plant.C))
     nd = int(latency_s // T)
     f = latency_s - nd * T

@@ -164,30 +164,66 @@ class _Loops:
                 self.loops[name, deg] = linear_loop(math.radians(deg), plant, nominal=nominal, gains=gains,
                                                     controller="smcwndos")
         T = 1.0 / gains.controller_rate_hz
-        self.omega = np.logspace(-2, math.log10(0.999 * math.pi / T), 150)
+        self.omega = np.logspace(-2, math.log10(0.999 * math.pi / T), 400)
+        self.exact_omega = np.logspace(-2, math.log10(0.999 * math.pi / T), 1000)
         self.order = list(self.loops)  # the corner that failed last is tried first
 
-    def one(self, key, ndo: NDOGains) -> CornerCheck:
+    def one(self, key, ndo: NDOGains, exact: bool = False) -> CornerCheck:
+        """Margins of one corner: python-control's (``exact``) or the search's quick grid reading."""
         from softseg.design.loop import controller_coefficients, loop_margins
 
         loop = self.loops[key]
         if not loop.op.feasible:
             return CornerCheck(key[0], key[1], "infeasible", None, None, None, None)
         coeffs = controller_coefficients(loop.op.theta0, loop.op.u_applied, self.nominal, ndo)
-        m = loop_margins(dataclasses.replace(loop, coefficients=coeffs), "discrete", omega=self.omega)
+        loop = dataclasses.replace(loop, coefficients=coeffs)
+        if not exact:
+            return _quick_margins(key, loop, self.omega)
+        m = loop_margins(loop, "discrete", omega=self.exact_omega)
         return CornerCheck(key[0], key[1], m.status, m.phase_margin_deg, m.gain_margin_db, m.delay_margin_s,
                            m.crossover_hz)
 
-    def check(self, ndo: NDOGains, spec: Spec, T: float, stop_early: bool = True):
+    def check(self, ndo: NDOGains, spec: Spec, T: float, stop_early: bool = True, exact: bool = False):
         results = []
         for key in list(self.order):
-            c = self.one(key, ndo)
+            c = self.one(key, ndo, exact)
             results.append(c)
             if stop_early and c.shortfall(spec, T)[1] > 0:
                 self.order.remove(key)
                 self.order.insert(0, key)
                 break
         return results
+
+
+def _quick_margins(key, loop, omega) -> CornerCheck:
+    """Stability from the closed-loop poles, then GM, PM, delay margin and crossover read off a dense
+    grid of the sampled loop's frequency response (numpy, batched): the search's fast estimate.
+    The chosen gains are re-checked with python-control's stability_margins."""
+    if not loop.is_stable("discrete"):
+        return CornerCheck(key[0], key[1], "unstable", None, None, None, None)
+    L = loop.loop("discrete")
+    A, B, C, D = (np.asarray(M, dtype=float) for M in (L.A, L.B, L.C, L.D))
+    z = np.exp(1j * omega * L.dt)
+    X = np.linalg.solve(z[:, None, None] * np.eye(A.shape[0]) - A, np.broadcast_to(B, (len(z),) + B.shape))
+    Ljw = (C @ X)[:, 0, 0] + D[0, 0]
+    mag, ph = np.abs(Ljw), np.unwrap(np.angle(Ljw))
+    pm, wc, dm = math.inf, None, math.inf
+    for i in np.nonzero(np.diff(np.sign(mag - 1.0)))[0]:  # gain crossovers
+        f = (1.0 - mag[i]) / (mag[i + 1] - mag[i])
+        w = omega[i] + f * (omega[i + 1] - omega[i])
+        phase = ph[i] + f * (ph[i + 1] - ph[i])
+        margin = math.degrees((phase + math.pi) % (2 * math.pi))
+        margin = margin - 360.0 if margin > 180.0 else margin
+        if abs(margin) < abs(pm):
+            pm, wc = margin, w
+        dm = min(dm, math.radians(margin % 360.0) / w)
+    gm = math.inf
+    shifted = (ph + math.pi) / (2 * math.pi)  # phase crossovers: phase = -180 deg (mod 360)
+    for i in np.nonzero(np.floor(shifted[1:]) != np.floor(shifted[:-1]))[0]:
+        if mag[i] < 1.0:
+            gm = min(gm, 1.0 / mag[i])
+    return CornerCheck(key[0], key[1], "stable", pm, 20 * math.log10(gm) if math.isfinite(gm) else None, dm,
+                       None if wc is None else wc / (2 * math.pi))
 
 
 def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, duration_s: float,
@@ -338,7 +374,12 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
             "data) or relax the spec")
     K, lam, kw = best
     ndo = _ndo(K, lam, kw, base.smcwndos)
-    checks = loops.check(ndo, spec, T, stop_early=False)
+    checks = loops.check(ndo, spec, T, stop_early=False, exact=True)  # the reported table: python-control
+    failing = [c for c in checks if c.shortfall(spec, T)[1] > 0]
+    if failing:
+        raise SoftsegError(f"the chosen gains (K = {K:g}, lambda = {lam:g}, k_w = {kw:g}) meet the spec on the "
+                           f"search grid but not in python-control's margins at corner {failing[0].plant}, "
+                           f"{failing[0].theta0_deg:g} deg ({_describe(failing[0])}); relax the spec slightly")
     gains = dataclasses.replace(base, smcndo=dataclasses.replace(ndo, observer_input=base.smcndo.observer_input),
                                 smcwndos=ndo, smc=dataclasses.replace(base.smc, lambda_s=lam))
     if progress:
