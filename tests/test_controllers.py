@@ -377,6 +377,7 @@ def test_compliant_to_recovery_when_evidence_falls_below_th2(direction, d_factor
     ctrl = wndos(dwell_s=0.4)
     ctrl.mode, ctrl.direction, ctrl.t_switch = COMPLIANT, direction, T_NOW - since
     theta, theta_dot = 0.15, -0.003
+    ctrl.anchor = theta  # the arm has not moved since Compliant began
     ref = (theta + direction * 0.1, 0.0, 0.0)          # the path lies in `direction`
     old_target = target_of(ctrl, T_NOW, theta, ref)
     dh = put_evidence(ctrl, T_NOW, theta, theta_dot, ref, d_factor * TH2)
@@ -389,6 +390,18 @@ def test_compliant_to_recovery_when_evidence_falls_below_th2(direction, d_factor
         assert (ctrl.anchor, ctrl.t_anchor, ctrl.t_switch, ctrl.direction) == (theta, T_NOW, T_NOW, direction)
         assert cmd.theta_target == pytest.approx(theta, abs=1e-15)
         check_bumpless(ctrl, cmd, T_NOW, theta, theta_dot, ref, dh, old_target)
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+@pytest.mark.parametrize("moved, expect", [(0.999, COMPLIANT), (1.001, RECOVERY)])
+def test_compliant_ends_at_once_when_the_arm_moves_towards_the_path(direction, moved, expect):
+    """The plate is gone when the arm has moved more than e_th towards the path, dwell or not."""
+    ctrl = wndos(dwell_s=0.4)
+    ctrl.mode, ctrl.direction, ctrl.t_switch, ctrl.anchor = COMPLIANT, direction, T_NOW - 0.01, 0.15
+    theta = 0.15 + direction * moved * E_TH
+    ref = (theta + direction * 0.1, 0.0, 0.0)
+    put_evidence(ctrl, T_NOW, theta, 0.0, ref, 3 * TH1)  # the evidence alone says: still pressed
+    assert ctrl.step(T_NOW, theta, 0.0, ref).mode == expect
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])

@@ -170,7 +170,8 @@ class SMCWNDOS(SMCNDO):
       direction from the arm to the path.  Normal -> Compliant when ``|e| > e_th`` and ``D > th1``.
     * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest: a
       constant gentle push that keeps the plate detectable (and, once it is gone, a creep towards the
-      path); only the baseline is compensated, not the contact.  Compliant -> Recovery when ``D < th2``.
+      path); only the baseline is compensated, not the contact.  Compliant -> Recovery when ``D < th2``,
+      or at once when the arm has moved more than ``e_th`` towards the path from where Compliant began.
     * Recovery: a ramp at ``recovery_rate_deg_s`` from the position at the switch towards the path,
       full compensation; -> Compliant when ``D > th1`` and the ramp's error exceeds ``e_th``;
       -> Normal when the ramp meets the path.
@@ -232,7 +233,11 @@ class SMCWNDOS(SMCNDO):
         new = self.mode
         if self.mode == NORMAL and settled and abs(e) > self.e_th and evidence > mg.delta_th1_nm:
             new = COMPLIANT
-        elif self.mode == COMPLIANT and settled and evidence < mg.delta_th2_nm:
+        elif self.mode == COMPLIANT and ((settled and evidence < mg.delta_th2_nm)
+                                         or self.direction * (theta - self.anchor) > self.e_th):
+            # the evidence is gone, or the arm has moved towards the path by more than e_th: nothing holds
+            # it any more (without the second test a light, strongly actuated plant can run away within
+            # the dwell time, since Compliant has no position feedback)
             new = RECOVERY
         elif self.mode == RECOVERY:
             if settled and evidence > mg.delta_th1_nm and abs(theta - target[0]) > self.e_th:
