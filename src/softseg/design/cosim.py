@@ -99,13 +99,9 @@ class CoSimulation:
         import fmpy
         from fmpy.fmi2 import FMU2Slave
 
-        if fmu is None:
-            from softseg.plant_fmu.build import build_fmu
+        from softseg.plant_fmu.build import resolve_fmu
 
-            fmu = build_fmu().path
-        self.fmu_path = Path(fmu)
-        if not self.fmu_path.is_file():
-            raise SoftsegError(f"{self.fmu_path}: no such FMU")
+        self.fmu_path = resolve_fmu(fmu)
         md = fmpy.read_model_description(str(self.fmu_path))
         self._unzip = fmpy.extract(str(self.fmu_path))
         self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier="softseg_segment",

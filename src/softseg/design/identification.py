@@ -289,13 +289,9 @@ class _FmuPlayer:
         import fmpy
         from fmpy.fmi2 import FMU2Slave
 
-        if fmu is None:
-            from softseg.plant_fmu.build import build_fmu
+        from softseg.plant_fmu.build import resolve_fmu
 
-            fmu = build_fmu().path
-        self.path = Path(fmu)
-        if not self.path.is_file():
-            raise SoftsegError(f"{self.path}: no such FMU")
+        self.path = resolve_fmu(fmu)
         md = fmpy.read_model_description(str(self.path))
         self._unzip = fmpy.extract(str(self.path))
         self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier=md.coSimulation.modelIdentifier,

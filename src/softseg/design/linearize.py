@@ -242,13 +242,9 @@ class FMULinearizer:
         import fmpy
         from fmpy.fmi2 import FMU2Model
 
-        if fmu is None:
-            from softseg.plant_fmu.build import build_fmu
+        from softseg.plant_fmu.build import resolve_fmu
 
-            fmu = build_fmu().path
-        self.fmu_path = Path(fmu)
-        if not self.fmu_path.is_file():
-            raise SoftsegError(f"{self.fmu_path}: no such FMU")
+        self.fmu_path = resolve_fmu(fmu)
         md = fmpy.read_model_description(str(self.fmu_path))
         if md.fmiVersion != "2.0" or md.modelExchange is None:
             raise SoftsegError(f"{self.fmu_path}: needs an FMI 2.0 FMU with Model Exchange")

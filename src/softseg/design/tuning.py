@@ -27,7 +27,6 @@ import math
 import os
 import tempfile
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +35,7 @@ import numpy as np
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
+from softseg.tomlfile import read_toml
 
 __all__ = ["Spec", "load_spec", "DesignResult", "design_gains", "write_controller", "eta_bound_along"]
 
@@ -73,12 +73,7 @@ def load_spec(path: str | os.PathLike | None) -> Spec:
     if path is None:
         return Spec()
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise SoftsegError(f"{path}: cannot read the spec: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
+    data = read_toml(path, "spec")
     known = {f.name for f in dataclasses.fields(Spec)}
     for key in data:
         if key not in known:

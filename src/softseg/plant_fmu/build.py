@@ -31,7 +31,7 @@ from pathlib import Path
 from softseg.errors import SoftsegError
 from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_description, model_description
 
-__all__ = ["BuildResult", "build_fmu", "default_fmu_path", "find_compiler", "binary_platform", "C_DIR"]
+__all__ = ["BuildResult", "build_fmu", "default_fmu_path", "find_compiler", "binary_platform", "resolve_fmu", "C_DIR"]
 
 C_DIR = Path(__file__).resolve().parent / "c"
 COMMON_SOURCES = ("fmu_glue.c", "model.c", "model_config.c", "segment_equations.c")
@@ -188,6 +188,16 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
             _add(z, "documentation/README.txt", _readme(cmd, plat).encode())
         partial.replace(out)  # never leave a half-written FMU under the final name
     return BuildResult(out, True, build_hash, _sha256(out), fmi_version)
+
+
+def resolve_fmu(fmu: str | os.PathLike | None = None) -> Path:
+    """The FMU a tool should load: ``fmu`` if given (it must exist), else the default one, built if needed."""
+    if fmu is None:
+        return build_fmu().path
+    path = Path(fmu)
+    if not path.is_file():
+        raise SoftsegError(f"{path}: no such FMU")
+    return path
 
 
 def _add(z: zipfile.ZipFile, name: str, data: bytes) -> None:

@@ -19,11 +19,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.tomlfile import read_toml
 
 __all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
            "check_gains"]
@@ -164,12 +164,7 @@ def load_gains(path: str | Path | None = None) -> Gains:
     if path is None:
         return Gains()
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise SoftsegError(f"{path}: cannot read the controller file: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
+    data = read_toml(path, "controller file")
     if isinstance(data.get("design"), dict):
         data.pop("design")  # provenance written by softseg design, not gains
     gains = _build(Gains, data, str(path), "")
