@@ -165,7 +165,7 @@ class CoSimulation:
         """
         wall0 = time.perf_counter()
         gains = gains or Gains()
-        if abs(gains.controller_rate_hz - scenario.controller_rate_hz) > 0:
+        if gains.controller_rate_hz != scenario.controller_rate_hz:
             gains = dataclasses.replace(gains, controller_rate_hz=scenario.controller_rate_hz)
         nominal = nominal or Parameters()
         plant = plant_parameters(nominal, scenario)
