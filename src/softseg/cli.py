@@ -155,6 +155,18 @@ def _design(args) -> int:
     return 0
 
 
+def _report(args) -> int:
+    from softseg.reports.report import build_report
+
+    r = build_report(args.out, params=args.params, data=args.data, quick=args.quick, progress=print, fmu=args.fmu,
+                     seed=args.seed)
+    print(f"report: {r.pdf} ({r.n_pages} pages)")
+    print(f"figures: {len(r.pngs)} PNG files beside it, e.g. {r.pngs[0]}")
+    print("tables: " + ", ".join(str(p) for p in r.csvs))
+    print(f"metrics: {r.metrics_json}; params: {r.params_toml}; gains: {r.controller_toml}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.")
     ap.add_argument("--version", action="version", version=f"softseg {__version__}")
@@ -220,6 +232,15 @@ def build_parser() -> argparse.ArgumentParser:
     fr.add_argument("--stop-time-s", type=float, default=5.0, help="duration [s] (default 5)")
     fr.add_argument("--step-s", type=float, default=0.01, help="communication step [s] (default 0.01)")
     fr.set_defaults(func=_free_response)
+
+    rp = sub.add_parser("report", help="run the pipeline and write a PDF report (with PNGs, CSVs, metrics.json)")
+    rp.add_argument("--params", metavar="FILE", help="params.toml: the known plant (default: the documented plant)")
+    rp.add_argument("--data", metavar="DIR", help="identify from the rig's telemetry in DIR (default: synthetic)")
+    rp.add_argument("--out", default=None, help="the PDF to write (default ./softseg-out/report.pdf)")
+    rp.add_argument("--quick", action="store_true", help="fewer, shorter synthetic trials and robustness samples")
+    rp.add_argument("--seed", type=int, default=0, help="excitation, noise and robustness seed (default 0)")
+    rp.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    rp.set_defaults(func=_report)
     return ap
 
 

@@ -1,0 +1,357 @@
+"""The report's pages as matplotlib Figures (no pyplot state: every figure is a ``Figure``).
+
+Each function takes what :mod:`softseg.reports.report` computed and returns one
+landscape A4 figure.  One colour per controller everywhere (:data:`COLOURS`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+
+__all__ = ["PAGE_SIZE", "COLOURS", "MODE_COLOURS", "LABELS", "title_page", "model_page", "identification_page",
+           "margins_page", "tracking_page", "table2_page", "chatter_page", "robustness_page"]
+
+#: Landscape A4 [inch].
+PAGE_SIZE = (11.69, 8.27)
+#: One colour per Table 2 row label.
+COLOURS = {"smc": "#1f77b4", "smcndo": "#ff7f0e", "smcndo-sat": "#2ca02c", "smcwndos": "#d62728"}
+LABELS = {"smc": "SMC", "smcndo": "SMCNDO", "smcndo-sat": "SMCNDO (sat.-aware)", "smcwndos": "SMCWNDOS"}
+MODE_COLOURS = {"normal": None, "compliant": "#f6c85f", "recovery": "#9dd9d2"}
+
+
+def _page(title: str | None = None) -> Figure:
+    fig = Figure(figsize=PAGE_SIZE, layout="constrained")
+    if title:
+        fig.suptitle(title, fontsize=14, fontweight="bold")
+    return fig
+
+
+def _fmt(x, spec: str = ".3f") -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float) and math.isinf(x):
+        return "inf"
+    return format(x, spec)
+
+
+# --------------------------------------------------------------------------- 1 title
+def title_page(lines: list[tuple[str, str]], heading: str, subtitle: str) -> Figure:
+    """``lines``: (key, value) pairs of the provenance, printed as a two-column list."""
+    fig = Figure(figsize=PAGE_SIZE)
+    fig.text(0.5, 0.93, heading, ha="center", va="top", fontsize=20, fontweight="bold")
+    fig.text(0.5, 0.875, subtitle, ha="center", va="top", fontsize=12)
+    y = 0.80
+    step = min(0.034, 0.74 / max(1, len(lines)))
+    size = 9 if step >= 0.028 else 7.5
+    for key, value in lines:
+        fig.text(0.06, y, key, ha="left", va="top", fontsize=size, fontweight="bold")
+        fig.text(0.30, y, value, ha="left", va="top", fontsize=size, family="monospace")
+        y -= step
+    return fig
+
+
+# --------------------------------------------------------------------------- 2 model
+def _in_plane(xyz, psi: float):
+    """(horizontal displacement in the bending plane, z): -(x cos psi + y sin psi) and z (docs/model.md)."""
+    x, y, z = xyz
+    return -(x * np.cos(psi) + y * np.sin(psi)), z
+
+
+def model_page(params, data_fit=None) -> Figure:
+    """Tip position over the bending range with and without the offset r; with rig data, predicted vs measured.
+
+    ``data_fit``: None or a list of (name, t_s, measured (x, z)/L, predicted (x, z)/L).
+    """
+    from softseg.plant_fmu import segment_numpy
+
+    fig = _page("2  Model: tip position over the bending range (eq 1, offset r)")
+    ncols = 3 if data_fit else 2
+    axes = fig.subplots(1, ncols)
+    theta_deg = np.linspace(-90.0, 90.0, 361)
+    th = np.radians(theta_deg)
+    P0 = params.replace(l_rect=0.0)
+    x_r, z_r = _in_plane(segment_numpy.tip_position(th, params), params.psi)
+    x_0, z_0 = _in_plane(segment_numpy.tip_position(th, P0), params.psi)
+    a = axes[0]
+    a.plot(1e3 * x_r, 1e3 * z_r, color="k", label=f"with offset r (l_rect = {1e3 * params.l_rect:g} mm)")
+    a.plot(1e3 * x_0, 1e3 * z_0, color="0.5", ls="--", label="without offset (l_rect = 0)")
+    for deg in (-90, -45, 0, 45, 90):
+        i = int(np.argmin(np.abs(theta_deg - deg)))
+        a.plot(1e3 * x_r[i], 1e3 * z_r[i], "o", color="k", ms=3)
+        a.annotate(f"{deg:g}°", (1e3 * x_r[i], 1e3 * z_r[i]), textcoords="offset points", xytext=(4, 4),
+                   fontsize=8)
+    a.set_xlabel("tip, horizontal in the bending plane [mm]")
+    a.set_ylabel("tip z [mm]")
+    a.set_aspect("equal", adjustable="datalim")
+    a.set_title("tip path, theta from -90 to 90 deg", fontsize=10)
+    a.legend(fontsize=8, loc="lower center")
+    a.grid(alpha=0.3)
+    b = axes[1]
+    b.plot(theta_deg, 1e3 * (x_r - x_0), color="C0", label="horizontal (with r) - (without)")
+    b.plot(theta_deg, 1e3 * (z_r - z_0), color="C1", label="z (with r) - z (without)")
+    b.set_xlabel("theta [deg]")
+    b.set_ylabel("tip position difference [mm]")
+    b.set_title("effect of the offset r", fontsize=10)
+    b.legend(fontsize=8)
+    b.grid(alpha=0.3)
+    if data_fit:
+        c = axes[2]
+        for j, (name, t, meas, pred) in enumerate(data_fit[:6]):
+            c.plot(t, meas[0], color="0.6", lw=1.6, label="measured" if j == 0 else None)
+            c.plot(t, pred[0], color=f"C{j % 10}", lw=0.8, label=f"model, {name}")
+        c.set_xlabel("t [s]")
+        c.set_ylabel("horizontal tip position / L [-]")
+        c.set_title("rig data: predicted vs measured tip position", fontsize=10)
+        c.legend(fontsize=7)
+        c.grid(alpha=0.3)
+    return fig
+
+
+# --------------------------------------------------------------------------- 3 identification
+def identification_page(result) -> Figure:
+    fig = _page(None)
+    result.plot(fig)
+    fig.suptitle("3  Identification of k, d, alpha (Fig 5 analogue)", fontsize=14, fontweight="bold")
+    return fig
+
+
+# --------------------------------------------------------------------------- 4 margins
+def margins_page(mt, corner_rows: list[dict], worst: str, theta0_deg: float) -> Figure:
+    fig = _page(f"4  Loop margins, SMCWNDOS (Normal mode), loop broken at u: nominal and worst corner\n"
+                f"({worst}) at {theta0_deg:g} deg")
+    top, bottom = fig.subfigures(2, 1, height_ratios=[1.35, 1.0])
+    gs = top.add_gridspec(2, 2, width_ratios=[1.5, 1.0])
+    a_mag = top.add_subplot(gs[0, 0])
+    a_ph = top.add_subplot(gs[1, 0], sharex=a_mag)
+    a_ny = top.add_subplot(gs[:, 1])
+    plants = ["nominal"] if worst == "nominal" else ["nominal", worst]
+    mt.plot(plants=plants, theta0_deg=theta0_deg, ax=(a_mag, a_ph, a_ny))
+    a_ny.set_xlabel("Re L [-]")
+    a_ny.set_ylabel("Im L [-]")
+    a_ny.set_title("Nyquist; dashed: disk margin, +: -1", fontsize=9)
+    a_mag.legend(fontsize=7, loc="lower left")
+    a_mag.grid(alpha=0.3, which="both")
+    a_ph.grid(alpha=0.3, which="both")
+    a_mag.tick_params(labelbottom=False)
+    ax = bottom.add_subplot(1, 1, 1)
+    ax.axis("off")
+    head = ["corner", "status", "PM [deg]", "GM [dB]", "delay m. [ms]", "crossover [Hz]", "|1+L| min [-]",
+            "disk m. [-]", "disk GM [dB]", "disk PM [deg]"]
+    cells = [[r["plant"], r["status"], _fmt(r["phase_margin_deg"], ".1f"), _fmt(r["gain_margin_db"], ".1f"),
+              _fmt(None if r["delay_margin_s"] is None else 1e3 * r["delay_margin_s"], ".1f"),
+              _fmt(r["crossover_hz"], ".2f"), _fmt(r["stability_margin"], ".2f"), _fmt(r["disk_margin"], ".2f"),
+              _fmt(r["disk_gain_margin_db"], ".1f"), _fmt(r["disk_phase_margin_deg"], ".1f")]
+             for r in corner_rows]
+    tab = ax.table(cellText=cells, colLabels=head, loc="center", cellLoc="center")
+    tab.auto_set_font_size(False)
+    tab.set_fontsize(8)
+    tab.scale(1.0, 1.25)
+    for (i, _j), cell in tab.get_celld().items():
+        if i == 0:
+            cell.set_facecolor("#dddddd")
+        elif cells[i - 1][0] == worst:
+            cell.set_facecolor("#fde0dd")
+    ax.set_title("smallest margins over the operating points, per corner of the uncertainty box "
+                 "(worst corner shaded)", fontsize=9)
+    return fig
+
+
+# --------------------------------------------------------------------------- 5-6 tracking
+def _shade_modes(ax, t, mode):
+    mode = np.asarray(mode)
+    changes = np.nonzero(mode[1:] != mode[:-1])[0] + 1
+    starts = np.concatenate([[0], changes])
+    ends = np.concatenate([changes, [len(mode) - 1]])
+    for s, e in zip(starts, ends):
+        colour = MODE_COLOURS.get(str(mode[s]))
+        if colour:
+            ax.axvspan(t[s], t[e], color=colour, alpha=0.5, lw=0)
+
+
+def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float, gains) -> Figure:
+    """``runs``: [(label, CosimResult)] in Table 2 order; one column per controller."""
+    fig = _page(f"{number}  Tracking, '{scenario_name}' scenario: designed gains, one column per controller")
+    axes = fig.subplots(3, len(runs), sharex=True, squeeze=False)
+    for j, (label, res) in enumerate(runs):
+        tr = res.trace
+        t = tr["t_s"]
+        colour = COLOURS[label]
+        a0, a1, a2 = axes[:, j]
+        if label == "smcwndos":
+            _shade_modes(a0, t, tr["mode"])
+        a0.plot(t, tr["theta_ref_deg"], color="k", lw=0.8, ls="--", label="reference")
+        a0.plot(t, tr["theta_deg"], color=colour, lw=1.0, label="theta")
+        ob = res.scenario.obstacle
+        if ob is not None:
+            a0.axhline(ob.angle_deg, color="0.4", lw=0.6, ls=":", label="plate")
+            a0.axvline(ob.remove_at_s, color="0.4", lw=0.6, ls=":")
+        a0.set_title(LABELS[label], color=colour, fontsize=11, fontweight="bold")
+        for k, ls in zip((1, 2, 3), ("-", "--", ":")):
+            a1.plot(t, tr[f"p_{k}_psi"], color=colour, lw=0.9, ls=ls, label=f"p{k}")
+        a1.axhline(p_max_psi, color="k", lw=0.8, label="limit")
+        a1.set_ylim(0, 1.08 * p_max_psi)
+        a2.plot(t, tr["delta_hat"], color=colour, lw=0.9, label="Delta_hat")
+        a2.axhline(gains.modes.delta_th1_nm, color="k", lw=0.7, ls="--", label="delta_th1")
+        a2.axhline(gains.modes.delta_th2_nm, color="k", lw=0.7, ls=":", label="delta_th2")
+        a2.set_xlabel("t [s]")
+        if j == 0:
+            a0.set_ylabel("theta [deg]")
+            a1.set_ylabel("chamber pressure [psi]")
+            a2.set_ylabel("Delta_hat [N.m]")
+            a1.legend(fontsize=7, loc="upper right", ncol=2)
+            a2.legend(fontsize=7, loc="upper right")
+        if j == 0:
+            a0.legend(fontsize=7, loc="upper right")
+        for a in (a0, a1, a2):
+            a.grid(alpha=0.3)
+            a.tick_params(labelsize=8)
+    for (label, res), a in zip(runs, axes[2]):
+        dh = res.trace["delta_hat"]
+        hi = max(float(np.max(dh)), 1.5 * gains.modes.delta_th1_nm)
+        lo = min(float(np.min(dh)), -0.5 * gains.modes.delta_th1_nm)
+        a.set_ylim(lo - 0.05 * (hi - lo), hi + 0.15 * (hi - lo))
+        if label == "smc":
+            a.text(0.5, 0.5, "no observer (Delta_hat = 0)", transform=a.transAxes, ha="center", fontsize=8)
+    handles = [Patch(color=MODE_COLOURS["compliant"], alpha=0.5, label="SMCWNDOS compliant"),
+               Patch(color=MODE_COLOURS["recovery"], alpha=0.5, label="SMCWNDOS recovery")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8)
+    return fig
+
+
+# --------------------------------------------------------------------------- 7 table 2
+TABLE2_HEAD = ["controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "detection delay [s]",
+               "max pressure [psi]", "chatter [deg]"]
+
+
+def table2_cells(rows: list[dict]) -> list[list[str]]:
+    """The strings of the Table 2 page (also the CSV's formatting)."""
+    return [[LABELS[r["controller"]], r["scenario"], _fmt(r["np"]), _fmt(r["mpo_deg"]), _fmt(r["rmse_deg"]),
+             _fmt(r["detection_delay_s"]), _fmt(r["max_pressure_psi"], ".2f"), _fmt(r["chatter_deg"])]
+            for r in rows]
+
+
+def table2_page(rows: list[dict]) -> Figure:
+    fig = _page("7  Table 2 analogue: every controller on both scenarios (designed gains)")
+    gs = fig.add_gridspec(2, 2, height_ratios=[1.0, 1.1])
+    ax = fig.add_subplot(gs[0, :])
+    ax.axis("off")
+    cells = table2_cells(rows)
+    tab = ax.table(cellText=cells, colLabels=TABLE2_HEAD, loc="center", cellLoc="center",
+                   colWidths=[0.2, 0.09, 0.09, 0.1, 0.1, 0.15, 0.14, 0.12])
+    tab.auto_set_font_size(False)
+    tab.set_fontsize(10)
+    tab.scale(1.0, 1.5)
+    for (i, j), cell in tab.get_celld().items():
+        if i == 0:
+            cell.set_facecolor("#dddddd")
+        elif j == 0:
+            cell.get_text().set_color(COLOURS[rows[i - 1]["controller"]])
+    ax.set_title("NP: mean max chamber pressure / limit from the first touch to the plate's removal;  "
+                 "MPO: overshoot after the removal; values as in metrics.json", fontsize=9)
+    obj = [r for r in rows if r["scenario"] == "object"]
+    for k, (key, unit) in enumerate((("np", "NP [-]"), ("mpo_deg", "MPO [deg]"))):
+        a = fig.add_subplot(gs[1, k])
+        vals = [r[key] if r[key] is not None else 0.0 for r in obj]
+        a.bar([LABELS[r["controller"]] for r in obj], vals, color=[COLOURS[r["controller"]] for r in obj])
+        a.set_ylabel(unit)
+        a.set_title(f"{unit.split()[0]} on the 'object' scenario", fontsize=10)
+        a.tick_params(axis="x", labelsize=8)
+        a.grid(alpha=0.3, axis="y")
+    return fig
+
+
+# --------------------------------------------------------------------------- 8 chattering
+def chatter_page(rows: list[dict], df_pred, relay_pred, theta0_deg: float) -> Figure:
+    """``rows``: [{"source", "amplitude_deg", "frequency_hz", "colour"}]."""
+    fig = _page(f"8  SMC chattering at the {theta0_deg:g} deg hold: predictions vs co-simulation")
+    gs = fig.add_gridspec(2, 2)
+    a_amp = fig.add_subplot(gs[0, 0])
+    a_f = fig.add_subplot(gs[0, 1])
+    names = [r["source"].replace("co-sim ", "co-sim\n").replace(" (", "\n(").replace("describing function",
+             "describing\nfunction").replace("sampled relay", "sampled\nrelay") for r in rows]
+    cols = [r["colour"] for r in rows]
+    a_amp.bar(names, [r["amplitude_deg"] or 0.0 for r in rows], color=cols)
+    a_amp.set_ylabel("chatter amplitude [deg]")
+    a_amp.set_title("amplitude (co-simulation: half the 1-99 % range of the error)", fontsize=9)
+    a_f.bar(names, [r["frequency_hz"] or 0.0 for r in rows], color=cols)
+    a_f.set_ylabel("chatter frequency [Hz]")
+    a_f.set_title("frequency (0: none detected)", fontsize=9)
+    for a in (a_amp, a_f):
+        a.tick_params(axis="x", labelsize=7)
+        a.grid(alpha=0.3, axis="y")
+        for i, r in enumerate(rows):
+            v = r["amplitude_deg"] if a is a_amp else r["frequency_hz"]
+            a.annotate(_fmt(v, ".3g"), (i, v or 0.0), ha="center", va="bottom", fontsize=7)
+    a_df = fig.add_subplot(gs[1, 0])
+    if df_pred is not None and df_pred.frequency_hz is not None:
+        df_pred.plot(ax=a_df)
+        a_df.set_xlabel("Re [rad/s per psi]")
+        a_df.set_ylabel("Im [rad/s per psi]")
+        a_df.legend(fontsize=7, loc="lower left")
+        a_df.set_title("describing function: G(jw) and -1/N(A)", fontsize=9)
+    else:
+        a_df.axis("off")
+        a_df.text(0.5, 0.5, "describing function: no limit cycle predicted", ha="center", va="center")
+    sub = gs[1, 1].subgridspec(2, 1)
+    a_t = fig.add_subplot(sub[0])
+    a_u = fig.add_subplot(sub[1], sharex=a_t)
+    d = relay_pred.details
+    t, th, u = d["t"], d["theta_deg"], d["u"]
+    sel = t < t[0] + 0.5
+    a_t.plot(t[sel], th[sel], ".-", color="0.35", ms=3)
+    a_t.set_ylabel("theta - theta0 [deg]")
+    a_u.step(t[sel], u[sel], where="post", color="0.35")
+    a_u.set_ylabel("u applied [psi]")
+    a_u.set_xlabel("t [s]")
+    a_t.set_title(f"sampled relay, noise-free cycle (0.5 s): {_fmt(relay_pred.amplitude_deg, '.3g')} deg with noise, "
+                  f"{_fmt(relay_pred.frequency_hz, '.3g')} Hz", fontsize=9)
+    a_t.tick_params(labelbottom=False)
+    for a in (a_t, a_u):
+        a.grid(alpha=0.3)
+    return fig
+
+
+# --------------------------------------------------------------------------- 9 robustness
+def robustness_page(samples: list[dict], corners: list[dict], n: int, seed: int) -> Figure:
+    fig = _page(f"9  Robustness: SMCWNDOS on 'object', {n} plants drawn uniformly from the box (seed {seed})")
+    gs = fig.add_gridspec(2, 2, height_ratios=[1.0, 0.55])
+    ok = [s for s in samples if s["status"] == "ok"]
+    for k, (key, unit) in enumerate((("np", "NP [-]"), ("mpo_deg", "MPO [deg]"))):
+        a = fig.add_subplot(gs[0, k])
+        vals = np.array([s[key] for s in ok if s[key] is not None], dtype=float)
+        if vals.size:
+            a.hist(vals, bins=min(12, max(4, vals.size // 3)), color=COLOURS["smcwndos"], alpha=0.75,
+                   edgecolor="white", label="random plants")
+            worst = max((s for s in ok if s[key] is not None), key=lambda s: s[key])
+            a.axvline(worst[key], color="k", lw=1.5, ls="--",
+                      label=f"worst sample {worst[key]:.3f} (#{worst['index']})")
+        cv = [c[key] for c in corners if c.get(key) is not None]
+        if cv:
+            a.plot(cv, np.zeros(len(cv)), "k^", ms=7, clip_on=False, label="box corners (verification)")
+        a.set_xlabel(unit)
+        a.set_ylabel("number of plants [-]")
+        a.set_title(f"distribution of {unit.split()[0]}", fontsize=10)
+        a.legend(fontsize=8)
+        a.grid(alpha=0.3)
+    ax = fig.add_subplot(gs[1, :])
+    ax.axis("off")
+    diverged = [s for s in samples if s["status"] != "ok"]
+    lines = [f"{len(ok)} of {len(samples)} runs ok, {len(diverged)} diverged."]
+    for key, unit in (("np", ""), ("mpo_deg", " deg")):
+        have = [s for s in ok if s[key] is not None]
+        if have:
+            w = max(have, key=lambda s: s[key])
+            lines.append(f"worst {key}: {w[key]:.4f}{unit} at sample #{w['index']}: k = {w['k']:.4g} N.m/rad, "
+                         f"d = {w['d']:.4g} N.m.s/rad, alpha = {w['alpha']:.4g} N.m/psi")
+    worst_c = [c for c in corners if c.get("mpo_deg") is not None]
+    if worst_c:
+        w = max(worst_c, key=lambda c: c["mpo_deg"])
+        lines.append(f"verification at the box corners: worst MPO {w['mpo_deg']:.4f} deg at {w['plant']}; "
+                     f"{sum(c['status'] != 'ok' for c in corners)} corner runs diverged")
+    ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=10, family="monospace",
+            transform=ax.transAxes)
+    return fig
