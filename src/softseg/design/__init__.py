@@ -1,3 +1,8 @@
-"""Identification, gain design, co-simulation and robustness (later issues)."""
+"""Design on this machine: identification, the linear loop and its margins, gain selection, co-simulation.
+
+Modules: ``scenario`` and ``metrics`` (the draft's experiments), ``cosim`` (the fmpy master),
+``excitation`` and ``identification`` (eq 21 and the grey-box fit), ``linearize``, ``loop`` and
+``describing`` (python-control analysis), ``tuning`` (``softseg design``).
+"""
 
 __all__: list[str] = []
