@@ -16,6 +16,16 @@ def fmu2(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def sim(fmu2):
+    """One co-simulation master on the session's FMU (loaded once, reset between runs)."""
+    from softseg.design.cosim import CoSimulation
+
+    s = CoSimulation(fmu2)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="session")
 def fmu3(tmp_path_factory):
     from softseg.plant_fmu.build import build_fmu
 

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from softseg.design.cosim import TRACE_COLUMNS, CoSimulation, run_cosim
+from softseg.design.cosim import TRACE_COLUMNS, run_cosim
 from softseg.design.scenario import PlantOverride, Sensor, load_scenario
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds
@@ -28,13 +28,6 @@ PLANTS = {
     "soft-damped-strong": PlantOverride(k=P.k - B.delta_k, d=P.d + B.delta_d, alpha=P.alpha + B.delta_alpha),
 }
 RUNS = (("smc", None), ("smcndo", "commanded"), ("smcndo-sat", "applied"), ("smcwndos", None))
-
-
-@pytest.fixture(scope="module")
-def sim(fmu2):
-    s = CoSimulation(fmu2)
-    yield s
-    s.close()
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design.cosim import CoSimulation
 from softseg.design.loop import (
     KINDS,
     controller_coefficients,
@@ -30,13 +29,6 @@ G = Gains()
 T = 1.0 / G.controller_rate_hz
 CORNERS = uncertainty_corners()
 NO_SENSOR = Sensor(latency_s=0.0, noise_deg=0.0)
-
-
-@pytest.fixture(scope="module")
-def sim(fmu2):
-    s = CoSimulation(fmu2)
-    yield s
-    s.close()
 
 
 @pytest.fixture(scope="module")
