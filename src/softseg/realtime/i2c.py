@@ -1,0 +1,412 @@
+"""smbus2 drivers for the low-level Pi: TCA9548A mux, 3 x MCP4725 DAC, ADS1115 ADC.
+
+Runs on the rig's low-level Raspberry Pi: stdlib and ``smbus2`` only (and
+``smbus2`` only when :meth:`LowLevelIO.open` is used), plain floats.
+
+Hardware
+--------
+* TCA9548A multiplexer (``mux_address``, default 0x70).  Its one control
+  register is written with ``write_byte(addr, 1 << ch)``; 0x00 connects no
+  channel.  The selected channel is cached and re-written only when it
+  changes; any bus error forgets the cache so the next transaction re-selects.
+* Three MCP4725 12-bit DACs, all at ``dac_address`` (default 0x60), one per
+  multiplexer channel in ``dac_channels``, one per pressure regulator.  In the
+  loop they get the *fast-write* command, the frame address + 2 bytes
+  ``[(PD1 PD0 << 4) | D11..D8, D7..D0]`` sent as
+  ``write_i2c_block_data(addr, first_byte, [second_byte])``, with PD = 00.
+  V_out = V_ref * D / 4096 (datasheet eq 6-1; V_ref = V_DD).
+  **The MCP4725 keeps its last output when this process dies**: the safe
+  output is written by :meth:`LowLevelIO.safe` / :meth:`LowLevelIO.close`, by
+  the context manager, by an ``atexit`` hook and (with
+  :func:`install_sigterm_exit`) on SIGTERM.  SIGKILL, a kernel panic or a
+  hung bus cannot be caught in software: the rig needs a hardware dump valve
+  or a watchdog-driven supply cut for those.
+* ADS1115 16-bit ADC (``adc_address``, default 0x48, on the upstream bus
+  unless ``adc_mux_channel`` is given) reading the three pressure monitors on
+  ``adc_inputs`` (AIN0..AIN2) single-shot at 860 SPS: the config register
+  (pointer 0x01) is written OS=1, MUX=single-ended input, PGA, MODE=single
+  shot, DR=860 SPS as two big-endian bytes
+  ``write_i2c_block_data(addr, 0x01, [msb, lsb])``; after 1/860 s (+ the
+  10 % oscillator tolerance) the OS bit is polled, then the conversion
+  register is read as two **big-endian** bytes with
+  ``read_i2c_block_data(addr, 0x00, 2)``.  ``read_word_data`` is never used:
+  an SMBus word is little-endian and would swap the ADS1115's bytes.
+
+Calibration (keys with units, from rig.toml)
+--------------------------------------------
+regulator command  V_reg = reg_offset_v + psi * reg_volts_per_psi,
+DAC volts          V_dac = V_reg / opamp_gain (a non-inverting op-amp stage),
+DAC code           D = round(V_dac / dac_vref_v * 4096), clamped to 0..4095
+                   and never above the code of p_max_psi;
+monitor            psi = (V_mon - monitor_offset_v) * monitor_psi_per_volt.
+
+I2C budget (400 kHz, 9 bits a byte with its ACK, + START/STOP)
+--------------------------------------------------------------
+==========================  =====  ======  =========
+transaction (x 3 a cycle)   bytes  bits    time
+==========================  =====  ======  =========
+mux select (addr + ctrl)      2     20      50 us
+DAC fast write (addr + 2)     3     29      72.5 us
+ADC config write (addr+3)     4     38      95 us
+ADC OS poll (w ptr, r 2)      5     48     120 us
+ADC conversion read (same)    5     48     120 us
+==========================  =====  ======  =========
+
+One cycle is 15 transactions (12 without the polls), 57 bytes, 1.37 ms of
+bus time; the three conversions take 3 x 1.163 ms = 3.49 ms nominal, ~4.5 ms
+with the oscillator tolerance and the polls (the conversions are sequential:
+one ADS1115, one MUX).  Bus-bound that is ~5.2 ms, i.e. ~190 Hz; with the
+Linux i2c-dev + Python overhead (assumed 50-100 us a transaction; not yet
+measured on the rig's Pi -- check with :attr:`LowLevelIO.last_cycle`) about 6-6.5 ms, i.e. **150-170 Hz achievable**.
+Recommended: run the pressure I/O at the controller's **120 Hz** (8.33 ms),
+which leaves ~2 ms of margin for retries and scheduling jitter; never above
+150 Hz.  :func:`cycle_budget` recomputes these numbers and
+:attr:`LowLevelIO.last_cycle` reports each cycle's transactions, bytes and
+wall time.
+
+Faults
+------
+Every transaction is tried ``attempts`` times (default 3) on ``OSError``;
+then :class:`I2CFault` is raised so the caller goes to its safe state.
+"""
+
+from __future__ import annotations
+
+import atexit
+import math
+import signal
+import time
+import weakref
+from dataclasses import dataclass
+
+__all__ = [
+    "ADS1115_DR",
+    "ADS1115_PGA",
+    "Calibration",
+    "CycleStats",
+    "I2CFault",
+    "LowLevelIO",
+    "ads1115_config",
+    "ads1115_volts",
+    "cycle_budget",
+    "install_sigterm_exit",
+    "mcp4725_fast_bytes",
+]
+
+#: ADS1115 full-scale volts -> PGA bits (config bits 11:9).
+ADS1115_PGA = {6.144: 0b000, 4.096: 0b001, 2.048: 0b010, 1.024: 0b011, 0.512: 0b100, 0.256: 0b101}
+#: ADS1115 samples per second -> DR bits (config bits 7:5).
+ADS1115_DR = {8: 0b000, 16: 0b001, 32: 0b010, 64: 0b011, 128: 0b100, 250: 0b101, 475: 0b110, 860: 0b111}
+ADS_CONVERSION = 0x00
+ADS_CONFIG = 0x01
+ADS_SPS = 860
+#: The ADS1115's internal oscillator is good to +-10 %: wait this long before the first poll.
+ADS_WAIT_S = 1.0 / (ADS_SPS * 0.9)
+ADS_POLL_S = 100e-6
+ADS_MAX_POLLS = 20
+
+
+class I2CFault(RuntimeError):
+    """A bus transaction still failed after its retries: go to the safe state."""
+
+    def __init__(self, what: str, address: int, attempts: int, cause: BaseException | None = None):
+        super().__init__(f"I2C {what} at 0x{address:02x} failed after {attempts} attempt(s): {cause!r}")
+        self.what = what
+        self.address = address
+        self.attempts = attempts
+        self.cause = cause
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The I/O chain's parameters; :meth:`from_dict` takes rig.toml's table (unit-suffixed keys)."""
+
+    p_max_psi: float
+    dac_vref_v: float
+    opamp_gain: float
+    reg_volts_per_psi: float
+    reg_offset_v: float
+    monitor_psi_per_volt: float
+    monitor_offset_v: float
+    adc_pga_fs_v: float = 4.096
+    mux_address: int = 0x70
+    dac_address: int = 0x60
+    adc_address: int = 0x48
+    dac_channels: tuple[int, int, int] = (0, 1, 2)
+    adc_inputs: tuple[int, int, int] = (0, 1, 2)
+    adc_mux_channel: int | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Calibration:
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown I2C calibration key(s): {', '.join(unknown)}")
+        kw = dict(d)
+        for k in ("dac_channels", "adc_inputs"):
+            if k in kw:
+                kw[k] = tuple(int(v) for v in kw[k])
+        for k in ("mux_address", "dac_address", "adc_address"):
+            if k in kw:
+                kw[k] = int(kw[k])
+        for k in ("p_max_psi", "dac_vref_v", "opamp_gain", "reg_volts_per_psi", "reg_offset_v",
+                  "monitor_psi_per_volt", "monitor_offset_v", "adc_pga_fs_v"):
+            if k in kw:
+                kw[k] = float(kw[k])
+        try:
+            return cls(**kw)
+        except TypeError as e:
+            raise ValueError(f"I2C calibration: {e}") from None
+
+    def __post_init__(self):
+        for k in ("p_max_psi", "dac_vref_v", "opamp_gain", "reg_volts_per_psi", "monitor_psi_per_volt"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"I2C calibration: {k} must be finite and > 0, got {v!r}")
+        if self.adc_pga_fs_v not in ADS1115_PGA:
+            raise ValueError(f"I2C calibration: adc_pga_fs_v must be one of {sorted(ADS1115_PGA)}")
+        if len(self.dac_channels) != 3 or len(set(self.dac_channels)) != 3 or \
+                not all(0 <= c <= 7 for c in self.dac_channels):
+            raise ValueError(f"I2C calibration: dac_channels must be 3 distinct mux channels 0..7: {self.dac_channels}")
+        if len(self.adc_inputs) != 3 or not all(0 <= c <= 3 for c in self.adc_inputs):
+            raise ValueError(f"I2C calibration: adc_inputs must be 3 ADS1115 inputs 0..3: {self.adc_inputs}")
+        if self.adc_mux_channel is not None and not 0 <= self.adc_mux_channel <= 7:
+            raise ValueError("I2C calibration: adc_mux_channel must be 0..7 or absent")
+
+    # ---- conversions ------------------------------------------------------------------------
+    def dac_code_unclamped(self, psi: float) -> int:
+        v_dac = (self.reg_offset_v + psi * self.reg_volts_per_psi) / self.opamp_gain
+        return round(v_dac / self.dac_vref_v * 4096.0)
+
+    @property
+    def code_max(self) -> int:
+        """The highest code ever written: that of p_max_psi (and at most 4095)."""
+        return max(0, min(4095, self.dac_code_unclamped(self.p_max_psi)))
+
+    def clamp_psi(self, psi: float) -> float:
+        if psi != psi:   # NaN: the safe side
+            return 0.0
+        return min(max(float(psi), 0.0), self.p_max_psi)
+
+    def dac_code(self, psi: float) -> int:
+        """Code for ``psi`` after clamping to [0, p_max]; never above :attr:`code_max`."""
+        return max(0, min(self.code_max, self.dac_code_unclamped(self.clamp_psi(psi))))
+
+    def dac_volts(self, code: int) -> float:
+        return self.dac_vref_v * code / 4096.0
+
+    def monitor_psi(self, volts: float) -> float:
+        return (volts - self.monitor_offset_v) * self.monitor_psi_per_volt
+
+
+# ---- register encodings -------------------------------------------------------------------------
+def mcp4725_fast_bytes(code: int, power_down: int = 0) -> tuple[int, int]:
+    """The fast-write frame's two bytes: [(PD1 PD0 << 4) | D11..D8, D7..D0]."""
+    if not 0 <= code <= 4095 or not 0 <= power_down <= 3:
+        raise ValueError(f"MCP4725 code {code} / power-down {power_down} out of range")
+    return ((power_down << 4) | (code >> 8), code & 0xFF)
+
+
+def ads1115_config(ain: int, pga_fs_v: float = 4.096, sps: int = ADS_SPS) -> tuple[int, int]:
+    """Config word for one single-shot single-ended conversion, as (msb, lsb) big-endian bytes.
+
+    OS=1 (start), MUX=0b100+ain (AINx vs GND), PGA, MODE=1 (single shot), DR, comparator off (QUE=11).
+    """
+    word = (1 << 15) | ((0b100 | ain) << 12) | (ADS1115_PGA[pga_fs_v] << 9) | (1 << 8) | (ADS1115_DR[sps] << 5) | 0b11
+    return (word >> 8) & 0xFF, word & 0xFF
+
+
+def ads1115_volts(msb: int, lsb: int, pga_fs_v: float = 4.096) -> float:
+    """Signed volts from the conversion register's big-endian bytes: 0x7FFF -> +FS(1-2^-15), 0x8000 -> -FS."""
+    raw = (msb << 8) | lsb
+    if raw & 0x8000:
+        raw -= 0x10000
+    return raw * pga_fs_v / 32768.0
+
+
+def cycle_budget(bus_hz: float = 400e3, sps: int = ADS_SPS, polls: int = 1, overhead_s: float = 0.0) -> dict:
+    """One set+read cycle's I2C budget: transactions, bytes, bus time, conversion time, total, max rate."""
+    # (bytes, extra START/STOP bits) per transaction
+    tx = {"mux": (2, 2), "dac": (3, 2), "adc_config": (4, 2), "adc_poll": (5, 3), "adc_read": (5, 3)}
+    n = {"mux": 3, "dac": 3, "adc_config": 3, "adc_poll": 3 * polls, "adc_read": 3}
+    nbytes = sum(n[k] * tx[k][0] for k in tx)
+    bits = sum(n[k] * (9 * tx[k][0] + tx[k][1]) for k in tx)
+    bus_s = bits / bus_hz
+    conv_s = 3.0 / (sps * 0.9)                 # worst case of the +-10 % oscillator, polled or not
+    ntx = sum(n.values())
+    total = bus_s + conv_s + ntx * overhead_s
+    return {"transactions": ntx, "bytes": nbytes, "bits": bits, "bus_s": bus_s, "conversion_s": conv_s,
+            "cycle_s": total, "max_rate_hz": 1.0 / total}
+
+
+@dataclass
+class CycleStats:
+    transactions: int = 0
+    bytes: int = 0
+    seconds: float = 0.0
+
+
+def install_sigterm_exit() -> None:
+    """Turn SIGTERM into SystemExit, so ``finally`` blocks, context managers and atexit write the safe output."""
+    def _handler(signum, frame):
+        raise SystemExit(128 + signum)
+    signal.signal(signal.SIGTERM, _handler)
+
+
+def _atexit_safe(ref):
+    io = ref()
+    if io is not None and not io.closed:
+        try:
+            io.close()
+        except Exception:  # noqa: BLE001 - last chance, nothing to report to
+            pass
+
+
+class LowLevelIO:
+    """Three regulator commands out, three pressure monitors in.
+
+    ``bus`` is an ``smbus2.SMBus`` (or :class:`softseg.design.i2c_emulator.EmulatedBus`).
+    ``sleep`` and ``clock`` may be replaced (the emulator's virtual clock in tests).
+    """
+
+    def __init__(self, bus, calibration: Calibration | dict, *, attempts: int = 3, p_safe_psi: float = 0.0,
+                 sleep=time.sleep, register_atexit: bool = True):
+        self.cal = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+        if attempts < 1:
+            raise ValueError("attempts must be >= 1")
+        self.bus = bus
+        self.attempts = int(attempts)
+        self.p_safe_psi = float(p_safe_psi)
+        self.sleep = sleep
+        self.closed = False
+        self._channel: int | None = None       # cached mux selection; None = unknown
+        self.transactions = 0                   # successful transactions since start
+        self.bytes = 0                          # bytes on the bus (address bytes included) since start
+        self.retries = 0                        # failed attempts since start
+        self.last_cycle = CycleStats()
+        self.codes = [None, None, None]         # last written DAC codes
+        self._cfg = [ads1115_config(a, self.cal.adc_pga_fs_v) for a in self.cal.adc_inputs]
+        if register_atexit:
+            atexit.register(_atexit_safe, weakref.ref(self))
+
+    @classmethod
+    def open(cls, bus_number: int, calibration, **kw) -> LowLevelIO:
+        """Open ``/dev/i2c-<bus_number>`` with smbus2 (imported here only)."""
+        from smbus2 import SMBus
+        return cls(SMBus(bus_number), calibration, **kw)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    # ---- transactions -----------------------------------------------------------------------
+    def _xfer(self, what: str, address: int, nbytes: int, channel: int | None, fn, *args):
+        """One transaction with retries; selects ``channel`` first (when given and not selected)."""
+        last = None
+        for _ in range(self.attempts):
+            try:
+                if channel is not None and self._channel != channel:
+                    self._channel = None
+                    self.bus.write_byte(self.cal.mux_address, 1 << channel)
+                    self._count(2)
+                    self._channel = channel
+                if fn is None:
+                    return None
+                out = fn(*args)
+                self._count(nbytes)
+                return out
+            except OSError as e:
+                last = e
+                self.retries += 1
+                self._channel = None            # the mux state is unknown after an error
+        raise I2CFault(what, address, self.attempts, last)
+
+    def _count(self, nbytes: int):
+        self.transactions += 1
+        self.bytes += nbytes
+
+    def select(self, channel: int | None):
+        """Select a mux channel (None = none, control byte 0x00); re-written only on change."""
+        if channel is None:
+            self._xfer("mux deselect", self.cal.mux_address, 2, None, self.bus.write_byte, self.cal.mux_address, 0)
+            self._channel = -1
+        else:
+            self._xfer("mux select", self.cal.mux_address, 0, channel, None)
+
+    def write_dac(self, i: int, code: int, power_down: int = 0):
+        b0, b1 = mcp4725_fast_bytes(code, power_down)
+        a = self.cal.dac_address
+        self._xfer(f"DAC {i} fast write", a, 3, self.cal.dac_channels[i], self.bus.write_i2c_block_data, a, b0, [b1])
+        self.codes[i] = code if power_down == 0 else 0
+
+    def read_volts(self, i: int) -> float:
+        """One single-shot conversion of monitor ``i``: config write, wait, poll OS, read big-endian."""
+        a, ch = self.cal.adc_address, self.cal.adc_mux_channel
+        self._xfer(f"ADC {i} config", a, 4, ch, self.bus.write_i2c_block_data, a, ADS_CONFIG, list(self._cfg[i]))
+        self.sleep(ADS_WAIT_S)
+        for _ in range(ADS_MAX_POLLS):
+            msb, _lsb = self._xfer(f"ADC {i} poll", a, 5, ch, self.bus.read_i2c_block_data, a, ADS_CONFIG, 2)
+            if msb & 0x80:                      # OS = 1: not converting
+                break
+            self.sleep(ADS_POLL_S)
+        else:
+            raise I2CFault(f"ADC {i} conversion (OS never set)", a, ADS_MAX_POLLS)
+        msb, lsb = self._xfer(f"ADC {i} read", a, 5, ch, self.bus.read_i2c_block_data, a, ADS_CONVERSION, 2)
+        return ads1115_volts(msb, lsb, self.cal.adc_pga_fs_v)
+
+    # ---- the API ------------------------------------------------------------------------------
+    def set_pressures(self, p) -> tuple[int, int, int]:
+        """Command three regulator pressures [psi], clamped to [0, p_max]; returns the codes written."""
+        if self.closed:
+            raise RuntimeError("LowLevelIO is closed")
+        codes = tuple(self.cal.dac_code(x) for x in p)
+        if len(codes) != 3:
+            raise ValueError("set_pressures takes three pressures")
+        for i, c in enumerate(codes):
+            self.write_dac(i, c)
+        return codes
+
+    def read_pressures(self) -> tuple[float, float, float]:
+        """The three monitored pressures [psi]."""
+        return tuple(self.cal.monitor_psi(self.read_volts(i)) for i in range(3))
+
+    def cycle(self, p) -> tuple[float, float, float]:
+        """set_pressures then read_pressures; :attr:`last_cycle` gets its transactions, bytes and seconds."""
+        n0, b0, t0 = self.transactions, self.bytes, time.perf_counter()
+        self.set_pressures(p)
+        out = self.read_pressures()
+        self.last_cycle = CycleStats(self.transactions - n0, self.bytes - b0, time.perf_counter() - t0)
+        return out
+
+    def safe(self, p_safe_psi: float | None = None, power_down: bool = False):
+        """Write the safe output to all three DACs, trying each even if another fails.
+
+        ``power_down`` uses MCP4725 power-down mode 01 (1 kohm to ground: 0 V) instead of a code.
+        Raises :class:`I2CFault` (the first) after trying all three if any failed.
+        """
+        p = self.p_safe_psi if p_safe_psi is None else p_safe_psi
+        code = 0 if power_down else self.cal.dac_code(p)
+        first = None
+        for i in range(3):
+            try:
+                self.write_dac(i, code, 0b01 if power_down else 0)
+            except I2CFault as e:
+                first = first or e
+        if first is not None:
+            raise first
+
+    def close(self, p_safe_psi: float | None = None, power_down: bool = False):
+        """Write the safe output, then release the bus (also if the write failed); a second call does nothing."""
+        if self.closed:
+            return
+        try:
+            self.safe(p_safe_psi, power_down)
+        finally:
+            self.closed = True
+            try:
+                self.bus.close()
+            except OSError:
+                pass
