@@ -1,0 +1,367 @@
+"""Authenticated UDP pressure commands from the high-level Pi to the low-level Pi.
+
+One datagram per command, fixed layout, network byte order (``!``, never the
+native sizes, so 32- and 64-bit Raspberry Pi OS agree):
+
+======  ========  =====================================================
+offset  format    field
+======  ========  =====================================================
+0       ``4s``    magic ``b"SSGC"``
+4       ``B``     version (:data:`VERSION`)
+5       ``B``     flags (bit 0: :data:`FLAG_SAFE` "safe state requested")
+6       ``Q``     sequence number (uint64, strictly increasing per sender)
+14      ``d``     send time, the sender's ``time.time()`` [s]
+22      ``3d``    chamber pressures p_1, p_2, p_3 [psi]
+46      ``32s``   HMAC-SHA256 over bytes 0..45 with the shared key
+======  ========  =====================================================
+
+78 bytes in all (:data:`PACKET_SIZE`).  The key is a file of at least 32
+bytes readable by its owner only (:func:`load_key`, :func:`create_key_file`).
+
+The staleness check compares the receiver's ``time.time()`` with the
+sender's, so the two Pis' clocks must be synchronised (chrony / NTP on the
+rig network); ``future_tolerance_s`` absorbs the residual offset.
+
+Examples
+--------
+>>> import os, tempfile
+>>> from softseg.realtime.link import CommandReceiver, CommandSender, create_key_file, load_key
+>>> d = tempfile.mkdtemp()
+>>> create_key_file(os.path.join(d, "link.key"))       # doctest: +ELLIPSIS
+'...link.key'
+>>> key = load_key(os.path.join(d, "link.key"))
+>>> with CommandReceiver(key, ("127.0.0.1", 0), max_age_s=0.5) as rx, CommandSender(key, rx.address) as tx:
+...     seq = tx.send((1.0, 2.0, 3.0))
+...     rx.poll(timeout_s=1.0)
+...     cmd, age_s = rx.latest()
+1
+>>> cmd.pressures_psi, cmd.safe_requested
+((1.0, 2.0, 3.0), False)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+import os
+import secrets
+import select
+import socket
+import stat
+import struct
+import time
+from dataclasses import dataclass
+
+__all__ = [
+    "MAGIC",
+    "VERSION",
+    "FLAG_SAFE",
+    "PACKET_SIZE",
+    "KEY_MIN_BYTES",
+    "LinkError",
+    "Command",
+    "pack_command",
+    "load_key",
+    "create_key_file",
+    "CommandSender",
+    "CommandReceiver",
+]
+
+MAGIC = b"SSGC"
+VERSION = 1
+#: Flag bit: the high-level side asks the low-level side to go to its safe state.
+FLAG_SAFE = 0x01
+KEY_MIN_BYTES = 32
+
+_BODY = struct.Struct("!4sBBQd3d")
+_MAC_SIZE = hashlib.sha256().digest_size  # 32
+PACKET_SIZE = _BODY.size + _MAC_SIZE  # 78
+_UINT64_MAX = 2**64 - 1
+
+#: The receiver's counters, in this order.
+COUNTERS = ("accepted", "bad_length", "bad_magic", "bad_version", "bad_mac", "replayed", "out_of_order",
+            "stale", "future", "non_finite", "superseded")
+
+
+class LinkError(Exception):
+    """A key file or link set-up failure; the message is one line and names the file."""
+
+
+@dataclass(frozen=True)
+class Command:
+    """One accepted command."""
+
+    seq: int
+    send_time: float  # sender's time.time() [s]
+    pressures_psi: tuple[float, float, float]
+    flags: int
+    recv_time: float  # receiver's time.time() when it was accepted [s]
+
+    @property
+    def safe_requested(self) -> bool:
+        return bool(self.flags & FLAG_SAFE)
+
+
+def pack_command(key: bytes, seq: int, send_time: float, pressures_psi, flags: int = 0) -> bytes:
+    """The datagram for one command (no validation of the values: tests use it to forge packets)."""
+    p1, p2, p3 = pressures_psi
+    body = _BODY.pack(MAGIC, VERSION, flags, seq, send_time, p1, p2, p3)
+    return body + hmac.new(key, body, hashlib.sha256).digest()
+
+
+# ---------------------------------------------------------------------------------------------------- key file
+
+
+def load_key(path: str | os.PathLike) -> bytes:
+    """The shared key: the whole content of ``path``.
+
+    Raises
+    ------
+    LinkError
+        The file is missing, not a regular file, readable or writable by
+        group or others (``mode & 0o077``), or shorter than 32 bytes.
+    """
+    path = os.fspath(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        raise LinkError(f"{path}: link key file is missing (create it with create_key_file)") from None
+    except OSError as e:
+        raise LinkError(f"{path}: cannot open the link key file ({e.strerror})") from None
+    try:
+        st = os.fstat(fd)  # of the file we opened, not of whatever the name points to now
+        if not stat.S_ISREG(st.st_mode):
+            raise LinkError(f"{path}: the link key file is not a regular file")
+        if st.st_mode & 0o077:
+            raise LinkError(f"{path}: link key file has mode {stat.S_IMODE(st.st_mode):04o}, readable or writable "
+                            "by group/others; run chmod 600 on it")
+        chunks = []
+        while True:
+            b = os.read(fd, 4096)
+            if not b:
+                break
+            chunks.append(b)
+            if sum(map(len, chunks)) > 1 << 16:
+                raise LinkError(f"{path}: link key file is larger than 64 KiB; is it the right file?")
+        key = b"".join(chunks)
+    finally:
+        os.close(fd)
+    if len(key) < KEY_MIN_BYTES:
+        raise LinkError(f"{path}: link key file has {len(key)} bytes, needs at least {KEY_MIN_BYTES}")
+    return key
+
+
+def create_key_file(path: str | os.PathLike, nbytes: int = KEY_MIN_BYTES) -> str:
+    """Create ``path`` with ``nbytes`` random bytes, mode 0600; never overwrites, never prints the key.
+
+    Copy the same file to the other Pi (``scp -p``) and keep it 0600 there.
+    Returns the path.
+    """
+    path = os.fspath(path)
+    if nbytes < KEY_MIN_BYTES:
+        raise LinkError(f"{path}: a link key needs at least {KEY_MIN_BYTES} bytes, not {nbytes}")
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    except FileExistsError:
+        raise LinkError(f"{path}: link key file already exists; not overwriting it") from None
+    except OSError as e:
+        raise LinkError(f"{path}: cannot create the link key file ({e.strerror})") from None
+    try:
+        os.fchmod(fd, 0o600)  # in case the umask or the file system made it something else
+        data = secrets.token_bytes(nbytes)
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return path
+
+
+def _check_key(key: bytes) -> bytes:
+    if not isinstance(key, bytes | bytearray) or len(key) < KEY_MIN_BYTES:
+        raise LinkError(f"link key must be at least {KEY_MIN_BYTES} bytes (use load_key on the key file)")
+    return bytes(key)
+
+
+# ---------------------------------------------------------------------------------------------------- sender
+
+
+class CommandSender:
+    """Sends commands to ``address`` = (host, port).
+
+    ``start_seq`` defaults to ``time.time_ns() // 1000``, so a restarted
+    sender keeps numbering above what the receiver has already accepted
+    (as long as the clock does not step backwards); ``send`` adds one.
+    """
+
+    def __init__(self, key: bytes, address: tuple[str, int], *, start_seq: int | None = None):
+        self._key = _check_key(key)
+        self.address = (address[0], int(address[1]))
+        self._seq = time.time_ns() // 1000 if start_seq is None else int(start_seq)
+        if not 0 <= self._seq < _UINT64_MAX:
+            raise LinkError(f"start_seq {start_seq} is outside the uint64 range")
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    @property
+    def seq(self) -> int:
+        """The last sequence number sent (``start_seq`` before the first send)."""
+        return self._seq
+
+    def send(self, pressures_psi, flags: int = 0) -> int:
+        """Send one command; returns its sequence number.
+
+        Raises ValueError for a non-finite pressure or flags outside 0..255
+        (the receiver would refuse it anyway).  A send error of the network
+        (e.g. ECONNREFUSED from an earlier datagram) is left to the caller.
+        """
+        p = tuple(float(x) for x in pressures_psi)
+        if len(p) != 3 or not all(math.isfinite(x) for x in p):
+            raise ValueError(f"pressures must be three finite numbers, got {pressures_psi!r}")
+        if not 0 <= flags <= 0xFF:
+            raise ValueError(f"flags must be 0..255, got {flags}")
+        if self._seq >= _UINT64_MAX:
+            raise LinkError("sequence number exhausted")
+        self._seq += 1
+        self._sock.sendto(pack_command(self._key, self._seq, time.time(), p, flags), self.address)
+        return self._seq
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------- receiver
+
+
+class CommandReceiver:
+    """Receives, authenticates and filters commands; keeps only the newest valid one.
+
+    Parameters
+    ----------
+    key
+        The shared key (:func:`load_key`).
+    bind
+        (host, port) to bind; port 0 picks a free one (see :attr:`address`).
+    max_age_s
+        A command older than this on arrival (receiver's ``time.time()``
+        minus the send time) is refused as ``stale``.
+    future_tolerance_s
+        A send time more than this ahead of the receiver's clock is refused
+        as ``future``.
+    max_drain
+        At most this many datagrams are read per :meth:`poll` (bounded work).
+
+    Every datagram read lands in exactly one of :data:`COUNTERS` other than
+    ``superseded``, which counts the accepted ones replaced by a newer one in
+    the same poll before the caller could use them.
+    """
+
+    def __init__(self, key: bytes, bind: tuple[str, int], max_age_s: float, *, future_tolerance_s: float = 0.05,
+                 max_drain: int = 256):
+        self._key = _check_key(key)
+        if not (max_age_s > 0 and math.isfinite(max_age_s)):
+            raise ValueError(f"max_age_s must be positive, got {max_age_s}")
+        self.max_age_s = float(max_age_s)
+        self.future_tolerance_s = float(future_tolerance_s)
+        self.max_drain = int(max_drain)
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self._last_seq = -1
+        self._latest: Command | None = None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind((bind[0], int(bind[1])))
+        except OSError as e:
+            self._sock.close()
+            raise LinkError(f"cannot bind the command receiver to {bind[0]}:{bind[1]} ({e.strerror})") from None
+        self._sock.setblocking(False)
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self._sock.getsockname()[:2]
+
+    @property
+    def last_seq(self) -> int:
+        """The sequence number of the last accepted command (-1 before the first)."""
+        return self._last_seq
+
+    def _check(self, data: bytes, now: float) -> Command | str:
+        if len(data) != PACKET_SIZE:
+            return "bad_length"
+        body, mac = data[:_BODY.size], data[_BODY.size:]
+        magic, version, flags, seq, t_send, p1, p2, p3 = _BODY.unpack(body)
+        if magic != MAGIC:
+            return "bad_magic"
+        if version != VERSION:
+            return "bad_version"
+        if not hmac.compare_digest(mac, hmac.new(self._key, body, hashlib.sha256).digest()):
+            return "bad_mac"
+        if seq == self._last_seq:
+            return "replayed"
+        if seq < self._last_seq:
+            return "out_of_order"
+        if not math.isfinite(t_send):
+            return "stale"
+        age = now - t_send
+        if age > self.max_age_s:
+            return "stale"
+        if age < -self.future_tolerance_s:
+            return "future"
+        if not (math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3)):
+            return "non_finite"
+        return Command(seq, t_send, (p1, p2, p3), flags, now)
+
+    def poll(self, timeout_s: float = 0.0) -> int:
+        """Wait up to ``timeout_s`` for a datagram, then drain the socket.
+
+        Returns the number of commands accepted in this call; the newest of
+        them is kept (:meth:`latest`).
+        """
+        if timeout_s > 0:
+            r, _, _ = select.select([self._sock], [], [], timeout_s)
+            if not r:
+                return 0
+        accepted = 0
+        for _ in range(self.max_drain):
+            try:
+                data = self._sock.recv(PACKET_SIZE + 1)  # +1: a longer datagram shows up as bad_length
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:  # ICMP from an earlier send on some stacks; nothing to read
+                continue
+            res = self._check(data, time.time())
+            if isinstance(res, str):
+                self.counters[res] += 1
+                continue
+            self.counters["accepted"] += 1
+            if accepted:
+                self.counters["superseded"] += 1
+            self._last_seq = res.seq
+            self._latest = res
+            accepted += 1
+        return accepted
+
+    def latest(self) -> tuple[Command, float] | None:
+        """The newest accepted command and its age now [s] (receiver clock - send time), or None.
+
+        The age keeps growing until a newer command arrives: the caller's
+        watchdog compares it with its own limit.
+        """
+        if self._latest is None:
+            return None
+        return self._latest, time.time() - self._latest.send_time
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
