@@ -167,6 +167,80 @@ def _report(args) -> int:
     return 0
 
 
+class _rig_errors:
+    """Key file, telemetry, bus and NatNet set-up failures as one-line SoftsegErrors."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, typ, exc, tb):
+        from softseg.realtime.link import LinkError
+        from softseg.realtime.telemetry import TelemetryError
+
+        if exc is None:
+            return False
+        if isinstance(exc, LinkError | TelemetryError | TimeoutError):
+            raise SoftsegError(str(exc)) from None
+        if isinstance(exc, ImportError) and "smbus2" in str(exc):
+            raise SoftsegError("the low level needs smbus2 (pip install smbus2) on the Pi") from None
+        if isinstance(exc, OSError) and not isinstance(exc, ConnectionError):
+            raise SoftsegError(f"rig set-up failed: {exc}") from None
+        return False
+
+
+def _rig_low(args) -> int:
+    import json
+
+    from softseg.realtime.lowlevel import run_low
+    from softseg.realtime.rigconfig import load_rig_config
+
+    cfg = load_rig_config(args.config)
+    with _rig_errors():
+        stats = run_low(cfg, telemetry_path=args.telemetry, realtime=not args.no_realtime)
+    print(json.dumps(stats, indent=2, default=str))
+    return 1 if stats["i2c_fault"] else 0
+
+
+def _rig_high(args) -> int:
+    import json
+
+    from softseg.realtime.highlevel import reference_from_toml, run_high
+    from softseg.realtime.rigconfig import load_rig_config
+
+    cfg = load_rig_config(args.config)
+    ref, dur = (None, None)
+    if args.scenario:
+        ref, dur = reference_from_toml(args.scenario)
+    if args.duration is not None:
+        dur = args.duration
+    with _rig_errors():
+        stats = run_high(cfg, args.controller_file, reference=ref, duration_s=dur, telemetry_path=args.telemetry,
+                         time_origin=args.time_origin, realtime=not args.no_realtime)
+    print(json.dumps(stats, indent=2, default=str))
+    return 0
+
+
+def _rig_keygen(args) -> int:
+    from softseg.realtime.link import LinkError, create_key_file
+
+    try:
+        print(f"wrote {create_key_file(args.file)} (mode 0600); copy it to the other Pi with scp -p")
+    except LinkError as e:
+        raise SoftsegError(str(e)) from None
+    return 0
+
+
+def _rig_virtual(args) -> int:
+    from softseg.design.virtual_rig import run_virtual_rig
+
+    res = run_virtual_rig(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
+                          gains=args.gains, fmu=args.fmu, progress=print)
+    m = res["metrics"]
+    print(f"virtual rig on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
+          f"rmse {m.get('rmse_deg', float('nan')):.3f} deg")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.")
     ap.add_argument("--version", action="version", version=f"softseg {__version__}")
@@ -241,6 +315,35 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--seed", type=int, default=0, help="excitation, noise and robustness seed (default 0)")
     rp.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     rp.set_defaults(func=_report)
+
+    rg = sub.add_parser("rig", help="the rig's programs: the low- and high-level Pis, the virtual rig")
+    rsub = rg.add_subparsers(dest="rig_command", required=True, metavar="ACTION")
+    lo = rsub.add_parser("low", help="the low-level Pi: link commands -> DACs, pressures read (fixed rate)")
+    lo.add_argument("--config", required=True, help="rig.toml")
+    lo.add_argument("--telemetry", help="telemetry CSV (default: rig.toml's [telemetry] low; '' for none)")
+    lo.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall / affinity")
+    lo.set_defaults(func=_rig_low)
+    hi = rsub.add_parser("high", help="the high-level Pi: NatNet -> controller -> commands")
+    hi.add_argument("--config", required=True, help="rig.toml")
+    hi.add_argument("--controller-file", help="controller.toml (default: rig.toml's [controller] file)")
+    hi.add_argument("--scenario", help="take the reference and duration from a scenario (free, object or TOML)")
+    hi.add_argument("--duration", type=float, help="run length [s] of controller time")
+    hi.add_argument("--telemetry", help="telemetry CSV (default: rig.toml's [telemetry] high; '' for none)")
+    hi.add_argument("--time-origin", type=float, help="controller time = frame timestamp - this "
+                                                       "(default: the first frame's timestamp)")
+    hi.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall / affinity")
+    hi.set_defaults(func=_rig_high)
+    kg = rsub.add_parser("keygen", help="create the link key file (0600, never overwritten)")
+    kg.add_argument("file", help="the key file to create")
+    kg.set_defaults(func=_rig_keygen)
+    vr = rsub.add_parser("virtual", help="the FMU as a virtual rig, running the unchanged high and low levels")
+    vr.add_argument("--scenario", required=True, help="free, object or a scenario TOML")
+    vr.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
+    vr.add_argument("--out", help="output folder (default ./softseg-out/rig/<scenario>)")
+    vr.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), default="smcwndos")
+    vr.add_argument("--gains", help="controller.toml (default: the documented gains)")
+    vr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    vr.set_defaults(func=_rig_virtual)
     return ap
 
 

@@ -1,0 +1,228 @@
+"""The rig's loops on this machine: jitter at their rates, the controller step, frame -> DAC latency.
+
+* controller -- ``SMCWNDOS.step`` (law, mode machine, observer, pressure allocation) on a ramp of theta,
+  every call timed (gc disabled): p50, p99, max [µs].  Target p99 <= 30 µs.
+* low level -- ``run_low`` at 120 Hz for ``--seconds`` with the emulated I2C bus (the ADS1115's
+  conversion waits are real sleeps) and a command sender at 120 Hz on loopback: the scheduler's jitter
+  (start - deadline) p50/p99/max, overruns and skipped periods.  Target p99 <= 200 µs, no missed deadline.
+* high level -- a fixed-rate loop at 120 Hz around the high level's per-frame work (estimator,
+  controller, allocation, link send) for ``--seconds``: jitter as above.  (On the rig the high level is
+  driven by the frames themselves; this is its work at its rate.)
+* frame -> DAC -- a NatNet server thread streams 120 Hz frames over loopback to ``run_high`` (a thread)
+  whose commands go over the link to ``run_low`` (a thread, emulated bus): from ``sendto`` of a frame to
+  the first DAC write of the command computed from it, median and p99 [ms].  The low level samples the
+  link once a period, so this includes up to one 8.33 ms period of waiting (about 4 ms on average).
+
+    python benchmarks/rig.py [--seconds 60] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import math
+import os
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from softseg.design.i2c_emulator import EmulatedBus  # noqa: E402
+from softseg.plant_fmu import Parameters, segment_math  # noqa: E402
+from softseg.realtime import natnet  # noqa: E402
+from softseg.realtime.controllers import make_controller  # noqa: E402
+from softseg.realtime.highlevel import HighLevel, make_controller_from, run_high, trapezoid  # noqa: E402
+from softseg.realtime.link import CommandReceiver, CommandSender  # noqa: E402
+from softseg.realtime.lowlevel import run_low  # noqa: E402
+from softseg.realtime.rigconfig import rig_config_from_dict  # noqa: E402
+from softseg.realtime.scheduler import FixedRateLoop  # noqa: E402
+
+KEY = os.urandom(32)
+CAL = {"p_max_psi": 25.0, "dac_vref_v": 3.3, "opamp_gain": 3.0303, "reg_volts_per_psi": 0.2, "reg_offset_v": 0.0,
+       "monitor_psi_per_volt": 25.0, "monitor_offset_v": 0.5}
+
+
+def _pct(xs, q):
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q / 100 * len(xs)))] if xs else math.nan
+
+
+def _port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(low_port, mocap_port, data_port):
+    return rig_config_from_dict({
+        "low": {"host": "127.0.0.1", "bind": "127.0.0.1", "command_port": low_port},
+        "mocap": {"server": "127.0.0.1", "local_address": "127.0.0.1", "command_port": mocap_port,
+                  "data_port": data_port},
+        "i2c": {"calibration": CAL}, "safety": {"p_max_psi": 25.0, "p_safe_psi": 1.0},
+        "telemetry": {"low": "", "high": ""}}, "bench-rig.toml")
+
+
+def bench_controller(n=20000):
+    P = Parameters()
+    c = make_controller("smcwndos", P)
+    ref = trapezoid()
+    out = []
+    gc.disable()
+    try:
+        for k in range(n):
+            t = k / 120
+            th = ref(t)[0] * 0.98
+            t0 = time.perf_counter_ns()
+            c.step(t, th, 0.0, ref(t))
+            out.append(time.perf_counter_ns() - t0)
+    finally:
+        gc.enable()
+    return {"n": n, "p50_us": _pct(out, 50) / 1e3, "p99_us": _pct(out, 99) / 1e3, "max_us": max(out) / 1e3}
+
+
+def bench_low(seconds):
+    cfg = _config(_port(), _port(), _port())
+    rx = CommandReceiver(KEY, ("127.0.0.1", 0), max_age_s=0.2)
+    tx = CommandSender(KEY, rx.address)
+    stop = threading.Event()
+    done = threading.Event()
+
+    def sender():
+        while not done.is_set():
+            tx.send((5.0, 5.0, 5.0))
+            time.sleep(1 / 120)
+    th = threading.Thread(target=sender, daemon=True)
+    th.start()
+    st = run_low(cfg, EmulatedBus(dac_vref_v=3.3), stop, receiver=rx, telemetry_path="",
+                 n_periods=int(seconds * 120), handle_signals=False, log=lambda m: None)
+    done.set()
+    th.join(2)
+    tx.close()
+    return {k: st[k] for k in ("periods", "overruns", "skipped_periods", "jitter_us_p50", "jitter_us_p99",
+                               "jitter_us_max", "exec_us_p50", "exec_us_p99", "exec_us_max", "realtime_refused")}
+
+
+def bench_high(seconds):
+    cfg = _config(_port(), _port(), _port())
+    ctrl, est = make_controller_from(cfg)
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    tx = CommandSender(KEY, sink.getsockname())
+    hl = HighLevel(cfg, ctrl, est, tx, trapezoid())
+    P = Parameters()
+    ref = trapezoid()
+
+    def step(k):
+        th = ref(k / 120)[0] * 0.98
+        pos = segment_math.tip_position(th, P)
+        rb = natnet.RigidBody(1, tuple(pos), (0.0, 0.0, 0.0, 1.0))
+        hl.on_frame(natnet.Frame(k, k / 120, [rb]), time.monotonic())
+        if k % 256 == 0:
+            try:
+                while True:
+                    sink.recv(128, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                pass
+    loop = FixedRateLoop(120.0)
+    st = loop.run(step, int(seconds * 120))
+    tx.close()
+    sink.close()
+    return {k: st[k] for k in ("periods", "overruns", "skipped_periods", "jitter_us_p50", "jitter_us_p99",
+                               "jitter_us_max", "exec_us_p50", "exec_us_p99", "exec_us_max")}
+
+
+def bench_latency(seconds):
+    low_port, mocap_port, data_port = _port(), _port(), _port()
+    cfg = _config(low_port, mocap_port, data_port)
+    tmp = Path(tempfile.mkdtemp())
+    high_csv = tmp / "high.csv"
+    rx = CommandReceiver(KEY, ("127.0.0.1", low_port), max_age_s=0.2)
+    first_write: dict[int, int] = {}
+
+    class Bus(EmulatedBus):
+        def write_i2c_block_data(self, addr, reg, data, force=None):
+            super().write_i2c_block_data(addr, reg, data, force)
+            if addr == 0x60 and rx.last_seq not in first_write:
+                first_write[rx.last_seq] = time.perf_counter_ns()
+
+    stop_low, stop_srv = threading.Event(), threading.Event()
+    low = threading.Thread(target=run_low, args=(cfg, Bus(dac_vref_v=3.3), stop_low),
+                           kwargs={"receiver": rx, "telemetry_path": "", "handle_signals": False,
+                                   "realtime": False, "log": lambda m: None}, daemon=True)
+    low.start()
+    sent_ns: dict[int, int] = {}
+    cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cmd.bind(("127.0.0.1", mocap_port))
+    cmd.settimeout(0.05)
+    data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client = []
+
+    def server():
+        info = natnet.ServerInfo("bench", (1, 0, 0, 0), (4, 1, 0, 0), 0, data_port, False, "239.255.42.99")
+        P, ref = Parameters(), trapezoid()
+        k, t0 = 0, None
+        while not stop_srv.is_set():
+            if not client:
+                try:
+                    d, a = cmd.recvfrom(2048)
+                except TimeoutError:
+                    continue
+                if natnet.parse_header(d)[0] == natnet.NAT_CONNECT:
+                    cmd.sendto(natnet.pack_server_info(info), a)
+                    client.append((a[0], data_port))
+                    t0 = time.perf_counter()
+                continue
+            due = t0 + k / 120
+            time.sleep(max(0.0, due - time.perf_counter()))
+            pos = segment_math.tip_position(ref(k / 120)[0] * 0.98, P)
+            pkt = natnet.build_frame(natnet.Frame(k, k / 120, [natnet.RigidBody(1, tuple(pos), (0, 0, 0, 1.0))]),
+                                     (4, 1))
+            sent_ns[k] = time.perf_counter_ns()
+            data.sendto(pkt, client[0])
+            k += 1
+    srv = threading.Thread(target=server, daemon=True)
+    srv.start()
+    run_high(cfg, duration_s=seconds, key=KEY, telemetry_path=high_csv, handle_signals=False, realtime=False,
+             log=lambda m: None)
+    stop_srv.set()
+    srv.join(2)
+    stop_low.set()
+    low.join(5)
+    cmd.close()
+    data.close()
+    from softseg.realtime.telemetry import read_telemetry
+
+    header, rows, _ = read_telemetry(high_csv)
+    fi, si = header.index("frame"), header.index("seq")
+    lat = []
+    for r in rows:
+        f, s = int(float(r[fi])), int(float(r[si]))
+        if f >= 0 and f in sent_ns and s in first_write:
+            lat.append((first_write[s] - sent_ns[f]) / 1e6)
+    return {"samples": len(lat), "median_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99), "max_ms": max(lat or [math.nan])}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="length of each loop measurement (default 60)")
+    ap.add_argument("--json", help="also write the figures as JSON")
+    a = ap.parse_args(argv)
+    res = {"controller_step": bench_controller()}
+    print("controller + allocation step:", json.dumps(res["controller_step"]))
+    res["low_level_120hz"] = bench_low(a.seconds)
+    print("low level at 120 Hz:", json.dumps(res["low_level_120hz"]))
+    res["high_level_120hz"] = bench_high(a.seconds)
+    print("high level work at 120 Hz:", json.dumps(res["high_level_120hz"]))
+    res["frame_to_dac"] = bench_latency(min(a.seconds, 20.0))
+    print("NatNet frame -> DAC write:", json.dumps(res["frame_to_dac"]))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,582 @@
+"""The virtual rig: the segment FMU in real time behind the rig's I2C devices and a NatNet server.
+
+What runs where (one machine, loopback only):
+
+* this process: the FMU stepped in real time at 240 Hz (raw fmpy ctypes
+  calls, as :mod:`softseg.design.cosim`); the
+  :class:`~softseg.design.i2c_emulator.EmulatedBus` whose DAC volts become
+  the FMU's ``p_cmd`` inputs through the calibration (DAC volts x op-amp gain
+  -> regulator volts -> psi) and whose ADS1115 inputs are the FMU's chamber
+  pressures as monitor volts; a NatNet 4.1 server on 127.0.0.1 answering
+  NAT_CONNECT with NAT_SERVERINFO and streaming the tip position at 120 Hz
+  (:func:`~softseg.realtime.natnet.build_frame`, timestamp = FMU time); the
+  plate schedule of the scenario;
+* a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --config
+  <out>/rig.toml`` (the low-level Pi's entry point); its rig.toml has ``[i2c] virtual_bus``, so its bus is a
+  :class:`~softseg.realtime.remote_bus.RemoteBus` whose calls this process serves from the emulated bus
+  (one loopback round trip per SMBus call).  With ``low_process=False`` it runs in a thread of this
+  process on the emulated bus directly;
+* a **separate process**: the unchanged high-level program,
+  ``python -m softseg.cli rig high --config <out>/rig_high.toml`` (the high-level Pi's entry point;
+  rig_high.toml differs from rig.toml only in the port it sends to, which is a lossy/forging proxy's in
+  the fault tests).
+
+At the end the low level gets SIGTERM, as on the Pi, and must leave the DACs at the safe output.
+It writes ``trace.csv`` and ``metrics.json`` as ``softseg cosim`` does (plus
+the two programs' telemetry and ``rig.toml``): one trace row per frame
+(120 Hz), the true plant from the FMU, the controller's signals from the
+high level's telemetry (the newest row at or before the frame's time).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from softseg.design.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant_parameters
+from softseg.design.metrics import compute_metrics
+from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters, variables
+from softseg.realtime import natnet
+from softseg.realtime.link import create_key_file
+from softseg.realtime.lowlevel import run_low
+from softseg.realtime.rigconfig import load_rig_config
+from softseg.realtime.telemetry import read_telemetry
+
+__all__ = ["VirtualRig", "run_virtual_rig", "rig_toml_text"]
+
+_VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
+_READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
+_WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
+FMU_RATE_HZ = 240.0
+FRAME_EVERY = 2          # 240 / 2 = 120 Hz frames
+
+CALIBRATION = {"p_max_psi": 25.0, "dac_vref_v": 3.3, "opamp_gain": 3.0303, "reg_volts_per_psi": 0.2,
+               "reg_offset_v": 0.0, "monitor_psi_per_volt": 25.0, "monitor_offset_v": 0.5}
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rig_toml_text(out: Path, *, low_port: int, mocap_port: int, data_port: int, controller: str,
+                  gains: str | None, duration_s: float, safety: dict | None = None, virtual_bus: str = "") -> str:
+    """A rig.toml for the loopback rig (key file, telemetry and ports in ``out``)."""
+    s = {"p_max_psi": 25.0, "p_safe_psi": 1.0, "watchdog_ms": 25.0, "mocap_timeout_ms": 100.0,
+         "slew_psi_s": 500.0, "safe_slew_psi_s": 1000.0, **(safety or {})}
+    cal = "\n".join(f"{k} = {v!r}" for k, v in CALIBRATION.items())
+    saf = "\n".join(f"{k} = {float(v)!r}" for k, v in s.items())
+    return f"""# written by softseg rig virtual
+name = "virtual rig"
+[low]
+host = "127.0.0.1"
+bind = "127.0.0.1"
+command_port = {low_port}
+rate_hz = 120.0
+[mocap]
+server = "127.0.0.1"
+local_address = "127.0.0.1"
+command_port = {mocap_port}
+data_port = {data_port}
+rigid_body_id = 1
+rate_hz = 120.0
+connect_timeout_s = 20.0
+[i2c]
+virtual_bus = "{virtual_bus}"
+[i2c.calibration]
+{cal}
+[safety]
+{saf}
+[link]
+key_file = "{out / 'link.key'}"
+max_age_ms = 50.0
+[telemetry]
+low = "{out / 'low.csv'}"
+high = "{out / 'high.csv'}"
+[reference]
+duration_s = {float(duration_s)!r}
+[controller]
+name = "{controller}"
+file = "{gains or ''}"
+"""
+
+
+class VirtualRig:
+    """FMU + emulated bus + NatNet server; :meth:`start` and :meth:`stop` the threads."""
+
+    def __init__(self, scenario: Scenario, config, sim: CoSimulation, nominal: Parameters | None = None):
+        from softseg.design.i2c_emulator import EmulatedBus
+
+        self.sc, self.cfg, self.sim = scenario, config, sim
+        self.plant = plant_parameters(nominal or Parameters(), scenario)
+        cal = config.calibration
+        self.cal = cal
+        self._ain_to_chamber = {a: i for i, a in enumerate(cal.adc_inputs)}
+        self.bus = EmulatedBus(mux_address=cal.mux_address, dac_address=cal.dac_address,
+                               adc_address=cal.adc_address, dac_channels=cal.dac_channels,
+                               adc_channel=cal.adc_mux_channel, dac_vref_v=cal.dac_vref_v, analog=self._analog)
+        self._p = [1.0, 1.0, 1.0]          # chamber pressures seen by the monitors
+        self.rows: list[tuple] = []        # (t, theta, p1..3, in_contact, tau_ext, present, pcmd1..3) at frames
+        self.started = threading.Event()   # the FMU clock runs
+        self.connected = threading.Event()
+        self.finished = threading.Event()
+        self._stop = threading.Event()
+        self.client_addr = None
+        self.mocap_dropout: tuple[float, float] | None = None   # (t_from, t_to): frames not sent
+        self.frames_sent = 0
+        self.overruns = 0
+        self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._cmd.bind(("127.0.0.1", config.mocap.command_port))
+        self._cmd.settimeout(0.05)
+        self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.t = 0.0
+        self.error: BaseException | None = None
+        self.bus_active = threading.Event()
+        self.bus_requests = 0
+        self._bus_sock: socket.socket | None = None
+
+    # ---- the bus server (the low level as its own process) --------------------------------------
+    def start_bus_server(self) -> int:
+        """Serve the emulated bus on 127.0.0.1 (softseg.realtime.remote_bus); returns the port."""
+        self._bus_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._bus_sock.bind(("127.0.0.1", 0))
+        self._bus_sock.settimeout(0.05)
+        self._bus_thread = threading.Thread(target=self._serve_bus, name="bus-server", daemon=True)
+        self._bus_thread.start()
+        return self._bus_sock.getsockname()[1]
+
+    def _serve_bus(self):
+        from softseg.realtime.remote_bus import serve_request
+
+        sock = self._bus_sock
+        while not self._stop.is_set():
+            try:
+                data, addr = sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            reply = serve_request(self.bus, data)
+            self.bus_requests += 1
+            self.bus_active.set()
+            if reply is not None:
+                try:
+                    sock.sendto(reply, addr)
+                except OSError:
+                    pass
+
+    # ---- the analog side ----------------------------------------------------------------------
+    def _analog(self, ain: int) -> float:
+        i = self._ain_to_chamber.get(ain)
+        if i is None:
+            return 0.0
+        return self._p[i] / self.cal.monitor_psi_per_volt + self.cal.monitor_offset_v
+
+    def dac_psi(self) -> tuple[float, float, float]:
+        c = self.cal
+        return tuple((v * c.opamp_gain - c.reg_offset_v) / c.reg_volts_per_psi for v in self.bus.dac_volts)
+
+    # ---- threads ---------------------------------------------------------------------------------
+    def start(self):
+        self._server = threading.Thread(target=self._serve, name="natnet-server", daemon=True)
+        self._server.start()
+
+    def run_plant(self, duration_s: float):
+        """Step the FMU in real time for ``duration_s`` (call after the client connected)."""
+        self._plant = threading.Thread(target=self._guard, args=(duration_s,), name="fmu", daemon=True)
+        self._plant.start()
+
+    def _guard(self, duration_s):
+        try:
+            self._run_fmu(duration_s)
+        except BaseException as e:  # noqa: BLE001 - reported by the caller
+            self.error = e
+        finally:
+            self.finished.set()
+
+    def stop(self):
+        self._stop.set()
+        for th in (getattr(self, "_plant", None), getattr(self, "_server", None), getattr(self, "_bus_thread", None)):
+            if th is not None:
+                th.join(5.0)
+        self._cmd.close()
+        self._data.close()
+        if self._bus_sock is not None:
+            self._bus_sock.close()
+
+    def _serve(self):
+        info = natnet.ServerInfo("softseg virtual rig", (1, 0, 0, 0), (4, 1, 0, 0), 1_000_000_000,
+                                 self.cfg.mocap.data_port, False, natnet.DEFAULT_MULTICAST_GROUP)
+        reply = natnet.pack_server_info(info)
+        while not self._stop.is_set():
+            try:
+                data, addr = self._cmd.recvfrom(natnet.MAX_PACKET_SIZE)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            try:
+                msg_id, _ = natnet.parse_header(data)
+            except natnet.NatNetError:
+                continue
+            if msg_id == natnet.NAT_CONNECT:
+                self.client_addr = (addr[0], self.cfg.mocap.data_port)
+                self._cmd.sendto(reply, addr)
+                self.connected.set()
+
+    def _run_fmu(self, duration_s: float):
+        s = self.sim
+        s._initialize(self.plant, duration_s)
+        c, get, setr, do = s._c, s._get, s._set, s._do
+        rvr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
+        rval = (ctypes.c_double * len(_READ))()
+        wvr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
+        wval = (ctypes.c_double * len(_WRITE))()
+        h = 1.0 / FMU_RATE_HZ
+        n = int(round(duration_s * FMU_RATE_HZ))
+        remove_at = self.sc.obstacle.remove_at_s if self.sc.obstacle else -1.0
+        period_ns = round(1e9 * h)
+        t0 = time.perf_counter_ns()
+        self.started.set()
+        for k in range(n + 1):
+            if self._stop.is_set():
+                break
+            deadline = t0 + k * period_ns
+            wait = deadline - time.perf_counter_ns()
+            if wait > 0:
+                time.sleep(wait / 1e9)
+            elif wait < -period_ns:
+                self.overruns += 1
+            t = k * h
+            self.t = t
+            if get(c, rvr, len(_READ), rval) != 0:
+                raise SoftsegError("fmi2GetReal failed in the virtual rig")
+            v = list(rval)
+            self._p[:] = v[2:5]
+            p_cmd = self.dac_psi()
+            present = 1.0 if t < remove_at else 0.0
+            if k % FRAME_EVERY == 0:
+                self.rows.append((t, v[0], v[2], v[3], v[4], v[8], v[9], present, *p_cmd))
+                self._send_frame(k // FRAME_EVERY, t, v[5], v[6], v[7])
+            if k == n:
+                break
+            wval[0], wval[1], wval[2], wval[3] = p_cmd[0], p_cmd[1], p_cmd[2], present
+            if setr(c, wvr, len(_WRITE), wval) != 0:
+                raise SoftsegError("fmi2SetReal failed in the virtual rig")
+            if do(c, t, h, 1) != 0:
+                raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s")
+
+    def _send_frame(self, n: int, t: float, x: float, y: float, z: float):
+        if self.client_addr is None:
+            return
+        if self.mocap_dropout and self.mocap_dropout[0] <= t < self.mocap_dropout[1]:
+            return
+        rb = natnet.RigidBody(self.cfg.mocap.rigid_body_id, (x, y, z), (0.0, 0.0, 0.0, 1.0), 0.0, True)
+        pkt = natnet.build_frame(natnet.Frame(n, t, [rb]), (4, 1))
+        try:
+            self._data.sendto(pkt, self.client_addr)
+            self.frames_sent += 1
+        except OSError:
+            pass
+
+
+class CommandProxy:
+    """A loopback UDP forwarder between the two programs: drops a fraction, injects forged and replayed packets.
+
+    Counts what it did (``forwarded``, ``dropped``, ``forged``, ``replayed``) so the receiver's counters can be
+    checked against it.
+    """
+
+    def __init__(self, target: tuple[str, int], loss: float = 0.0, inject_every: int = 0, seed: int = 0):
+        import random
+
+        self.target, self.loss, self.inject_every = target, float(loss), int(inject_every)
+        self.rng = random.Random(seed)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.forwarded = self.dropped = self.forged = self.replayed = 0
+        self._stop = threading.Event()
+        self._last_forwarded: bytes | None = None
+        self._th = threading.Thread(target=self._run, name="command-proxy", daemon=True)
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def start(self):
+        self._th.start()
+
+    def _run(self):
+        from softseg.realtime.link import pack_command
+
+        bad_key = bytes(range(100, 132))
+        n = 0
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            n += 1
+            if self.loss and self.rng.random() < self.loss:
+                self.dropped += 1
+            else:
+                self.out.sendto(data, self.target)
+                self.forwarded += 1
+                self._last_forwarded = data
+            if self.inject_every and n % self.inject_every == 0:
+                # a forged command (wrong key) asking for p_max, and a replay of the last packet delivered
+                self.out.sendto(pack_command(bad_key, 2**62 + n, time.time(), (25.0, 25.0, 25.0)), self.target)
+                self.forged += 1
+                if self._last_forwarded is not None:
+                    self.out.sendto(self._last_forwarded, self.target)
+                    self.replayed += 1
+
+    def stop(self):
+        self._stop.set()
+        self._th.join(2.0)
+        self.sock.close()
+        self.out.close()
+
+
+def _scenario_toml(sc: Scenario, duration_s: float) -> str:
+    r = sc.reference
+    return (f"duration_s = {float(duration_s)!r}\n[reference]\nstart_deg = {r.start_deg!r}\npeak_deg = {r.peak_deg!r}\n"
+            f"rate_deg_s = {r.rate_deg_s!r}\nt_start_s = {r.t_start_s!r}\nhold_s = {r.hold_s!r}\n")
+
+
+def _column(rows, header, name, conv=float):
+    i = header.index(name)
+    return [conv(r[i]) for r in rows]
+
+
+def build_trace(plant_rows, high_csv) -> dict:
+    """The cosim-format trace: FMU rows at the frames, high-level signals the newest at or before each."""
+    header, rows, _ = read_telemetry(high_csv)
+    if not rows:
+        raise SoftsegError(f"{high_csv}: the high level logged nothing")
+    th = np.array(_column(rows, header, "t_s"))
+    ctrl = [r for r in rows]
+    p = np.array(plant_rows, dtype=float)
+    t = p[:, 0]
+    idx = np.clip(np.searchsorted(th, t + 1e-9, side="right") - 1, 0, len(th) - 1)
+
+    def pick(name, conv=float):
+        col = _column(ctrl, header, name, conv)
+        return [col[i] for i in idx]
+
+    deg = math.degrees
+    theta_meas = pick("theta_rad")
+    last = 0.0
+    meas = []
+    for x in theta_meas:       # hold/safe rows have no measurement: keep the last one
+        last = x if math.isfinite(x) else last
+        meas.append(deg(last))
+
+    def fin(col):
+        out, last = [], 0.0
+        for x in col:
+            last = x if math.isfinite(x) else last
+            out.append(last)
+        return out
+
+    trace = {
+        "t_s": t, "theta_deg": np.degrees(p[:, 1]), "theta_meas_deg": np.array(meas),
+        "theta_target_deg": np.degrees(fin(pick("theta_target_rad"))),
+        "mode": np.array(pick("mode", str), dtype=str), "delta_hat": np.array(fin(pick("delta_hat"))),
+        "u": np.array(fin(pick("u"))), "u_applied": np.array(fin(pick("u_applied"))),
+        "saturated": np.array(pick("saturated")),
+        "p_1_psi": p[:, 2], "p_2_psi": p[:, 3], "p_3_psi": p[:, 4], "in_contact": p[:, 5], "tau_ext": p[:, 6],
+        "obstacle_present": p[:, 7],
+        "p_cmd_1_psi": p[:, 8], "p_cmd_2_psi": p[:, 9], "p_cmd_3_psi": p[:, 10],
+    }
+    return trace
+
+
+def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
+                    gains=None, fmu=None, sim: CoSimulation | None = None, progress=None, faults=None,
+                    safety: dict | None = None, low_process: bool = True) -> dict:
+    """Run the virtual rig with the unchanged high level and low level as separate processes.
+
+    ``low_process=False`` runs the low level in a thread of this process on the emulated bus instead
+    (no bus round trips over loopback).  ``faults`` (tests): {"kill_high_at_s": t, "mocap_dropout":
+    (t0, t1), "command_loss": fraction, "inject_every": n, "seed": s}.  Returns a dict with the metrics,
+    the paths written, the two programs' statistics and the fault measurements.
+    """
+    say = progress or (lambda m: None)
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    dur = float(duration_s if duration_s is not None else sc.duration_s)
+    if dur > sc.duration_s:
+        raise SoftsegError(f"--duration {dur:g} s is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
+    out = Path(out_dir) if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("link.key", "low.csv", "high.csv"):
+        (out / name).unlink(missing_ok=True)
+    create_key_file(out / "link.key")
+    faults = faults or {}
+    low_port, mocap_port, data_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
+    own_sim = sim is None
+    sim = sim or CoSimulation(fmu)
+    proxy = rig = None
+    procs: dict[str, subprocess.Popen] = {}
+    low_stop, low_ready = threading.Event(), threading.Event()
+    low_stats: dict = {}
+    low_err: list = []
+    low_thread = None
+    info: dict = {}
+    try:
+        if faults.get("command_loss") or faults.get("inject_every"):
+            proxy = CommandProxy(("127.0.0.1", low_port), faults.get("command_loss", 0.0),
+                                 faults.get("inject_every", 0), faults.get("seed", 0))
+            proxy.start()
+        common = {"mocap_port": mocap_port, "data_port": data_port, "controller": controller,
+                  "gains": str(Path(gains).resolve()) if gains else None, "duration_s": dur, "safety": safety}
+        # the same rig.toml for both, but for the port the high level sends to (the proxy's, if any)
+        low_path, high_path = out / "rig.toml", out / "rig_high.toml"
+        cfg = None
+        bus_addr = ""
+        # the bus server needs the config's calibration: two passes (the port is known after binding)
+        low_path.write_text(rig_toml_text(out, low_port=low_port, **common))
+        cfg = load_rig_config(low_path)
+        rig = VirtualRig(sc, cfg, sim)
+        rig.mocap_dropout = faults.get("mocap_dropout")
+        if low_process:
+            bus_addr = f"127.0.0.1:{rig.start_bus_server()}"
+            low_path.write_text(rig_toml_text(out, low_port=low_port, virtual_bus=bus_addr, **common))
+            cfg = load_rig_config(low_path)
+        high_path.write_text(rig_toml_text(out, low_port=proxy.port if proxy else low_port, **common))
+        scen_path = out / "scenario.toml"
+        scen_path.write_text(_scenario_toml(sc, dur))
+        rig.start()
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[2]),
+                                                            os.environ.get("PYTHONPATH", "")])}
+        if low_process:
+            cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--config", str(low_path), "--no-realtime"]
+            say("starting: softseg " + " ".join(cmd[4:]))
+            procs["low"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+            t_wait = time.monotonic() + 30.0
+            while not rig.bus_active.wait(0.1):
+                if procs["low"].poll() is not None or time.monotonic() > t_wait:
+                    raise SoftsegError("the low level did not start: " + (
+                        procs["low"].stderr.read().strip()[-500:] if procs["low"].poll() is not None else "timeout"))
+        else:
+            def low_main():
+                try:
+                    low_stats.update(run_low(cfg, rig.bus, low_stop, realtime=False, handle_signals=False,
+                                             on_ready=lambda rx: low_ready.set(), log=say))
+                except BaseException as e:  # noqa: BLE001 - reported below
+                    low_err.append(e)
+                    low_ready.set()
+            low_thread = threading.Thread(target=low_main, name="low-level", daemon=True)
+            low_thread.start()
+            if not low_ready.wait(10.0) or low_err:
+                raise SoftsegError(f"the low level did not start: {low_err[0] if low_err else 'timeout'}")
+        cmd = [sys.executable, "-m", "softseg.cli", "rig", "high", "--config", str(high_path), "--scenario",
+               str(scen_path), "--time-origin", "0", "--no-realtime"]
+        say("starting: softseg " + " ".join(cmd[4:]))
+        procs["high"] = proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                                env=env)
+        t_wait = time.monotonic() + 30.0
+        while not rig.connected.wait(0.1):
+            if proc.poll() is not None or time.monotonic() > t_wait:
+                raise SoftsegError("the high level did not connect to the virtual NatNet server: "
+                                   + (proc.stderr.read().strip()[-500:] if proc.poll() is not None else "timeout"))
+        rig.run_plant(dur)
+        if "kill_high_at_s" in faults:
+            info.update(_kill_high_and_measure(rig, proc, cfg, faults["kill_high_at_s"], low_stats))
+        try:
+            stdout, stderr = proc.communicate(timeout=dur + 30.0)
+        except subprocess.TimeoutExpired:
+            raise SoftsegError("the high level did not finish in time") from None
+        rig.finished.wait(dur + 10.0)
+        if rig.error is not None:
+            raise SoftsegError(f"virtual rig: {rig.error}")
+        if proc.returncode != 0 and "kill_high_at_s" not in faults:
+            raise SoftsegError(f"the high level exited with {proc.returncode}: {stderr.strip()[-500:]}")
+        high_stats = _json_tail(stdout, stderr)
+        if low_process:
+            low = procs["low"]
+            low.send_signal(signal.SIGTERM)        # as on the Pi: SIGTERM -> safe output -> exit
+            try:
+                lout, lerr = low.communicate(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                raise SoftsegError("the low level did not stop on SIGTERM") from None
+            low_stats.update(_json_tail(lout, lerr))
+            low_stats["returncode"] = low.returncode
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+        low_stop.set()
+        if low_thread is not None:
+            low_thread.join(10.0)
+        if rig is not None:
+            rig.stop()
+        if proxy is not None:
+            proxy.stop()
+            info["proxy"] = {"forwarded": proxy.forwarded, "dropped": proxy.dropped, "forged": proxy.forged,
+                             "replayed": proxy.replayed}
+        if own_sim:
+            sim.close()
+    if low_err:
+        raise SoftsegError(f"the low level failed: {low_err[0]}")
+    safe_code = cfg.calibration.dac_code(min(cfg.safety.p_safe_psi, cfg.safety.p_max_psi))
+    info["dacs_at_safe_at_exit"] = all(d.code == safe_code for d in rig.bus.dacs.values())
+    trace = build_trace(rig.rows, out / "high.csv")
+    trace["theta_ref_deg"] = np.asarray(sc.reference.at(trace["t_s"])[0], dtype=float)
+    metrics = compute_metrics(trace, sc, rig.plant.p_max_psi)
+    provenance = {"controller": controller, "scenario": scenario_to_dict(sc), "virtual_rig": True,
+                  "low_level": "process" if low_process else "thread", "duration_s": dur,
+                  "fmu": str(sim.fmu_path), "fmu_overruns": rig.overruns, "frames_sent": rig.frames_sent,
+                  "bus_requests": rig.bus_requests, "low_level_stats": low_stats, "high_level_stats": high_stats,
+                  "faults": {**{k: list(v) if isinstance(v, tuple) else v for k, v in faults.items()}, **info}}
+    res = CosimResult(controller, sc, trace, metrics, provenance)
+    res.trace = {c: trace[c] for c in TRACE_COLUMNS}
+    trace_path, metrics_path = res.write(out)
+    return {"scenario": sc.name, "metrics": metrics, "trace": trace_path, "metrics_json": metrics_path,
+            "out": out, "low": low_stats, "high": high_stats, "faults": info, "result": res}
+
+
+def _json_tail(stdout: str, stderr: str) -> dict:
+    """The statistics JSON a program printed last (or its output, for the record)."""
+    try:
+        return json.loads(stdout[stdout.index("\n{") + 1 if "\n{" in stdout else stdout.index("{"):])
+    except ValueError:
+        return {"stdout": stdout[-2000:], "stderr": stderr[-2000:]}
+
+
+def _kill_high_and_measure(rig: VirtualRig, proc, cfg, t_kill: float, low_stats) -> dict:
+    """SIGKILL the high level at FMU time ``t_kill``; time until all three DACs are at p_safe (polled at 1 kHz)."""
+    target = cfg.calibration.dac_code(min(cfg.safety.p_safe_psi, cfg.safety.p_max_psi))
+    t_end = time.monotonic() + t_kill + 10.0
+    while rig.t < t_kill and time.monotonic() < t_end and not rig.finished.is_set():
+        time.sleep(0.002)
+    proc.kill()
+    t_k = time.perf_counter()
+    t_safe = None
+    limit = t_k + 2.0
+    while time.perf_counter() < limit:
+        if all(d.code == target for d in rig.bus.dacs.values()):
+            t_safe = time.perf_counter()
+            break
+        time.sleep(0.0005)
+    return {"killed_at_s": rig.t, "safe_after_ms": None if t_safe is None else (t_safe - t_k) * 1e3,
+            "watchdog_ms": cfg.safety.watchdog_ms}

@@ -1,0 +1,304 @@
+"""The high-level Pi's program: motion capture in, controller, pressure commands out.
+
+On each NatNet frame: the configured rigid body's position (the top plate's
+centre) -> :class:`~softseg.realtime.sensing.ThetaEstimator` (the model's
+inverse kinematics and a filtered rate) -> the controller's step with the
+reference (a trapezoid from rig.toml's ``[reference]`` or a scenario file,
+or any callable) -> the pressure allocation (inside the controller) ->
+:class:`~softseg.realtime.link.CommandSender`.
+
+Safety (docs/rig.md): a frame without the body, with tracking invalid or a
+non-finite pose counts as missing.  While frames are missing for less than
+``mocap_timeout_ms`` the last command is *held* (re-sent at the frame rate,
+so the low level's watchdog stays quiet); after that the high level sends
+``FLAG_SAFE`` with ``p_safe_psi`` (state ``safe``) until valid frames come
+back, when the rate filter restarts and the controller carries on.  A
+non-finite controller output is sent as ``FLAG_SAFE`` too.  At the end
+(duration, SIGINT/SIGTERM, stop event) a few ``FLAG_SAFE`` commands are sent.
+
+The controller's time is the frame timestamp minus that of the first frame
+(or minus ``time_origin`` when given: the virtual rig passes 0 so that its
+FMU clock and the reference agree).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+
+from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
+from softseg.realtime.telemetry import TelemetryWriter
+
+__all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high"]
+
+HIGH_COLUMNS = ("theta_dot_rad_s", "theta_ref_rad", "theta_target_rad", "mode", "delta_hat", "u", "u_applied",
+                "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
+
+
+def trapezoid(start_deg=0.0, peak_deg=15.0, rate_deg_s=1.0, t_start_s=2.0, hold_s=15.0, **_ignored):
+    """``ref(t) -> (theta, theta_dot, theta_ddot)`` [rad]: the scenario trapezoid (softseg.design.scenario)."""
+    s = 1.0 if peak_deg >= start_deg else -1.0
+    span = abs(peak_deg - start_deg)
+    t0 = t_start_s
+    t1 = t0 + span / rate_deg_s
+    t2 = t1 + hold_s
+    t3 = t2 + span / rate_deg_s
+    d2r = math.pi / 180.0
+
+    def ref(t: float):
+        up = min(max((t - t0) * rate_deg_s, 0.0), span)
+        down = min(max((t - t2) * rate_deg_s, 0.0), span)
+        if t0 <= t < t1:
+            rate = s * rate_deg_s
+        elif t2 <= t < t3:
+            rate = -s * rate_deg_s
+        else:
+            rate = 0.0
+        return ((start_deg + s * (up - down)) * d2r, rate * d2r, 0.0)
+
+    return ref
+
+
+def reference_from_toml(path) -> tuple:
+    """(ref, duration_s) from a scenario TOML's ``[reference]`` and ``duration_s`` ("free"/"object": built-in)."""
+    from softseg.errors import SoftsegError
+    from softseg.tomlfile import read_toml
+
+    if str(path) in ("free", "object"):
+        return trapezoid(), 50.0
+    d = read_toml(path, "scenario")
+    r = d.get("reference", {})
+    known = {"start_deg", "peak_deg", "rate_deg_s", "t_start_s", "hold_s"}
+    bad = sorted(set(r) - known)
+    if bad:
+        raise SoftsegError(f"{path}: unknown key reference.{bad[0]}")
+    for k, v in r.items():
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise SoftsegError(f"{path}: reference.{k} = {v!r} is not a finite number")
+    dur = d.get("duration_s", 50.0)
+    if isinstance(dur, bool) or not isinstance(dur, int | float) or not dur > 0:
+        raise SoftsegError(f"{path}: duration_s = {dur!r} must be a number > 0")
+    if r.get("rate_deg_s", 1.0) <= 0:
+        raise SoftsegError(f"{path}: reference.rate_deg_s must be > 0")
+    return trapezoid(**{k: float(v) for k, v in r.items()}), float(dur)
+
+
+def _finite(*xs) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+class HighLevel:
+    """Per-frame logic (no sockets of its own): ``sender`` has ``send(pressures, flags) -> seq``."""
+
+    def __init__(self, config, controller, estimator, sender, reference, *, clock=time.monotonic, telemetry=None,
+                 time_origin: float | None = None):
+        self.cfg = config
+        self.ctrl, self.est, self.tx, self.ref = controller, estimator, sender, reference
+        self.clock, self.tel = clock, telemetry
+        self.body = config.mocap.rigid_body_id
+        self.p_max = config.safety.p_max_psi
+        self.p_safe = (config.safety.p_safe_psi,) * 3
+        self.timeout_s = config.safety.mocap_timeout_ms / 1e3
+        self.period_s = 1.0 / config.mocap.rate_hz
+        self.time_origin = time_origin
+        self.t = 0.0
+        self.last_valid: float | None = None
+        self.last_send = -math.inf
+        self.last_p: tuple | None = None
+        self.last_cmd = None
+        self.state = "wait"
+        self.mode = "normal"
+        self.counts = {"frames": 0, "invalid": 0, "sent": 0, "hold": 0, "safe": 0, "nonfinite": 0, "send_errors": 0}
+        self.t0_local = clock()
+        self.latency_ns: list[int] = []
+
+    def _send(self, p, flags=0):
+        try:
+            seq = self.tx.send(p, flags)
+        except OSError:
+            self.counts["send_errors"] += 1
+            return -1
+        self.counts["sent"] += 1
+        return seq
+
+    def _log(self, now, p, theta, theta_dot, ref, cmd, seq, frame_no, tip, step_us):
+        if self.tel is None:
+            return
+        if cmd is None:
+            row = (math.nan, ref, math.nan, self.mode, math.nan, math.nan, math.nan, 0)
+        else:
+            row = (theta_dot, ref, cmd.theta_target, cmd.mode, cmd.delta_hat_nm, cmd.u, cmd.u_applied,
+                   int(cmd.saturated))
+        self.tel.log((self.t, *p, theta, *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us))
+
+    def on_frame(self, frame, now: float, t_arrival_ns: int | None = None) -> bool:
+        """Handle one frame; True if it gave a new command."""
+        rb = frame.rigid_body(self.body)
+        ok = rb is not None and rb.tracking_valid and _finite(*rb.position)
+        if not ok:
+            self.counts["invalid"] += 1
+            self.on_idle(now)
+            return False
+        ts = frame.timestamp
+        if self.time_origin is None:
+            self.time_origin = ts
+        t = ts - self.time_origin if math.isfinite(ts) else self.t + self.period_s
+        if self.state in ("safe", "wait"):
+            self.est.reset()
+        self.t = t
+        t_step = time.perf_counter_ns()
+        theta, theta_dot = self.est.update(*rb.position)
+        ref = self.ref(t)
+        cmd = self.ctrl.step(t, theta, theta_dot, ref) if _finite(theta, theta_dot) else None
+        self.counts["frames"] += 1
+        if cmd is None or not _finite(*cmd.p_psi):
+            self.counts["nonfinite"] += 1
+            self.state = "safe"
+            p = self.p_safe
+            seq = self._send(p, FLAG_SAFE)
+        else:
+            p = tuple(min(max(x, 0.0), self.p_max) for x in cmd.p_psi)
+            self.state = "run"
+            self.mode = cmd.mode
+            seq = self._send(p)
+            self.last_valid = now
+            self.last_p, self.last_cmd = p, cmd
+        self.last_send = now
+        if t_arrival_ns is not None and len(self.latency_ns) < 1_000_000:
+            self.latency_ns.append(time.perf_counter_ns() - t_arrival_ns)
+        self._log(now, p, theta, theta_dot, ref[0], cmd, seq, frame.frame_number, rb.position,
+                  (time.perf_counter_ns() - t_step) / 1e3)
+        return True
+
+    def on_idle(self, now: float) -> None:
+        """No valid frame: hold the last command within the mocap timeout, then FLAG_SAFE (at the frame rate)."""
+        if now - self.last_send < self.period_s:
+            return
+        if self.last_valid is None:
+            return  # nothing commanded yet: the low level is at its safe output
+        if now - self.last_valid <= self.timeout_s:
+            self.state = "hold"
+            self.counts["hold"] += 1
+            p, flags = self.last_p, 0
+        else:
+            self.state = "safe"
+            self.counts["safe"] += 1
+            p, flags = self.p_safe, FLAG_SAFE
+        self.t += now - self.last_send if math.isfinite(self.last_send) else 0.0
+        seq = self._send(p, flags)
+        self.last_send = now
+        self._log(now, p, math.nan, math.nan, self.ref(self.t)[0], None, seq, -1, (math.nan,) * 3, 0.0)
+
+    def finish(self, n: int = 3) -> None:
+        for _ in range(n):
+            self._send(self.p_safe, FLAG_SAFE)
+        self.state = "safe"
+
+
+def make_controller_from(config, controller_toml=None):
+    """(controller, estimator) of rig.toml's ``[controller]`` (``controller_toml`` overrides its file)."""
+    import dataclasses
+
+    from softseg.plant_fmu import Parameters
+    from softseg.realtime.controllers import make_controller
+    from softseg.realtime.gains import load_gains
+    from softseg.realtime.sensing import ThetaEstimator
+
+    path = controller_toml if controller_toml else (config.controller.file or None)
+    gains = load_gains(path)
+    if gains.controller_rate_hz != config.mocap.rate_hz:
+        gains = dataclasses.replace(gains, controller_rate_hz=config.mocap.rate_hz)
+    nominal = Parameters()
+    ctrl = make_controller(config.controller.name, nominal, gains)
+    est = ThetaEstimator(nominal, config.mocap.rate_hz, gains.sensing.velocity_cutoff_hz)
+    return ctrl, est
+
+
+def run_high(config, controller_toml=None, stop: threading.Event | None = None, *, reference=None,
+             duration_s: float | None = None, key: bytes | None = None, client=None, sender=None,
+             telemetry_path=None, time_origin: float | None = None, realtime: bool = True,
+             handle_signals: bool = True, log=print) -> dict:
+    """Run the high level for ``duration_s`` of controller time (default rig.toml's reference.duration_s).
+
+    ``reference`` is a callable ``t -> (theta, theta_dot, theta_ddot)`` [rad] (default: rig.toml's
+    trapezoid).  ``client`` (NatNetClient-like, ``receive(timeout_s)``) and ``sender`` may be injected;
+    by default a unicast/multicast NatNet client to ``[mocap]`` and a CommandSender to the low level.
+    The wall time is bounded too: ``duration_s`` + 10 s.
+    """
+    from softseg.realtime.natnet import NatNetClient
+    from softseg.realtime.scheduler import try_realtime
+
+    stop = stop or threading.Event()
+    msgs = []
+    if realtime:
+        msgs = try_realtime(config.high.rt_priority, config.high.cpu if config.high.cpu >= 0 else None)
+        for m in msgs:
+            log(f"softseg rig high: {m}")
+    r = config.reference
+    reference = reference or trapezoid(r.start_deg, r.peak_deg, r.rate_deg_s, r.t_start_s, r.hold_s)
+    duration_s = r.duration_s if duration_s is None else float(duration_s)
+    ctrl, est = make_controller_from(config, controller_toml)
+    own_client = client is None
+    if own_client:
+        m = config.mocap
+        client = NatNetClient(m.server, local_address=m.local_address, multicast=m.multicast,
+                              multicast_group=m.multicast_group, command_port=m.command_port,
+                              data_port=m.data_port, version=config.natnet_version if m.multicast else None)
+    own_sender = sender is None
+    if own_sender:
+        key = key if key is not None else load_key(config.link.key_file)
+        sender = CommandSender(key, (config.low.host, config.low.command_port))
+    tel = None
+    path = config.telemetry_path("high") if telemetry_path is None else telemetry_path
+    if path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tel = TelemetryWriter(path, HIGH_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
+                              fsync_interval_s=config.telemetry.fsync_interval_s)
+    hl = HighLevel(config, ctrl, est, sender, reference, telemetry=tel, time_origin=time_origin)
+    old = {}
+    stopped_by = None
+    if handle_signals and threading.current_thread() is threading.main_thread():
+        def _on_signal(signum, frame):
+            nonlocal stopped_by
+            stopped_by = signal.Signals(signum).name
+            stop.set()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, _on_signal)
+    wall_end = time.monotonic() + duration_s + 10.0
+    try:
+        if own_client and not config.mocap.multicast:
+            info = client.connect(timeout_s=config.mocap.connect_timeout_s)
+            log(f"softseg rig high: connected to {info.name} NatNet {info.natnet_version[0]}.{info.natnet_version[1]}")
+        wait = min(0.5 * hl.period_s, 0.02)
+        while not stop.is_set() and hl.t <= duration_s and time.monotonic() < wall_end:
+            frame = client.receive(timeout_s=wait)
+            t_arr = time.perf_counter_ns()
+            now = time.monotonic()
+            if frame is not None:
+                hl.on_frame(frame, now, t_arr)
+            else:
+                hl.on_idle(now)
+    finally:
+        hl.finish()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        if tel is not None:
+            tel.close()
+        if own_client:
+            client.close()
+        if own_sender:
+            sender.close()
+    lat = sorted(hl.latency_ns)
+
+    def pct(q):
+        return lat[min(len(lat) - 1, int(q / 100 * len(lat)))] / 1e3 if lat else math.nan
+
+    return {"counts": hl.counts, "final_state": hl.state, "t_s": hl.t,
+            "stopped_by": stopped_by or ("stop" if stop.is_set() else "duration"),
+            "frame_to_send_us_p50": pct(50), "frame_to_send_us_p99": pct(99),
+            "natnet": {"frames": getattr(client, "frames", None), "malformed": getattr(client, "malformed", None)},
+            "realtime_refused": msgs, "telemetry_path": str(path) if path else None}

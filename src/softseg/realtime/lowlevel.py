@@ -1,0 +1,250 @@
+"""The low-level Pi's program: link commands in, DACs out, pressures read, at a fixed rate.
+
+Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop`:
+
+1. drain the link (:class:`~softseg.realtime.link.CommandReceiver`) and take
+   the newest valid command;
+2. choose the target: the command's pressures, or ``p_safe_psi`` when there
+   has been no valid command for ``watchdog_ms`` (state ``watchdog``), before
+   the first command (``wait``) or when the command has ``FLAG_SAFE``
+   (``safe_request``);
+3. slew-limit towards the target (``slew_psi_s``; towards the safe pressure
+   ``safe_slew_psi_s``) and clamp to [0, p_max];
+4. write the DACs and read the three monitors (:class:`LowLevelIO`);
+5. one telemetry row.
+
+Latched faults (the loop stays at the safe output until restarted): a
+non-finite value anywhere (command, output, measured pressure) writes
+``p_safe_psi`` at once (state ``fault_nonfinite``); an :class:`I2CFault`
+(a transaction still failing after its retries) writes the safe output as
+far as the bus allows and **stops** the loop.  SIGINT / SIGTERM (when run in
+the main thread) stop the loop; the ``finally`` writes the safe output to
+the DACs before returning (``power_down_on_exit`` uses the MCP4725's
+power-down instead).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+
+from softseg.realtime.i2c import I2CFault, LowLevelIO
+from softseg.realtime.link import CommandReceiver, load_key
+from softseg.realtime.scheduler import FixedRateLoop, try_realtime
+from softseg.realtime.telemetry import TelemetryWriter
+
+__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES"]
+
+STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
+#: Telemetry columns after t_s, p_1..3_psi (measured), theta_rad (not known here: NaN).
+LOW_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_target_1_psi", "p_target_2_psi", "p_target_3_psi",
+               "state", "seq", "cmd_age_ms", "exec_us")
+
+
+def _finite3(p) -> bool:
+    return len(p) == 3 and all(isinstance(x, int | float) and math.isfinite(x) for x in p)
+
+
+class LowLevel:
+    """The per-period logic (no sockets of its own): testable with fakes.
+
+    ``receiver`` has ``poll(timeout_s)`` and ``latest()`` like CommandReceiver;
+    ``io`` has ``set_pressures``, ``read_pressures`` and ``safe``.
+    """
+
+    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None):
+        s = config.safety
+        self.io, self.rx, self.clock, self.tel = io, receiver, clock, telemetry
+        self.rate_hz = config.low.rate_hz
+        self.dt = 1.0 / self.rate_hz
+        self.p_max = min(s.p_max_psi, config.calibration.p_max_psi)
+        self.p_safe = min(s.p_safe_psi, self.p_max)
+        self.watchdog_s = s.watchdog_ms / 1e3
+        self.step_run = s.slew_psi_s * self.dt
+        self.step_safe = s.safe_slew_psi_s * self.dt
+        self.out = [self.p_safe] * 3
+        self.measured = (math.nan,) * 3
+        self.state = "wait"
+        self.latched: str | None = None
+        self.last_seq = -1
+        self._last_valid = None            # local clock of the last valid command
+        self._last_target = (self.p_safe,) * 3
+        self.counts = dict.fromkeys(STATES, 0)
+        self.t0 = clock()
+        self.t_safe_reached: float | None = None   # first time at the safe output after leaving "run"
+        self.stopped_by: str | None = None
+
+    def _choose(self, now):
+        latest = self.rx.latest()
+        if latest is not None:
+            cmd = latest[0]
+            if cmd.seq != self.last_seq:
+                self.last_seq = cmd.seq
+                self._cmd = cmd
+                self._last_valid = now
+        if self._last_valid is None:
+            return "wait", (self.p_safe,) * 3, math.nan
+        age = now - self._last_valid
+        cmd = self._cmd
+        if age > self.watchdog_s:
+            return "watchdog", (self.p_safe,) * 3, age
+        if cmd.safe_requested:
+            return "safe_request", (self.p_safe,) * 3, age
+        if not _finite3(cmd.pressures_psi):
+            self.latched = "fault_nonfinite"
+            return self.latched, (self.p_safe,) * 3, age
+        return "run", tuple(cmd.pressures_psi), age
+
+    def step(self, k: int = 0) -> None:
+        t_exec0 = time.perf_counter()
+        self.rx.poll(0.0)
+        now = self.clock()
+        if self.latched:
+            state, target, age = self.latched, (self.p_safe,) * 3, math.nan
+        else:
+            state, target, age = self._choose(now)
+        if state == "run":
+            lim = self.step_run
+        else:
+            lim = self.step_safe
+        if self.latched:
+            out = [self.p_safe] * 3  # at once, no ramp
+        else:
+            out = []
+            for o, tg in zip(self.out, target):
+                d = tg - o
+                o = o + (lim if d > lim else (-lim if d < -lim else d))
+                out.append(min(max(o, 0.0), self.p_max))
+        if not _finite3(out):
+            self.latched = state = "fault_nonfinite"
+            out = [self.p_safe] * 3
+        self.out = out
+        self.io.set_pressures(out)
+        meas = self.io.read_pressures()
+        if not _finite3(meas) and not self.latched:
+            self.latched = state = "fault_nonfinite"
+            self.out = [self.p_safe] * 3
+            self.io.set_pressures(self.out)
+        self.measured = meas
+        self.state = state
+        self.counts[state] += 1
+        if state != "run" and self.t_safe_reached is None and all(abs(o - self.p_safe) < 1e-9 for o in self.out) \
+                and self.counts["run"]:
+            self.t_safe_reached = now
+        elif state == "run":
+            self.t_safe_reached = None
+        if self.tel is not None:
+            self.tel.log((now - self.t0, *meas, math.nan, *out, *target, state, self.last_seq,
+                          age * 1e3, (time.perf_counter() - t_exec0) * 1e6))
+
+    def safe_output(self, power_down: bool = False) -> None:
+        """Write the safe output; bounded retries of the whole write (an error burst may still be on)."""
+        self.out = [self.p_safe] * 3
+        last = None
+        for _ in range(5):
+            try:
+                self.io.safe(self.p_safe, power_down=power_down)
+                return
+            except I2CFault as e:
+                last = e
+                time.sleep(0.002)
+        if last is not None:
+            raise last
+
+
+def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=None, key: bytes | None = None,
+            telemetry_path=None, n_periods: int | None = None, io_sleep=time.sleep, realtime: bool = True,
+            handle_signals: bool = True, on_ready=None, log=print) -> dict:
+    """Run the low-level loop until ``stop``, SIGINT/SIGTERM, an I2C fault or ``n_periods``; returns statistics.
+
+    Parameters
+    ----------
+    config : RigConfig
+    bus : smbus2.SMBus-like, optional
+        Default ``smbus2.SMBus(config.i2c.bus)``, or with ``[i2c] virtual_bus`` the virtual rig's bus
+        server (:class:`~softseg.realtime.remote_bus.RemoteBus`); tests pass an emulated bus.
+    receiver : CommandReceiver-like, optional
+        Default: bound to ``config.low.bind:command_port`` with the key of ``config.link.key_file``.
+    telemetry_path : path, "" for none, optional
+        Default ``config.telemetry.low``.
+    on_ready : callable, optional
+        Called with the receiver once the loop is about to start (tests, virtual rig).
+    """
+    stop = stop or threading.Event()
+    msgs = []
+    if realtime:
+        cpu = config.low.cpu if config.low.cpu >= 0 else None
+        msgs = try_realtime(config.low.rt_priority, cpu)
+        for m in msgs:
+            log(f"softseg rig low: {m}")
+    if receiver is None:
+        key = key if key is not None else load_key(config.link.key_file)
+        receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
+                                   max_age_s=config.link.max_age_ms / 1e3,
+                                   future_tolerance_s=config.link.future_tolerance_ms / 1e3)
+    if bus is None and config.i2c.virtual_bus:
+        from softseg.realtime.remote_bus import RemoteBus
+
+        bus = RemoteBus(config.i2c.virtual_bus)
+    elif bus is None:
+        from smbus2 import SMBus
+
+        bus = SMBus(config.i2c.bus)
+    io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
+                    sleep=io_sleep, register_atexit=True)
+    tel = None
+    path = config.telemetry_path("low") if telemetry_path is None else telemetry_path
+    if path:
+        path = __import__("pathlib").Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
+                              fsync_interval_s=config.telemetry.fsync_interval_s)
+    low = LowLevel(config, io, receiver, telemetry=tel)
+    loop = FixedRateLoop(config.low.rate_hz)
+    old = {}
+    if handle_signals and threading.current_thread() is threading.main_thread():
+        def _on_signal(signum, frame):
+            low.stopped_by = signal.Signals(signum).name
+            stop.set()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, _on_signal)
+    fault = None
+    try:
+        io.safe(config.safety.p_safe_psi)     # start from the safe output
+        if on_ready is not None:
+            on_ready(receiver)
+        try:
+            stats = loop.run(low.step, n_periods, stop=stop)
+        except I2CFault as e:
+            fault = e
+            low.state = low.latched = "fault_i2c"
+            low.counts["fault_i2c"] += 1
+            low.stopped_by = "i2c_fault"
+            stats = loop.stats()
+            log(f"softseg rig low: {e}; going to the safe output and stopping")
+    finally:
+        try:
+            low.safe_output(power_down=config.safety.power_down_on_exit)
+            safe_written = True
+        except I2CFault as e:
+            safe_written = False
+            log(f"softseg rig low: could not write the safe output: {e}")
+        io.closed = True           # the safe output is written; release the bus
+        try:
+            bus.close()
+        except OSError:
+            pass
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        if tel is not None:
+            tel.close()
+        if receiver is not None and hasattr(receiver, "close"):
+            receiver.close()
+    if low.stopped_by is None:
+        low.stopped_by = "stop" if stop.is_set() else "n_periods"
+    return {**stats, "states": low.counts, "final_state": low.state, "stopped_by": low.stopped_by,
+            "safe_written": safe_written, "i2c_fault": str(fault) if fault else None, "i2c_retries": io.retries,
+            "link": dict(getattr(receiver, "counters", {})), "realtime_refused": msgs,
+            "telemetry": tel.stats() if tel else None, "telemetry_path": str(path) if path else None}

@@ -1,0 +1,224 @@
+"""rig.toml: where everything is on the rig, the I2C calibration and the safety limits (stdlib only).
+
+Every table and key is listed in :data:`SCHEMA`; an unknown key, a value of
+the wrong type or out of range is one line of :class:`SoftsegError` naming
+the file and the key.  A rig.toml is meant to be shared (it goes into the
+lab's repository): a field that looks like key material (``key``,
+``secret``, ``password``, ``token``, ``hmac``...) is refused; the link key
+lives in its own 0600 file, ``[link] key_file``.
+
+Relative paths (``key_file``, telemetry) are taken relative to the folder of
+rig.toml.  ``{stamp}`` in a telemetry path becomes the start time
+(``YYYYmmdd-HHMMSS``) so every run gets a new file.
+
+See ``examples/rig.toml`` for the draft's rig.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from softseg.errors import SoftsegError
+from softseg.realtime.i2c import Calibration
+from softseg.tomlfile import read_toml
+
+__all__ = ["RigConfig", "SCHEMA", "load_rig_config", "rig_config_from_dict"]
+
+# table -> key -> (kind, rule, default); kind: "str", "int", "float", "bool", "path", "dict"
+# rule for numbers: None (finite), ">0", ">=0", or (lo, hi) inclusive.
+_REQUIRED = object()
+SCHEMA: dict[str, dict[str, tuple]] = {
+    "high": {"host": ("str", None, "127.0.0.1"), "rate_hz": ("float", ">0", 120.0),
+             "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 50)},
+    "low": {"host": ("str", None, "127.0.0.1"), "bind": ("str", None, "0.0.0.0"),
+            "command_port": ("int", (1, 65535), 9870), "rate_hz": ("float", ">0", 120.0),
+            "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 60)},
+    "mocap": {"server": ("str", None, "127.0.0.1"), "local_address": ("str", None, "0.0.0.0"),
+              "command_port": ("int", (1, 65535), 1510), "data_port": ("int", (0, 65535), 1511),
+              "multicast": ("bool", None, False), "multicast_group": ("str", None, "239.255.42.99"),
+              "natnet_version": ("str", None, "4.1"), "rigid_body_id": ("int", None, 1),
+              "rate_hz": ("float", ">0", 120.0), "connect_timeout_s": ("float", ">0", 5.0)},
+    "i2c": {"bus": ("int", ">=0", 1), "attempts": ("int", (1, 20), 3), "calibration": ("dict", None, _REQUIRED),
+            "virtual_bus": ("str", None, "")},   # "host:port" of the virtual rig's bus server; "" = smbus2
+    "safety": {"p_max_psi": ("float", ">0", _REQUIRED), "p_safe_psi": ("float", ">=0", 0.0),
+               "watchdog_ms": ("float", ">0", 25.0), "mocap_timeout_ms": ("float", ">0", 100.0),
+               "slew_psi_s": ("float", ">0", 100.0), "safe_slew_psi_s": ("float", ">0", 1000.0),
+               "power_down_on_exit": ("bool", None, False)},
+    "link": {"key_file": ("path", None, "link.key"), "max_age_ms": ("float", ">0", 50.0),
+             "future_tolerance_ms": ("float", ">=0", 50.0)},
+    "telemetry": {"low": ("path", None, "telemetry/low_{stamp}.csv"),
+                  "high": ("path", None, "telemetry/high_{stamp}.csv"),
+                  "flush_interval_s": ("float", ">0", 0.1), "fsync_interval_s": ("float", ">0", 1.0)},
+    "reference": {"start_deg": ("float", None, 0.0), "peak_deg": ("float", None, 15.0),
+                  "rate_deg_s": ("float", ">0", 1.0), "t_start_s": ("float", ">=0", 2.0),
+                  "hold_s": ("float", ">=0", 15.0), "duration_s": ("float", ">0", 50.0)},
+    "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, "")},
+}
+_TOP = {"name": ("str", None, "rig")}
+_SECRET_WORDS = ("secret", "password", "passwd", "token", "hmac", "private")
+
+
+def _looks_secret(key: str) -> bool:
+    k = key.lower()
+    if k == "key_file":
+        return False
+    return k in ("key", "psk") or k.endswith("_key") or k.startswith("key_") or any(w in k for w in _SECRET_WORDS)
+
+
+class _Section:
+    """Attribute access to one table's checked values."""
+
+    def __init__(self, values: dict):
+        self.__dict__.update(values)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.__dict__!r})"
+
+
+@dataclass
+class RigConfig:
+    """The checked contents of a rig.toml (one attribute per table)."""
+
+    source: str
+    name: str
+    high: _Section
+    low: _Section
+    mocap: _Section
+    i2c: _Section
+    safety: _Section
+    link: _Section
+    telemetry: _Section
+    reference: _Section
+    controller: _Section
+    calibration: Calibration
+
+    @property
+    def natnet_version(self) -> tuple[int, int]:
+        major, _, minor = self.mocap.natnet_version.partition(".")
+        return int(major), int(minor or 0)
+
+    def telemetry_path(self, which: str, stamp: str | None = None) -> Path | None:
+        """The telemetry file of ``which`` ("low" or "high") with ``{stamp}`` filled in; None if empty."""
+        import time
+
+        p = getattr(self.telemetry, which)
+        if not p:
+            return None
+        return Path(str(p).replace("{stamp}", stamp or time.strftime("%Y%m%d-%H%M%S")))
+
+
+def _check_value(source: str, where: str, value, kind: str, rule, base: Path):
+    bad = f"{source}: {where} = {_show(value)}"
+    if kind == "str":
+        if not isinstance(value, str):
+            raise SoftsegError(f"{bad} must be a string")
+        return value
+    if kind == "path":
+        if not isinstance(value, str):
+            raise SoftsegError(f"{bad} must be a path string")
+        if not value:
+            return ""
+        p = Path(os.path.expanduser(value))
+        return p if p.is_absolute() else base / p
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise SoftsegError(f"{bad} must be true or false")
+        return value
+    if kind == "dict":
+        if not isinstance(value, dict):
+            raise SoftsegError(f"{bad} must be a table")
+        return value
+    if isinstance(value, bool) or not isinstance(value, int | float) or (kind == "int" and not isinstance(value, int)):
+        raise SoftsegError(f"{bad} must be {'an integer' if kind == 'int' else 'a number'}")
+    if not math.isfinite(value):
+        raise SoftsegError(f"{bad} is not finite")
+    if rule == ">0" and not value > 0:
+        raise SoftsegError(f"{bad} must be > 0")
+    if rule == ">=0" and not value >= 0 and not (where.endswith(".cpu") and value == -1):
+        raise SoftsegError(f"{bad} must be >= 0")
+    if isinstance(rule, tuple) and not rule[0] <= value <= rule[1]:
+        raise SoftsegError(f"{bad} must be in {rule[0]}..{rule[1]}")
+    return float(value) if kind == "float" else int(value)
+
+
+def _show(v) -> str:
+    t = repr(v).replace("\n", " ")
+    return t if len(t) <= 40 else t[:37] + "..."
+
+
+def _find_secret(d: dict, prefix: str = "") -> str | None:
+    for k, v in d.items():
+        if _looks_secret(str(k)):
+            return prefix + str(k)
+        if isinstance(v, dict):
+            found = _find_secret(v, prefix + str(k) + ".")
+            if found:
+                return found
+    return None
+
+
+def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path | None = None) -> RigConfig:
+    """Check ``data`` (a parsed rig.toml); relative paths are taken from ``base`` (default: the cwd)."""
+    base = Path(base) if base is not None else Path.cwd()
+    secret = _find_secret(data)
+    if secret:
+        raise SoftsegError(f"{source}: {secret} looks like key material; rig.toml must hold no secrets "
+                           "(put the link key in its own chmod 600 file and name it in [link] key_file)")
+    out: dict = {}
+    for key, value in data.items():
+        if key in SCHEMA:
+            if not isinstance(value, dict):
+                raise SoftsegError(f"{source}: {key} must be a table [{key}]")
+        elif key in _TOP:
+            out[key] = _check_value(source, key, value, *_TOP[key][:2], base)
+        else:
+            raise SoftsegError(f"{source}: unknown key {key!r} (tables: {', '.join(SCHEMA)})")
+    for table, rules in SCHEMA.items():   # unknown keys (typos) first: they explain a "missing" key
+        unknown = sorted(set(data.get(table, {})) - set(rules))
+        if unknown:
+            raise SoftsegError(f"{source}: unknown key {table}.{unknown[0]} (known: {', '.join(rules)})")
+    sections = {}
+    for table, rules in SCHEMA.items():
+        given = data.get(table, {})
+        vals = {}
+        for key, (kind, rule, default) in rules.items():
+            if key in given:
+                vals[key] = _check_value(source, f"{table}.{key}", given[key], kind, rule, base)
+            elif default is _REQUIRED:
+                raise SoftsegError(f"{source}: missing key {table}.{key}")
+            else:
+                vals[key] = _check_value(source, f"{table}.{key}", default, kind, rule, base) \
+                    if kind == "path" else default
+        sections[table] = _Section(vals)
+    try:
+        cal = Calibration.from_dict(sections["i2c"].calibration)
+    except (ValueError, TypeError) as e:
+        raise SoftsegError(f"{source}: i2c.calibration: {e}") from None
+    s = sections["safety"]
+    if s.p_max_psi > cal.p_max_psi:
+        raise SoftsegError(f"{source}: safety.p_max_psi = {s.p_max_psi:g} is above i2c.calibration.p_max_psi = "
+                           f"{cal.p_max_psi:g} (the DAC code limit)")
+    if s.p_safe_psi > s.p_max_psi:
+        raise SoftsegError(f"{source}: safety.p_safe_psi = {s.p_safe_psi:g} is above safety.p_max_psi")
+    v = sections["mocap"].natnet_version
+    major, _, minor = v.partition(".")
+    if not (major.isdigit() and (minor.isdigit() or not minor)) or int(major) not in (3, 4):
+        raise SoftsegError(f"{source}: mocap.natnet_version = {v!r} must be like \"4.1\" or \"3.1\"")
+    if sections["reference"].duration_s <= 0:
+        raise SoftsegError(f"{source}: reference.duration_s must be > 0")
+    t = sections["telemetry"]
+    if t.flush_interval_s > t.fsync_interval_s:
+        raise SoftsegError(f"{source}: telemetry.flush_interval_s must not exceed telemetry.fsync_interval_s")
+    return RigConfig(source=source, name=out.get("name", "rig"), calibration=cal, **sections)
+
+
+def load_rig_config(path: str | os.PathLike) -> RigConfig:
+    """Read and check rig.toml; one-line SoftsegError naming the file and key on any problem."""
+    path = Path(path)
+    return rig_config_from_dict(read_toml(path, "rig configuration"), str(path), path.resolve().parent)
