@@ -73,6 +73,7 @@ from typing import Any
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.realtime.reference import trapezoid_deg
 
 __all__ = [
     "Reference",
@@ -230,17 +231,8 @@ class Reference:
         span = abs(self.peak_deg - self.start_deg)
         rate = self.rate_deg_s
         t0, t1, t2, t3 = self.t_start_s, self.t_peak_s, self.t_hold_end_s, self.t_end_s
-        if isinstance(t, int | float) and not isinstance(t, bool):
-            t = float(t)
-            up = min(max((t - t0) * rate, 0.0), span)
-            down = min(max((t - t2) * rate, 0.0), span)
-            if t0 <= t < t1:
-                dtheta = s * rate
-            elif t2 <= t < t3:
-                dtheta = -s * rate
-            else:
-                dtheta = 0.0
-            return self.start_deg + s * (up - down), dtheta, 0.0
+        if isinstance(t, int | float) and not isinstance(t, bool):  # the Pi's plain-float path, shared
+            return trapezoid_deg(float(t), self.start_deg, self.peak_deg, rate, t0, self.hold_s)
         t = np.asarray(t, dtype=float)
         up = np.clip((t - t0) * rate, 0.0, span)
         down = np.clip((t - t2) * rate, 0.0, span)

@@ -30,36 +30,13 @@ import time
 from pathlib import Path
 
 from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
+from softseg.realtime.reference import trapezoid
 from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high"]
 
 HIGH_COLUMNS = ("theta_dot_rad_s", "theta_ref_rad", "theta_target_rad", "mode", "delta_hat", "u", "u_applied",
                 "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
-
-
-def trapezoid(start_deg=0.0, peak_deg=15.0, rate_deg_s=1.0, t_start_s=2.0, hold_s=15.0, **_ignored):
-    """``ref(t) -> (theta, theta_dot, theta_ddot)`` [rad]: the scenario trapezoid (softseg.design.scenario)."""
-    s = 1.0 if peak_deg >= start_deg else -1.0
-    span = abs(peak_deg - start_deg)
-    t0 = t_start_s
-    t1 = t0 + span / rate_deg_s
-    t2 = t1 + hold_s
-    t3 = t2 + span / rate_deg_s
-    d2r = math.pi / 180.0
-
-    def ref(t: float):
-        up = min(max((t - t0) * rate_deg_s, 0.0), span)
-        down = min(max((t - t2) * rate_deg_s, 0.0), span)
-        if t0 <= t < t1:
-            rate = s * rate_deg_s
-        elif t2 <= t < t3:
-            rate = -s * rate_deg_s
-        else:
-            rate = 0.0
-        return ((start_deg + s * (up - down)) * d2r, rate * d2r, 0.0)
-
-    return ref
 
 
 def reference_from_toml(path) -> tuple:
