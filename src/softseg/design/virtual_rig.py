@@ -147,6 +147,7 @@ class VirtualRig:
         self.error: BaseException | None = None
         self.bus_active = threading.Event()
         self.bus_requests = 0
+        self.bus_first_request_mono: float | None = None   # time.monotonic() of the first bus request
         self._bus_sock: socket.socket | None = None
 
     # ---- the bus server (the low level as its own process) --------------------------------------
@@ -170,6 +171,8 @@ class VirtualRig:
                 continue
             except OSError:
                 return
+            if self.bus_first_request_mono is None:
+                self.bus_first_request_mono = time.monotonic()
             reply = serve_request(self.bus, data)
             self.bus_requests += 1
             self.bus_active.set()
@@ -417,8 +420,13 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
 
     ``low_process=False`` runs the low level in a thread of this process on the emulated bus instead
     (no bus round trips over loopback).  ``faults`` (tests): {"kill_high_at_s": t, "mocap_dropout":
-    (t0, t1), "command_loss": fraction, "inject_every": n, "seed": s}.  Returns a dict with the metrics,
-    the paths written, the two programs' statistics and the fault measurements.
+    (t0, t1), "command_loss": fraction, "inject_every": n, "seed": s, "natnet_junk": [packets],
+    "natnet_junk_window": (t0, t1), "i2c_bursts": [(t, n_failures)], "kill_low_at_s": t}: ``natnet_junk``
+    datagrams are sent, evenly over the window (FMU time, default (1, duration - 1)), to the high level's
+    data socket (where the frames go); each ``i2c_bursts`` entry makes the emulated bus's next
+    ``n_failures`` calls raise OSError from FMU time ``t``; ``kill_low_at_s`` SIGKILLs the low-level
+    process at FMU time ``t``.  Returns a dict with the metrics, the paths written, the two programs'
+    statistics and the fault measurements.
     """
     say = progress or (lambda m: None)
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
@@ -499,6 +507,9 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
                 raise SoftsegError("the high level did not connect to the virtual NatNet server: "
                                    + (proc.stderr.read().strip()[-500:] if proc.poll() is not None else "timeout"))
         rig.run_plant(dur)
+        timed = _start_timed_faults(rig, faults, dur, info)
+        if "kill_low_at_s" in faults and low_process:
+            info.update(_kill_low(rig, procs["low"], faults["kill_low_at_s"]))
         if "kill_high_at_s" in faults:
             info.update(_kill_high_and_measure(rig, proc, cfg, faults["kill_high_at_s"], low_stats))
         try:
@@ -506,6 +517,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         except subprocess.TimeoutExpired:
             raise SoftsegError("the high level did not finish in time") from None
         rig.finished.wait(dur + 10.0)
+        if timed is not None:
+            timed.join(5.0)
         if rig.error is not None:
             raise SoftsegError(f"virtual rig: {rig.error}")
         if proc.returncode != 0 and "kill_high_at_s" not in faults:
@@ -513,7 +526,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         high_stats = _json_tail(stdout, stderr)
         if low_process:
             low = procs["low"]
-            low.send_signal(signal.SIGTERM)        # as on the Pi: SIGTERM -> safe output -> exit
+            low.send_signal(signal.SIGTERM)        # as on the Pi: SIGTERM -> safe output -> exit (if still running)
             try:
                 lout, lerr = low.communicate(timeout=10.0)
             except subprocess.TimeoutExpired:
@@ -547,12 +560,18 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
                   "low_level": "process" if low_process else "thread", "duration_s": dur,
                   "fmu": str(sim.fmu_path), "fmu_overruns": rig.overruns, "frames_sent": rig.frames_sent,
                   "bus_requests": rig.bus_requests, "low_level_stats": low_stats, "high_level_stats": high_stats,
-                  "faults": {**{k: list(v) if isinstance(v, tuple) else v for k, v in faults.items()}, **info}}
+                  "faults": {**{k: _jsonable_fault(k, v) for k, v in faults.items()}, **info}}
     res = CosimResult(controller, sc, trace, metrics, provenance)
     res.trace = {c: trace[c] for c in TRACE_COLUMNS}
     trace_path, metrics_path = res.write(out)
     return {"scenario": sc.name, "metrics": metrics, "trace": trace_path, "metrics_json": metrics_path,
             "out": out, "low": low_stats, "high": high_stats, "faults": info, "result": res}
+
+
+def _jsonable_fault(key, value):
+    if key == "natnet_junk":
+        return {"packets": len(value)}
+    return list(value) if isinstance(value, tuple) else value
 
 
 def _json_tail(stdout: str, stderr: str) -> dict:
@@ -561,6 +580,64 @@ def _json_tail(stdout: str, stderr: str) -> dict:
         return json.loads(stdout[stdout.index("\n{") + 1 if "\n{" in stdout else stdout.index("{"):])
     except ValueError:
         return {"stdout": stdout[-2000:], "stderr": stderr[-2000:]}
+
+
+def _wait_fmu_time(rig: VirtualRig, t: float) -> None:
+    t_end = time.monotonic() + t + 10.0
+    while rig.t < t and time.monotonic() < t_end and not rig.finished.is_set():
+        time.sleep(0.002)
+
+
+def _start_timed_faults(rig: VirtualRig, faults: dict, dur: float, info: dict):
+    """A thread for the faults at FMU times: NatNet junk datagrams, I2C error bursts (None if there are none)."""
+    junk = list(faults.get("natnet_junk") or ())
+    bursts = sorted(tuple(b) for b in faults.get("i2c_bursts") or ())
+    if not junk and not bursts:
+        return None
+    t0, t1 = faults.get("natnet_junk_window") or (1.0, max(1.0, dur - 1.0))
+    events = [(t0 + (t1 - t0) * i / max(1, len(junk)), "junk", pkt) for i, pkt in enumerate(junk)]
+    events += [(t, "i2c", int(n)) for t, n in bursts]
+    events.sort(key=lambda e: e[0])
+    info.update({"natnet_junk_sent": 0, "i2c_bursts_done": []})
+
+    def run():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for t, kind, arg in events:
+                _wait_fmu_time(rig, t)
+                if rig.finished.is_set() or rig._stop.is_set():
+                    return
+                if kind == "junk":
+                    if rig.client_addr is not None:
+                        try:
+                            s.sendto(arg, rig.client_addr)
+                            info["natnet_junk_sent"] += 1
+                        except OSError:
+                            pass
+                else:
+                    rig.bus.fail_next(arg)
+                    t0 = rig.bus_first_request_mono
+                    # (FMU time, failures, bus call index, time on the low level's clock)
+                    info["i2c_bursts_done"].append((rig.t, arg, len(rig.bus.log),
+                                                    None if t0 is None else time.monotonic() - t0))
+
+    th = threading.Thread(target=run, name="timed-faults", daemon=True)
+    th.start()
+    return th
+
+
+def _kill_low(rig: VirtualRig, proc, t_kill: float) -> dict:
+    """SIGKILL the low-level process at FMU time ``t_kill``; the time of the kill on the low level's clock.
+
+    The low level's telemetry time is ``time.monotonic()`` (system-wide) minus its start, which is just
+    before its first bus request (the safe output).
+    """
+    _wait_fmu_time(rig, t_kill)
+    proc.kill()
+    t_k = time.monotonic()
+    proc.wait(5.0)
+    t0 = rig.bus_first_request_mono
+    return {"killed_low_at_s": rig.t, "killed_low_at_low_clock_s": None if t0 is None else t_k - t0,
+            "low_returncode": proc.returncode}
 
 
 def _kill_high_and_measure(rig: VirtualRig, proc, cfg, t_kill: float, low_stats) -> dict:
