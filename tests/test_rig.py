@@ -85,8 +85,9 @@ def test_rig_toml_file_errors_name_the_file(tmp_path):
 
 
 def test_programs_import_on_a_pi():
-    r = run_blocked("import softseg.realtime.lowlevel, softseg.realtime.highlevel, softseg.realtime.rigconfig, "
-                    "softseg.realtime.remote_bus\n")
+    modules = sorted(f"softseg.realtime.{p.stem}" for p in (SRC / "softseg" / "realtime").glob("*.py"))
+    assert {"softseg.realtime.deploy", "softseg.realtime.supervise", "softseg.realtime.lowlevel"} <= set(modules)
+    r = run_blocked("".join(f"import {m}\n" for m in modules))
     assert r.returncode == 0, r.stderr
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
 from softseg.realtime.reference import trapezoid
+from softseg.realtime.status import EventRing
 from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high"]
@@ -90,7 +91,10 @@ class HighLevel:
         self.mode = "normal"
         self.counts = {"frames": 0, "invalid": 0, "sent": 0, "hold": 0, "safe": 0, "nonfinite": 0, "send_errors": 0}
         self.t0_local = clock()
-        self.latency_ns: list[int] = []
+        # per handled frame: (arrival, arrival -> command sent) [ns], for the statistics and the status file
+        self.frames = EventRing()
+        self.n_first = max(1, round(config.mocap.rate_hz))   # the "first second" of frames
+        self.counts_first: dict | None = None                 # the counters when it was complete
 
     def _send(self, p, flags=0):
         try:
@@ -129,7 +133,12 @@ class HighLevel:
         t_step = time.perf_counter_ns()
         theta, theta_dot = self.est.update(*rb.position)
         ref = self.ref(t)
-        cmd = self.ctrl.step(t, theta, theta_dot, ref) if _finite(theta, theta_dot) else None
+        cmd = None
+        if _finite(theta, theta_dot):
+            try:
+                cmd = self.ctrl.step(t, theta, theta_dot, ref)
+            except (ValueError, ArithmeticError):
+                cmd = None     # a controller that overflows (absurd gains) is a non-finite output: FLAG_SAFE
         self.counts["frames"] += 1
         if cmd is None or not _finite(*cmd.p_psi):
             self.counts["nonfinite"] += 1
@@ -144,8 +153,10 @@ class HighLevel:
             self.last_valid = now
             self.last_p, self.last_cmd = p, cmd
         self.last_send = now
-        if t_arrival_ns is not None and len(self.latency_ns) < 1_000_000:
-            self.latency_ns.append(time.perf_counter_ns() - t_arrival_ns)
+        if t_arrival_ns is not None:
+            self.frames.record(t_arrival_ns, time.perf_counter_ns() - t_arrival_ns)
+        if self.counts["frames"] == self.n_first:
+            self.counts_first = dict(self.counts)
         self._log(now, p, theta, theta_dot, ref[0], cmd, seq, frame.frame_number, rb.position,
                   (time.perf_counter_ns() - t_step) / 1e3)
         return True
@@ -197,13 +208,14 @@ def make_controller_from(config, controller_toml=None):
 def run_high(config, controller_toml=None, stop: threading.Event | None = None, *, reference=None,
              duration_s: float | None = None, key: bytes | None = None, client=None, sender=None,
              telemetry_path=None, time_origin: float | None = None, realtime: bool = True,
-             handle_signals: bool = True, log=print) -> dict:
+             handle_signals: bool = True, log=print, status_path=None) -> dict:
     """Run the high level for ``duration_s`` of controller time (default rig.toml's reference.duration_s).
 
     ``reference`` is a callable ``t -> (theta, theta_dot, theta_ddot)`` [rad] (default: rig.toml's
     trapezoid).  ``client`` (NatNetClient-like, ``receive(timeout_s)``) and ``sender`` may be injected;
     by default a unicast/multicast NatNet client to ``[mocap]`` and a CommandSender to the low level.
-    The wall time is bounded too: ``duration_s`` + 10 s.
+    The wall time is bounded too: ``duration_s`` + 10 s.  ``status_path``: the status file
+    (:mod:`softseg.realtime.status`), rewritten every second.
     """
     from softseg.realtime.natnet import NatNetClient
     from softseg.realtime.scheduler import try_realtime
@@ -236,6 +248,9 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
         tel = TelemetryWriter(path, HIGH_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
                               fsync_interval_s=config.telemetry.fsync_interval_s)
     hl = HighLevel(config, ctrl, est, sender, reference, telemetry=tel, time_origin=time_origin)
+    reporter = None
+    if status_path:
+        reporter = _status_reporter(status_path, config, controller_toml, hl).start()
     old = {}
     stopped_by = None
     if handle_signals and threading.current_thread() is threading.main_thread():
@@ -261,6 +276,8 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
                 hl.on_idle(now)
     finally:
         hl.finish()
+        if reporter is not None:
+            reporter.stop(stopped_by=stopped_by or ("stop" if stop.is_set() else "duration"))
         for sig, h in old.items():
             signal.signal(sig, h)
         if tel is not None:
@@ -269,7 +286,7 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
             client.close()
         if own_sender:
             sender.close()
-    lat = sorted(hl.latency_ns)
+    lat = sorted(hl.frames.since(0)[2])
 
     def pct(q):
         return lat[min(len(lat) - 1, int(q / 100 * len(lat)))] / 1e3 if lat else math.nan
@@ -279,3 +296,44 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
             "frame_to_send_us_p50": pct(50), "frame_to_send_us_p99": pct(99),
             "natnet": {"frames": getattr(client, "frames", None), "malformed": getattr(client, "malformed", None)},
             "realtime_refused": msgs, "telemetry_path": str(path) if path else None}
+
+
+def frame_window(arrival_ns, latency_ns, rate_hz: float) -> dict:
+    """Timing of a run of frames: measured rate, the largest gap and frame -> command sent [µs]."""
+    from softseg.realtime.status import window_stats
+
+    n = len(arrival_ns)
+    gaps = [b - a for a, b in zip(arrival_ns, arrival_ns[1:])]
+    w = window_stats([abs(g - 1e9 / rate_hz) for g in gaps] or [0], latency_ns)
+    span = (arrival_ns[-1] - arrival_ns[0]) / 1e9 if n > 1 else 0.0
+    return {"n": n, "rate_hz": (n - 1) / span if span > 0 else math.nan,
+            "gap_us_max": max(gaps) / 1e3 if gaps else math.nan, "interval_error_us_p99": w["jitter_us_p99"],
+            "frame_to_send_us_p50": w["exec_us_p50"], "frame_to_send_us_p99": w["exec_us_p99"],
+            "frame_to_send_us_max": w["exec_us_max"]}
+
+
+def _status_reporter(path, config, controller_toml, hl: HighLevel):
+    """The high level's :class:`~softseg.realtime.status.StatusReporter`."""
+    import os
+
+    from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256
+
+    cfile = controller_toml if controller_toml else (config.controller.file or None)
+    info = {"program": "high", "pid": os.getpid(), "started_unix": time.time(), "config": config.source,
+            "bundle": bundle_of(config.source), "controller": config.controller.name,
+            "controller_file": str(cfile) if cfile else None, "controller_sha256": controller_sha256(cfile),
+            "rate_hz": config.mocap.rate_hz}
+    seen = {"n": 0, "first": None}
+
+    def snapshot() -> dict:
+        n_now, arr, lat = hl.frames.since(seen["n"])
+        last = frame_window(arr, lat, config.mocap.rate_hz)
+        seen["n"] = n_now
+        if seen["first"] is None and hl.counts_first is not None:
+            _, a1, l1 = hl.frames.since(0, hl.n_first)
+            seen["first"] = {**frame_window(a1, l1, config.mocap.rate_hz), "counts": hl.counts_first}
+        return {**info, "running": True, "uptime_s": time.time() - info["started_unix"], "state": hl.state,
+                "mode": hl.mode, "t_s": hl.t, "counts": dict(hl.counts), "first_second": seen["first"],
+                "last_second": last}
+
+    return StatusReporter(path, snapshot)

@@ -26,16 +26,18 @@ power-down instead).
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
 
+from softseg.errors import SoftsegError
 from softseg.realtime.i2c import I2CFault, LowLevelIO
 from softseg.realtime.link import CommandReceiver, load_key
 from softseg.realtime.scheduler import FixedRateLoop, try_realtime
 from softseg.realtime.telemetry import TelemetryWriter
 
-__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES"]
+__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "write_safe_output"]
 
 STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
 #: Telemetry columns after t_s, p_1..3_psi (measured), theta_rad (not known here: NaN).
@@ -154,9 +156,42 @@ class LowLevel:
             raise last
 
 
+def open_bus(config):
+    """The rig's bus: ``smbus2.SMBus([i2c] bus)``, or the virtual rig's bus server with ``[i2c] virtual_bus``."""
+    if config.i2c.virtual_bus:
+        from softseg.realtime.remote_bus import RemoteBus
+
+        return RemoteBus(config.i2c.virtual_bus)
+    from smbus2 import SMBus
+
+    return SMBus(config.i2c.bus)
+
+
+def write_safe_output(config, bus=None) -> int:
+    """Write the safe output to the three DACs once (the services' stop action); returns the DAC code.
+
+    ``p_safe_psi``, or the MCP4725 power-down with ``power_down_on_exit``.  Meant for after the low level
+    stopped, crashed or was killed: the MCP4725 keeps its last output otherwise.  Raises I2CFault if a
+    DAC could not be written after the retries (all three are tried).
+    """
+    bus = bus if bus is not None else open_bus(config)
+    io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
+                    register_atexit=False)
+    power_down = config.safety.power_down_on_exit
+    try:
+        io.safe(config.safety.p_safe_psi, power_down=power_down)
+    finally:
+        io.closed = True
+        try:
+            bus.close()
+        except OSError:
+            pass
+    return 0 if power_down else config.calibration.dac_code(min(config.safety.p_safe_psi, config.safety.p_max_psi))
+
+
 def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=None, key: bytes | None = None,
             telemetry_path=None, n_periods: int | None = None, io_sleep=time.sleep, realtime: bool = True,
-            handle_signals: bool = True, on_ready=None, log=print) -> dict:
+            handle_signals: bool = True, on_ready=None, log=print, status_path=None) -> dict:
     """Run the low-level loop until ``stop``, SIGINT/SIGTERM, an I2C fault or ``n_periods``; returns statistics.
 
     Parameters
@@ -171,6 +206,9 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         Default ``config.telemetry.low``.
     on_ready : callable, optional
         Called with the receiver once the loop is about to start (tests, virtual rig).
+    status_path : path, optional
+        Status file (:mod:`softseg.realtime.status`) rewritten every second: state, link counters,
+        the first and the last second of loop timing.
     """
     stop = stop or threading.Event()
     msgs = []
@@ -184,14 +222,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
                                    max_age_s=config.link.max_age_ms / 1e3,
                                    future_tolerance_s=config.link.future_tolerance_ms / 1e3)
-    if bus is None and config.i2c.virtual_bus:
-        from softseg.realtime.remote_bus import RemoteBus
-
-        bus = RemoteBus(config.i2c.virtual_bus)
-    elif bus is None:
-        from smbus2 import SMBus
-
-        bus = SMBus(config.i2c.bus)
+    bus = bus if bus is not None else open_bus(config)
     io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
                     sleep=io_sleep, register_atexit=True)
     tel = None
@@ -203,6 +234,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
                               fsync_interval_s=config.telemetry.fsync_interval_s)
     low = LowLevel(config, io, receiver, telemetry=tel)
     loop = FixedRateLoop(config.low.rate_hz)
+    reporter = _status_reporter(status_path, config, low, loop, receiver, io) if status_path else None
     old = {}
     if handle_signals and threading.current_thread() is threading.main_thread():
         def _on_signal(signum, frame):
@@ -213,6 +245,8 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
     fault = None
     try:
         io.safe(config.safety.p_safe_psi)     # start from the safe output
+        if reporter is not None:
+            reporter.start()
         if on_ready is not None:
             on_ready(receiver)
         try:
@@ -244,7 +278,38 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
             receiver.close()
     if low.stopped_by is None:
         low.stopped_by = "stop" if stop.is_set() else "n_periods"
+    if reporter is not None:
+        reporter.stop(stopped_by=low.stopped_by, safe_written=safe_written)
     return {**stats, "states": low.counts, "final_state": low.state, "stopped_by": low.stopped_by,
             "safe_written": safe_written, "i2c_fault": str(fault) if fault else None, "i2c_retries": io.retries,
             "link": dict(getattr(receiver, "counters", {})), "realtime_refused": msgs,
             "telemetry": tel.stats() if tel else None, "telemetry_path": str(path) if path else None}
+
+
+def _status_reporter(path, config, low: LowLevel, loop: FixedRateLoop, receiver, io):
+    """The low level's :class:`~softseg.realtime.status.StatusReporter` (first and last second of timing)."""
+    from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256, window_stats
+
+    period_ns = loop.period_ns
+    n_first = max(1, round(config.low.rate_hz))
+    seen = {"n": 0, "first": None}
+    info = {"program": "low", "pid": os.getpid(), "started_unix": time.time(), "config": config.source,
+            "bundle": bundle_of(config.source), "rate_hz": config.low.rate_hz}
+    try:   # the low level does not run the controller: its hash only says which release this is
+        info["controller_sha256"] = controller_sha256(config.controller.file)
+    except SoftsegError as e:
+        info["controller_sha256"], info["controller_error"] = None, str(e)
+
+    def snapshot() -> dict:
+        n_now, jit, exe = loop.samples(seen["n"])
+        last = window_stats(jit, exe, period_ns)
+        seen["n"] = n_now
+        if seen["first"] is None and n_now >= n_first:
+            _, j1, e1 = loop.samples(0, n_first)
+            seen["first"] = window_stats(j1, e1, period_ns)
+        return {**info, "running": True, "uptime_s": time.time() - info["started_unix"], "state": low.state,
+                "latched": low.latched, "states": dict(low.counts), "periods": loop.periods,
+                "overruns": loop.overruns, "skipped_periods": loop.skipped, "first_second": seen["first"],
+                "last_second": last, "link": dict(getattr(receiver, "counters", {})), "i2c_retries": io.retries}
+
+    return StatusReporter(path, snapshot)

@@ -25,7 +25,7 @@ from softseg.errors import SoftsegError
 from softseg.realtime.i2c import Calibration
 from softseg.tomlfile import read_toml
 
-__all__ = ["RigConfig", "SCHEMA", "load_rig_config", "rig_config_from_dict"]
+__all__ = ["RigConfig", "SCHEMA", "SERVICE_MANAGERS", "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
 
 # table -> key -> (kind, rule, default); kind: "str", "int", "float", "bool", "path", "dict"
 # rule for numbers: None (finite), ">0", ">=0", or (lo, hi) inclusive.
@@ -56,7 +56,18 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                   "rate_deg_s": ("float", ">0", 1.0), "t_start_s": ("float", ">=0", 2.0),
                   "hold_s": ("float", ">=0", 15.0), "duration_s": ("float", ">0", 50.0)},
     "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, "")},
+    # softseg deploy (workstation side; the Pis ignore it).  Remote paths are kept as written (str).
+    "deploy": {"user": ("str", None, ""), "ssh_port": ("int", (1, 65535), 22),
+               "identity_file": ("path", None, ""), "known_hosts_file": ("path", None, ""),
+               "high_ssh_host": ("str", None, ""), "low_ssh_host": ("str", None, ""),
+               "high_root": ("str", None, "/opt/softseg"), "low_root": ("str", None, "/opt/softseg"),
+               "python": ("str", None, "python3"), "service_manager": ("str", None, "systemd"),
+               "sudo": ("bool", None, True), "wheelhouse": ("path", None, ""),
+               "keep_releases": ("int", (2, 100), 3), "verify_timeout_s": ("float", ">0", 30.0),
+               "min_rate_fraction": ("float", (0.0, 1.0), 0.9), "max_jitter_ms": ("float", ">0", 1.0),
+               "max_overruns": ("int", ">=0", 1), "max_frame_to_send_ms": ("float", ">0", 4.0)},
 }
+SERVICE_MANAGERS = ("systemd", "supervisor")
 _TOP = {"name": ("str", None, "rig")}
 _SECRET_WORDS = ("secret", "password", "passwd", "token", "hmac", "private")
 
@@ -96,6 +107,7 @@ class RigConfig:
     telemetry: _Section
     reference: _Section
     controller: _Section
+    deploy: _Section
     calibration: Calibration
 
     @property
@@ -210,6 +222,15 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
     major, _, minor = v.partition(".")
     if not (major.isdigit() and (minor.isdigit() or not minor)) or int(major) not in (3, 4):
         raise SoftsegError(f"{source}: mocap.natnet_version = {v!r} must be like \"4.1\" or \"3.1\"")
+    dep = sections["deploy"]
+    if dep.service_manager not in SERVICE_MANAGERS:
+        raise SoftsegError(f"{source}: deploy.service_manager = {dep.service_manager!r} must be one of "
+                           f"{', '.join(SERVICE_MANAGERS)}")
+    for key in ("high_root", "low_root"):
+        root = getattr(dep, key)
+        if not root.startswith("/") or any(c in root for c in "\n'\"$`\\") or "/../" in root + "/":
+            raise SoftsegError(f"{source}: deploy.{key} = {root!r} must be an absolute path on the Pi "
+                               "without quotes, '$', '`' or '..'")
     if sections["reference"].duration_s <= 0:
         raise SoftsegError(f"{source}: reference.duration_s must be > 0")
     t = sections["telemetry"]
@@ -222,3 +243,33 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
     """Read and check rig.toml; one-line SoftsegError naming the file and key on any problem."""
     path = Path(path)
     return rig_config_from_dict(read_toml(path, "rig configuration"), str(path), path.resolve().parent)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    text = str(v)
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def rig_config_toml(cfg: RigConfig, overrides: dict[str, dict] | None = None, header: str = "") -> str:
+    """A rig.toml that loads back to ``cfg`` with ``overrides`` ({table: {key: value}}) applied.
+
+    Paths are written as they were resolved (absolute) unless overridden; the calibration table is
+    written from the checked values.  Used by ``softseg deploy`` for the copy that goes on the Pis.
+    """
+    overrides = overrides or {}
+    lines = [f"# {line}" for line in header.splitlines()] + [f"name = {_toml_value(cfg.name)}"]
+    for table in SCHEMA:
+        vals = {**getattr(cfg, table).as_dict(), **overrides.get(table, {})}
+        cal = vals.pop("calibration", None)
+        lines.append(f"\n[{table}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in vals.items()]
+        if cal is not None:
+            lines.append(f"\n[{table}.calibration]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in cal.items()]
+    return "\n".join(lines) + "\n"

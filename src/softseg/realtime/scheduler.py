@@ -200,6 +200,13 @@ class FixedRateLoop:
                 gc.enable()
         return self.stats()
 
+    def samples(self, n_from: int, n_to: int | None = None) -> tuple[int, list[int], list[int]]:
+        """(n_now, jitter_ns, exec_ns) of periods n_from .. n_to-1 still kept (another thread may call it)."""
+        n_now = self.periods if n_to is None else min(n_to, self.periods)
+        lo = max(n_from, n_now - self._cap, 0)
+        idx = [k % self._cap for k in range(lo, n_now)]
+        return n_now, [self._jit[i] for i in idx], [self._exe[i] for i in idx]
+
     def stats(self) -> dict:
         """Counters and timing of the last run.
 

@@ -1,0 +1,339 @@
+"""A small service supervisor that runs the rig's systemd unit files where there is no systemd (stdlib only).
+
+``softseg deploy`` writes one systemd unit per program (``softseg-low.service``,
+``softseg-high.service``).  On the Pis systemd runs them; on a host without
+systemd (a container, the loopback test rig, a Pi booted without it) this
+module runs **the same unit files**, honouring the keys the units use:
+
+* ``ExecStart`` (one command), ``ExecStopPost`` (any number: the low level's
+  "DACs to the safe output" stop action), ``WorkingDirectory``,
+  ``Environment``;
+* ``Restart`` (``no``, ``on-failure``, ``always``), ``RestartSec``,
+  ``StartLimitBurst`` / ``StartLimitIntervalSec`` (then the state is
+  ``failed``), ``TimeoutStopSec``, ``KillSignal``;
+* ``LimitRTPRIO`` and ``LimitMEMLOCK`` (set with ``setrlimit`` in the child;
+  a refused raise is logged, not fatal).
+
+As systemd does, ``ExecStopPost`` runs after **every** end of the main
+process: a clean stop, a crash and a SIGKILL alike.  Other keys are
+ignored.  The state is a JSON file ``<state-dir>/<name>.supervisor.json``.
+
+    python -m softseg.realtime.supervise start UNIT --state-dir DIR [--log FILE]
+    python -m softseg.realtime.supervise stop NAME --state-dir DIR
+    python -m softseg.realtime.supervise status NAME --state-dir DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from softseg.realtime.status import read_status, write_json_atomic
+
+__all__ = ["Unit", "parse_unit", "start", "stop", "status", "supervise", "main"]
+
+
+@dataclass
+class Unit:
+    """The keys of a unit file this supervisor honours."""
+
+    name: str
+    exec_start: list[str]
+    exec_stop_post: list[list[str]] = field(default_factory=list)
+    working_directory: str | None = None
+    environment: dict[str, str] = field(default_factory=dict)
+    restart: str = "no"
+    restart_s: float = 0.1
+    start_limit_burst: int = 5
+    start_limit_interval_s: float = 10.0
+    timeout_stop_s: float = 90.0
+    kill_signal: int = signal.SIGTERM
+    limits: dict[int, int] = field(default_factory=dict)
+
+
+def _seconds(text: str, where: str) -> float:
+    t = text.strip()
+    try:
+        if t.endswith("ms"):
+            return float(t[:-2]) / 1e3
+        return float(t[:-1] if t.endswith("s") else t)
+    except ValueError:
+        raise ValueError(f"{where} = {text!r} is not a time span") from None
+
+
+def _limit(text: str, where: str) -> int:
+    t = text.strip()
+    if t == "infinity":
+        return resource.RLIM_INFINITY
+    try:
+        return int(t)
+    except ValueError:
+        raise ValueError(f"{where} = {text!r} must be an integer or 'infinity'") from None
+
+
+def parse_unit(path: str | os.PathLike) -> Unit:
+    """Read a systemd unit file (the subset this module honours); ValueError names the file and key."""
+    path = Path(path)
+    name = path.name.removesuffix(".service")
+    kv: dict[str, list[str]] = {}
+    section = None
+    for n, raw in enumerate(path.read_text().splitlines(), 1):
+        line = raw.strip()
+        if not line or line[0] in "#;":
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            continue
+        if "=" not in line:
+            raise ValueError(f"{path}:{n}: not 'Key=value': {line!r}")
+        key, _, value = line.partition("=")
+        kv.setdefault(f"{section}.{key.strip()}", []).append(value.strip())
+
+    def one(key, default=None):
+        vals = kv.get(f"Service.{key}") or kv.get(f"Unit.{key}")
+        return vals[-1] if vals else default
+
+    start_line = one("ExecStart")
+    if not start_line:
+        raise ValueError(f"{path}: no ExecStart in [Service]")
+    u = Unit(name=name, exec_start=shlex.split(start_line.lstrip("-@+!")))
+    u.exec_stop_post = [shlex.split(v.lstrip("-@+!")) for v in kv.get("Service.ExecStopPost", []) if v]
+    u.working_directory = one("WorkingDirectory")
+    for env in kv.get("Service.Environment", []):
+        for item in shlex.split(env):
+            k, _, v = item.partition("=")
+            u.environment[k] = v
+    u.restart = one("Restart", "no")
+    if u.restart not in ("no", "on-failure", "always"):
+        raise ValueError(f"{path}: Restart = {u.restart!r} (supported: no, on-failure, always)")
+    u.restart_s = _seconds(one("RestartSec", "0.1"), f"{path}: RestartSec")
+    u.start_limit_burst = int(one("StartLimitBurst", "5"))
+    u.start_limit_interval_s = _seconds(one("StartLimitIntervalSec", "10"), f"{path}: StartLimitIntervalSec")
+    u.timeout_stop_s = _seconds(one("TimeoutStopSec", "90"), f"{path}: TimeoutStopSec")
+    sig = one("KillSignal", "SIGTERM")
+    try:
+        u.kill_signal = signal.Signals[sig] if not sig.isdigit() else signal.Signals(int(sig))
+    except (KeyError, ValueError):
+        raise ValueError(f"{path}: KillSignal = {sig!r} is not a signal") from None
+    for key, res in (("LimitRTPRIO", resource.RLIMIT_RTPRIO), ("LimitMEMLOCK", resource.RLIMIT_MEMLOCK)):
+        if one(key):
+            u.limits[res] = _limit(one(key), f"{path}: {key}")
+    return u
+
+
+def _state_path(state_dir, name: str) -> Path:
+    return Path(state_dir) / f"{name}.supervisor.json"
+
+
+def _alive(pid) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:   # a reused pid is not our supervisor
+        return b"softseg.realtime.supervise" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return True
+
+
+def status(name: str, state_dir) -> dict:
+    """The unit's state: ``inactive`` (never started or stopped), ``active``, ``failed``, ... with pids."""
+    st = read_status(_state_path(state_dir, name)) or {"name": name, "state": "inactive"}
+    if st.get("state") in ("active", "activating", "deactivating") and not _alive(st.get("supervisor_pid")):
+        st = {**st, "state": "failed", "result": "supervisor-gone"}
+    return st
+
+
+def _preexec(limits: dict[int, int]):
+    def fn():
+        os.setsid()
+        for res, value in limits.items():
+            try:
+                resource.setrlimit(res, (value, value))
+            except (ValueError, OSError):
+                pass   # not permitted: the program reports what it could not get (SCHED_FIFO, mlockall)
+    return fn
+
+
+class _Supervisor:
+    def __init__(self, unit: Unit, state_dir):
+        self.u, self.path = unit, _state_path(state_dir, unit.name)
+        self.state = {"name": unit.name, "supervisor_pid": os.getpid(), "state": "activating", "main_pid": None,
+                      "restarts": 0, "last_exit": None, "since_unix": time.time(), "result": None}
+        self.stopping = False
+        self.child: subprocess.Popen | None = None
+
+    def _save(self, **kv):
+        self.state.update(kv)
+        write_json_atomic(self.path, self.state)
+
+    def _log(self, msg: str):
+        print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {self.u.name}: {msg}", flush=True)
+
+    def _on_term(self, signum, frame):
+        self.stopping = True
+        if self.child is not None and self.child.poll() is None:
+            self.child.send_signal(self.u.kill_signal)
+
+    def _stop_post(self):
+        env = {**os.environ, **self.u.environment}
+        for cmd in self.u.exec_stop_post:
+            try:
+                r = subprocess.run(cmd, cwd=self.u.working_directory, env=env, timeout=self.u.timeout_stop_s,
+                                   capture_output=True, text=True)
+                self._log(f"ExecStopPost {shlex.join(cmd)}: exit {r.returncode} {r.stderr.strip()[-300:]}")
+            except (OSError, subprocess.TimeoutExpired) as e:
+                self._log(f"ExecStopPost {shlex.join(cmd)}: {e}")
+
+    def run(self) -> int:
+        signal.signal(signal.SIGTERM, self._on_term)
+        signal.signal(signal.SIGINT, self._on_term)
+        starts: list[float] = []
+        env = {**os.environ, **self.u.environment}
+        while True:
+            if self.stopping:
+                self._save(state="inactive", result="success", main_pid=None)
+                return 0
+            now = time.monotonic()
+            starts = [t for t in starts if now - t < self.u.start_limit_interval_s] + [now]
+            if len(starts) > self.u.start_limit_burst:
+                self._log("start limit hit: giving up")
+                self._save(state="failed", result="start-limit-hit", main_pid=None)
+                return 1
+            try:
+                self.child = subprocess.Popen(self.u.exec_start, cwd=self.u.working_directory, env=env,
+                                              preexec_fn=_preexec(self.u.limits))
+            except OSError as e:
+                self._log(f"ExecStart failed: {e}")
+                self._save(state="failed", result="exec", main_pid=None)
+                return 1
+            self._save(state="active", main_pid=self.child.pid)
+            self._log(f"started pid {self.child.pid}: {shlex.join(self.u.exec_start)}")
+            deadline = None
+            while True:
+                try:
+                    rc = self.child.wait(timeout=0.2)
+                    break
+                except subprocess.TimeoutExpired:
+                    if self.stopping:
+                        deadline = deadline or time.monotonic() + self.u.timeout_stop_s
+                        if time.monotonic() > deadline:
+                            self._log("stop timed out: SIGKILL")
+                            self.child.kill()
+            exit_info = {"signal": signal.Signals(-rc).name} if rc < 0 else {"code": rc}
+            self._log(f"main process exited: {exit_info}")
+            self._save(state="deactivating", last_exit=exit_info, main_pid=None)
+            self._stop_post()
+            failed = rc != 0 and not (self.stopping and rc == -self.u.kill_signal)
+            if self.stopping:
+                self._save(state="inactive", result="success" if not failed else "exit-code")
+                return 0
+            again = self.u.restart == "always" or (self.u.restart == "on-failure" and failed)
+            if not again:
+                self._save(state="failed" if failed else "inactive", result="exit-code" if failed else "success")
+                return 1 if failed else 0
+            self._save(state="activating", restarts=self.state["restarts"] + 1)
+            end = time.monotonic() + self.u.restart_s
+            while time.monotonic() < end and not self.stopping:
+                time.sleep(0.05)
+            if self.stopping:
+                self._save(state="inactive", result="success")
+                return 0
+
+
+def supervise(unit_path, state_dir) -> int:
+    """Run the unit in this process until it ends for good (the detached child of :func:`start`)."""
+    return _Supervisor(parse_unit(unit_path), state_dir).run()
+
+
+def start(unit_path, state_dir, log_path=None, timeout_s: float = 10.0) -> dict:
+    """Start the unit's supervisor detached (own session; survives the ssh session); returns the state."""
+    unit = parse_unit(unit_path)
+    st = status(unit.name, state_dir)
+    if st["state"] in ("active", "activating"):
+        raise RuntimeError(f"{unit.name} is already {st['state']} (supervisor pid {st.get('supervisor_pid')})")
+    state_dir = Path(state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _state_path(state_dir, unit.name).unlink(missing_ok=True)
+    log_path = Path(log_path) if log_path else state_dir / f"{unit.name}.log"
+    with open(log_path, "ab") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "softseg.realtime.supervise", "run", str(unit_path),
+                                 "--state-dir", str(state_dir)], stdin=subprocess.DEVNULL, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True, close_fds=True)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        st = read_status(_state_path(state_dir, unit.name))
+        if st and st.get("state") in ("active", "failed", "inactive"):
+            return st
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    return status(unit.name, state_dir)
+
+
+def stop(name: str, state_dir, timeout_s: float = 30.0) -> dict:
+    """Stop the unit (SIGTERM to its supervisor, which stops the program and runs ExecStopPost); the state."""
+    st = status(name, state_dir)
+    pid = st.get("supervisor_pid")
+    if st["state"] not in ("active", "activating", "deactivating") or not _alive(pid):
+        return st
+    os.kill(int(pid), signal.SIGTERM)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and _alive(pid):
+        time.sleep(0.05)
+    if _alive(pid):
+        main = st.get("main_pid")
+        for p in (main, pid):
+            if p:
+                try:
+                    os.killpg(int(p), signal.SIGKILL)
+                except OSError:
+                    pass
+        return {**status(name, state_dir), "state": "failed", "result": "stop-timeout"}
+    return status(name, state_dir)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m softseg.realtime.supervise", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="action", required=True)
+    for action in ("start", "run"):
+        p = sub.add_parser(action)
+        p.add_argument("unit")
+        p.add_argument("--state-dir", required=True)
+        p.add_argument("--log")
+    for action in ("stop", "status"):
+        p = sub.add_parser(action)
+        p.add_argument("name")
+        p.add_argument("--state-dir", required=True)
+    args = ap.parse_args(argv)
+    try:
+        if args.action == "run":
+            return supervise(args.unit, args.state_dir)
+        if args.action == "start":
+            st = start(args.unit, args.state_dir, args.log)
+        elif args.action == "stop":
+            st = stop(args.name, args.state_dir)
+        else:
+            st = status(args.name, args.state_dir)
+    except (ValueError, RuntimeError, OSError) as e:
+        print(f"supervise: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(st))
+    return 0 if st.get("state") in ("active", "inactive") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,573 @@
+"""softseg deploy, rig status, rig safe and the supervisor.
+
+The end-to-end test is the issue's: an OpenSSH server on 127.0.0.1 (a
+throwaway host key and client key), two folders standing for the two Pis,
+the virtual rig's plant (FMU + emulated I2C bus server + NatNet server) as
+what the deployed programs talk to; deploy, verify the hashes, deploy a
+changed controller, then a broken one and see the rollback.  It needs
+Debian's openssh-server and rsync (``.ci/run`` installs them and sets
+``SOFTSEG_REQUIRE_SSHD=1`` so that CI fails rather than skips without them).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from softseg import SoftsegError
+from softseg.realtime import supervise
+from softseg.realtime.bundle import _wheel_tag, build_bundle, repack_installed, unit_text, wheel_content_hash
+from softseg.realtime.deploy import _wheel_fits, judge_status
+from softseg.realtime.gains import gains_hash, load_gains
+from softseg.realtime.rigconfig import SCHEMA, load_rig_config, rig_config_toml
+from tests import sshd
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE_RIG = ROOT / "examples" / "rig.toml"
+
+
+def _cli(*args, cwd=None, timeout=600):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "softseg.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=timeout)
+
+
+# ---- rig.toml written back (the copy that goes on the Pis) ---------------------------------------------------
+
+def test_rig_config_toml_round_trips_every_table(tmp_path):
+    cfg = load_rig_config(EXAMPLE_RIG)
+    text = rig_config_toml(cfg, {"controller": {"file": "controller.toml"}, "deploy": {"ssh_port": 2222}})
+    (tmp_path / "rig.toml").write_text(text)
+    back = load_rig_config(tmp_path / "rig.toml")
+    for table in SCHEMA:
+        want = getattr(cfg, table).as_dict()
+        if table == "controller":
+            want["file"] = tmp_path / "controller.toml"     # relative: next to the copy
+        if table == "deploy":
+            want["ssh_port"] = 2222
+        assert getattr(back, table).as_dict() == want, table
+    assert back.calibration == cfg.calibration and back.name == cfg.name
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("service_manager", '"upstart"', "deploy.service_manager"),
+    ("high_root", '"relative/path"', "deploy.high_root"),
+    ("low_root", '"/opt/soft seg/$HOME"', "deploy.low_root"),
+    ("ssh_port", "0", "deploy.ssh_port"),
+    ("ssh_password", '"hunter2"', "deploy.ssh_password looks like key material"),
+])
+def test_bad_deploy_table_is_one_line_naming_the_key(tmp_path, key, value, words):
+    text = EXAMPLE_RIG.read_text() + f"\n[deploy]\n{key} = {value}\n"
+    (tmp_path / "rig.toml").write_text(text)
+    with pytest.raises(SoftsegError) as e:
+        load_rig_config(tmp_path / "rig.toml")
+    assert words in str(e.value) and "\n" not in str(e.value) and "rig.toml" in str(e.value)
+
+
+# ---- wheels ---------------------------------------------------------------------------------------------
+
+def test_repacked_wheel_holds_exactly_the_recorded_files(tmp_path):
+    """Independent reference: the hashes pip wrote into the installed RECORD when it installed smbus2."""
+    import importlib.metadata
+
+    dist = importlib.metadata.distribution("smbus2")
+    whl = repack_installed("smbus2", tmp_path)
+    assert whl.name.startswith(f"smbus2-{dist.version}-") and whl.name.endswith(".whl")
+    recorded = {str(f): f.hash.value for f in dist.files
+                if f.hash and not str(f).startswith("..") and "__pycache__" not in str(f)
+                and not str(f).endswith((".dist-info/INSTALLER", ".dist-info/REQUESTED", ".dist-info/direct_url.json"))}
+    with zipfile.ZipFile(whl) as z:
+        names = set(z.namelist())
+        record = next(n for n in names if n.endswith(".dist-info/RECORD"))
+        rows = {r[0]: r[1] for r in csv.reader(io.StringIO(z.read(record).decode()))}
+        for name in names - {record}:
+            digest = hashlib.sha256(z.read(name)).digest()
+            import base64
+            b64 = base64.urlsafe_b64encode(digest).rstrip(b"=").decode()
+            assert rows[name] == f"sha256={b64}"
+            if name in recorded:
+                assert recorded[name] == b64, name
+    assert set(recorded) <= names
+    # pip accepts it: install it into a folder and compare one module byte for byte
+    target = tmp_path / "target"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--target",
+                    str(target), str(whl)], check=True, capture_output=True)
+    import smbus2
+    src = Path(smbus2.__file__)
+    assert (target / "smbus2" / src.name).read_bytes() == src.read_bytes()
+    # same content, other zip timestamps: the same content hash
+    again = repack_installed("smbus2", tmp_path / "again")
+    assert wheel_content_hash(again) == wheel_content_hash(whl)
+
+
+def test_wheel_from_source_holds_what_setuptools_installs(tmp_path):
+    """Reference: the files pip + setuptools installed from this same checkout (CI installs it so)."""
+    import importlib.metadata
+
+    from softseg.realtime.bundle import wheel_from_source
+
+    try:
+        dist = importlib.metadata.distribution("softseg")
+        url = json.loads(dist.read_text("direct_url.json") or "{}").get("url", "")
+    except importlib.metadata.PackageNotFoundError:
+        url = ""
+    if url.rstrip("/") != ROOT.as_uri() or json.loads(dist.read_text("direct_url.json")).get(
+            "dir_info", {}).get("editable"):
+        pytest.skip("softseg is not pip-installed (non-editable) from this checkout")
+    whl = wheel_from_source(ROOT, tmp_path)
+    installed = {str(f) for f in dist.files
+                 if not str(f).startswith("..") and "__pycache__" not in str(f) and ".dist-info/" not in str(f)}
+    with zipfile.ZipFile(whl) as z:
+        ours = {n for n in z.namelist() if ".dist-info/" not in n}
+        assert ours == installed
+        for name in ours:
+            assert z.read(name) == Path(dist.locate_file(name)).read_bytes(), name
+        eps = z.read(next(n for n in z.namelist() if n.endswith("entry_points.txt"))).decode()
+    assert eps.split() == dist.read_text("entry_points.txt").split()
+    assert wheel_from_source(ROOT, tmp_path / "again").read_bytes() == whl.read_bytes()   # reproducible
+
+
+def test_repack_refuses_a_modified_installation(tmp_path, monkeypatch):
+    import importlib.metadata
+
+    real = importlib.metadata.distribution("smbus2")
+    victim = next(f for f in real.files if str(f).endswith(".py") and f.hash)
+
+    class Fake:
+        def __init__(self):
+            self.files, self.version, self.metadata = real.files, real.version, real.metadata
+            self._root = tmp_path / "site"
+            for f in real.files:
+                p = Path(real.locate_file(f))
+                if p.is_file() and not str(f).startswith(".."):
+                    dst = self._root / str(f)
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    dst.write_bytes(p.read_bytes())
+            (self._root / str(victim)).write_text("# changed after install\n")
+
+        def locate_file(self, f):
+            return self._root / str(f)
+
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: Fake())
+    with pytest.raises(SoftsegError, match="differs from the hash pip recorded"):
+        repack_installed("smbus2", tmp_path / "out")
+
+
+def test_wheel_tags_and_platform_fit():
+    assert _wheel_tag("Tag: cp311-cp311-manylinux_2_27_x86_64\nTag: cp311-cp311-manylinux_2_28_x86_64\n") == \
+        "cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64"
+    assert _wheel_tag("Tag: py2-none-any\nTag: py3-none-any\n") == "py2.py3-none-any"
+    assert _wheel_tag("Tag: cp311-cp311-linux_x86_64\nTag: cp311-abi3-linux_x86_64\nTag: py3-none-any\n") == \
+        "cp311-cp311-linux_x86_64"
+    py = (3, 11)
+    assert _wheel_fits("numpy-2.2.0-cp311-cp311-manylinux_2_17_aarch64.manylinux2014_aarch64.whl", "aarch64", py)
+    assert not _wheel_fits("numpy-2.2.0-cp311-cp311-manylinux_2_17_aarch64.whl", "armv7l", py)
+    assert _wheel_fits("numpy-2.2.0-cp311-cp311-linux_armv7l.whl", "armv7l", py)        # piwheels
+    assert not _wheel_fits("numpy-2.2.0-cp312-cp312-linux_armv7l.whl", "armv7l", py)
+    assert _wheel_fits("smbus2-0.5.1-py2.py3-none-any.whl", "armv7l", py)
+
+
+# ---- the bundle ----------------------------------------------------------------------------------------
+
+def _controller(path: Path, **ndo) -> Path:
+    lines = ["[smcwndos]"] + [f"{k} = {v!r}" for k, v in ndo.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _fake_wheel(folder: Path) -> Path:
+    """A small valid wheel standing for softseg's (the bundle tests need no real build)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    whl = folder / "softseg-0.1.0-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as z:
+        z.writestr("softseg_fake/__init__.py", "")
+        z.writestr("softseg-0.1.0.dist-info/RECORD", "softseg_fake/__init__.py,,\n")
+    return whl
+
+
+def test_bundle_is_content_addressed_and_keeps_the_key_private(tmp_path):
+    cfg = load_rig_config(EXAMPLE_RIG)
+    ctrl = _controller(tmp_path / "controller.toml", k_sf=500.0)
+    whl = _fake_wheel(tmp_path / "w")
+    key = os.urandom(32)
+    a = build_bundle(cfg, ctrl, tmp_path / "bundles", key=key, softseg_wheel_path=whl,
+                     raw_rig={"telemetry": {"low": "/var/lib/softseg/low.csv", "high": "tele/high.csv"}})
+    b = build_bundle(cfg, ctrl, tmp_path / "bundles", key=key, softseg_wheel_path=whl,
+                     raw_rig={"telemetry": {"low": "/var/lib/softseg/low.csv", "high": "tele/high.csv"}})
+    assert a.bundle_id == b.bundle_id and a.wheelset == b.wheelset
+    assert a.controller_sha256 == gains_hash(load_gains(ctrl))
+    assert (a.path / "controller.toml").read_bytes() == ctrl.read_bytes()
+    assert (a.path / "link.key").stat().st_mode & 0o777 == 0o600
+    assert a.path.stat().st_mode & 0o777 == 0o700
+    assert (a.path / "link.key").read_bytes() == key
+    assert key.hex() not in json.dumps(a.manifest) and key.hex() not in (a.path / "rig.toml").read_text()
+    deployed = load_rig_config(a.path / "rig.toml")
+    assert deployed.link.key_file == a.path / "link.key"
+    assert deployed.controller.file == a.path / "controller.toml"
+    assert str(deployed.telemetry.low) == "/var/lib/softseg/low.csv"              # absolute: as written
+    assert str(deployed.telemetry.high) == "/opt/softseg/tele/high.csv"           # relative: under the root
+    # a changed controller: another bundle, the same wheel set (the Pis keep their venv)
+    c = build_bundle(cfg, _controller(tmp_path / "c2.toml", k_sf=400.0), tmp_path / "bundles", key=key,
+                     softseg_wheel_path=whl)
+    assert c.bundle_id != a.bundle_id and c.wheelset == a.wheelset
+
+
+def test_bundle_refuses_a_bad_controller_before_writing(tmp_path):
+    cfg = load_rig_config(EXAMPLE_RIG)
+    bad = tmp_path / "controller.toml"
+    bad.write_text("[modes]\ndelta_th1_nm = 0.01\ndelta_th2_nm = 0.02\n")
+    with pytest.raises(SoftsegError, match="hysteresis"):
+        build_bundle(cfg, bad, tmp_path / "bundles", key=os.urandom(32), softseg_wheel_path=_fake_wheel(tmp_path))
+    assert not any((tmp_path / "bundles").glob("*")) if (tmp_path / "bundles").exists() else True
+
+
+def test_units_have_restart_realtime_limits_and_the_safe_stop_action():
+    cfg = load_rig_config(EXAMPLE_RIG)
+    low = unit_text("low", "/opt/softseg", cfg)
+    high = unit_text("high", "/opt/softseg", cfg)
+    assert "ExecStopPost=/opt/softseg/current/venv/bin/softseg rig safe --config /opt/softseg/current/rig.toml" in low
+    assert "ExecStopPost" not in high
+    for text in (low, high):
+        assert "Restart=on-failure" in text and "LimitMEMLOCK=infinity" in text and "LimitRTPRIO=" in text
+        assert "--status /opt/softseg/state/" in text
+    assert "--controller-file /opt/softseg/current/controller.toml" in high
+
+
+# ---- health judgement (hand-written statuses) -----------------------------------------------------------
+
+def _low_status(**first):
+    fs = {"n": 120, "overruns": 0, "jitter_us_p50": 5.0, "jitter_us_p99": 40.0, "jitter_us_max": 90.0, **first}
+    return {"program": "low", "bundle": "b1", "controller_sha256": "c" * 64, "running": True, "rate_hz": 120.0,
+            "latched": None, "first_second": fs}
+
+
+def test_judge_low_status_against_the_thresholds():
+    cfg = load_rig_config(EXAMPLE_RIG)    # defaults: 90 % of the rate, 1 overrun, jitter p99 <= 1 ms
+    kw = {"bundle_id": "b1", "controller_sha256": "c" * 64}
+    assert judge_status("low", _low_status(), cfg, **kw) == []
+    assert judge_status("low", _low_status(n=108), cfg, **kw) == []             # exactly 90 %
+    assert "107 periods" in judge_status("low", _low_status(n=107), cfg, **kw)[0]
+    assert judge_status("low", _low_status(overruns=1), cfg, **kw) == []       # one warm-up period allowed
+    assert "2 overruns" in judge_status("low", _low_status(overruns=2), cfg, **kw)[0]
+    assert "jitter p99 1001 us" in judge_status("low", _low_status(jitter_us_p99=1001.0), cfg, **kw)[0]
+    assert "runs bundle b1, not b2" in judge_status("low", _low_status(), cfg, bundle_id="b2")[0]
+    assert "controller sha256 cccc" in judge_status("low", _low_status(), cfg, controller_sha256="d" * 64)[0]
+    assert judge_status("low", None, cfg) == ["no status file yet"]
+    stopped = {**_low_status(), "running": False, "stopped_by": "SIGTERM"}
+    assert "not running (stopped by SIGTERM)" in judge_status("low", stopped, cfg)
+
+
+def test_judge_high_status_counts_non_finite_outputs():
+    cfg = load_rig_config(EXAMPLE_RIG)
+    st = {"program": "high", "running": True, "rate_hz": 120.0, "state": "run",
+          "first_second": {"n": 120, "rate_hz": 119.8, "frame_to_send_us_p99": 900.0,
+                           "counts": {"nonfinite": 0, "safe": 0}}}
+    assert judge_status("high", st, cfg) == []
+    bad = json.loads(json.dumps(st))
+    bad["first_second"]["counts"]["nonfinite"] = 120
+    bad["state"] = "safe"
+    problems = judge_status("high", bad, cfg)
+    assert "120 non-finite or failing controller outputs in the first 120 frames" in problems[0]
+    assert "state safe" in problems
+    slow = json.loads(json.dumps(st))
+    slow["first_second"]["frame_to_send_us_p99"] = 4100.0
+    assert "frame -> command p99 4100 us" in judge_status("high", slow, cfg)[0]
+
+
+# ---- the low unit's stop action ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("power_down", [False, True])
+def test_rig_safe_writes_the_safe_output_to_every_dac(power_down):
+    """Reference: the calibration's code of p_safe_psi (or MCP4725 power-down), read back from the emulated DACs."""
+    import dataclasses
+
+    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.realtime.lowlevel import write_safe_output
+
+    cfg = load_rig_config(EXAMPLE_RIG)
+    cfg = dataclasses.replace(cfg, safety=type(cfg.safety)({**cfg.safety.as_dict(), "p_safe_psi": 2.0,
+                                                            "power_down_on_exit": power_down}))
+    cal = cfg.calibration
+    bus = EmulatedBus(mux_address=cal.mux_address, dac_address=cal.dac_address, adc_address=cal.adc_address,
+                      dac_channels=cal.dac_channels, adc_channel=cal.adc_mux_channel, dac_vref_v=cal.dac_vref_v,
+                      analog=lambda ain: 0.5)
+    for d in bus.dacs.values():
+        d.code = 4000                       # what a killed low level leaves behind
+    code = write_safe_output(cfg, bus)
+    want = 0 if power_down else round(2.0 * cal.reg_volts_per_psi / cal.opamp_gain / cal.dac_vref_v * 4096)
+    assert code == want and all(d.code == want for d in bus.dacs.values())
+    if power_down:
+        assert all(d.power_down == 0b01 for d in bus.dacs.values())
+
+
+def test_rig_safe_cli_reports_a_missing_bus_in_one_line(tmp_path):
+    text = EXAMPLE_RIG.read_text().replace("bus = 1 ", "bus = 97 ")
+    (tmp_path / "rig.toml").write_text(text)
+    r = _cli("rig", "safe", "--config", tmp_path / "rig.toml")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "softseg: error:" in r.stderr
+
+
+# ---- the supervisor (systemd's semantics for the keys the units use) --------------------------------
+
+def _unit(tmp_path: Path, name: str, start: str, stop_post: str = "", restart: str = "on-failure") -> Path:
+    u = tmp_path / f"{name}.service"
+    u.write_text(f"[Unit]\nDescription=test\nStartLimitIntervalSec=30\nStartLimitBurst=3\n[Service]\n"
+                 f"ExecStart={start}\n" + (f"ExecStopPost={stop_post}\n" if stop_post else "")
+                 + f"Restart={restart}\nRestartSec=0.2\nTimeoutStopSec=3\nLimitMEMLOCK=infinity\n")
+    return u
+
+
+def _wait(pred, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.05)
+    return pred()
+
+
+def test_supervisor_runs_stop_action_after_sigkill_and_restarts(tmp_path):
+    marks = tmp_path / "marks.txt"
+    py = sys.executable
+    start = f"{py} -c \"import time; open('{tmp_path}/started', 'a').write('x'); time.sleep(60)\""
+    post = f"{py} -c \"open('{marks}', 'a').write('safe\\n')\""
+    u = _unit(tmp_path, "t1", start, post)
+    state = tmp_path / "state"
+    st = supervise.start(u, state)
+    assert st["state"] == "active" and st["main_pid"]
+    first = st["main_pid"]
+    os.kill(first, signal.SIGKILL)                 # what SIGKILL does to the low level: not catchable
+    assert _wait(lambda: marks.exists() and marks.read_text() == "safe\n"), "ExecStopPost did not run"
+    st = _wait(lambda: (s := supervise.status("t1", state))["state"] == "active" and s["main_pid"] != first and s)
+    assert st and st["restarts"] == 1 and st["last_exit"] == {"signal": "SIGKILL"}
+    assert _wait(lambda: (tmp_path / "started").read_text() == "xx"), "the program was not started again"
+    st = supervise.stop("t1", state)
+    assert st["state"] == "inactive" and marks.read_text() == "safe\nsafe\n"
+
+
+def test_supervisor_gives_up_after_the_start_limit(tmp_path):
+    u = _unit(tmp_path, "t2", f"{sys.executable} -c \"raise SystemExit(3)\"")
+    state = tmp_path / "state"
+    supervise.start(u, state)
+    st = _wait(lambda: (s := supervise.status("t2", state))["state"] == "failed" and s)
+    assert st["result"] == "start-limit-hit" and st["last_exit"] == {"code": 3} and st["restarts"] == 3
+
+
+def test_supervisor_clean_exit_is_not_restarted(tmp_path):
+    u = _unit(tmp_path, "t3", f"{sys.executable} -c \"pass\"")
+    state = tmp_path / "state"
+    supervise.start(u, state)
+    st = _wait(lambda: (s := supervise.status("t3", state))["state"] == "inactive" and s)
+    assert st["result"] == "success" and st["restarts"] == 0
+
+
+def test_parse_unit_refuses_what_it_cannot_honour(tmp_path):
+    u = tmp_path / "x.service"
+    u.write_text("[Service]\nExecStart=/bin/true\nRestart=on-watchdog\n")
+    with pytest.raises(ValueError, match="Restart"):
+        supervise.parse_unit(u)
+    u.write_text("[Service]\nType=simple\n")
+    with pytest.raises(ValueError, match="no ExecStart"):
+        supervise.parse_unit(u)
+
+
+# ---- the loopback rig: sshd + two folders + the virtual plant -------------------------------------------
+
+def _require_sshd():
+    reason = sshd.missing_reason()
+    if reason:
+        if os.environ.get("SOFTSEG_REQUIRE_SSHD") == "1":
+            pytest.fail(reason)
+        pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def loopback(tmp_path_factory, fmu2):
+    """sshd on 127.0.0.1, the virtual plant serving a bus and NatNet, and a rig.toml for two 'Pis'."""
+    _require_sshd()
+    from softseg.design.cosim import CoSimulation
+    from softseg.design.scenario import load_scenario
+    from softseg.design.virtual_rig import CALIBRATION, VirtualRig, _free_udp_port
+
+    base = tmp_path_factory.mktemp("loopback")
+    ssh = sshd.start_sshd(base / "ssh")
+    ws = base / "workstation"
+    ws.mkdir()
+    house = ws / "wheels"
+    for dist in ("numpy", "smbus2"):      # the Pis have no internet: the bundle brings their wheels
+        repack_installed(dist, house)
+    ports = {"low": _free_udp_port(), "mocap": _free_udp_port(), "data": _free_udp_port()}
+    cal = "\n".join(f"{k} = {v!r}" for k, v in CALIBRATION.items())
+
+    def rig_text(bus: str) -> str:
+        return f"""name = "loopback rig"
+[high]
+host = "127.0.0.1"
+[low]
+host = "127.0.0.1"
+bind = "127.0.0.1"
+command_port = {ports['low']}
+# each SMBus call of the emulated bus is a loopback round trip to this process: ~6-7 ms a cycle with the
+# ADC's real conversion waits, more than the 8.3 ms of 120 Hz leaves on a shared machine
+rate_hz = 60.0
+[mocap]
+server = "127.0.0.1"
+local_address = "127.0.0.1"
+command_port = {ports['mocap']}
+data_port = {ports['data']}
+connect_timeout_s = 20.0
+[i2c]
+virtual_bus = "{bus}"
+[i2c.calibration]
+{cal}
+[safety]
+p_max_psi = 25.0
+p_safe_psi = 1.0
+[link]
+key_file = "link.key"
+[reference]
+duration_s = 3600.0
+[deploy]
+user = "{ssh.user}"
+ssh_port = {ssh.port}
+identity_file = "{ssh.identity_file}"
+known_hosts_file = "{ssh.known_hosts_file}"
+high_root = "{base / 'pi-high'}"
+low_root = "{base / 'pi-low'}"
+python = "{getattr(sys, '_base_executable', sys.executable)}"
+service_manager = "supervisor"
+wheelhouse = "wheels"
+verify_timeout_s = 60.0
+# a shared 2-core CI machine running both 'Pis', the plant and sshd is not a Pi with SCHED_FIFO
+max_jitter_ms = 3.0
+max_overruns = 6
+max_frame_to_send_ms = 8.0
+"""
+    rig = ws / "rig.toml"
+    rig.write_text(rig_text(""))
+    sim = CoSimulation(fmu2)
+    plant = VirtualRig(load_scenario("free"), load_rig_config(rig), sim)
+    bus = f"127.0.0.1:{plant.start_bus_server()}"
+    rig.write_text(rig_text(bus))
+    plant.start()
+    plant.run_plant(3600.0)
+    yield {"base": base, "ws": ws, "rig": rig, "plant": plant, "ssh": ssh, "cfg": load_rig_config(rig)}
+    for root in (base / "pi-high", base / "pi-low"):
+        for name in ("softseg-high", "softseg-low"):
+            try:
+                supervise.stop(name, root / "state", timeout_s=10)
+            except OSError:
+                pass
+    plant.stop()
+    sim.close()
+    ssh.stop()
+
+
+def _tree(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")) if folder.exists() else []
+
+
+@pytest.mark.slow
+def test_dry_run_changes_nothing_and_a_secret_is_refused(loopback):
+    ws, rig, base = loopback["ws"], loopback["rig"], loopback["base"]
+    ctrl = _controller(ws / "dry.toml", k_sf=550.0)
+    before = {p: _tree(base / p) for p in ("pi-high", "pi-low")}
+    r = _cli("deploy", "--controller", ctrl, "--rig", rig, "--dry-run", cwd=ws)
+    assert r.returncode == 0, r.stderr
+    assert "dry run: nothing is changed" in r.stdout and "would be created (0600)" in r.stdout
+    assert "Python 3.11" in r.stdout and "current release none" in r.stdout
+    assert {p: _tree(base / p) for p in ("pi-high", "pi-low")} == before
+    assert not (ws / "link.key").exists() and not (ws / "softseg-out").exists()
+    secret = ws / "secret-rig.toml"
+    secret.write_text(rig.read_text().replace("[link]\n", "[link]\nhmac_key = \"00112233\"\n"))
+    r = _cli("deploy", "--controller", ctrl, "--rig", secret, cwd=ws)
+    assert r.returncode == 2 and "link.hmac_key looks like key material" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def _status(root: Path, role: str) -> dict:
+    return json.loads((root / "state" / f"{role}.json").read_text())
+
+
+@pytest.mark.slow
+def test_deploy_changed_then_broken_controller_rolls_back(loopback):
+    ws, rig, base, plant = loopback["ws"], loopback["rig"], loopback["base"], loopback["plant"]
+    high, low = base / "pi-high", base / "pi-low"
+    cfg = loopback["cfg"]
+    safe_code = cfg.calibration.dac_code(cfg.safety.p_safe_psi)
+
+    # 1. the first deploy: the key is created once (0600, never printed), both hosts verified
+    v1 = _controller(ws / "v1.toml", k_sf=600.0)
+    r = _cli("deploy", "--controller", v1, "--rig", rig, cwd=ws)
+    print(r.stdout, r.stderr)     # in the CI log when something later fails
+    assert r.returncode == 0, r.stdout + r.stderr
+    key = (ws / "link.key").read_bytes()
+    assert (ws / "link.key").stat().st_mode & 0o777 == 0o600
+    assert key.hex() not in r.stdout + r.stderr and key.hex() not in "".join(
+        p.read_text(errors="replace") for p in (ws / "softseg-out" / "deploy").glob("*.log"))
+    sha1 = gains_hash(load_gains(v1))
+    for root, role in ((high, "high"), (low, "low")):
+        st = _status(root, role)
+        assert st["controller_sha256"] == sha1 and st["running"], st
+        assert st["first_second"] is not None
+        assert (root / "current" / "controller.toml").read_bytes() == v1.read_bytes()
+    assert _status(low, "low")["link"]["accepted"] > 0 and _status(low, "low")["link"]["bad_mac"] == 0
+    rel1 = os.readlink(high / "current")
+    assert "new venv" in r.stdout
+
+    # rig status shows both hosts with the hash and the latest timing
+    r = _cli("rig", "status", "--rig", rig, cwd=ws)
+    print(r.stdout)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count(sha1[:16]) == 2 and "unit active" in r.stdout and "last second:" in r.stdout
+
+    # 2. a changed controller: a new release, the venv reused, the new hash reported
+    v2 = _controller(ws / "v2.toml", k_sf=500.0, eta=50.0)
+    key_mtime = (ws / "link.key").stat().st_mtime_ns
+    r = _cli("deploy", "--controller", v2, "--rig", rig, cwd=ws)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "venv reused" in r.stdout and (ws / "link.key").stat().st_mtime_ns == key_mtime
+    sha2 = gains_hash(load_gains(v2))
+    assert sha2 != sha1
+    for root, role in ((high, "high"), (low, "low")):
+        assert _status(root, role)["controller_sha256"] == sha2
+    rel2 = os.readlink(high / "current")
+    assert rel2 != rel1 and os.readlink(low / "current") == rel2
+
+    # 3. a broken controller (valid file, absurd gains: the controller overflows on the first frame)
+    broken = _controller(ws / "broken.toml", eta=1e308, k_sf=1e308)
+    r = _cli("deploy", "--controller", broken, "--rig", rig, cwd=ws)
+    print(r.stdout, r.stderr)
+    assert r.returncode == 1, r.stdout + r.stderr
+    err = r.stderr.strip()
+    assert len(err.splitlines()) == 1
+    assert "deploy failed at step verify on high" in err and "non-finite or failing controller outputs" in err
+    assert f"rolled back to bundle {Path(rel2).name}" in err and f"controller sha256 {sha2[:12]}" in err
+    assert os.readlink(high / "current") == rel2 and os.readlink(low / "current") == rel2
+    for root, role in ((high, "high"), (low, "low")):
+        st = _status(root, role)
+        assert st["controller_sha256"] == sha2 and st["running"]
+
+    # 4. the low unit's stop action: SIGKILL the low level, the DACs go to the safe output, it restarts
+    sup = supervise.status("softseg-low", low / "state")
+    pid = sup["main_pid"]
+    _wait(lambda: any(d.code != safe_code for d in plant.bus.dacs.values()), 5.0)
+    assert any(d.code != safe_code for d in plant.bus.dacs.values()), "the controller is not commanding"
+    os.kill(pid, signal.SIGKILL)
+    new = _wait(lambda: (s := supervise.status("softseg-low", low / "state"))["main_pid"] not in (None, pid) and s,
+                15.0)
+    assert new and new["restarts"] == sup["restarts"] + 1
+    log = (low / "state" / "softseg-low.log").read_text()
+    assert "ExecStopPost" in log and "rig safe" in log and "exit 0" in log.split("ExecStopPost")[-1]
