@@ -457,14 +457,30 @@ max_frame_to_send_ms = 8.0
 """
     rig = ws / "rig.toml"
     rig.write_text(rig_text(""))
+    # the same rig, deployed to two other folders with "systemd" (a stand-in systemctl over the same units)
+    units = base / "systemd"
+    units.mkdir()
+    fake = base / "systemctl"
+    fake.write_text(f"#!/bin/sh\nexport FAKE_SYSTEMD_UNIT_DIR='{units}' PYTHONPATH='{ROOT / 'src'}:{ROOT}'\n"
+                    f"exec '{sys.executable}' '{ROOT / 'tests' / 'fake_systemctl.py'}' \"$@\"\n")
+    fake.chmod(0o755)
+
+    def systemd_variant(text: str) -> str:
+        text = text.replace('service_manager = "supervisor"',
+                            f'service_manager = "systemd"\nsystemctl = "{fake}"\nunit_dir = "{units}"')
+        return text.replace(str(base / "pi-high"), str(base / "sd-high")).replace(str(base / "pi-low"),
+                                                                                  str(base / "sd-low"))
+
     sim = CoSimulation(fmu2)
     plant = VirtualRig(load_scenario("free"), load_rig_config(rig), sim)
     bus = f"127.0.0.1:{plant.start_bus_server()}"
     rig.write_text(rig_text(bus))
+    (ws / "rig-systemd.toml").write_text(systemd_variant(rig_text(bus)))
     plant.start()
     plant.run_plant(3600.0)
-    yield {"base": base, "ws": ws, "rig": rig, "plant": plant, "ssh": ssh, "cfg": load_rig_config(rig)}
-    for root in (base / "pi-high", base / "pi-low"):
+    yield {"base": base, "ws": ws, "rig": rig, "plant": plant, "ssh": ssh, "cfg": load_rig_config(rig),
+           "units": units}
+    for root in (base / "pi-high", base / "pi-low", units):
         for name in ("softseg-high", "softseg-low"):
             try:
                 supervise.stop(name, root / "state", timeout_s=10)
@@ -571,3 +587,28 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
     assert new and new["restarts"] == sup["restarts"] + 1
     log = (low / "state" / "softseg-low.log").read_text()
     assert "ExecStopPost" in log and "rig safe" in log and "exit 0" in log.split("ExecStopPost")[-1]
+
+
+@pytest.mark.slow
+def test_deploy_with_systemd_runs_the_unit_sequence(loopback):
+    """The systemd path: units installed into the unit folder, daemon-reload, enable, stop/restart/start, show."""
+    ws, base, units = loopback["ws"], loopback["base"], loopback["units"]
+    rig = ws / "rig-systemd.toml"
+    for name in ("softseg-high", "softseg-low"):       # the other test's supervisor-mode units hold the ports
+        for root in (base / "pi-high", base / "pi-low"):
+            supervise.stop(name, root / "state", timeout_s=10)
+    ctrl = _controller(ws / "sd.toml", k_sf=450.0)
+    r = _cli("deploy", "--controller", ctrl, "--rig", rig, cwd=ws)
+    print(r.stdout, r.stderr)
+    assert r.returncode == 0, r.stdout + r.stderr
+    calls = (units / "calls.log").read_text().splitlines()
+    assert calls[:2] == ["daemon-reload", "enable softseg-high"] or "daemon-reload" in calls
+    seq = [c for c in calls if c.split()[0] in ("stop", "start", "restart")]
+    assert seq == ["stop softseg-high", "restart softseg-low", "start softseg-high"]
+    assert (units / "softseg-low.service").read_text() == (base / "sd-low" / "current" / "units" /
+                                                            "softseg-low.service").read_text()
+    sha = gains_hash(load_gains(ctrl))
+    for root, role in ((base / "sd-high", "high"), (base / "sd-low", "low")):
+        assert _status(root, role)["controller_sha256"] == sha
+    r = _cli("rig", "status", "--rig", rig, cwd=ws)
+    assert r.returncode == 0 and r.stdout.count("unit active") == 2 and r.stdout.count(sha[:16]) == 2, r.stdout

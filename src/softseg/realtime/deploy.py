@@ -154,7 +154,7 @@ def _q(s) -> str:
 
 _PROBE = r'''
 import importlib.util, json, os, platform, shutil, sys, sysconfig
-root = sys.argv[1]
+root, systemctl = sys.argv[1], sys.argv[2]
 p = root
 while not os.path.exists(p):
     p = os.path.dirname(p) or "/"
@@ -163,7 +163,7 @@ print(json.dumps({
     "python": list(sys.version_info[:3]), "machine": platform.machine(), "platform": sysconfig.get_platform(),
     "venv": importlib.util.find_spec("ensurepip") is not None,
     "numpy": importlib.util.find_spec("numpy") is not None, "smbus2": importlib.util.find_spec("smbus2") is not None,
-    "systemctl": shutil.which("systemctl") is not None, "rsync": shutil.which("rsync") is not None,
+    "systemctl": shutil.which(systemctl) is not None, "rsync": shutil.which("rsync") is not None,
     "uid": os.getuid(), "free_bytes": shutil.disk_usage(p).free,
     "current": os.path.basename(os.readlink(cur)) if os.path.islink(cur) else None}))
 '''
@@ -204,7 +204,8 @@ def _wheel_fits(name: str, machine: str, py: tuple) -> bool:
 
 def _preflight(remote: _Remote, cfg, wheels: list[str]) -> dict:
     h = remote.host
-    r = remote.sh(f"{_q(cfg.deploy.python)} - {_q(h.root)} <<'PY'\n{_PROBE}\nPY", timeout_s=60, check=False)
+    r = remote.sh(f"{_q(cfg.deploy.python)} - {_q(h.root)} {_q(cfg.deploy.systemctl)} <<'PY'\n{_PROBE}\nPY",
+                  timeout_s=60, check=False)
     if r.returncode == 255:
         raise SoftsegError(f"ssh failed: {_last_line(r.stderr)}")
     if r.returncode != 0:
@@ -220,7 +221,8 @@ def _preflight(remote: _Remote, cfg, wheels: list[str]) -> dict:
     if not probe["rsync"]:
         problems.append("rsync is missing (apt install rsync)")
     if cfg.deploy.service_manager == "systemd" and not probe["systemctl"]:
-        problems.append("systemctl not found (use [deploy] service_manager = \"supervisor\" on hosts without systemd)")
+        problems.append(f"{cfg.deploy.systemctl} not found (use [deploy] service_manager = \"supervisor\" on hosts "
+                        "without systemd)")
     for dep in ("numpy", "smbus2"):
         if not probe[dep] and not any(w.lower().startswith(dep) and _wheel_fits(w, probe["machine"], py)
                                       for w in wheels):
@@ -292,8 +294,9 @@ ln -sfn releases/{bundle_id} "$R/current.new"
 mv -T "$R/current.new" "$R/current"
 """
     if cfg.deploy.service_manager == "systemd":
-        script += (f"{sudo}install -m 0644 \"$R/current/units/{unit}.service\" /etc/systemd/system/{unit}.service\n"
-                   f"{sudo}systemctl daemon-reload\n{sudo}systemctl enable {unit} >/dev/null 2>&1\n")
+        ctl, udir = _q(cfg.deploy.systemctl), _q(cfg.deploy.unit_dir)
+        script += (f"{sudo}install -m 0644 \"$R/current/units/{unit}.service\" {udir}/{unit}.service\n"
+                   f"{sudo}{ctl} daemon-reload\n{sudo}{ctl} enable {unit} >/dev/null 2>&1\n")
     r = remote.sh(script)
     prev = next((ln[5:] for ln in r.stdout.splitlines() if ln.startswith("PREV=")), "")
     return Path(prev).name if prev else None
@@ -308,7 +311,7 @@ def _service(remote: _Remote, cfg, action: str, sudo: str) -> None:
     status_file = f"{state}/{remote.host.role}.json"
     if cfg.deploy.service_manager == "systemd":
         pre = f"rm -f {_q(status_file)}; " if action in ("start", "restart") else ""
-        remote.sh(f"set -e; {pre}{sudo}systemctl {action} {unit}", timeout_s=60)
+        remote.sh(f"set -e; {pre}{sudo}{_q(cfg.deploy.systemctl)} {action} {unit}", timeout_s=60)
         return
     sup = f"{_q(root)}/current/venv/bin/python -m softseg.realtime.supervise"
     lines = ["set -e"]
@@ -335,8 +338,8 @@ def _read_remote_status(remote: _Remote, cfg, sudo: str) -> dict:
     root, role = remote.host.root, remote.host.role
     unit = UNITS[role]
     if cfg.deploy.service_manager == "systemd":
-        unit_cmd = (f"systemctl show -p ActiveState,SubState,NRestarts,ExecMainPID {unit} 2>/dev/null "
-                    "| tr '\\n' ' ' || true")
+        unit_cmd = (f"{_q(cfg.deploy.systemctl)} show -p ActiveState,SubState,NRestarts,ExecMainPID {unit} "
+                    "2>/dev/null | tr '\\n' ' ' || true")
     else:
         unit_cmd = (f"if [ -x {_q(root)}/current/venv/bin/python ]; then {_q(root)}/current/venv/bin/python -m "
                     f"softseg.realtime.supervise status {unit} --state-dir {_q(root)}/state || true; fi")

@@ -62,6 +62,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                "high_ssh_host": ("str", None, ""), "low_ssh_host": ("str", None, ""),
                "high_root": ("str", None, "/opt/softseg"), "low_root": ("str", None, "/opt/softseg"),
                "python": ("str", None, "python3"), "service_manager": ("str", None, "systemd"),
+               "systemctl": ("str", None, "systemctl"), "unit_dir": ("str", None, "/etc/systemd/system"),
                "sudo": ("bool", None, True), "wheelhouse": ("path", None, ""),
                "keep_releases": ("int", (2, 100), 3), "verify_timeout_s": ("float", ">0", 30.0),
                "min_rate_fraction": ("float", (0.0, 1.0), 0.9), "max_jitter_ms": ("float", ">0", 1.0),
@@ -226,7 +227,7 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
     if dep.service_manager not in SERVICE_MANAGERS:
         raise SoftsegError(f"{source}: deploy.service_manager = {dep.service_manager!r} must be one of "
                            f"{', '.join(SERVICE_MANAGERS)}")
-    for key in ("high_root", "low_root"):
+    for key in ("high_root", "low_root", "unit_dir"):
         root = getattr(dep, key)
         if not root.startswith("/") or any(c in root for c in "\n'\"$`\\") or "/../" in root + "/":
             raise SoftsegError(f"{source}: deploy.{key} = {root!r} must be an absolute path on the Pi "
