@@ -450,6 +450,7 @@ python = "{getattr(sys, '_base_executable', sys.executable)}"
 service_manager = "supervisor"
 wheelhouse = "wheels"
 verify_timeout_s = 60.0
+keep_releases = 2
 # a shared 2-core CI machine running both 'Pis', the plant and sshd is not a Pi with SCHED_FIFO
 max_jitter_ms = 3.0
 max_overruns = 6
@@ -576,9 +577,18 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
         st = _status(root, role)
         assert st["controller_sha256"] == sha2 and st["running"]
 
-    # 4. the low unit's stop action: SIGKILL the low level, the DACs go to the safe output, it restarts
+    # 4. back to v1: its release is still there (not copied again); the broken one is pruned (keep 2)
+    r = _cli("deploy", "--controller", v1, "--rig", rig, cwd=ws)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "high already there, low already there" in r.stdout
+    for root, role in ((high, "high"), (low, "low")):
+        assert _status(root, role)["controller_sha256"] == sha1
+        assert sorted(p.name for p in (root / "releases").iterdir()) == sorted([Path(rel1).name, Path(rel2).name])
+
+    # 5. the low unit's stop action: SIGKILL the low level, the DACs go to the safe output, it restarts
     sup = supervise.status("softseg-low", low / "state")
     pid = sup["main_pid"]
+    assert sup["state"] == "active" and pid
     _wait(lambda: any(d.code != safe_code for d in plant.bus.dacs.values()), 5.0)
     assert any(d.code != safe_code for d in plant.bus.dacs.values()), "the controller is not commanding"
     os.kill(pid, signal.SIGKILL)
@@ -604,7 +614,7 @@ def test_deploy_with_systemd_runs_the_unit_sequence(loopback):
     calls = (units / "calls.log").read_text().splitlines()
     assert calls[:2] == ["daemon-reload", "enable softseg-high"] or "daemon-reload" in calls
     seq = [c for c in calls if c.split()[0] in ("stop", "start", "restart")]
-    assert seq == ["stop softseg-high", "restart softseg-low", "start softseg-high"]
+    assert seq == ["stop softseg-high", "stop softseg-low", "start softseg-low", "start softseg-high"]
     assert (units / "softseg-low.service").read_text() == (base / "sd-low" / "current" / "units" /
                                                             "softseg-low.service").read_text()
     sha = gains_hash(load_gains(ctrl))

@@ -310,8 +310,14 @@ def _service(remote: _Remote, cfg, action: str, sudo: str) -> None:
     state = f"{root}/state"
     status_file = f"{state}/{remote.host.role}.json"
     if cfg.deploy.service_manager == "systemd":
-        pre = f"rm -f {_q(status_file)}; " if action in ("start", "restart") else ""
-        remote.sh(f"set -e; {pre}{sudo}{_q(cfg.deploy.systemctl)} {action} {unit}", timeout_s=60)
+        ctl = f"{sudo}{_q(cfg.deploy.systemctl)}"
+        lines = ["set -e"]
+        # stop and start, not restart: the old program's last status write must land before the file is removed
+        if action in ("stop", "restart"):
+            lines.append(f"{ctl} stop {unit}")
+        if action in ("start", "restart"):
+            lines += [f"rm -f {_q(status_file)}", f"{ctl} start {unit}"]
+        remote.sh("\n".join(lines), timeout_s=60)
         return
     sup = f"{_q(root)}/current/venv/bin/python -m softseg.realtime.supervise"
     lines = ["set -e"]
@@ -449,7 +455,9 @@ def _verify(remotes, cfg, sudo, bundle_id: str, controller_sha: str, timeout_s: 
             got = _read_remote_status(remote, cfg, sudo[role])
             st = got["status"]
             problems = judge_status(role, st, cfg, bundle_id=bundle_id, controller_sha256=controller_sha)
-            waiting = st is None or (st.get("running") and st.get("first_second") is None)
+            # not yet the new program's file (or not its first second yet): wait; a problem of its own: fail now
+            waiting = st is None or st.get("bundle") != bundle_id or (st.get("running") and
+                                                                     st.get("first_second") is None)
             if not problems:
                 done[role] = got
                 del pending[role]
@@ -483,13 +491,14 @@ def _prune(remote: _Remote, keep: int, current: str, previous: str | None) -> No
     protect = " ".join(_q(x) for x in (current, previous) if x)
     script = f"""R={_q(root)}
 cd "$R/releases" 2>/dev/null || exit 0
-n=0
+# the current and the previous release always stay; then the newest others up to keep_releases in all
+n=$(for p in {protect}; do [ -d "$p" ] && echo "$p"; done | wc -l)
 for d in $(ls -1t); do
   case "$d" in *.partial) continue;; esac
-  n=$((n+1))
-  keep=0
-  for p in {protect}; do [ "$d" = "$p" ] && keep=1; done
-  if [ $n -gt {int(keep)} ] && [ $keep = 0 ]; then rm -rf "$d"; fi
+  mine=0
+  for p in {protect}; do [ "$d" = "$p" ] && mine=1; done
+  [ $mine = 1 ] && continue
+  if [ "$n" -lt {int(keep)} ]; then n=$((n+1)); else rm -rf "$d"; fi
 done
 used=$(for d in */venv; do readlink "$d" 2>/dev/null; done | xargs -n1 basename 2>/dev/null | sort -u)
 cd "$R/venvs" 2>/dev/null || exit 0
