@@ -622,3 +622,24 @@ def test_deploy_with_systemd_runs_the_unit_sequence(loopback):
         assert _status(root, role)["controller_sha256"] == sha
     r = _cli("rig", "status", "--rig", rig, cwd=ws)
     assert r.returncode == 0 and r.stdout.count("unit active") == 2 and r.stdout.count(sha[:16]) == 2, r.stdout
+
+
+def test_rig_status_and_dry_run_name_an_unreachable_host(tmp_path):
+    import shutil
+    import socket
+
+    if not shutil.which("ssh"):
+        pytest.skip("no ssh client")
+    with socket.socket() as s:              # a port nothing listens on: connection refused at once
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rig = tmp_path / "rig.toml"
+    rig.write_text(EXAMPLE_RIG.read_text().replace('host = "192.168.50.11"', 'host = "127.0.0.1"')
+                   .replace('host = "192.168.50.12"', 'host = "127.0.0.1"')
+                   + f"\n[deploy]\nssh_port = {port}\nknown_hosts_file = \"{tmp_path / 'kh'}\"\n")
+    r = _cli("rig", "status", "--rig", rig)
+    assert r.returncode == 1 and r.stdout.count("unreachable: ssh failed") == 2, r.stdout + r.stderr
+    ctrl = _controller(tmp_path / "c.toml", k_sf=500.0)
+    r = _cli("deploy", "--controller", ctrl, "--rig", rig, "--dry-run", cwd=tmp_path)
+    assert r.returncode == 1 and "deploy failed at step preflight on" in r.stderr and "ssh failed" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "softseg-out").exists()

@@ -505,3 +505,71 @@ def test_remote_bus_runs_the_i2c_driver_against_the_emulator():
         stop.set()
         th.join(2)
         srv.close()
+
+
+# ---------------------------------------------------------------------------------------------------- status files
+def test_controller_that_raises_is_a_non_finite_output_sent_as_flag_safe():
+    cfg = _cfg(safety={"p_safe_psi": 0.5})
+    _, est = make_controller_from(cfg)
+
+    class Overflowing:                     # what absurd gains do: the allocator refuses u = inf
+        def step(self, *a):
+            raise ValueError("PressureAllocator.allocate: u must be finite, got -inf")
+
+    clk = Clock()
+    tx = FakeSender(clk)
+    hl = HighLevel(cfg, Overflowing(), est, tx, trapezoid())
+    for k in range(5):
+        assert hl.on_frame(_frame(k, k / 120), clk.t)
+        clk.t += 1 / 120
+    assert all(f == FLAG_SAFE and p == (0.5, 0.5, 0.5) for _, p, f in tx.sent)
+    assert hl.counts["nonfinite"] == 5 and hl.state == "safe"
+
+
+def test_high_status_file_first_second_matches_the_frames_sent(tmp_path):
+    """Reference: the fake NatNet client paces 240 frames at 120 Hz."""
+    from softseg.realtime.status import read_status
+
+    cfg = _cfg()
+    path = tmp_path / "state" / "high.json"
+    run_high(cfg, client=FakeClient(240), sender=FakeSender(time.monotonic), duration_s=1.9, telemetry_path="",
+             realtime=False, log=lambda m: None, status_path=path)
+    st = read_status(path)
+    fs = st["first_second"]
+    assert fs["n"] == 120 and fs["counts"]["frames"] == 120 and fs["counts"]["nonfinite"] == 0
+    assert fs["rate_hz"] == pytest.approx(120.0, rel=0.05)
+    assert 0 < fs["frame_to_send_us_p50"] <= fs["frame_to_send_us_p99"] <= fs["frame_to_send_us_max"] < 20_000
+    assert st["running"] is False and st["stopped_by"] == "duration" and st["program"] == "high"
+    from softseg.realtime.gains import Gains, gains_hash
+    assert st["controller_sha256"] == gains_hash(Gains()) and st["bundle"] is None
+
+
+def test_low_status_file_counts_overruns_as_the_loop_does(tmp_path):
+    """window_stats' overrun rule (jitter + exec >= period) against FixedRateLoop's own counter."""
+    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.realtime.scheduler import FixedRateLoop
+    from softseg.realtime.status import read_status, window_stats
+
+    loop = FixedRateLoop(200.0)
+    loop.run(lambda k: time.sleep(0.008) if k % 10 == 3 else None, 100)
+    n, jit, exe = loop.samples(0)
+    assert n == 100 and loop.overruns >= 5
+    assert window_stats(jit, exe, loop.period_ns)["overruns"] == loop.overruns
+
+    cfg = _cfg(safety={"p_safe_psi": 1.0})
+    cal = cfg.calibration
+    bus = EmulatedBus(mux_address=cal.mux_address, dac_address=cal.dac_address, adc_address=cal.adc_address,
+                      dac_channels=cal.dac_channels, adc_channel=cal.adc_mux_channel, dac_vref_v=cal.dac_vref_v,
+                      analog=lambda ain: 0.54)
+    path = tmp_path / "low.json"
+    th, out, tx, stop = _run_low_thread(cfg, bus, status_path=path)
+    for _ in range(150):
+        tx.send((2.0, 2.0, 2.0))
+        time.sleep(1 / 120)
+    stop.set()
+    th.join(10)
+    st = read_status(path)
+    assert st["first_second"]["n"] == round(cfg.low.rate_hz)
+    assert st["periods"] == out["periods"] and st["overruns"] == out["overruns"]
+    assert st["running"] is False and st["stopped_by"] == "stop" and st["safe_written"] is True
+    assert st["link"]["accepted"] == out["link"]["accepted"] > 100 and st["state"] == "run"
