@@ -196,7 +196,7 @@ def _rig_low(args) -> int:
 
     cfg = load_rig_config(args.config)
     with _rig_errors():
-        stats = run_low(cfg, telemetry_path=args.telemetry, realtime=not args.no_realtime)
+        stats = run_low(cfg, telemetry_path=args.telemetry, realtime=not args.no_realtime, status_path=args.status)
     print(json.dumps(stats, indent=2, default=str))
     return 1 if stats["i2c_fault"] else 0
 
@@ -215,8 +215,46 @@ def _rig_high(args) -> int:
         dur = args.duration
     with _rig_errors():
         stats = run_high(cfg, args.controller_file, reference=ref, duration_s=dur, telemetry_path=args.telemetry,
-                         time_origin=args.time_origin, realtime=not args.no_realtime)
+                         time_origin=args.time_origin, realtime=not args.no_realtime, status_path=args.status)
     print(json.dumps(stats, indent=2, default=str))
+    return 0
+
+
+def _rig_safe(args) -> int:
+    from softseg.realtime.i2c import I2CFault
+    from softseg.realtime.lowlevel import write_safe_output
+    from softseg.realtime.rigconfig import load_rig_config
+
+    cfg = load_rig_config(args.config)
+    with _rig_errors():
+        try:
+            code = write_safe_output(cfg)
+        except I2CFault as e:
+            raise SoftsegError(f"could not write the safe output: {e}") from None
+    print(f"DACs at the safe output ({'power-down' if cfg.safety.power_down_on_exit else f'code {code}'}, "
+          f"{cfg.safety.p_safe_psi:g} psi)")
+    return 0
+
+
+def _rig_status(args) -> int:
+    import json
+
+    from softseg.realtime.deploy import rig_status
+
+    st = rig_status(args.rig)
+    print(json.dumps(st.as_dict(), indent=2, default=str) if args.json else st.format())
+    return 0 if not st.errors else 1
+
+
+def _deploy(args) -> int:
+    from softseg.realtime.deploy import DeployError, deploy
+
+    try:
+        res = deploy(args.rig, args.controller, dry_run=args.dry_run, work_dir=args.work_dir, say=print)
+    except DeployError as e:
+        print(f"softseg: error: {e}", file=sys.stderr)
+        return 2 if e.step == "check" else 1
+    print(res.format())
     return 0
 
 
@@ -238,6 +276,34 @@ def _rig_virtual(args) -> int:
     m = res["metrics"]
     print(f"virtual rig on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
           f"rmse {m.get('rmse_deg', float('nan')):.3f} deg")
+    return 0
+
+
+def _sweep(args) -> int:
+    from softseg.design.sweep import run_sweep, summarize
+
+    if args.summary:
+        if args.controller or args.scenario:
+            raise SoftsegError("--summary reads a finished sweep file: drop --controller/--scenario")
+        print(summarize(args.summary).format())
+        return 0
+    if not (args.controller and args.scenario):
+        raise SoftsegError("sweep needs --controller and --scenario (or --summary FILE)")
+    workers = 0 if args.serial else args.workers
+    if args.serial and args.workers not in (None, 0):
+        raise SoftsegError("--serial runs in this process: drop --workers")
+    try:
+        r = run_sweep(args.controller, args.scenario, args.out, samples=args.samples, corners=args.corners,
+                      seed=args.seed, gains=args.gains, params=args.params, observer_input=args.observer_input,
+                      workers=workers, scheduler=args.scheduler, fmu=args.fmu, batch_size=args.batch_size,
+                      progress=not args.quiet)
+    except KeyboardInterrupt:
+        print("softseg: interrupted; the finished samples are in the file: run the same command to continue",
+              file=sys.stderr)
+        return 130
+    print(r.format())
+    print()
+    print(summarize(r.path).format())
     return 0
 
 
@@ -316,12 +382,34 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     rp.set_defaults(func=_report)
 
+    sw = sub.add_parser("sweep", help="run a scenario on plants drawn from the uncertainty box (Dask), "
+                                      "or summarise a sweep file")
+    sw.add_argument("--controller", help="smc, smcndo or smcwndos")
+    sw.add_argument("--scenario", help="free, object, or a scenario TOML file")
+    sw.add_argument("--gains", help="controller.toml (default: the documented hand-tuned set)")
+    sw.add_argument("--params", help="params.toml from softseg identify: the box's centre and bounds "
+                                     "(default: the documented plant, the draft's bounds)")
+    sw.add_argument("--observer-input", choices=("commanded", "applied"), help="SMCNDO/SMCWNDOS observer input")
+    sw.add_argument("--samples", type=int, default=100, help="plants drawn uniformly from the box (default 100)")
+    sw.add_argument("--corners", action="store_true", help="also the box's 8 corners")
+    sw.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
+    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core; 0 = serial)")
+    sw.add_argument("--serial", action="store_true", help="run in this process, without Dask")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    sw.add_argument("--batch-size", type=int, help="runs per Dask task (default: guided, up to 16)")
+    sw.add_argument("--out", help="JSON-lines file, resumed if it exists (default ./softseg-out/sweep/...)")
+    sw.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    sw.add_argument("--quiet", action="store_true", help="no progress line")
+    sw.add_argument("--summary", metavar="FILE", help="print percentiles and the worst case per metric of FILE")
+    sw.set_defaults(func=_sweep)
+
     rg = sub.add_parser("rig", help="the rig's programs: the low- and high-level Pis, the virtual rig")
     rsub = rg.add_subparsers(dest="rig_command", required=True, metavar="ACTION")
     lo = rsub.add_parser("low", help="the low-level Pi: link commands -> DACs, pressures read (fixed rate)")
     lo.add_argument("--config", required=True, help="rig.toml")
     lo.add_argument("--telemetry", help="telemetry CSV (default: rig.toml's [telemetry] low; '' for none)")
     lo.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall / affinity")
+    lo.add_argument("--status", help="status file (JSON, rewritten every second) for deploy and rig status")
     lo.set_defaults(func=_rig_low)
     hi = rsub.add_parser("high", help="the high-level Pi: NatNet -> controller -> commands")
     hi.add_argument("--config", required=True, help="rig.toml")
@@ -332,7 +420,15 @@ def build_parser() -> argparse.ArgumentParser:
     hi.add_argument("--time-origin", type=float, help="controller time = frame timestamp - this "
                                                        "(default: the first frame's timestamp)")
     hi.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall / affinity")
+    hi.add_argument("--status", help="status file (JSON, rewritten every second) for deploy and rig status")
     hi.set_defaults(func=_rig_high)
+    sf = rsub.add_parser("safe", help="write the safe output to the three DACs once (the low unit's stop action)")
+    sf.add_argument("--config", required=True, help="rig.toml")
+    sf.set_defaults(func=_rig_safe)
+    st = rsub.add_parser("status", help="per host: the deployed release and controller hash, unit state, timing")
+    st.add_argument("--rig", required=True, help="rig.toml")
+    st.add_argument("--json", action="store_true", help="print JSON")
+    st.set_defaults(func=_rig_status)
     kg = rsub.add_parser("keygen", help="create the link key file (0600, never overwritten)")
     kg.add_argument("file", help="the key file to create")
     kg.set_defaults(func=_rig_keygen)
@@ -344,6 +440,13 @@ def build_parser() -> argparse.ArgumentParser:
     vr.add_argument("--gains", help="controller.toml (default: the documented gains)")
     vr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     vr.set_defaults(func=_rig_virtual)
+
+    dp = sub.add_parser("deploy", help="bundle, copy, install, restart and verify the controller on the rig's Pis")
+    dp.add_argument("--controller", required=True, help="controller.toml (from softseg design)")
+    dp.add_argument("--rig", required=True, help="rig.toml ([deploy] says how to reach the Pis)")
+    dp.add_argument("--dry-run", action="store_true", help="check, probe the hosts and print the plan; change nothing")
+    dp.add_argument("--work-dir", help="bundles and logs (default ./softseg-out/deploy)")
+    dp.set_defaults(func=_deploy)
     return ap
 
 

@@ -5,7 +5,8 @@ the draft's excitation by default, or the rig's telemetry); design the
 SMCNDO/SMCWNDOS gains on the identified plant and box (verified by
 co-simulation at the corners); co-simulate the four Table 2 runs on both
 scenarios; margins per corner; SMC chattering predicted vs co-simulated; a
-robustness sample of plants drawn uniformly from the box.
+robustness sample of plants drawn uniformly from the box (:mod:`softseg.design.sweep`,
+in-process; its JSON lines beside the PDF as ``<stem>_robustness.jsonl``).
 
 Pages: 1 title and provenance, 2 model (offset r), 3 identification,
 4 margins, 5-6 tracking (free, object), 7 Table 2, 8 chattering,
@@ -22,7 +23,6 @@ Examples
 from __future__ import annotations
 
 import csv
-import dataclasses
 import datetime
 import hashlib
 import json
@@ -55,13 +55,15 @@ class ReportResult:
     metrics_json: Path | None = None
     params_toml: Path | None = None
     controller_toml: Path | None = None
+    robustness_jsonl: Path | None = None
     elapsed_s: float = 0.0
     n_pages: int = 0
 
     @property
     def paths(self) -> list[Path]:
         return [self.pdf, *self.pngs, *self.csvs,
-                *(p for p in (self.metrics_json, self.params_toml, self.controller_toml) if p is not None)]
+                *(p for p in (self.metrics_json, self.params_toml, self.controller_toml, self.robustness_jsonl)
+                  if p is not None)]
 
 
 def _sha256(path: Path) -> str:
@@ -142,6 +144,18 @@ def _corner_rows(mt) -> list[dict]:
     return out
 
 
+def _robustness_row(rec: dict) -> dict:
+    """A sweep record as the report's robustness row (the columns of metrics.json and the CSV)."""
+    row = {"index": rec["index"], "k": rec["k"], "d": rec["d"], "alpha": rec["alpha"], "status": rec["status"]}
+    if rec["status"] == "ok":
+        m = rec["metrics"]
+        row.update(np=m["np"], mpo_deg=m["mpo_deg"], rmse_deg=m["rmse_deg"],
+                   contact_detected_s=m["contact_detected_s"], contact_onset_s=m["contact_onset_s"])
+    else:
+        row.update(np=None, mpo_deg=None, rmse_deg=None, error=rec["error"])
+    return row
+
+
 def build_report(out_pdf=None, params=None, data=None, quick: bool = False, progress=print, *,
                  fmu=None, seed: int = 0) -> ReportResult:
     """Run the pipeline and write the report.
@@ -192,7 +206,8 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     from softseg.design.excitation import make_plan
     from softseg.design.identification import synthetic_trials, write_params
     from softseg.design.loop import margin_table, uncertainty_corners
-    from softseg.design.scenario import PlantOverride, load_scenario
+    from softseg.design.scenario import load_scenario
+    from softseg.design.sweep import read_sweep, run_sweep
     from softseg.design.tuning import Spec, design_gains, write_controller
     from softseg.plant_fmu import Parameters, segment_numpy
     from softseg.plant_fmu.build import build_fmu
@@ -272,25 +287,15 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
                                "chatter_hz": m["chatter"]["frequency_hz"], "recovered_s": m["recovered_s"]})
         say(f"[4/7] co-simulated {len(table2)} runs (4 controllers x 2 scenarios) in {time.perf_counter() - t0:.1f} s")
 
-        # ---- robustness
+        # ---- robustness: the sweep library, in this process on the Table 2 master (no cluster start-up for
+        # a few dozen runs); its JSON-lines file sits beside the report for `softseg sweep --summary`
         t0 = time.perf_counter()
         n_rob = N_ROBUSTNESS_QUICK if quick else N_ROBUSTNESS
-        rng = np.random.default_rng(seed)
-        obj = scenarios["object"]
-        samples = []
-        for i in range(n_rob):
-            k = nominal.k + bounds.delta_k * rng.uniform(-1.0, 1.0)
-            d = nominal.d + bounds.delta_d * rng.uniform(-1.0, 1.0)
-            alpha = nominal.alpha + bounds.delta_alpha * rng.uniform(-1.0, 1.0)
-            sc = dataclasses.replace(obj, plant=PlantOverride(k=k, d=d, alpha=alpha))
-            row = {"index": i, "k": k, "d": d, "alpha": alpha}
-            try:
-                m = sim.run("smcwndos", sc, gains, nominal=nominal).metrics
-                row.update(status="ok", np=m["np"], mpo_deg=m["mpo_deg"], rmse_deg=m["rmse_deg"],
-                           contact_detected_s=m["contact_detected_s"], contact_onset_s=m["contact_onset_s"])
-            except SoftsegError as exc:
-                row.update(status="diverged", np=None, mpo_deg=None, rmse_deg=None, error=str(exc))
-            samples.append(row)
+        sweep = run_sweep("smcwndos", scenarios["object"], folder / f"{stem}_robustness.jsonl", samples=n_rob,
+                          seed=seed, gains=gains, nominal=nominal, bounds=bounds, workers=0, sim=sim,
+                          progress=False, overwrite=True)
+        result.robustness_jsonl = sweep.path
+        samples = [_robustness_row(r) for r in read_sweep(sweep.path).records]
         say(f"[5/7] robustness: {n_rob} plants from the box, SMCWNDOS on 'object' ({time.perf_counter() - t0:.1f} s)")
     finally:
         sim.close()
