@@ -14,6 +14,7 @@ import pytest
 
 from softseg.design.cosim import TRACE_COLUMNS, run_cosim
 from softseg.design.scenario import PlantOverride, Sensor, load_scenario
+from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds
 
@@ -187,3 +188,15 @@ def test_cli_all_prints_the_table(tmp_path, fmu2):
     assert "smcwndos" in r.stdout and "NP" in r.stdout
     rows = json.loads((tmp_path / "all" / "table2.json").read_text())
     assert len(rows) == 8 and math.isfinite(rows[-1]["metrics"]["np"])
+
+
+def test_a_diverging_run_says_why_and_prints_nothing(sim, capfd):
+    """The FMU's own message ends up in the error, not on stdout (sweep workers share it)."""
+    sc = dataclasses.replace(load_scenario("object"), plant=PlantOverride(k=0.1191, d=0.2944, alpha=0.03516))
+    with pytest.raises(SoftsegError) as e:
+        sim.run("smcwndos", sc)
+    assert "the FMU refused the step at t = " in str(e.value) and "became" in str(e.value)
+    assert "[ERROR]" in str(e.value) and "\n" not in str(e.value)
+    out, err = capfd.readouterr()
+    assert "became" not in out + err
+    assert sim.run("smcwndos", load_scenario("free")).metrics["rmse_deg"] < 0.1   # the instance still works

@@ -20,11 +20,14 @@ Examples
 
 from __future__ import annotations
 
+import collections
 import csv
 import ctypes
 import dataclasses
+import itertools
 import json
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +88,50 @@ class CosimResult:
         return trace_path, metrics_path
 
 
+_CALLBACKS = None                       # one set for the process: fmpy's logger proxy keeps one Python logger
+_MESSAGES: dict[bytes, collections.deque] = {}   # instance name -> that instance's recent FMU messages
+_INSTANCES = itertools.count()
+
+
+def _collecting_callbacks():
+    """fmi2 callbacks whose logger keeps the FMU's messages per instance (fmpy's default prints them).
+
+    fmpy's native proxy (which formats the C varargs) holds a single Python logger for the whole
+    process, so there is one callback set, and the logger routes each message by its instance name
+    (FMI 2 passes the importer's componentEnvironment, not the instance, as the first argument).
+    """
+    global _CALLBACKS
+    if _CALLBACKS is None:
+        from ctypes import byref
+
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy.logging import addLoggerProxy
+
+        labels = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
+
+        def logger(component, instance_name, status, category, message):
+            text = f"[{labels[status] if 0 <= status < len(labels) else status}] {message.decode('utf-8', 'replace')}"
+            box = _MESSAGES.get(instance_name)
+            if box is not None:
+                box.append(text)
+            else:          # another fmpy instance in this process: what fmpy's default logger does
+                print(text)
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(cb))
+        _CALLBACKS = cb
+    return _CALLBACKS
+
+
 class CoSimulation:
     """Closed-loop runs of the rig's controllers against one loaded FMU.
 
@@ -104,9 +151,13 @@ class CoSimulation:
         self.fmu_path = resolve_fmu(fmu)
         md = fmpy.read_model_description(str(self.fmu_path))
         self._unzip = fmpy.extract(str(self.fmu_path))
+        self._name = f"segment-{os.getpid()}-{next(_INSTANCES)}"
         self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier="softseg_segment",
-                              instanceName="segment")
-        self._fmu.instantiate()
+                              instanceName=self._name)
+        # the FMU's messages are kept for the error they explain, not printed (sweep workers share stdout)
+        self.fmu_messages: collections.deque[str] = collections.deque(maxlen=8)
+        _MESSAGES[self._name.encode()] = self.fmu_messages
+        self._fmu.instantiate(callbacks=_collecting_callbacks())
         self._instantiated_fresh = True
         dll, comp = self._fmu.dll, self._fmu.component
         self._c = comp
@@ -119,6 +170,7 @@ class CoSimulation:
         self._write_val = (ctypes.c_double * len(_WRITE))()
 
     def close(self) -> None:
+        _MESSAGES.pop(self._name.encode(), None)
         self._fmu.freeInstance()
 
     def _initialize(self, plant: Parameters, stop_time: float) -> None:
@@ -145,7 +197,8 @@ class CoSimulation:
 
     def _step(self, t: float, h: float) -> None:
         if self._do(self._c, t, h, 1) != 0:
-            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s (diverged?)")
+            why = f": {self.fmu_messages[-1]}" if self.fmu_messages else " (diverged?)"
+            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s{why}")
 
     def run(self, controller: str, scenario: Scenario, gains: Gains | None = None,
             nominal: Parameters | None = None, observer_input: str | None = None) -> CosimResult:
