@@ -348,11 +348,13 @@ def test_supervisor_runs_stop_action_after_sigkill_and_restarts(tmp_path):
     st = supervise.start(u, state)
     assert st["state"] == "active" and st["main_pid"]
     first = st["main_pid"]
+    started = tmp_path / "started"
+    assert _wait(lambda: started.exists() and started.read_text() == "x"), "the program did not start"
     os.kill(first, signal.SIGKILL)                 # what SIGKILL does to the low level: not catchable
     assert _wait(lambda: marks.exists() and marks.read_text() == "safe\n"), "ExecStopPost did not run"
     st = _wait(lambda: (s := supervise.status("t1", state))["state"] == "active" and s["main_pid"] != first and s)
     assert st and st["restarts"] == 1 and st["last_exit"] == {"signal": "SIGKILL"}
-    assert _wait(lambda: (tmp_path / "started").read_text() == "xx"), "the program was not started again"
+    assert _wait(lambda: started.read_text() == "xx"), "the program was not started again"
     st = supervise.stop("t1", state)
     assert st["state"] == "inactive" and marks.read_text() == "safe\nsafe\n"
 

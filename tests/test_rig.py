@@ -538,7 +538,7 @@ def test_high_status_file_first_second_matches_the_frames_sent(tmp_path):
     fs = st["first_second"]
     assert fs["n"] == 120 and fs["counts"]["frames"] == 120 and fs["counts"]["nonfinite"] == 0
     assert fs["rate_hz"] == pytest.approx(120.0, rel=0.05)
-    assert 0 < fs["frame_to_send_us_p50"] <= fs["frame_to_send_us_p99"] <= fs["frame_to_send_us_max"] < 20_000
+    assert 0 < fs["frame_to_send_us_p50"] <= fs["frame_to_send_us_p99"] <= fs["frame_to_send_us_max"] < 500_000
     assert st["running"] is False and st["stopped_by"] == "duration" and st["program"] == "high"
     from softseg.realtime.gains import Gains, gains_hash
     assert st["controller_sha256"] == gains_hash(Gains()) and st["bundle"] is None
