@@ -285,6 +285,55 @@ def test_judge_high_status_counts_non_finite_outputs():
     assert "frame -> command p99 4100 us" in judge_status("high", slow, cfg)[0]
 
 
+# ---- the nominal plant goes with the controller ------------------------------------------------------
+
+def _params(path: Path, k=0.55, d=0.9, alpha=0.0215) -> Path:
+    path.write_text(f"k = {k}\nd = {d}\nalpha = {alpha}\ndelta_k = 0.01\ndelta_d = 0.01\ndelta_alpha = 0.0001\n")
+    return path
+
+
+def _designed_for(ctrl: Path, params: Path | None) -> Path:
+    sha = hashlib.sha256(params.read_bytes()).hexdigest() if params else "defaults"
+    ctrl.write_text(ctrl.read_text() + f'\n[design]\nparams_sha256 = "{sha}"\n')
+    return ctrl
+
+
+def test_deploy_refuses_a_nominal_plant_other_than_the_designed_one(tmp_path):
+    from softseg.realtime.deploy import DeployError, _check_params
+
+    params = _params(tmp_path / "params.toml")
+    other = _params(tmp_path / "other.toml", k=0.6)
+    ctrl = _designed_for(_controller(tmp_path / "c.toml", k_sf=500.0), params)
+    sha = hashlib.sha256(params.read_bytes()).hexdigest()
+    assert _check_params(ctrl, params)[0] == sha
+    with pytest.raises(DeployError, match="is not the plant .* was designed for"):
+        _check_params(ctrl, other)
+    with pytest.raises(DeployError, match="designed for a params file .*pass it with --params"):
+        _check_params(ctrl, None)
+    plain = _designed_for(_controller(tmp_path / "d.toml"), None)
+    assert _check_params(plain, None)[0] == "defaults"
+    with pytest.raises(DeployError, match="documented plant"):
+        _check_params(plain, params)
+    assert _check_params(_controller(tmp_path / "e.toml"), params)[0] == sha     # no [design]: any plant
+
+
+def test_bundle_carries_the_params_and_the_high_level_uses_them(tmp_path):
+    from softseg.realtime.highlevel import make_controller_from
+
+    cfg = load_rig_config(EXAMPLE_RIG)
+    params = _params(tmp_path / "params.toml")
+    b = build_bundle(cfg, _controller(tmp_path / "c.toml"), tmp_path / "bundles", key=os.urandom(32),
+                     softseg_wheel_path=_fake_wheel(tmp_path / "w"), params_file=params)
+    assert b.manifest["params_sha256"] == hashlib.sha256(params.read_bytes()).hexdigest()
+    deployed = load_rig_config(b.path / "rig.toml")
+    assert deployed.controller.params == b.path / "params.toml"
+    ctrl, est = make_controller_from(deployed)
+    assert (ctrl.P.k, ctrl.P.d, ctrl.P.alpha) == (0.55, 0.9, 0.0215)
+    ctrl0, _ = make_controller_from(cfg)          # no params: the documented plant
+    from softseg.plant_fmu import Parameters
+    assert ctrl0.P == Parameters()
+
+
 # ---- the low unit's stop action ---------------------------------------------------------------------
 
 @pytest.mark.parametrize("power_down", [False, True])
@@ -553,10 +602,14 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
     assert r.stdout.count(sha1[:16]) == 2 and "unit active" in r.stdout and "last second:" in r.stdout
 
     # 2. a changed controller: a new release, the venv reused, the new hash reported
-    v2 = _controller(ws / "v2.toml", k_sf=500.0, eta=50.0)
+    params = _params(ws / "params.toml")
+    v2 = _designed_for(_controller(ws / "v2.toml", k_sf=500.0, eta=50.0), params)
     key_mtime = (ws / "link.key").stat().st_mtime_ns
-    r = _cli("deploy", "--controller", v2, "--rig", rig, cwd=ws)
+    r = _cli("deploy", "--controller", v2, "--rig", rig, cwd=ws)       # designed for params.toml: refused
+    assert r.returncode == 2 and "pass it with --params" in r.stderr
+    r = _cli("deploy", "--controller", v2, "--rig", rig, "--params", params, cwd=ws)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert _status(high, "high")["params_sha256"] == hashlib.sha256(params.read_bytes()).hexdigest()
     assert "venv reused" in r.stdout and (ws / "link.key").stat().st_mtime_ns == key_mtime
     sha2 = gains_hash(load_gains(v2))
     assert sha2 != sha1

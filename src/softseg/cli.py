@@ -250,7 +250,8 @@ def _deploy(args) -> int:
     from softseg.realtime.deploy import DeployError, deploy
 
     try:
-        res = deploy(args.rig, args.controller, dry_run=args.dry_run, work_dir=args.work_dir, say=print)
+        res = deploy(args.rig, args.controller, params_path=args.params, dry_run=args.dry_run,
+                     work_dir=args.work_dir, say=print)
     except DeployError as e:
         print(f"softseg: error: {e}", file=sys.stderr)
         return 2 if e.step == "check" else 1
@@ -444,6 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
     dp = sub.add_parser("deploy", help="bundle, copy, install, restart and verify the controller on the rig's Pis")
     dp.add_argument("--controller", required=True, help="controller.toml (from softseg design)")
     dp.add_argument("--rig", required=True, help="rig.toml ([deploy] says how to reach the Pis)")
+    dp.add_argument("--params", help="params.toml the controller was designed for (the high level's nominal "
+                                     "plant; required when controller.toml names one)")
     dp.add_argument("--dry-run", action="store_true", help="check, probe the hosts and print the plan; change nothing")
     dp.add_argument("--work-dir", help="bundles and logs (default ./softseg-out/deploy)")
     dp.set_defaults(func=_deploy)

@@ -6,7 +6,8 @@ A bundle holds
   source checkout, or repacked from the installed distribution) and every
   wheel of ``[deploy] wheelhouse`` (numpy and smbus2 for the Pis' platform:
   they have no internet);
-* ``controller.toml`` (the file as designed, byte for byte) and ``rig.toml``
+* ``controller.toml`` (the file as designed, byte for byte), ``params.toml`` (the plant it was designed
+  for, when ``softseg design`` had one: the high level's nominal model) and ``rig.toml``
   (the checked configuration written out again, with the controller, the key
   and relative telemetry paths pointing into the Pi's folders);
 * ``link.key`` (mode 0600; the bundle folder is 0700);
@@ -289,7 +290,7 @@ def wheel_content_hash(path: Path) -> str:
 
 
 def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, key: bytes | None = None,
-                 softseg_wheel_path: Path | None = None) -> Bundle:
+                 softseg_wheel_path: Path | None = None, params_file=None) -> Bundle:
     """Write the bundle for ``cfg`` (a checked RigConfig) and ``controller_file`` into ``out_dir``/<id>.
 
     Parameters
@@ -305,6 +306,9 @@ def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, 
         The link key (already checked by :func:`~softseg.realtime.link.load_key`).
     softseg_wheel_path : path, optional
         A softseg wheel to use instead of building one.
+    params_file : path, optional
+        params.toml of the plant the controller was designed for: the high level's nominal model
+        (``[controller] params``); without it the documented defaults.
     """
     from softseg.realtime.gains import check_gains, gains_hash, load_gains
     from softseg.realtime.rigconfig import rig_config_toml
@@ -331,12 +335,15 @@ def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, 
                     continue   # the running softseg is what goes, not an older wheel
                 shutil.copy2(whl, wheels / whl.name)
         shutil.copy2(controller_file, staging / "controller.toml")
+        if params_file:
+            shutil.copy2(params_file, staging / "params.toml")
         key_path = staging / "link.key"
         fd = os.open(key_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "wb") as f:
             f.write(key)
         tel_raw = (raw_rig or {}).get("telemetry", {})
-        overrides = {"controller": {"file": "controller.toml"}, "link": {"key_file": "link.key"},
+        overrides = {"controller": {"file": "controller.toml", "params": "params.toml" if params_file else ""},
+                     "link": {"key_file": "link.key"},
                      "telemetry": {}}
         for role in ("high", "low"):
             raw = tel_raw.get(role, f"telemetry/{role}_{{stamp}}.csv")
@@ -358,7 +365,9 @@ def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, 
         bundle_id = hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()[:16]
         manifest = {"bundle": bundle_id, "softseg_version": _version(), "rig": cfg.name,
                     "controller": cfg.controller.name, "controller_sha256": gains_hash(gains),
-                    "controller_source": str(controller_file), "wheelset": wheelset, "wheels": wheel_names,
+                    "controller_source": str(controller_file),
+                    "params_sha256": files.get("params.toml", "defaults"), "params_source": str(params_file or ""),
+                    "wheelset": wheelset, "wheels": wheel_names,
                     "files": files}
         (staging / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
         final = out_dir / bundle_id

@@ -173,12 +173,16 @@ import json, sys
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.link import load_key
 from softseg.realtime.status import controller_sha256
-import softseg, numpy, smbus2
+from softseg.realtime.gains import load_nominal
+import hashlib, softseg, numpy, smbus2
 import softseg.realtime.highlevel, softseg.realtime.lowlevel
 cfg = load_rig_config(sys.argv[1])
 load_key(cfg.link.key_file)
+load_nominal(cfg.controller.params or None)
+p = cfg.controller.params
 print(json.dumps({"softseg": softseg.__version__, "numpy": numpy.__version__,
-                  "controller_sha256": controller_sha256(cfg.controller.file)}))
+                  "controller_sha256": controller_sha256(cfg.controller.file),
+                  "params_sha256": hashlib.sha256(open(p, "rb").read()).hexdigest() if p else "defaults"}))
 '''
 
 
@@ -274,6 +278,9 @@ touch "$R/.complete"
     if got["controller_sha256"] != bundle.controller_sha256:
         raise SoftsegError(f"the host loads controller sha256 {got['controller_sha256'][:12]}, the bundle has "
                            f"{bundle.controller_sha256[:12]}")
+    if got["params_sha256"] != bundle.manifest["params_sha256"]:
+        raise SoftsegError(f"the host loads params sha256 {got['params_sha256'][:12]}, the bundle has "
+                           f"{bundle.manifest['params_sha256'][:12]}")
     got["new_venv"] = "NEW_VENV" in r.stdout
     return got
 
@@ -388,7 +395,7 @@ def _parse_unit_state(text: str, manager: str) -> dict:
 # ---- health ------------------------------------------------------------------------------------------------
 
 def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None = None,
-                 controller_sha256: str | None = None) -> list[str]:
+                 controller_sha256: str | None = None, params_sha256: str | None = None) -> list[str]:
     """What is wrong with a program's status (empty: the deployed bundle runs with a healthy first second).
 
     Parameters
@@ -399,8 +406,8 @@ def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None =
     cfg : RigConfig
         Its ``[deploy]`` thresholds: ``min_rate_fraction``, ``max_jitter_ms``, ``max_overruns`` (low),
         ``max_frame_to_send_ms`` (high).
-    bundle_id, controller_sha256 : str, optional
-        What must be reported.
+    bundle_id, controller_sha256, params_sha256 : str, optional
+        What must be reported (``params_sha256``: the high level's nominal plant file, or "defaults").
     """
     d = cfg.deploy
     if status is None:
@@ -411,6 +418,8 @@ def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None =
     if controller_sha256 is not None and status.get("controller_sha256") != controller_sha256:
         problems.append(f"reports controller sha256 {str(status.get('controller_sha256'))[:12]}, "
                         f"not {controller_sha256[:12]}")
+    if params_sha256 is not None and status.get("params_sha256") != params_sha256:
+        problems.append(f"runs the nominal plant {str(status.get('params_sha256'))[:12]}, not {params_sha256[:12]}")
     if not status.get("running", False):
         problems.append(f"not running (stopped by {status.get('stopped_by')})")
     first = status.get("first_second")
@@ -444,7 +453,8 @@ def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None =
     return problems
 
 
-def _verify(remotes, cfg, sudo, bundle_id: str, controller_sha: str, timeout_s: float) -> dict[str, dict]:
+def _verify(remotes, cfg, sudo, bundle_id: str, controller_sha: str, timeout_s: float,
+            params_sha: str | None = None) -> dict[str, dict]:
     """Wait for both statuses to show the bundle and a healthy first second; the statuses."""
     end = time.monotonic() + timeout_s
     pending = dict(remotes)
@@ -454,7 +464,8 @@ def _verify(remotes, cfg, sudo, bundle_id: str, controller_sha: str, timeout_s: 
         for role, remote in list(pending.items()):
             got = _read_remote_status(remote, cfg, sudo[role])
             st = got["status"]
-            problems = judge_status(role, st, cfg, bundle_id=bundle_id, controller_sha256=controller_sha)
+            problems = judge_status(role, st, cfg, bundle_id=bundle_id, controller_sha256=controller_sha,
+                                    params_sha256=params_sha if role == "high" else None)
             # not yet the new program's file (or not its first second yet): wait; a problem of its own: fail now
             waiting = st is None or st.get("bundle") != bundle_id or (st.get("running") and
                                                                      st.get("first_second") is None)
@@ -561,7 +572,7 @@ class _Failed(Exception):
         self.role, self.error = role, error
 
 
-def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, say=print,
+def deploy(rig_path, controller_path, *, params_path=None, dry_run: bool = False, work_dir=None, say=print,
            softseg_wheel_path=None) -> DeployResult:
     """Deploy ``controller_path`` with this softseg to the rig of ``rig_path``; see the module docstring.
 
@@ -571,6 +582,10 @@ def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, s
         rig.toml (``[deploy]`` says how to reach the Pis).
     controller_path : path
         controller.toml from ``softseg design``.
+    params_path : path, optional
+        params.toml the controller was designed for (default rig.toml's ``[controller] params``); it
+        goes along as the high level's nominal model.  Refused if controller.toml's ``[design]
+        params_sha256`` names another file, and required when it names one.
     dry_run : bool
         Check, probe the hosts (read only) and print the plan; change nothing.
     work_dir : path, optional
@@ -602,6 +617,7 @@ def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, s
     gains = load_gains(controller_path)
     check_gains(gains, str(controller_path))
     ctrl_sha = gains_hash(gains)
+    params_sha, params_note = _check_params(controller_path, params_path or cfg.controller.params or None)
     key_path = Path(cfg.link.key_file)
     key_note = f"{key_path} (0600, not shown)"
     if not key_path.exists():
@@ -629,6 +645,7 @@ def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, s
         raise DeployError(f"{rig_path}: deploy.wheelhouse = {str(cfg.deploy.wheelhouse)!r} is not a folder", "check")
     plan = [f"deploy {'plan (dry run: nothing is changed)' if dry_run else 'to the rig'} {cfg.name!r} ({rig_path})",
             f"  controller     {cfg.controller.name}, {controller_path}, sha256 {ctrl_sha[:16]}",
+            f"  nominal plant  {params_note}",
             f"  link key       {key_note}",
             f"  wheels         softseg (this one) + {', '.join(house) or 'none from a wheelhouse'}"]
     timings["check"] = time.perf_counter() - t_all
@@ -655,7 +672,8 @@ def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, s
     t0 = time.perf_counter()
     try:
         bundle = build_bundle(cfg, controller_path, work / "bundles", raw_rig=raw, key=key,
-                              softseg_wheel_path=softseg_wheel_path)
+                              softseg_wheel_path=softseg_wheel_path, params_file=params_path or cfg.controller.params
+                              or None)
     except SoftsegError as e:
         raise DeployError(f"deploy failed at step bundle: {e}", "bundle") from None
     timings["bundle"] = time.perf_counter() - t0
@@ -692,7 +710,7 @@ def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, s
         timings["restart"] = time.perf_counter() - t0
         stage = "verify"
         t0 = time.perf_counter()
-        statuses = _verify(remotes, cfg, sudo, bundle.bundle_id, ctrl_sha, cfg.deploy.verify_timeout_s)
+        statuses = _verify(remotes, cfg, sudo, bundle.bundle_id, ctrl_sha, cfg.deploy.verify_timeout_s, params_sha)
         timings["verify"] = time.perf_counter() - t0
     except SoftsegError as e:
         host = getattr(e, "host", None)
@@ -709,6 +727,28 @@ def deploy(rig_path, controller_path, *, dry_run: bool = False, work_dir=None, s
     timings["total"] = time.perf_counter() - t_all
     log.write(json.dumps({"deployed": bundle.bundle_id, "previous": previous, "timings_s": timings}))
     return DeployResult(plan, False, bundle.bundle_id, ctrl_sha, statuses, previous, log.path, timings)
+
+
+def _check_params(controller_path: Path, params_path) -> tuple[str, str]:
+    """(sha256 or "defaults", plan text) of the nominal plant; refuses one that is not what the design used."""
+    import hashlib
+
+    from softseg.realtime.gains import designed_params_sha256, load_nominal
+
+    designed = designed_params_sha256(controller_path)
+    if params_path is None:
+        if designed not in (None, "defaults"):
+            raise DeployError(f"{controller_path} was designed for a params file (sha256 {designed[:12]}): "
+                              "pass it with --params", "check")
+        return "defaults", "the documented plant (no params file)"
+    params_path = Path(params_path)
+    load_nominal(params_path)
+    sha = hashlib.sha256(params_path.read_bytes()).hexdigest()
+    if designed is not None and designed != sha:
+        what = "the documented plant (no params file)" if designed == "defaults" else f"sha256 {designed[:12]}"
+        raise DeployError(f"{params_path} (sha256 {sha[:12]}) is not the plant {controller_path} was designed "
+                          f"for ({what})", "check")
+    return sha, f"{params_path}, sha256 {sha[:16]}"
 
 
 def _rollback(remotes, cfg, sudo, previous: dict[str, str | None], log: _Log) -> str:

@@ -26,7 +26,7 @@ from softseg.errors import SoftsegError
 from softseg.tomlfile import read_toml
 
 __all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
-           "check_gains"]
+           "check_gains", "load_nominal", "designed_params_sha256"]
 
 
 @dataclass(frozen=True)
@@ -185,3 +185,33 @@ def _flatten(d, prefix=""):
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def load_nominal(path: str | Path | None = None):
+    """The controller's model of the plant from a ``params.toml`` (``softseg identify``); None: the defaults.
+
+    Only what the controller needs: the identified k, d, alpha (top level) over the ``[model]`` table's
+    known plant.  The full check of the file (bounds, fit, trials) is
+    :func:`softseg.design.identification.load_params`, on the workstation.
+    """
+    from softseg.plant_fmu import Parameters
+
+    if path is None:
+        return Parameters()
+    path = Path(path)
+    data = read_toml(path, "parameters file")
+    model = data.get("model", {})
+    if not isinstance(model, dict):
+        raise SoftsegError(f"{path}: [model] must be a table")
+    missing = [k for k in ("k", "d", "alpha") if k not in data]
+    if missing:
+        raise SoftsegError(f"{path}: missing key {missing[0]!r} (the identified value)")
+    return Parameters.from_mapping({**model, **{k: data[k] for k in ("k", "d", "alpha")}}, f"{path}")
+
+
+def designed_params_sha256(controller_file: str | Path) -> str | None:
+    """``[design] params_sha256`` of a controller.toml: the params file it was designed for ("defaults"), or None."""
+    data = read_toml(Path(controller_file), "controller file")
+    design = data.get("design")
+    value = design.get("params_sha256") if isinstance(design, dict) else None
+    return value if isinstance(value, str) else None

@@ -187,19 +187,21 @@ class HighLevel:
 
 
 def make_controller_from(config, controller_toml=None):
-    """(controller, estimator) of rig.toml's ``[controller]`` (``controller_toml`` overrides its file)."""
+    """(controller, estimator) of rig.toml's ``[controller]`` (``controller_toml`` overrides its file).
+
+    The controller's model of the plant is ``[controller] params`` (a params.toml), else the defaults.
+    """
     import dataclasses
 
-    from softseg.plant_fmu import Parameters
     from softseg.realtime.controllers import make_controller
-    from softseg.realtime.gains import load_gains
+    from softseg.realtime.gains import load_gains, load_nominal
     from softseg.realtime.sensing import ThetaEstimator
 
     path = controller_toml if controller_toml else (config.controller.file or None)
     gains = load_gains(path)
     if gains.controller_rate_hz != config.mocap.rate_hz:
         gains = dataclasses.replace(gains, controller_rate_hz=config.mocap.rate_hz)
-    nominal = Parameters()
+    nominal = load_nominal(config.controller.params or None)   # the plant the gains were designed for
     ctrl = make_controller(config.controller.name, nominal, gains)
     est = ThetaEstimator(nominal, config.mocap.rate_hz, gains.sensing.velocity_cutoff_hz)
     return ctrl, est
@@ -322,7 +324,7 @@ def _status_reporter(path, config, controller_toml, hl: HighLevel):
     info = {"program": "high", "pid": os.getpid(), "started_unix": time.time(), "config": config.source,
             "bundle": bundle_of(config.source), "controller": config.controller.name,
             "controller_file": str(cfile) if cfile else None, "controller_sha256": controller_sha256(cfile),
-            "rate_hz": config.mocap.rate_hz}
+            "params_sha256": _file_sha256(config.controller.params), "rate_hz": config.mocap.rate_hz}
     seen = {"n": 0, "first": None}
 
     def snapshot() -> dict:
@@ -337,3 +339,10 @@ def _status_reporter(path, config, controller_toml, hl: HighLevel):
                 "last_second": last}
 
     return StatusReporter(path, snapshot)
+
+
+def _file_sha256(path) -> str:
+    """SHA-256 of a file's bytes, "defaults" for none (as softseg design writes ``[design] params_sha256``)."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else "defaults"

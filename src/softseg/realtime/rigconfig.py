@@ -55,7 +55,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "reference": {"start_deg": ("float", None, 0.0), "peak_deg": ("float", None, 15.0),
                   "rate_deg_s": ("float", ">0", 1.0), "t_start_s": ("float", ">=0", 2.0),
                   "hold_s": ("float", ">=0", 15.0), "duration_s": ("float", ">0", 50.0)},
-    "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, "")},
+    "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, ""), "params": ("path", None, "")},
     # softseg deploy (workstation side; the Pis ignore it).  Remote paths are kept as written (str).
     "deploy": {"user": ("str", None, ""), "ssh_port": ("int", (1, 65535), 22),
                "identity_file": ("path", None, ""), "known_hosts_file": ("path", None, ""),
