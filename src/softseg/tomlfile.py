@@ -1,14 +1,16 @@
-"""Reading a TOML file with one-line errors that name it (stdlib only: used on the Pi too)."""
+"""Reading a TOML file with one-line errors that name it, and writing TOML values (stdlib only: used on the Pi too)."""
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 import tomllib
 from pathlib import Path
 
 from softseg.errors import SoftsegError
 
-__all__ = ["read_toml"]
+__all__ = ["read_toml", "toml_value"]
 
 
 def read_toml(path: str | os.PathLike, what: str) -> dict:
@@ -24,3 +26,20 @@ def read_toml(path: str | os.PathLike, what: str) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
+
+
+def toml_value(x) -> str:
+    """``x`` as a TOML value: bool, integer, finite float (shortest repr), one-line string, or a list of them."""
+    if isinstance(x, bool):
+        return "true" if x else "false"
+    if isinstance(x, numbers.Integral):
+        return str(int(x))
+    if isinstance(x, numbers.Real):
+        if not math.isfinite(x):
+            raise SoftsegError(f"cannot write the non-finite number {x!r} to TOML")
+        return repr(float(x))     # float() so that numpy scalars are written as plain numbers
+    if isinstance(x, str):
+        return '"' + x.replace("\\", "\\\\").replace('"', '\\"').replace("\n", " ") + '"'
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in x) + "]"
+    raise TypeError(f"no TOML form for {x!r}")

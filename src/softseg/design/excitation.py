@@ -55,6 +55,7 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, static_theta
 from softseg.plant_fmu import variables as _variables
 from softseg.realtime.allocation import PressureAllocator
+from softseg.tomlfile import toml_value
 
 __all__ = [
     "FREQUENCIES_HZ",
@@ -406,24 +407,10 @@ def _plan_csv(tr: PlanTrial) -> str:
     return _csv_text(PLAN_COLUMNS, [tr.t_s, *tr.p_cmd_psi.T, tr.u_psi])
 
 
-def _toml_value(x) -> str:
-    if isinstance(x, bool):
-        return "true" if x else "false"
-    if isinstance(x, int):
-        return str(x)
-    if isinstance(x, float):
-        if not math.isfinite(x):
-            raise SoftsegError(f"cannot write the non-finite number {x!r} to TOML")
-        return repr(x)
-    if isinstance(x, str):
-        return '"' + x.replace("\\", "\\\\").replace('"', '\\"').replace("\n", " ") + '"'
-    if isinstance(x, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in x) + "]"
-    raise TypeError(f"no TOML form for {x!r}")
 
 
 def _toml_table(d: Mapping) -> str:
-    return "".join(f"{k} = {_toml_value(v)}\n" for k, v in d.items())
+    return "".join(f"{k} = {toml_value(v)}\n" for k, v in d.items())
 
 
 def _atomic_dir(out_dir: Path, files: Mapping[str, str], overwrite: bool) -> Path:

@@ -82,13 +82,13 @@ from softseg.design.excitation import (
     _csv_text,
     _load_toml,
     _toml_table,
-    _toml_value,
     count_covering,
     load_plan,
     read_numeric_csv,
 )
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, segment_numpy, static_theta, variables
+from softseg.tomlfile import toml_value
 
 __all__ = [
     "TELEMETRY_COLUMNS",
@@ -952,13 +952,13 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
     files = ", ".join(r.names)
     prov = _provenance(f"identify: {r.n_trials} trials ({files})")
     text = "# softseg identified plant parameters (units: docs/model.md); read with load_params\n"
-    text += f"provenance = {_toml_value(prov)}\n"
-    text += f"k = {_toml_value(nom['k'])}  # N.m/rad, mean over the trials\n"
-    text += f"d = {_toml_value(nom['d'])}  # N.m.s/rad\n"
-    text += f"alpha = {_toml_value(nom['alpha'])}  # N.m/psi\n"
-    text += f"delta_k = {_toml_value(b['delta_k'])}  # N.m/rad, largest |trial - mean|\n"
-    text += f"delta_d = {_toml_value(b['delta_d'])}  # N.m.s/rad\n"
-    text += f"delta_alpha = {_toml_value(b['delta_alpha'])}  # N.m/psi, absolute (not relative to alpha)\n"
+    text += f"provenance = {toml_value(prov)}\n"
+    text += f"k = {toml_value(nom['k'])}  # N.m/rad, mean over the trials\n"
+    text += f"d = {toml_value(nom['d'])}  # N.m.s/rad\n"
+    text += f"alpha = {toml_value(nom['alpha'])}  # N.m/psi\n"
+    text += f"delta_k = {toml_value(b['delta_k'])}  # N.m/rad, largest |trial - mean|\n"
+    text += f"delta_d = {toml_value(b['delta_d'])}  # N.m.s/rad\n"
+    text += f"delta_alpha = {toml_value(b['delta_alpha'])}  # N.m/psi, absolute (not relative to alpha)\n"
     fit = {"model": r.model,
            "method": "scipy.optimize.least_squares (trf) per trial in log k, log d, log alpha and theta0; "
                      "exact sensitivity Jacobian",

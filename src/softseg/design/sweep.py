@@ -93,6 +93,7 @@ from softseg.design.scenario import PlantOverride, Scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains, gains_hash
+from softseg.realtime.status import file_sha256
 
 __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "Sample", "SweepSpec",
            "SweepResult", "SweepFile", "MetricSummary", "SweepSummary", "box_samples", "run_sweep", "read_sweep",
@@ -375,9 +376,6 @@ _LOCAL = threading.local()   # per worker thread: {fmu sha256: CoSimulation}
 _OPENED: list = []           # every CoSimulation this process opened, for the exit clean-up
 
 
-def _sha256_file(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
 
 def _worker_dir() -> Path:
     try:
@@ -391,10 +389,10 @@ def _worker_dir() -> Path:
 def _local_fmu(blob: _FmuBlob) -> Path:
     """The FMU on this machine: the client's path if it holds the same file, else a copy from the bytes."""
     path = Path(blob.path)
-    if path.is_file() and _sha256_file(path) == blob.sha256:
+    if path.is_file() and file_sha256(path) == blob.sha256:
         return path
     target = _worker_dir() / "softseg-fmu" / f"{blob.sha256[:16]}_{path.name}"
-    if not (target.is_file() and _sha256_file(target) == blob.sha256):
+    if not (target.is_file() and file_sha256(target) == blob.sha256):
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}")
         tmp.write_bytes(blob.data)

@@ -35,7 +35,7 @@ import numpy as np
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
-from softseg.tomlfile import read_toml
+from softseg.tomlfile import read_toml, toml_value
 
 __all__ = ["Spec", "load_spec", "DesignResult", "design_gains", "write_controller", "eta_bound_along"]
 
@@ -436,14 +436,6 @@ def _verify(gains: Gains, nominal: Parameters, bounds: Bounds, sim, progress=Non
     return rows
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(float(v)) if isinstance(v, float) else str(v)
 
 
 def write_controller(path: str | os.PathLike, result: DesignResult,
@@ -452,15 +444,15 @@ def write_controller(path: str | os.PathLike, result: DesignResult,
     path = Path(path)
     g = result.gains.as_dict()
     lines = ["# softseg controller gains (softseg design); read with softseg.realtime.gains.load_gains", ""]
-    lines.append(f"controller_rate_hz = {_toml_value(g.pop('controller_rate_hz'))}")
+    lines.append(f"controller_rate_hz = {toml_value(g.pop('controller_rate_hz'))}")
     for table, values in g.items():
-        lines += ["", f"[{table}]"] + [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines += ["", f"[{table}]"] + [f"{k} = {toml_value(v)}" for k, v in values.items()]
     body = "\n".join(lines) + "\n"
     params_hash = hashlib.sha256(Path(params_file).read_bytes()).hexdigest() if params_file else "defaults"
     design = {"spec_" + k: v for k, v in dataclasses.asdict(result.spec).items()}
     design.update({"params_sha256": params_hash, "gains_sha256": gains_hash(result.gains),
                    "content_sha256": hashlib.sha256(body.encode()).hexdigest()})
-    body += "\n[design]  # provenance: not read as gains\n" + "".join(f"{k} = {_toml_value(v)}\n"
+    body += "\n[design]  # provenance: not read as gains\n" + "".join(f"{k} = {toml_value(v)}\n"
                                                                        for k, v in design.items())
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.realtime.status import file_sha256
 
 __all__ = ["Bundle", "build_bundle", "repack_installed", "softseg_wheel", "wheel_from_source", "unit_text",
            "wheel_content_hash", "UNITS"]
@@ -52,12 +53,6 @@ __all__ = ["Bundle", "build_bundle", "repack_installed", "softseg_wheel", "wheel
 UNITS = {"high": "softseg-high", "low": "softseg-low"}
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _record_hash(data: bytes) -> str:
@@ -357,7 +352,7 @@ def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, 
             (units / f"{name}.service").write_text(unit_text(role, getattr(cfg.deploy, f"{role}_root"), cfg))
         # wheels by content (a rebuilt wheel of the same code has other zip timestamps): the bundle id and
         # the wheel set, hence the Pis' venv, stay the same when only the controller changes
-        files = {str(p.relative_to(staging)): wheel_content_hash(p) if p.suffix == ".whl" else _sha256_file(p)
+        files = {str(p.relative_to(staging)): wheel_content_hash(p) if p.suffix == ".whl" else file_sha256(p)
                  for p in sorted(staging.rglob("*")) if p.is_file()}
         wheel_names = sorted(n.split("/", 1)[1] for n in files if n.startswith("wheels/"))
         wheelset = hashlib.sha256(json.dumps({n: files[f"wheels/{n}"] for n in wheel_names},

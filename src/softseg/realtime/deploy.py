@@ -172,9 +172,9 @@ _CHECK = r'''
 import json, sys
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.link import load_key
-from softseg.realtime.status import controller_sha256
+from softseg.realtime.status import controller_sha256, file_sha256
 from softseg.realtime.gains import load_nominal
-import hashlib, softseg, numpy, smbus2
+import softseg, numpy, smbus2
 import softseg.realtime.highlevel, softseg.realtime.lowlevel
 cfg = load_rig_config(sys.argv[1])
 load_key(cfg.link.key_file)
@@ -182,7 +182,7 @@ load_nominal(cfg.controller.params or None)
 p = cfg.controller.params
 print(json.dumps({"softseg": softseg.__version__, "numpy": numpy.__version__,
                   "controller_sha256": controller_sha256(cfg.controller.file),
-                  "params_sha256": hashlib.sha256(open(p, "rb").read()).hexdigest() if p else "defaults"}))
+                  "params_sha256": file_sha256(p) if p else "defaults"}))
 '''
 
 
@@ -731,9 +731,8 @@ def deploy(rig_path, controller_path, *, params_path=None, dry_run: bool = False
 
 def _check_params(controller_path: Path, params_path) -> tuple[str, str]:
     """(sha256 or "defaults", plan text) of the nominal plant; refuses one that is not what the design used."""
-    import hashlib
-
     from softseg.realtime.gains import designed_params_sha256, load_nominal
+    from softseg.realtime.status import file_sha256
 
     designed = designed_params_sha256(controller_path)
     if params_path is None:
@@ -743,7 +742,7 @@ def _check_params(controller_path: Path, params_path) -> tuple[str, str]:
         return "defaults", "the documented plant (no params file)"
     params_path = Path(params_path)
     load_nominal(params_path)
-    sha = hashlib.sha256(params_path.read_bytes()).hexdigest()
+    sha = file_sha256(params_path)
     if designed is not None and designed != sha:
         what = "the documented plant (no params file)" if designed == "defaults" else f"sha256 {designed[:12]}"
         raise DeployError(f"{params_path} (sha256 {sha[:12]}) is not the plant {controller_path} was designed "

@@ -318,13 +318,15 @@ def _status_reporter(path, config, controller_toml, hl: HighLevel):
     """The high level's :class:`~softseg.realtime.status.StatusReporter`."""
     import os
 
-    from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256
+    from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256, file_sha256
 
     cfile = controller_toml if controller_toml else (config.controller.file or None)
     info = {"program": "high", "pid": os.getpid(), "started_unix": time.time(), "config": config.source,
             "bundle": bundle_of(config.source), "controller": config.controller.name,
             "controller_file": str(cfile) if cfile else None, "controller_sha256": controller_sha256(cfile),
-            "params_sha256": _file_sha256(config.controller.params), "rate_hz": config.mocap.rate_hz}
+            # "defaults" for none, as softseg design writes [design] params_sha256
+            "params_sha256": file_sha256(config.controller.params) if config.controller.params else "defaults",
+            "rate_hz": config.mocap.rate_hz}
     seen = {"n": 0, "first": None}
 
     def snapshot() -> dict:
@@ -340,9 +342,3 @@ def _status_reporter(path, config, controller_toml, hl: HighLevel):
 
     return StatusReporter(path, snapshot)
 
-
-def _file_sha256(path) -> str:
-    """SHA-256 of a file's bytes, "defaults" for none (as softseg design writes ``[design] params_sha256``)."""
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else "defaults"

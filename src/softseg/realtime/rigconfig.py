@@ -23,7 +23,7 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 from softseg.realtime.i2c import Calibration
-from softseg.tomlfile import read_toml
+from softseg.tomlfile import read_toml, toml_value
 
 __all__ = ["RigConfig", "SCHEMA", "SERVICE_MANAGERS", "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
 
@@ -246,15 +246,6 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
     return rig_config_from_dict(read_toml(path, "rig configuration"), str(path), path.resolve().parent)
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    text = str(v)
-    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
 def rig_config_toml(cfg: RigConfig, overrides: dict[str, dict] | None = None, header: str = "") -> str:
@@ -264,13 +255,13 @@ def rig_config_toml(cfg: RigConfig, overrides: dict[str, dict] | None = None, he
     written from the checked values.  Used by ``softseg deploy`` for the copy that goes on the Pis.
     """
     overrides = overrides or {}
-    lines = [f"# {line}" for line in header.splitlines()] + [f"name = {_toml_value(cfg.name)}"]
+    lines = [f"# {line}" for line in header.splitlines()] + [f"name = {toml_value(cfg.name)}"]
     for table in SCHEMA:
         vals = {**getattr(cfg, table).as_dict(), **overrides.get(table, {})}
         cal = vals.pop("calibration", None)
         lines.append(f"\n[{table}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in vals.items()]
+        lines += [f"{k} = {toml_value(str(v) if isinstance(v, Path) else v)}" for k, v in vals.items()]
         if cal is not None:
             lines.append(f"\n[{table}.calibration]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in cal.items()]
+            lines += [f"{k} = {toml_value(v)}" for k, v in cal.items()]
     return "\n".join(lines) + "\n"
