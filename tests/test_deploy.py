@@ -285,6 +285,24 @@ def test_judge_high_status_counts_non_finite_outputs():
     assert "frame -> command p99 4100 us" in judge_status("high", slow, cfg)[0]
 
 
+def test_judge_high_status_safe_commands_against_max_safe_commands(tmp_path):
+    """A Pi's default: no safe command in the first second; the loopback rig's wiring check allows them."""
+    st = {"program": "high", "running": True, "rate_hz": 120.0, "state": "safe",
+          "first_second": {"n": 120, "rate_hz": 119.8, "frame_to_send_us_p99": 900.0,
+                           "counts": {"nonfinite": 0, "safe": 3}}}
+    strict = load_rig_config(EXAMPLE_RIG)
+    problems = judge_status("high", st, strict)
+    assert problems == ["3 safe commands (no valid frame for mocap_timeout_ms) in the first 120 frames (at most 0)",
+                        "state safe"]
+    loose = tmp_path / "rig.toml"
+    loose.write_text(EXAMPLE_RIG.read_text().replace("[deploy]", "[deploy]\nmax_safe_commands = 3", 1)
+                     if "[deploy]" in EXAMPLE_RIG.read_text() else EXAMPLE_RIG.read_text()
+                     + "\n[deploy]\nmax_safe_commands = 3\n")
+    assert judge_status("high", st, load_rig_config(loose)) == []
+    st["first_second"]["counts"]["safe"] = 4
+    assert "4 safe commands" in judge_status("high", st, load_rig_config(loose))[0]
+
+
 # ---- the nominal plant goes with the controller ------------------------------------------------------
 
 def _params(path: Path, k=0.55, d=0.9, alpha=0.0215) -> Path:
@@ -502,10 +520,14 @@ service_manager = "supervisor"
 wheelhouse = "wheels"
 verify_timeout_s = 60.0
 keep_releases = 2
-# a shared 2-core CI machine running both 'Pis', the plant and sshd is not a Pi with SCHED_FIFO
-max_jitter_ms = 3.0
-max_overruns = 6
-max_frame_to_send_ms = 8.0
+# the wiring is checked here (statuses present, hashes right, commands accepted, no non-finite output),
+# not how promptly a shared 2-core machine running both 'Pis', the plant and sshd schedules them: the
+# timing thresholds are wide open (a Pi's defaults: test_judge_status_thresholds; figures: benchmarks/rig.py)
+min_rate_fraction = 0.0
+max_jitter_ms = 1000.0
+max_overruns = 1000
+max_frame_to_send_ms = 1000.0
+max_safe_commands = 1000
 """
     rig = ws / "rig.toml"
     rig.write_text(rig_text(""))

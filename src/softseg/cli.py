@@ -270,12 +270,16 @@ def _rig_keygen(args) -> int:
 
 
 def _rig_virtual(args) -> int:
-    from softseg.design.virtual_rig import run_virtual_rig
+    if args.lockstep:
+        from softseg.design.lockstep import run_lockstep_rig as run
+    else:
+        from softseg.design.virtual_rig import run_virtual_rig as run
 
-    res = run_virtual_rig(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
-                          gains=args.gains, fmu=args.fmu, progress=print)
+    res = run(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
+              gains=args.gains, fmu=args.fmu, progress=print)
     m = res["metrics"]
-    print(f"virtual rig on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
+    kind = "lockstep virtual rig" if args.lockstep else "virtual rig"
+    print(f"{kind} on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
           f"rmse {m.get('rmse_deg', float('nan')):.3f} deg")
     return 0
 
@@ -440,6 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
     vr.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), default="smcwndos")
     vr.add_argument("--gains", help="controller.toml (default: the documented gains)")
     vr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    vr.add_argument("--lockstep", action="store_true",
+                    help="both programs and the FMU on one simulated clock in this process: faster than real "
+                         "time and the same trace for the same seed (docs/rig.md)")
     vr.set_defaults(func=_rig_virtual)
 
     dp = sub.add_parser("deploy", help="bundle, copy, install, restart and verify the controller on the rig's Pis")

@@ -39,7 +39,7 @@ import math
 import time
 from collections import Counter
 
-__all__ = ["ADS1115", "MCP4725", "TCA9548A", "EmulatedBus", "VirtualClock"]
+__all__ = ["ADS1115", "MCP4725", "TCA9548A", "EmulatedBus", "RigDevices", "VirtualClock"]
 
 _ADS_SPS = (8, 16, 32, 64, 128, 250, 475, 860)
 _ADS_FS = (6.144, 4.096, 2.048, 1.024, 0.512, 0.256, 0.256, 0.256)
@@ -304,3 +304,38 @@ class EmulatedBus:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+class RigDevices:
+    """The rig's analog side around an :class:`EmulatedBus`, built from a rig.toml calibration.
+
+    The DAC volts become regulator commands (DAC volts x op-amp gain -> regulator volts -> psi,
+    :meth:`dac_psi`), and the chamber pressures set with :meth:`set_chamber_pressures` become the
+    ADS1115's monitor volts.  Both virtual rigs (real time and lockstep) put the FMU on this.
+    """
+
+    def __init__(self, calibration, clock=None):
+        cal = self.cal = calibration
+        self._ain_to_chamber = {a: i for i, a in enumerate(cal.adc_inputs)}
+        self._p = [1.0, 1.0, 1.0]          # chamber pressures seen by the monitors [psi]
+        self.bus = EmulatedBus(mux_address=cal.mux_address, dac_address=cal.dac_address,
+                               adc_address=cal.adc_address, dac_channels=cal.dac_channels,
+                               adc_channel=cal.adc_mux_channel, dac_vref_v=cal.dac_vref_v, analog=self._analog,
+                               clock=clock)
+
+    def set_chamber_pressures(self, p_psi) -> None:
+        self._p[:] = p_psi
+
+    def _analog(self, ain: int) -> float:
+        i = self._ain_to_chamber.get(ain)
+        if i is None:
+            return 0.0
+        return self._p[i] / self.cal.monitor_psi_per_volt + self.cal.monitor_offset_v
+
+    def dac_psi(self) -> tuple[float, float, float]:
+        """The three regulator commands [psi] the DACs ask for now."""
+        c = self.cal
+        return tuple((v * c.opamp_gain - c.reg_offset_v) / c.reg_volts_per_psi for v in self.bus.dac_volts)
+
+    def dacs_at_code(self, code: int) -> bool:
+        return all(d.code == code for d in self.bus.dacs.values())

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from softseg.design.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant_parameters
+from softseg.design.i2c_emulator import RigDevices
 from softseg.design.metrics import compute_metrics
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
@@ -55,7 +56,7 @@ from softseg.realtime.lowlevel import run_low
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import read_telemetry
 
-__all__ = ["VirtualRig", "run_virtual_rig", "rig_toml_text"]
+__all__ = ["VirtualRig", "run_virtual_rig", "rig_result", "rig_toml_text"]
 
 _VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
@@ -119,17 +120,10 @@ class VirtualRig:
     """FMU + emulated bus + NatNet server; :meth:`start` and :meth:`stop` the threads."""
 
     def __init__(self, scenario: Scenario, config, sim: CoSimulation, nominal: Parameters | None = None):
-        from softseg.design.i2c_emulator import EmulatedBus
-
         self.sc, self.cfg, self.sim = scenario, config, sim
         self.plant = plant_parameters(nominal or Parameters(), scenario)
-        cal = config.calibration
-        self.cal = cal
-        self._ain_to_chamber = {a: i for i, a in enumerate(cal.adc_inputs)}
-        self.bus = EmulatedBus(mux_address=cal.mux_address, dac_address=cal.dac_address,
-                               adc_address=cal.adc_address, dac_channels=cal.dac_channels,
-                               adc_channel=cal.adc_mux_channel, dac_vref_v=cal.dac_vref_v, analog=self._analog)
-        self._p = [1.0, 1.0, 1.0]          # chamber pressures seen by the monitors
+        self.devices = RigDevices(config.calibration)
+        self.bus = self.devices.bus
         self.rows: list[tuple] = []        # (t, theta, p1..3, in_contact, tau_ext, present, pcmd1..3) at frames
         self.started = threading.Event()   # the FMU clock runs
         self.connected = threading.Event()
@@ -181,17 +175,6 @@ class VirtualRig:
                     sock.sendto(reply, addr)
                 except OSError:
                     pass
-
-    # ---- the analog side ----------------------------------------------------------------------
-    def _analog(self, ain: int) -> float:
-        i = self._ain_to_chamber.get(ain)
-        if i is None:
-            return 0.0
-        return self._p[i] / self.cal.monitor_psi_per_volt + self.cal.monitor_offset_v
-
-    def dac_psi(self) -> tuple[float, float, float]:
-        c = self.cal
-        return tuple((v * c.opamp_gain - c.reg_offset_v) / c.reg_volts_per_psi for v in self.bus.dac_volts)
 
     # ---- threads ---------------------------------------------------------------------------------
     def start(self):
@@ -269,8 +252,8 @@ class VirtualRig:
             if get(c, rvr, len(_READ), rval) != 0:
                 raise SoftsegError("fmi2GetReal failed in the virtual rig")
             v = list(rval)
-            self._p[:] = v[2:5]
-            p_cmd = self.dac_psi()
+            self.devices.set_chamber_pressures(v[2:5])
+            p_cmd = self.devices.dac_psi()
             present = 1.0 if t < remove_at else 0.0
             if k % FRAME_EVERY == 0:
                 self.rows.append((t, v[0], v[2], v[3], v[4], v[8], v[9], present, *p_cmd))
@@ -419,7 +402,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     """Run the virtual rig with the unchanged high level and low level as separate processes.
 
     ``low_process=False`` runs the low level in a thread of this process on the emulated bus instead
-    (no bus round trips over loopback).  ``faults`` (tests): {"kill_high_at_s": t, "mocap_dropout":
+    (no bus round trips over loopback).  ``faults`` (tests): {"kill_high_at_s": t, "kill_high_signal":
+    "SIGKILL" (default) or "SIGTERM", "mocap_dropout":
     (t0, t1), "command_loss": fraction, "inject_every": n, "seed": s, "natnet_junk": [packets],
     "natnet_junk_window": (t0, t1), "i2c_bursts": [(t, n_failures)], "kill_low_at_s": t}: ``natnet_junk``
     datagrams are sent, evenly over the window (FMU time, default (1, duration - 1)), to the high level's
@@ -511,7 +495,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         if "kill_low_at_s" in faults and low_process:
             info.update(_kill_low(rig, procs["low"], faults["kill_low_at_s"]))
         if "kill_high_at_s" in faults:
-            info.update(_kill_high_and_measure(rig, proc, cfg, faults["kill_high_at_s"], low_stats))
+            info.update(_kill_high_and_measure(rig, proc, cfg, faults["kill_high_at_s"],
+                                               faults.get("kill_high_signal", "SIGKILL")))
         try:
             stdout, stderr = proc.communicate(timeout=dur + 30.0)
         except subprocess.TimeoutExpired:
@@ -552,15 +537,23 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     if low_err:
         raise SoftsegError(f"the low level failed: {low_err[0]}")
     safe_code = cfg.calibration.dac_code(min(cfg.safety.p_safe_psi, cfg.safety.p_max_psi))
-    info["dacs_at_safe_at_exit"] = all(d.code == safe_code for d in rig.bus.dacs.values())
-    trace = build_trace(rig.rows, out / "high.csv")
+    info["dacs_at_safe_at_exit"] = rig.devices.dacs_at_code(safe_code)
+    extra = {"virtual_rig": True, "low_level": "process" if low_process else "thread", "fmu_overruns": rig.overruns,
+             "frames_sent": rig.frames_sent, "bus_requests": rig.bus_requests}
+    return rig_result(sc, controller, dur, rig.rows, out, rig.plant, sim, low_stats, high_stats, faults, info, extra)
+
+
+def rig_result(sc: Scenario, controller: str, duration_s: float, plant_rows, out: Path, plant: Parameters, sim,
+               low_stats: dict, high_stats: dict, faults: dict, info: dict, provenance_extra: dict) -> dict:
+    """``trace.csv`` and ``metrics.json`` of a virtual-rig run (real time or lockstep) and its result dict."""
+    trace = build_trace(plant_rows, out / "high.csv")
     trace["theta_ref_deg"] = np.asarray(sc.reference.at(trace["t_s"])[0], dtype=float)
-    metrics = compute_metrics(trace, sc, rig.plant.p_max_psi)
-    provenance = {"controller": controller, "scenario": scenario_to_dict(sc), "virtual_rig": True,
-                  "low_level": "process" if low_process else "thread", "duration_s": dur,
-                  "fmu": str(sim.fmu_path), "fmu_overruns": rig.overruns, "frames_sent": rig.frames_sent,
-                  "bus_requests": rig.bus_requests, "low_level_stats": low_stats, "high_level_stats": high_stats,
-                  "faults": {**{k: _jsonable_fault(k, v) for k, v in faults.items()}, **info}}
+    metrics = compute_metrics(trace, sc, plant.p_max_psi)
+    provenance = {"controller": controller, "scenario": scenario_to_dict(sc), "duration_s": duration_s,
+                  "fmu": str(sim.fmu_path), **provenance_extra, "low_level_stats": low_stats,
+                  "high_level_stats": high_stats,
+                  "faults": {**{k: _jsonable_fault(k, v) for k, v in faults.items()},
+                             **{k: v for k, v in info.items() if k != "link_delivered"}}}
     res = CosimResult(controller, sc, trace, metrics, provenance)
     res.trace = {c: trace[c] for c in TRACE_COLUMNS}
     trace_path, metrics_path = res.write(out)
@@ -640,13 +633,13 @@ def _kill_low(rig: VirtualRig, proc, t_kill: float) -> dict:
             "low_returncode": proc.returncode}
 
 
-def _kill_high_and_measure(rig: VirtualRig, proc, cfg, t_kill: float, low_stats) -> dict:
-    """SIGKILL the high level at FMU time ``t_kill``; time until all three DACs are at p_safe (polled at 1 kHz)."""
+def _kill_high_and_measure(rig: VirtualRig, proc, cfg, t_kill: float, signal_name: str = "SIGKILL") -> dict:
+    """Signal the high level at FMU time ``t_kill``; time until all three DACs are at p_safe (polled at 1 kHz)."""
     target = cfg.calibration.dac_code(min(cfg.safety.p_safe_psi, cfg.safety.p_max_psi))
     t_end = time.monotonic() + t_kill + 10.0
     while rig.t < t_kill and time.monotonic() < t_end and not rig.finished.is_set():
         time.sleep(0.002)
-    proc.kill()
+    proc.send_signal(getattr(signal, signal_name))
     t_k = time.perf_counter()
     t_safe = None
     limit = t_k + 2.0
@@ -655,5 +648,5 @@ def _kill_high_and_measure(rig: VirtualRig, proc, cfg, t_kill: float, low_stats)
             t_safe = time.perf_counter()
             break
         time.sleep(0.0005)
-    return {"killed_at_s": rig.t, "safe_after_ms": None if t_safe is None else (t_safe - t_k) * 1e3,
-            "watchdog_ms": cfg.safety.watchdog_ms}
+    return {"killed_at_s": rig.t, "kill_signal": signal_name,
+            "safe_after_ms": None if t_safe is None else (t_safe - t_k) * 1e3, "watchdog_ms": cfg.safety.watchdog_ms}

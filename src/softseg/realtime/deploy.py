@@ -405,7 +405,7 @@ def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None =
         The status file (:mod:`softseg.realtime.status`).
     cfg : RigConfig
         Its ``[deploy]`` thresholds: ``min_rate_fraction``, ``max_jitter_ms``, ``max_overruns`` (low),
-        ``max_frame_to_send_ms`` (high).
+        ``max_frame_to_send_ms``, ``max_safe_commands`` (high).
     bundle_id, controller_sha256, params_sha256 : str, optional
         What must be reported (``params_sha256``: the high level's nominal plant file, or "defaults").
     """
@@ -439,16 +439,19 @@ def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None =
                             f"(at most {d.max_jitter_ms * 1e3:.0f} us)")
     else:
         counts = first.get("counts", {})
-        for key, what in (("nonfinite", "non-finite or failing controller outputs"),
-                          ("safe", "safe commands (no valid command for mocap_timeout_ms)")):
-            if counts.get(key, 0):
-                problems.append(f"{counts[key]} {what} in the first {first['n']} frames")
+        if counts.get("nonfinite", 0):
+            problems.append(f"{counts['nonfinite']} non-finite or failing controller outputs in the first "
+                            f"{first['n']} frames")
+        if counts.get("safe", 0) > d.max_safe_commands:
+            problems.append(f"{counts['safe']} safe commands (no valid frame for mocap_timeout_ms) in the first "
+                            f"{first['n']} frames (at most {d.max_safe_commands})")
         if not first["rate_hz"] >= d.min_rate_fraction * rate:
             problems.append(f"frames at {first['rate_hz']:.1f} Hz in the first second (expected {rate:g} Hz)")
         if not first["frame_to_send_us_p99"] <= d.max_frame_to_send_ms * 1e3:
             problems.append(f"frame -> command p99 {first['frame_to_send_us_p99']:.0f} us "
                             f"(at most {d.max_frame_to_send_ms * 1e3:.0f} us)")
-        if status.get("state") not in ("run", "hold"):
+        # late frames put the high level in "safe" for a moment: as tolerated as the safe commands are
+        if status.get("state") not in (("run", "hold", "safe") if d.max_safe_commands else ("run", "hold")):
             problems.append(f"state {status.get('state')}")
     return problems
 

@@ -191,18 +191,23 @@ def _check_key(key: bytes) -> bytes:
 class CommandSender:
     """Sends commands to ``address`` = (host, port).
 
-    ``start_seq`` defaults to ``time.time_ns() // 1000``, so a restarted
+    ``start_seq`` defaults to the clock in microseconds, so a restarted
     sender keeps numbering above what the receiver has already accepted
     (as long as the clock does not step backwards); ``send`` adds one.
+    ``clock`` (the send time, default ``time.time``) and ``sock`` (anything
+    with ``sendto`` and ``close``) are for the lockstep virtual rig, which
+    runs both programs on one simulated clock over an in-memory network.
     """
 
-    def __init__(self, key: bytes, address: tuple[str, int], *, start_seq: int | None = None):
+    def __init__(self, key: bytes, address: tuple[str, int], *, start_seq: int | None = None,
+                 clock=time.time, sock=None):
         self._key = _check_key(key)
         self.address = (address[0], int(address[1]))
-        self._seq = time.time_ns() // 1000 if start_seq is None else int(start_seq)
+        self._clock = clock
+        self._seq = int(clock() * 1e6) if start_seq is None else int(start_seq)
         if not 0 <= self._seq < _UINT64_MAX:
             raise LinkError(f"start_seq {start_seq} is outside the uint64 range")
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock = sock if sock is not None else socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     @property
     def seq(self) -> int:
@@ -224,7 +229,7 @@ class CommandSender:
         if self._seq >= _UINT64_MAX:
             raise LinkError("sequence number exhausted")
         self._seq += 1
-        self._sock.sendto(pack_command(self._key, self._seq, time.time(), p, flags), self.address)
+        self._sock.sendto(pack_command(self._key, self._seq, self._clock(), p, flags), self.address)
         return self._seq
 
     def close(self) -> None:
@@ -257,6 +262,11 @@ class CommandReceiver:
         as ``future``.
     max_drain
         At most this many datagrams are read per :meth:`poll` (bounded work).
+    clock, sock
+        The receiver's ``time.time`` and, instead of a bound UDP socket, an
+        object whose ``recv`` raises BlockingIOError when nothing is waiting
+        (the lockstep virtual rig's simulated clock and in-memory network;
+        :meth:`poll` then never waits).
 
     Every datagram read lands in exactly one of :data:`COUNTERS` other than
     ``superseded``, which counts the accepted ones replaced by a newer one in
@@ -264,7 +274,7 @@ class CommandReceiver:
     """
 
     def __init__(self, key: bytes, bind: tuple[str, int], max_age_s: float, *, future_tolerance_s: float = 0.05,
-                 max_drain: int = 256):
+                 max_drain: int = 256, clock=time.time, sock=None):
         self._key = _check_key(key)
         if not (max_age_s > 0 and math.isfinite(max_age_s)):
             raise ValueError(f"max_age_s must be positive, got {max_age_s}")
@@ -274,6 +284,11 @@ class CommandReceiver:
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self._last_seq = -1
         self._latest: Command | None = None
+        self._clock = clock
+        self._selectable = sock is None
+        if sock is not None:
+            self._sock = sock
+            return
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((bind[0], int(bind[1])))
@@ -323,7 +338,7 @@ class CommandReceiver:
         Returns the number of commands accepted in this call; the newest of
         them is kept (:meth:`latest`).
         """
-        if timeout_s > 0:
+        if timeout_s > 0 and self._selectable:
             r, _, _ = select.select([self._sock], [], [], timeout_s)
             if not r:
                 return 0
@@ -335,7 +350,7 @@ class CommandReceiver:
                 break
             except ConnectionRefusedError:  # ICMP from an earlier send on some stacks; nothing to read
                 continue
-            res = self._check(data, time.time())
+            res = self._check(data, self._clock())
             if isinstance(res, str):
                 self.counters[res] += 1
                 continue
@@ -355,7 +370,7 @@ class CommandReceiver:
         """
         if self._latest is None:
             return None
-        return self._latest, time.time() - self._latest.send_time
+        return self._latest, self._clock() - self._latest.send_time
 
     def close(self) -> None:
         self._sock.close()

@@ -141,6 +141,12 @@ class LowLevel:
             self.tel.log((now - self.t0, *meas, math.nan, *out, *target, state, self.last_seq,
                           age * 1e3, (time.perf_counter() - t_exec0) * 1e6))
 
+    def on_i2c_fault(self, fault: I2CFault) -> None:
+        """A transaction still failing after its retries: latch ``fault_i2c``; the caller stops the loop."""
+        self.state = self.latched = "fault_i2c"
+        self.counts["fault_i2c"] += 1
+        self.stopped_by = "i2c_fault"
+
     def safe_output(self, power_down: bool = False) -> None:
         """Write the safe output; bounded retries of the whole write (an error burst may still be on)."""
         self.out = [self.p_safe] * 3
@@ -151,7 +157,7 @@ class LowLevel:
                 return
             except I2CFault as e:
                 last = e
-                time.sleep(0.002)
+                getattr(self.io, "sleep", time.sleep)(0.002)
         if last is not None:
             raise last
 
@@ -253,9 +259,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
             stats = loop.run(low.step, n_periods, stop=stop)
         except I2CFault as e:
             fault = e
-            low.state = low.latched = "fault_i2c"
-            low.counts["fault_i2c"] += 1
-            low.stopped_by = "i2c_fault"
+            low.on_i2c_fault(e)
             stats = loop.stats()
             log(f"softseg rig low: {e}; going to the safe output and stopping")
     finally:

@@ -66,7 +66,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                "sudo": ("bool", None, True), "wheelhouse": ("path", None, ""),
                "keep_releases": ("int", (2, 100), 3), "verify_timeout_s": ("float", ">0", 30.0),
                "min_rate_fraction": ("float", (0.0, 1.0), 0.9), "max_jitter_ms": ("float", ">0", 1.0),
-               "max_overruns": ("int", ">=0", 1), "max_frame_to_send_ms": ("float", ">0", 4.0)},
+               "max_overruns": ("int", ">=0", 1), "max_frame_to_send_ms": ("float", ">0", 4.0),
+               "max_safe_commands": ("int", ">=0", 0)},
 }
 SERVICE_MANAGERS = ("systemd", "supervisor")
 _TOP = {"name": ("str", None, "rig")}
