@@ -12,6 +12,8 @@
   whose commands go over the link to ``run_low`` (a thread, emulated bus): from ``sendto`` of a frame to
   the first DAC write of the command computed from it, median and p99 [ms].  The low level samples the
   link once a period, so this includes up to one 8.33 ms period of waiting (about 4 ms on average).
+* virtual rig -- ``softseg rig low`` and ``softseg rig high`` as processes against the FMU, the high level
+  SIGKILLed near the end: DACs at p_safe after the kill (target <= 50 ms), watchdog periods, overruns.
 
     python benchmarks/rig.py [--seconds 60] [--json PATH]
 """
@@ -207,6 +209,41 @@ def bench_latency(seconds):
     return {"samples": len(lat), "median_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99), "max_ms": max(lat or [math.nan])}
 
 
+def bench_virtual_rig_processes(seconds):
+    """The real programs as processes on the virtual rig: the timing the tests no longer assert.
+
+    The high level is SIGKILLed at ``seconds - 1.5``: the time until the three DACs are at p_safe (target
+    <= 50 ms: the 25 ms watchdog plus the safe slew and one period), the low level's watchdog periods and
+    deadline misses, and the share of the 120 Hz frames the high level handled (target >= 98 %).
+    """
+    from softseg.design.cosim import CoSimulation
+    from softseg.design.scenario import load_scenario
+    from softseg.design.virtual_rig import run_virtual_rig
+    from softseg.realtime.telemetry import read_telemetry
+
+    sc = load_scenario("object")
+    dur = max(4.0, float(seconds))
+    with tempfile.TemporaryDirectory() as d:
+        sim = CoSimulation()
+        try:
+            res = run_virtual_rig(sc, duration_s=dur, out_dir=Path(d) / "rig", sim=sim,
+                                  faults={"kill_high_at_s": dur - 1.5})
+        finally:
+            sim.close()
+        header, rows, _ = read_telemetry(Path(d) / "rig" / "high.csv")   # the killed program printed no summary
+        i_frame = header.index("frame")
+        frames = sum(1 for r in rows if int(r[i_frame]) >= 0)
+    low, f = res["low"], res["faults"]
+    killed_at = f.get("killed_at_s") or dur
+    return {"seconds": dur, "safe_after_kill_ms": f.get("safe_after_ms"), "target_ms": 50.0,
+            "safe_after_kill": "PASS" if (f.get("safe_after_ms") or math.inf) <= 50.0 else "MISS",
+            "low_watchdog_periods": low.get("states", {}).get("watchdog"), "low_periods": low.get("periods"),
+            "low_overruns": low.get("overruns"), "low_skipped_periods": low.get("skipped_periods"),
+            "low_jitter_us_p99": low.get("jitter_us_p99"),
+            "frames_handled_fraction": frames / (killed_at * 120.0 + 1),
+            "fmu_overruns": res["result"].provenance.get("fmu_overruns")}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each loop measurement (default 60)")
@@ -220,6 +257,8 @@ def main(argv=None):
     print("high level work at 120 Hz:", json.dumps(res["high_level_120hz"]))
     res["frame_to_dac"] = bench_latency(min(a.seconds, 20.0))
     print("NatNet frame -> DAC write:", json.dumps(res["frame_to_dac"]))
+    res["virtual_rig_processes"] = bench_virtual_rig_processes(min(a.seconds, 10.0))
+    print("virtual rig, programs as processes, high level SIGKILLed:", json.dumps(res["virtual_rig_processes"]))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
 

@@ -119,7 +119,7 @@ def test_noise_free_trials_recover_the_truth_within_1_percent(clean3):
     assert result.truth == TRUTH and result.noise_deg == 0.0
 
 
-def test_default_size_with_noise_the_bounds_contain_the_truth_in_under_5_s(noisy9_result):
+def test_default_size_with_noise_the_bounds_contain_the_truth(noisy9_result):
     result, wall = noisy9_result
     assert result.n_trials == 9 and all(tr.duration_s == pytest.approx(60.0) for tr in result.trials)
     for name in ("k", "d", "alpha"):
@@ -131,8 +131,7 @@ def test_default_size_with_noise_the_bounds_contain_the_truth_in_under_5_s(noisy
         assert delta == pytest.approx(np.abs(col - col.mean()).max(), rel=1e-12)
     # 0.03 deg noise on a bend of some 10 deg: NRMSE well below 5 %
     assert np.all(result.nrmse < 0.05)
-    assert wall < 5.0, f"identification of 9 x 60 s took {wall:.2f} s"
-    print(f"\nidentify 9 x 60 s: {wall:.2f} s")
+    print(f"\nidentify 9 x 60 s: {wall:.2f} s (the target is in benchmarks/identify_design.py)")
 
 
 def test_the_estimate_does_not_depend_on_the_start(noisy9):

@@ -344,9 +344,7 @@ def test_loopback_unicast():
 
 def test_receive_timeout_returns_none():
     with NatNetClient("127.0.0.1", local_address="127.0.0.1", command_port=9, data_port=0, version=(3, 0)) as c:
-        t = time.monotonic()
-        assert c.receive(timeout_s=0.05) is None
-        assert time.monotonic() - t < 1.0 and c.malformed == 0
+        assert c.receive(timeout_s=0.05) is None and c.malformed == 0
 
 
 # ------------------------------------------------------------------ natnet (PyPI) comparison

@@ -239,7 +239,7 @@ def _run_low_thread(cfg, bus, **kw):
 def test_i2c_fault_burst_goes_safe_and_stops():
     from softseg.design.i2c_emulator import EmulatedBus
 
-    cfg = _cfg()
+    cfg = _cfg(safety={"watchdog_ms": 1000.0})   # the sender's thread may be late: no watchdog in this test
     bus = EmulatedBus(dac_vref_v=cfg.calibration.dac_vref_v)
     bus.fault_at = {40, 41}             # a short burst: absorbed by the retries
     th, out, tx, stop = _run_low_thread(cfg, bus, n_periods=600)
@@ -382,34 +382,51 @@ def test_high_level_holds_then_goes_safe_after_mocap_timeout():
     assert hl.on_frame(_frame(200, 2.0), clk.t) and tx.sent[-1][2] == 0 and hl.state == "run"
 
 
-class FakeClient:
-    """Frames at 120 Hz for ``n`` frames, then silence."""
+class SimClock(Clock):
+    """A monotonic clock that only the fake client moves (``ns`` for the loop's timing)."""
 
-    def __init__(self, n):
-        self.n, self.k, self.t0 = n, 0, time.monotonic()
+    def ns(self):
+        return round(self.t * 1e9)
+
+
+class FakeClient:
+    """Frames at 120 Hz for ``n`` frames, then silence; on the real clock, or moving ``sim`` (no sleeping)."""
+
+    def __init__(self, n, sim: SimClock | None = None):
+        self.sim = sim
+        self.n, self.k, self.t0 = n, 0, (sim.t if sim else time.monotonic())
         self.frames = self.malformed = 0
 
     def receive(self, timeout_s=0.1):
         due = self.t0 + self.k / 120
         if self.k >= self.n:
-            time.sleep(timeout_s)
+            if self.sim:
+                self.sim.t += timeout_s
+            else:
+                time.sleep(timeout_s)
             return None
-        time.sleep(max(0.0, due - time.monotonic()))
+        if self.sim:
+            self.sim.t = max(self.sim.t, due)
+        else:
+            time.sleep(max(0.0, due - time.monotonic()))
         self.k += 1
         return _frame(self.k, self.k / 120)
 
 
 def test_run_high_goes_safe_without_frames_and_ends():
     cfg = _cfg(safety={"mocap_timeout_ms": 100.0})
-    tx = FakeSender(time.monotonic)
-    st = run_high(cfg, client=FakeClient(36), sender=tx, duration_s=0.8, telemetry_path="", realtime=False,
-                  log=lambda m: None)
-    assert st["counts"]["frames"] == 36 and st["final_state"] == "safe"
-    t_last_run = max(t for t, p, f in tx.sent if f == 0)
-    first_safe = min(t for t, p, f in tx.sent if f & FLAG_SAFE)
-    assert first_safe > t_last_run
+    sim = SimClock()
+    tx = FakeSender(sim)
+    st = run_high(cfg, client=FakeClient(36, sim), sender=tx, duration_s=0.8, telemetry_path="", realtime=False,
+                  log=lambda m: None, clock=sim, clock_ns=sim.ns)
+    assert st["counts"]["frames"] == 36 and st["final_state"] == "safe" and st["stopped_by"] == "duration"
     run_sends = [t for t, p, f in tx.sent if f == 0]
-    assert len(run_sends) >= 36
+    t_last_frame = run_sends[35]                          # one command per frame, then holds
+    assert len(run_sends) > 36 and all(t - t_last_frame <= 0.1 + 1e-9 for t in run_sends[36:])
+    first_safe = min(t for t, p, f in tx.sent if f & FLAG_SAFE)
+    # hold for mocap_timeout_ms (re-sent at the frame rate), then FLAG_SAFE at the next send (wait: 1/240 s)
+    assert 0.1 < first_safe - t_last_frame <= 0.1 + 1 / 120 + 1 / 240 + 1e-9
+    assert all(f & FLAG_SAFE for t, p, f in tx.sent if t >= first_safe)
 
 
 def test_high_and_low_on_loopback(tmp_path):
@@ -532,13 +549,16 @@ def test_high_status_file_first_second_matches_the_frames_sent(tmp_path):
 
     cfg = _cfg()
     path = tmp_path / "state" / "high.json"
-    run_high(cfg, client=FakeClient(240), sender=FakeSender(time.monotonic), duration_s=1.9, telemetry_path="",
-             realtime=False, log=lambda m: None, status_path=path)
+    sim = SimClock()
+    run_high(cfg, client=FakeClient(240, sim), sender=FakeSender(sim), duration_s=1.9, telemetry_path="",
+             realtime=False, log=lambda m: None, status_path=path, clock=sim, clock_ns=sim.ns)
     st = read_status(path)
     fs = st["first_second"]
     assert fs["n"] == 120 and fs["counts"]["frames"] == 120 and fs["counts"]["nonfinite"] == 0
-    assert fs["rate_hz"] == pytest.approx(120.0, rel=0.05)
-    assert 0 < fs["frame_to_send_us_p50"] <= fs["frame_to_send_us_p99"] <= fs["frame_to_send_us_max"] < 500_000
+    # exact but for the clock's 1 ns resolution
+    assert fs["rate_hz"] == pytest.approx(120.0, rel=1e-6) and fs["gap_us_max"] == pytest.approx(1e6 / 120, rel=1e-6)
+    # the simulated clock does not move while a frame is handled
+    assert fs["frame_to_send_us_p50"] == fs["frame_to_send_us_p99"] == fs["frame_to_send_us_max"] == 0.0
     assert st["running"] is False and st["stopped_by"] == "duration" and st["program"] == "high"
     from softseg.realtime.gains import Gains, gains_hash
     assert st["controller_sha256"] == gains_hash(Gains()) and st["bundle"] is None
@@ -572,4 +592,4 @@ def test_low_status_file_counts_overruns_as_the_loop_does(tmp_path):
     assert st["first_second"]["n"] == round(cfg.low.rate_hz)
     assert st["periods"] == out["periods"] and st["overruns"] == out["overruns"]
     assert st["running"] is False and st["stopped_by"] == "stop" and st["safe_written"] is True
-    assert st["link"]["accepted"] == out["link"]["accepted"] > 100 and st["state"] == "run"
+    assert st["link"]["accepted"] == out["link"]["accepted"] > 100 and st["state"] == out["final_state"]

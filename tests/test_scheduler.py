@@ -1,7 +1,7 @@
 """softseg.realtime.scheduler: fixed-rate loop and best-effort real-time set-up.
 
-Timing is measured, printed (``pytest -s``) and only loosely asserted: the
-test machine is shared.
+What overruns and what is skipped is tested on a simulated clock (exact); on the real clock only the
+relations between the counters are asserted, never the timing (``benchmarks/rig.py`` has the figures).
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ import json
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 
@@ -33,16 +32,31 @@ def test_fixed_rate_counts_and_jitter(rate_hz, n):
     # absolute deadlines: the run takes n periods, not n periods plus the accumulated jitter
 
 
+class SimNs:
+    """A simulated monotonic clock [ns]: every read takes 1 µs, ``sleep`` (and a slow ``fn``) moves it on."""
+
+    def __init__(self):
+        self.t = 10**12
+
+    def __call__(self) -> int:
+        self.t += 1000
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += max(0, round(s * 1e9))
+
+
 def test_overrun_skips_instead_of_bursting():
     rate = 500.0
     period_ns = round(1e9 / rate)
     slow_k = 10
+    clk = SimNs()
 
     def fn(k):
         if k == slow_k:
-            time.sleep(3.5 / rate)  # spans the next three deadlines
+            clk.sleep(3.5 / rate)  # spans the next three deadlines
 
-    loop = FixedRateLoop(rate)
+    loop = FixedRateLoop(rate, clock_ns=clk, sleep=clk.sleep)
     st = loop.run(fn, n_periods=30, record=True)
     starts, deadlines = loop.starts_ns, loop.deadlines_ns
     i = next(i for i, d in enumerate(deadlines) if (d - deadlines[0]) // period_ns == slow_k)
@@ -50,9 +64,29 @@ def test_overrun_skips_instead_of_bursting():
     # the next period starts on a deadline after the slow call ended, not immediately on a passed one
     assert deadlines[i + 1] >= slow_end
     assert deadlines[i + 1] - deadlines[i] == 4 * period_ns
-    # every deadline is on the original grid
+    # every deadline is on the original grid, and only the slow call overran
     assert all((d - deadlines[0]) % period_ns == 0 for d in deadlines)
-    assert st["overruns"] >= 1 and st["skipped_periods"] >= 3 and st["periods"] == 30
+    assert st["overruns"] == 1 and st["skipped_periods"] == 3 and st["periods"] == 30
+    assert all(0 <= s - d <= 5_000 for s, d in zip(starts, deadlines))    # a few clock reads late at most
+
+
+@pytest.mark.parametrize("exec_periods, overruns, skipped", [(0.5, 0, 0), (1.0, 10, 10), (2.5, 10, 20)])
+def test_overruns_and_skipped_periods_by_hand(exec_periods, overruns, skipped):
+    """Every call takes ``exec_periods`` = x periods: by hand, it misses floor(x) deadlines (a whole x too: the
+    µs of the clock reads put its end just past a deadline), one overrun per call when x >= 1."""
+    rate, n = 120.0, 10
+    clk = SimNs()
+    loop = FixedRateLoop(rate, clock_ns=clk, sleep=clk.sleep)
+    calls = []
+
+    def fn(k):
+        calls.append(k)
+        clk.sleep(exec_periods / rate)
+
+    st = loop.run(fn, n_periods=n)
+    assert (st["overruns"], st["skipped_periods"]) == (overruns, skipped)
+    step = 1 + skipped // n
+    assert calls == list(range(0, n * step, step))
 
 
 def test_gc_frozen_and_disabled_inside_restored_after():

@@ -358,9 +358,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
         argv += ["--params", str(params)]
         word = "k - delta_k"
     before = out.read_bytes() if out.exists() else None
-    t0 = time.perf_counter()
     assert main(argv) == 2
-    assert time.perf_counter() - t0 < 10.0
     err = capsys.readouterr().err
     assert err.startswith("softseg: error: ") and err.count("\n") == 1, err
     assert word in err, err

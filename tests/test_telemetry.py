@@ -42,17 +42,6 @@ def test_rows_written_and_readable(tmp_path):
         TelemetryWriter(p)
 
 
-def test_log_is_cheap(tmp_path):
-    with TelemetryWriter(tmp_path / "t.csv") as w:
-        row = (0.0, 1.0, 2.0, 3.0, 0.1)
-        t0 = time.perf_counter()
-        for _ in range(2000):
-            w.log(row)
-        per_call_us = (time.perf_counter() - t0) / 2000 * 1e6
-    print(f"\nlog(): {per_call_us:.1f} us per call")
-    assert per_call_us < 200  # a queue put; generous for a shared machine
-
-
 def test_truncated_last_line_is_ignored_and_recovered(tmp_path):
     p = tmp_path / "t.csv"
     with TelemetryWriter(p) as w:
@@ -67,47 +56,45 @@ def test_truncated_last_line_is_ignored_and_recovered(tmp_path):
     assert recover(p) == 0 and read_telemetry(p)[2] is False
 
 
-CHILD = textwrap.dedent("""
-    import sys, time
+BATCH, BATCHES = 20, 10
+CHILD = textwrap.dedent(f"""
+    import os, signal, sys, time
     from softseg.realtime.telemetry import TelemetryWriter
-    w = TelemetryWriter(sys.argv[1], extra_columns=("i", "wall_s"))
-    t0 = time.monotonic()
+    w = TelemetryWriter(sys.argv[1], extra_columns=("i",), flush_interval_s=0.05, fsync_interval_s=1.0)
+    guard = time.monotonic() + 60.0          # against a hang only; nothing below depends on timing
     i = 0
-    while time.monotonic() - t0 < 20.0:  # bounded even if nobody kills it
-        now = time.monotonic()
-        w.log((now - t0, 1.0, 2.0, 3.0, 0.1, i, time.time()))
+    for b in range({BATCHES}):
+        for _ in range({BATCH}):
+            w.log((i * 0.005, 1.0, 2.0, 3.0, 0.1, i))
+            i += 1
+        while w.rows_written < i:            # this batch has been handed to the kernel
+            assert time.monotonic() < guard
+            time.sleep(0.001)
+    for _ in range({BATCH}):                  # the last batch: logged, then the process dies at once
+        w.log((i * 0.005, 1.0, 2.0, 3.0, 0.1, i))
         i += 1
-        time.sleep(max(0.0, t0 + i / 200.0 - time.monotonic()))
+    print(w.rows_written, i, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
 """)
 
 
-def test_sigkill_keeps_rows_up_to_one_second_before(tmp_path):
+def test_sigkill_loses_at_most_the_rows_of_the_last_flush(tmp_path):
+    """Durability counted in rows: everything the writer handed to the kernel survives a SIGKILL, as a
+    contiguous prefix without a partial row; what is lost is at most the rows logged since the last flush."""
     p = tmp_path / "killed.csv"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(p)], env=env)
-    try:
-        t_end = time.monotonic() + 15.0
-        while not (p.exists() and p.stat().st_size > 0):  # header written: logging starts now
-            assert time.monotonic() < t_end and proc.poll() is None, "child did not start"
-            time.sleep(0.01)
-        time.sleep(1.5)
-        t_kill = time.time()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
+    r = subprocess.run([sys.executable, "-c", CHILD, str(p)], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == -signal.SIGKILL, r.stderr
+    written_before, logged = map(int, r.stdout.split())
     header, rows, truncated = read_telemetry(p)
-    assert header == list(COLUMNS) + ["i", "wall_s"]
-    idx = [int(r[5]) for r in rows]
-    assert idx == list(range(len(idx)))  # no gap, no partial row in the middle
-    assert all(len(r) == len(header) for r in rows)
-    last_wall = float(rows[-1][6])
-    print(f"\nSIGKILL: {len(rows)} rows, last logged {t_kill - last_wall:.3f} s before the kill, "
-          f"truncated last line: {truncated}")
-    assert last_wall >= t_kill - 1.0
-    assert len(rows) >= 100  # ~1.5 s at 200 Hz, less the last flush interval
+    assert header == list(COLUMNS) + ["i"]
+    assert all(len(row) == len(header) for row in rows)                 # a cut-off last line is not a row
+    idx = [int(row[5]) for row in rows]
+    assert idx == list(range(len(idx)))                                 # contiguous: no gap, no duplicate
+    print(f"\nSIGKILL: {logged} rows logged, {written_before} handed to the kernel before the last batch, "
+          f"{len(rows)} in the file (truncated last line: {truncated})")
+    assert BATCH * BATCHES <= written_before <= len(rows) <= logged
+    assert logged - len(rows) <= BATCH
 
 
 def test_periodic_flush_and_fsync_while_running(tmp_path):
@@ -115,10 +102,11 @@ def test_periodic_flush_and_fsync_while_running(tmp_path):
     with TelemetryWriter(p, flush_interval_s=0.05, fsync_interval_s=0.2) as w:
         for i in range(60):
             w.log((i * 0.01, 1.0, 2.0, 3.0, 0.1))
+        guard = time.monotonic() + 60.0     # against a hang only: the writer flushes and syncs on its own
+        while not (w.rows_written == 60 and w.fsyncs >= 1) and time.monotonic() < guard:
             time.sleep(0.01)
-        time.sleep(0.1)
         during = w.stats()
         on_disk = len(read_telemetry(p)[1])
-    assert during["fsyncs"] >= 2 and during["flushes"] >= 4 and on_disk == 60
+    assert during["rows_written"] == on_disk == 60 and during["flushes"] >= 1 and during["fsyncs"] >= 1
     with pytest.raises(ValueError):
         TelemetryWriter(tmp_path / "u.csv", flush_interval_s=2.0, fsync_interval_s=1.0)

@@ -74,11 +74,11 @@ def _rmse(res, t_max=None):
     return float(np.sqrt(np.mean(e**2)))
 
 
-def _receiver_model(delivered, forged, replays_after):
-    """The receiver's rules applied by hand to the network's log: (accepted, replayed, out_of_order).
+def _receiver_model(delivered):
+    """The receiver's sequence rules applied by hand to the network's log: (accepted, replayed, out_of_order).
 
-    ``delivered`` is [(seq, arrival)] in sending order; forged packets never pass the MAC, and each replay
-    arrives with (right after) the original it copies when ``replays_after`` (no jitter).
+    ``delivered`` is [(seq, arrival)] of the sender's own packets in sending order, read in arrival order
+    (ties in sending order); the forged packets and the injected replays are counted apart by the tests.
     """
     order = sorted(range(len(delivered)), key=lambda i: (delivered[i][1], i))
     last, acc, rep, ooo = -1, 0, 0, 0
@@ -142,10 +142,11 @@ def test_lost_forged_and_replayed_commands_are_counted_exactly(sim, short, tmp_p
     assert n == res["high"]["counts"]["sent"] and 0.06 < proxy["dropped"] / n < 0.14
     assert proxy["forged"] == n // 25 and link["bad_mac"] == proxy["forged"]          # every forgery refused
     assert link["replayed"] == proxy["replayed"] > 20                                  # every replay refused
-    acc, rep, ooo = _receiver_model(delivered, proxy["forged"], True)
+    acc, rep, ooo = _receiver_model(delivered)
     assert (link["accepted"], link["out_of_order"]) == (acc, ooo) == (proxy["forwarded"], 0)
     # every datagram that reached the low level is in exactly one counter
-    assert sum(link[c] for c in COUNTERS if c != "superseded") == proxy["forwarded"] + proxy["forged"] + proxy["replayed"]
+    reached = proxy["forwarded"] + proxy["forged"] + proxy["replayed"]
+    assert sum(link[c] for c in COUNTERS if c != "superseded") == reached
     # no sequence number taken twice: the low level's seq column only grows, and only with the sender's numbers
     seqs = _column(tmp_path / "low.csv", "seq", int)
     assert all(b >= a for a, b in zip(seqs, seqs[1:]))
@@ -162,7 +163,7 @@ def test_reordered_commands_are_refused_as_out_of_order_exactly(sim, short, tmp_
     # up to 20 ms extra delay against 8.3 ms between commands: many arrive after a newer one
     res = run_lockstep_rig(sc, out_dir=tmp_path, sim=sim, faults={"link_jitter_s": 0.020, "seed": 3})
     link, delivered = res["low"]["link"], res["faults"]["link_delivered"]
-    acc, rep, ooo = _receiver_model(delivered, 0, False)
+    acc, rep, ooo = _receiver_model(delivered)
     print(f"reordering: {len(delivered)} delivered, {ooo} out of order by hand; receiver {link}")
     assert ooo > 50 and (link["accepted"], link["replayed"], link["out_of_order"]) == (acc, rep, ooo)
     assert link["stale"] == 0          # 20 ms < max_age_ms = 50

@@ -72,10 +72,10 @@ class HighLevel:
     """Per-frame logic (no sockets of its own): ``sender`` has ``send(pressures, flags) -> seq``."""
 
     def __init__(self, config, controller, estimator, sender, reference, *, clock=time.monotonic, telemetry=None,
-                 time_origin: float | None = None):
+                 time_origin: float | None = None, clock_ns=time.perf_counter_ns):
         self.cfg = config
         self.ctrl, self.est, self.tx, self.ref = controller, estimator, sender, reference
-        self.clock, self.tel = clock, telemetry
+        self.clock, self.clock_ns, self.tel = clock, clock_ns, telemetry
         self.body = config.mocap.rigid_body_id
         self.p_max = config.safety.p_max_psi
         self.p_safe = (config.safety.p_safe_psi,) * 3
@@ -130,7 +130,7 @@ class HighLevel:
         if self.state in ("safe", "wait"):
             self.est.reset()
         self.t = t
-        t_step = time.perf_counter_ns()
+        t_step = self.clock_ns()
         theta, theta_dot = self.est.update(*rb.position)
         ref = self.ref(t)
         cmd = None
@@ -154,11 +154,11 @@ class HighLevel:
             self.last_p, self.last_cmd = p, cmd
         self.last_send = now
         if t_arrival_ns is not None:
-            self.frames.record(t_arrival_ns, time.perf_counter_ns() - t_arrival_ns)
+            self.frames.record(t_arrival_ns, self.clock_ns() - t_arrival_ns)
         if self.counts["frames"] == self.n_first:
             self.counts_first = dict(self.counts)
         self._log(now, p, theta, theta_dot, ref[0], cmd, seq, frame.frame_number, rb.position,
-                  (time.perf_counter_ns() - t_step) / 1e3)
+                  (self.clock_ns() - t_step) / 1e3)
         return True
 
     def on_idle(self, now: float) -> None:
@@ -210,14 +210,16 @@ def make_controller_from(config, controller_toml=None):
 def run_high(config, controller_toml=None, stop: threading.Event | None = None, *, reference=None,
              duration_s: float | None = None, key: bytes | None = None, client=None, sender=None,
              telemetry_path=None, time_origin: float | None = None, realtime: bool = True,
-             handle_signals: bool = True, log=print, status_path=None) -> dict:
+             handle_signals: bool = True, log=print, status_path=None, clock=time.monotonic,
+             clock_ns=time.perf_counter_ns) -> dict:
     """Run the high level for ``duration_s`` of controller time (default rig.toml's reference.duration_s).
 
     ``reference`` is a callable ``t -> (theta, theta_dot, theta_ddot)`` [rad] (default: rig.toml's
     trapezoid).  ``client`` (NatNetClient-like, ``receive(timeout_s)``) and ``sender`` may be injected;
     by default a unicast/multicast NatNet client to ``[mocap]`` and a CommandSender to the low level.
     The wall time is bounded too: ``duration_s`` + 10 s.  ``status_path``: the status file
-    (:mod:`softseg.realtime.status`), rewritten every second.
+    (:mod:`softseg.realtime.status`), rewritten every second.  ``clock`` [s] and ``clock_ns`` [ns] are
+    the monotonic clocks of the loop and its timing (tests pass a simulated one with a fake client).
     """
     from softseg.realtime.natnet import NatNetClient
     from softseg.realtime.scheduler import try_realtime
@@ -249,7 +251,8 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
         path.parent.mkdir(parents=True, exist_ok=True)
         tel = TelemetryWriter(path, HIGH_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
                               fsync_interval_s=config.telemetry.fsync_interval_s)
-    hl = HighLevel(config, ctrl, est, sender, reference, telemetry=tel, time_origin=time_origin)
+    hl = HighLevel(config, ctrl, est, sender, reference, telemetry=tel, time_origin=time_origin, clock=clock,
+                   clock_ns=clock_ns)
     reporter = None
     if status_path:
         reporter = _status_reporter(status_path, config, controller_toml, hl).start()
@@ -262,16 +265,16 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
             stop.set()
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, _on_signal)
-    wall_end = time.monotonic() + duration_s + 10.0
+    wall_end = clock() + duration_s + 10.0
     try:
         if own_client and not config.mocap.multicast:
             info = client.connect(timeout_s=config.mocap.connect_timeout_s)
             log(f"softseg rig high: connected to {info.name} NatNet {info.natnet_version[0]}.{info.natnet_version[1]}")
         wait = min(0.5 * hl.period_s, 0.02)
-        while not stop.is_set() and hl.t <= duration_s and time.monotonic() < wall_end:
+        while not stop.is_set() and hl.t <= duration_s and clock() < wall_end:
             frame = client.receive(timeout_s=wait)
-            t_arr = time.perf_counter_ns()
-            now = time.monotonic()
+            t_arr = clock_ns()
+            now = clock()
             if frame is not None:
                 hl.on_frame(frame, now, t_arr)
             else:

@@ -103,15 +103,20 @@ class FixedRateLoop:
     history
         Jitter samples kept for the percentiles (the most recent ones); the
         maximum and the counters cover the whole run.
+    clock_ns, sleep
+        The monotonic clock [ns] and the sleep [s] (tests pass a simulated
+        clock whose sleep advances it, so that what overruns is exact).
     """
 
-    def __init__(self, rate_hz: float, *, spin_s: float = 300e-6, history: int = 65536):
+    def __init__(self, rate_hz: float, *, spin_s: float = 300e-6, history: int = 65536,
+                 clock_ns: Callable[[], int] = time.perf_counter_ns, sleep: Callable[[float], object] = time.sleep):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         self.rate_hz = float(rate_hz)
         self.period_ns = round(1e9 / rate_hz)
         self.spin_ns = max(0, round(spin_s * 1e9))
         self._cap = int(history)
+        self._clock_ns, self._sleep = clock_ns, sleep
         self._stop = threading.Event()
         self._reset()
 
@@ -146,7 +151,7 @@ class FixedRateLoop:
         deadlines = self.deadlines_ns = [] if record else None
         period, spin, cap = self.period_ns, self.spin_ns, self._cap
         jit, exe = self._jit, self._exe
-        clock, sleep = time.perf_counter_ns, time.sleep
+        clock, sleep = self._clock_ns, self._sleep
 
         was_enabled = gc.isenabled()
         was_frozen = gc.get_freeze_count() > 0
