@@ -37,7 +37,17 @@ def _fmu_generate(args) -> int:
         from softseg.plant_fmu import codegen
     except ImportError as exc:
         raise SoftsegError(f"code generation needs sympy: {exc}") from None
-    return codegen.main(["--check"] if args.check else [])
+    if not args.check:
+        return codegen.main([])
+    stale = codegen.stale_files()
+    for line in stale:
+        print(line)
+    if stale:
+        print("softseg fmu generate (from a source checkout) regenerates them", file=sys.stderr)
+        return 1
+    print(f"{len(codegen.OUTPUTS)} generated files up to date (inputs sha256 {codegen.inputs_hash()}, "
+          f"sympy {codegen.sp.__version__})")
+    return 0
 
 
 def _free_response(args) -> int:
