@@ -115,15 +115,17 @@ def test_gc_frozen_and_disabled_inside_restored_after():
 
 
 def test_stops_on_flag():
+    # on the simulated clock: on a busy machine the real one skips deadlines, and k == 4 might never come
+    clk = SimNs()
     ev = threading.Event()
-    loop = FixedRateLoop(1000.0)
+    loop = FixedRateLoop(1000.0, clock_ns=clk, sleep=clk.sleep)
 
     def fn(k):
         if k == 4:
             ev.set()
 
     assert loop.run(fn, stop=ev)["periods"] == 5
-    loop2 = FixedRateLoop(1000.0)
+    loop2 = FixedRateLoop(1000.0, clock_ns=clk, sleep=clk.sleep)
     assert loop2.run(lambda k: k == 2 and loop2.stop(), n_periods=100)["periods"] == 3
 
 
