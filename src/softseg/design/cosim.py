@@ -6,8 +6,9 @@ high-level Pi runs: the motion-capture sample (delayed by the latency, with
 seeded noise), inverse kinematics and the filtered rate
 (:mod:`softseg.realtime.sensing`), the controller and the pressure
 allocation (:mod:`softseg.realtime.controllers`).  The FMU is loaded and
-instantiated once per :class:`CoSimulation` and reset between runs; the
-loop reuses ctypes arrays.
+instantiated once per :class:`CoSimulation` (a
+:class:`~softseg.design.fmu_instance.FmuInstance`) and reset between runs;
+the loop reads and writes through its preallocated ports.
 
 Examples
 --------
@@ -22,22 +23,20 @@ from __future__ import annotations
 
 import collections
 import csv
-import ctypes
 import dataclasses
-import itertools
 import json
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from softseg.design.fmu_instance import FmuInstance
 from softseg.design.metrics import compute_metrics
 from softseg.design.scenario import Scenario, scenario_to_dict
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, variables
+from softseg.plant_fmu import Parameters
 from softseg.realtime.controllers import make_controller
 from softseg.realtime.gains import Gains, gains_hash
 from softseg.realtime.sensing import ThetaEstimator
@@ -45,7 +44,6 @@ from softseg.realtime.sensing import ThetaEstimator
 __all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "TABLE_RUNS", "plant_parameters", "run_cosim", "run_table",
            "default_cosim_dir"]
 
-_VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 
@@ -88,50 +86,6 @@ class CosimResult:
         return trace_path, metrics_path
 
 
-_CALLBACKS = None                       # one set for the process: fmpy's logger proxy keeps one Python logger
-_MESSAGES: dict[bytes, collections.deque] = {}   # instance name -> that instance's recent FMU messages
-_INSTANCES = itertools.count()
-
-
-def _collecting_callbacks():
-    """fmi2 callbacks whose logger keeps the FMU's messages per instance (fmpy's default prints them).
-
-    fmpy's native proxy (which formats the C varargs) holds a single Python logger for the whole
-    process, so there is one callback set, and the logger routes each message by its instance name
-    (FMI 2 passes the importer's componentEnvironment, not the instance, as the first argument).
-    """
-    global _CALLBACKS
-    if _CALLBACKS is None:
-        from ctypes import byref
-
-        from fmpy import calloc, free
-        from fmpy.fmi2 import (
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
-        )
-        from fmpy.logging import addLoggerProxy
-
-        labels = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
-
-        def logger(component, instance_name, status, category, message):
-            text = f"[{labels[status] if 0 <= status < len(labels) else status}] {message.decode('utf-8', 'replace')}"
-            box = _MESSAGES.get(instance_name)
-            if box is not None:
-                box.append(text)
-            else:          # another fmpy instance in this process: what fmpy's default logger does
-                print(text)
-
-        cb = fmi2CallbackFunctions()
-        cb.logger = fmi2CallbackLoggerTYPE(logger)
-        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(byref(cb))
-        _CALLBACKS = cb
-    return _CALLBACKS
-
-
 class CoSimulation:
     """Closed-loop runs of the rig's controllers against one loaded FMU.
 
@@ -140,65 +94,37 @@ class CoSimulation:
     fmu : path, optional
         FMI 2 Co-Simulation FMU of the segment; built (cached) under
         ``./softseg-out/`` when omitted.
+
+    Attributes
+    ----------
+    fmu_path : Path
+        The FMU file.
+    fmu_messages : collections.deque of str
+        The FMU's latest messages (kept for the error they explain, not printed).
+    instance : FmuInstance
+        The one instance every run resets and reuses (:meth:`start` initialises it).
     """
 
     def __init__(self, fmu: str | Path | None = None):
-        import fmpy
-        from fmpy.fmi2 import FMU2Slave
-
-        from softseg.plant_fmu.build import resolve_fmu
-
-        self.fmu_path = resolve_fmu(fmu)
-        md = fmpy.read_model_description(str(self.fmu_path))
-        self._unzip = fmpy.extract(str(self.fmu_path))
-        self._name = f"segment-{os.getpid()}-{next(_INSTANCES)}"
-        self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier="softseg_segment",
-                              instanceName=self._name)
+        self.instance = FmuInstance(fmu, name="segment")
+        self.fmu_path = self.instance.fmu_path
         # the FMU's messages are kept for the error they explain, not printed (sweep workers share stdout)
-        self.fmu_messages: collections.deque[str] = collections.deque(maxlen=8)
-        _MESSAGES[self._name.encode()] = self.fmu_messages
-        self._fmu.instantiate(callbacks=_collecting_callbacks())
-        self._instantiated_fresh = True
-        dll, comp = self._fmu.dll, self._fmu.component
-        self._c = comp
-        self._set, self._get, self._do = dll.fmi2SetReal, dll.fmi2GetReal, dll.fmi2DoStep
-        self._read_vr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
-        self._read_val = (ctypes.c_double * len(_READ))()
-        self._tip_vr = (ctypes.c_uint * 3)(_VR["tip_x"], _VR["tip_y"], _VR["tip_z"])
-        self._tip_val = (ctypes.c_double * 3)()
-        self._write_vr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
-        self._write_val = (ctypes.c_double * len(_WRITE))()
+        self.fmu_messages: collections.deque[str] = self.instance.messages
+        self._read = self.instance.port(_READ)
+        self._tip = self.instance.port(("tip_x", "tip_y", "tip_z"))
+        self._write = self.instance.port(_WRITE)
 
     def close(self) -> None:
-        _MESSAGES.pop(self._name.encode(), None)
-        self._fmu.freeInstance()
+        """Free the FMU instance and delete its extracted folder (idempotent)."""
+        self.instance.close()
 
-    def _initialize(self, plant: Parameters, stop_time: float) -> None:
-        f = self._fmu
-        if not self._instantiated_fresh:
-            f.reset()
-        self._instantiated_fresh = False
-        names = list(plant.as_dict())
-        f.setReal([_VR[n] for n in names], [getattr(plant, n) for n in names])
-        f.setupExperiment(startTime=0.0, stopTime=stop_time + 1.0)
-        f.enterInitializationMode()
-        f.exitInitializationMode()
+    def start(self, plant: Parameters, duration_s: float) -> FmuInstance:
+        """The instance reset and initialised for a run of ``duration_s`` [s] on ``plant``; returned.
 
-    def _read(self):
-        if self._get(self._c, self._read_vr, len(_READ), self._read_val) != 0:
-            raise SoftsegError("fmi2GetReal failed in the co-simulation loop")
-        return self._read_val
-
-    def _read_tip(self):
-        if self._get(self._c, self._tip_vr, 3, self._tip_val) != 0:
-            raise SoftsegError("fmi2GetReal failed in the co-simulation loop")
-        v = self._tip_val
-        return (v[0], v[1], v[2])
-
-    def _step(self, t: float, h: float) -> None:
-        if self._do(self._c, t, h, 1) != 0:
-            why = f": {self.fmu_messages[-1]}" if self.fmu_messages else " (diverged?)"
-            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s{why}")
+        The experiment's stop time is ``duration_s + 1`` s, a margin for the last step's rounding.
+        """
+        self.instance.initialize(plant, stop_time=duration_s + 1.0)
+        return self.instance
 
     def run(self, controller: str, scenario: Scenario, gains: Gains | None = None,
             nominal: Parameters | None = None, observer_input: str | None = None) -> CosimResult:
@@ -243,14 +169,15 @@ class CoSimulation:
         ref_col = np.asarray(ref_deg[0], dtype=float).tolist()
         remove_at = scenario.obstacle.remove_at_s if scenario.obstacle else -1.0
 
-        self._initialize(plant, scenario.duration_s)
+        step = self.start(plant, scenario.duration_s).do_step
+        read, read_tip, write = self._read.get, self._tip.get, self._write.write
         rows = []
-        v = self._read()
+        v = read()
         samples = [(v[5], v[6], v[7])]  # tip samples at t_j - frac, newest last
-        wv = self._write_val
+        wv = self._write.values
         for k in range(n):
             t = k * T
-            v = self._read()
+            v = read()
             if frac == 0.0 and k > 0:
                 samples.append((v[5], v[6], v[7]))
             x, y, z = samples[max(0, len(samples) - 1 - delay_steps)]
@@ -260,19 +187,19 @@ class CoSimulation:
             present = 1.0 if t < remove_at else 0.0
             wv[0], wv[1], wv[2] = cmd.p_psi
             wv[3] = present
-            if self._set(self._c, self._write_vr, len(_WRITE), wv) != 0:
-                raise SoftsegError("fmi2SetReal failed in the co-simulation loop")
+            write()
 
             rows.append((t, ref_col[k], cmd.theta_target, v[0], theta_m, cmd.mode, cmd.delta_hat_nm, cmd.u,
                          cmd.u_applied, cmd.saturated, *cmd.p_psi, v[2], v[3], v[4], v[8], v[9], present))
             if k == n - 1:
                 break
             if frac > 0.0:
-                self._step(t, T - frac)
-                samples.append(self._read_tip())
-                self._step(t + T - frac, frac)
+                step(t, T - frac)
+                tip = read_tip()
+                samples.append((tip[0], tip[1], tip[2]))
+                step(t + T - frac, frac)
             else:
-                self._step(t, T)
+                step(t, T)
             if len(samples) > delay_steps + 4:
                 del samples[0]
 

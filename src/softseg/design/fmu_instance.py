@@ -1,0 +1,390 @@
+"""One instance of the segment FMU, driven through fmpy's loader and raw ctypes calls.
+
+Every part of the design stack that runs the FMU -- the co-simulation
+(:mod:`softseg.design.cosim`), the synthetic identification trials
+(:mod:`softseg.design.identification`), the Model Exchange linearisation
+(:mod:`softseg.design.linearize`), the robustness sweep's workers and the
+virtual rig -- goes through :class:`FmuInstance`, so that loading, the
+FMU's messages, initialisation, resets and clean-up are written once.
+
+* **Loading.**  The model description is read once, the modelIdentifier of
+  the chosen interface (Co-Simulation or Model Exchange) comes from it, the
+  archive is extracted into a private temporary folder, and the instance is
+  created with a logger that keeps the FMU's last messages in
+  :attr:`FmuInstance.messages` instead of printing them (sweep workers share
+  stdout; the messages explain the error that follows).
+* **Runs.**  :meth:`FmuInstance.initialize` resets the instance when it has
+  run before, sets the parameters and start values, and runs
+  setupExperiment / enter- / exitInitializationMode (Model Exchange: also
+  the event update and continuous-time mode).
+* **Fast access.**  :meth:`FmuInstance.port` returns an :class:`FmuPort`:
+  preallocated ctypes value-reference and value arrays for a fixed list of
+  variable names and the library's own fmi2GetReal / fmi2SetReal, so that
+  an inner loop makes no Python allocation per call.  By-name access
+  (:meth:`FmuInstance.get`, :meth:`FmuInstance.set`) is for the rest.
+* **Clean-up.**  :meth:`FmuInstance.close` frees the instance, unloads the
+  library and deletes the extracted folder; it may be called more than once,
+  and the instance is a context manager.
+
+Value references come from :func:`softseg.plant_fmu.variables.value_references`
+(the one table of the FMU's variables), not from the model description, so a
+name the table does not know is a ``KeyError`` naming it.
+
+Examples
+--------
+>>> import tempfile, pathlib
+>>> from softseg.design.fmu_instance import FmuInstance
+>>> from softseg.plant_fmu import Parameters
+>>> from softseg.plant_fmu.build import build_fmu
+>>> tmp = tempfile.TemporaryDirectory()
+>>> fmu = build_fmu(pathlib.Path(tmp.name) / "segment.fmu").path
+>>> with FmuInstance(fmu) as inst:
+...     inst.initialize(Parameters(), stop_time=2.0)
+...     inst.set({"p_cmd_3_psi": 6.0})
+...     for k in range(1000):                       # 1 s in 1 ms steps
+...         inst.do_step(k * 1e-3, 1e-3)
+...     theta, p3 = inst.get(["theta", "p_3_psi"])
+>>> round(p3, 4), theta > 0.0          # the regulator's first-order lag: 1 + 5 (1 - e^-10) psi
+(5.9998, True)
+>>> tmp.cleanup()
+"""
+
+from __future__ import annotations
+
+import collections
+import ctypes
+import itertools
+import os
+import shutil
+import weakref
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters
+from softseg.plant_fmu.variables import value_references
+
+__all__ = ["FmuInstance", "FmuPort", "CO_SIMULATION", "MODEL_EXCHANGE"]
+
+CO_SIMULATION = "CoSimulation"
+MODEL_EXCHANGE = "ModelExchange"
+
+_STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
+_CALLBACKS = None                       # one set for the process: fmpy's logger proxy keeps one Python logger
+_MESSAGES: dict[bytes, collections.deque] = {}   # instance name -> that instance's recent FMU messages
+_INSTANCES = itertools.count()
+
+
+def _collecting_callbacks():
+    """fmi2 callbacks whose logger keeps the FMU's messages per instance (fmpy's default prints them).
+
+    fmpy's native proxy (which formats the C varargs) holds a single Python logger for the whole
+    process, so there is one callback set, and the logger routes each message by its instance name
+    (FMI 2 passes the importer's componentEnvironment, not the instance, as the first argument).
+    """
+    global _CALLBACKS
+    if _CALLBACKS is None:
+        from ctypes import byref
+
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy.logging import addLoggerProxy
+
+        def logger(component, instance_name, status, category, message):
+            label = _STATUS[status] if 0 <= status < len(_STATUS) else status
+            text = f"[{label}] {message.decode('utf-8', 'replace')}"
+            box = _MESSAGES.get(instance_name)
+            if box is not None:
+                box.append(text)
+            else:          # another fmpy instance in this process: what fmpy's default logger does
+                print(text)
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(cb))
+        _CALLBACKS = cb
+    return _CALLBACKS
+
+
+class FmuPort:
+    """A fixed list of FMU variables with preallocated ctypes arrays (made by :meth:`FmuInstance.port`).
+
+    Attributes
+    ----------
+    names : tuple of str
+        The variables, in the order of :attr:`values`.
+    vr : ctypes array of c_uint
+        Their value references.
+    values : ctypes array of c_double
+        The buffer :meth:`get` fills and :meth:`write` sends; reused by every call.
+
+    Notes
+    -----
+    :meth:`get` returns :attr:`values` itself (no copy): read what you need
+    before the next call.  The calls go straight to the library's
+    fmi2GetReal / fmi2SetReal, whose argument types fmpy's loader has set.
+    """
+
+    __slots__ = ("names", "vr", "values", "_n", "_get_real", "_set_real", "_owner")
+
+    def __init__(self, owner: FmuInstance, names: Sequence[str]):
+        self.names = tuple(names)
+        self._n = len(self.names)
+        self.vr = (ctypes.c_uint * self._n)(*value_references(self.names))
+        self.values = (ctypes.c_double * self._n)()
+        self._owner = owner
+        self._get_real, self._set_real = owner._get_real, owner._set_real
+
+    def get(self):
+        """fmi2GetReal of the port's variables into :attr:`values`; returns :attr:`values`.
+
+        Raises
+        ------
+        SoftsegError
+            The FMU answered with a status other than OK (with its last message).
+        """
+        status = self._get_real(self._owner._component, self.vr, self._n, self.values)
+        if status != 0:
+            self._owner._fail("fmi2GetReal", status, self.names)
+        return self.values
+
+    def write(self) -> None:
+        """fmi2SetReal of :attr:`values` (set them first: ``port.values[i] = x``).
+
+        Raises
+        ------
+        SoftsegError
+            The FMU answered with a status other than OK (with its last message).
+        """
+        status = self._set_real(self._owner._component, self.vr, self._n, self.values)
+        if status != 0:
+            self._owner._fail("fmi2SetReal", status, self.names)
+
+    def set(self, values: Iterable[float]) -> None:
+        """Copy ``values`` (one per name, in order) into :attr:`values` and :meth:`write` them."""
+        self.values[:] = values
+        self.write()
+
+
+class FmuInstance:
+    """One instance of an FMI 2.0 segment FMU (Co-Simulation or Model Exchange).
+
+    Parameters
+    ----------
+    fmu : path, optional
+        The ``.fmu``; built (cached) under ``./softseg-out/`` when omitted.
+    kind : {"CoSimulation", "ModelExchange"}, optional
+        The interface to instantiate (default Co-Simulation).
+    name : str, optional
+        Prefix of the instance name the FMU's messages are routed by (made
+        unique per process with the pid and a counter).
+    keep_messages : int, optional
+        How many of the FMU's latest messages :attr:`messages` keeps.
+
+    Attributes
+    ----------
+    fmu_path : Path
+        The FMU file.
+    model_description : fmpy.model_description.ModelDescription
+    model_identifier : str
+        The chosen interface's modelIdentifier, from the model description.
+    messages : collections.deque of str
+        The FMU's latest log messages, ``"[STATUS] text"``, newest last.
+    unzip_dir : Path
+        The extracted archive (deleted by :meth:`close`).
+
+    Raises
+    ------
+    SoftsegError
+        The FMU is missing, not FMI 2.0, lacks the interface, or cannot be
+        instantiated.
+    """
+
+    def __init__(self, fmu: str | os.PathLike | None = None, *, kind: str = CO_SIMULATION,
+                 name: str = "segment", keep_messages: int = 8):
+        import fmpy
+        from fmpy.fmi2 import FMU2Model, FMU2Slave
+
+        from softseg.plant_fmu.build import resolve_fmu
+
+        if kind not in (CO_SIMULATION, MODEL_EXCHANGE):
+            raise SoftsegError(f"FmuInstance: kind must be {CO_SIMULATION!r} or {MODEL_EXCHANGE!r}, not {kind!r}")
+        self.fmu_path = resolve_fmu(fmu)
+        self.kind = kind
+        md = self.model_description = fmpy.read_model_description(str(self.fmu_path))
+        interface = md.coSimulation if kind == CO_SIMULATION else md.modelExchange
+        if md.fmiVersion != "2.0" or interface is None:
+            raise SoftsegError(f"{self.fmu_path}: needs an FMI 2.0 FMU with {kind} (this one is FMI "
+                               f"{md.fmiVersion}{'' if interface else ' without it'})")
+        self.model_identifier = interface.modelIdentifier
+        self.messages: collections.deque[str] = collections.deque(maxlen=keep_messages)
+        self.instance_name = f"{name}-{os.getpid()}-{next(_INSTANCES)}"
+        self._fmu = None
+        self._closed = False
+        self.unzip_dir = Path(fmpy.extract(str(self.fmu_path)))
+        # a forgotten close() must not leave the folder behind (at garbage collection or exit)
+        self._remove_folder = weakref.finalize(self, shutil.rmtree, str(self.unzip_dir), True)
+        try:
+            cls = FMU2Slave if kind == CO_SIMULATION else FMU2Model
+            self._fmu = cls(guid=md.guid, unzipDirectory=str(self.unzip_dir), modelIdentifier=self.model_identifier,
+                            instanceName=self.instance_name)
+            _MESSAGES[self.instance_name.encode()] = self.messages
+            self._fmu.instantiate(callbacks=_collecting_callbacks())
+        except Exception as exc:
+            self.close()
+            raise SoftsegError(f"{self.fmu_path}: cannot instantiate the {kind} FMU: {exc}") from None
+        self._state = "instantiated"      # -> "initialized" -> (reset) "instantiated"
+        dll = self._fmu.dll
+        self._component = self._fmu.component
+        self._get_real, self._set_real = dll.fmi2GetReal, dll.fmi2SetReal
+        if kind == CO_SIMULATION:
+            self._do_step = dll.fmi2DoStep
+        else:
+            self.n_states = md.numberOfContinuousStates
+            self._set_states, self._get_derivatives = dll.fmi2SetContinuousStates, dll.fmi2GetDerivatives
+            self._x = (ctypes.c_double * self.n_states)()
+            self._dx = (ctypes.c_double * self.n_states)()
+
+    # ---- life cycle ----------------------------------------------------------------------------
+    def __enter__(self) -> FmuInstance:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True after :meth:`close`."""
+        return self._closed
+
+    def close(self) -> None:
+        """Terminate (if initialised) and free the instance, unload the library, delete the extracted folder.
+
+        Safe to call more than once.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        fmu, self._fmu = self._fmu, None
+        try:
+            if fmu is not None and getattr(fmu, "component", None) is not None:
+                if getattr(self, "_state", None) == "initialized":
+                    try:
+                        fmu.terminate()
+                    except Exception:  # best effort: a failed instance may refuse; it is freed below
+                        pass
+                fmu.freeInstance()
+        finally:
+            _MESSAGES.pop(self.instance_name.encode(), None)
+            self._remove_folder()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise SoftsegError(f"{self.fmu_path}: the FMU instance is closed")
+
+    def reset(self) -> None:
+        """fmi2Reset: back to the instantiated state (parameters and start values to their defaults)."""
+        self._check_open()
+        self._call("fmi2Reset", self._fmu.dll.fmi2Reset(self._component))
+        self._state = "instantiated"
+
+    def initialize(self, parameters: Parameters | Mapping[str, float] | None = None, stop_time: float | None = None,
+                   *, start_time: float = 0.0, start_values: Mapping[str, float] | None = None) -> None:
+        """Make the instance ready to run: reset if it ran before, set values, initialise.
+
+        Parameters
+        ----------
+        parameters : Parameters or dict, optional
+            Every field of a :class:`~softseg.plant_fmu.Parameters`, or some
+            parameters by name; the FMU's defaults for the rest.
+        stop_time : float, optional
+            Passed to fmi2SetupExperiment as the stop time [s] (none when
+            omitted).  The FMU refuses steps past it, so callers leave a margin.
+        start_time : float, optional
+            The experiment's start time [s].
+        start_values : dict, optional
+            Start values of states or inputs by name (set after ``parameters``).
+
+        Notes
+        -----
+        Model Exchange instances also get the initial event update
+        (fmi2NewDiscreteStates) and enter continuous-time mode.
+        """
+        self._check_open()
+        if self._state != "instantiated":
+            self.reset()
+        values = parameters.as_dict() if isinstance(parameters, Parameters) else dict(parameters or {})
+        values.update(start_values or {})
+        if values:
+            self.set(values)
+        f = self._fmu
+        f.setupExperiment(startTime=float(start_time), stopTime=None if stop_time is None else float(stop_time))
+        f.enterInitializationMode()
+        f.exitInitializationMode()
+        if self.kind == MODEL_EXCHANGE:
+            f.newDiscreteStates()
+            f.enterContinuousTimeMode()
+        self._state = "initialized"
+
+    # ---- values by name ----------------------------------------------------------------------------
+    def port(self, names: Sequence[str]) -> FmuPort:
+        """A fast port for ``names`` (see :class:`FmuPort`); unknown names raise KeyError naming them."""
+        self._check_open()
+        return FmuPort(self, names)
+
+    def set(self, values: Mapping[str, float]) -> None:
+        """fmi2SetReal of ``{name: value}`` (not for inner loops: use a :meth:`port`)."""
+        self._check_open()
+        names = list(values)
+        self.port(names).set([float(values[n]) for n in names])
+
+    def get(self, names: Sequence[str]) -> list[float]:
+        """fmi2GetReal of ``names``, as a list of floats (not for inner loops: use a :meth:`port`)."""
+        self._check_open()
+        return list(self.port(names).get())
+
+    # ---- Co-Simulation ----------------------------------------------------------------------------
+    def do_step(self, t: float, h: float) -> None:
+        """fmi2DoStep from ``t`` over ``h`` [s].
+
+        Raises
+        ------
+        SoftsegError
+            The FMU refused the step; the message carries the FMU's last one.
+        """
+        if self._do_step(self._component, t, h, 1) != 0:
+            why = f": {self.messages[-1]}" if self.messages else " (diverged?)"
+            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s{why}")
+
+    # ---- Model Exchange ----------------------------------------------------------------------------
+    def set_continuous_states(self, x: Iterable[float]) -> None:
+        """fmi2SetContinuousStates (Model Exchange), in the model description's state order."""
+        self._x[:] = [float(v) for v in x]
+        status = self._set_states(self._component, self._x, self.n_states)
+        if status != 0:
+            self._fail("fmi2SetContinuousStates", status)
+
+    def get_derivatives(self) -> list[float]:
+        """fmi2GetDerivatives (Model Exchange): the state derivatives, in state order."""
+        status = self._get_derivatives(self._component, self._dx, self.n_states)
+        if status != 0:
+            self._fail("fmi2GetDerivatives", status)
+        return self._dx[:]
+
+    # ---- errors ------------------------------------------------------------------------------------
+    def _call(self, function: str, status: int) -> None:
+        if status != 0:
+            self._fail(function, status)
+
+    def _fail(self, function: str, status: int, names: Sequence[str] = ()):
+        label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+        of = f" of {', '.join(names)}" if names else ""
+        why = f": {self.messages[-1]}" if self.messages else ""
+        raise SoftsegError(f"{function}{of} failed ({label}){why}")
