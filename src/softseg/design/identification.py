@@ -59,13 +59,11 @@ Examples
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import datetime
 import hashlib
 import math
 import os
-import shutil
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
@@ -280,71 +278,41 @@ def _provenance(what: str) -> str:
 
 
 class _FmuPlayer:
-    """Plays pressure commands into the Co-Simulation FMU (raw fmpy calls, as in design.cosim)."""
+    """Plays pressure commands into the Co-Simulation FMU (an :class:`~softseg.design.fmu_instance.FmuInstance`)."""
 
     _READ = ("theta", "p_1_psi", "p_2_psi", "p_3_psi")
     _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 
     def __init__(self, fmu: str | os.PathLike | None):
-        import fmpy
-        from fmpy.fmi2 import FMU2Slave
+        from softseg.design.fmu_instance import FmuInstance
 
-        from softseg.plant_fmu.build import resolve_fmu
-
-        self.path = resolve_fmu(fmu)
-        md = fmpy.read_model_description(str(self.path))
-        self._unzip = fmpy.extract(str(self.path))
-        self._fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip, modelIdentifier=md.coSimulation.modelIdentifier,
-                              instanceName="identification")
-        self._fmu.instantiate()
-        self._fresh = True
-        vr = {v.name: i for i, v in enumerate(variables.VARIABLES)}
-        self._vr = vr
-        dll = self._fmu.dll
-        self._c = self._fmu.component
-        self._set, self._get, self._do = dll.fmi2SetReal, dll.fmi2GetReal, dll.fmi2DoStep
-        self._rvr = (ctypes.c_uint * 4)(*[vr[n] for n in self._READ])
-        self._rval = (ctypes.c_double * 4)()
-        self._wvr = (ctypes.c_uint * 4)(*[vr[n] for n in self._WRITE])
-        self._wval = (ctypes.c_double * 4)()
+        self._inst = FmuInstance(fmu, name="identification")
+        self.path = self._inst.fmu_path
+        self._read = self._inst.port(self._READ)
+        self._write = self._inst.port(self._WRITE)
 
     def close(self) -> None:
-        try:
-            self._fmu.terminate()
-        except Exception:  # best effort before freeing (the instance may not be initialised)
-            pass
-        self._fmu.freeInstance()
-        shutil.rmtree(self._unzip, ignore_errors=True)
+        self._inst.close()
 
     def play(self, P: Parameters, t: np.ndarray, cmd: np.ndarray) -> np.ndarray:
         """Rows (theta, p_1, p_2, p_3) at the sample times; command n is held over [t_n, t_n+1)."""
-        f = self._fmu
-        if not self._fresh:
-            f.reset()
-        self._fresh = False
-        names = list(P.as_dict())
-        f.setReal([self._vr[n] for n in names], [getattr(P, n) for n in names])
-        f.setupExperiment(startTime=float(t[0]), stopTime=float(t[-1]) + 1.0)
-        f.enterInitializationMode()
-        f.exitInitializationMode()
+        inst = self._inst
+        inst.initialize(P, stop_time=float(t[-1]) + 1.0, start_time=float(t[0]))
         n = len(t)
         out = np.empty((n, 4))
-        rv, wv, c = self._rval, self._wval, self._c
-        rvr, wvr = self._rvr, self._wvr
+        read, write, step = self._read.get, self._write.write, inst.do_step
+        wv = self._write.values
         cmds = cmd.tolist()
         ts = t.tolist()
         wv[3] = 0.0
         for i in range(n):
-            if self._get(c, rvr, 4, rv) != 0:
-                raise SoftsegError("fmi2GetReal failed while playing the plan")
+            rv = read()
             out[i] = rv[0], rv[1], rv[2], rv[3]
             if i == n - 1:
                 break
             wv[0], wv[1], wv[2] = cmds[i]
-            if self._set(c, wvr, 4, wv) != 0:
-                raise SoftsegError("fmi2SetReal failed while playing the plan")
-            if self._do(c, ts[i], ts[i + 1] - ts[i], 1) != 0:
-                raise SoftsegError(f"the FMU refused the step at t = {ts[i]:.4f} s")
+            write()
+            step(ts[i], ts[i + 1] - ts[i])
         if not np.all(np.isfinite(out)):
             raise SoftsegError("the FMU produced NaN or infinity while playing the plan")
         return out

@@ -14,7 +14,9 @@ The plant is linearised there in two independent ways that must agree:
   vectorised call;
 * :func:`linearize_fmu` / :class:`FMULinearizer` -- central finite
   differences of ``fmi2GetDerivatives`` of the Model Exchange FMU, driven
-  through fmpy (``FMU2Model``): what a tool that only has the FMU would do.
+  through fmpy (a Model Exchange
+  :class:`~softseg.design.fmu_instance.FmuInstance`): what a tool that only
+  has the FMU would do.
 
 Both return a :class:`control.StateSpace` with the states theta, theta_dot,
 p_1_psi, p_2_psi, p_3_psi, the three pressure commands as inputs and theta
@@ -49,7 +51,6 @@ Examples
 
 from __future__ import annotations
 
-import ctypes
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, segment_math, segment_numpy, variables
+from softseg.plant_fmu import Parameters, segment_math, segment_numpy
 from softseg.realtime.allocation import PressureAllocator
 
 __all__ = ["STATES", "INPUTS", "NET_STATES", "OperatingPoint", "operating_point", "linearize_numpy",
@@ -70,7 +71,6 @@ INPUTS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 #: States of the net-actuation plant (:func:`reduce_to_net`).
 NET_STATES = ("theta", "theta_dot", "p_net_psi")
 
-_VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
 
 
 @dataclass(frozen=True)
@@ -239,32 +239,16 @@ class FMULinearizer:
     """
 
     def __init__(self, fmu: str | Path | None = None):
-        import fmpy
-        from fmpy.fmi2 import FMU2Model
+        from softseg.design.fmu_instance import MODEL_EXCHANGE, FmuInstance
 
-        from softseg.plant_fmu.build import resolve_fmu
-
-        self.fmu_path = resolve_fmu(fmu)
-        md = fmpy.read_model_description(str(self.fmu_path))
-        if md.fmiVersion != "2.0" or md.modelExchange is None:
-            raise SoftsegError(f"{self.fmu_path}: needs an FMI 2.0 FMU with Model Exchange")
-        self._unzip = fmpy.extract(str(self.fmu_path))
-        self._fmu = FMU2Model(guid=md.guid, unzipDirectory=self._unzip,
-                              modelIdentifier=md.modelExchange.modelIdentifier, instanceName="linearize")
-        self._fmu.instantiate()
+        self._inst = FmuInstance(fmu, kind=MODEL_EXCHANGE, name="linearize")
+        self.fmu_path = self._inst.fmu_path
         self._params: dict | None = None
-        self._x = (ctypes.c_double * 5)()
-        self._dx = (ctypes.c_double * 5)()
-        self._in_vr = [_VR[n] for n in (*INPUTS, "obstacle_present")]
+        self._inputs = self._inst.port((*INPUTS, "obstacle_present"))
 
     def close(self) -> None:
-        """Free the FMU instance."""
-        if self._fmu is not None:
-            self._fmu.freeInstance()
-            self._fmu = None
-            import shutil
-
-            shutil.rmtree(self._unzip, ignore_errors=True)
+        """Free the FMU instance and delete its extracted folder (idempotent)."""
+        self._inst.close()
 
     def __enter__(self):
         return self
@@ -276,29 +260,17 @@ class FMULinearizer:
         values = P.as_dict()
         if values == self._params:
             return
-        f = self._fmu
-        if self._params is not None:
-            f.reset()
-        names = list(values)
-        f.setReal([_VR[n] for n in names], [values[n] for n in names])
-        f.setupExperiment(startTime=0.0)
-        f.enterInitializationMode()
-        f.exitInitializationMode()
-        f.newDiscreteStates()
-        f.enterContinuousTimeMode()
+        self._inst.initialize(values)
         self._params = values
 
     def derivatives(self, x, p_cmd, params: Parameters | None = None) -> np.ndarray:
         """fmi2GetDerivatives at the states ``x`` (5) and pressure commands ``p_cmd`` (3), plate absent."""
-        if self._fmu is None:
+        if self._inst.closed:
             raise SoftsegError("FMULinearizer: the FMU is closed")
         self._setup(params or Parameters())
-        f = self._fmu
-        f.setReal(self._in_vr, [float(c) for c in p_cmd] + [0.0])
-        self._x[:] = [float(v) for v in x]
-        f.setContinuousStates(self._x, 5)
-        f.getDerivatives(self._dx, 5)
-        return np.array(self._dx[:])
+        self._inputs.set([float(c) for c in p_cmd] + [0.0])
+        self._inst.set_continuous_states(x)
+        return np.array(self._inst.get_derivatives())
 
     def linearize(self, op: OperatingPoint, *, rel_step: float = 1e-6):
         """Linear plant at ``op`` by central differences of the FMU's derivatives.
