@@ -76,7 +76,6 @@ import json
 import math
 import os
 import re
-import shutil
 import sys
 import tempfile
 import threading
@@ -401,12 +400,9 @@ def _local_fmu(blob: _FmuBlob) -> Path:
 
 
 def _dispose(sim) -> None:
-    """Free the FMU instance and its extracted folder (CoSimulation leaves the folder behind)."""
+    """Free the FMU instance and delete its extracted folder (CoSimulation.close does both)."""
     with contextlib.suppress(Exception):
         sim.close()
-    unzip = getattr(sim, "_unzip", None)
-    if unzip:
-        shutil.rmtree(unzip, ignore_errors=True)
 
 
 def _close_all() -> None:

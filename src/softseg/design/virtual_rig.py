@@ -2,8 +2,9 @@
 
 What runs where (one machine, loopback only):
 
-* this process: the FMU stepped in real time at 240 Hz (raw fmpy ctypes
-  calls, as :mod:`softseg.design.cosim`); the
+* this process: the FMU stepped in real time at 240 Hz (the
+  :class:`~softseg.design.cosim.CoSimulation`'s
+  :class:`~softseg.design.fmu_instance.FmuInstance` and its ports); the
   :class:`~softseg.design.i2c_emulator.EmulatedBus` whose DAC volts become
   the FMU's ``p_cmd`` inputs through the calibration (DAC volts x op-amp gain
   -> regulator volts -> psi) and whose ADS1115 inputs are the FMU's chamber
@@ -30,7 +31,6 @@ high level's telemetry (the newest row at or before the frame's time).
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 import os
@@ -48,7 +48,7 @@ from softseg.design.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant
 from softseg.design.metrics import compute_metrics
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, variables
+from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.link import create_key_file
 from softseg.realtime.lowlevel import run_low
@@ -57,7 +57,6 @@ from softseg.realtime.telemetry import read_telemetry
 
 __all__ = ["VirtualRig", "run_virtual_rig", "rig_toml_text"]
 
-_VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 FMU_RATE_HZ = 240.0
@@ -242,13 +241,9 @@ class VirtualRig:
                 self.connected.set()
 
     def _run_fmu(self, duration_s: float):
-        s = self.sim
-        s._initialize(self.plant, duration_s)
-        c, get, setr, do = s._c, s._get, s._set, s._do
-        rvr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
-        rval = (ctypes.c_double * len(_READ))()
-        wvr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
-        wval = (ctypes.c_double * len(_WRITE))()
+        inst = self.sim.start(self.plant, duration_s)   # the CoSimulation's FmuInstance, reset and initialised
+        read, write, do = inst.port(_READ).get, inst.port(_WRITE), inst.do_step
+        wval = write.values
         h = 1.0 / FMU_RATE_HZ
         n = int(round(duration_s * FMU_RATE_HZ))
         remove_at = self.sc.obstacle.remove_at_s if self.sc.obstacle else -1.0
@@ -266,9 +261,7 @@ class VirtualRig:
                 self.overruns += 1
             t = k * h
             self.t = t
-            if get(c, rvr, len(_READ), rval) != 0:
-                raise SoftsegError("fmi2GetReal failed in the virtual rig")
-            v = list(rval)
+            v = list(read())
             self._p[:] = v[2:5]
             p_cmd = self.dac_psi()
             present = 1.0 if t < remove_at else 0.0
@@ -278,10 +271,8 @@ class VirtualRig:
             if k == n:
                 break
             wval[0], wval[1], wval[2], wval[3] = p_cmd[0], p_cmd[1], p_cmd[2], present
-            if setr(c, wvr, len(_WRITE), wval) != 0:
-                raise SoftsegError("fmi2SetReal failed in the virtual rig")
-            if do(c, t, h, 1) != 0:
-                raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s")
+            write.write()
+            do(t, h)
 
     def _send_frame(self, n: int, t: float, x: float, y: float, z: float):
         if self.client_addr is None:
