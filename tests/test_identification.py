@@ -14,7 +14,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from softseg.design import identification
+from softseg.design import identification, reduced_model
 from softseg.design.excitation import make_plan
 from softseg.design.identification import (
     Trial,
@@ -85,7 +85,7 @@ def test_trapezoidal_solver_matches_solve_ivp_on_the_reduced_ode(clean3):
 def test_the_sample_by_sample_fallback_agrees_with_the_global_newton(clean3):
     tr = clean3[0]
     n = 1001
-    model = identification._Reduced(0.01, (tr.p_psi @ ROW)[:n], PT)
+    model = reduced_model.ReducedModel(0.01, (tr.p_psi @ ROW)[:n], PT)
     glob = model.solve(PT.k, PT.d, PT.alpha, 0.0)
     seq = model._sequential(PT.k, PT.d, PT.alpha, 0.0)
     assert np.abs(glob - seq).max() < 1e-11
@@ -94,7 +94,7 @@ def test_the_sample_by_sample_fallback_agrees_with_the_global_newton(clean3):
 def test_sensitivity_jacobian_matches_finite_differences(clean3):
     tr = clean3[1]
     n = 1001
-    model = identification._Reduced(0.01, (tr.p_psi @ ROW)[:n], PT)
+    model = reduced_model.ReducedModel(0.01, (tr.p_psi @ ROW)[:n], PT)
     x = np.array([math.log(PT.k), math.log(PT.d), math.log(PT.alpha), 0.01])
     _, jac = model.solve(*np.exp(x[:3]), x[3], jacobian=True)
     for j in range(4):
@@ -355,6 +355,7 @@ def test_result_summary_coverage_and_plot(tmp_path, noisy9_result):
     assert os.path.getsize(tmp_path / "fig5.png") > 0
 
 
-def test_doctests():
-    failures, tried = doctest.testmod(identification)
+@pytest.mark.parametrize("module", [identification, reduced_model])
+def test_doctests(module):
+    failures, tried = doctest.testmod(module)
     assert tried > 0 and failures == 0

@@ -1,8 +1,7 @@
-"""Packaging and architecture rules: one import package, arrows one way, a Pi-safe realtime."""
+"""Packaging rules: one import package, a Pi-safe realtime (the import graph: tests/test_architecture.py)."""
 
 from __future__ import annotations
 
-import ast
 import importlib.metadata
 import re
 from pathlib import Path
@@ -12,7 +11,6 @@ import pytest
 from .blocked import run_blocked
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "softseg"
-LAYERS = ["plant_fmu", "realtime", "design", "reports"]  # each may import only those before it
 
 
 def test_realtime_and_the_model_import_without_the_design_stack():
@@ -32,23 +30,8 @@ def test_the_blocker_really_blocks():
     assert r.returncode != 0 and "blocked on the Pi" in r.stderr
 
 
-def _imports(path: Path) -> set[str]:
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            names |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
-
-
-@pytest.mark.parametrize("layer", LAYERS)
-def test_dependencies_point_one_way(layer):
-    later = LAYERS[LAYERS.index(layer) + 1:]
-    for path in (SRC / layer).rglob("*.py"):
-        for name in _imports(path):
-            parts = name.split(".")
-            assert not (parts[0] == "softseg" and len(parts) > 1 and parts[1] in later), f"{path}: imports {name}"
+# The layering (plant_fmu <- realtime <- design <- reports), the import cycles and the private reaches are
+# checked on the import graph in tests/test_architecture.py.
 
 
 def test_realtime_uses_no_native_struct_formats():

@@ -524,7 +524,7 @@ def sampled_relay_chatter(theta0: float, plant=None, *, nominal: Parameters | No
     >>> bool(10.0 < p.frequency_hz < 12.0)
     True
     """
-    from softseg.design.metrics import _chatter  # the very metric of the co-simulation
+    from softseg.design.metrics import measure_chatter  # the very metric of the co-simulation
 
     relay = smc_relay(theta0, plant, nominal=nominal, gains=gains, sensor=sensor, rate_hz=rate_hz)
     noise_deg = (sensor or OPTITRACK).noise_deg
@@ -539,8 +539,8 @@ def sampled_relay_chatter(theta0: float, plant=None, *, nominal: Parameters | No
     t = np.arange(n) * T
     th_deg = np.degrees(th)
     window = (t[k0], t[-1])
-    clean = _chatter(t, th_deg[:, 0], window)
-    amps = [_chatter(t, th_deg[:, j], window)["amplitude_deg"] for j in range(th.shape[1])]
+    clean = measure_chatter(t, th_deg[:, 0], window)
+    amps = [measure_chatter(t, th_deg[:, j], window)["amplitude_deg"] for j in range(th.shape[1])]
     amplitude = float(np.mean(amps[1:])) if seeds else amps[0]
     f = clean["frequency_hz"]
     first = first_harmonic(t[k0:], th_deg[k0:, 0], f) if f else None

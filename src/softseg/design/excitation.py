@@ -42,9 +42,6 @@ import hashlib
 import io
 import math
 import os
-import shutil
-import tempfile
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,10 +49,10 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.files import atomic_dir, csv_text, decode_utf8, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math, static_theta
 from softseg.plant_fmu import variables as _variables
 from softseg.realtime.allocation import PressureAllocator
-from softseg.tomlfile import toml_value
 
 __all__ = [
     "FREQUENCIES_HZ",
@@ -394,58 +391,10 @@ def make_plan(kind: str = "draft", *, n_trials: int = 9, duration_s: float = 60.
 # ---------------------------------------------------------------------------------------------------- files
 
 
-def _csv_text(columns: Sequence[str], data: Sequence[np.ndarray]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(columns)
-    for row in zip(*(np.asarray(c, dtype=float).tolist() for c in data)):
-        w.writerow([f"{x:.12g}" for x in row])
-    return buf.getvalue()
-
-
 def _plan_csv(tr: PlanTrial) -> str:
-    return _csv_text(PLAN_COLUMNS, [tr.t_s, *tr.p_cmd_psi.T, tr.u_psi])
+    return csv_text(PLAN_COLUMNS, [tr.t_s, *tr.p_cmd_psi.T, tr.u_psi])
 
 
-
-
-def _toml_table(d: Mapping) -> str:
-    return "".join(f"{k} = {toml_value(v)}\n" for k, v in d.items())
-
-
-def _atomic_dir(out_dir: Path, files: Mapping[str, str], overwrite: bool) -> Path:
-    """Write ``files`` (name -> text) as the folder ``out_dir``: all of them or nothing."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise SoftsegError(f"{out_dir}: already exists (pass overwrite=True to replace it)")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise SoftsegError(f"{out_dir}: exists and is not a folder")
-    parent = out_dir.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
-    except OSError as exc:
-        raise SoftsegError(f"{out_dir}: cannot create: {exc.strerror or exc}") from None
-    old = None
-    try:
-        for name, text in files.items():
-            with open(tmp / name, "w", newline="") as fh:
-                fh.write(text)
-        if out_dir.exists():
-            old = parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and old.exists() and not out_dir.exists():
-            os.replace(old, out_dir)
-        raise SoftsegError(f"{out_dir}: cannot write: {exc.strerror or exc}") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return out_dir
 
 
 def _sha256(text: str) -> str:
@@ -507,34 +456,19 @@ def write_plan(out_dir: str | os.PathLike, plan: ExcitationPlan | None = None, *
         head["theta_range_deg"] = list(plan.theta_range_deg)
     head["provenance"] = plan.provenance
     text = "# softseg identification plan (softseg.design.excitation); the rig plays trial_NN.csv\n"
-    text += _toml_table(head)
+    text += toml_table(head)
     text += "\n[parameters]  # the plant the plan was made for (units: docs/model.md)\n"
-    text += _toml_table(plan.params.as_dict())
+    text += toml_table(plan.params.as_dict())
     for tr in plan.trials:
-        text += "\n[[trial]]\n" + _toml_table({
+        text += "\n[[trial]]\n" + toml_table({
             "index": tr.index, "file": tr.file, "amp_psi": tr.amp_psi, "offset_psi": tr.offset_psi,
             "phases_rad": list(tr.phases_rad), "u_min_psi": float(tr.u_psi.min()),
             "u_max_psi": float(tr.u_psi.max()), "sha256": _sha256(files[tr.file])})
     files["plan.toml"] = text
-    return _atomic_dir(Path(out_dir), files, overwrite)
+    return atomic_dir(Path(out_dir), files, overwrite)
 
 
 # ---------------------------------------------------------------------------------------------------- reading
-
-
-def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except OSError as exc:
-        raise SoftsegError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
-
-
-def _decode(path: Path, data: bytes) -> str:
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = data[:exc.start].count(b"\n") + 1
-        raise SoftsegError(f"{path}:{line}: not UTF-8 text (byte {data[exc.start]:#04x})") from None
 
 
 def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: bytes | None = None,
@@ -557,8 +491,8 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
         Column name -> float array, and the file's SHA-256.
     """
     path = Path(path)
-    raw = _read_bytes(path) if data is None else data
-    text = _decode(path, raw)
+    raw = read_bytes(path) if data is None else data
+    text = decode_utf8(path, raw)
     reader = csv.reader(io.StringIO(text))
     header, idx = None, None
     cols: list[list[float]] = [[] for _ in required]
@@ -626,14 +560,6 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
     return out, hashlib.sha256(raw).hexdigest()
 
 
-def _load_toml(path: Path, what: str) -> dict:
-    text = _decode(path, _read_bytes(path))
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SoftsegError(f"{path}: invalid TOML ({what}): {exc}") from None
-
-
 _PLAN_KEYS = {"kind", "equation", "seed", "n_trials", "duration_s", "sample_rate_hz", "frequencies_hz", "p_pre_psi",
               "p_max_psi", "actuation_row", "u_min_floor_psi", "u_max_floor_psi", "columns", "theta_range_deg",
               "provenance", "parameters", "trial"}
@@ -667,7 +593,7 @@ def load_plan(path: str | os.PathLike) -> ExcitationPlan:
     folder = toml_path.parent
     if not toml_path.is_file():
         raise SoftsegError(f"{toml_path}: no such plan file")
-    d = _load_toml(toml_path, "plan")
+    d = read_toml(toml_path, "plan")
     src = str(toml_path)
     unknown = sorted(set(d) - _PLAN_KEYS)
     if unknown:
@@ -696,7 +622,7 @@ def load_plan(path: str | os.PathLike) -> ExcitationPlan:
             raise SoftsegError(f"{src}: {where}file = {file!r} must be a plain file name")
         sha = _need(td, "sha256", src, str, where)
         csv_path = folder / file
-        raw = _read_bytes(csv_path)
+        raw = read_bytes(csv_path)
         cols, digest = read_numeric_csv(csv_path, PLAN_COLUMNS, data=raw)
         if digest != sha:
             raise SoftsegError(f"{csv_path}: SHA-256 differs from the one {toml_path.name} records (edited?)")
@@ -808,7 +734,7 @@ def plan_coverage(plan: ExcitationPlan, params: Parameters | None = None,
     lag (``tau_reg_s``, from the pre-inflation) and the reduced model of
     :mod:`softseg.design.identification`.
     """
-    from softseg.design.identification import simulate_reduced
+    from softseg.design.reduced_model import simulate_reduced
 
     P = params if params is not None else plan.params
     u_min = min(float(tr.u_psi.min()) for tr in plan.trials)

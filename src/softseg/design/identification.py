@@ -76,17 +76,14 @@ from softseg.design.excitation import (
     TASK_RANGE_DEG,
     Coverage,
     ExcitationPlan,
-    _atomic_dir,
-    _csv_text,
-    _load_toml,
-    _toml_table,
     count_covering,
     load_plan,
     read_numeric_csv,
 )
+from softseg.design.reduced_model import ReducedModel, simulate_reduced, uniform_grid
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, segment_math, segment_numpy, static_theta, variables
-from softseg.tomlfile import toml_value
+from softseg.files import atomic_dir, csv_text, read_toml, toml_table, toml_value
+from softseg.plant_fmu import Parameters, segment_math, static_theta, variables
 
 __all__ = [
     "TELEMETRY_COLUMNS",
@@ -172,14 +169,14 @@ class Trial:
         if self.p_cmd_psi is not None:
             cols += list(self.p_cmd_psi.T)
             names = SYNTHETIC_COLUMNS
-        return _csv_text(names, cols)
+        return csv_text(names, cols)
 
 
 _SYN_KEYS = {"noise_deg", "seed", "plan", "fmu", "provenance", "truth"}
 
 
 def _read_synthetic_toml(path: Path) -> tuple[dict, float]:
-    d = _load_toml(path, "synthetic data")
+    d = read_toml(path, "synthetic data")
     unknown = sorted(set(d) - _SYN_KEYS)
     if unknown:
         raise SoftsegError(f"{path}: unknown key {unknown[0]!r}")
@@ -264,10 +261,10 @@ def write_trials(out_dir: str | os.PathLike, trials: Sequence[Trial], *, overwri
     if syn:
         tr = syn[0]
         text = "# softseg synthetic telemetry: FMU runs of an identification plan\n"
-        text += _toml_table({"noise_deg": float(tr.noise_deg or 0.0), "provenance": _provenance("synthetic_trials")})
-        text += "\n[truth]  # overrides of Parameters() in the FMU (units: docs/model.md)\n" + _toml_table(tr.truth)
+        text += toml_table({"noise_deg": float(tr.noise_deg or 0.0), "provenance": _provenance("synthetic_trials")})
+        text += "\n[truth]  # overrides of Parameters() in the FMU (units: docs/model.md)\n" + toml_table(tr.truth)
         files[_SYNTHETIC_TOML] = text
-    return _atomic_dir(Path(out_dir), files, overwrite)
+    return atomic_dir(Path(out_dir), files, overwrite)
 
 
 def _provenance(what: str) -> str:
@@ -379,186 +376,6 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
         write_trials(out_dir, trials, overwrite=overwrite)
         trials = [dataclasses.replace(t, source=str(Path(out_dir) / t.name)) for t in trials]
     return trials
-
-
-# ---------------------------------------------------------------------------------------------------- the model
-
-
-class _Reduced:
-    """d theta' = alpha u - k theta - g(theta), trapezoidal on a uniform grid, for one trial.
-
-    ``solve`` returns theta at every sample and, on request, its exact
-    derivatives with respect to (log k, log d, log alpha, theta0).
-    """
-
-    def __init__(self, h: float, u: np.ndarray, P: Parameters, eps: float = 1e-6):
-        self.h, self.u, self.P, self.eps = float(h), np.asarray(u, dtype=float), P, eps
-        self.n = len(self.u)
-        self.ubar = 0.5 * (self.u[1:] + self.u[:-1])
-        self._warm: np.ndarray | None = None
-        self.newton_iterations = 0
-        self.fallbacks = 0
-
-    def _g(self, th: np.ndarray):
-        n, e = th.size, self.eps
-        g = segment_numpy.gravity(np.concatenate([th, th + e, th - e]), self.P)
-        return g[:n], (g[n:2 * n] - g[2 * n:]) / (2 * e)
-
-    def _matrix(self, k, d, gp):
-        ab = np.empty((2, self.n - 1))
-        ab[0] = d / self.h + 0.5 * (k + gp[1:])
-        ab[1, :-1] = -d / self.h + 0.5 * (k + gp[1:-1])
-        ab[1, -1] = 0.0
-        return ab
-
-    def _newton(self, k, d, alpha, theta0, tol, max_iter):
-        from scipy.linalg import LinAlgError, solve_banded
-
-        h, n = self.h, self.n
-        th = np.full(n, float(theta0)) if self._warm is None else self._warm.copy()
-        th[0] = theta0
-        au = alpha * self.ubar
-        for _ in range(max_iter):
-            g, gp = self._g(th)
-            r = d * np.diff(th) / h + 0.5 * (k * (th[1:] + th[:-1]) + g[1:] + g[:-1]) - au
-            try:
-                step = solve_banded((1, 0), self._matrix(k, d, gp), -r, check_finite=False)
-            except (LinAlgError, ValueError):
-                return None
-            self.newton_iterations += 1
-            if not np.all(np.isfinite(step)):
-                return None
-            th[1:] += step
-            if np.max(np.abs(th)) > 4.0 * math.pi:
-                return None
-            if np.max(np.abs(step)) < tol:
-                return th
-        return None
-
-    def solve(self, k: float, d: float, alpha: float, theta0: float, jacobian: bool = False,
-              tol: float = 1e-12, max_iter: int = 40):
-        """theta at every sample (and the Jacobian), or None when the bend leaves |theta| <= pi."""
-        from scipy.linalg import solve_banded
-
-        h, n = self.h, self.n
-        with np.errstate(all="ignore"):
-            th = self._newton(k, d, alpha, theta0, tol, max_iter)
-            if th is None:
-                self.fallbacks += 1
-                th = self._sequential(k, d, alpha, theta0)
-        if th is None or not np.all(np.isfinite(th)) or np.max(np.abs(th)) > math.pi:
-            return None
-        self._warm = th.copy()
-        if not jacobian:
-            return th
-        _, gp = self._g(th)
-        ab = self._matrix(k, d, gp)
-        rhs = np.empty((n - 1, 4))
-        rhs[:, 0] = -0.5 * (th[1:] + th[:-1]) * k          # -dR/dlog k
-        rhs[:, 1] = -np.diff(th) / h * d                    # -dR/dlog d
-        rhs[:, 2] = self.ubar * alpha                       # -dR/dlog alpha
-        rhs[:, 3] = 0.0
-        rhs[0, 3] = d / h - 0.5 * (k + gp[0])               # -dR_0/dtheta_0
-        sens = solve_banded((1, 0), ab, rhs, check_finite=False)
-        jac = np.empty((n, 4))
-        jac[0] = (0.0, 0.0, 0.0, 1.0)
-        jac[1:] = sens
-        return th, jac
-
-    def _sequential(self, k, d, alpha, theta0):
-        """Sample by sample (safeguarded scalar Newton), the fallback of the global Newton; None past |theta| = pi."""
-        h, P, grav = self.h, self.P, segment_math.gravity
-        th = np.empty(self.n)
-        x = th[0] = float(theta0)
-        gx = grav(x, P)
-        for i in range(self.n - 1):
-            c = d * x / h - 0.5 * (k * x + gx) + alpha * self.ubar[i]
-
-            def res(y, c=c):
-                return d * y / h + 0.5 * (k * y + grav(y, P)) - c
-
-            lo, hi = x - 0.05, x + 0.05
-            while res(lo) > 0 and lo > -2 * math.pi:
-                lo -= 2 * (hi - lo)
-            while res(hi) < 0 and hi < 2 * math.pi:
-                hi += 2 * (hi - lo)
-            y = x
-            for _ in range(100):
-                ry = res(y)
-                if ry > 0:
-                    hi = min(hi, y)
-                else:
-                    lo = max(lo, y)
-                e = 1e-7
-                dr = (res(y + e) - res(y - e)) / (2 * e)
-                y_new = y - ry / dr if dr > 0 else 0.5 * (lo + hi)
-                if not lo < y_new < hi:
-                    y_new = 0.5 * (lo + hi)
-                if abs(y_new - y) < 1e-14 or hi - lo < 1e-14:
-                    y = y_new
-                    break
-                y = y_new
-            if not abs(y) <= math.pi:
-                return None
-            x = th[i + 1] = y
-            gx = grav(x, P)
-        return th
-
-
-def _uniform(t: np.ndarray, *arrays: np.ndarray):
-    """The data on the uniform grid t0 + i h, h = (t_end - t0)/(n - 1) (linear interpolation if jittered)."""
-    n = len(t)
-    h = (t[-1] - t[0]) / (n - 1)
-    grid = t[0] + h * np.arange(n)
-    if np.max(np.abs(t - grid)) <= 1e-6 * h:
-        return h, grid, arrays, False
-    return h, grid, tuple(np.column_stack([np.interp(grid, t, a[:, j]) for j in range(a.shape[1])]) if a.ndim == 2
-                          else np.interp(grid, t, a) for a in arrays), True
-
-
-def simulate_reduced(t_s, p_psi, params: Parameters | None = None, theta0_rad: float = 0.0) -> np.ndarray:
-    """The bend of the reduced model driven by chamber pressures.
-
-    Solves d theta' = alpha R(psi) p - k theta - g(theta) with the trapezoidal
-    rule on the grid ``t_s`` (uniform; jittered grids are interpolated onto
-    a uniform one), p linear between samples.
-
-    Parameters
-    ----------
-    t_s : array_like
-        Sample times [s].
-    p_psi : array_like, shape (n, 3)
-        Chamber pressures at those times [psi].
-    params : Parameters, optional
-        k, d, alpha and the geometry (default ``Parameters()``).
-    theta0_rad : float, optional
-        Bend at the first sample [rad].
-
-    Returns
-    -------
-    ndarray
-        theta [rad] at the (uniform) sample times.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> t = np.linspace(0.0, 10.0, 1001)
-    >>> p = np.tile([1.0, 1.0, 6.0], (t.size, 1))   # u = 5 psi from t = 0
-    >>> theta = simulate_reduced(t, p)
-    >>> from softseg.plant_fmu import Parameters, static_theta
-    >>> bool(abs(theta[-1] - static_theta((1.0, 1.0, 6.0), Parameters())) < 1e-3)
-    True
-    """
-    P = params if params is not None else Parameters()
-    t = np.asarray(t_s, dtype=float)
-    p = np.asarray(p_psi, dtype=float)
-    if t.ndim != 1 or p.shape != (t.size, 3) or t.size < 2:
-        raise SoftsegError(f"simulate_reduced: need t_s of shape (n,) and p_psi of shape (n, 3), got {t.shape} "
-                           f"and {p.shape}")
-    if not np.all(np.diff(t) > 0):
-        raise SoftsegError("simulate_reduced: t_s must increase")
-    h, _, (p,), _ = _uniform(t, p)
-    return _Reduced(h, p @ np.array(segment_math.actuation_row(P)), P).solve(P.k, P.d, P.alpha, theta0_rad)
 
 
 # ---------------------------------------------------------------------------------------------------- identification
@@ -734,8 +551,8 @@ def _label(tr: Trial) -> str:
 def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     from scipy.optimize import least_squares
 
-    h, grid, (p, meas), resampled = _uniform(tr.t_s, tr.p_psi, tr.theta_rad)
-    model = _Reduced(h, p @ row, P)
+    h, grid, (p, meas), resampled = uniform_grid(tr.t_s, tr.p_psi, tr.theta_rad)
+    model = ReducedModel(h, p @ row, P)
     cache: dict = {}
     invalid = (np.full(meas.size, np.nan), np.zeros((meas.size, 4)))
 
@@ -940,14 +757,14 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
     for n in ESTIMATED:
         fit[f"search_box_{n}"] = list(r.search_box[n])
     fit["notes"] = list(r.notes)
-    text += "\n[fit]\n" + _toml_table(fit)
+    text += "\n[fit]\n" + toml_table(fit)
     text += "\n[model]  # the known plant parameters the fit assumed\n"
-    text += _toml_table({k: v for k, v in r.params.as_dict().items() if k not in ESTIMATED})
+    text += toml_table({k: v for k, v in r.params.as_dict().items() if k not in ESTIMATED})
     if r.truth is not None:
         text += "\n[truth]  # synthetic data: the FMU's overrides of Parameters() and the noise on theta\n"
-        text += _toml_table({**r.truth, "noise_deg": float(r.noise_deg or 0.0)})
+        text += toml_table({**r.truth, "noise_deg": float(r.noise_deg or 0.0)})
     for row in r.per_trial:
-        text += "\n[[trial]]\n" + _toml_table(row)
+        text += "\n[[trial]]\n" + toml_table(row)
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -992,7 +809,7 @@ def load_params(path: str | os.PathLike) -> tuple[Parameters, dict[str, float]]:
     """
     path = Path(path)
     src = str(path)
-    d = _load_toml(path, "parameters")
+    d = read_toml(path, "parameters")
     for key in d:
         if key not in _TOP_KEYS and key not in _TOP_OPTIONAL:
             raise SoftsegError(f"{src}: unknown key {key!r}")

@@ -41,7 +41,7 @@ import numpy as np
 from softseg.design.scenario import Scenario
 from softseg.errors import SoftsegError
 
-__all__ = ["MODES", "TRACE_KEYS", "compute_metrics", "metrics_table"]
+__all__ = ["MODES", "TRACE_KEYS", "compute_metrics", "metrics_table", "measure_chatter"]
 
 #: The modes of the switching controller.
 MODES = ("normal", "compliant", "recovery")
@@ -93,7 +93,14 @@ def _arrays(trace: Mapping[str, Any], scenario: Scenario) -> dict[str, np.ndarra
     return a
 
 
-def _chatter(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -> dict[str, Any]:
+def measure_chatter(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -> dict[str, Any]:
+    """The chattering of the signal ``e`` [deg] over ``window`` [s]: the co-simulation's chatter metric.
+
+    Returns ``{"amplitude_deg", "frequency_hz", "window_s"}``: half the 1-99 percentile spread of ``e``
+    about its mean in the window, and the frequency of its largest spectral peak (None when there are
+    too few samples, or the amplitude is too small to have a frequency).  Shared with
+    :mod:`softseg.design.describing`, whose predictions are measured the same way.
+    """
     sel = (t >= window[0]) & (t <= window[1])
     out: dict[str, Any] = {"amplitude_deg": None, "frequency_hz": None, "window_s": [window[0], window[1]]}
     if np.count_nonzero(sel) < _CHATTER_MIN_SAMPLES:
@@ -244,7 +251,7 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
     chatter_start = r.t_peak_s
     if ob is not None:
         chatter_start = max(chatter_start, recovered if recovered is not None else ob.remove_at_s)
-    chatter = _chatter(t, e, (float(chatter_start), float(r.t_hold_end_s)))
+    chatter = measure_chatter(t, e, (float(chatter_start), float(r.t_hold_end_s)))
 
     changes = np.nonzero(mode[1:] != mode[:-1])[0] + 1
     switches = [[float(t[0]), str(mode[0])]] + [[float(t[i]), str(mode[i])] for i in changes]

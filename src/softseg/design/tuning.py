@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.files import read_toml, toml_value
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
-from softseg.tomlfile import read_toml, toml_value
 
 __all__ = ["Spec", "load_spec", "DesignResult", "design_gains", "write_controller", "eta_bound_along"]
 

@@ -602,11 +602,11 @@ def deploy(rig_path, controller_path, *, params_path=None, dry_run: bool = False
     DeployError
         A step failed; its message names the step and the host, and what the rollback did.
     """
+    from softseg.files import read_toml
     from softseg.realtime.bundle import build_bundle
     from softseg.realtime.gains import check_gains, gains_hash, load_gains
     from softseg.realtime.link import LinkError, create_key_file, load_key
     from softseg.realtime.rigconfig import load_rig_config
-    from softseg.tomlfile import read_toml
 
     t_all = time.perf_counter()
     timings: dict[str, float] = {}

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from softseg.errors import SoftsegError
-from softseg.tomlfile import read_toml
+from softseg.files import read_toml
 
 __all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
            "check_gains", "load_nominal", "designed_params_sha256"]

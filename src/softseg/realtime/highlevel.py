@@ -43,7 +43,7 @@ HIGH_COLUMNS = ("theta_dot_rad_s", "theta_ref_rad", "theta_target_rad", "mode", 
 def reference_from_toml(path) -> tuple:
     """(ref, duration_s) from a scenario TOML's ``[reference]`` and ``duration_s`` ("free"/"object": built-in)."""
     from softseg.errors import SoftsegError
-    from softseg.tomlfile import read_toml
+    from softseg.files import read_toml
 
     if str(path) in ("free", "object"):
         return trapezoid(), 50.0

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.files import read_toml, toml_value
 from softseg.realtime.i2c import Calibration
-from softseg.tomlfile import read_toml, toml_value
 
 __all__ = ["RigConfig", "SCHEMA", "SERVICE_MANAGERS", "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
 

@@ -31,7 +31,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 
-__all__ = ["FixedRateLoop", "try_realtime"]
+__all__ = ["FixedRateLoop", "try_realtime", "percentile"]
 
 _MCL_CURRENT = 1  # Linux values on arm, arm64 and x86 (asm-generic/mman-common.h)
 _MCL_FUTURE = 2
@@ -82,8 +82,17 @@ def try_realtime(priority: int = 50, cpu: int | Iterable[int] | None = None) -> 
     return msgs
 
 
-def _percentile(sorted_vals, q: float) -> float:
-    """Nearest-rank percentile of an already sorted sequence (q in [0, 100])."""
+def percentile(sorted_vals, q: float) -> float:
+    """Nearest-rank percentile of an already sorted sequence (q in [0, 100]; NaN when it is empty).
+
+    Used for the loop timing here and in :mod:`softseg.realtime.status` (stdlib only: the Pi has no numpy
+    in its hot path).
+
+    Examples
+    --------
+    >>> percentile([1, 2, 3, 4], 50), percentile([1, 2, 3, 4], 99)
+    (2.0, 4.0)
+    """
     n = len(sorted_vals)
     if n == 0:
         return float("nan")
@@ -222,11 +231,11 @@ class FixedRateLoop:
             "periods": self.periods,
             "overruns": self.overruns,
             "skipped_periods": self.skipped,
-            "jitter_us_p50": _percentile(js, 50) / 1e3,
-            "jitter_us_p99": _percentile(js, 99) / 1e3,
+            "jitter_us_p50": percentile(js, 50) / 1e3,
+            "jitter_us_p99": percentile(js, 99) / 1e3,
             "jitter_us_max": self._jit_max / 1e3 if n else float("nan"),
-            "exec_us_p50": _percentile(es, 50) / 1e3,
-            "exec_us_p99": _percentile(es, 99) / 1e3,
+            "exec_us_p50": percentile(es, 50) / 1e3,
+            "exec_us_p99": percentile(es, 99) / 1e3,
             "exec_us_max": self._exe_max / 1e3 if n else float("nan"),
             "run_s": getattr(self, "_run_s", 0.0),
         }

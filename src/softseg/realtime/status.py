@@ -24,7 +24,7 @@ import threading
 import time
 from pathlib import Path
 
-from softseg.realtime.scheduler import _percentile
+from softseg.realtime.scheduler import percentile
 
 __all__ = ["EventRing", "StatusReporter", "window_stats", "write_json_atomic", "read_status",
            "bundle_of", "controller_sha256", "file_sha256"]
@@ -51,8 +51,8 @@ def window_stats(jitter_ns, exec_ns, period_ns: int | None = None) -> dict:
     if period_ns is not None:
         out["overruns"] = sum(1 for j, e in zip(jitter_ns, exec_ns) if j + e >= period_ns)
     for name, vals in (("jitter", js), ("exec", es)):
-        out[f"{name}_us_p50"] = _percentile(vals, 50) / 1e3
-        out[f"{name}_us_p99"] = _percentile(vals, 99) / 1e3
+        out[f"{name}_us_p50"] = percentile(vals, 50) / 1e3
+        out[f"{name}_us_p99"] = percentile(vals, 99) / 1e3
         out[f"{name}_us_max"] = vals[-1] / 1e3 if vals else math.nan
     return out
 

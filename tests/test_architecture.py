@@ -1,0 +1,263 @@
+"""Architecture rules, read from the source (the AST of every module's imports, module- and function-level):
+
+* no import cycle among softseg's modules;
+* no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
+* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``reports``, and the shared
+  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``) import no layer and only the
+  standard library (``softseg.cli``, the shell, may import every layer).
+
+Every check runs on the real tree and on synthetic sources that break it, so each is seen to fail.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+LAYERS = ("plant_fmu", "realtime", "design", "reports")  # each may import only those before it
+SHARED = ("softseg", "softseg.errors", "softseg.files")  # outside the layers: stdlib (and each other) only
+SHELL = ("softseg.cli",)                                 # outside the layers: may import everything
+
+Sources = dict[str, tuple[str, bool]]   # module name -> (source text, is a package's __init__)
+
+
+# --------------------------------------------------------------------------- reading the sources
+def tree_sources(root: Path = SRC) -> Sources:
+    """Every module of the softseg package under ``root``."""
+    out = {}
+    for path in sorted((root / "softseg").rglob("*.py")):
+        parts = list(path.relative_to(root).with_suffix("").parts)
+        package = parts[-1] == "__init__"
+        if package:
+            parts.pop()
+        out[".".join(parts)] = (path.read_text(), package)
+    return out
+
+
+def _absolute(name: str, package: bool, node: ast.ImportFrom) -> str:
+    if not node.level:
+        return node.module or ""
+    base = name.split(".") if package else name.split(".")[:-1]
+    base = base[:len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def imports(name: str, source: str, package: bool, modules) -> list[tuple[str, str | None, int]]:
+    """(imported softseg module, the name taken from it or None, line) for every import statement."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(a.name, None, node.lineno) for a in node.names if a.name.split(".")[0] == "softseg"]
+        elif isinstance(node, ast.ImportFrom):
+            mod = _absolute(name, package, node)
+            if mod.split(".")[0] != "softseg":
+                continue
+            for a in node.names:
+                sub = f"{mod}.{a.name}"
+                out.append((sub, None, node.lineno) if sub in modules else (mod, a.name, node.lineno))
+    return out
+
+
+def import_graph(sources: Sources) -> dict[str, set[str]]:
+    """Module -> the softseg modules it imports (anywhere in it); importing ``a.b`` is an edge to ``a.b`` only."""
+    return {name: {m for m, _, _ in imports(name, src, pkg, sources) if m in sources and m != name}
+            for name, (src, pkg) in sources.items()}
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle ``[a, b, ..., a]``, or None."""
+    state: dict[str, int] = {}   # 1 = on the current path, 2 = done
+    path: list[str] = []
+
+    def visit(v):
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph.get(v, ())):
+            if state.get(w) == 1:
+                return path[path.index(w):] + [w]
+            if w not in state:
+                found = visit(w)
+                if found:
+                    return found
+        state[v] = 2
+        path.pop()
+        return None
+
+    for v in sorted(graph):
+        if v not in state:
+            found = visit(v)
+            if found:
+                return found
+    return None
+
+
+def _private(attr: str) -> bool:
+    return attr.startswith("_") and not (attr.startswith("__") and attr.endswith("__"))
+
+
+def _dotted(node: ast.expr) -> list[str] | None:
+    parts = []
+    while isinstance(node, ast.Attribute):
+        parts.append(node.attr)
+        node = node.value
+    if not isinstance(node, ast.Name):
+        return None
+    return [node.id, *reversed(parts)]
+
+
+def private_reaches(sources: Sources) -> list[str]:
+    """``module:line: what`` for every private name of one softseg module used by another."""
+    found = []
+    for name, (src, pkg) in sources.items():
+        tree = ast.parse(src)
+        bound: dict[str, str] = {}   # local name -> the softseg module it is
+        for mod, taken, line in imports(name, src, pkg, sources):
+            if mod != name and (taken is not None and _private(taken)
+                                or any(_private(p) for p in mod.split(".")[1:])):
+                found.append(f"{name}:{line}: imports {mod}{'.' + taken if taken else ''}")
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.split(".")[0] == "softseg":
+                        bound[a.asname or "softseg"] = a.name if a.asname else "softseg"
+            elif isinstance(node, ast.ImportFrom):
+                mod = _absolute(name, pkg, node)
+                for a in node.names:
+                    if f"{mod}.{a.name}" in sources:
+                        bound[a.asname or a.name] = f"{mod}.{a.name}"
+        for node in ast.walk(tree):
+            if not (isinstance(node, ast.Attribute) and _private(node.attr)):
+                continue
+            chain = _dotted(node.value)
+            if not chain or chain[0] not in bound:
+                continue
+            target = ".".join([bound[chain[0]], *chain[1:]])
+            if target in sources and target != name:
+                found.append(f"{name}:{node.lineno}: uses {target}.{node.attr}")
+    return found
+
+
+def layer_of(name: str) -> str | None:
+    parts = name.split(".")
+    return parts[1] if len(parts) > 1 and parts[1] in LAYERS else None
+
+
+def layer_violations(sources: Sources) -> list[str]:
+    """``a imports b`` for every arrow against the layers (or from a shared module into any layer)."""
+    bad = []
+    for name, targets in import_graph(sources).items():
+        own = layer_of(name)
+        for t in sorted(targets):
+            theirs = layer_of(t)
+            if name in SHELL or theirs is None:
+                continue
+            if own is None or LAYERS.index(theirs) > LAYERS.index(own):
+                bad.append(f"{name} imports {t}")
+    return bad
+
+
+def non_stdlib_imports(name: str, source: str) -> list[str]:
+    """Top-level packages other than the standard library and softseg that ``source`` imports."""
+    tops = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            tops |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            tops.add(node.module.split(".")[0])
+    return sorted(t for t in tops if t not in sys.stdlib_module_names and t not in ("softseg", "__future__"))
+
+
+# --------------------------------------------------------------------------- the real tree
+@pytest.fixture(scope="module")
+def tree() -> Sources:
+    sources = tree_sources()
+    assert {"softseg", "softseg.cli", "softseg.files", "softseg.design.fmu_instance"} <= set(sources)
+    return sources
+
+
+def test_no_import_cycle(tree):
+    assert find_cycle(import_graph(tree)) is None
+
+
+def test_no_module_uses_another_ones_private_names(tree):
+    assert private_reaches(tree) == []
+
+
+def test_layers_point_one_way(tree):
+    assert layer_violations(tree) == []
+    assert all(layer_of(m) or m in SHARED + SHELL for m in tree), "a module outside the layers is not classified"
+
+
+@pytest.mark.parametrize("module", SHARED)
+def test_shared_modules_need_only_the_standard_library(tree, module):
+    assert non_stdlib_imports(module, tree[module][0]) == []
+
+
+# --------------------------------------------------------------------------- each check can fail
+def _snippets(**modules: str) -> Sources:
+    return {name.replace("__", "."): (src, False) for name, src in modules.items()}
+
+
+def test_a_cycle_through_a_function_level_import_is_found():
+    sources = _snippets(softseg__design__a="from softseg.design import b\n",
+                        softseg__design__b="def f():\n    from softseg.design.a import g\n",
+                        softseg__design__c="import softseg.design.a\n")
+    assert find_cycle(import_graph(sources)) == ["softseg.design.a", "softseg.design.b", "softseg.design.a"]
+    del sources["softseg.design.b"]
+    assert find_cycle(import_graph(sources)) is None
+
+
+def test_relative_imports_are_resolved():
+    sources = {"softseg.design": ("from . import a\n", True),
+               "softseg.design.a": ("from .b import x\n", False),
+               "softseg.design.b": ("from ..design import a\n", False)}
+    assert find_cycle(import_graph(sources)) == ["softseg.design.a", "softseg.design.b", "softseg.design.a"]
+
+
+@pytest.mark.parametrize("source, what", [
+    ("from softseg.design.b import _helper\n", "imports softseg.design.b._helper"),
+    ("def f():\n    from softseg.design.b import public, _helper\n", "imports softseg.design.b._helper"),
+    ("from softseg.design import b\nb._helper()\n", "uses softseg.design.b._helper"),
+    ("import softseg.design.b as bee\nx = bee._TABLE\n", "uses softseg.design.b._TABLE"),
+    ("import softseg.design.b\nsoftseg.design.b._helper()\n", "uses softseg.design.b._helper"),
+])
+def test_a_private_reach_is_found(source, what):
+    found = private_reaches(_snippets(softseg__design__a=source, softseg__design__b="_helper = _TABLE = public = 1\n"))
+    assert len(found) == 1 and found[0].startswith("softseg.design.a:") and found[0].endswith(what), found
+
+
+def test_public_names_private_aliases_and_own_privates_are_allowed():
+    source = ("from softseg.design import b as _b\nfrom softseg.design.b import public\n_b.public\n"
+              "import softseg.design.a as me\nme._own\n_x = 1\n"
+              "class K:\n    def m(self):\n        self._y = __name__\n")
+    assert private_reaches(_snippets(softseg__design__a=source, softseg__design__b="public = 1\n")) == []
+
+
+@pytest.mark.parametrize("importer, imported", [
+    ("softseg.realtime.x", "softseg.design.y"),
+    ("softseg.plant_fmu.x", "softseg.realtime.y"),
+    ("softseg.design.x", "softseg.reports.y"),
+    ("softseg.files", "softseg.realtime.y"),
+    ("softseg.errors", "softseg.plant_fmu.y"),
+])
+def test_an_arrow_against_the_layers_is_found(importer, imported):
+    sources = {importer: (f"def f():\n    import {imported}\n", False), imported: ("", False)}
+    assert layer_violations(sources) == [f"{importer} imports {imported}"]
+    sources[importer] = ("", False)
+    assert layer_violations(sources) == []
+
+
+def test_the_shell_and_downward_arrows_are_allowed():
+    sources = {"softseg.cli": ("import softseg.reports.r\n", False), "softseg.reports.r": ("import softseg.design.d\n",
+               False), "softseg.design.d": ("from softseg.files import read_toml\n", False),
+               "softseg.files": ("import tomllib\nfrom softseg.errors import SoftsegError\n", False),
+               "softseg.errors": ("", False)}
+    assert layer_violations(sources) == []
+
+
+def test_a_third_party_import_in_a_shared_module_is_found():
+    assert non_stdlib_imports("softseg.files", "import tomllib\ndef f():\n    import numpy as np\n") == ["numpy"]
