@@ -30,7 +30,7 @@ warm-up round; every figure is the best of the rounds (the least disturbed):
 ``--profile`` also prints a cProfile of one closed-loop run: the stages
 (cumulative) and the top functions by own time.  ctypes calls into the FMU
 are not seen by cProfile: their time is the own time of their caller
-(``CoSimulation._step`` / ``_read``, and ``run`` for fmi2SetReal).
+(``FmuInstance.do_step``, ``FmuPort.get`` and ``FmuPort.write``).
 
     python benchmarks/cosim.py [--fmu PATH] [--json PATH] [--repeats 5] [--profile]
 """
@@ -213,8 +213,9 @@ def measure(sim: CoSimulation, fmu: Path, workdir: Path, repeats: int):
 
 # --------------------------------------------------------------------------- profile
 STAGES = (  # (label, file suffix, function): cumulative time of each
-    ("FMU fmi2DoStep (CoSimulation._step)", "design/cosim.py", "_step"),
-    ("FMU fmi2GetReal (CoSimulation._read)", "design/cosim.py", "_read"),
+    ("FMU fmi2DoStep (FmuInstance.do_step)", "design/fmu_instance.py", "do_step"),
+    ("FMU fmi2GetReal (FmuPort.get)", "design/fmu_instance.py", "get"),
+    ("FMU fmi2SetReal (FmuPort.write)", "design/fmu_instance.py", "write"),
     ("sensing: ThetaEstimator.update", "realtime/sensing.py", "update"),
     ("controller: SMCWNDOS.step (+ allocation)", "realtime/controllers.py", "step"),
     ("  of which PressureAllocator.allocate", "realtime/allocation.py", "allocate"),
@@ -258,8 +259,8 @@ def profile(sim: CoSimulation, gains: Gains, top: int) -> dict:
         stages.append({"stage": label, "calls": calls, "cumtime_s": cum})
         print(f"  {label:<44}{calls:>7}{cum * 1e3:>8.1f}{100 * cum / total:>6.1f}")
     own = st[run_key][2]
-    stages.append({"stage": "master loop body (run's own time, incl. fmi2SetReal)", "calls": 1, "cumtime_s": own})
-    print(f"  {'master loop body (run own, incl. SetReal)':<44}{1:>7}{own * 1e3:>8.1f}{100 * own / total:>6.1f}")
+    stages.append({"stage": "master loop body (run's own time)", "calls": 1, "cumtime_s": own})
+    print(f"  {'master loop body (run own time)':<44}{1:>7}{own * 1e3:>8.1f}{100 * own / total:>6.1f}")
 
     rows = sorted(st.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
     print(f"  top {top} functions by own time (tottime)")

@@ -6,8 +6,11 @@ default h_max_s = 1 ms that is one RK4 substep.  Measured in one run:
 
 * fmpy   -- through fmpy's FMU2Slave, calling the raw ctypes functions of the
   loaded library (``FMU2Slave.dll``, argtypes set by fmpy) with reused ctypes
-  arrays; for context also through FMU2Slave's ``fmi2*`` methods (fmpy's call
-  wrapper with its status check) and its list API (setReal / doStep / getReal);
+  arrays; the same through softseg's own driver,
+  :class:`~softseg.design.fmu_instance.FmuInstance` (``port.set``, ``do_step``,
+  ``port.get``: what the co-simulation's loop calls); for context also through
+  FMU2Slave's ``fmi2*`` methods (fmpy's call wrapper with its status check) and
+  its list API (setReal / doStep / getReal);
 * C      -- a small C program, compiled now, that dlopens the same binary and
   times the same calls with clock_gettime;
 * Python -- the baseline: :func:`softseg.plant_fmu.rk4_step` on the generated
@@ -214,6 +217,35 @@ def fmpy_loops(fmu: Path, workdir: Path):
     return slave, {"fmpy": loop_raw, "fmpy_methods": loop_methods, "fmpy_lists": loop_lists}
 
 
+def fmu_instance_loop(fmu: Path):
+    """(the FmuInstance, loop(n)): the same calls through FmuInstance's ports and do_step.
+
+    Like the raw path, one preset command array per command set (a port each) and one read port:
+    the difference to the raw path is the driver's own cost.
+    """
+    from softseg.design.fmu_instance import FmuInstance
+
+    inst = FmuInstance(fmu, name="bench")
+    inst.initialize()
+    writes = [inst.port([f"p_cmd_{i}_psi" for i in (1, 2, 3)]) for _ in P_CMD]
+    for port, cmd in zip(writes, P_CMD):
+        port.values[:] = cmd
+    read = inst.port(["theta", "theta_dot"])
+    clock = [0.0]
+
+    def loop(n):
+        write, step, get = [port.write for port in writes], inst.do_step, read.get
+        t = clock[0]
+        for i in range(n):
+            write[(i >> SWITCH_SHIFT) & 1]()
+            step(t, H)
+            get()
+            t += H
+        clock[0] = t
+
+    return inst, loop
+
+
 def c_timer(lib: Path, token: str, workdir: Path):
     """(loop(n) -> us per step, compiler): the C timer compiled now; each call is one timed run."""
     cc = find_compiler()
@@ -247,9 +279,10 @@ def measure(fmu: Path, workdir: Path, args) -> tuple[dict[str, list[float]], str
     """
     token = guid_of(fmu)  # checks first that it is an FMI 2.0 FMU
     slave, loops = fmpy_loops(fmu, workdir)
+    inst, loops["fmu_instance"] = fmu_instance_loop(fmu)
     loops["python"] = python_loop()
-    steps = {"fmpy": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4, "fmpy_lists": args.fmpy_steps // 4,
-             "python": args.python_steps}
+    steps = {"fmpy": args.fmpy_steps, "fmu_instance": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4,
+             "fmpy_lists": args.fmpy_steps // 4, "python": args.python_steps}
     c_run, compiler = c_timer(extract_binary(fmu, workdir), token, workdir)
     for name, loop in loops.items():  # warm-up
         loop(steps[name] // 10)
@@ -262,6 +295,7 @@ def measure(fmu: Path, workdir: Path, args) -> tuple[dict[str, list[float]], str
         runs["c"].append(c_run(args.c_steps))  # the timer warms up by itself
     slave.terminate()
     slave.freeInstance()
+    inst.close()
     return runs, compiler
 
 
@@ -306,6 +340,8 @@ def main(argv=None) -> int:
         ("Python rk4_step (baseline)", best["python"], "", ""),
         ("fmpy FMU2Slave, raw ctypes + arrays", best["fmpy"], f"{ratio_fmpy:.0f}x",
          f"<= {TARGET_FMPY_US:g}  {verdict[ok_fmpy]}"),
+        ("softseg FmuInstance, ports + do_step", best["fmu_instance"], f"{best['python'] / best['fmu_instance']:.0f}x",
+         ""),
         ("  (fmpy FMU2Slave.fmi2* methods)", best["fmpy_methods"], f"{best['python'] / best['fmpy_methods']:.0f}x", ""),
         ("  (fmpy setReal/doStep/getReal lists)", best["fmpy_lists"], f"{best['python'] / best['fmpy_lists']:.0f}x",
          ""),
@@ -323,8 +359,9 @@ def main(argv=None) -> int:
         report = {
             "h_s": H, "p_cmd_psi": P_CMD, "p_cmd_switch_every_steps": 1 << SWITCH_SHIFT,
             "repeats": args.repeats, "statistic": "best of repeats",
-            "steps": {"c": args.c_steps, "fmpy": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4,
-                      "fmpy_lists": args.fmpy_steps // 4, "python": args.python_steps},
+            "steps": {"c": args.c_steps, "fmpy": args.fmpy_steps, "fmu_instance": args.fmpy_steps,
+                      "fmpy_methods": args.fmpy_steps // 4, "fmpy_lists": args.fmpy_steps // 4,
+                      "python": args.python_steps},
             "us_per_step": best,
             "runs_us_per_step": runs,
             "ratios": {"baseline_over_fmpy": ratio_fmpy, "baseline_over_c": ratio_c},

@@ -86,11 +86,14 @@ def test_close_removes_the_extracted_folder_and_is_idempotent(fmu2):
     folder = inst.unzip_dir
     assert (folder / "modelDescription.xml").is_file()
     inst.initialize(PLANT, stop_time=1.0)
+    port = inst.port(["theta"])
     inst.close()
     assert not folder.exists() and inst.closed
     inst.close()
-    with pytest.raises(SoftsegError, match="closed"):
-        inst.initialize(PLANT)
+    for use in (lambda: inst.initialize(PLANT), port.get, port.write, lambda: inst.do_step(0.0, 0.1),
+                lambda: inst.get(["theta"])):
+        with pytest.raises(SoftsegError, match="closed"):   # never a call into the freed instance
+            use()
     with FmuInstance(fmu2, kind=MODEL_EXCHANGE) as me:       # the context manager, never initialised
         folder = me.unzip_dir
     assert not folder.exists()

@@ -113,6 +113,13 @@ def _collecting_callbacks():
     return _CALLBACKS
 
 
+def _refuse(why: str):
+    def refused(*args):
+        raise SoftsegError(why)
+
+    return refused
+
+
 class FmuPort:
     """A fixed list of FMU variables with preallocated ctypes arrays (made by :meth:`FmuInstance.port`).
 
@@ -132,15 +139,34 @@ class FmuPort:
     fmi2GetReal / fmi2SetReal, whose argument types fmpy's loader has set.
     """
 
-    __slots__ = ("names", "vr", "values", "_n", "_get_real", "_set_real", "_owner")
-
     def __init__(self, owner: FmuInstance, names: Sequence[str]):
         self.names = tuple(names)
-        self._n = len(self.names)
-        self.vr = (ctypes.c_uint * self._n)(*value_references(self.names))
-        self.values = (ctypes.c_double * self._n)()
-        self._owner = owner
-        self._get_real, self._set_real = owner._get_real, owner._set_real
+        self.vr = (ctypes.c_uint * len(self.names))(*value_references(self.names))
+        self.values = (ctypes.c_double * len(self.names))()
+        self._bind(owner)
+
+    def _bind(self, owner: FmuInstance) -> None:
+        # get and write are closures over the component and the arrays, set on the instance (shadowing the
+        # documented methods below): an inner loop then pays no attribute look-up per call, as raw ctypes would
+        get_real, set_real, component = owner._get_real, owner._set_real, owner._component
+        vr, n, values, names, fail = self.vr, len(self.names), self.values, self.names, owner._fail
+
+        def get():
+            status = get_real(component, vr, n, values)
+            if status != 0:
+                fail("fmi2GetReal", status, names)
+            return values
+
+        def write():
+            status = set_real(component, vr, n, values)
+            if status != 0:
+                fail("fmi2SetReal", status, names)
+
+        get.__doc__, write.__doc__ = FmuPort.get.__doc__, FmuPort.write.__doc__
+        self.get, self.write = get, write
+
+    def _disable(self, why: str) -> None:
+        self.get = self.write = _refuse(why)
 
     def get(self):
         """fmi2GetReal of the port's variables into :attr:`values`; returns :attr:`values`.
@@ -148,12 +174,8 @@ class FmuPort:
         Raises
         ------
         SoftsegError
-            The FMU answered with a status other than OK (with its last message).
+            The FMU answered with a status other than OK (with its last message), or the instance is closed.
         """
-        status = self._get_real(self._owner._component, self.vr, self._n, self.values)
-        if status != 0:
-            self._owner._fail("fmi2GetReal", status, self.names)
-        return self.values
 
     def write(self) -> None:
         """fmi2SetReal of :attr:`values` (set them first: ``port.values[i] = x``).
@@ -161,11 +183,8 @@ class FmuPort:
         Raises
         ------
         SoftsegError
-            The FMU answered with a status other than OK (with its last message).
+            The FMU answered with a status other than OK (with its last message), or the instance is closed.
         """
-        status = self._set_real(self._owner._component, self.vr, self._n, self.values)
-        if status != 0:
-            self._owner._fail("fmi2SetReal", status, self.names)
 
     def set(self, values: Iterable[float]) -> None:
         """Copy ``values`` (one per name, in order) into :attr:`values` and :meth:`write` them."""
@@ -244,8 +263,9 @@ class FmuInstance:
         dll = self._fmu.dll
         self._component = self._fmu.component
         self._get_real, self._set_real = dll.fmi2GetReal, dll.fmi2SetReal
+        self._ports: weakref.WeakSet[FmuPort] = weakref.WeakSet()   # disabled by close()
         if kind == CO_SIMULATION:
-            self._do_step = dll.fmi2DoStep
+            self.do_step = self._bound_do_step(dll.fmi2DoStep)
         else:
             self.n_states = md.numberOfContinuousStates
             self._set_states, self._get_derivatives = dll.fmi2SetContinuousStates, dll.fmi2GetDerivatives
@@ -273,6 +293,12 @@ class FmuInstance:
             return
         self._closed = True
         fmu, self._fmu = self._fmu, None
+        self._component = None
+        why = f"{self.fmu_path}: the FMU instance is closed"
+        for port in list(getattr(self, "_ports", ())):   # they hold the freed component: refuse, never call it
+            port._disable(why)
+        if "do_step" in self.__dict__:
+            self.do_step = _refuse(why)
         try:
             if fmu is not None and getattr(fmu, "component", None) is not None:
                 if getattr(self, "_state", None) == "initialized":
@@ -337,7 +363,9 @@ class FmuInstance:
     def port(self, names: Sequence[str]) -> FmuPort:
         """A fast port for ``names`` (see :class:`FmuPort`); unknown names raise KeyError naming them."""
         self._check_open()
-        return FmuPort(self, names)
+        port = FmuPort(self, names)
+        self._ports.add(port)
+        return port
 
     def set(self, values: Mapping[str, float]) -> None:
         """fmi2SetReal of ``{name: value}`` (not for inner loops: use a :meth:`port`)."""
@@ -352,20 +380,32 @@ class FmuInstance:
 
     # ---- Co-Simulation ----------------------------------------------------------------------------
     def do_step(self, t: float, h: float) -> None:
-        """fmi2DoStep from ``t`` over ``h`` [s].
+        """fmi2DoStep from ``t`` over ``h`` [s] (Co-Simulation).
 
         Raises
         ------
         SoftsegError
-            The FMU refused the step; the message carries the FMU's last one.
+            The FMU refused the step (the message carries the FMU's last one), the instance is
+            closed, or it is a Model Exchange instance.
         """
-        if self._do_step(self._component, t, h, 1) != 0:
-            why = f": {self.messages[-1]}" if self.messages else " (diverged?)"
-            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s{why}")
+        raise SoftsegError(f"{self.fmu_path}: do_step needs a Co-Simulation instance, this one is {self.kind}")
+
+    def _bound_do_step(self, do):
+        # a closure set on the instance, shadowing the documented method: no attribute look-up per step
+        component, messages = self._component, self.messages
+
+        def do_step(t, h):
+            if do(component, t, h, 1) != 0:
+                why = f": {messages[-1]}" if messages else " (diverged?)"
+                raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s{why}")
+
+        do_step.__doc__ = FmuInstance.do_step.__doc__
+        return do_step
 
     # ---- Model Exchange ----------------------------------------------------------------------------
     def set_continuous_states(self, x: Iterable[float]) -> None:
         """fmi2SetContinuousStates (Model Exchange), in the model description's state order."""
+        self._check_open()
         self._x[:] = [float(v) for v in x]
         status = self._set_states(self._component, self._x, self.n_states)
         if status != 0:
@@ -373,6 +413,7 @@ class FmuInstance:
 
     def get_derivatives(self) -> list[float]:
         """fmi2GetDerivatives (Model Exchange): the state derivatives, in state order."""
+        self._check_open()
         status = self._get_derivatives(self._component, self._dx, self.n_states)
         if status != 0:
             self._fail("fmi2GetDerivatives", status)
