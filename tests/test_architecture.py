@@ -2,6 +2,7 @@
 
 * no import cycle among softseg's modules;
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
+* one module drives FMUs through fmpy's low-level classes (softseg.design.fmu_instance);
 * the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``reports``, and the shared
   modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``) import no layer and only the
   standard library (``softseg.cli``, the shell, may import every layer).
@@ -171,6 +172,27 @@ def non_stdlib_imports(name: str, source: str) -> list[str]:
     return sorted(t for t in tops if t not in sys.stdlib_module_names and t not in ("softseg", "__future__"))
 
 
+FMU_DRIVER = "softseg.design.fmu_instance"
+_FMPY_LOW_LEVEL = {"FMU2Slave", "FMU2Model", "FMU3Slave", "FMU3Model", "extract", "instantiate_fmu"}
+
+
+def fmu_drivers(sources: Sources) -> list[str]:
+    """Modules other than FMU_DRIVER that load FMUs with fmpy's low-level classes (``fmpy.simulate_fmu`` is fine)."""
+    found = set()
+    for name, (src, _) in sources.items():
+        if name == FMU_DRIVER:
+            continue
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "fmpy":
+                if any(a.name in _FMPY_LOW_LEVEL for a in node.names):
+                    found.add(name)
+            elif isinstance(node, ast.Attribute) and node.attr in _FMPY_LOW_LEVEL:
+                chain = _dotted(node.value)
+                if chain and chain[0] == "fmpy":
+                    found.add(name)
+    return sorted(found)
+
+
 # --------------------------------------------------------------------------- the real tree
 @pytest.fixture(scope="module")
 def tree() -> Sources:
@@ -190,6 +212,10 @@ def test_no_module_uses_another_ones_private_names(tree):
 def test_layers_point_one_way(tree):
     assert layer_violations(tree) == []
     assert all(layer_of(m) or m in SHARED + SHELL for m in tree), "a module outside the layers is not classified"
+
+
+def test_one_module_drives_the_fmu(tree):
+    assert fmu_drivers(tree) == []
 
 
 @pytest.mark.parametrize("module", SHARED)
@@ -261,3 +287,11 @@ def test_the_shell_and_downward_arrows_are_allowed():
 
 def test_a_third_party_import_in_a_shared_module_is_found():
     assert non_stdlib_imports("softseg.files", "import tomllib\ndef f():\n    import numpy as np\n") == ["numpy"]
+
+
+@pytest.mark.parametrize("source", ["from fmpy.fmi2 import FMU2Slave\n", "import fmpy\nd = fmpy.extract('x.fmu')\n",
+                                    "def f():\n    import fmpy.fmi2\n    fmpy.fmi2.FMU2Model\n"])
+def test_a_second_fmu_driver_is_found(source):
+    sources = _snippets(softseg__design__other=source, softseg__design__fmu_instance=source)
+    assert fmu_drivers(sources) == ["softseg.design.other"]
+    assert fmu_drivers(_snippets(softseg__design__other="import fmpy\nfmpy.simulate_fmu('x.fmu')\n")) == []

@@ -1,7 +1,8 @@
 """Design on this machine: identification, the linear loop and its margins, gain selection, co-simulation.
 
-Modules: ``scenario`` and ``metrics`` (the draft's experiments), ``cosim`` (the fmpy master),
-``excitation`` and ``identification`` (eq 21 and the grey-box fit), ``linearize``, ``loop`` and
+Modules: ``scenario`` and ``metrics`` (the draft's experiments), ``fmu_instance`` (the one FMU driver),
+``cosim`` (the co-simulation master), ``excitation``, ``reduced_model`` and ``identification`` (eq 21 and the
+grey-box fit), ``linearize``, ``loop`` and
 ``describing`` (python-control analysis), ``tuning`` (``softseg design``).
 """
 
