@@ -112,6 +112,9 @@ def test_a_refused_step_raises_with_the_fmus_message_and_prints_nothing(inst, fm
     assert capfd.readouterr().out == ""
     inst.initialize(PLANT, stop_time=1.0)                     # reset: usable again
     inst.do_step(0.0, 0.5)
+    with pytest.raises(SoftsegError, match=r"refused to initialise: \[ERROR\] .*stopTime = -1 is before startTime"):
+        inst.initialize(PLANT, stop_time=-1.0)
+    inst.initialize(PLANT, stop_time=1.0)
 
 
 def test_by_name_get_and_set_round_trip(inst):

@@ -351,12 +351,17 @@ class FmuInstance:
         if values:
             self.set(values)
         f = self._fmu
-        f.setupExperiment(startTime=float(start_time), stopTime=None if stop_time is None else float(stop_time))
-        f.enterInitializationMode()
-        f.exitInitializationMode()
-        if self.kind == MODEL_EXCHANGE:
-            f.newDiscreteStates()
-            f.enterContinuousTimeMode()
+        self._state = "failed"            # until it is done: the next initialize resets
+        try:
+            f.setupExperiment(startTime=float(start_time), stopTime=None if stop_time is None else float(stop_time))
+            f.enterInitializationMode()
+            f.exitInitializationMode()
+            if self.kind == MODEL_EXCHANGE:
+                f.newDiscreteStates()
+                f.enterContinuousTimeMode()
+        except Exception as exc:          # fmpy's FMICallException: the FMU's own message says why
+            why = f": {self.messages[-1]}" if self.messages else f" ({exc})"
+            raise SoftsegError(f"{self.fmu_path}: the FMU refused to initialise{why}") from None
         self._state = "initialized"
 
     # ---- values by name ----------------------------------------------------------------------------
