@@ -26,9 +26,9 @@ FMU's messages, initialisation, resets and clean-up are written once.
   library and deletes the extracted folder; it may be called more than once,
   and the instance is a context manager.
 
-Value references come from :func:`softseg.plant_fmu.variables.value_references`
-(the one table of the FMU's variables), not from the model description, so a
-name the table does not know is a ``KeyError`` naming it.
+Value references come from :func:`softseg.plant_fmu.variables.by_name` (the
+one table of the FMU's variables, which the model description is generated
+from), so a name the table does not know is a ``KeyError`` naming it.
 
 Examples
 --------
@@ -62,7 +62,7 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
-from softseg.plant_fmu.variables import value_references
+from softseg.plant_fmu.variables import by_name
 
 __all__ = ["FmuInstance", "FmuPort", "CO_SIMULATION", "MODEL_EXCHANGE"]
 
@@ -141,7 +141,7 @@ class FmuPort:
 
     def __init__(self, owner: FmuInstance, names: Sequence[str]):
         self.names = tuple(names)
-        self.vr = (ctypes.c_uint * len(self.names))(*value_references(self.names))
+        self.vr = (ctypes.c_uint * len(self.names))(*[by_name(n)[0] for n in self.names])
         self.values = (ctypes.c_double * len(self.names))()
         self._bind(owner)
 

@@ -25,7 +25,6 @@ __all__ = [
     "OUTPUTS",
     "DEFAULT_PARAMETERS",
     "by_name",
-    "value_references",
 ]
 
 
@@ -165,19 +164,3 @@ def by_name(name: str) -> tuple[int, Variable]:
         return _BY_NAME[name]
     except KeyError:
         raise KeyError(f"unknown FMU variable {name!r}; known: {', '.join(_BY_NAME)}") from None
-
-
-def value_references(names) -> tuple[int, ...]:
-    """The value references of ``names``, in order (the one name -> value-reference map: :func:`by_name`).
-
-    Raises
-    ------
-    KeyError
-        With the first unknown name and the known ones.
-
-    Examples
-    --------
-    >>> value_references(["time", "theta"])
-    (0, 1)
-    """
-    return tuple(by_name(n)[0] for n in names)
