@@ -14,7 +14,6 @@ faults can be counted exactly.  The real-time rig with the programs as processes
 
 from __future__ import annotations
 
-import ctypes
 import heapq
 import math
 import random
@@ -26,7 +25,7 @@ from softseg.design.i2c_emulator import RigDevices, VirtualClock
 from softseg.design.scenario import Scenario, load_scenario
 from softseg.design.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, variables
+from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.highlevel import HIGH_COLUMNS, HighLevel, make_controller_from
 from softseg.realtime.i2c import I2CFault, LowLevelIO
@@ -39,7 +38,6 @@ __all__ = ["LinkFaults", "MemoryNetwork", "SimClock", "run_lockstep_rig"]
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
-_VR = {name: variables.by_name(name)[0] for name in _READ + _WRITE}
 #: The low level's periods fall half an FMU step after the frames (the command of a frame is in the
 #: low level's socket by then, as on the rig where it takes ~1 ms).
 LOW_PHASE_S = 0.5 / FMU_RATE_HZ
@@ -166,30 +164,19 @@ class _MocapWire:
 
 
 class _Fmu:
-    """The co-simulation master's FMU instance, initialised for one run (fast ctypes arrays)."""
+    """The co-simulation master's FMU instance, initialised for one run (its fast ports)."""
 
     def __init__(self, sim: CoSimulation, plant: Parameters, duration_s: float):
-        sim._initialize(plant, duration_s)
-        self._c, self._get, self._set, self._do = sim._c, sim._get, sim._set, sim._do
-        self._messages = sim.fmu_messages
-        self._rvr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
-        self._rval = (ctypes.c_double * len(_READ))()
-        self._wvr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
-        self._wval = (ctypes.c_double * len(_WRITE))()
-
-    def read(self):
-        if self._get(self._c, self._rvr, len(_READ), self._rval) != 0:
-            raise SoftsegError("fmi2GetReal failed in the lockstep rig")
-        return self._rval
+        inst = sim.start(plant, duration_s)
+        self.read = inst.port(_READ).get
+        self._write = inst.port(_WRITE)
+        self._do = inst.do_step
 
     def step(self, t: float, h: float, p_cmd, present: float) -> None:
-        w = self._wval
+        w = self._write.values
         w[0], w[1], w[2], w[3] = p_cmd[0], p_cmd[1], p_cmd[2], present
-        if self._set(self._c, self._wvr, len(_WRITE), w) != 0:
-            raise SoftsegError("fmi2SetReal failed in the lockstep rig")
-        if self._do(self._c, t, h, 1) != 0:
-            why = f": {self._messages[-1]}" if self._messages else ""
-            raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s{why}")
+        self._write.write()
+        self._do(t, h)
 
 
 def _link_faults(faults: dict) -> LinkFaults:

@@ -2,8 +2,9 @@
 
 What runs where (one machine, loopback only):
 
-* this process: the FMU stepped in real time at 240 Hz (raw fmpy ctypes
-  calls, as :mod:`softseg.design.cosim`); the
+* this process: the FMU stepped in real time at 240 Hz (the
+  :class:`~softseg.design.cosim.CoSimulation`'s
+  :class:`~softseg.design.fmu_instance.FmuInstance` and its ports); the
   :class:`~softseg.design.i2c_emulator.EmulatedBus` whose DAC volts become
   the FMU's ``p_cmd`` inputs through the calibration (DAC volts x op-amp gain
   -> regulator volts -> psi) and whose ADS1115 inputs are the FMU's chamber
@@ -14,23 +15,24 @@ What runs where (one machine, loopback only):
 * a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --config
   <out>/rig.toml`` (the low-level Pi's entry point); its rig.toml has ``[i2c] virtual_bus``, so its bus is a
   :class:`~softseg.realtime.remote_bus.RemoteBus` whose calls this process serves from the emulated bus
-  (one loopback round trip per SMBus call).  With ``low_process=False`` it runs in a thread of this
-  process on the emulated bus directly;
+  (one loopback round trip per SMBus call);
 * a **separate process**: the unchanged high-level program,
   ``python -m softseg.cli rig high --config <out>/rig_high.toml`` (the high-level Pi's entry point;
-  rig_high.toml differs from rig.toml only in the port it sends to, which is a lossy/forging proxy's in
-  the fault tests).
+  rig_high.toml is rig.toml without the bus server).
 
 At the end the low level gets SIGTERM, as on the Pi, and must leave the DACs at the safe output.
 It writes ``trace.csv`` and ``metrics.json`` as ``softseg cosim`` does (plus
 the two programs' telemetry and ``rig.toml``): one trace row per frame
 (120 Hz), the true plant from the FMU, the controller's signals from the
 high level's telemetry (the newest row at or before the frame's time).
+
+Everything here runs on the wall clock and depends on how promptly the machine runs three processes:
+the tests count faults on the lockstep rig (:mod:`softseg.design.lockstep`) instead, and the timing
+figures of this one are in ``benchmarks/rig.py``.
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 import os
@@ -49,16 +51,14 @@ from softseg.design.i2c_emulator import RigDevices
 from softseg.design.metrics import compute_metrics
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, variables
+from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.link import create_key_file
-from softseg.realtime.lowlevel import run_low
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import read_telemetry
 
 __all__ = ["VirtualRig", "run_virtual_rig", "rig_result", "rig_toml_text"]
 
-_VR = {v.name: i for i, v in enumerate(variables.VARIABLES)}
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 FMU_RATE_HZ = 240.0
@@ -130,7 +130,6 @@ class VirtualRig:
         self.finished = threading.Event()
         self._stop = threading.Event()
         self.client_addr = None
-        self.mocap_dropout: tuple[float, float] | None = None   # (t_from, t_to): frames not sent
         self.frames_sent = 0
         self.overruns = 0
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -225,13 +224,9 @@ class VirtualRig:
                 self.connected.set()
 
     def _run_fmu(self, duration_s: float):
-        s = self.sim
-        s._initialize(self.plant, duration_s)
-        c, get, setr, do = s._c, s._get, s._set, s._do
-        rvr = (ctypes.c_uint * len(_READ))(*[_VR[n] for n in _READ])
-        rval = (ctypes.c_double * len(_READ))()
-        wvr = (ctypes.c_uint * len(_WRITE))(*[_VR[n] for n in _WRITE])
-        wval = (ctypes.c_double * len(_WRITE))()
+        inst = self.sim.start(self.plant, duration_s)   # the CoSimulation's FmuInstance, reset and initialised
+        read, write, do = inst.port(_READ).get, inst.port(_WRITE), inst.do_step
+        wval = write.values
         h = 1.0 / FMU_RATE_HZ
         n = int(round(duration_s * FMU_RATE_HZ))
         remove_at = self.sc.obstacle.remove_at_s if self.sc.obstacle else -1.0
@@ -249,9 +244,7 @@ class VirtualRig:
                 self.overruns += 1
             t = k * h
             self.t = t
-            if get(c, rvr, len(_READ), rval) != 0:
-                raise SoftsegError("fmi2GetReal failed in the virtual rig")
-            v = list(rval)
+            v = list(read())
             self.devices.set_chamber_pressures(v[2:5])
             p_cmd = self.devices.dac_psi()
             present = 1.0 if t < remove_at else 0.0
@@ -261,15 +254,11 @@ class VirtualRig:
             if k == n:
                 break
             wval[0], wval[1], wval[2], wval[3] = p_cmd[0], p_cmd[1], p_cmd[2], present
-            if setr(c, wvr, len(_WRITE), wval) != 0:
-                raise SoftsegError("fmi2SetReal failed in the virtual rig")
-            if do(c, t, h, 1) != 0:
-                raise SoftsegError(f"the FMU refused the step at t = {t:.4f} s")
+            write.write()
+            do(t, h)
 
     def _send_frame(self, n: int, t: float, x: float, y: float, z: float):
         if self.client_addr is None:
-            return
-        if self.mocap_dropout and self.mocap_dropout[0] <= t < self.mocap_dropout[1]:
             return
         rb = natnet.RigidBody(self.cfg.mocap.rigid_body_id, (x, y, z), (0.0, 0.0, 0.0, 1.0), 0.0, True)
         pkt = natnet.build_frame(natnet.Frame(n, t, [rb]), (4, 1))
@@ -278,68 +267,6 @@ class VirtualRig:
             self.frames_sent += 1
         except OSError:
             pass
-
-
-class CommandProxy:
-    """A loopback UDP forwarder between the two programs: drops a fraction, injects forged and replayed packets.
-
-    Counts what it did (``forwarded``, ``dropped``, ``forged``, ``replayed``) so the receiver's counters can be
-    checked against it.
-    """
-
-    def __init__(self, target: tuple[str, int], loss: float = 0.0, inject_every: int = 0, seed: int = 0):
-        import random
-
-        self.target, self.loss, self.inject_every = target, float(loss), int(inject_every)
-        self.rng = random.Random(seed)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.05)
-        self.out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.forwarded = self.dropped = self.forged = self.replayed = 0
-        self._stop = threading.Event()
-        self._last_forwarded: bytes | None = None
-        self._th = threading.Thread(target=self._run, name="command-proxy", daemon=True)
-
-    @property
-    def port(self) -> int:
-        return self.sock.getsockname()[1]
-
-    def start(self):
-        self._th.start()
-
-    def _run(self):
-        from softseg.realtime.link import pack_command
-
-        bad_key = bytes(range(100, 132))
-        n = 0
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            n += 1
-            if self.loss and self.rng.random() < self.loss:
-                self.dropped += 1
-            else:
-                self.out.sendto(data, self.target)
-                self.forwarded += 1
-                self._last_forwarded = data
-            if self.inject_every and n % self.inject_every == 0:
-                # a forged command (wrong key) asking for p_max, and a replay of the last packet delivered
-                self.out.sendto(pack_command(bad_key, 2**62 + n, time.time(), (25.0, 25.0, 25.0)), self.target)
-                self.forged += 1
-                if self._last_forwarded is not None:
-                    self.out.sendto(self._last_forwarded, self.target)
-                    self.replayed += 1
-
-    def stop(self):
-        self._stop.set()
-        self._th.join(2.0)
-        self.sock.close()
-        self.out.close()
 
 
 def _scenario_toml(sc: Scenario, duration_s: float) -> str:
@@ -398,20 +325,19 @@ def build_trace(plant_rows, high_csv) -> dict:
 
 def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
                     gains=None, fmu=None, sim: CoSimulation | None = None, progress=None, faults=None,
-                    safety: dict | None = None, low_process: bool = True) -> dict:
-    """Run the virtual rig with the unchanged high level and low level as separate processes.
+                    safety: dict | None = None) -> dict:
+    """Run the virtual rig in real time with the unchanged high level and low level as separate processes.
 
-    ``low_process=False`` runs the low level in a thread of this process on the emulated bus instead
-    (no bus round trips over loopback).  ``faults`` (tests): {"kill_high_at_s": t, "kill_high_signal":
-    "SIGKILL" (default) or "SIGTERM", "mocap_dropout":
-    (t0, t1), "command_loss": fraction, "inject_every": n, "seed": s, "natnet_junk": [packets],
-    "natnet_junk_window": (t0, t1), "i2c_bursts": [(t, n_failures)], "kill_low_at_s": t}: ``natnet_junk``
-    datagrams are sent, evenly over the window (FMU time, default (1, duration - 1)), to the high level's
-    data socket (where the frames go); each ``i2c_bursts`` entry makes the emulated bus's next
-    ``n_failures`` calls raise OSError from FMU time ``t``; ``kill_low_at_s`` SIGKILLs the low-level
-    process at FMU time ``t``.  Returns a dict with the metrics, the paths written, the two programs'
-    statistics and the fault measurements.
+    ``faults``: {"kill_high_at_s": t, "kill_high_signal": "SIGKILL" (default) or "SIGTERM"} signals the high
+    level at FMU time ``t`` and measures (wall clock) how long the DACs take to reach p_safe.  Every other
+    fault, counted exactly, is the lockstep rig's (:func:`softseg.design.lockstep.run_lockstep_rig`).
+    Returns a dict with the metrics, the paths written, the two programs' statistics and the fault
+    measurements.
     """
+    faults = dict(faults or {})
+    unknown = sorted(set(faults) - {"kill_high_at_s", "kill_high_signal"})
+    if unknown:
+        raise SoftsegError(f"run_virtual_rig: unknown fault {unknown[0]!r} (the lockstep rig has the others)")
     say = progress or (lambda m: None)
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     dur = float(duration_s if duration_s is not None else sc.duration_s)
@@ -422,67 +348,42 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)
     create_key_file(out / "link.key")
-    faults = faults or {}
     low_port, mocap_port, data_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
     own_sim = sim is None
     sim = sim or CoSimulation(fmu)
-    proxy = rig = None
+    rig = None
     procs: dict[str, subprocess.Popen] = {}
-    low_stop, low_ready = threading.Event(), threading.Event()
     low_stats: dict = {}
-    low_err: list = []
-    low_thread = None
     info: dict = {}
     try:
-        if faults.get("command_loss") or faults.get("inject_every"):
-            proxy = CommandProxy(("127.0.0.1", low_port), faults.get("command_loss", 0.0),
-                                 faults.get("inject_every", 0), faults.get("seed", 0))
-            proxy.start()
         common = {"mocap_port": mocap_port, "data_port": data_port, "controller": controller,
                   "gains": str(Path(gains).resolve()) if gains else None, "duration_s": dur, "safety": safety}
-        # the same rig.toml for both, but for the port the high level sends to (the proxy's, if any)
+        # the same rig.toml for both (the low level's names its bus server, the high level's does not)
         low_path, high_path = out / "rig.toml", out / "rig_high.toml"
-        cfg = None
-        bus_addr = ""
         # the bus server needs the config's calibration: two passes (the port is known after binding)
         low_path.write_text(rig_toml_text(out, low_port=low_port, **common))
         cfg = load_rig_config(low_path)
         rig = VirtualRig(sc, cfg, sim)
-        rig.mocap_dropout = faults.get("mocap_dropout")
-        if low_process:
-            bus_addr = f"127.0.0.1:{rig.start_bus_server()}"
-            low_path.write_text(rig_toml_text(out, low_port=low_port, virtual_bus=bus_addr, **common))
-            cfg = load_rig_config(low_path)
-        high_path.write_text(rig_toml_text(out, low_port=proxy.port if proxy else low_port, **common))
+        bus_addr = f"127.0.0.1:{rig.start_bus_server()}"
+        low_path.write_text(rig_toml_text(out, low_port=low_port, virtual_bus=bus_addr, **common))
+        cfg = load_rig_config(low_path)
+        high_path.write_text(rig_toml_text(out, low_port=low_port, **common))
         scen_path = out / "scenario.toml"
         scen_path.write_text(_scenario_toml(sc, dur))
         rig.start()
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[2]),
                                                             os.environ.get("PYTHONPATH", "")])}
-        if low_process:
-            cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--config", str(low_path), "--no-realtime"]
-            say("starting: softseg " + " ".join(cmd[4:]))
-            procs["low"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-            t_wait = time.monotonic() + 30.0
-            while not rig.bus_active.wait(0.1):
-                if procs["low"].poll() is not None or time.monotonic() > t_wait:
-                    raise SoftsegError("the low level did not start: " + (
-                        procs["low"].stderr.read().strip()[-500:] if procs["low"].poll() is not None else "timeout"))
-        else:
-            def low_main():
-                try:
-                    low_stats.update(run_low(cfg, rig.bus, low_stop, realtime=False, handle_signals=False,
-                                             on_ready=lambda rx: low_ready.set(), log=say))
-                except BaseException as e:  # noqa: BLE001 - reported below
-                    low_err.append(e)
-                    low_ready.set()
-            low_thread = threading.Thread(target=low_main, name="low-level", daemon=True)
-            low_thread.start()
-            if not low_ready.wait(10.0) or low_err:
-                raise SoftsegError(f"the low level did not start: {low_err[0] if low_err else 'timeout'}")
+        cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--config", str(low_path), "--no-realtime"]
+        say("starting: softseg " + " ".join(cmd[3:]))
+        procs["low"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        t_wait = time.monotonic() + 30.0
+        while not rig.bus_active.wait(0.1):
+            if procs["low"].poll() is not None or time.monotonic() > t_wait:
+                raise SoftsegError("the low level did not start: " + (
+                    procs["low"].stderr.read().strip()[-500:] if procs["low"].poll() is not None else "timeout"))
         cmd = [sys.executable, "-m", "softseg.cli", "rig", "high", "--config", str(high_path), "--scenario",
                str(scen_path), "--time-origin", "0", "--no-realtime"]
-        say("starting: softseg " + " ".join(cmd[4:]))
+        say("starting: softseg " + " ".join(cmd[3:]))
         procs["high"] = proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                                 env=env)
         t_wait = time.monotonic() + 30.0
@@ -491,9 +392,6 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
                 raise SoftsegError("the high level did not connect to the virtual NatNet server: "
                                    + (proc.stderr.read().strip()[-500:] if proc.poll() is not None else "timeout"))
         rig.run_plant(dur)
-        timed = _start_timed_faults(rig, faults, dur, info)
-        if "kill_low_at_s" in faults and low_process:
-            info.update(_kill_low(rig, procs["low"], faults["kill_low_at_s"]))
         if "kill_high_at_s" in faults:
             info.update(_kill_high_and_measure(rig, proc, cfg, faults["kill_high_at_s"],
                                                faults.get("kill_high_signal", "SIGKILL")))
@@ -502,43 +400,31 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         except subprocess.TimeoutExpired:
             raise SoftsegError("the high level did not finish in time") from None
         rig.finished.wait(dur + 10.0)
-        if timed is not None:
-            timed.join(5.0)
         if rig.error is not None:
             raise SoftsegError(f"virtual rig: {rig.error}")
         if proc.returncode != 0 and "kill_high_at_s" not in faults:
             raise SoftsegError(f"the high level exited with {proc.returncode}: {stderr.strip()[-500:]}")
         high_stats = _json_tail(stdout, stderr)
-        if low_process:
-            low = procs["low"]
-            low.send_signal(signal.SIGTERM)        # as on the Pi: SIGTERM -> safe output -> exit (if still running)
-            try:
-                lout, lerr = low.communicate(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                raise SoftsegError("the low level did not stop on SIGTERM") from None
-            low_stats.update(_json_tail(lout, lerr))
-            low_stats["returncode"] = low.returncode
+        low = procs["low"]
+        low.send_signal(signal.SIGTERM)        # as on the Pi: SIGTERM -> safe output -> exit (if still running)
+        try:
+            lout, lerr = low.communicate(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            raise SoftsegError("the low level did not stop on SIGTERM") from None
+        low_stats.update(_json_tail(lout, lerr))
+        low_stats["returncode"] = low.returncode
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait(5)
-        low_stop.set()
-        if low_thread is not None:
-            low_thread.join(10.0)
         if rig is not None:
             rig.stop()
-        if proxy is not None:
-            proxy.stop()
-            info["proxy"] = {"forwarded": proxy.forwarded, "dropped": proxy.dropped, "forged": proxy.forged,
-                             "replayed": proxy.replayed}
         if own_sim:
             sim.close()
-    if low_err:
-        raise SoftsegError(f"the low level failed: {low_err[0]}")
     safe_code = cfg.calibration.dac_code(min(cfg.safety.p_safe_psi, cfg.safety.p_max_psi))
     info["dacs_at_safe_at_exit"] = rig.devices.dacs_at_code(safe_code)
-    extra = {"virtual_rig": True, "low_level": "process" if low_process else "thread", "fmu_overruns": rig.overruns,
+    extra = {"virtual_rig": True, "low_level": "process", "fmu_overruns": rig.overruns,
              "frames_sent": rig.frames_sent, "bus_requests": rig.bus_requests}
     return rig_result(sc, controller, dur, rig.rows, out, rig.plant, sim, low_stats, high_stats, faults, info, extra)
 
@@ -573,64 +459,6 @@ def _json_tail(stdout: str, stderr: str) -> dict:
         return json.loads(stdout[stdout.index("\n{") + 1 if "\n{" in stdout else stdout.index("{"):])
     except ValueError:
         return {"stdout": stdout[-2000:], "stderr": stderr[-2000:]}
-
-
-def _wait_fmu_time(rig: VirtualRig, t: float) -> None:
-    t_end = time.monotonic() + t + 10.0
-    while rig.t < t and time.monotonic() < t_end and not rig.finished.is_set():
-        time.sleep(0.002)
-
-
-def _start_timed_faults(rig: VirtualRig, faults: dict, dur: float, info: dict):
-    """A thread for the faults at FMU times: NatNet junk datagrams, I2C error bursts (None if there are none)."""
-    junk = list(faults.get("natnet_junk") or ())
-    bursts = sorted(tuple(b) for b in faults.get("i2c_bursts") or ())
-    if not junk and not bursts:
-        return None
-    t0, t1 = faults.get("natnet_junk_window") or (1.0, max(1.0, dur - 1.0))
-    events = [(t0 + (t1 - t0) * i / max(1, len(junk)), "junk", pkt) for i, pkt in enumerate(junk)]
-    events += [(t, "i2c", int(n)) for t, n in bursts]
-    events.sort(key=lambda e: e[0])
-    info.update({"natnet_junk_sent": 0, "i2c_bursts_done": []})
-
-    def run():
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            for t, kind, arg in events:
-                _wait_fmu_time(rig, t)
-                if rig.finished.is_set() or rig._stop.is_set():
-                    return
-                if kind == "junk":
-                    if rig.client_addr is not None:
-                        try:
-                            s.sendto(arg, rig.client_addr)
-                            info["natnet_junk_sent"] += 1
-                        except OSError:
-                            pass
-                else:
-                    rig.bus.fail_next(arg)
-                    t0 = rig.bus_first_request_mono
-                    # (FMU time, failures, bus call index, time on the low level's clock)
-                    info["i2c_bursts_done"].append((rig.t, arg, len(rig.bus.log),
-                                                    None if t0 is None else time.monotonic() - t0))
-
-    th = threading.Thread(target=run, name="timed-faults", daemon=True)
-    th.start()
-    return th
-
-
-def _kill_low(rig: VirtualRig, proc, t_kill: float) -> dict:
-    """SIGKILL the low-level process at FMU time ``t_kill``; the time of the kill on the low level's clock.
-
-    The low level's telemetry time is ``time.monotonic()`` (system-wide) minus its start, which is just
-    before its first bus request (the safe output).
-    """
-    _wait_fmu_time(rig, t_kill)
-    proc.kill()
-    t_k = time.monotonic()
-    proc.wait(5.0)
-    t0 = rig.bus_first_request_mono
-    return {"killed_low_at_s": rig.t, "killed_low_at_low_clock_s": None if t0 is None else t_k - t0,
-            "low_returncode": proc.returncode}
 
 
 def _kill_high_and_measure(rig: VirtualRig, proc, cfg, t_kill: float, signal_name: str = "SIGKILL") -> dict:
