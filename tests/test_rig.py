@@ -60,7 +60,7 @@ def test_example_rig_toml_loads():
 
 @pytest.mark.parametrize("tables, words", [
     ({"safety": {"p_max_psi": 25.0, "watchdg_ms": 3}}, ["test-rig.toml", "safety.watchdg_ms"]),
-    ({"safety": {"p_max_psi": -1.0}}, ["safety.p_max_psi", "> 0"]),
+    ({"safety": {"p_max_psi": -1.0}}, ["safety.p_max_psi", "0.1..200"]),
     ({"safety": {"p_max_psi": 30.0}}, ["safety.p_max_psi", "calibration"]),
     ({"low": {"command_port": 70000}}, ["low.command_port"]),
     ({"mocap": {"multicast": "yes"}}, ["mocap.multicast"]),

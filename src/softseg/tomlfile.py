@@ -28,8 +28,20 @@ def read_toml(path: str | os.PathLike, what: str) -> dict:
         raise SoftsegError(f"{path}: invalid TOML: {exc}") from None
 
 
+def _toml_char(c: str) -> str:
+    """One character inside a TOML basic string: quotes, backslashes and control characters escaped."""
+    if c in '"\\':
+        return "\\" + c
+    if ord(c) < 0x20 or ord(c) == 0x7F:   # TOML refuses them raw (a carriage return would make the file invalid)
+        return f"\\u{ord(c):04X}"
+    return c
+
+
 def toml_value(x) -> str:
-    """``x`` as a TOML value: bool, integer, finite float (shortest repr), one-line string, or a list of them."""
+    """``x`` as a TOML value: bool, integer, finite float (shortest repr), one-line string, or a list of them.
+
+    In a string, newlines become spaces; quotes, backslashes and other control characters are escaped.
+    """
     if isinstance(x, bool):
         return "true" if x else "false"
     if isinstance(x, numbers.Integral):
@@ -39,7 +51,7 @@ def toml_value(x) -> str:
             raise SoftsegError(f"cannot write the non-finite number {x!r} to TOML")
         return repr(float(x))     # float() so that numpy scalars are written as plain numbers
     if isinstance(x, str):
-        return '"' + x.replace("\\", "\\\\").replace('"', '\\"').replace("\n", " ") + '"'
+        return '"' + "".join(_toml_char(c) for c in x.replace("\n", " ")) + '"'
     if isinstance(x, (list, tuple)):
         return "[" + ", ".join(toml_value(v) for v in x) + "]"
     raise TypeError(f"no TOML form for {x!r}")

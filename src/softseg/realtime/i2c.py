@@ -81,6 +81,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "ADS1115_DR",
+    "CALIBRATION_RANGES",
     "ADS1115_PGA",
     "Calibration",
     "CycleStats",
@@ -117,6 +118,40 @@ class I2CFault(RuntimeError):
         self.cause = cause
 
 
+#: ``[i2c.calibration]`` key -> inclusive (low, high) range; docs/rig.md "Threat model and limits" explains each.
+CALIBRATION_RANGES: dict[str, tuple] = {
+    "p_max_psi": (0.1, 200.0),             # the regulators' range; safety.p_max_psi is checked against it
+    "dac_vref_v": (2.7, 5.5),              # MCP4725 supply (V_ref = V_DD) range
+    "opamp_gain": (1.0, 20.0),             # a non-inverting stage has a gain >= 1
+    "reg_volts_per_psi": (0.001, 10.0),
+    "reg_offset_v": (-1.0, 1.0),           # the regulator's command at 0 psi (0 V on ITV-type regulators)
+    "monitor_psi_per_volt": (0.01, 1000.0),
+    "monitor_offset_v": (-6.144, 6.144),   # within the ADS1115's widest input range
+    "adc_pga_fs_v": (0.256, 6.144),        # and one of ADS1115_PGA
+    "mux_address": (0x70, 0x77),           # TCA9548A A2..A0
+    "dac_address": (0x60, 0x67),           # MCP4725 (A2 A1 factory-set, A0 pin)
+    "adc_address": (0x48, 0x4B),           # ADS1115 ADDR pin
+    "dac_channels": (0, 7),                # TCA9548A channels, three distinct
+    "adc_inputs": (0, 3),                  # ADS1115 AIN0..AIN3, three distinct
+    "adc_mux_channel": (0, 7),             # or absent: the upstream bus
+}
+_FLOAT_KEYS = ("p_max_psi", "dac_vref_v", "opamp_gain", "reg_volts_per_psi", "reg_offset_v",
+               "monitor_psi_per_volt", "monitor_offset_v", "adc_pga_fs_v")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _show(v) -> str:
+    t = repr(v).replace("\n", " ")
+    return t if len(t) <= 40 else t[:37] + "..."
+
+
 @dataclass(frozen=True)
 class Calibration:
     """The I/O chain's parameters; :meth:`from_dict` takes rig.toml's table (unit-suffixed keys)."""
@@ -138,40 +173,58 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> Calibration:
+        """The calibration of rig.toml's ``[i2c.calibration]`` table; ValueError names the key and value.
+
+        Types are strict (a number is not a bool or a string, a channel is an integer) and every value
+        must lie in :data:`CALIBRATION_RANGES`; see :meth:`__post_init__` for the relations.
+        """
+        if not isinstance(d, dict):
+            raise ValueError("the calibration must be a table")
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown I2C calibration key(s): {', '.join(unknown)}")
+            raise ValueError(f"unknown I2C calibration key(s): {', '.join(map(str, unknown))}")
+        missing = [k for k in _FLOAT_KEYS[:7] if k not in d]
+        if missing:
+            raise ValueError(f"missing key {missing[0]}")
         kw = dict(d)
         for k in ("dac_channels", "adc_inputs"):
             if k in kw:
-                kw[k] = tuple(int(v) for v in kw[k])
-        for k in ("mux_address", "dac_address", "adc_address"):
+                v = kw[k]
+                if not isinstance(v, list | tuple) or len(v) != 3 or not all(_is_int(c) for c in v):
+                    raise ValueError(f"{k} = {_show(v)} must be a list of three integers")
+                kw[k] = tuple(v)
+        for k in ("mux_address", "dac_address", "adc_address", "adc_mux_channel"):
+            if k in kw and not _is_int(kw[k]):
+                raise ValueError(f"{k} = {_show(kw[k])} must be an integer")
+        for k in _FLOAT_KEYS:
             if k in kw:
-                kw[k] = int(kw[k])
-        for k in ("p_max_psi", "dac_vref_v", "opamp_gain", "reg_volts_per_psi", "reg_offset_v",
-                  "monitor_psi_per_volt", "monitor_offset_v", "adc_pga_fs_v"):
-            if k in kw:
+                if not _is_number(kw[k]):
+                    raise ValueError(f"{k} = {_show(kw[k])} must be a number")
                 kw[k] = float(kw[k])
-        try:
-            return cls(**kw)
-        except TypeError as e:
-            raise ValueError(f"I2C calibration: {e}") from None
+        return cls(**kw)
 
     def __post_init__(self):
-        for k in ("p_max_psi", "dac_vref_v", "opamp_gain", "reg_volts_per_psi", "monitor_psi_per_volt"):
+        for k, (lo, hi) in CALIBRATION_RANGES.items():
             v = getattr(self, k)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"I2C calibration: {k} must be finite and > 0, got {v!r}")
+            if k in ("dac_channels", "adc_inputs"):
+                if len(v) != 3 or not all(_is_int(c) and lo <= c <= hi for c in v) or len(set(v)) != 3:
+                    raise ValueError(f"{k} = {_show(list(v))} must be 3 distinct integers {lo}..{hi}")
+                continue
+            if v is None and k == "adc_mux_channel":
+                continue
+            if not _is_number(v) or not math.isfinite(v):
+                raise ValueError(f"{k} = {_show(v)} must be a finite number")
+            if not lo <= v <= hi:
+                raise ValueError(f"{k} = {_show(v)} must be in {_show(lo)}..{_show(hi)}")
         if self.adc_pga_fs_v not in ADS1115_PGA:
-            raise ValueError(f"I2C calibration: adc_pga_fs_v must be one of {sorted(ADS1115_PGA)}")
-        if len(self.dac_channels) != 3 or len(set(self.dac_channels)) != 3 or \
-                not all(0 <= c <= 7 for c in self.dac_channels):
-            raise ValueError(f"I2C calibration: dac_channels must be 3 distinct mux channels 0..7: {self.dac_channels}")
-        if len(self.adc_inputs) != 3 or not all(0 <= c <= 3 for c in self.adc_inputs):
-            raise ValueError(f"I2C calibration: adc_inputs must be 3 ADS1115 inputs 0..3: {self.adc_inputs}")
-        if self.adc_mux_channel is not None and not 0 <= self.adc_mux_channel <= 7:
-            raise ValueError("I2C calibration: adc_mux_channel must be 0..7 or absent")
+            raise ValueError(f"adc_pga_fs_v = {self.adc_pga_fs_v!r} must be one of {sorted(ADS1115_PGA)}")
+        # the safe side must be inside the DAC's range: 0 psi has a code below that of p_max (with
+        # reg_offset_v = 10 on a 3.3 V DAC "0 psi" would be the full-scale code, and so the safe output)
+        if self.dac_code_unclamped(0.0) >= self.code_max:
+            raise ValueError(f"reg_offset_v = {self.reg_offset_v!r}: the code of 0 psi "
+                             f"({self.dac_code_unclamped(0.0)}) is not below that of p_max_psi ({self.code_max}); "
+                             "check reg_offset_v, reg_volts_per_psi, opamp_gain, dac_vref_v")
 
     # ---- conversions ------------------------------------------------------------------------
     def dac_code_unclamped(self, psi: float) -> int:

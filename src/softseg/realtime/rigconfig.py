@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,49 +27,53 @@ from softseg.errors import SoftsegError
 from softseg.realtime.i2c import Calibration
 from softseg.tomlfile import read_toml, toml_value
 
-__all__ = ["RigConfig", "SCHEMA", "SERVICE_MANAGERS", "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
+__all__ = ["CONTROLLER_NAMES", "RigConfig", "SCHEMA", "control_character", "next_free_path", "SERVICE_MANAGERS", "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
 
 # table -> key -> (kind, rule, default); kind: "str", "int", "float", "bool", "path", "dict"
-# rule for numbers: None (finite), ">0", ">=0", or (lo, hi) inclusive.
+# rule for numbers: (lo, hi), inclusive -- every number has one (docs/rig.md "Threat model and limits" gives the
+# reasons); rule for strings: None (any text without control characters), "host" (a host name or address for
+# ssh and sockets), "host?" (the same, or "" for none), "user" (a POSIX user name or ""), "command" (a program).
 _REQUIRED = object()
+_DAY_S = 86400.0
 SCHEMA: dict[str, dict[str, tuple]] = {
-    "high": {"host": ("str", None, "127.0.0.1"), "rate_hz": ("float", ">0", 120.0),
-             "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 50)},
-    "low": {"host": ("str", None, "127.0.0.1"), "bind": ("str", None, "0.0.0.0"),
-            "command_port": ("int", (1, 65535), 9870), "rate_hz": ("float", ">0", 120.0),
-            "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 60)},
-    "mocap": {"server": ("str", None, "127.0.0.1"), "local_address": ("str", None, "0.0.0.0"),
+    "high": {"host": ("str", "host", "127.0.0.1"), "rate_hz": ("float", (1.0, 1000.0), 120.0),
+             "cpu": ("int", (-1, 63), -1), "rt_priority": ("int", (1, 99), 50)},
+    "low": {"host": ("str", "host", "127.0.0.1"), "bind": ("str", "host", "0.0.0.0"),
+            "command_port": ("int", (1, 65535), 9870), "rate_hz": ("float", (1.0, 150.0), 120.0),
+            "cpu": ("int", (-1, 63), -1), "rt_priority": ("int", (1, 99), 60)},
+    "mocap": {"server": ("str", "host", "127.0.0.1"), "local_address": ("str", "host", "0.0.0.0"),
               "command_port": ("int", (1, 65535), 1510), "data_port": ("int", (0, 65535), 1511),
-              "multicast": ("bool", None, False), "multicast_group": ("str", None, "239.255.42.99"),
-              "natnet_version": ("str", None, "4.1"), "rigid_body_id": ("int", None, 1),
-              "rate_hz": ("float", ">0", 120.0), "connect_timeout_s": ("float", ">0", 5.0)},
-    "i2c": {"bus": ("int", ">=0", 1), "attempts": ("int", (1, 20), 3), "calibration": ("dict", None, _REQUIRED),
+              "multicast": ("bool", None, False), "multicast_group": ("str", "host", "239.255.42.99"),
+              "natnet_version": ("str", None, "4.1"), "rigid_body_id": ("int", (0, 2**31 - 1), 1),
+              "rate_hz": ("float", (1.0, 1000.0), 120.0), "connect_timeout_s": ("float", (0.1, 60.0), 5.0)},
+    "i2c": {"bus": ("int", (0, 1023), 1), "attempts": ("int", (1, 20), 3), "calibration": ("dict", None, _REQUIRED),
             "virtual_bus": ("str", None, "")},   # "host:port" of the virtual rig's bus server; "" = smbus2
-    "safety": {"p_max_psi": ("float", ">0", _REQUIRED), "p_safe_psi": ("float", ">=0", 0.0),
-               "watchdog_ms": ("float", ">0", 25.0), "mocap_timeout_ms": ("float", ">0", 100.0),
-               "slew_psi_s": ("float", ">0", 100.0), "safe_slew_psi_s": ("float", ">0", 1000.0),
+    "safety": {"p_max_psi": ("float", (0.1, 200.0), _REQUIRED), "p_safe_psi": ("float", (0.0, 200.0), 0.0),
+               "watchdog_ms": ("float", (5.0, 1000.0), 25.0), "mocap_timeout_ms": ("float", (5.0, 2000.0), 100.0),
+               "slew_psi_s": ("float", (0.1, 10000.0), 100.0), "safe_slew_psi_s": ("float", (0.1, 100000.0), 1000.0),
                "power_down_on_exit": ("bool", None, False)},
-    "link": {"key_file": ("path", None, "link.key"), "max_age_ms": ("float", ">0", 50.0),
-             "future_tolerance_ms": ("float", ">=0", 50.0)},
+    "link": {"key_file": ("path", None, "link.key"), "max_age_ms": ("float", (1.0, 500.0), 50.0),
+             "future_tolerance_ms": ("float", (0.0, 250.0), 50.0)},
     "telemetry": {"low": ("path", None, "telemetry/low_{stamp}.csv"),
                   "high": ("path", None, "telemetry/high_{stamp}.csv"),
-                  "flush_interval_s": ("float", ">0", 0.1), "fsync_interval_s": ("float", ">0", 1.0)},
-    "reference": {"start_deg": ("float", None, 0.0), "peak_deg": ("float", None, 15.0),
-                  "rate_deg_s": ("float", ">0", 1.0), "t_start_s": ("float", ">=0", 2.0),
-                  "hold_s": ("float", ">=0", 15.0), "duration_s": ("float", ">0", 50.0)},
+                  "flush_interval_s": ("float", (0.001, 10.0), 0.1), "fsync_interval_s": ("float", (0.001, 600.0), 1.0)},
+    "reference": {"start_deg": ("float", (-180.0, 180.0), 0.0), "peak_deg": ("float", (-180.0, 180.0), 15.0),
+                  "rate_deg_s": ("float", (0.001, 1000.0), 1.0), "t_start_s": ("float", (0.0, _DAY_S), 2.0),
+                  "hold_s": ("float", (0.0, _DAY_S), 15.0), "duration_s": ("float", (0.01, _DAY_S), 50.0)},
     "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, ""), "params": ("path", None, "")},
     # softseg deploy (workstation side; the Pis ignore it).  Remote paths are kept as written (str).
-    "deploy": {"user": ("str", None, ""), "ssh_port": ("int", (1, 65535), 22),
+    "deploy": {"user": ("str", "user", ""), "ssh_port": ("int", (1, 65535), 22),
                "identity_file": ("path", None, ""), "known_hosts_file": ("path", None, ""),
-               "high_ssh_host": ("str", None, ""), "low_ssh_host": ("str", None, ""),
+               "high_ssh_host": ("str", "host?", ""), "low_ssh_host": ("str", "host?", ""),
                "high_root": ("str", None, "/opt/softseg"), "low_root": ("str", None, "/opt/softseg"),
-               "python": ("str", None, "python3"), "service_manager": ("str", None, "systemd"),
-               "systemctl": ("str", None, "systemctl"), "unit_dir": ("str", None, "/etc/systemd/system"),
+               "python": ("str", "command", "python3"), "service_manager": ("str", None, "systemd"),
+               "systemctl": ("str", "command", "systemctl"), "unit_dir": ("str", None, "/etc/systemd/system"),
                "sudo": ("bool", None, True), "wheelhouse": ("path", None, ""),
-               "keep_releases": ("int", (2, 100), 3), "verify_timeout_s": ("float", ">0", 30.0),
-               "min_rate_fraction": ("float", (0.0, 1.0), 0.9), "max_jitter_ms": ("float", ">0", 1.0),
-               "max_overruns": ("int", ">=0", 1), "max_frame_to_send_ms": ("float", ">0", 4.0)},
+               "keep_releases": ("int", (2, 100), 3), "verify_timeout_s": ("float", (1.0, 3600.0), 30.0),
+               "min_rate_fraction": ("float", (0.0, 1.0), 0.9), "max_jitter_ms": ("float", (0.001, 1000.0), 1.0),
+               "max_overruns": ("int", (0, 1_000_000), 1), "max_frame_to_send_ms": ("float", (0.001, 1000.0), 4.0)},
 }
+CONTROLLER_NAMES = ("smc", "smcndo", "smcwndos")
 SERVICE_MANAGERS = ("systemd", "supervisor")
 _TOP = {"name": ("str", None, "rig")}
 _SECRET_WORDS = ("secret", "password", "passwd", "token", "hmac", "private")
@@ -117,13 +123,75 @@ class RigConfig:
         return int(major), int(minor or 0)
 
     def telemetry_path(self, which: str, stamp: str | None = None) -> Path | None:
-        """The telemetry file of ``which`` ("low" or "high") with ``{stamp}`` filled in; None if empty."""
+        """A new telemetry file of ``which`` ("low" or "high"): ``{stamp}`` filled in; None if empty.
+
+        An existing file is never reused or overwritten: when the name is taken (a fixed name such as
+        ``low.csv`` after a restart by ``Restart=on-failure``, or two starts within one second of
+        ``{stamp}``), the next free numbered name is returned (``low.1.csv``, ``low.2.csv``, ...).
+        """
         import time
 
         p = getattr(self.telemetry, which)
         if not p:
             return None
-        return Path(str(p).replace("{stamp}", stamp or time.strftime("%Y%m%d-%H%M%S")))
+        return next_free_path(Path(str(p).replace("{stamp}", stamp or time.strftime("%Y%m%d-%H%M%S"))))
+
+
+#: A host name or address as ssh, rsync and sockets take it: never an option ("-oProxyCommand=..."), no spaces.
+_HOST_RE = re.compile(r"[A-Za-z0-9_.:\[\]][A-Za-z0-9_.:\[\]-]*")
+#: A POSIX portable user name (what ``user@host`` can carry without becoming an option or a second host).
+_USER_RE = re.compile(r"[A-Za-z0-9_.][A-Za-z0-9_.-]*")
+
+
+#: How many numbered names :func:`next_free_path` tries before it gives up.
+MAX_ROTATIONS = 9999
+
+
+def next_free_path(path: Path) -> Path:
+    """``path`` if no file has that name, else the first free ``<stem>.<n><suffix>`` for n = 1, 2, ...
+
+    Existing files are left as they are (nothing renamed, nothing overwritten): the newest run has the
+    highest number.  SoftsegError after :data:`MAX_ROTATIONS` taken names.
+    """
+    if not os.path.lexists(path):
+        return path
+    for n in range(1, MAX_ROTATIONS + 1):
+        candidate = path.with_name(f"{path.stem}.{n}{path.suffix}")
+        if not os.path.lexists(candidate):
+            return candidate
+    raise SoftsegError(f"{path}: {MAX_ROTATIONS} numbered telemetry files beside it already; "
+                       "move the old ones away")
+
+
+def control_character(text: str) -> str | None:
+    """The first control character of ``text`` (C0, DEL, C1, line/paragraph separators) as ``U+XXXX``, or None.
+
+    None of them has a place in a rig.toml value; a newline or carriage return would end a line of a
+    generated systemd unit (and Python's ``splitlines`` also ends lines at U+0085, U+2028 and U+2029).
+    """
+    for ch in text:
+        if unicodedata.category(ch) in ("Cc", "Zl", "Zp"):
+            return f"U+{ord(ch):04X}"
+    return None
+
+
+def _check_text(bad: str, value: str, rule) -> str:
+    cc = control_character(value)
+    if cc:
+        raise SoftsegError(f"{bad} contains the control character {cc}")
+    if rule in ("host", "host?"):
+        if not value and rule == "host?":
+            return value
+        if not _HOST_RE.fullmatch(value):
+            raise SoftsegError(f"{bad} is not a host name or address (letters, digits, '.', '-', '_', ':'; "
+                               "not starting with '-')")
+    elif rule == "user":
+        if value and not _USER_RE.fullmatch(value):
+            raise SoftsegError(f"{bad} is not a user name (letters, digits, '.', '-', '_'; not starting with '-')")
+    elif rule == "command":
+        if not value.strip() or value.startswith("-"):
+            raise SoftsegError(f"{bad} must name a program (not empty, not starting with '-')")
+    return value
 
 
 def _check_value(source: str, where: str, value, kind: str, rule, base: Path):
@@ -131,10 +199,11 @@ def _check_value(source: str, where: str, value, kind: str, rule, base: Path):
     if kind == "str":
         if not isinstance(value, str):
             raise SoftsegError(f"{bad} must be a string")
-        return value
+        return _check_text(bad, value, rule)
     if kind == "path":
         if not isinstance(value, str):
             raise SoftsegError(f"{bad} must be a path string")
+        _check_text(bad, value, None)
         if not value:
             return ""
         p = Path(os.path.expanduser(value))
@@ -151,17 +220,14 @@ def _check_value(source: str, where: str, value, kind: str, rule, base: Path):
         raise SoftsegError(f"{bad} must be {'an integer' if kind == 'int' else 'a number'}")
     if not math.isfinite(value):
         raise SoftsegError(f"{bad} is not finite")
-    if rule == ">0" and not value > 0:
-        raise SoftsegError(f"{bad} must be > 0")
-    if rule == ">=0" and not value >= 0 and not (where.endswith(".cpu") and value == -1):
-        raise SoftsegError(f"{bad} must be >= 0")
-    if isinstance(rule, tuple) and not rule[0] <= value <= rule[1]:
-        raise SoftsegError(f"{bad} must be in {rule[0]}..{rule[1]}")
+    lo, hi = rule
+    if not lo <= value <= hi:
+        raise SoftsegError(f"{bad} must be in {lo:g}..{hi:g}")
     return float(value) if kind == "float" else int(value)
 
 
 def _show(v) -> str:
-    t = repr(v).replace("\n", " ")
+    t = repr(v)   # repr escapes control characters: the message stays one line
     return t if len(t) <= 40 else t[:37] + "..."
 
 
@@ -232,8 +298,14 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
         if not root.startswith("/") or any(c in root for c in "\n'\"$`\\") or "/../" in root + "/":
             raise SoftsegError(f"{source}: deploy.{key} = {root!r} must be an absolute path on the Pi "
                                "without quotes, '$', '`' or '..'")
-    if sections["reference"].duration_s <= 0:
-        raise SoftsegError(f"{source}: reference.duration_s must be > 0")
+    if sections["controller"].name not in CONTROLLER_NAMES:
+        raise SoftsegError(f"{source}: controller.name = {_show(sections['controller'].name)} must be one of "
+                           f"{', '.join(CONTROLLER_NAMES)}")
+    vb = sections["i2c"].virtual_bus
+    if vb:
+        host, _, port = vb.rpartition(":")
+        if not (_HOST_RE.fullmatch(host) and port.isdigit() and 1 <= int(port) <= 65535):
+            raise SoftsegError(f"{source}: i2c.virtual_bus = {_show(vb)} must be \"host:port\" (or \"\" for smbus2)")
     t = sections["telemetry"]
     if t.flush_interval_s > t.fsync_interval_s:
         raise SoftsegError(f"{source}: telemetry.flush_interval_s must not exceed telemetry.fsync_interval_s")
