@@ -27,7 +27,8 @@ from softseg.errors import SoftsegError
 from softseg.realtime.i2c import Calibration
 from softseg.tomlfile import read_toml, toml_value
 
-__all__ = ["CONTROLLER_NAMES", "RigConfig", "SCHEMA", "control_character", "next_free_path", "SERVICE_MANAGERS", "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
+__all__ = ["CONTROLLER_NAMES", "RigConfig", "SCHEMA", "control_character", "next_free_path", "SERVICE_MANAGERS",
+           "load_rig_config", "rig_config_from_dict", "rig_config_toml"]
 
 # table -> key -> (kind, rule, default); kind: "str", "int", "float", "bool", "path", "dict"
 # rule for numbers: (lo, hi), inclusive -- every number has one (docs/rig.md "Threat model and limits" gives the
@@ -56,7 +57,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
              "future_tolerance_ms": ("float", (0.0, 250.0), 50.0)},
     "telemetry": {"low": ("path", None, "telemetry/low_{stamp}.csv"),
                   "high": ("path", None, "telemetry/high_{stamp}.csv"),
-                  "flush_interval_s": ("float", (0.001, 10.0), 0.1), "fsync_interval_s": ("float", (0.001, 600.0), 1.0)},
+                  "flush_interval_s": ("float", (0.001, 10.0), 0.1),
+                  "fsync_interval_s": ("float", (0.001, 600.0), 1.0)},
     "reference": {"start_deg": ("float", (-180.0, 180.0), 0.0), "peak_deg": ("float", (-180.0, 180.0), 15.0),
                   "rate_deg_s": ("float", (0.001, 1000.0), 1.0), "t_start_s": ("float", (0.0, _DAY_S), 2.0),
                   "hold_s": ("float", (0.0, _DAY_S), 15.0), "duration_s": ("float", (0.01, _DAY_S), 50.0)},
