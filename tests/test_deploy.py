@@ -391,7 +391,8 @@ def test_supervisor_runs_stop_action_after_sigkill_and_restarts(tmp_path):
     marks = tmp_path / "marks.txt"
     py = sys.executable
     start = f"{py} -c \"import time; open('{tmp_path}/started', 'a').write('x'); time.sleep(60)\""
-    post = f"{py} -c \"open('{marks}', 'a').write('safe\\n')\""
+    # systemd resolves C escapes inside quotes: "\\n" in the unit is the two characters \n python reads
+    post = f"{py} -c \"open('{marks}', 'a').write('safe\\\\n')\""
     u = _unit(tmp_path, "t1", start, post)
     state = tmp_path / "state"
     st = supervise.start(u, state)

@@ -222,10 +222,13 @@ def _rig_high(args) -> int:
 
 def _rig_safe(args) -> int:
     from softseg.realtime.i2c import I2CFault
-    from softseg.realtime.lowlevel import write_safe_output
+    from softseg.realtime.lowlevel import power_down_from_raw, write_safe_output
     from softseg.realtime.rigconfig import load_rig_config
 
-    cfg = load_rig_config(args.config)
+    try:
+        cfg = load_rig_config(args.config)
+    except SoftsegError as e:   # the unit's stop action: reach a safe output whenever one can be reached
+        raise SoftsegError(f"{e}; {power_down_from_raw(args.config)}") from None
     with _rig_errors():
         try:
             code = write_safe_output(cfg)

@@ -68,6 +68,16 @@ class Host:
     identity_file: str = ""
     known_hosts_file: str = ""
 
+    def __post_init__(self):
+        # ssh and rsync take a leading "-" as an option (-oProxyCommand=... runs a command here): refuse it,
+        # whatever built this Host (rigconfig checks the same names with the same rule)
+        for what, value in (("host", self.address), ("user", self.user)):
+            if value.startswith("-") or any(c.isspace() or not c.isprintable() or c in "@'\"`$;" for c in value):
+                raise SoftsegError(f"{self.role}: ssh {what} {value!r} is not a host or user name "
+                                   "(it must not start with '-' or hold spaces, quotes, '@', '$' or ';')")
+        if not self.address:
+            raise SoftsegError(f"{self.role}: no ssh host")
+
     @property
     def target(self) -> str:
         return f"{self.user}@{self.address}" if self.user else self.address
@@ -113,7 +123,7 @@ class _Remote:
 
     def sh(self, script: str, timeout_s: float = 120.0, check: bool = True) -> subprocess.CompletedProcess:
         """Run a POSIX sh script on the host (sent on stdin: nothing to quote twice)."""
-        cmd = [*self.host.ssh_base(), self.host.target, "sh", "-s"]
+        cmd = [*self.host.ssh_base(), "--", self.host.target, "sh", "-s"]   # "--": the target is no option
         self.log.write(f"--- {self.host.label}: sh -s <<EOF\n{script}\nEOF")
         try:
             r = subprocess.run(cmd, input=script, capture_output=True, text=True, timeout=timeout_s)

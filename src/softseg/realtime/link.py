@@ -51,7 +51,10 @@ import socket
 import stat
 import struct
 import time
+import zlib
 from dataclasses import dataclass
+
+from softseg.errors import SoftsegError
 
 __all__ = [
     "MAGIC",
@@ -59,6 +62,8 @@ __all__ = [
     "FLAG_SAFE",
     "PACKET_SIZE",
     "KEY_MIN_BYTES",
+    "KEY_MIN_ENTROPY_BITS",
+    "key_entropy_bits",
     "LinkError",
     "Command",
     "pack_command",
@@ -73,6 +78,8 @@ VERSION = 1
 #: Flag bit: the high-level side asks the low-level side to go to its safe state.
 FLAG_SAFE = 0x01
 KEY_MIN_BYTES = 32
+#: The least entropy a key file may have by :func:`key_entropy_bits` (HMAC-SHA256 with a 128-bit key).
+KEY_MIN_ENTROPY_BITS = 128
 
 _BODY = struct.Struct("!4sBBQd3d")
 _MAC_SIZE = hashlib.sha256().digest_size  # 32
@@ -84,8 +91,8 @@ COUNTERS = ("accepted", "bad_length", "bad_magic", "bad_version", "bad_mac", "re
             "stale", "future", "non_finite", "superseded")
 
 
-class LinkError(Exception):
-    """A key file or link set-up failure; the message is one line and names the file."""
+class LinkError(SoftsegError):
+    """A key file or link set-up failure; the message is one line and names the file (exit 2 in the CLI)."""
 
 
 @dataclass(frozen=True)
@@ -113,26 +120,62 @@ def pack_command(key: bytes, seq: int, send_time: float, pressures_psi, flags: i
 # ---------------------------------------------------------------------------------------------------- key file
 
 
+def key_entropy_bits(key: bytes) -> float:
+    """A conservative estimate of the bits of entropy in ``key``: the smaller of two upper bounds.
+
+    * the byte histogram's Shannon entropy times the length (all-zero: 0; one repeated pattern of
+      k distinct bytes: at most ``len * log2(k)``);
+    * 8 bits per byte of the key compressed by zlib (level 9), less zlib's fixed overhead (the size of
+      an empty input compressed): catches repetition, which the histogram cannot see
+      (``b"password" * 32`` has a rich histogram but compresses to a few bytes).
+
+    A random key is neither skewed nor compressible, so both bounds are near ``8 * len`` for
+    long keys and ``len * log2(len)`` (the histogram's limit) for short ones: about 150 bits for
+    :func:`create_key_file`'s 32 bytes.
+    """
+    if not key:
+        return 0.0
+    n = len(key)
+    counts = [0] * 256
+    for b in key:
+        counts[b] += 1
+    shannon = -sum(c / n * math.log2(c / n) for c in counts if c) * n
+    compressed = 8.0 * max(0, len(zlib.compress(key, 9)) - len(zlib.compress(b"", 9)))
+    return min(shannon, compressed)
+
+
 def load_key(path: str | os.PathLike) -> bytes:
     """The shared key: the whole content of ``path``.
+
+    The name is checked with ``lstat`` before anything is opened (a FIFO, a device or a socket would
+    block a read, or never end), then opened with ``O_NONBLOCK | O_NOFOLLOW`` and checked again with
+    ``fstat`` (the same regular file, not one swapped in between).
 
     Raises
     ------
     LinkError
-        The file is missing, not a regular file, readable or writable by
-        group or others (``mode & 0o077``), or shorter than 32 bytes.
+        The file is missing, not a regular file (a symlink, FIFO, device...), readable or writable by
+        group or others (``mode & 0o077``), shorter than 32 bytes, or with less than
+        :data:`KEY_MIN_ENTROPY_BITS` of entropy by :func:`key_entropy_bits` (all-zero, a repeated
+        pattern, a short password).
     """
     path = os.fspath(path)
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        before = os.lstat(path)
     except FileNotFoundError:
         raise LinkError(f"{path}: link key file is missing (create it with create_key_file)") from None
+    except OSError as e:
+        raise LinkError(f"{path}: cannot read the link key file ({e.strerror})") from None
+    if not stat.S_ISREG(before.st_mode):
+        raise LinkError(f"{path}: the link key file is not a regular file ({_file_kind(before.st_mode)})")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
     except OSError as e:
         raise LinkError(f"{path}: cannot open the link key file ({e.strerror})") from None
     try:
         st = os.fstat(fd)  # of the file we opened, not of whatever the name points to now
-        if not stat.S_ISREG(st.st_mode):
-            raise LinkError(f"{path}: the link key file is not a regular file")
+        if not stat.S_ISREG(st.st_mode) or (st.st_dev, st.st_ino) != (before.st_dev, before.st_ino):
+            raise LinkError(f"{path}: the link key file changed while it was opened; not a regular file")
         if st.st_mode & 0o077:
             raise LinkError(f"{path}: link key file has mode {stat.S_IMODE(st.st_mode):04o}, readable or writable "
                             "by group/others; run chmod 600 on it")
@@ -149,11 +192,27 @@ def load_key(path: str | os.PathLike) -> bytes:
         os.close(fd)
     if len(key) < KEY_MIN_BYTES:
         raise LinkError(f"{path}: link key file has {len(key)} bytes, needs at least {KEY_MIN_BYTES}")
+    bits = key_entropy_bits(key)
+    if bits < KEY_MIN_ENTROPY_BITS:
+        raise LinkError(f"{path}: the link key has about {bits:.0f} bits of entropy, needs {KEY_MIN_ENTROPY_BITS} "
+                        "(all-zero, repeated or typed?); make one with softseg rig keygen")
     return key
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISDIR, "a folder"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
 
 
 def create_key_file(path: str | os.PathLike, nbytes: int = KEY_MIN_BYTES) -> str:
     """Create ``path`` with ``nbytes`` random bytes, mode 0600; never overwrites, never prints the key.
+
+    A draw below :data:`KEY_MIN_ENTROPY_BITS` by :func:`key_entropy_bits` (a vanishingly rare run of
+    repeated bytes) is drawn again, so :func:`load_key` accepts every key made here.
 
     Copy the same file to the other Pi (``scp -p``) and keep it 0600 there.
     Returns the path.
@@ -170,6 +229,8 @@ def create_key_file(path: str | os.PathLike, nbytes: int = KEY_MIN_BYTES) -> str
     try:
         os.fchmod(fd, 0o600)  # in case the umask or the file system made it something else
         data = secrets.token_bytes(nbytes)
+        while key_entropy_bits(data) < KEY_MIN_ENTROPY_BITS:   # about 1e-10 of 32-byte draws: so load_key
+            data = secrets.token_bytes(nbytes)                 # never refuses a key made here
         view = memoryview(data)
         while view:
             view = view[os.write(fd, view):]

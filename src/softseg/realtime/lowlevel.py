@@ -37,7 +37,7 @@ from softseg.realtime.link import CommandReceiver, load_key
 from softseg.realtime.scheduler import FixedRateLoop, try_realtime
 from softseg.realtime.telemetry import TelemetryWriter
 
-__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "write_safe_output"]
+__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "power_down_from_raw", "write_safe_output"]
 
 STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
 #: Telemetry columns after t_s, p_1..3_psi (measured), theta_rad (not known here: NaN).
@@ -189,6 +189,64 @@ def write_safe_output(config, bus=None) -> int:
     return 0 if power_down else config.calibration.dac_code(min(config.safety.p_safe_psi, config.safety.p_max_psi))
 
 
+def _first_safe_output(config, io: LowLevelIO, bus) -> None:
+    """Start from the safe output; a bus that does not take it is a one-line SoftsegError (nothing started)."""
+    try:
+        io.safe(config.safety.p_safe_psi)
+    except I2CFault as e:
+        io.closed = True
+        try:
+            bus.close()
+        except OSError:
+            pass
+        where = f"i2c.virtual_bus {config.i2c.virtual_bus}" if config.i2c.virtual_bus else f"i2c.bus {config.i2c.bus}"
+        raise SoftsegError(f"{config.source}: the I2C bus ({where}) does not take the safe output: {e}; "
+                           "the low level did not start") from None
+
+
+def power_down_from_raw(path) -> str:
+    """The last resort of ``softseg rig safe`` when rig.toml does not load: MCP4725 power-down on the 3 DACs.
+
+    The power-down (mode 01: 1 kohm to ground, 0 V: the regulators vent) needs only where the DACs are:
+    ``[i2c] bus`` / ``virtual_bus`` / ``attempts`` and the calibration's ``mux_address``, ``dac_address``
+    and ``dac_channels`` (each checked as in a full load, defaults where absent).  Returns a sentence
+    for the error message: what was written, or why nothing could be.
+    """
+    from softseg.realtime.i2c import Calibration
+    from softseg.realtime.rigconfig import rig_config_from_dict
+    from softseg.tomlfile import read_toml
+
+    try:
+        raw = read_toml(path, "rig configuration")
+        i2c = raw.get("i2c", {}) if isinstance(raw.get("i2c", {}), dict) else {}
+        cal = i2c.get("calibration", {}) if isinstance(i2c.get("calibration", {}), dict) else {}
+        where = {k: cal[k] for k in ("mux_address", "dac_address", "dac_channels") if k in cal}
+        # a stand-in calibration: power-down writes code 0 whatever the volts; only the addresses are used
+        stand_in = {"p_max_psi": 1.0, "dac_vref_v": 3.3, "opamp_gain": 1.0, "reg_volts_per_psi": 1.0,
+                    "reg_offset_v": 0.0, "monitor_psi_per_volt": 1.0, "monitor_offset_v": 0.0, **where}
+        minimal = rig_config_from_dict({"i2c": {**{k: i2c[k] for k in ("bus", "virtual_bus", "attempts")
+                                                   if k in i2c}, "calibration": stand_in},
+                                        "safety": {"p_max_psi": 1.0}}, str(path))
+    except SoftsegError as e:
+        return f"the DACs' addresses are not usable either ({e}): nothing was written"
+    try:
+        bus = open_bus(minimal)
+    except (OSError, ImportError) as e:
+        return f"the bus cannot be opened ({e}): nothing was written"
+    io = LowLevelIO(bus, Calibration.from_dict(stand_in), attempts=minimal.i2c.attempts, register_atexit=False)
+    try:
+        io.safe(power_down=True)
+    except I2CFault as e:
+        return f"the MCP4725 power-down failed too: {e}"
+    finally:
+        io.closed = True
+        try:
+            bus.close()
+        except OSError:
+            pass
+    return "wrote the MCP4725 power-down (0 V: the regulators vent) to the three DACs instead"
+
+
 def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=None, key: bytes | None = None,
             telemetry_path=None, n_periods: int | None = None, io_sleep=time.sleep, realtime: bool = True,
             handle_signals: bool = True, on_ready=None, log=print, status_path=None) -> dict:
@@ -222,9 +280,15 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
                                    max_age_s=config.link.max_age_ms / 1e3,
                                    future_tolerance_s=config.link.future_tolerance_ms / 1e3)
-    bus = bus if bus is not None else open_bus(config)
-    io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
-                    sleep=io_sleep, register_atexit=True)
+    try:
+        bus = bus if bus is not None else open_bus(config)
+        io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
+                        sleep=io_sleep, register_atexit=True)
+        _first_safe_output(config, io, bus)   # before any file is made: a dead bus leaves nothing behind
+    except BaseException:
+        if hasattr(receiver, "close"):
+            receiver.close()
+        raise
     tel = None
     path = config.telemetry_path("low") if telemetry_path is None else telemetry_path
     if path:
@@ -244,7 +308,6 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
             old[sig] = signal.signal(sig, _on_signal)
     fault = None
     try:
-        io.safe(config.safety.p_safe_psi)     # start from the safe output
         if reporter is not None:
             reporter.start()
         if on_ready is not None:

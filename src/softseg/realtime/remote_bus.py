@@ -29,6 +29,11 @@ class RemoteBus:
         self.timeout_s = float(timeout_s)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.settimeout(self.timeout_s)
+        try:   # connected: replies only from the server, and a closed port is ECONNREFUSED at once, not a timeout
+            self._sock.connect(self.address)
+        except OSError as e:
+            self._sock.close()
+            raise OSError(e.errno, f"virtual bus {self.address[0]}:{self.address[1]}: {e.strerror}") from None
         self._id = 0
         self.closed = False
 
@@ -36,12 +41,18 @@ class RemoteBus:
         if self.closed:
             raise OSError(errno.EBADF, "bus closed")
         self._id += 1
-        self._sock.sendto(json.dumps({"id": self._id, "m": method, "a": list(args)}).encode(), self.address)
+        where = f"virtual bus {self.address[0]}:{self.address[1]}"
+        try:
+            self._sock.send(json.dumps({"id": self._id, "m": method, "a": list(args)}).encode())
+        except ConnectionRefusedError:
+            raise OSError(errno.ECONNREFUSED, f"{where}: nothing listens there") from None
         for _ in range(8):  # bounded: skip late replies to earlier (timed-out) requests
             try:
                 data = self._sock.recv(65536)
             except TimeoutError:
-                raise OSError(errno.ETIMEDOUT, f"virtual bus {self.address[0]}:{self.address[1]}: no reply") from None
+                raise OSError(errno.ETIMEDOUT, f"{where}: no reply") from None
+            except ConnectionRefusedError:
+                raise OSError(errno.ECONNREFUSED, f"{where}: nothing listens there") from None
             rep = json.loads(data)
             if rep.get("id") != self._id:
                 continue

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import resource
 import shlex
 import signal
@@ -39,7 +40,8 @@ from pathlib import Path
 
 from softseg.realtime.status import read_status, write_json_atomic
 
-__all__ = ["Unit", "parse_unit", "start", "stop", "status", "supervise", "main"]
+__all__ = ["Unit", "parse_unit", "split_exec", "split_words", "expand_specifiers", "start", "stop", "status",
+           "supervise", "main"]
 
 
 @dataclass
@@ -80,23 +82,168 @@ def _limit(text: str, where: str) -> int:
         raise ValueError(f"{where} = {text!r} must be an integer or 'infinity'") from None
 
 
+_WS = " \t\n\r"
+_C_ESCAPES = {"a": "\a", "b": "\b", "f": "\f", "n": "\n", "r": "\r", "t": "\t", "v": "\v", "s": " ",
+              "\\": "\\", '"': '"', "'": "'"}
+_HEX = "0123456789abcdefABCDEF"
+
+
+def _unescape(text: str, i: int, where: str) -> tuple[str, int]:
+    """The C-style escape at ``text[i]`` (a backslash), as systemd's cunescape reads it; (char, next index)."""
+    c = text[i + 1: i + 2]
+    if c in _C_ESCAPES and c:
+        return _C_ESCAPES[c], i + 2
+    for lead, n, digits in (("x", 2, _HEX), ("u", 4, _HEX), ("U", 8, _HEX)):
+        if c == lead:
+            code = text[i + 2: i + 2 + n]
+            if len(code) == n and all(d in digits for d in code):
+                return chr(int(code, 16)), i + 2 + n
+            raise ValueError(f"{where}: invalid escape \\{lead}{code}")
+    code = text[i + 1: i + 4]
+    if len(code) == 3 and all(d in "01234567" for d in code):
+        return chr(int(code, 8)), i + 4
+    raise ValueError(f"{where}: unknown escape sequence \\{c}")
+
+
+def split_words(text: str, where: str = "unit") -> list[str]:
+    """``text`` split as systemd's ``extract_first_word(EXTRACT_UNQUOTE|EXTRACT_CUNESCAPE)`` does.
+
+    Words end at unquoted space, tab, CR or LF; single or double quotes may open and close anywhere in a
+    word and are removed; backslash escapes (``\\n``, ``\\s``, ``\\xNN``, ``\\NNN``, ``\\uNNNN``, ...)
+    are resolved inside and outside quotes.  ValueError for unbalanced quotes or an unknown escape.
+    """
+    return [w for w, _ in _tokens(text, where)]
+
+
+def _tokens(text: str, where: str) -> list[tuple[str, str]]:
+    """(word, its source text) for each word of ``text`` (see :func:`split_words`)."""
+    words, i, n = [], 0, len(text)
+    while True:
+        while i < n and text[i] in _WS:
+            i += 1
+        if i >= n:
+            return words
+        start, word = i, []
+        if text.startswith("\\;", i) and (i + 2 == n or text[i + 2] in _WS):
+            words.append((";", "\\;"))   # systemd's literal ";" (an unquoted ";" separates commands)
+            i += 2
+            continue
+        while i < n and text[i] not in _WS:
+            c = text[i]
+            if c in "\"'":
+                end = i + 1
+                while True:
+                    if end >= n:
+                        raise ValueError(f"{where}: unbalanced quoting: {text!r}")
+                    if text[end] == c:
+                        break
+                    if text[end] == "\\":
+                        ch, end = _unescape(text, end, where)
+                        word.append(ch)
+                        continue
+                    word.append(text[end])
+                    end += 1
+                i = end + 1
+            elif c == "\\":
+                ch, i = _unescape(text, i, where)
+                word.append(ch)
+            else:
+                word.append(c)
+                i += 1
+        words.append(("".join(word), text[start:i]))
+
+
+def expand_specifiers(word: str, where: str = "unit") -> str:
+    """``%%`` -> ``%``; any other systemd specifier is refused (this supervisor does not know its value)."""
+    out, i = [], 0
+    while i < len(word):
+        if word[i] == "%":
+            nxt = word[i + 1: i + 2]
+            if nxt != "%":
+                raise ValueError(f"{where}: specifier %{nxt} is not supported here (write %% for a %)")
+            out.append("%")
+            i += 2
+        else:
+            out.append(word[i])
+            i += 1
+    return "".join(out)
+
+
+def _expand_dollars(word: str, where: str) -> str:
+    """An argument's ``$$`` -> ``$``; ``$VAR`` / ``${VAR}`` are refused (no variables here)."""
+    out, i = [], 0
+    while i < len(word):
+        if word[i] == "$":
+            nxt = word[i + 1: i + 2]
+            if nxt == "$":
+                out.append("$")
+                i += 2
+                continue
+            if nxt == "{" or nxt.isalpha() or nxt == "_":
+                raise ValueError(f"{where}: environment variable expansion (${nxt}...) is not supported here")
+        out.append(word[i])
+        i += 1
+    return "".join(out)
+
+
+def split_exec(value: str, where: str = "ExecStart") -> list[str]:
+    """The argv systemd runs for ``ExecStart=value`` (one command; the inverse of bundle.systemd_exec).
+
+    The prefixes ``-@:+!`` of the executable are dropped; specifiers and (in the arguments) ``$$`` are
+    expanded as systemd.service(5) says; a second command (an unquoted ``;`` word) is refused.
+    """
+    tokens = _tokens(value, where)
+    if any(src == ";" for _, src in tokens[1:]):
+        raise ValueError(f"{where}: more than one command (';') is not supported here")
+    raw = [w for w, _ in tokens]
+    if not raw:
+        raise ValueError(f"{where}: empty command")
+    raw[0] = raw[0].lstrip("-@:+!")
+    argv = [expand_specifiers(w, where) for w in raw]
+    return [argv[0]] + [_expand_dollars(w, where) for w in argv[1:]]
+
+
+def _unit_lines(text: str) -> list[tuple[int, str]]:
+    """(line number, line) as systemd reads a unit: lines end at LF, CR or NUL; a trailing backslash joins."""
+    out, pending, start = [], None, 0
+    for n, raw in enumerate(re.split(r"\r\n|[\n\r\0]", text), 1):
+        line = raw.strip(_WS)
+        if pending is not None:
+            if line[:1] in ("#", ";"):
+                continue   # comment lines inside a continuation are skipped
+            line = pending + " " + line
+        else:
+            start = n
+        if line.endswith("\\"):
+            pending = line[:-1]
+            continue
+        pending = None
+        out.append((start, line))
+    if pending is not None:
+        out.append((start, pending))
+    return out
+
+
 def parse_unit(path: str | os.PathLike) -> Unit:
-    """Read a systemd unit file (the subset this module honours); ValueError names the file and key."""
+    """Read a systemd unit file (the subset this module honours); ValueError names the file and key.
+
+    Lines, quoting, escapes and ``%%`` are read as systemd reads them (:func:`split_exec`), so a value
+    written by :mod:`softseg.realtime.bundle` means the same here as under systemd.
+    """
     path = Path(path)
     name = path.name.removesuffix(".service")
     kv: dict[str, list[str]] = {}
     section = None
-    for n, raw in enumerate(path.read_text().splitlines(), 1):
-        line = raw.strip()
+    for n, line in _unit_lines(path.read_text()):
         if not line or line[0] in "#;":
             continue
-        if line.startswith("["):
-            section = line.strip("[]")
+        if line.startswith("[") and line.endswith("]"):
+            section = line[1:-1]
             continue
         if "=" not in line:
             raise ValueError(f"{path}:{n}: not 'Key=value': {line!r}")
         key, _, value = line.partition("=")
-        kv.setdefault(f"{section}.{key.strip()}", []).append(value.strip())
+        kv.setdefault(f"{section}.{key.strip(_WS)}", []).append(value.strip(_WS))
 
     def one(key, default=None):
         vals = kv.get(f"Service.{key}") or kv.get(f"Unit.{key}")
@@ -105,12 +252,13 @@ def parse_unit(path: str | os.PathLike) -> Unit:
     start_line = one("ExecStart")
     if not start_line:
         raise ValueError(f"{path}: no ExecStart in [Service]")
-    u = Unit(name=name, exec_start=shlex.split(start_line.lstrip("-@+!")))
-    u.exec_stop_post = [shlex.split(v.lstrip("-@+!")) for v in kv.get("Service.ExecStopPost", []) if v]
-    u.working_directory = one("WorkingDirectory")
+    u = Unit(name=name, exec_start=split_exec(start_line, f"{path}: ExecStart"))
+    u.exec_stop_post = [split_exec(v, f"{path}: ExecStopPost") for v in kv.get("Service.ExecStopPost", []) if v]
+    wd = one("WorkingDirectory")
+    u.working_directory = expand_specifiers(wd, f"{path}: WorkingDirectory").lstrip("-") if wd else None
     for env in kv.get("Service.Environment", []):
-        for item in shlex.split(env):
-            k, _, v = item.partition("=")
+        for item in split_words(env, f"{path}: Environment"):
+            k, _, v = expand_specifiers(item, f"{path}: Environment").partition("=")
             u.environment[k] = v
     u.restart = one("Restart", "no")
     if u.restart not in ("no", "on-failure", "always"):

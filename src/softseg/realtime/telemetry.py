@@ -42,6 +42,8 @@ import threading
 import time
 from collections.abc import Sequence
 
+from softseg.errors import SoftsegError
+
 __all__ = ["COLUMNS", "TelemetryError", "TelemetryWriter", "read_telemetry", "recover"]
 
 #: The columns every telemetry file starts with (softseg.design.identification.TELEMETRY_COLUMNS).
@@ -50,8 +52,8 @@ COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_rad")
 _STOP = object()
 
 
-class TelemetryError(Exception):
-    """A telemetry file failure; one line, naming the file."""
+class TelemetryError(SoftsegError):
+    """A telemetry file failure; one line, naming the file (exit 2 in the CLI)."""
 
 
 def _write_all(fd: int, data: bytes) -> None:
