@@ -7,6 +7,7 @@ failures the user can fix are one line on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -167,6 +168,17 @@ def _report(args) -> int:
     return 0
 
 
+#: The longest run ``--duration`` may ask for [s] (a day; rig.toml's [reference] duration_s has the same bound).
+MAX_RUN_S = 86400.0
+
+
+def _run_seconds(value: float | None, flag: str = "--duration") -> float | None:
+    """``--duration`` checked before anything starts or is written: finite, > 0, at most :data:`MAX_RUN_S`."""
+    if value is not None and not (math.isfinite(value) and 0.0 < value <= MAX_RUN_S):
+        raise SoftsegError(f"{flag} {value!r}: must be a number of seconds > 0 and at most {MAX_RUN_S:g}")
+    return value
+
+
 class _rig_errors:
     """Key file, telemetry, bus and NatNet set-up failures as one-line SoftsegErrors."""
 
@@ -207,6 +219,7 @@ def _rig_high(args) -> int:
     from softseg.realtime.highlevel import reference_from_toml, run_high
     from softseg.realtime.rigconfig import load_rig_config
 
+    _run_seconds(args.duration)
     cfg = load_rig_config(args.config)
     ref, dur = (None, None)
     if args.scenario:
@@ -275,6 +288,7 @@ def _rig_keygen(args) -> int:
 def _rig_virtual(args) -> int:
     from softseg.design.virtual_rig import run_virtual_rig
 
+    _run_seconds(args.duration)   # before any file of the run is written
     res = run_virtual_rig(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
                           gains=args.gains, fmu=args.fmu, progress=print)
     m = res["metrics"]

@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+import unicodedata
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -90,18 +91,26 @@ __all__ = [
 ]
 
 # --------------------------------------------------------------------------- checks
-# One rule table for the dataclasses and the TOML loader: key -> (kind, rule).
+# One rule table for the dataclasses and the TOML loader: key -> (kind, rule, upper bound).
 # kind: "float" (int or float, not bool), "int" (not bool), "str"; a trailing "?" allows None.
-# rule: None (finite), ">0" or ">=0" (and finite).
-_RULES: dict[str, dict[str, tuple[str, str | None]]] = {
-    "": {"name": ("str", None), "duration_s": ("float", ">0"), "controller_rate_hz": ("float", ">0"),
-         "seed": ("int", ">=0")},
-    "reference": {"start_deg": ("float", None), "peak_deg": ("float", None), "rate_deg_s": ("float", ">0"),
-                  "t_start_s": ("float", ">=0"), "hold_s": ("float", ">=0")},
-    "obstacle": {"angle_deg": ("float", None), "remove_at_s": ("float", ">=0")},
-    "plant": {"k": ("float?", ">=0"), "d": ("float?", ">=0"), "alpha": ("float?", ">0")},
-    "sensor": {"latency_s": ("float", ">=0"), "noise_deg": ("float", ">=0")},
+# rule: None (finite), ">0" or ">=0" (and finite); "name" for the scenario's name (it becomes a folder name).
+# upper bound: the largest value (inclusive), or None; what keeps a run's memory and time bounded (a 1e9 s
+# latency is a delay line of 1e11 samples) -- docs/rig.md "Threat model and limits" lists them.
+MAX_DURATION_S = 3600.0
+MAX_RATE_HZ = 2000.0
+#: duration_s * controller_rate_hz: the controller periods of one run (a trace row each).
+MAX_PERIODS = 2_000_000
+_RULES: dict[str, dict[str, tuple[str, str | None, float | None]]] = {
+    "": {"name": ("str", "name", None), "duration_s": ("float", ">0", MAX_DURATION_S),
+         "controller_rate_hz": ("float", ">0", MAX_RATE_HZ), "seed": ("int", ">=0", 2**32 - 1)},
+    "reference": {"start_deg": ("float", None, 180.0), "peak_deg": ("float", None, 180.0),
+                  "rate_deg_s": ("float", ">0", 1000.0), "t_start_s": ("float", ">=0", MAX_DURATION_S),
+                  "hold_s": ("float", ">=0", MAX_DURATION_S)},
+    "obstacle": {"angle_deg": ("float", None, 180.0), "remove_at_s": ("float", ">=0", MAX_DURATION_S)},
+    "plant": {"k": ("float?", ">=0", 100.0), "d": ("float?", ">=0", 100.0), "alpha": ("float?", ">0", 10.0)},
+    "sensor": {"latency_s": ("float", ">=0", 1.0), "noise_deg": ("float", ">=0", 10.0)},
 }
+# (a "finite" rule with an upper bound hi is the range -hi..hi: the angles)
 _TABLES = ("reference", "obstacle", "plant", "sensor")
 
 
@@ -116,8 +125,8 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def _check(value: Any, kind: str, rule: str | None, where: str) -> Any:
-    """Check one value against its rule; returns it (ints as floats for "float")."""
+def _check(value: Any, kind: str, rule: str | None, where: str, hi: float | None = None) -> Any:
+    """Check one value against its rule and upper bound; returns it (ints as floats for "float")."""
     optional = kind.endswith("?")
     kind = kind.rstrip("?")
     if value is None and optional:
@@ -128,6 +137,8 @@ def _check(value: Any, kind: str, rule: str | None, where: str) -> Any:
             raise SoftsegError(f"{where} = {_show(value)} must be a string")
         if not value.strip():
             raise SoftsegError(f"{where} = {_show(value)} must not be empty")
+        if rule == "name":
+            _check_name(value, where)
         return value
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int | np.integer):
@@ -143,14 +154,30 @@ def _check(value: Any, kind: str, rule: str | None, where: str) -> Any:
         raise SoftsegError(f"{where} = {_show(raw)} must be > 0")
     if rule == ">=0" and not value >= 0:
         raise SoftsegError(f"{where} = {_show(raw)} must be >= 0")
+    if rule is None and hi is not None and not value >= -hi:
+        raise SoftsegError(f"{where} = {_show(raw)} must be >= {-hi:g}")
+    if hi is not None and not value <= hi:
+        raise SoftsegError(f"{where} = {_show(raw)} must be <= {hi:g}")
     return value
+
+
+def _check_name(value: str, where: str) -> None:
+    """A scenario name becomes a folder name (``<controller>_<name>``): one plain path component."""
+    bad = next((c for c in value if unicodedata.category(c) in ("Cc", "Zl", "Zp")), None)
+    if bad is not None:
+        raise SoftsegError(f"{where} = {_show(value)} contains the control character U+{ord(bad):04X}")
+    if "/" in value or "\\" in value or value.strip() in (".", ".."):
+        raise SoftsegError(f"{where} = {_show(value)} must not hold '/', '\\' or be '.' or '..' "
+                           "(it names the output folder)")
+    if len(value) > 100:
+        raise SoftsegError(f"{where} = {_show(value)} is longer than 100 characters")
 
 
 def _check_fields(obj: Any, table: str) -> None:
     """``__post_init__`` of the frozen dataclasses: check and normalise every field."""
-    for key, (kind, rule) in _RULES[table].items():
+    for key, (kind, rule, hi) in _RULES[table].items():
         where = f"{type(obj).__name__}: {key}"
-        object.__setattr__(obj, key, _check(getattr(obj, key), kind, rule, where))
+        object.__setattr__(obj, key, _check(getattr(obj, key), kind, rule, where, hi))
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -346,6 +373,10 @@ class Scenario:
 
     def __post_init__(self):
         _check_fields(self, "")
+        if self.duration_s * self.controller_rate_hz > MAX_PERIODS:
+            raise SoftsegError(f"Scenario {self.name!r}: duration_s * controller_rate_hz = "
+                               f"{self.duration_s * self.controller_rate_hz:.4g} controller periods, more than "
+                               f"{MAX_PERIODS} (shorten the run or lower the rate)")
         for key, cls in (("reference", Reference), ("plant", PlantOverride), ("sensor", Sensor)):
             if not isinstance(getattr(self, key), cls):
                 raise SoftsegError(f"Scenario: {key} must be a {cls.__name__}")
@@ -387,12 +418,12 @@ def _from_mapping(data: dict[str, Any], label: str, default_name: str) -> Scenar
                 if sub not in _RULES[key]:
                     raise SoftsegError(f"{label}: unknown key {sub!r} in [{key}] "
                                        f"(expected one of {', '.join(_RULES[key])})")
-                kind, rule = _RULES[key][sub]
-                merged[sub] = _check(subvalue, kind.rstrip("?"), rule, f"{label}: [{key}] {sub}")
+                kind, rule, hi = _RULES[key][sub]
+                merged[sub] = _check(subvalue, kind.rstrip("?"), rule, f"{label}: [{key}] {sub}", hi)
             tables[key] = merged
         elif key in _RULES[""]:
-            kind, rule = _RULES[""][key]
-            top[key] = _check(value, kind, rule, f"{label}: {key}")
+            kind, rule, hi = _RULES[""][key]
+            top[key] = _check(value, kind, rule, f"{label}: {key}", hi)
         else:
             raise SoftsegError(f"{label}: unknown key {key!r} at top level "
                                f"(expected one of {', '.join([*_RULES[''], *_TABLES])})")

@@ -428,6 +428,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     process at FMU time ``t``.  Returns a dict with the metrics, the paths written, the two programs'
     statistics and the fault measurements.
     """
+    if duration_s is not None and not (isinstance(duration_s, int | float) and 0 < duration_s < math.inf):
+        raise SoftsegError(f"duration_s = {duration_s!r} must be a finite number of seconds > 0")
     say = progress or (lambda m: None)
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     dur = float(duration_s if duration_s is not None else sc.duration_s)

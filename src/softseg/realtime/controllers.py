@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from softseg.errors import SoftsegError
 from softseg.plant_fmu.generated import segment_math
 from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Gains, check_gains
@@ -280,4 +281,7 @@ def make_controller(name: str, params, gains: Gains | None = None, observer_inpu
         section = cls._section
         gains = dataclasses.replace(gains, **{section: dataclasses.replace(getattr(gains, section),
                                                                             observer_input=observer_input)})
-    return cls(params, gains)
+    try:
+        return cls(params, gains)
+    except ValueError as e:   # gains that do not fit the plant (p_pre_psi above p_max_psi, delta_alpha >= alpha)
+        raise SoftsegError(f"{name}: {e}") from None

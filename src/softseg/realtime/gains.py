@@ -26,7 +26,7 @@ from softseg.errors import SoftsegError
 from softseg.tomlfile import read_toml
 
 __all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
-           "check_gains", "load_nominal", "designed_params_sha256"]
+           "check_gains", "load_nominal", "designed_params_sha256", "RANGES"]
 
 
 @dataclass(frozen=True)
@@ -96,9 +96,23 @@ class Gains:
         return dataclasses.asdict(self)
 
 
-# keys that may be zero; every other number must be > 0
-_MAY_BE_ZERO = {"tau_m_nm", "epsilon", "eta", "delta_k", "delta_d", "delta_alpha", "probe_deg", "dwell_s",
-                "delta_th2_nm", "p_pre_psi", "k_sf"}
+#: (table or "" for the top level, key) -> inclusive (low, high) range; docs/controllers.md gives the reasons.
+#: Wide enough for any tuning of this segment, narrow enough that no product in the control law overflows
+#: (k_sf = 1e308 made u infinite) and that the pre-inflation stays a small floor under p_max_psi.
+RANGES: dict[tuple[str, str], tuple[float, float]] = {
+    ("bounds", "delta_k"): (0.0, 100.0), ("bounds", "delta_d"): (0.0, 100.0),
+    ("bounds", "delta_alpha"): (0.0, 1.0), ("bounds", "tau_m_nm"): (0.0, 100.0),
+    ("smc", "lambda_s"): (1e-3, 1000.0), ("smc", "epsilon"): (0.0, 1e5),
+    **{(t, k): r for t in ("smcndo", "smcwndos") for k, r in (
+        ("lambda_s", (1e-3, 1000.0)), ("k_sf", (0.0, 1e5)), ("eta", (0.0, 1e5)), ("mu", (1e-6, 100.0)),
+        ("k_w", (1e-3, 1e4)))},
+    ("modes", "e_th_deg"): (1e-3, 90.0), ("modes", "delta_th1_nm"): (1e-6, 100.0),
+    ("modes", "delta_th2_nm"): (0.0, 100.0), ("modes", "dwell_s"): (0.0, 3600.0),
+    ("modes", "probe_deg"): (0.0, 90.0), ("modes", "recovery_rate_deg_s"): (1e-3, 1000.0),
+    ("modes", "baseline_tau_s"): (1e-3, 3600.0),
+    ("sensing", "velocity_cutoff_hz"): (1e-3, 1e4), ("sensing", "p_pre_psi"): (0.0, 10.0),
+    ("", "controller_rate_hz"): (1.0, 2000.0),
+}
 
 
 def _check_number(source, where, key, value):
@@ -107,9 +121,9 @@ def _check_number(source, where, key, value):
     value = float(value)
     if not math.isfinite(value):
         raise SoftsegError(f"{source}: {where}{key} = {value!r} is not finite")
-    if value < 0 or (value == 0 and key not in _MAY_BE_ZERO):
-        bound = ">= 0" if key in _MAY_BE_ZERO else "> 0"
-        raise SoftsegError(f"{source}: {where}{key} = {value!r} must be {bound}")
+    lo, hi = RANGES[(where.strip().strip("[]"), key)]
+    if not lo <= value <= hi:
+        raise SoftsegError(f"{source}: {where}{key} = {value!r} must be in {lo:g}..{hi:g}")
     return value
 
 

@@ -41,27 +41,33 @@ HIGH_COLUMNS = ("theta_dot_rad_s", "theta_ref_rad", "theta_target_rad", "mode", 
 
 
 def reference_from_toml(path) -> tuple:
-    """(ref, duration_s) from a scenario TOML's ``[reference]`` and ``duration_s`` ("free"/"object": built-in)."""
+    """(ref, duration_s) from a scenario TOML's ``[reference]`` and ``duration_s`` ("free"/"object": built-in).
+
+    Each value must lie in the range of the same key of rig.toml's ``[reference]`` table
+    (:data:`softseg.realtime.rigconfig.SCHEMA`); one-line SoftsegError naming the file and key.
+    """
     from softseg.errors import SoftsegError
+    from softseg.realtime.rigconfig import SCHEMA
     from softseg.tomlfile import read_toml
 
     if str(path) in ("free", "object"):
         return trapezoid(), 50.0
     d = read_toml(path, "scenario")
     r = d.get("reference", {})
+    if not isinstance(r, dict):
+        raise SoftsegError(f"{path}: reference must be a table [reference]")
     known = {"start_deg", "peak_deg", "rate_deg_s", "t_start_s", "hold_s"}
     bad = sorted(set(r) - known)
     if bad:
         raise SoftsegError(f"{path}: unknown key reference.{bad[0]}")
-    for k, v in r.items():
+    limits = SCHEMA["reference"]
+    for where, k, v in [*(("reference.", k, v) for k, v in r.items()), ("", "duration_s", d.get("duration_s", 50.0))]:
+        lo, hi = limits[k][1]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise SoftsegError(f"{path}: reference.{k} = {v!r} is not a finite number")
-    dur = d.get("duration_s", 50.0)
-    if isinstance(dur, bool) or not isinstance(dur, int | float) or not dur > 0:
-        raise SoftsegError(f"{path}: duration_s = {dur!r} must be a number > 0")
-    if r.get("rate_deg_s", 1.0) <= 0:
-        raise SoftsegError(f"{path}: reference.rate_deg_s must be > 0")
-    return trapezoid(**{k: float(v) for k, v in r.items()}), float(dur)
+            raise SoftsegError(f"{path}: {where}{k} = {v!r} is not a finite number")
+        if not lo <= v <= hi:
+            raise SoftsegError(f"{path}: {where}{k} = {v!r} must be in {lo:g}..{hi:g}")
+    return trapezoid(**{k: float(v) for k, v in r.items()}), float(d.get("duration_s", 50.0))
 
 
 def _finite(*xs) -> bool:
