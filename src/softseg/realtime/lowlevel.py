@@ -56,8 +56,12 @@ class LowLevel:
     ``io`` has ``set_pressures``, ``read_pressures`` and ``safe``.
     """
 
-    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None):
+    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None, not_before: float | None = None):
         s = config.safety
+        # commands sent before this program started (sender's time.time() < not_before) are never used: a
+        # datagram recorded before a restart cannot be replayed to the new process, whatever its age
+        self.not_before = not_before
+        self.before_start = 0
         self.io, self.rx, self.clock, self.tel = io, receiver, clock, telemetry
         self.rate_hz = config.low.rate_hz
         self.dt = 1.0 / self.rate_hz
@@ -82,7 +86,11 @@ class LowLevel:
         latest = self.rx.latest()
         if latest is not None:
             cmd = latest[0]
-            if cmd.seq != self.last_seq:
+            if self.not_before is not None and cmd.send_time < self.not_before:
+                if cmd.seq != self.last_seq:
+                    self.before_start += 1
+                    self.last_seq = cmd.seq
+            elif cmd.seq != self.last_seq:
                 self.last_seq = cmd.seq
                 self._cmd = cmd
                 self._last_valid = now
@@ -269,6 +277,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         the first and the last second of loop timing.
     """
     stop = stop or threading.Event()
+    started_unix = time.time()   # commands sent before this are refused (replay across a restart)
     msgs = []
     if realtime:
         cpu = config.low.cpu if config.low.cpu >= 0 else None
@@ -296,7 +305,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         path.parent.mkdir(parents=True, exist_ok=True)
         tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
                               fsync_interval_s=config.telemetry.fsync_interval_s)
-    low = LowLevel(config, io, receiver, telemetry=tel)
+    low = LowLevel(config, io, receiver, telemetry=tel, not_before=started_unix)
     loop = FixedRateLoop(config.low.rate_hz)
     reporter = _status_reporter(status_path, config, low, loop, receiver, io) if status_path else None
     old = {}
@@ -345,6 +354,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         reporter.stop(stopped_by=low.stopped_by, safe_written=safe_written)
     return {**stats, "states": low.counts, "final_state": low.state, "stopped_by": low.stopped_by,
             "safe_written": safe_written, "i2c_fault": str(fault) if fault else None, "i2c_retries": io.retries,
+            "commands_before_start": low.before_start,
             "link": dict(getattr(receiver, "counters", {})), "realtime_refused": msgs,
             "telemetry": tel.stats() if tel else None, "telemetry_path": str(path) if path else None}
 
