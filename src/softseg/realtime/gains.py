@@ -96,7 +96,7 @@ class Gains:
         return dataclasses.asdict(self)
 
 
-#: (table or "" for the top level, key) -> inclusive (low, high) range; docs/controllers.md gives the reasons.
+#: (table or "" for the top level, key) -> inclusive (low, high) range; docs/rig.md "Threat model and limits".
 #: Wide enough for any tuning of this segment, narrow enough that no product in the control law overflows
 #: (k_sf = 1e308 made u infinite) and that the pre-inflation stays a small floor under p_max_psi.
 RANGES: dict[tuple[str, str], tuple[float, float]] = {

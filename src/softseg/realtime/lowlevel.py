@@ -235,8 +235,8 @@ def power_down_from_raw(path) -> str:
         minimal = rig_config_from_dict({"i2c": {**{k: i2c[k] for k in ("bus", "virtual_bus", "attempts")
                                                    if k in i2c}, "calibration": stand_in},
                                         "safety": {"p_max_psi": 1.0}}, str(path))
-    except SoftsegError as e:
-        return f"the DACs' addresses are not usable either ({e}): nothing was written"
+    except SoftsegError:   # the same error the full load named (or the file is unreadable)
+        return "the DACs cannot be addressed from it either: nothing was written"
     try:
         bus = open_bus(minimal)
     except (OSError, ImportError) as e:
@@ -289,22 +289,29 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
                                    max_age_s=config.link.max_age_ms / 1e3,
                                    future_tolerance_s=config.link.future_tolerance_ms / 1e3)
+    io = None
     try:
         bus = bus if bus is not None else open_bus(config)
         io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
                         sleep=io_sleep, register_atexit=True)
         _first_safe_output(config, io, bus)   # before any file is made: a dead bus leaves nothing behind
+        tel = None
+        path = config.telemetry_path("low") if telemetry_path is None else telemetry_path
+        if path:
+            path = __import__("pathlib").Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
+                                  fsync_interval_s=config.telemetry.fsync_interval_s)
     except BaseException:
+        if io is not None and not io.closed:
+            io.closed = True       # the safe output is written (by _first_safe_output); release the bus
+            try:
+                bus.close()
+            except OSError:
+                pass
         if hasattr(receiver, "close"):
             receiver.close()
         raise
-    tel = None
-    path = config.telemetry_path("low") if telemetry_path is None else telemetry_path
-    if path:
-        path = __import__("pathlib").Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
-                              fsync_interval_s=config.telemetry.fsync_interval_s)
     low = LowLevel(config, io, receiver, telemetry=tel, not_before=started_unix)
     loop = FixedRateLoop(config.low.rate_hz)
     reporter = _status_reporter(status_path, config, low, loop, receiver, io) if status_path else None

@@ -297,9 +297,10 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
                            f"{', '.join(SERVICE_MANAGERS)}")
     for key in ("high_root", "low_root", "unit_dir"):
         root = getattr(dep, key)
-        if not root.startswith("/") or any(c in root for c in "\n'\"$`\\") or "/../" in root + "/":
+        if not root.startswith("/") or any(c in root for c in "'\"$`\\") or "/../" in root + "/" \
+                or root != root.strip():
             raise SoftsegError(f"{source}: deploy.{key} = {root!r} must be an absolute path on the Pi "
-                               "without quotes, '$', '`' or '..'")
+                               "without quotes, '$', '`', '..' or white space at either end")
     if sections["controller"].name not in CONTROLLER_NAMES:
         raise SoftsegError(f"{source}: controller.name = {_show(sections['controller'].name)} must be one of "
                            f"{', '.join(CONTROLLER_NAMES)}")
