@@ -40,6 +40,9 @@ DAC code           D = round(V_dac / dac_vref_v * 4096), clamped to 0..4095
                    and never above the code of p_max_psi;
 monitor            psi = (V_mon - monitor_offset_v) * monitor_psi_per_volt.
 
+Every value is type-checked and must lie in :data:`CALIBRATION_RANGES`; the code of 0 psi must be
+below that of p_max_psi (so the safe output is never a clamped, full-scale code).
+
 I2C budget (400 kHz, 9 bits a byte with its ACK, + START/STOP)
 --------------------------------------------------------------
 ==========================  =====  ======  =========

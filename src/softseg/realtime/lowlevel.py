@@ -13,6 +13,10 @@ Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop`:
 4. write the DACs and read the three monitors (:class:`LowLevelIO`);
 5. one telemetry row.
 
+A command whose send time is before this program's start is never used (a datagram recorded before a
+restart cannot be replayed to the new process).  The first safe output is written before the telemetry
+file is made: a bus that does not answer is one line of SoftsegError and leaves nothing behind.
+
 Latched faults (the loop stays at the safe output until restarted): a
 non-finite value anywhere (command, output, measured pressure) writes
 ``p_safe_psi`` at once (state ``fault_nonfinite``); an :class:`I2CFault`
