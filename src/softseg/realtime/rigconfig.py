@@ -152,8 +152,8 @@ MAX_ROTATIONS = 9999
 def next_free_path(path: Path) -> Path:
     """``path`` if no file has that name, else the first free ``<stem>.<n><suffix>`` for n = 1, 2, ...
 
-    Existing files are left as they are (nothing renamed, nothing overwritten): the newest run has the
-    highest number.  SoftsegError after :data:`MAX_ROTATIONS` taken names.
+    Existing files are left as they are (nothing renamed, nothing overwritten); without gaps in the
+    numbers the newest run has the highest.  SoftsegError after :data:`MAX_ROTATIONS` taken names.
     """
     if not os.path.lexists(path):
         return path
