@@ -334,6 +334,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     Returns a dict with the metrics, the paths written, the two programs' statistics and the fault
     measurements.
     """
+    if duration_s is not None and not (isinstance(duration_s, int | float) and 0 < duration_s < math.inf):
+        raise SoftsegError(f"duration_s = {duration_s!r} must be a finite number of seconds > 0")
     faults = dict(faults or {})
     unknown = sorted(set(faults) - {"kill_high_at_s", "kill_high_signal"})
     if unknown:

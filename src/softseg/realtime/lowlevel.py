@@ -13,6 +13,10 @@ Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop`:
 4. write the DACs and read the three monitors (:class:`LowLevelIO`);
 5. one telemetry row.
 
+A command whose send time is before this program's start is never used (a datagram recorded before a
+restart cannot be replayed to the new process).  The first safe output is written before the telemetry
+file is made: a bus that does not answer is one line of SoftsegError and leaves nothing behind.
+
 Latched faults (the loop stays at the safe output until restarted): a
 non-finite value anywhere (command, output, measured pressure) writes
 ``p_safe_psi`` at once (state ``fault_nonfinite``); an :class:`I2CFault`
@@ -37,7 +41,7 @@ from softseg.realtime.link import CommandReceiver, load_key
 from softseg.realtime.scheduler import FixedRateLoop, try_realtime
 from softseg.realtime.telemetry import TelemetryWriter
 
-__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "write_safe_output"]
+__all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "power_down_from_raw", "write_safe_output"]
 
 STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
 #: Telemetry columns after t_s, p_1..3_psi (measured), theta_rad (not known here: NaN).
@@ -56,8 +60,12 @@ class LowLevel:
     ``io`` has ``set_pressures``, ``read_pressures`` and ``safe``.
     """
 
-    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None):
+    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None, not_before: float | None = None):
         s = config.safety
+        # commands sent before this program started (sender's time.time() < not_before) are never used: a
+        # datagram recorded before a restart cannot be replayed to the new process, whatever its age
+        self.not_before = not_before
+        self.before_start = 0
         self.io, self.rx, self.clock, self.tel = io, receiver, clock, telemetry
         self.rate_hz = config.low.rate_hz
         self.dt = 1.0 / self.rate_hz
@@ -82,7 +90,11 @@ class LowLevel:
         latest = self.rx.latest()
         if latest is not None:
             cmd = latest[0]
-            if cmd.seq != self.last_seq:
+            if self.not_before is not None and cmd.send_time < self.not_before:
+                if cmd.seq != self.last_seq:
+                    self.before_start += 1
+                    self.last_seq = cmd.seq
+            elif cmd.seq != self.last_seq:
                 self.last_seq = cmd.seq
                 self._cmd = cmd
                 self._last_valid = now
@@ -195,6 +207,64 @@ def write_safe_output(config, bus=None) -> int:
     return 0 if power_down else config.calibration.dac_code(min(config.safety.p_safe_psi, config.safety.p_max_psi))
 
 
+def _first_safe_output(config, io: LowLevelIO, bus) -> None:
+    """Start from the safe output; a bus that does not take it is a one-line SoftsegError (nothing started)."""
+    try:
+        io.safe(config.safety.p_safe_psi)
+    except I2CFault as e:
+        io.closed = True
+        try:
+            bus.close()
+        except OSError:
+            pass
+        where = f"i2c.virtual_bus {config.i2c.virtual_bus}" if config.i2c.virtual_bus else f"i2c.bus {config.i2c.bus}"
+        raise SoftsegError(f"{config.source}: the I2C bus ({where}) does not take the safe output: {e}; "
+                           "the low level did not start") from None
+
+
+def power_down_from_raw(path) -> str:
+    """The last resort of ``softseg rig safe`` when rig.toml does not load: MCP4725 power-down on the 3 DACs.
+
+    The power-down (mode 01: 1 kohm to ground, 0 V: the regulators vent) needs only where the DACs are:
+    ``[i2c] bus`` / ``virtual_bus`` / ``attempts`` and the calibration's ``mux_address``, ``dac_address``
+    and ``dac_channels`` (each checked as in a full load, defaults where absent).  Returns a sentence
+    for the error message: what was written, or why nothing could be.
+    """
+    from softseg.realtime.i2c import Calibration
+    from softseg.realtime.rigconfig import rig_config_from_dict
+    from softseg.files import read_toml
+
+    try:
+        raw = read_toml(path, "rig configuration")
+        i2c = raw.get("i2c", {}) if isinstance(raw.get("i2c", {}), dict) else {}
+        cal = i2c.get("calibration", {}) if isinstance(i2c.get("calibration", {}), dict) else {}
+        where = {k: cal[k] for k in ("mux_address", "dac_address", "dac_channels") if k in cal}
+        # a stand-in calibration: power-down writes code 0 whatever the volts; only the addresses are used
+        stand_in = {"p_max_psi": 1.0, "dac_vref_v": 3.3, "opamp_gain": 1.0, "reg_volts_per_psi": 1.0,
+                    "reg_offset_v": 0.0, "monitor_psi_per_volt": 1.0, "monitor_offset_v": 0.0, **where}
+        minimal = rig_config_from_dict({"i2c": {**{k: i2c[k] for k in ("bus", "virtual_bus", "attempts")
+                                                   if k in i2c}, "calibration": stand_in},
+                                        "safety": {"p_max_psi": 1.0}}, str(path))
+    except SoftsegError:   # the same error the full load named (or the file is unreadable)
+        return "the DACs cannot be addressed from it either: nothing was written"
+    try:
+        bus = open_bus(minimal)
+    except (OSError, ImportError) as e:
+        return f"the bus cannot be opened ({e}): nothing was written"
+    io = LowLevelIO(bus, Calibration.from_dict(stand_in), attempts=minimal.i2c.attempts, register_atexit=False)
+    try:
+        io.safe(power_down=True)
+    except I2CFault as e:
+        return f"the MCP4725 power-down failed too: {e}"
+    finally:
+        io.closed = True
+        try:
+            bus.close()
+        except OSError:
+            pass
+    return "wrote the MCP4725 power-down (0 V: the regulators vent) to the three DACs instead"
+
+
 def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=None, key: bytes | None = None,
             telemetry_path=None, n_periods: int | None = None, io_sleep=time.sleep, realtime: bool = True,
             handle_signals: bool = True, on_ready=None, log=print, status_path=None) -> dict:
@@ -217,6 +287,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         the first and the last second of loop timing.
     """
     stop = stop or threading.Event()
+    started_unix = time.time()   # commands sent before this are refused (replay across a restart)
     msgs = []
     if realtime:
         cpu = config.low.cpu if config.low.cpu >= 0 else None
@@ -228,17 +299,30 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
                                    max_age_s=config.link.max_age_ms / 1e3,
                                    future_tolerance_s=config.link.future_tolerance_ms / 1e3)
-    bus = bus if bus is not None else open_bus(config)
-    io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
-                    sleep=io_sleep, register_atexit=True)
-    tel = None
-    path = config.telemetry_path("low") if telemetry_path is None else telemetry_path
-    if path:
-        path = __import__("pathlib").Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
-                              fsync_interval_s=config.telemetry.fsync_interval_s)
-    low = LowLevel(config, io, receiver, telemetry=tel)
+    io = None
+    try:
+        bus = bus if bus is not None else open_bus(config)
+        io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
+                        sleep=io_sleep, register_atexit=True)
+        _first_safe_output(config, io, bus)   # before any file is made: a dead bus leaves nothing behind
+        tel = None
+        path = config.telemetry_path("low") if telemetry_path is None else telemetry_path
+        if path:
+            path = __import__("pathlib").Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
+                                  fsync_interval_s=config.telemetry.fsync_interval_s)
+    except BaseException:
+        if io is not None and not io.closed:
+            io.closed = True       # the safe output is written (by _first_safe_output); release the bus
+            try:
+                bus.close()
+            except OSError:
+                pass
+        if hasattr(receiver, "close"):
+            receiver.close()
+        raise
+    low = LowLevel(config, io, receiver, telemetry=tel, not_before=started_unix)
     loop = FixedRateLoop(config.low.rate_hz)
     reporter = _status_reporter(status_path, config, low, loop, receiver, io) if status_path else None
     old = {}
@@ -250,7 +334,6 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
             old[sig] = signal.signal(sig, _on_signal)
     fault = None
     try:
-        io.safe(config.safety.p_safe_psi)     # start from the safe output
         if reporter is not None:
             reporter.start()
         if on_ready is not None:
@@ -286,6 +369,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         reporter.stop(stopped_by=low.stopped_by, safe_written=safe_written)
     return {**stats, "states": low.counts, "final_state": low.state, "stopped_by": low.stopped_by,
             "safe_written": safe_written, "i2c_fault": str(fault) if fault else None, "i2c_retries": io.retries,
+            "commands_before_start": low.before_start,
             "link": dict(getattr(receiver, "counters", {})), "realtime_refused": msgs,
             "telemetry": tel.stats() if tel else None, "telemetry_path": str(path) if path else None}
 
