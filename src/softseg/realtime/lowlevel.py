@@ -230,9 +230,9 @@ def power_down_from_raw(path) -> str:
     and ``dac_channels`` (each checked as in a full load, defaults where absent).  Returns a sentence
     for the error message: what was written, or why nothing could be.
     """
+    from softseg.files import read_toml
     from softseg.realtime.i2c import Calibration
     from softseg.realtime.rigconfig import rig_config_from_dict
-    from softseg.files import read_toml
 
     try:
         raw = read_toml(path, "rig configuration")
