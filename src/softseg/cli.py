@@ -117,7 +117,7 @@ def _identify(args) -> int:
         return 0
     out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "params.toml"
     if args.data:
-        trials = identification.load_trials(args.data)
+        trials = identification.load_trials(args.data, allow_cut=args.allow_cut)
     else:
         plan = excitation.make_plan(args.kind, n_trials=args.trials, duration_s=args.duration_s, seed=args.seed,
                                     params=params)
@@ -279,7 +279,52 @@ def _rig_keygen(args) -> int:
     return 0
 
 
+def _rig_excite(args) -> int:
+    import json
+
+    from softseg.realtime.excite import run_excite
+    from softseg.realtime.rigconfig import load_rig_config
+
+    cfg = load_rig_config(args.config)
+    out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "excite"
+    with _rig_errors():
+        res = run_excite(cfg, args.plan, out, trials=args.trials, realtime=not args.no_realtime)
+    print(json.dumps(res, indent=2, default=str))
+    return _excite_verdict(res["trials"], out)
+
+
+def _excite_verdict(records, out) -> int:
+    """Exit 0 when every trial ran to its end, 1 when one was cut short (flagged, kept, refused by identify)."""
+    cut = [r for r in records if r["status"] != "complete"]
+    for r in records:
+        print(f"trial {r['index']:02d} ({r['file']}): {r['status']}" + (f" -- {r['reason']}" if r["reason"] else ""))
+    if cut:
+        print(f"{len(cut)} of {len(records)} trials cut short: kept in {out} and flagged in excite.toml; "
+              "softseg identify --data refuses them (--allow-cut to use them anyway)")
+        return 1
+    print(f"wrote {len(records)} trials to {out}: softseg identify --data {out}")
+    return 0
+
+
+def _rig_virtual_excite(args) -> int:
+    from softseg.design.lockstep import read_plant_file, run_lockstep_excite
+    from softseg.design.scenario import load_scenario
+
+    if args.plant and args.scenario:
+        raise SoftsegError("rig virtual --excite: give --plant FILE or --scenario FILE (its [plant]), not both")
+    plant = read_plant_file(args.plant) if args.plant else (
+        load_scenario(args.scenario).plant.as_dict() if args.scenario else {})
+    if not args.out:
+        raise SoftsegError("rig virtual --excite needs --out DIR (where the trial files go)")
+    res = run_lockstep_excite(args.excite, args.out, plant=plant, trials=args.trials, fmu=args.fmu, progress=print)
+    return _excite_verdict(res["trials"], res["out"])
+
+
 def _rig_virtual(args) -> int:
+    if args.excite:
+        return _rig_virtual_excite(args)
+    if not args.scenario:
+        raise SoftsegError("rig virtual needs --scenario (or --excite PLAN_DIR)")
     if args.lockstep:
         from softseg.design.lockstep import run_lockstep_rig as run
     else:
@@ -347,6 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--plan", metavar="DIR", help="write the excitation files for the rig into DIR")
     idp.add_argument("--data", metavar="DIR", help="identify from the rig's telemetry CSV files in DIR")
     idp.add_argument("--synthetic", action="store_true", help="identify from synthetic trials run on the FMU")
+    idp.add_argument("--allow-cut", action="store_true", help="with --data: use trials that excite.toml flags as "
+                                                               "cut short (bend limit, motion capture lost)")
     idp.add_argument("--truth", help="synthetic truth, e.g. k=0.6,d=1.0,alpha=0.024 (default: the documented plant)")
     idp.add_argument("--noise-deg", type=float, default=0.0, help="synthetic motion-capture noise [deg]")
     idp.add_argument("--kind", choices=("draft", "coverage"), default="draft",
@@ -447,8 +494,21 @@ def build_parser() -> argparse.ArgumentParser:
     kg = rsub.add_parser("keygen", help="create the link key file (0600, never overwritten)")
     kg.add_argument("file", help="the key file to create")
     kg.set_defaults(func=_rig_keygen)
+    ex = rsub.add_parser("excite", help="the high-level Pi plays an identification plan open loop and records "
+                                        "the trials for softseg identify --data")
+    ex.add_argument("--plan", required=True, help="plan folder (softseg identify --plan DIR)")
+    ex.add_argument("--config", required=True, help="rig.toml ([excite] bend_limit_deg, rest_s)")
+    ex.add_argument("--trials", help="the trials to play, e.g. 1,3,5 (default all)")
+    ex.add_argument("--out", help="folder for the trial files (default ./softseg-out/excite)")
+    ex.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall")
+    ex.set_defaults(func=_rig_excite)
     vr = rsub.add_parser("virtual", help="the FMU as a virtual rig, running the unchanged high and low levels")
-    vr.add_argument("--scenario", required=True, help="free, object or a scenario TOML")
+    vr.add_argument("--scenario", help="free, object or a scenario TOML (with --excite: its [plant] is the truth)")
+    vr.add_argument("--excite", metavar="PLAN_DIR", help="play an identification plan open loop (softseg rig "
+                    "excite on the FMU, always lockstep) and write the trial files into --out")
+    vr.add_argument("--plant", metavar="FILE", help="with --excite: a TOML whose [plant] table (k, d, alpha) "
+                    "sets the hidden truth")
+    vr.add_argument("--trials", help="with --excite: the trials to play, e.g. 1,3,5 (default all)")
     vr.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     vr.add_argument("--out", help="output folder (default ./softseg-out/rig/<scenario>)")
     vr.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), default="smcwndos")

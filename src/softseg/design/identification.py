@@ -97,6 +97,9 @@ __all__ = [
     "Trial",
     "IdentificationResult",
     "load_trials",
+    "read_rig_trial",
+    "RIG_DROPPED_STATES",
+    "MAX_GAP_PERIODS",
     "write_trials",
     "synthetic_trials",
     "simulate_reduced",
@@ -147,6 +150,12 @@ class Trial:
         Synthetic only: standard deviation of the Gaussian noise on theta [deg].
     p_cmd_psi : ndarray or None
         Synthetic only: the commands played.
+    pieces : tuple of (start, stop)
+        Rig trials split at gaps: row ranges fitted as separate pieces of one trial (one initial bend
+        each, the same k, d, alpha); empty = one piece.
+    dropped : dict or None
+        Rig trials: the rows left out, by the state the rig marked them with (``hold``, ``invalid``,
+        ``safe``), and ``short_pieces``.
     """
 
     name: str
@@ -158,6 +167,8 @@ class Trial:
     truth: dict | None = None
     noise_deg: float | None = None
     p_cmd_psi: np.ndarray | None = None
+    pieces: tuple[tuple[int, int], ...] = ()
+    dropped: dict | None = None
 
     @property
     def duration_s(self) -> float:
@@ -195,7 +206,118 @@ def _read_synthetic_toml(path: Path) -> tuple[dict, float]:
     return {k: float(v) for k, v in truth.items()}, float(noise)
 
 
-def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Trial]:
+#: The states (column ``state``) of the rig's rows that are not data: dropped and counted.
+RIG_DROPPED_STATES = ("hold", "invalid", "safe", "wait")
+#: A step of more than this many median steps splits a rig trial into pieces.
+MAX_GAP_PERIODS = 3.0
+#: Pieces with fewer rows than this are left out (counted as ``short_pieces``).
+MIN_PIECE_ROWS = 20
+_EXCITE_SUMMARY = "excite.toml"
+
+
+def _rig_summary(folder: Path, allow_cut: bool) -> list[Path]:
+    """The trial files an ``excite.toml`` lists; refuses a trial cut short (unless ``allow_cut``) by name."""
+    path = folder / _EXCITE_SUMMARY
+    d = _load_toml(path, "excite summary")
+    tables = d.get("trial")
+    if not isinstance(tables, list) or not tables:
+        raise SoftsegError(f"{path}: no [[trial]] tables (no trial was recorded)")
+    files = []
+    for td in tables:
+        file, status = str(td.get("file", "")), str(td.get("status", ""))
+        if not file or Path(file).name != file:
+            raise SoftsegError(f"{path}: a [[trial]] has no plain file name ({file!r})")
+        if status == "running":
+            raise SoftsegError(f"{folder / file}: did not finish (excite.toml says status = \"running\": the "
+                               "program stopped during it); record it again")
+        if status == "cut" and not allow_cut:
+            raise SoftsegError(f"{folder / file}: cut short ({td.get('reason', 'no reason given')}); excite.toml "
+                               "flags it: record it again, or pass --allow-cut to use it")
+        if status not in ("complete", "cut"):
+            raise SoftsegError(f"{path}: trial {file}: status = {status!r} must be complete or cut")
+        files.append(folder / file)
+    return files
+
+
+def _header_of(text: str) -> list[str] | None:
+    import csv
+    import io
+
+    for cells in csv.reader(io.StringIO(text)):
+        if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#"):
+            continue
+        return [c.strip() for c in cells]
+    return None
+
+
+def read_rig_trial(path: str | os.PathLike) -> Trial:
+    """One trial file of the rig (a ``state`` column): rows not in state ``run`` dropped, gaps split.
+
+    Rows the rig marked ``hold``, ``invalid``, ``safe`` (or ``wait``) are left out and counted
+    (:attr:`Trial.dropped`); the remaining rows are read as strictly as :func:`load_trials` reads any
+    telemetry (a NaN or non-number in them, or ``t_s`` not increasing, is refused with the file and
+    line).  A step of ``t_s`` longer than :data:`MAX_GAP_PERIODS` median steps (dropped rows, lost
+    frames) splits the trial into pieces (:attr:`Trial.pieces`) that the fit treats as one trial with
+    an initial bend per piece; pieces shorter than :data:`MIN_PIECE_ROWS` rows are left out.
+    """
+    import csv
+    import io
+
+    from softseg.design.excitation import MIN_TRIAL_ROWS, MIN_TRIAL_S
+
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise SoftsegError(f"{path}: not UTF-8 text") from None
+    header = _header_of(text)
+    if header is None or "state" not in header:
+        raise SoftsegError(f"{path}:1: no state column: not a trial file of softseg rig excite")
+    j = header.index("state")
+    if "p_target_1_psi" in header:
+        raise SoftsegError(f"{path}:1: the low level's telemetry (measured pressures, no bend): identify from the "
+                           "trial files of softseg rig excite")
+    dropped = dict.fromkeys(RIG_DROPPED_STATES, 0)
+    kept_lines = []
+    seen_header = False
+    for n, line in enumerate(text.splitlines(), start=1):
+        cells = next(csv.reader(io.StringIO(line)), [])
+        blank = not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#")
+        if blank or not seen_header:
+            seen_header = seen_header or not blank
+            kept_lines.append(line)
+            continue
+        state = cells[j].strip() if j < len(cells) else ""
+        if state in dropped:
+            dropped[state] += 1
+            kept_lines.append("")            # a blank line: the reader skips it and keeps the line numbers
+            continue
+        if state != "run":
+            raise SoftsegError(f"{path}:{n}: state = {state!r} (a row is run, {', '.join(RIG_DROPPED_STATES)})")
+        kept_lines.append(line)
+    cols, _ = read_numeric_csv(path, TELEMETRY_COLUMNS, data="\n".join(kept_lines).encode(), limits=_THETA_LIMIT,
+                               max_gap_factor=math.inf, min_rows=2, min_duration_s=0.0)
+    t = cols["t_s"]
+    dt = np.diff(t)
+    cuts = [0] + [int(i) + 1 for i in np.flatnonzero(dt > MAX_GAP_PERIODS * float(np.median(dt)))] + [t.size]
+    pieces = [(a, b) for a, b in zip(cuts, cuts[1:]) if b - a >= MIN_PIECE_ROWS]
+    dropped["short_pieces"] = len(cuts) - 1 - len(pieces)
+    rows = sum(b - a for a, b in pieces)
+    span = sum(float(t[b - 1] - t[a]) for a, b in pieces)
+    if rows < MIN_TRIAL_ROWS or span < MIN_TRIAL_S:
+        raise SoftsegError(f"{path}: {rows} usable rows over {span:.4g} s (after dropping {sum(dropped.values())} "
+                           f"rows/pieces), a trial needs at least {MIN_TRIAL_ROWS} rows and {MIN_TRIAL_S:g} s")
+    p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
+    return Trial(path.name, t, p, cols["theta_rad"], str(path), hashlib.sha256(raw).hexdigest(),
+                 pieces=tuple(pieces) if len(pieces) > 1 or pieces[0] != (0, t.size) else (),
+                 dropped={k: v for k, v in dropped.items() if v})
+
+
+def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_cut: bool = False) -> list[Trial]:
     """Read the rig's telemetry: one CSV per trial.
 
     Parameters
@@ -203,7 +325,11 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[T
     path : path or sequence of paths
         A folder (every ``*.csv`` in it, by name), one file or several.  A
         ``synthetic.toml`` in the folder (written by :func:`write_trials`)
-        attaches the truth and the noise to the trials.
+        attaches the truth and the noise to the trials.  A folder of
+        ``softseg rig excite`` (its ``excite.toml``) gives the trials it lists,
+        each read by :func:`read_rig_trial`; so does any file with a ``state`` column.
+    allow_cut : bool, optional
+        Use the trials ``excite.toml`` flags as cut short (default: refused by name).
 
     Returns
     -------
@@ -224,6 +350,8 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[T
     ['trial_01.csv', ...]
     """
     truth, noise = None, None
+    if isinstance(path, (str, os.PathLike)) and (Path(path) / _EXCITE_SUMMARY).is_file():
+        return [read_rig_trial(f) for f in _rig_summary(Path(path), allow_cut)]
     if isinstance(path, (str, os.PathLike)):
         p = Path(path)
         if p.is_dir():
@@ -240,6 +368,10 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[T
             raise SoftsegError("load_trials: no files given")
     trials = []
     for f in files:
+        header = _header_of(f.read_text(errors="replace")) if f.is_file() else None
+        if header is not None and "state" in header:
+            trials.append(read_rig_trial(f))       # the rig's own telemetry: marked rows dropped, gaps split
+            continue
         cols, digest = read_numeric_csv(f, TELEMETRY_COLUMNS, limits=_THETA_LIMIT)
         th = cols["theta_rad"]
         p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
@@ -764,23 +896,41 @@ def _label(tr: Trial) -> str:
 
 
 def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Fit one trial; a trial in pieces (gaps) shares k, d, alpha and has an initial bend per piece."""
     from scipy.optimize import least_squares
 
-    h, grid, (p, meas), resampled = _uniform(tr.t_s, tr.p_psi, tr.theta_rad)
-    model = _Reduced(h, p @ row, P)
+    pieces = []
+    resampled = False
+    for a, b in tr.pieces or ((0, tr.t_s.size),):
+        h, grid, (p, meas), res = _uniform(tr.t_s[a:b], tr.p_psi[a:b], tr.theta_rad[a:b])
+        pieces.append((_Reduced(h, p @ row, P), grid, meas))
+        resampled = resampled or res
+    m = len(pieces)
+    meas = np.concatenate([pc[2] for pc in pieces])
+    at = np.cumsum([0] + [pc[2].size for pc in pieces])
+    lo = np.concatenate([lo[:3], np.full(m, lo[3])])
+    hi = np.concatenate([hi[:3], np.full(m, hi[3])])
     cache: dict = {}
-    invalid = (np.full(meas.size, np.nan), np.zeros((meas.size, 4)))
+    invalid = (np.full(meas.size, np.nan), np.zeros((meas.size, 3 + m)))
 
     def evaluate(x):
         key = x.tobytes()
         if key not in cache:
             cache.clear()
             k, d, a = np.exp(x[:3])
-            cache[key] = model.solve(k, d, a, x[3], jacobian=True) or invalid
+            th, jac = np.empty(meas.size), np.zeros((meas.size, 3 + m))
+            for i, (model, _, _) in enumerate(pieces):
+                sol = model.solve(k, d, a, x[3 + i], jacobian=True)
+                if sol is None:
+                    cache[key] = invalid
+                    return invalid
+                th[at[i]:at[i + 1]] = sol[0]
+                jac[at[i]:at[i + 1], :3] = sol[1][:, :3]
+                jac[at[i]:at[i + 1], 3 + i] = sol[1][:, 3]
+            cache[key] = (th, jac)
         return cache[key]
 
-    x0 = x0.copy()
-    x0[3] = float(np.clip(meas[0], lo[3], hi[3]))
+    x0 = np.concatenate([x0[:3], [float(np.clip(pc[2][0], lo[3], hi[3])) for pc in pieces]])
     # a start whose bend leaves |theta| <= pi (alpha far too large for k) is brought back by lowering alpha
     while not np.isfinite(evaluate(x0)[0][-1]) and x0[2] > lo[2]:
         x0[2] = max(lo[2], x0[2] - math.log(10.0))
@@ -789,9 +939,10 @@ def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np
                            "values")
     sol = least_squares(lambda x: evaluate(x)[0] - meas, x0, jac=lambda x: evaluate(x)[1], bounds=(lo, hi),
                         method="trf", x_scale=1.0, ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=300)
-    theta_sim = model.solve(*np.exp(sol.x[:3]), sol.x[3])
-    if theta_sim is None or not np.all(np.isfinite(sol.x)):
+    theta_sim = [model.solve(*np.exp(sol.x[:3]), sol.x[3 + i]) for i, (model, _, _) in enumerate(pieces)]
+    if any(th is None for th in theta_sim) or not np.all(np.isfinite(sol.x)):
         raise SoftsegError(f"{_label(tr)}: the fit diverged")
+    theta_sim = np.concatenate(theta_sim)
     resid = theta_sim - meas
     spread = np.linalg.norm(meas - meas.mean())
     nrmse = float(np.linalg.norm(resid) / spread) if spread > 0 else math.inf
@@ -800,7 +951,7 @@ def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np
     if np.any(scale == 0) or np.linalg.cond(J / np.where(scale == 0, 1.0, scale)) > _COND_MAX:
         raise SoftsegError(f"{_label(tr)}: k, d and alpha are not separately identifiable from this trial (the model "
                            "fixes only alpha/d and k/d without a gravity torque g(theta); is g = 0?)")
-    dof = max(1, meas.size - 4)
+    dof = max(1, meas.size - 3 - m)
     sigma2 = float(resid @ resid) / dof
     try:
         cov = sigma2 * np.linalg.inv(J.T @ J)
@@ -808,8 +959,9 @@ def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np
     except np.linalg.LinAlgError:
         std = np.full(3, np.inf)
     active = [ESTIMATED[i] for i in range(3) if sol.active_mask[i] != 0]
+    grid = np.concatenate([pc[1] for pc in pieces])
     return (np.exp(sol.x[:3]), float(sol.x[3]), nrmse, std, sol.nfev, (grid, meas, theta_sim), resampled, active,
-            sol.status, model.fallbacks)
+            sol.status, sum(pc[0].fallbacks for pc in pieces))
 
 
 def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | None = None, *,
@@ -882,6 +1034,10 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
         fits.append(fit)
         if resampled:
             notes.append(f"{tr.name}: time stamps not uniform; interpolated onto a uniform grid")
+        if tr.dropped:
+            notes.append(f"{tr.name}: rows left out: " + ", ".join(f"{v} {k}" for k, v in tr.dropped.items()))
+        if tr.pieces:
+            notes.append(f"{tr.name}: split at gaps into {len(tr.pieces)} pieces, fitted together")
         if active:
             notes.append(f"{tr.name}: {', '.join(active)} on the search box boundary")
         if status == 0:

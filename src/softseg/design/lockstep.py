@@ -35,7 +35,7 @@ from softseg.realtime.lowlevel import LOW_COLUMNS, LowLevel
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import TelemetryWriter
 
-__all__ = ["LinkFaults", "MemoryNetwork", "SimClock", "run_lockstep_rig"]
+__all__ = ["LinkFaults", "MemoryNetwork", "SimClock", "read_plant_file", "run_lockstep_excite", "run_lockstep_rig"]
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
@@ -422,3 +422,123 @@ class _Lockstep:
         self.info["dacs_at_safe_at_exit"] = self.devices.dacs_at_code(self.safe_code)
         if not math.isfinite(self.high.t):
             raise SoftsegError("lockstep rig: the high level's time is not finite")
+
+
+# ---------------------------------------------------------------------------------------------------- excite
+
+
+def read_plant_file(path) -> dict:
+    """The hidden truth of a virtual excite run: the ``[plant]`` table (k, d, alpha) of a TOML file."""
+    from softseg.design.scenario import PlantOverride
+    from softseg.tomlfile import read_toml
+
+    d = read_toml(path, "plant file")
+    table = d.get("plant")
+    if not isinstance(table, dict) or not table:
+        raise SoftsegError(f"{path}: needs a [plant] table with k, d and/or alpha")
+    unknown = sorted(set(table) - {"k", "d", "alpha"})
+    if unknown:
+        raise SoftsegError(f"{path}: unknown key plant.{unknown[0]} (known: k, d, alpha)")
+    try:
+        return PlantOverride(**table).as_dict()
+    except (TypeError, ValueError) as e:
+        raise SoftsegError(f"{path}: [plant]: {e}") from None
+
+
+def run_lockstep_excite(plan_dir, out_dir, *, plant: dict | None = None, trials=None, fmu=None,
+                        sim: CoSimulation | None = None, excite: dict | None = None, safety: dict | None = None,
+                        faults: dict | None = None, progress=None) -> dict:
+    """``softseg rig virtual --excite``: the rig's excite program and low level against the FMU, in lockstep.
+
+    The per-frame logic of ``softseg rig excite`` (:class:`~softseg.realtime.excite.Exciter`) takes the
+    place of the high level's controller; the low level reports its measured pressures back over a
+    second in-memory channel (:class:`~softseg.realtime.link.ReportSender` /
+    :class:`~softseg.realtime.link.ReportReceiver`).  Everything else is :func:`run_lockstep_rig`'s.
+
+    Parameters
+    ----------
+    plan_dir : path
+        A plan folder (``softseg identify --plan``).
+    out_dir : path
+        The trial files and ``excite.toml`` (what ``softseg identify --data`` reads); the virtual rig's own
+        files (rig.toml, link key, the low level's telemetry) go in ``out_dir/rig``.
+    plant : dict, optional
+        The hidden truth: k, d, alpha overriding ``Parameters()`` in the FMU.
+    trials : str or list of int, optional
+        Which trials (default all).
+    excite, safety : dict, optional
+        rig.toml ``[excite]`` (``rest_s`` default 2 s here, ``bend_limit_deg``) and ``[safety]`` values.
+    faults : dict, optional
+        As :func:`run_lockstep_rig` (``mocap_dropout``, link faults, ...).
+
+    Returns
+    -------
+    dict
+        ``trials`` (each trial's record), ``out``, ``truth``, ``low`` and ``high`` statistics, ``faults``.
+    """
+    import dataclasses
+
+    from softseg.design.scenario import PlantOverride
+    from softseg.realtime.excite import (
+        EXCITE_SUMMARY,
+        Exciter,
+        estimator_from,
+        read_plan_commands,
+        schedule_s,
+        select_trials,
+    )
+    from softseg.realtime.link import ReportReceiver, ReportSender
+
+    say = progress or (lambda m: None)
+    head, plan_trials = read_plan_commands(plan_dir)
+    chosen = select_trials(plan_trials, trials)
+    exc = {"rest_s": 2.0, **(excite or {})}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    clash = [t.file for t in chosen if (out / t.file).exists()] + \
+        ([EXCITE_SUMMARY] if (out / EXCITE_SUMMARY).exists() else [])
+    if clash:
+        raise SoftsegError(f"{out / clash[0]}: already exists; give another --out")
+    rig_out = out / "rig"
+    rig_out.mkdir(exist_ok=True)
+    for name in ("link.key", "low.csv", "high.csv"):
+        (rig_out / name).unlink(missing_ok=True)
+    create_key_file(rig_out / "link.key")
+    # one frame of slack per trial for the frame that sees its end, and the tail of the last
+    dur = schedule_s(chosen, float(exc["rest_s"])) + len(chosen) * 2.0 / 120.0 + 0.1
+    text = rig_toml_text(rig_out, low_port=9, mocap_port=9, data_port=9, controller="smcwndos", gains=None,
+                         duration_s=dur, safety=safety)
+    text += "[excite]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in exc.items())
+    (rig_out / "rig.toml").write_text(text)
+    cfg = load_rig_config(rig_out / "rig.toml")
+    key = load_key(cfg.link.key_file)
+    truth = dict(plant or {})
+    sc = dataclasses.replace(load_scenario("free"), name="excite", duration_s=dur, obstacle=None,
+                             plant=PlantOverride(**truth))
+    own_sim = sim is None
+    sim = sim or CoSimulation(fmu)
+    say(f"lockstep virtual rig, excite: {len(chosen)} trials of {plan_dir}, {dur:.1f} s of simulated time"
+        + (f", plant {truth}" if truth else ""))
+    faults = dict(faults or {})
+    try:
+        run = _Lockstep(sc, cfg, key, sim, dur, faults, _link_faults(faults), rig_out)
+        report_net = MemoryNetwork(run.clock)          # the second channel: low -> high, no faults
+        run.low.reporter = ReportSender(key, (cfg.high.host, cfg.high.report_port), start_seq=5000,
+                                        clock=run.clock.wall, sock=report_net)
+        reports = ReportReceiver(key, (cfg.high.bind, cfg.high.report_port), max_age_s=cfg.link.max_age_ms / 1e3,
+                                 future_tolerance_s=cfg.link.future_tolerance_ms / 1e3, clock=run.clock.wall,
+                                 sock=report_net)
+        summary_head = {"plan": str(Path(plan_dir).resolve()), "plan_seed": head.get("seed", -1),
+                        "config": cfg.source, "bend_limit_deg": cfg.excite.bend_limit_deg, "rest_s": cfg.excite.rest_s,
+                        "mocap_timeout_ms": cfg.safety.mocap_timeout_ms, "virtual_rig": "lockstep"}
+        run.high = Exciter(cfg, chosen, estimator_from(cfg), run.high.tx, reports, out, clock=run.clock,
+                           head=summary_head)
+        run.run()
+    finally:
+        if own_sim:
+            sim.close()
+    ex = run.high
+    return {"trials": [dataclasses.asdict(r) for r in ex.records], "out": out, "truth": truth,
+            "plant": run.plant, "low": run.low_stats, "high": run.high_stats, "faults": run.info,
+            "report_link": dict(reports.counters), "low_report_errors": run.low.report_errors,
+            "rows": run.rows, "safe_code": run.safe_code, "duration_s": dur}

@@ -380,3 +380,110 @@ class CommandReceiver:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# ---------------------------------------------------------------------------------------------------- reports
+#
+# The reverse direction: once per period the low level reports what it measured and which command it
+# applied, so that the high-level Pi (``softseg rig excite``) can record the chamber pressures beside the
+# motion capture.  Same key, its own magic (domain separation: the MAC covers the magic, so a command can
+# never be accepted as a report nor a report as a command), network byte order, and the same size as a
+# command so that the receiver's reading and checks are the command receiver's (subclassed, not copied).
+#
+# ======  ========  =====================================================
+# offset  format    field
+# ======  ========  =====================================================
+# 0       ``4s``    magic ``b"SSGR"``
+# 4       ``B``     version (:data:`VERSION`)
+# 5       ``B``     the low level's state, an index into :data:`REPORT_STATES`
+# 6       ``Q``     report sequence number (uint64, strictly increasing per sender)
+# 14      ``d``     send time, the low level's ``time.time()`` [s]
+# 22      ``Q``     seq of the command the low level applied in this period (0: none yet)
+# 30      ``3f``    measured chamber pressures p_1, p_2, p_3 [psi] (float32: far below the ADC's step)
+# 42      ``f``     age of that command at the period [ms] (NaN: none)
+# 46      ``32s``   HMAC-SHA256 over bytes 0..45 with the shared key
+# ======  ========  =====================================================
+
+REPORT_MAGIC = b"SSGR"
+#: The low level's states as the report numbers them (softseg.realtime.lowlevel.STATES, same order).
+REPORT_STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
+_REPORT_BODY = struct.Struct("!4sBBQdQ3ff")
+assert _REPORT_BODY.size + _MAC_SIZE == PACKET_SIZE   # one size: the command receiver's reading applies
+
+__all__ += ["REPORT_MAGIC", "REPORT_STATES", "Report", "pack_report", "ReportSender", "ReportReceiver"]
+
+
+@dataclass(frozen=True)
+class Report:
+    """One accepted report of the low level (``seq`` is the report's own number)."""
+
+    seq: int
+    send_time: float                               # the low level's time.time() [s]
+    state: str
+    command_seq: int                               # the command applied in that period (0: none yet)
+    pressures_psi: tuple[float, float, float]      # measured [psi]
+    command_age_ms: float
+    recv_time: float                               # the receiver's time.time() when accepted [s]
+
+
+def pack_report(key: bytes, seq: int, send_time: float, state: str, command_seq: int, pressures_psi,
+                command_age_ms: float = math.nan) -> bytes:
+    """The datagram for one report (no validation of the values: tests use it to forge packets)."""
+    p1, p2, p3 = pressures_psi
+    body = _REPORT_BODY.pack(REPORT_MAGIC, VERSION, REPORT_STATES.index(state), seq, send_time,
+                             max(0, int(command_seq)), p1, p2, p3, command_age_ms)
+    return body + hmac.new(key, body, hashlib.sha256).digest()
+
+
+class ReportSender(CommandSender):
+    """The low level's side: :meth:`send_report` once per period, to ``address`` = ([high] host, report_port).
+
+    Numbering, clock and socket as :class:`CommandSender` (whose :meth:`send` is not for reports).
+    """
+
+    def send(self, pressures_psi, flags: int = 0) -> int:   # a report sender sends no commands
+        raise LinkError("ReportSender sends reports (send_report), not commands")
+
+    def send_report(self, state: str, command_seq: int, pressures_psi, command_age_ms: float = math.nan) -> int:
+        """Send one report; returns its sequence number (a network error is left to the caller)."""
+        if state not in REPORT_STATES:
+            raise ValueError(f"state must be one of {', '.join(REPORT_STATES)}, got {state!r}")
+        if self._seq >= _UINT64_MAX:
+            raise LinkError("sequence number exhausted")
+        self._seq += 1
+        p = tuple(float(x) for x in pressures_psi)
+        self._sock.sendto(pack_report(self._key, self._seq, self._clock(), state, command_seq, p,
+                                      float(command_age_ms)), self.address)
+        return self._seq
+
+
+class ReportReceiver(CommandReceiver):
+    """The high level's side: authenticates and filters reports as :class:`CommandReceiver` does commands.
+
+    The same counters (``bad_magic`` for a command sent here), replay/order/staleness checks and bounded
+    drain; :meth:`latest` gives the newest :class:`Report`.  A report whose pressures are not finite is
+    accepted (the low level measured them; it latches ``fault_nonfinite`` itself), the caller sees NaN.
+    """
+
+    def _check(self, data: bytes, now: float):
+        if len(data) != PACKET_SIZE:
+            return "bad_length"
+        body, mac = data[:_REPORT_BODY.size], data[_REPORT_BODY.size:]
+        magic, version, state, seq, t_send, cmd_seq, p1, p2, p3, age_ms = _REPORT_BODY.unpack(body)
+        if magic != REPORT_MAGIC:
+            return "bad_magic"
+        if version != VERSION:
+            return "bad_version"
+        if not hmac.compare_digest(mac, hmac.new(self._key, body, hashlib.sha256).digest()):
+            return "bad_mac"
+        if seq == self._last_seq:
+            return "replayed"
+        if seq < self._last_seq:
+            return "out_of_order"
+        if not math.isfinite(t_send) or now - t_send > self.max_age_s:
+            return "stale"
+        if now - t_send < -self.future_tolerance_s:
+            return "future"
+        if state >= len(REPORT_STATES):
+            return "bad_version"      # a state this version does not know
+        return Report(seq, t_send, REPORT_STATES[state], cmd_seq, (p1, p2, p3), age_ms, now)

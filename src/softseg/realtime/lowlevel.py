@@ -56,8 +56,11 @@ class LowLevel:
     ``io`` has ``set_pressures``, ``read_pressures`` and ``safe``.
     """
 
-    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None):
+    def __init__(self, config, io, receiver, *, clock=time.monotonic, telemetry=None, reporter=None):
         s = config.safety
+        # reporter: a link.ReportSender (send_report) to the high level, once per period; None = no reports
+        self.reporter = reporter
+        self.report_errors = 0
         self.io, self.rx, self.clock, self.tel = io, receiver, clock, telemetry
         self.rate_hz = config.low.rate_hz
         self.dt = 1.0 / self.rate_hz
@@ -140,6 +143,16 @@ class LowLevel:
         if self.tel is not None:
             self.tel.log((now - self.t0, *meas, math.nan, *out, *target, state, self.last_seq,
                           age * 1e3, (time.perf_counter() - t_exec0) * 1e6))
+        if self.reporter is not None:
+            self._report(state, meas, age)
+
+    def _report(self, state, meas, age_s) -> None:
+        """Tell the high level what was measured and which command was applied (a lost report is counted)."""
+        try:
+            p = tuple(float(x) for x in meas) if len(meas) == 3 else (math.nan,) * 3
+            self.reporter.send_report(state, max(self.last_seq, 0), p, age_s * 1e3)
+        except (OSError, ValueError, TypeError):
+            self.report_errors += 1
 
     def on_i2c_fault(self, fault: I2CFault) -> None:
         """A transaction still failing after its retries: latch ``fault_i2c``; the caller stops the loop."""
@@ -223,6 +236,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         msgs = try_realtime(config.low.rt_priority, cpu)
         for m in msgs:
             log(f"softseg rig low: {m}")
+    own_receiver = receiver is None
     if receiver is None:
         key = key if key is not None else load_key(config.link.key_file)
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
@@ -238,7 +252,12 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         path.parent.mkdir(parents=True, exist_ok=True)
         tel = TelemetryWriter(path, LOW_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
                               fsync_interval_s=config.telemetry.fsync_interval_s)
-    low = LowLevel(config, io, receiver, telemetry=tel)
+    report_tx = None
+    if config.high.report_port and (own_receiver or key is not None):   # tests with a fake receiver: no reports
+        from softseg.realtime.link import ReportSender
+
+        report_tx = ReportSender(key, (config.high.host, config.high.report_port))
+    low = LowLevel(config, io, receiver, telemetry=tel, reporter=report_tx)
     loop = FixedRateLoop(config.low.rate_hz)
     reporter = _status_reporter(status_path, config, low, loop, receiver, io) if status_path else None
     old = {}
@@ -280,6 +299,8 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
             tel.close()
         if receiver is not None and hasattr(receiver, "close"):
             receiver.close()
+        if report_tx is not None:
+            report_tx.close()
     if low.stopped_by is None:
         low.stopped_by = "stop" if stop.is_set() else "n_periods"
     if reporter is not None:
@@ -287,7 +308,8 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
     return {**stats, "states": low.counts, "final_state": low.state, "stopped_by": low.stopped_by,
             "safe_written": safe_written, "i2c_fault": str(fault) if fault else None, "i2c_retries": io.retries,
             "link": dict(getattr(receiver, "counters", {})), "realtime_refused": msgs,
-            "telemetry": tel.stats() if tel else None, "telemetry_path": str(path) if path else None}
+            "telemetry": tel.stats() if tel else None, "telemetry_path": str(path) if path else None,
+            "report_errors": low.report_errors}
 
 
 def _status_reporter(path, config, low: LowLevel, loop: FixedRateLoop, receiver, io):

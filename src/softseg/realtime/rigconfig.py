@@ -32,7 +32,9 @@ __all__ = ["RigConfig", "SCHEMA", "SERVICE_MANAGERS", "load_rig_config", "rig_co
 _REQUIRED = object()
 SCHEMA: dict[str, dict[str, tuple]] = {
     "high": {"host": ("str", None, "127.0.0.1"), "rate_hz": ("float", ">0", 120.0),
-             "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 50)},
+             "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 50),
+             # the low level's reports (measured pressures, applied command) come here; 0 = the low level sends none
+             "report_port": ("int", (0, 65535), 9871), "bind": ("str", None, "0.0.0.0")},
     "low": {"host": ("str", None, "127.0.0.1"), "bind": ("str", None, "0.0.0.0"),
             "command_port": ("int", (1, 65535), 9870), "rate_hz": ("float", ">0", 120.0),
             "cpu": ("int", ">=0", -1), "rt_priority": ("int", (1, 99), 60)},
@@ -55,6 +57,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "reference": {"start_deg": ("float", None, 0.0), "peak_deg": ("float", None, 15.0),
                   "rate_deg_s": ("float", ">0", 1.0), "t_start_s": ("float", ">=0", 2.0),
                   "hold_s": ("float", ">=0", 15.0), "duration_s": ("float", ">0", 50.0)},
+    # softseg rig excite: open-loop identification trials (docs/rig.md)
+    "excite": {"bend_limit_deg": ("float", (0.0, 90.0), 60.0), "rest_s": ("float", ">=0", 30.0)},
     "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, ""), "params": ("path", None, "")},
     # softseg deploy (workstation side; the Pis ignore it).  Remote paths are kept as written (str).
     "deploy": {"user": ("str", None, ""), "ssh_port": ("int", (1, 65535), 22),
@@ -111,6 +115,7 @@ class RigConfig:
     controller: _Section
     deploy: _Section
     calibration: Calibration
+    excite: _Section | None = None
 
     @property
     def natnet_version(self) -> tuple[int, int]:
@@ -233,6 +238,8 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
         if not root.startswith("/") or any(c in root for c in "\n'\"$`\\") or "/../" in root + "/":
             raise SoftsegError(f"{source}: deploy.{key} = {root!r} must be an absolute path on the Pi "
                                "without quotes, '$', '`' or '..'")
+    if not sections["excite"].bend_limit_deg > 0:
+        raise SoftsegError(f"{source}: excite.bend_limit_deg must be > 0")
     if sections["reference"].duration_s <= 0:
         raise SoftsegError(f"{source}: reference.duration_s must be > 0")
     t = sections["telemetry"]

@@ -1,0 +1,474 @@
+"""The high-level Pi plays an identification plan open loop and records the trials (``softseg rig excite``).
+
+The plan is what ``softseg identify --plan DIR`` wrote: ``plan.toml`` and one ``trial_NN.csv`` of
+chamber-pressure commands per trial (``t_s, p_cmd_1_psi, p_cmd_2_psi, p_cmd_3_psi, u_psi``).  Each trial's
+commands go, sample and hold, through the same authenticated link (:class:`~softseg.realtime.link.CommandSender`)
+to the low level, which applies its own slew limit, clamp and watchdog as for the controller.  Every frame of
+motion capture gives the bend (:class:`~softseg.realtime.sensing.ThetaEstimator`, the model's inverse
+kinematics); the low level's report of the same moment (:class:`~softseg.realtime.link.ReportReceiver`:
+measured pressures, the command it applied, its state) gives the pressures.  One row per frame goes to
+``OUT/trial_NN.csv`` in the format ``softseg identify --data`` reads, and ``OUT/excite.toml`` says, per trial,
+whether it ran to its end (``complete``) or was cut short and why (``cut``).
+
+Rows (column ``state``): ``run`` -- a valid frame and a fresh report of the low level running our
+command; ``invalid`` -- a valid frame but no usable measurement (no report yet, older than
+``[link] max_age_ms``, or the low level not in ``run``); ``hold`` -- no valid frame: the last command
+is re-sent (as the controller does) and the bend is unknown; ``safe`` -- the trial ended at the safe
+pressure.  Identification drops every row but ``run`` and counts them.
+
+Safety (docs/rig.md): ``|theta| > [excite] bend_limit_deg`` or no valid frame for ``[safety]
+mocap_timeout_ms`` ends the trial at once with ``FLAG_SAFE`` (the low level ramps to ``p_safe_psi``);
+the trial is kept, marked ``cut`` with the reason, and identification refuses it unless told
+otherwise.  Between trials the high level sends ``FLAG_SAFE`` for ``[excite] rest_s`` so the fabric
+settles at the safe pressure.
+
+The plan's files are read here with the standard library and numpy (``softseg.realtime`` may not
+import ``softseg.design``); each trial file must have the SHA-256 that ``plan.toml`` records, so what
+is played is what ``write_plan`` wrote and checked.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import os
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from softseg.errors import SoftsegError
+from softseg.realtime.link import FLAG_SAFE
+from softseg.realtime.telemetry import TelemetryWriter
+from softseg.tomlfile import toml_value
+
+__all__ = ["EXCITE_COLUMNS", "EXCITE_SUMMARY", "ROW_STATES", "PlanCommands", "TrialRecord", "Exciter",
+           "read_plan_commands", "select_trials", "write_summary", "schedule_s", "estimator_from", "run_excite"]
+
+#: Columns of a trial file after t_s, p_1..3_psi (measured by the low level), theta_rad (motion capture).
+EXCITE_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "state", "seq", "applied_seq", "low_state",
+                  "report_age_ms", "frame", "t_local_s", "tip_x", "tip_y", "tip_z")
+#: The states of a row; identification keeps ``run`` only.
+ROW_STATES = ("run", "invalid", "hold", "safe")
+#: The summary file of an excite run (beside the trial files).
+EXCITE_SUMMARY = "excite.toml"
+_PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
+
+
+@dataclass(frozen=True, eq=False)
+class PlanCommands:
+    """One trial of a plan as the rig plays it: ``p_cmd_psi[i]`` from ``t_s[i]`` until ``t_s[i + 1]``."""
+
+    index: int
+    file: str
+    sha256: str
+    t_s: np.ndarray
+    p_cmd_psi: np.ndarray   # shape (n, 3)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
+
+    def command_at(self, t: float) -> tuple[float, float, float]:
+        """The command held at trial time ``t`` [s] (sample and hold)."""
+        i = int(np.searchsorted(self.t_s, t + 1e-9, side="right")) - 1
+        return tuple(float(x) for x in self.p_cmd_psi[min(max(i, 0), len(self.t_s) - 1)])
+
+
+def _read_plan_csv(path: Path, raw: bytes) -> tuple[np.ndarray, np.ndarray]:
+    rows = [r for r in csv.reader(raw.decode("utf-8-sig").splitlines()) if r and not r[0].startswith("#")]
+    if not rows or tuple(c.strip() for c in rows[0]) != _PLAN_COLUMNS:
+        raise SoftsegError(f"{path}:1: the header must be {','.join(_PLAN_COLUMNS)}")
+    try:
+        data = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float)
+    except ValueError as e:
+        raise SoftsegError(f"{path}: {e}") from None
+    if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != 5 or not np.all(np.isfinite(data)):
+        raise SoftsegError(f"{path}: needs at least two rows of five finite numbers")
+    if data[0, 0] != 0.0 or not np.all(np.diff(data[:, 0]) > 0):
+        raise SoftsegError(f"{path}: t_s must start at 0 and increase")
+    return data[:, 0].copy(), data[:, 1:4].copy()
+
+
+def read_plan_commands(folder) -> tuple[dict, list[PlanCommands]]:
+    """(plan.toml's top-level values, the trials' commands) of a plan folder; every file's SHA-256 checked."""
+    folder = Path(folder)
+    toml_path = folder / "plan.toml"
+    try:
+        plan = tomllib.loads(toml_path.read_text())
+    except FileNotFoundError:
+        raise SoftsegError(f"{toml_path}: no such plan file (write one with softseg identify --plan DIR)") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise SoftsegError(f"{toml_path}: cannot read the plan: {e}") from None
+    tables = plan.get("trial")
+    if not isinstance(tables, list) or not tables:
+        raise SoftsegError(f"{toml_path}: no [[trial]] tables")
+    trials = []
+    for td in tables:
+        try:
+            index, file, sha = int(td["index"]), str(td["file"]), str(td["sha256"])
+        except (KeyError, TypeError, ValueError):
+            raise SoftsegError(f"{toml_path}: a [[trial]] table needs index, file and sha256") from None
+        if Path(file).name != file:
+            raise SoftsegError(f"{toml_path}: trial file {file!r} must be a plain file name")
+        path = folder / file
+        try:
+            raw = path.read_bytes()
+        except OSError as e:
+            raise SoftsegError(f"{path}: cannot read the trial file ({e.strerror})") from None
+        if hashlib.sha256(raw).hexdigest() != sha:
+            raise SoftsegError(f"{path}: SHA-256 differs from the one plan.toml records (edited?)")
+        t, p = _read_plan_csv(path, raw)
+        trials.append(PlanCommands(index, file, sha, t, p))
+    return {k: v for k, v in plan.items() if not isinstance(v, list | dict)}, trials
+
+
+def select_trials(trials: list[PlanCommands], wanted) -> list[PlanCommands]:
+    """The trials numbered in ``wanted`` (e.g. ``"1,3,5"`` or ``[1, 3]``), in that order; None = all."""
+    if wanted is None or wanted == "":
+        return list(trials)
+    if isinstance(wanted, str):
+        try:
+            wanted = [int(x) for x in wanted.split(",") if x.strip()]
+        except ValueError:
+            raise SoftsegError(f"--trials {wanted!r}: give trial numbers like 1,3,5") from None
+    by = {t.index: t for t in trials}
+    missing = [i for i in wanted if i not in by]
+    if missing:
+        raise SoftsegError(f"--trials: the plan has no trial {missing[0]} (it has {', '.join(map(str, by))})")
+    return [by[i] for i in wanted]
+
+
+@dataclass
+class TrialRecord:
+    """What happened in one trial (a table of ``excite.toml``)."""
+
+    index: int
+    file: str
+    plan_sha256: str
+    status: str = "running"          # "complete", "cut" (or "running" while it plays)
+    reason: str = ""
+    duration_s: float = 0.0          # of the plan
+    t_end_s: float = 0.0             # trial time of the last row
+    t_cut_local_s: float | None = None
+    rows: dict = field(default_factory=lambda: dict.fromkeys(ROW_STATES, 0))
+
+
+def write_summary(out_dir, records: list[TrialRecord], head: dict) -> Path:
+    """``OUT/excite.toml`` (written whole and renamed: never half a file)."""
+    path = Path(out_dir) / EXCITE_SUMMARY
+    lines = ["# softseg rig excite: one [[trial]] per trial file; identification refuses status = \"cut\""]
+    lines += [f"{k} = {toml_value(v)}" for k, v in head.items()]
+    for r in records:
+        lines.append("\n[[trial]]")
+        vals = {"index": r.index, "file": r.file, "plan_sha256": r.plan_sha256, "status": r.status,
+                "reason": r.reason, "duration_s": r.duration_s, "t_end_s": r.t_end_s}
+        lines += [f"{k} = {toml_value(v)}" for k, v in vals.items()]
+        lines += [f"rows_{k} = {v}" for k, v in r.rows.items()]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+class Exciter:
+    """Per-frame logic of ``softseg rig excite`` (no sockets of its own), like :class:`~.highlevel.HighLevel`.
+
+    Parameters
+    ----------
+    config : RigConfig
+    trials : list of PlanCommands
+        Played in this order, ``[excite] rest_s`` apart (at the safe pressure).
+    estimator : ThetaEstimator-like
+        ``update(x, y, z) -> (theta, theta_dot)`` and ``reset()``.
+    sender : CommandSender-like
+        ``send(pressures, flags) -> seq``.
+    reports : ReportReceiver-like
+        ``poll(timeout_s)`` and ``latest() -> (Report, age_s) | None``.
+    out_dir : path
+        Where the trial files and ``excite.toml`` go (each trial file must not exist yet).
+    clock : callable
+        The loop's monotonic clock [s] (``now`` of :meth:`on_frame` / :meth:`on_idle` comes from it).
+    """
+
+    def __init__(self, config, trials, estimator, sender, reports, out_dir, *, clock=time.monotonic,
+                 head: dict | None = None):
+        self.cfg, self.trials, self.est, self.tx, self.rx = config, list(trials), estimator, sender, reports
+        self.out = Path(out_dir)
+        self.clock = clock
+        self.body = config.mocap.rigid_body_id
+        self.p_max = config.safety.p_max_psi
+        self.p_safe = (config.safety.p_safe_psi,) * 3
+        self.timeout_s = config.safety.mocap_timeout_ms / 1e3
+        self.period_s = 1.0 / config.mocap.rate_hz
+        self.max_report_age_s = config.link.max_age_ms / 1e3
+        self.limit_rad = math.radians(config.excite.bend_limit_deg)
+        self.rest_s = config.excite.rest_s
+        self.head = dict(head or {})
+        self.records = [TrialRecord(tr.index, tr.file, tr.sha256, duration_s=tr.duration_s) for tr in self.trials]
+        self.i = 0                       # the current trial
+        self.phase = "start"             # "start", "trial", "rest", "done"
+        self.rest_until = -math.inf
+        self.t = 0.0                     # trial time of the last row [s]
+        self.state = "wait"
+        self.tel: TelemetryWriter | None = None
+        self.t0_frame = None             # frame timestamp of the trial's first frame
+        self.last_valid = None           # local time of the last valid frame
+        self.last_frame_t = 0.0
+        self.last_send = -math.inf
+        self.last_p = self.p_safe
+        self.counts = {"frames": 0, "invalid_frames": 0, "sent": 0, "send_errors": 0, "safe": 0}
+        self.t0_local = clock()
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    # ---- the link ----
+    def _send(self, p, flags=0) -> int:
+        try:
+            seq = self.tx.send(p, flags)
+        except OSError:
+            self.counts["send_errors"] += 1
+            return -1
+        self.counts["sent"] += 1
+        return seq
+
+    def _measured(self, now):
+        """(pressures, applied seq, low state, report age [ms], usable) from the newest report."""
+        self.rx.poll(0.0)
+        latest = self.rx.latest()
+        if latest is None:
+            return (math.nan,) * 3, -1, "none", math.nan, False
+        rep, age = latest
+        ok = (age <= self.max_report_age_s and rep.state == "run" and rep.command_seq > 0
+              and all(math.isfinite(x) for x in rep.pressures_psi))
+        return rep.pressures_psi, rep.command_seq, rep.state, age * 1e3, ok
+
+    # ---- trial sequencing ----
+    def _begin_trial(self, ts: float) -> None:
+        tr = self.trials[self.i]
+        tel = self.cfg.telemetry
+        self.tel = TelemetryWriter(self.out / tr.file, EXCITE_COLUMNS, flush_interval_s=tel.flush_interval_s,
+                                   fsync_interval_s=tel.fsync_interval_s)
+        self.t0_frame, self.t = ts, 0.0
+        self.phase = "trial"
+        self.est.reset()
+        self._write_summary()
+
+    def _end_trial(self, now: float, status: str, reason: str = "") -> None:
+        rec = self.records[self.i]
+        rec.status, rec.reason, rec.t_end_s = status, reason, self.t
+        if status == "cut":
+            seq = self._send(self.p_safe, FLAG_SAFE)
+            rec.t_cut_local_s = now - self.t0_local
+            rec.rows["safe"] += 1
+            self._log(now, self.p_safe, math.nan, "safe", seq, -1, (math.nan,) * 3)
+        if self.tel is not None:
+            self.tel.close()
+            self.tel = None
+        self.i += 1
+        self.state = "safe"
+        self.last_valid = None
+        if self.i >= len(self.trials):
+            self.phase = "done"
+        else:
+            self.phase, self.rest_until = "rest", now + self.rest_s
+        self._write_summary()
+
+    def _write_summary(self) -> None:
+        write_summary(self.out, self.records[:self.i + (1 if self.phase == "trial" else 0)], self.head)
+
+    def _log(self, now, p, theta, state, seq, frame_no, tip, meas=None) -> None:
+        if meas is None:
+            meas = ((math.nan,) * 3, -1, "none", math.nan, False)
+        pm, applied, low_state, age_ms, _ = meas
+        self.tel.log((self.t, *pm, theta, *p, state, seq, applied, low_state, age_ms, frame_no,
+                      now - self.t0_local, *tip))
+
+    # ---- per frame ----
+    def on_frame(self, frame, now: float) -> bool:
+        """Handle one frame; True if it sent a command of the plan."""
+        rb = frame.rigid_body(self.body)
+        ok = rb is not None and rb.tracking_valid and all(math.isfinite(x) for x in rb.position) \
+            and math.isfinite(frame.timestamp)
+        if not ok:
+            self.counts["invalid_frames"] += 1
+            self.on_idle(now)
+            return False
+        self.counts["frames"] += 1
+        if self.phase == "rest" and now >= self.rest_until:
+            self.phase = "start"
+        if self.phase == "start":
+            self._begin_trial(frame.timestamp)
+        if self.phase != "trial":
+            self._rest(now)
+            return False
+        tr, rec = self.trials[self.i], self.records[self.i]
+        t = frame.timestamp - self.t0_frame
+        if t > tr.duration_s + 1e-9:
+            self._end_trial(now, "complete")
+            self._rest(now)
+            return False
+        self.t, self.last_frame_t = t, t
+        theta, _ = self.est.update(*rb.position)
+        meas = self._measured(now)
+        if math.isfinite(theta) and abs(theta) > self.limit_rad:
+            self._end_trial(now, "cut", f"bend limit: |theta| = {math.degrees(abs(theta)):.2f} deg > "
+                                        f"{self.cfg.excite.bend_limit_deg:g} deg at t = {t:.3f} s")
+            return False
+        p = tuple(min(max(x, 0.0), self.p_max) for x in tr.command_at(t))
+        seq = self._send(p)
+        self.last_send, self.last_valid, self.last_p = now, now, p
+        state = "run" if meas[4] and math.isfinite(theta) else "invalid"
+        self.state = "run"
+        rec.rows[state] += 1
+        self._log(now, p, theta, state, seq, frame.frame_number, rb.position, meas)
+        return True
+
+    def _rest(self, now: float) -> None:
+        """Between trials (and after the last): FLAG_SAFE at the frame rate; reports drained (not kept)."""
+        self.rx.poll(0.0)
+        if now - self.last_send >= self.period_s * 0.999:
+            self._send(self.p_safe, FLAG_SAFE)
+            self.counts["safe"] += 1
+            self.last_send = now
+        self.state = "safe"
+
+    def on_idle(self, now: float) -> None:
+        """No valid frame: within the mocap timeout hold the last command, then end the trial (cut)."""
+        if self.phase != "trial":
+            if self.phase == "rest" and now >= self.rest_until:
+                self.phase = "start"         # the next trial starts on the next valid frame
+            self._rest(now)
+            return
+        if now - self.last_send < self.period_s * 0.999 or self.last_valid is None:
+            return
+        if now - self.last_valid > self.timeout_s:
+            self._end_trial(now, "cut", f"motion capture lost for more than {self.cfg.safety.mocap_timeout_ms:g} ms"
+                                        f" at t = {self.t:.3f} s")
+            return
+        self.t = self.last_frame_t + (now - self.last_valid)
+        seq = self._send(self.last_p)
+        self.last_send = now
+        self.state = "hold"
+        self.records[self.i].rows["hold"] += 1
+        self._log(now, self.last_p, math.nan, "hold", seq, -1, (math.nan,) * 3, self._measured(now))
+
+    def finish(self, n: int = 3) -> None:
+        """Stop: a trial still playing is cut (stopped), then a few FLAG_SAFE commands."""
+        if self.phase == "trial":
+            self._end_trial(self.clock(), "cut", f"stopped at t = {self.t:.3f} s before the end of the trial")
+        for _ in range(n):
+            self._send(self.p_safe, FLAG_SAFE)
+        self.state = "safe"
+        self.phase = "done"
+
+
+def schedule_s(trials, rest_s: float) -> float:
+    """How long playing ``trials`` takes: their durations plus the rests between them [s]."""
+    return sum(t.duration_s for t in trials) + rest_s * max(0, len(trials) - 1)
+
+
+def estimator_from(config):
+    """The bend from motion capture: the ThetaEstimator of rig.toml's [controller] params (or the defaults)."""
+    from softseg.realtime.gains import load_gains, load_nominal
+    from softseg.realtime.sensing import ThetaEstimator
+
+    cutoff = load_gains(config.controller.file or None).sensing.velocity_cutoff_hz
+    return ThetaEstimator(load_nominal(config.controller.params or None), config.mocap.rate_hz, cutoff)
+
+
+def run_excite(config, plan_dir, out_dir, *, trials=None, stop: threading.Event | None = None, key=None,
+               client=None, sender=None, reports=None, clock=time.monotonic, realtime: bool = True,
+               handle_signals: bool = True, log=print) -> dict:
+    """Play the plan's trials on the rig and record them (``softseg rig excite``); returns the summary.
+
+    ``client`` (NatNetClient-like), ``sender`` (CommandSender-like) and ``reports`` (ReportReceiver-like)
+    may be injected; by default a NatNet client to ``[mocap]``, a CommandSender to the low level and a
+    ReportReceiver bound to ``[high] bind:report_port``.  Ends after the last trial, on SIGINT/SIGTERM or
+    ``stop`` (the trial playing is cut), or at the schedule plus 30 s of wall time.
+    """
+    import signal
+
+    from softseg.realtime.link import CommandSender, ReportReceiver, load_key
+    from softseg.realtime.natnet import NatNetClient
+    from softseg.realtime.scheduler import try_realtime
+
+    head, plan_trials = read_plan_commands(plan_dir)
+    chosen = select_trials(plan_trials, trials)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    clash = [t.file for t in chosen if (out / t.file).exists()] + \
+        ([EXCITE_SUMMARY] if (out / EXCITE_SUMMARY).exists() else [])
+    if clash:
+        raise SoftsegError(f"{out / clash[0]}: already exists; give another --out (recorded trials are never "
+                           "overwritten)")
+    if not config.high.report_port:
+        raise SoftsegError(f"{config.source}: high.report_port = 0: the low level sends no measured pressures; "
+                           "set it (default 9871) on both Pis")
+    stop = stop or threading.Event()
+    msgs = try_realtime(config.high.rt_priority, config.high.cpu if config.high.cpu >= 0 else None) if realtime \
+        else []
+    for m in msgs:
+        log(f"softseg rig excite: {m}")
+    own = []
+    if key is None and (sender is None or reports is None):
+        key = load_key(config.link.key_file)
+    if sender is None:
+        sender = CommandSender(key, (config.low.host, config.low.command_port))
+        own.append(sender)
+    if reports is None:
+        reports = ReportReceiver(key, (config.high.bind, config.high.report_port),
+                                 max_age_s=config.link.max_age_ms / 1e3,
+                                 future_tolerance_s=config.link.future_tolerance_ms / 1e3)
+        own.append(reports)
+    if client is None:
+        m = config.mocap
+        client = NatNetClient(m.server, local_address=m.local_address, multicast=m.multicast,
+                              multicast_group=m.multicast_group, command_port=m.command_port,
+                              data_port=m.data_port, version=config.natnet_version if m.multicast else None)
+        own.append(client)
+        if not m.multicast:
+            info = client.connect(timeout_s=m.connect_timeout_s)
+            log(f"softseg rig excite: connected to {info.name}")
+    summary_head = {"plan": str(Path(plan_dir).resolve()), "plan_seed": head.get("seed", -1),
+                    "config": config.source, "bend_limit_deg": config.excite.bend_limit_deg,
+                    "rest_s": config.excite.rest_s, "mocap_timeout_ms": config.safety.mocap_timeout_ms}
+    ex = Exciter(config, chosen, estimator_from(config), sender, reports, out, clock=clock, head=summary_head)
+    old, stopped_by = {}, None
+    if handle_signals and threading.current_thread() is threading.main_thread():
+        def _on_signal(signum, frame):
+            nonlocal stopped_by
+            stopped_by = signal.Signals(signum).name
+            stop.set()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, _on_signal)
+    wall_end = clock() + schedule_s(chosen, config.excite.rest_s) + 30.0
+    log(f"softseg rig excite: {len(chosen)} trials, about {schedule_s(chosen, config.excite.rest_s):.0f} s")
+    try:
+        wait = min(0.5 * ex.period_s, 0.02)
+        while not stop.is_set() and not ex.done and clock() < wall_end:
+            frame = client.receive(timeout_s=wait)
+            now = clock()
+            if frame is not None:
+                ex.on_frame(frame, now)
+            else:
+                ex.on_idle(now)
+    finally:
+        ex.finish()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        for obj in own:
+            obj.close()
+    return {"trials": [{"index": r.index, "file": r.file, "status": r.status, "reason": r.reason,
+                        "rows": dict(r.rows)} for r in ex.records],
+            "counts": dict(ex.counts), "stopped_by": stopped_by or ("stop" if stop.is_set() else "done"),
+            "report_link": dict(getattr(reports, "counters", {})), "out": str(out), "realtime_refused": msgs}
