@@ -321,7 +321,7 @@ class Exciter:
         theta, _ = self.est.update(*rb.position)
         meas = self._measured(now)
         if math.isfinite(theta) and abs(theta) > self.limit_rad:
-            self._end_trial(now, "cut", f"bend limit: |theta| = {math.degrees(abs(theta)):.2f} deg > "
+            self._end_trial(now, "cut", f"bend limit: |theta| = {math.degrees(abs(theta)):.4f} deg > "
                                         f"{self.cfg.excite.bend_limit_deg:g} deg at t = {t:.3f} s")
             return False
         p = tuple(min(max(x, 0.0), self.p_max) for x in tr.command_at(t))
