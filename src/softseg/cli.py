@@ -331,7 +331,7 @@ def _rig_virtual(args) -> int:
         from softseg.design.virtual_rig import run_virtual_rig as run
 
     res = run(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
-              gains=args.gains, fmu=args.fmu, progress=print)
+              gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
     m = res["metrics"]
     kind = "lockstep virtual rig" if args.lockstep else "virtual rig"
     print(f"{kind} on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
@@ -513,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     vr.add_argument("--out", help="output folder (default ./softseg-out/rig/<scenario>)")
     vr.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), default="smcwndos")
     vr.add_argument("--gains", help="controller.toml (default: the documented gains)")
+    vr.add_argument("--params", help="params.toml the gains were designed for: the high level's model of the "
+                                     "plant (default: the documented plant)")
     vr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     vr.add_argument("--lockstep", action="store_true",
                     help="both programs and the FMU on one simulated clock in this process: faster than real "

@@ -209,7 +209,7 @@ def _timed_events(faults: dict, duration_s: float) -> list[tuple[float, int, str
 
 def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
                      gains=None, fmu=None, sim: CoSimulation | None = None, faults: dict | None = None,
-                     safety: dict | None = None, progress=None) -> dict:
+                     safety: dict | None = None, progress=None, params=None) -> dict:
     """Run the virtual rig in lockstep (simulated time, one process); the same result as ``run_virtual_rig``.
 
     Parameters
@@ -220,6 +220,9 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
     out_dir : path, optional
         Where ``trace.csv``, ``metrics.json``, the two programs' telemetry and ``rig.toml`` go
         (default ``./softseg-out/rig/<scenario>``).
+    params : path, optional
+        The params.toml the gains were designed for: the high level's nominal plant (the FMU's is the
+        scenario's).
     faults : dict, optional
         ``command_loss``, ``inject_every``, ``link_delay_s``, ``link_jitter_s``, ``seed`` (the network,
         :class:`LinkFaults`); ``mocap_dropout`` (t0, t1): no frames then; ``kill_high_at_s``: the high
@@ -240,7 +243,7 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
         raise SoftsegError(f"duration {dur:g} s must be > 0 and at most scenario {sc.name!r}'s {sc.duration_s:g} s")
     faults = dict(faults or {})
     link_faults = _link_faults(faults)
-    out = Path(out_dir) if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
+    out = Path(out_dir).resolve() if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)
@@ -249,7 +252,7 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
     # the ports are never opened: the network is in memory
     rig_path.write_text(rig_toml_text(out, low_port=9, mocap_port=9, data_port=9, controller=controller,
                                       gains=str(Path(gains).resolve()) if gains else None, duration_s=dur,
-                                      safety=safety))
+                                      safety=safety, params=str(Path(params).resolve()) if params else None))
     cfg = load_rig_config(rig_path)
     key = load_key(cfg.link.key_file)
     own_sim = sim is None
@@ -493,7 +496,7 @@ def run_lockstep_excite(plan_dir, out_dir, *, plant: dict | None = None, trials=
     head, plan_trials = read_plan_commands(plan_dir)
     chosen = select_trials(plan_trials, trials)
     exc = {"rest_s": 2.0, **(excite or {})}
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()   # rig.toml names its files absolutely
     out.mkdir(parents=True, exist_ok=True)
     clash = [t.file for t in chosen if (out / t.file).exists()] + \
         ([EXCITE_SUMMARY] if (out / EXCITE_SUMMARY).exists() else [])

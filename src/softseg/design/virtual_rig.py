@@ -75,8 +75,12 @@ def _free_udp_port() -> int:
 
 
 def rig_toml_text(out: Path, *, low_port: int, mocap_port: int, data_port: int, controller: str,
-                  gains: str | None, duration_s: float, safety: dict | None = None, virtual_bus: str = "") -> str:
-    """A rig.toml for the loopback rig (key file, telemetry and ports in ``out``)."""
+                  gains: str | None, duration_s: float, safety: dict | None = None, virtual_bus: str = "",
+                  params: str | None = None) -> str:
+    """A rig.toml for the loopback rig (key file, telemetry and ports in ``out``).
+
+    ``params``: the params.toml the gains were designed for (the high level's nominal plant), else the defaults.
+    """
     s = {"p_max_psi": 25.0, "p_safe_psi": 1.0, "watchdog_ms": 25.0, "mocap_timeout_ms": 100.0,
          "slew_psi_s": 500.0, "safe_slew_psi_s": 1000.0, **(safety or {})}
     cal = "\n".join(f"{k} = {v!r}" for k, v in CALIBRATION.items())
@@ -113,6 +117,7 @@ duration_s = {float(duration_s)!r}
 [controller]
 name = "{controller}"
 file = "{gains or ''}"
+params = "{params or ''}"
 """
 
 
@@ -398,8 +403,11 @@ def build_trace(plant_rows, high_csv) -> dict:
 
 def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
                     gains=None, fmu=None, sim: CoSimulation | None = None, progress=None, faults=None,
-                    safety: dict | None = None, low_process: bool = True) -> dict:
+                    safety: dict | None = None, low_process: bool = True, params=None) -> dict:
     """Run the virtual rig with the unchanged high level and low level as separate processes.
+
+    ``params``: the params.toml the gains were designed for (``softseg deploy --params``): the high
+    level's model of the plant (the FMU's plant is the scenario's).
 
     ``low_process=False`` runs the low level in a thread of this process on the emulated bus instead
     (no bus round trips over loopback).  ``faults`` (tests): {"kill_high_at_s": t, "kill_high_signal":
@@ -417,7 +425,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     dur = float(duration_s if duration_s is not None else sc.duration_s)
     if dur > sc.duration_s:
         raise SoftsegError(f"--duration {dur:g} s is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
-    out = Path(out_dir) if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
+    out = Path(out_dir).resolve() if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)
@@ -439,7 +447,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
                                  faults.get("inject_every", 0), faults.get("seed", 0))
             proxy.start()
         common = {"mocap_port": mocap_port, "data_port": data_port, "controller": controller,
-                  "gains": str(Path(gains).resolve()) if gains else None, "duration_s": dur, "safety": safety}
+                  "gains": str(Path(gains).resolve()) if gains else None, "duration_s": dur, "safety": safety,
+                  "params": str(Path(params).resolve()) if params else None}
         # the same rig.toml for both, but for the port the high level sends to (the proxy's, if any)
         low_path, high_path = out / "rig.toml", out / "rig_high.toml"
         cfg = None
