@@ -192,6 +192,30 @@ def test_low_level_telemetry_is_refused_with_what_to_use(tmp_path):
         load_trials([f])
 
 
+def test_trace_csv_is_refused_as_a_result_not_data(tmp_path):
+    from softseg.design.cosim import TRACE_COLUMNS
+    from softseg.design.identification import load_trials
+
+    f = tmp_path / "trace.csv"
+    f.write_text(",".join(TRACE_COLUMNS) + "\n")
+    with pytest.raises(SoftsegError, match=r"trace.csv:1: a co-simulation or virtual-rig result .*theta_rad"):
+        load_trials([f])
+
+
+def test_cli_excite_errors_are_one_line(tmp_path, capsys):
+    from softseg.cli import main
+    from softseg.design.virtual_rig import CALIBRATION
+
+    rig = tmp_path / "rig.toml"
+    cal = "".join(f"{k} = {v!r}\n" for k, v in CALIBRATION.items())
+    rig.write_text(f"[high]\nreport_port = 0\n[i2c.calibration]\n{cal}[safety]\np_max_psi = 25.0\n")
+    assert main(["rig", "excite", "--plan", str(tmp_path / "nope"), "--config", str(rig)]) == 2
+    err = capsys.readouterr().err
+    assert "nope/plan.toml: no such plan file" in err and len(err.strip().splitlines()) == 1
+    assert main(["rig", "virtual", "--excite", str(tmp_path / "nope")]) == 2
+    assert "needs --out DIR" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------------------------------------------- the lockstep rig
 
 

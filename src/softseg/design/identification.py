@@ -372,6 +372,10 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
         if header is not None and "state" in header:
             trials.append(read_rig_trial(f))       # the rig's own telemetry: marked rows dropped, gaps split
             continue
+        if header is not None and "theta_deg" in header and "theta_rad" not in header:
+            raise SoftsegError(f"{f}:1: a co-simulation or virtual-rig result (trace.csv: the plant's bend in "
+                               "degrees), not rig data; identify from the trial files of softseg rig excite "
+                               "(theta_rad, docs/rig.md)")
         cols, digest = read_numeric_csv(f, TELEMETRY_COLUMNS, limits=_THETA_LIMIT)
         th = cols["theta_rad"]
         p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
