@@ -190,6 +190,12 @@ def test_low_level_telemetry_is_refused_with_what_to_use(tmp_path):
                  "p_target_2_psi,p_target_3_psi,state,seq,cmd_age_ms,exec_us\n0.0,1,1,1,nan,1,1,1,1,1,1,wait,-1,nan,1\n")
     with pytest.raises(SoftsegError, match=r"low.csv:1: the low level's telemetry .* softseg rig excite"):
         load_trials([f])
+    from softseg.realtime.highlevel import HIGH_COLUMNS
+
+    f = tmp_path / "high.csv"
+    f.write_text("t_s,p_1_psi,p_2_psi,p_3_psi,theta_rad," + ",".join(HIGH_COLUMNS) + "\n")
+    with pytest.raises(SoftsegError, match=r"high.csv:1: the controller's telemetry \(its p_1..3_psi are the "):
+        load_trials([f])
 
 
 def test_trace_csv_is_refused_as_a_result_not_data(tmp_path):

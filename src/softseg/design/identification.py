@@ -278,6 +278,9 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
     if header is None or "state" not in header:
         raise SoftsegError(f"{path}:1: no state column: not a trial file of softseg rig excite")
     j = header.index("state")
+    if "theta_ref_rad" in header:
+        raise SoftsegError(f"{path}:1: the controller's telemetry (its p_1..3_psi are the commands, not measured): "
+                           "identify from the trial files of softseg rig excite")
     if "p_target_1_psi" in header:
         raise SoftsegError(f"{path}:1: the low level's telemetry (measured pressures, no bend): identify from the "
                            "trial files of softseg rig excite")
