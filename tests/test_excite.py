@@ -392,3 +392,30 @@ def test_run_excite_with_injected_client_sender_and_reports(plan_dir, tmp_path):
     with pytest.raises(SoftsegError, match="trial_01.csv: already exists"):
         run_excite(cfg, plan_dir, tmp_path / "out", client=Client(), sender=Sender(), reports=Reports(),
                    clock=lambda: clock[0], realtime=False, handle_signals=False, log=lambda m: None)
+
+
+def test_run_low_reports_every_period_over_loopback(tmp_path):
+    """The low level's real path: one authenticated report per period to [high] host:report_port."""
+    from softseg.design.i2c_emulator import RigDevices
+    from softseg.design.virtual_rig import CALIBRATION
+    from softseg.realtime.lowlevel import run_low
+    from softseg.realtime.rigconfig import rig_config_from_dict
+
+    rx = ReportReceiver(KEY, ("127.0.0.1", 0), max_age_s=60.0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        cmd_port = s.getsockname()[1]
+    cfg = rig_config_from_dict({"high": {"host": "127.0.0.1", "report_port": rx.address[1]},
+                                "low": {"bind": "127.0.0.1", "command_port": cmd_port},
+                                "i2c": {"calibration": dict(CALIBRATION)}, "safety": {"p_max_psi": 25.0}},
+                               base=tmp_path)
+    try:
+        stats = run_low(cfg, RigDevices(cfg.calibration).bus, key=KEY, telemetry_path="", n_periods=20,
+                        realtime=False, handle_signals=False, log=lambda m: None)
+        _poll_until(rx, 20)
+        rep, _ = rx.latest()
+    finally:
+        rx.close()
+    assert stats["report_errors"] == 0 and stats["periods"] == 20
+    assert rx.counters["accepted"] == 20 and rx.counters["bad_mac"] == 0
+    assert rep.state == "wait" and rep.command_seq == 0           # no command yet: at the safe output
