@@ -9,12 +9,26 @@ where they must track the reference as the offline co-simulation of the same gai
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from softseg.cli import main
-from tests.test_deploy import _cli, loopback  # noqa: F401  (the loopback rig fixture, reused)
+from tests.test_deploy import loopback  # noqa: F401  (the loopback rig fixture of the deploy tests, reused)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 TRUTH = {"k": 0.62, "d": 1.08, "alpha": 0.0262}    # Parameters(): k 0.4897, d 0.8616, alpha 0.02205
+
+
+def _cli(*args, cwd):
+    """softseg as its own process (deploy runs ssh, rsync and the Pis' programs as a user's shell would)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "softseg.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=600)
 
 
 @pytest.mark.slow
