@@ -38,7 +38,9 @@ _REQUIRED = object()
 _DAY_S = 86400.0
 SCHEMA: dict[str, dict[str, tuple]] = {
     "high": {"host": ("str", "host", "127.0.0.1"), "rate_hz": ("float", (1.0, 1000.0), 120.0),
-             "cpu": ("int", (-1, 63), -1), "rt_priority": ("int", (1, 99), 50)},
+             "cpu": ("int", (-1, 63), -1), "rt_priority": ("int", (1, 99), 50),
+             # the low level's reports (measured pressures, applied command) come here; 0 = the low level sends none
+             "report_port": ("int", (0, 65535), 9871), "bind": ("str", "host", "0.0.0.0")},
     "low": {"host": ("str", "host", "127.0.0.1"), "bind": ("str", "host", "0.0.0.0"),
             "command_port": ("int", (1, 65535), 9870), "rate_hz": ("float", (1.0, 150.0), 120.0),
             "cpu": ("int", (-1, 63), -1), "rt_priority": ("int", (1, 99), 60)},
@@ -62,6 +64,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "reference": {"start_deg": ("float", (-180.0, 180.0), 0.0), "peak_deg": ("float", (-180.0, 180.0), 15.0),
                   "rate_deg_s": ("float", (0.001, 1000.0), 1.0), "t_start_s": ("float", (0.0, _DAY_S), 2.0),
                   "hold_s": ("float", (0.0, _DAY_S), 15.0), "duration_s": ("float", (0.01, _DAY_S), 50.0)},
+    # softseg rig excite: open-loop identification trials (docs/rig.md)
+    "excite": {"bend_limit_deg": ("float", (0.0, 90.0), 60.0), "rest_s": ("float", (0.0, _DAY_S), 30.0)},
     "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, ""), "params": ("path", None, "")},
     # softseg deploy (workstation side; the Pis ignore it).  Remote paths are kept as written (str).
     "deploy": {"user": ("str", "user", ""), "ssh_port": ("int", (1, 65535), 22),
@@ -119,6 +123,7 @@ class RigConfig:
     controller: _Section
     deploy: _Section
     calibration: Calibration
+    excite: _Section | None = None
 
     @property
     def natnet_version(self) -> tuple[int, int]:
@@ -310,6 +315,8 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
         host, _, port = vb.rpartition(":")
         if not (_HOST_RE.fullmatch(host) and port.isdigit() and 1 <= int(port) <= 65535):
             raise SoftsegError(f"{source}: i2c.virtual_bus = {_show(vb)} must be \"host:port\" (or \"\" for smbus2)")
+    if not sections["excite"].bend_limit_deg > 0:
+        raise SoftsegError(f"{source}: excite.bend_limit_deg must be > 0")
     t = sections["telemetry"]
     if t.flush_interval_s > t.fsync_interval_s:
         raise SoftsegError(f"{source}: telemetry.flush_interval_s must not exceed telemetry.fsync_interval_s")
