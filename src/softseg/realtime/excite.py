@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.files import toml_value
 from softseg.realtime.link import FLAG_SAFE
 from softseg.realtime.telemetry import TelemetryWriter
-from softseg.files import toml_value
 
 __all__ = ["EXCITE_COLUMNS", "EXCITE_SUMMARY", "ROW_STATES", "PlanCommands", "TrialRecord", "Exciter",
            "read_plan_commands", "select_trials", "write_summary", "schedule_s", "estimator_from", "run_excite"]
