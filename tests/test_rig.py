@@ -379,7 +379,8 @@ def test_high_level_holds_then_goes_safe_after_mocap_timeout():
     assert 0.1 < first_safe - t_last <= 0.1 + 2 / 120
     assert hl.state == "safe" and hl.counts["invalid"] == 10
     # frames come back: commands again
-    assert hl.on_frame(_frame(200, 2.0), clk.t) and tx.sent[-1][2] == 0 and hl.state == "run"
+    # (a timestamp consistent with the local clock: one that leaps ahead of it is dropped, item 4 of issue 16)
+    assert hl.on_frame(_frame(200, clk.t - 100.0), clk.t) and tx.sent[-1][2] == 0 and hl.state == "run"
 
 
 class FakeClient:

@@ -7,8 +7,12 @@ reference (a trapezoid from rig.toml's ``[reference]`` or a scenario file,
 or any callable) -> the pressure allocation (inside the controller) ->
 :class:`~softseg.realtime.link.CommandSender`.
 
-Safety (docs/rig.md): a frame without the body, with tracking invalid or a
-non-finite pose counts as missing.  While frames are missing for less than
+Safety (docs/rig.md): a frame without the body, with tracking invalid, a
+non-finite pose, an implausible timestamp (not finite, not increasing, ahead
+of the local clock by more than ``[mocap] max_timestamp_lead_ms``) or an
+implausible pose (outside the workspace ``max_theta_deg`` /
+``max_pose_error_mm``, or a jump above ``max_step_deg`` per frame period)
+counts as missing.  While frames are missing for less than
 ``mocap_timeout_ms`` the last command is *held* (re-sent at the frame rate,
 so the low level's watchdog stays quiet); after that the high level sends
 ``FLAG_SAFE`` with ``p_safe_psi`` (state ``safe``) until valid frames come
@@ -89,7 +93,15 @@ class HighLevel:
         self.last_cmd = None
         self.state = "wait"
         self.mode = "normal"
-        self.counts = {"frames": 0, "invalid": 0, "sent": 0, "hold": 0, "safe": 0, "nonfinite": 0, "send_errors": 0}
+        self.counts = {"frames": 0, "invalid": 0, "sent": 0, "hold": 0, "safe": 0, "nonfinite": 0, "send_errors": 0,
+                       "bad_timestamp": 0, "implausible": 0}
+        m = config.mocap
+        self.max_lead_s = m.max_timestamp_lead_ms / 1e3
+        self.max_theta = math.radians(m.max_theta_deg)
+        self.max_pose_error_m = m.max_pose_error_mm / 1e3
+        self.max_step = math.radians(m.max_step_deg)
+        self._ts_ref: tuple[float, float] | None = None     # (timestamp, local time) of the last plausible stamp
+        self._pose_ref: tuple[float, float] | None = None   # (timestamp, theta) of the last accepted pose
         self.t0_local = clock()
         # per handled frame: (arrival, arrival -> command sent) [ns], for the statistics and the status file
         self.frames = EventRing()
@@ -124,9 +136,19 @@ class HighLevel:
             self.on_idle(now)
             return False
         ts = frame.timestamp
+        if not self._timestamp_plausible(ts, now):
+            self.counts["bad_timestamp"] += 1
+            self.on_idle(now)
+            return False
+        if self.state in ("safe", "wait"):
+            self._pose_ref = None        # the arm may be anywhere after a safe period: no jump check
+        if not self._pose_plausible(ts, rb.position):
+            self.counts["implausible"] += 1
+            self.on_idle(now)
+            return False
         if self.time_origin is None:
             self.time_origin = ts
-        t = ts - self.time_origin if math.isfinite(ts) else self.t + self.period_s
+        t = ts - self.time_origin
         if self.state in ("safe", "wait"):
             self.est.reset()
         self.t = t
@@ -159,6 +181,51 @@ class HighLevel:
             self.counts_first = dict(self.counts)
         self._log(now, p, theta, theta_dot, ref[0], cmd, seq, frame.frame_number, rb.position,
                   (time.perf_counter_ns() - t_step) / 1e3)
+        return True
+
+    def _timestamp_plausible(self, ts: float, now: float) -> bool:
+        """Finite, increasing, and not ahead of this machine's clock by more than ``max_timestamp_lead_ms``.
+
+        Measured from the last plausible stamp: the mocap clock cannot run faster than ours, so a stamp
+        may advance by the local time elapsed (frames lost in between included) plus the lead, which
+        absorbs network jitter.  A stamp that steps back or leaps ahead is dropped and counted; it does
+        not move the reference, so the genuine stream goes on being accepted.
+        """
+        if not math.isfinite(ts):
+            return False
+        if self._ts_ref is None:
+            # the first stamp sets the controller's clock: with a given origin it must not be before it
+            if self.time_origin is not None and ts < self.time_origin - self.max_lead_s:
+                return False
+        else:
+            ts0, now0 = self._ts_ref
+            if not ts > ts0 or ts - ts0 > (now - now0) + self.max_lead_s:
+                return False
+        self._ts_ref = (ts, now)
+        return True
+
+    def _pose_plausible(self, ts: float, position) -> bool:
+        """In the arm's workspace (|theta| and distance to the model's arc) and within ``max_step_deg``.
+
+        The step allowed grows with the frame periods since the last accepted pose; a rejected pose
+        leaves the reference where it was, so a one-frame jump is dropped and the next genuine frame
+        is compared with the last genuine one.
+        """
+        from softseg.plant_fmu.generated import segment_math
+
+        x, y, z = position
+        theta = segment_math.theta_from_tip(x, y, z, self.est.params)
+        if not abs(theta) <= self.max_theta:
+            return False
+        tx, ty, tz = segment_math.tip_position(theta, self.est.params)
+        if not math.hypot(x - tx, y - ty, z - tz) <= self.max_pose_error_m:
+            return False
+        if self._pose_ref is not None:
+            ts0, theta0 = self._pose_ref
+            periods = max(1.0, (ts - ts0) / self.period_s)
+            if not abs(theta - theta0) <= self.max_step * periods:
+                return False
+        self._pose_ref = (ts, theta)
         return True
 
     def on_idle(self, now: float) -> None:
@@ -296,7 +363,7 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
     return {"counts": hl.counts, "final_state": hl.state, "t_s": hl.t,
             "stopped_by": stopped_by or ("stop" if stop.is_set() else "duration"),
             "frame_to_send_us_p50": pct(50), "frame_to_send_us_p99": pct(99),
-            "natnet": {"frames": getattr(client, "frames", None), "malformed": getattr(client, "malformed", None)},
+            "natnet": {k: getattr(client, k, None) for k in ("frames", "malformed", "foreign", "unsolicited")},
             "realtime_refused": msgs, "telemetry_path": str(path) if path else None}
 
 

@@ -75,13 +75,18 @@ FLAG_SAFE = 0x01
 KEY_MIN_BYTES = 32
 
 _BODY = struct.Struct("!4sBBQd3d")
+_SEQ = struct.Struct("!Q")   # the sequence number at offset 6, read before the HMAC to drop replays cheaply
 _MAC_SIZE = hashlib.sha256().digest_size  # 32
 PACKET_SIZE = _BODY.size + _MAC_SIZE  # 78
 _UINT64_MAX = 2**64 - 1
 
 #: The receiver's counters, in this order.
 COUNTERS = ("accepted", "bad_length", "bad_magic", "bad_version", "bad_mac", "replayed", "out_of_order",
-            "stale", "future", "non_finite", "superseded")
+            "stale", "future", "non_finite", "unchecked", "superseded")
+#: Receive buffer asked for per datagram of ``max_drain`` (the kernel counts a datagram's whole buffer, ~1-2 KiB,
+#: not its 78 bytes): the socket can queue more than one drain reads, so a flood shows as a drain that hits its
+#: bound instead of as datagrams the kernel drops silently (the valid command among them).
+RCVBUF_BYTES_PER_DATAGRAM = 2048
 
 
 class LinkError(Exception):
@@ -257,21 +262,37 @@ class CommandReceiver:
         as ``future``.
     max_drain
         At most this many datagrams are read per :meth:`poll` (bounded work).
+    max_mac
+        At most this many HMACs are computed per :meth:`poll`: the newest
+        datagrams that pass the cheap checks (length, magic, version,
+        sequence number above the last accepted one); older ones are counted
+        as ``unchecked``.
 
     Every datagram read lands in exactly one of :data:`COUNTERS` other than
     ``superseded``, which counts the accepted ones replaced by a newer one in
-    the same poll before the caller could use them.
+    the same poll before the caller could use them.  :attr:`saturated` is
+    True after a poll that hit either bound (a flood: more may be queued, and
+    the newest command may not have been seen).  An authenticated, fresh,
+    in-order command with a non-finite pressure is counted ``non_finite``,
+    never returned by :meth:`latest`, and kept in :attr:`nonfinite` (the
+    sender is broken: the low level latches its safe output).
     """
 
     def __init__(self, key: bytes, bind: tuple[str, int], max_age_s: float, *, future_tolerance_s: float = 0.05,
-                 max_drain: int = 256):
+                 max_drain: int = 256, max_mac: int = 64):
         self._key = _check_key(key)
         if not (max_age_s > 0 and math.isfinite(max_age_s)):
             raise ValueError(f"max_age_s must be positive, got {max_age_s}")
         self.max_age_s = float(max_age_s)
         self.future_tolerance_s = float(future_tolerance_s)
         self.max_drain = int(max_drain)
+        self.max_mac = int(max_mac)
+        if self.max_drain < 1 or self.max_mac < 1:
+            raise ValueError(f"max_drain and max_mac must be >= 1, got {max_drain}, {max_mac}")
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.saturated = False     # the last poll hit max_drain or max_mac
+        self.saturated_polls = 0
+        self.nonfinite: Command | None = None
         self._last_seq = -1
         self._latest: Command | None = None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -281,6 +302,11 @@ class CommandReceiver:
             self._sock.close()
             raise LinkError(f"cannot bind the command receiver to {bind[0]}:{bind[1]} ({e.strerror})") from None
         self._sock.setblocking(False)
+        try:   # capped by net.core.rmem_max (then doubled by Linux); rcvbuf_bytes says what was granted
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.max_drain * RCVBUF_BYTES_PER_DATAGRAM)
+        except OSError:
+            pass
+        self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -291,21 +317,29 @@ class CommandReceiver:
         """The sequence number of the last accepted command (-1 before the first)."""
         return self._last_seq
 
-    def _check(self, data: bytes, now: float) -> Command | str:
+    def _precheck(self, data: bytes) -> str | None:
+        """The checks that cost no HMAC: length, magic, version and the (unauthenticated) sequence number."""
         if len(data) != PACKET_SIZE:
             return "bad_length"
-        body, mac = data[:_BODY.size], data[_BODY.size:]
-        magic, version, flags, seq, t_send, p1, p2, p3 = _BODY.unpack(body)
-        if magic != MAGIC:
+        if data[:4] != MAGIC:
             return "bad_magic"
-        if version != VERSION:
+        if data[4] != VERSION:
             return "bad_version"
-        if not hmac.compare_digest(mac, hmac.new(self._key, body, hashlib.sha256).digest()):
-            return "bad_mac"
+        seq = _SEQ.unpack_from(data, 6)[0]
         if seq == self._last_seq:
             return "replayed"
         if seq < self._last_seq:
             return "out_of_order"
+        return None
+
+    def _check(self, data: bytes, now: float) -> Command | str:
+        pre = self._precheck(data)
+        if pre is not None:
+            return pre
+        body, mac = data[:_BODY.size], data[_BODY.size:]
+        _, _, flags, seq, t_send, p1, p2, p3 = _BODY.unpack(body)
+        if not hmac.compare_digest(mac, hmac.new(self._key, body, hashlib.sha256).digest()):
+            return "bad_mac"
         if not math.isfinite(t_send):
             return "stale"
         age = now - t_send
@@ -313,38 +347,60 @@ class CommandReceiver:
             return "stale"
         if age < -self.future_tolerance_s:
             return "future"
-        if not (math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3)):
-            return "non_finite"
         return Command(seq, t_send, (p1, p2, p3), flags, now)
 
-    def poll(self, timeout_s: float = 0.0) -> int:
-        """Wait up to ``timeout_s`` for a datagram, then drain the socket.
-
-        Returns the number of commands accepted in this call; the newest of
-        them is kept (:meth:`latest`).
-        """
-        if timeout_s > 0:
-            r, _, _ = select.select([self._sock], [], [], timeout_s)
-            if not r:
-                return 0
-        accepted = 0
+    def _drain(self) -> list[bytes]:
+        """Read up to ``max_drain`` datagrams; those passing the cheap checks, oldest first."""
+        candidates = []
         for _ in range(self.max_drain):
             try:
                 data = self._sock.recv(PACKET_SIZE + 1)  # +1: a longer datagram shows up as bad_length
             except (BlockingIOError, InterruptedError):
-                break
+                return candidates
             except ConnectionRefusedError:  # ICMP from an earlier send on some stacks; nothing to read
                 continue
-            res = self._check(data, time.time())
+            res = self._precheck(data)
+            if res is None:
+                candidates.append(data)
+            else:
+                self.counters[res] += 1
+        self.saturated = True   # the bound, not an empty socket, ended the drain
+        return candidates
+
+    def poll(self, timeout_s: float = 0.0) -> int:
+        """Wait up to ``timeout_s`` for a datagram, then drain the socket (bounded: ``max_drain``, ``max_mac``).
+
+        Returns the number of commands accepted in this call; the newest of
+        them is kept (:meth:`latest`).
+        """
+        self.saturated = False
+        if timeout_s > 0:
+            r, _, _ = select.select([self._sock], [], [], timeout_s)
+            if not r:
+                return 0
+        candidates = self._drain()
+        if len(candidates) > self.max_mac:   # authenticate only the newest: the older would be superseded
+            self.counters["unchecked"] += len(candidates) - self.max_mac
+            candidates = candidates[-self.max_mac:]
+            self.saturated = True
+        accepted = 0
+        now = time.time()
+        for data in candidates:
+            res = self._check(data, now)
             if isinstance(res, str):
                 self.counters[res] += 1
+                continue
+            self._last_seq = res.seq
+            if not all(math.isfinite(p) for p in res.pressures_psi):
+                self.counters["non_finite"] += 1
+                self.nonfinite = res
                 continue
             self.counters["accepted"] += 1
             if accepted:
                 self.counters["superseded"] += 1
-            self._last_seq = res.seq
             self._latest = res
             accepted += 1
+        self.saturated_polls += self.saturated
         return accepted
 
     def latest(self) -> tuple[Command, float] | None:

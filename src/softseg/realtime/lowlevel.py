@@ -13,8 +13,15 @@ Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop`:
 4. write the DACs and read the three monitors (:class:`LowLevelIO`);
 5. one telemetry row.
 
+A poll of the link that hit its bounds (``[link] max_drain`` datagrams or
+``max_mac`` HMACs: a flood) sends the target to ``p_safe_psi`` for
+``flood_hold_ms`` after the last such period (state ``flood``), so a flood
+that lets some commands through cannot swing the output between them and
+the watchdog's ramp.
+
 Latched faults (the loop stays at the safe output until restarted): a
-non-finite value anywhere (command, output, measured pressure) writes
+non-finite value anywhere (command -- an authenticated one the link counted
+as ``non_finite`` included --, output, measured pressure) writes
 ``p_safe_psi`` at once (state ``fault_nonfinite``); an :class:`I2CFault`
 (a transaction still failing after its retries) writes the safe output as
 far as the bus allows and **stops** the loop.  SIGINT / SIGTERM (when run in
@@ -39,7 +46,7 @@ from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "write_safe_output"]
 
-STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
+STATES = ("wait", "run", "watchdog", "safe_request", "flood", "fault_nonfinite", "fault_i2c")
 #: Telemetry columns after t_s, p_1..3_psi (measured), theta_rad (not known here: NaN).
 LOW_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_target_1_psi", "p_target_2_psi", "p_target_3_psi",
                "state", "seq", "cmd_age_ms", "exec_us")
@@ -64,6 +71,8 @@ class LowLevel:
         self.p_max = min(s.p_max_psi, config.calibration.p_max_psi)
         self.p_safe = min(s.p_safe_psi, self.p_max)
         self.watchdog_s = s.watchdog_ms / 1e3
+        self.flood_hold_s = config.link.flood_hold_ms / 1e3
+        self._flood_until = -math.inf      # local clock until which a flooded link keeps the safe output
         self.step_run = s.slew_psi_s * self.dt
         self.step_safe = s.safe_slew_psi_s * self.dt
         self.out = [self.p_safe] * 3
@@ -86,17 +95,26 @@ class LowLevel:
                 self.last_seq = cmd.seq
                 self._cmd = cmd
                 self._last_valid = now
+        if getattr(self.rx, "nonfinite", None) is not None:   # an authenticated NaN: the sender is broken
+            self.latched = "fault_nonfinite"
+            return self.latched, (self.p_safe,) * 3, math.nan
+        if getattr(self.rx, "saturated", False):
+            self._flood_until = now + self.flood_hold_s
         if self._last_valid is None:
             return "wait", (self.p_safe,) * 3, math.nan
         age = now - self._last_valid
         cmd = self._cmd
+        if not _finite3(cmd.pressures_psi):
+            self.latched = "fault_nonfinite"
+            return self.latched, (self.p_safe,) * 3, age
+        if now < self._flood_until:
+            # a flood: the newest command may be behind what was not read; following the commands that do
+            # get through would swing the output between them and the watchdog's ramp.  Safe, and stay.
+            return "flood", (self.p_safe,) * 3, age
         if age > self.watchdog_s:
             return "watchdog", (self.p_safe,) * 3, age
         if cmd.safe_requested:
             return "safe_request", (self.p_safe,) * 3, age
-        if not _finite3(cmd.pressures_psi):
-            self.latched = "fault_nonfinite"
-            return self.latched, (self.p_safe,) * 3, age
         return "run", tuple(cmd.pressures_psi), age
 
     def step(self, k: int = 0) -> None:
@@ -112,7 +130,7 @@ class LowLevel:
         else:
             lim = self.step_safe
         if self.latched:
-            out = [self.p_safe] * 3  # at once, no ramp
+            out = [self.p_safe] * 3  # at once, no ramp (a latched fault, a NaN command included)
         else:
             out = []
             for o, tg in zip(self.out, target):
@@ -221,7 +239,8 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         key = key if key is not None else load_key(config.link.key_file)
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
                                    max_age_s=config.link.max_age_ms / 1e3,
-                                   future_tolerance_s=config.link.future_tolerance_ms / 1e3)
+                                   future_tolerance_s=config.link.future_tolerance_ms / 1e3,
+                                   max_drain=config.link.max_drain, max_mac=config.link.max_mac)
     bus = bus if bus is not None else open_bus(config)
     io = LowLevelIO(bus, config.calibration, attempts=config.i2c.attempts, p_safe_psi=config.safety.p_safe_psi,
                     sleep=io_sleep, register_atexit=True)

@@ -511,6 +511,14 @@ def parse_server_info(data: bytes) -> ServerInfo:
 # --------------------------------------------------------------------- client
 
 
+def _resolve(host: str) -> str:
+    """The IPv4 address of ``host`` (as given if it cannot be resolved: then nothing matches it)."""
+    try:
+        return socket.gethostbyname(host)
+    except OSError:
+        return host
+
+
 class NatNetClient:
     """UDP NatNet client: unicast (NAT_CONNECT -> SERVERINFO) or multicast.
 
@@ -518,6 +526,13 @@ class NatNetClient:
     malformed packet, which it counts in ``malformed``); it never raises on
     packet content.  Frames are read from the data socket and, since Motive's
     unicast replies come there too, from the command socket.
+
+    Hostile input (docs/rig.md, "Threat model"): NAT_SERVERINFO is taken only
+    from the server's command port, and only while :meth:`connect` waits for
+    it; the NatNet version never changes afterwards (a later SERVERINFO is
+    counted in ``unsolicited`` and dropped).  In unicast, packets whose source
+    address is not the server's are counted in ``foreign`` and dropped
+    (multicast: any sender on the group is accepted, as the network allows).
     """
 
     def __init__(self, server_address: str = "127.0.0.1", *, local_address: str = "0.0.0.0",
@@ -534,7 +549,10 @@ class NatNetClient:
         self.malformed = 0
         self.ignored = 0
         self.frames = 0
+        self.foreign = 0        # unicast: packets from an address other than the server's
+        self.unsolicited = 0    # NAT_SERVERINFO outside connect() (never changes the version)
         self._last_keepalive = 0.0
+        self._server_ip = _resolve(server_address)
 
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
@@ -551,6 +569,10 @@ class NatNetClient:
         except OSError:
             self.close()
             raise
+
+    def _from_server(self, addr) -> bool:
+        """In unicast, only the server's address may send (multicast: whoever the group delivers)."""
+        return self.multicast or (addr is not None and addr[0] == self._server_ip)
 
     @property
     def local_data_port(self) -> int:
@@ -571,7 +593,10 @@ class NatNetClient:
             r, _, _ = select.select([self._cmd], [], [], left)
             if not r:
                 break
-            data, _ = self._cmd.recvfrom(MAX_PACKET_SIZE)
+            data, addr = self._cmd.recvfrom(MAX_PACKET_SIZE)
+            if addr != (self._server_ip, self.command_port):
+                self.foreign += 1   # server info only from the server's command port
+                continue
             try:
                 msg_id, _ = parse_header(data)
                 if msg_id != NAT_SERVERINFO:
@@ -587,7 +612,10 @@ class NatNetClient:
             return info
         raise TimeoutError(f"no NAT_SERVERINFO from {self.server_address}:{self.command_port} in {timeout_s} s")
 
-    def _handle(self, data: bytes) -> Frame | None:
+    def _handle(self, data: bytes, addr=None) -> Frame | None:
+        if not self._from_server(addr):
+            self.foreign += 1
+            return None
         try:
             msg_id, _ = parse_header(data)
             if msg_id == NAT_FRAMEOFDATA:
@@ -598,8 +626,7 @@ class NatNetClient:
                 self.frames += 1
                 return frame
             if msg_id == NAT_SERVERINFO:
-                self.server_info = parse_server_info(data)
-                self.version = _check_version(self.server_info.natnet_version[:2])
+                self.unsolicited += 1   # the version is fixed by connect() (or version=): never mid-stream
             else:
                 self.ignored += 1
         except NatNetError:
@@ -618,10 +645,10 @@ class NatNetClient:
         r, _, _ = select.select([self._data, self._cmd], [], [], max(0.0, timeout_s))
         for sock in r:  # data socket first
             try:
-                data, _ = sock.recvfrom(MAX_PACKET_SIZE)
+                data, addr = sock.recvfrom(MAX_PACKET_SIZE)
             except OSError:
                 continue
-            return self._handle(data)
+            return self._handle(data, addr)
         return None
 
     def close(self) -> None:

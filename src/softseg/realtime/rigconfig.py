@@ -40,7 +40,12 @@ SCHEMA: dict[str, dict[str, tuple]] = {
               "command_port": ("int", (1, 65535), 1510), "data_port": ("int", (0, 65535), 1511),
               "multicast": ("bool", None, False), "multicast_group": ("str", None, "239.255.42.99"),
               "natnet_version": ("str", None, "4.1"), "rigid_body_id": ("int", None, 1),
-              "rate_hz": ("float", ">0", 120.0), "connect_timeout_s": ("float", ">0", 5.0)},
+              "rate_hz": ("float", ">0", 120.0), "connect_timeout_s": ("float", ">0", 5.0),
+              # plausibility of frames (docs/rig.md, "Threat model"): a frame failing one is dropped as missing
+              "max_timestamp_lead_ms": ("float", (0.1, 10000.0), 50.0),  # timestamp ahead of the local clock
+              "max_theta_deg": ("float", (1.0, 180.0), 90.0),            # |theta| of the arm's workspace
+              "max_pose_error_mm": ("float", (0.1, 1000.0), 25.0),       # position off the model's arc
+              "max_step_deg": ("float", (0.01, 90.0), 5.0)},             # |delta theta| in one frame period
     "i2c": {"bus": ("int", ">=0", 1), "attempts": ("int", (1, 20), 3), "calibration": ("dict", None, _REQUIRED),
             "virtual_bus": ("str", None, "")},   # "host:port" of the virtual rig's bus server; "" = smbus2
     "safety": {"p_max_psi": ("float", ">0", _REQUIRED), "p_safe_psi": ("float", ">=0", 0.0),
@@ -48,7 +53,11 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                "slew_psi_s": ("float", ">0", 100.0), "safe_slew_psi_s": ("float", ">0", 1000.0),
                "power_down_on_exit": ("bool", None, False)},
     "link": {"key_file": ("path", None, "link.key"), "max_age_ms": ("float", ">0", 50.0),
-             "future_tolerance_ms": ("float", ">=0", 50.0)},
+             "future_tolerance_ms": ("float", ">=0", 50.0),
+             # flood bounds (docs/rig.md, "Threat model"): datagrams read and HMACs computed per period,
+             # and how long the low level stays safe after a period whose drain hit one of them
+             "max_drain": ("int", (16, 65536), 256), "max_mac": ("int", (1, 4096), 64),
+             "flood_hold_ms": ("float", (1.0, 60000.0), 500.0)},
     "telemetry": {"low": ("path", None, "telemetry/low_{stamp}.csv"),
                   "high": ("path", None, "telemetry/high_{stamp}.csv"),
                   "flush_interval_s": ("float", ">0", 0.1), "fsync_interval_s": ("float", ">0", 1.0)},
