@@ -13,7 +13,14 @@
   the first DAC write of the command computed from it, median and p99 [ms].  The low level samples the
   link once a period, so this includes up to one 8.33 ms period of waiting (about 4 ms on average).
 
-    python benchmarks/rig.py [--seconds 60] [--json PATH]
+* flood -- the low level (``LowLevel.step`` in a 120 Hz ``FixedRateLoop``, LowLevelIO on the emulated bus)
+  with a 120 Hz command sender and a junk flooder on loopback at several rates (random 78-byte datagrams,
+  plus a run of well-formed datagrams with a wrong key, which cost an HMAC each): the datagrams/s the
+  flooder achieved, the commands accepted per second, the share of periods in run / flood / watchdog,
+  the output swings (run -> another state -> run) and the period's exec time.  Also the receiver's cost per
+  datagram on a full queue: cheap checks only, and cheap checks + HMAC.
+
+    python benchmarks/rig.py [--seconds 60] [--json PATH] [--only controller,low,high,latency,flood]
 """
 
 from __future__ import annotations
@@ -207,19 +214,142 @@ def bench_latency(seconds):
     return {"samples": len(lat), "median_ms": _pct(lat, 50), "p99_ms": _pct(lat, 99), "max_ms": max(lat or [math.nan])}
 
 
+def _receiver_cost(n=4000):
+    """Seconds per datagram of CommandReceiver.poll on a full queue: random junk, and well-formed junk (HMAC)."""
+    from softseg.realtime.link import pack_command
+
+    out = {}
+    for kind in ("random", "wellformed"):
+        rx = CommandReceiver(KEY, ("127.0.0.1", 0), max_age_s=1.0, max_drain=n, max_mac=n)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for i in range(n):
+                pkt = os.urandom(78) if kind == "random" else pack_command(os.urandom(32), i + 1, time.time(),
+                                                                           (1.0, 1.0, 1.0))
+                s.sendto(pkt, rx.address)
+        t0 = time.perf_counter()
+        rx.poll(0.0)
+        dt = time.perf_counter() - t0
+        read = sum(v for k, v in rx.counters.items() if k != "superseded")
+        out[f"{kind}_us_per_datagram"] = dt / max(read, 1) * 1e6
+        out[f"{kind}_queued_read"] = f"{read}/{n}"   # the kernel's buffer may hold fewer than were sent
+        rx.close()
+    return out
+
+
+def _flooder(address, junk_rate, wellformed_every, stop, count):
+    """Junk datagrams to ``address`` at ``junk_rate``/s in bursts of 50 (1 in ``wellformed_every`` well-formed)."""
+    from softseg.realtime.link import pack_command
+
+    junk = [os.urandom(78) for _ in range(64)]
+    bad_key = os.urandom(32)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        t0, n = time.perf_counter(), 0
+        while not stop.is_set():
+            for _ in range(50):
+                n += 1
+                if wellformed_every and n % wellformed_every == 0:
+                    pkt = pack_command(bad_key, 2**62 + n, time.time(), (25.0, 25.0, 25.0))
+                else:
+                    pkt = junk[n % 64]
+                try:
+                    s.sendto(pkt, address)
+                except OSError:
+                    pass
+            count.value = n
+            ahead = n / junk_rate - (time.perf_counter() - t0)
+            if ahead > 0:
+                time.sleep(ahead)
+
+
+def _flood_run(seconds, junk_rate, wellformed_every):
+    from softseg.realtime.i2c import LowLevelIO
+    from softseg.realtime.lowlevel import LowLevel
+
+    cfg = _config(_port(), _port(), _port())
+    rx = CommandReceiver(KEY, ("127.0.0.1", 0), max_age_s=0.05, max_drain=cfg.link.max_drain,
+                         max_mac=cfg.link.max_mac)
+    io = LowLevelIO(EmulatedBus(dac_vref_v=3.3), cfg.calibration, p_safe_psi=1.0, register_atexit=False)
+    low = LowLevel(cfg, io, rx)
+    tx = CommandSender(KEY, rx.address)
+    done = threading.Event()
+    sent = {"junk": 0}
+
+    def sender():
+        while not done.is_set():
+            tx.send((5.0, 5.0, 5.0))
+            time.sleep(1 / 120)
+
+    states = []
+
+    def step(k):
+        low.step(k)
+        states.append(low.state)
+    import multiprocessing as mp
+
+    th = threading.Thread(target=sender, daemon=True)
+    th.start()
+    ctx = mp.get_context("fork")
+    junk_sent = ctx.Value("q", 0)
+    stop_flood = ctx.Event()
+    # the flooder is its own process: a thread would compete with the loop for the GIL, not for the socket
+    flood = ctx.Process(target=_flooder, args=(rx.address, junk_rate, wellformed_every, stop_flood, junk_sent),
+                        daemon=True) if junk_rate else None
+    if flood is not None:
+        flood.start()
+    t0 = time.perf_counter()
+    st = FixedRateLoop(120.0).run(step, int(seconds * 120))
+    wall = time.perf_counter() - t0
+    done.set()
+    stop_flood.set()
+    if flood is not None:
+        flood.join(5)
+    th.join(2)
+    sent["junk"] = junk_sent.value
+    tx.close()
+    rx.close()
+    n = max(len(states), 1)
+    swings = sum(1 for a, b in zip(states, states[1:]) if a == "run" and b != "run")
+    return {"junk_target_per_s": junk_rate, "junk_sent_per_s": round(sent["junk"] / wall),
+            "accepted_per_s": round(rx.counters["accepted"] / wall, 1),
+            "run_pct": round(100 * states.count("run") / n, 1), "flood_pct": round(100 * states.count("flood") / n, 1),
+            "watchdog_pct": round(100 * states.count("watchdog") / n, 1), "swings": swings,
+            "exec_us_p99": round(st["exec_us_p99"]), "overruns": st["overruns"],
+            "link": {k: v for k, v in rx.counters.items() if v}, "rcvbuf_bytes": rx.rcvbuf_bytes}
+
+
+def bench_flood(seconds, rates=(0, 10_000, 25_000, 40_000, 135_000, 400_000, 0)):
+    """The low level under junk floods (random datagrams, 1 in 100 well-formed with a wrong key)."""
+    out = {"receiver_cost": _receiver_cost()}
+    out["runs"] = [_flood_run(seconds, r, 100) for r in rates]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each loop measurement (default 60)")
     ap.add_argument("--json", help="also write the figures as JSON")
+    ap.add_argument("--only", default="controller,low,high,latency,flood",
+                    help="comma-separated sections (default all)")
     a = ap.parse_args(argv)
-    res = {"controller_step": bench_controller()}
-    print("controller + allocation step:", json.dumps(res["controller_step"]))
-    res["low_level_120hz"] = bench_low(a.seconds)
-    print("low level at 120 Hz:", json.dumps(res["low_level_120hz"]))
-    res["high_level_120hz"] = bench_high(a.seconds)
-    print("high level work at 120 Hz:", json.dumps(res["high_level_120hz"]))
-    res["frame_to_dac"] = bench_latency(min(a.seconds, 20.0))
-    print("NatNet frame -> DAC write:", json.dumps(res["frame_to_dac"]))
+    only = set(a.only.split(","))
+    res = {}
+    if "controller" in only:
+        res["controller_step"] = bench_controller()
+        print("controller + allocation step:", json.dumps(res["controller_step"]))
+    if "low" in only:
+        res["low_level_120hz"] = bench_low(a.seconds)
+        print("low level at 120 Hz:", json.dumps(res["low_level_120hz"]))
+    if "high" in only:
+        res["high_level_120hz"] = bench_high(a.seconds)
+        print("high level work at 120 Hz:", json.dumps(res["high_level_120hz"]))
+    if "latency" in only:
+        res["frame_to_dac"] = bench_latency(min(a.seconds, 20.0))
+        print("NatNet frame -> DAC write:", json.dumps(res["frame_to_dac"]))
+    if "flood" in only:
+        res["flood"] = bench_flood(min(a.seconds, 5.0))
+        print("receiver cost:", json.dumps(res["flood"]["receiver_cost"]))
+        for r in res["flood"]["runs"]:
+            print("flood:", json.dumps(r))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
 

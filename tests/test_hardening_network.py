@@ -265,8 +265,9 @@ def test_flood_within_the_bounds_lets_commands_through_and_beyond_them_holds_saf
             outs.append(io.written[-1][0])
             states.append(low.state)
             clk.t += 1 / 120
-        assert set(states) == {"flood"}, states
-        assert all(b <= a for a, b in zip(outs, outs[1:])), "the output swung back up during the flood"
+        # the first flooded poll alone is not a flood (a stall of the loop leaves as much); the second is
+        assert states[0] == "run" and set(states[1:]) == {"flood"}, states
+        assert all(b <= a for a, b in zip(outs[1:], outs[2:])), "the output swung back up during the flood"
         assert outs[-1] == 0.0
         # (c) the flood stops: whatever it left queued is drained, then after flood_hold_ms commands resume
         states = []

@@ -13,9 +13,10 @@ Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop`:
 4. write the DACs and read the three monitors (:class:`LowLevelIO`);
 5. one telemetry row.
 
-A poll of the link that hit its bounds (``[link] max_drain`` datagrams or
-``max_mac`` HMACs: a flood) sends the target to ``p_safe_psi`` for
-``flood_hold_ms`` after the last such period (state ``flood``), so a flood
+Two polls in a row of the link that hit its bounds (``[link] max_drain``
+datagrams or ``max_mac`` HMACs: a flood; :data:`FLOOD_POLLS`) send the target
+to ``p_safe_psi`` for ``flood_hold_ms`` after the last such period (state
+``flood``), so a flood
 that lets some commands through cannot swing the output between them and
 the watchdog's ramp.
 
@@ -52,6 +53,10 @@ LOW_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_target_1_psi", "p
                "state", "seq", "cmd_age_ms", "exec_us")
 
 
+#: Consecutive polls that hit the link's bounds before the low level calls it a flood (state ``flood``).
+FLOOD_POLLS = 2
+
+
 def _finite3(p) -> bool:
     return len(p) == 3 and all(isinstance(x, int | float) and math.isfinite(x) for x in p)
 
@@ -73,6 +78,7 @@ class LowLevel:
         self.watchdog_s = s.watchdog_ms / 1e3
         self.flood_hold_s = config.link.flood_hold_ms / 1e3
         self._flood_until = -math.inf      # local clock until which a flooded link keeps the safe output
+        self._saturated_polls = 0          # consecutive polls that hit the receiver's bounds
         self.step_run = s.slew_psi_s * self.dt
         self.step_safe = s.safe_slew_psi_s * self.dt
         self.out = [self.p_safe] * 3
@@ -98,7 +104,9 @@ class LowLevel:
         if getattr(self.rx, "nonfinite", None) is not None:   # an authenticated NaN: the sender is broken
             self.latched = "fault_nonfinite"
             return self.latched, (self.p_safe,) * 3, math.nan
-        if getattr(self.rx, "saturated", False):
+        # two flooded polls in a row: one alone is what a single stall of this loop leaves in the queue
+        self._saturated_polls = self._saturated_polls + 1 if getattr(self.rx, "saturated", False) else 0
+        if self._saturated_polls >= FLOOD_POLLS:
             self._flood_until = now + self.flood_hold_s
         if self._last_valid is None:
             return "wait", (self.p_safe,) * 3, math.nan
