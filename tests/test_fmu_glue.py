@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import re
 from string import Template
 
 import numpy as np
@@ -275,10 +276,10 @@ def test_invalid_parameters_fail_at_exit_initialization(new, values, message):
 
 
 def test_boundary_values_pass_model_check(new):
-    """Every ">= 0" bound is inclusive: zeros are valid (as long as the inertia stays positive)."""
+    """Every ">= 0" bound is inclusive: zeros are valid (m and I_tip must be > 0 since issue 16: limits.py)."""
     seg = new()
     seg.instantiate()
-    zeros = ["m", "I_tip", "l_rect", "k", "d", "g", "contact_stiffness", "contact_damping", "p_1_psi"]
+    zeros = ["l_rect", "k", "d", "g", "contact_stiffness", "contact_damping", "p_1_psi"]
     seg.set(dict.fromkeys(zeros, 0.0))
     seg.init()
     assert seg.get(*zeros) == [0.0] * len(zeros)
@@ -433,9 +434,13 @@ def test_two_instances_are_independent(new):
 # ----------------------------------------------------------------- no NaN returned silently
 
 
-@pytest.mark.parametrize("h_max_s, first, bad", [(1.0, None, 10.0), (0.01, 0.01, 1.0)], ids=["from-start", "later"])
+@pytest.mark.parametrize("h_max_s, first, bad", [(1.0, None, 10.0), (0.01, 0.001, 1.0)], ids=["from-start", "later"])
 def test_diverging_step_fails_and_restores_the_state(new, version, h_max_s, first, bad):
-    """h_max_s passes model_check but RK4 is unstable far above 2.78 M(0)/d ~ 2.4 ms: the state overflows."""
+    """h_max_s passes model_check but RK4 is unstable far above 2.78 M(0)/d ~ 2.4 ms: the step is refused.
+
+    Before issue 16 the state overflowed ("state ... became inf"); now the substep is compared with the
+    RK4 stability limit first (docs/model.md), and Python's RK4 confirms that the step would diverge.
+    """
     P = Parameters(h_max_s=h_max_s)
     x, t = (0.1, *X0[1:]), 0.0
     seg = new()
@@ -450,11 +455,12 @@ def test_diverging_step_fails_and_restores_the_state(new, version, h_max_s, firs
     before = seg.get_all()
     assert all(map(math.isfinite, before))
     if version == 2:
-        fails(seg, lambda: seg.step(t, bad), "fmi2DoStep: state '", "' became ")
+        fails(seg, lambda: seg.step(t, bad), "fmi2DoStep: RK4 substep ", " exceeds the stability limit ")
     else:  # the raw call, to see the output arguments of the failed step
         last, flags = fmi3Float64(-1.0), [fmi3Boolean(True) for _ in range(3)]
         fails(seg, lambda: seg.fmu.fmi3DoStep(seg.fmu.component, t, bad, False, *map(ctypes.byref, flags),
-                                              ctypes.byref(last)), "fmi3DoStep: state '", "' became ")
+                                              ctypes.byref(last)), "fmi3DoStep: RK4 substep ",
+              " exceeds the stability limit ")
         assert last.value == t and not any(f.value for f in flags)
     assert seg.get_all() == before  # NaN != NaN, so this also says "no NaN"
     assert seg.get("time") == [t]
@@ -563,3 +569,118 @@ def test_me_nonfinite_derivative_is_an_error(new):
     seg.to_continuous()
     seg.set_states(x)
     fails(seg, seg.derivatives, "'der(theta_dot)' (vr 34) = ", " at t=0 is not finite")
+
+
+# ----------------------------------------------------------------- issue 16, item 12: physical parameters, RK4 limit
+
+from softseg.errors import SoftsegError  # noqa: E402
+from softseg.plant_fmu.limits import PHYSICAL  # noqa: E402
+
+
+@pytest.mark.parametrize("name, why", PHYSICAL, ids=[n for n, _ in PHYSICAL])
+@pytest.mark.parametrize("value", [0.0, -1.0])
+def test_non_physical_parameters_are_refused_by_the_fmu_and_by_parameters(new, name, why, value):
+    # 0 passed the table's ">= 0" and is refused by the physical check; -1 may be refused by either
+    message = f"parameter '{name}' = {value:.17g} must be > 0 ({why})" if value == 0 else \
+        f"parameter '{name}' = {value:.17g} must be >"
+    seg = new()
+    seg.instantiate()
+    seg.set({name: value})
+    seg.enter()
+    fails(seg, seg.fmu.exitInitializationMode, f"${{F}}ExitInitializationMode: {message}")
+    with pytest.raises(SoftsegError, match=re.escape(message).replace(re.escape(" = -1 "), r" = -1(\.0)? ")):
+        Parameters(**{name: value})
+    # a small positive value is physical: both accept it
+    small = 1e-3 * getattr(Parameters(), name)
+    Parameters(**{name: small})
+    ok = new()
+    ok.instantiate()
+    ok.set({name: small, "h_max_s": 1e-6})
+    ok.init()
+
+
+def _rk4_radius(phi: float) -> float:
+    """Smallest r > 0 with |R(r e^{i phi})| = 1, R the RK4 polynomial: roots of |R|^2 - 1, a polynomial in r."""
+    e = np.exp(1j * phi)
+    coeffs = [e**k / math.factorial(k) for k in range(5)]           # R(z) = sum c_k z^k, z = r e^{i phi}
+    # |R|^2 = sum_{j,k} c_j conj(c_k) r^{j+k}: a real polynomial of degree 8 in r
+    poly = np.zeros(9)
+    for j in range(5):
+        for k in range(5):
+            poly[j + k] += (coeffs[j] * np.conj(coeffs[k])).real
+    poly[0] -= 1.0
+    low = next(k for k in range(1, 9) if abs(poly[k]) > 1e-12)     # r = 0 is a root of multiplicity low
+    roots = np.roots(poly[low:][::-1])
+    real = sorted(r.real for r in roots if abs(r.imag) < 1e-7 * max(1.0, abs(r)) and r.real > 0)
+    return real[0]
+
+
+def _hand_limit(P) -> float:
+    """RK4 limit of the plant pressed on the plate: M theta'' + D theta' + K theta = 0 at theta_o.
+
+    K = k + k_c |J|^2, D = d + d_c |J|^2 with J the tip's velocity per rad at theta_o (the plate's normal is
+    along it), M = M(theta_o); gravity is off in the cases below (g = 0).  The eigenvalues go through the
+    ray boundary of the RK4 region.
+    """
+    th = math.radians(P.obstacle_deg)
+    J2 = sum(c * c for c in segment_math.tip_jacobian(th, P))
+    M = segment_math.mass(th, P)
+    K, D = P.k + P.contact_stiffness * J2, P.d + P.contact_damping * J2
+    lams = np.roots([M, D, K])
+    return min(_rk4_radius(math.atan2(lam.imag, lam.real)) / abs(lam) for lam in lams)
+
+
+def test_rk4_region_radius_matches_the_closed_forms():
+    assert _rk4_radius(math.pi) == pytest.approx(2.785293563405282, rel=1e-12)   # real axis
+    assert _rk4_radius(math.pi / 2) == pytest.approx(2 * math.sqrt(2), rel=1e-9)  # |R(iy)|^2 = 1 - y^6/72 + y^8/576
+
+
+@pytest.mark.parametrize("changes", [
+    {"d": 0.0, "contact_damping": 0.0, "g": 0.0, "contact_stiffness": 1e9},   # the issue's probe, undamped
+    {"g": 0.0, "contact_stiffness": 1e6},                                     # damped, complex pair
+    {"g": 0.0, "contact_stiffness": 1e9, "contact_damping": 5e3},             # strongly damped by the plate
+], ids=["undamped-1e9", "damped-1e6", "plate-damped"])
+def test_substep_beyond_the_rk4_stability_limit_is_refused(new, changes):
+    P = Parameters().replace(**changes)
+    h_star = _hand_limit(P)
+    if changes["contact_stiffness"] == 1e9 and changes.get("d") == 0.0:
+        th = math.radians(P.obstacle_deg)
+        omega = math.sqrt((P.k + P.contact_stiffness * sum(c * c for c in segment_math.tip_jacobian(th, P)))
+                          / segment_math.mass(th, P))
+        assert h_star == pytest.approx(2 * math.sqrt(2) / omega, rel=1e-9)
+    for factor, accepted in ((0.99, True), (1.01, False)):
+        h = factor * h_star
+        seg = new()
+        seg.instantiate()
+        seg.set({**changes, "h_max_s": h})
+        seg.init()
+        if accepted:
+            seg.step(0.0, h)
+            assert seg.get("time") == [h]
+        else:
+            fails(seg, lambda s=seg, h=h: s.step(0.0, h), "${F}DoStep: RK4 substep ", " exceeds the stability limit ",
+                  "in contact with the plate", "lower h_max_s")
+            # a communication step split into stable substeps is fine: the limit is on the substep
+            seg2 = new()
+            seg2.instantiate()
+            seg2.set({**changes, "h_max_s": 0.5 * h_star})
+            seg2.init()
+            seg2.step(0.0, h)
+
+
+def test_default_plant_is_well_inside_the_limit():
+    """1 ms against ~2.4 ms: the free mode at d/M(0) limits (docs/model.md)."""
+    P = Parameters()
+    M0 = segment_math.mass(0.0, P)
+    free = 2.785293563405282 / max(abs(lam) for lam in np.roots([M0, P.d, P.k]))
+    assert P.h_max_s < min(free, _hand_limit(P.replace(g=0.0)))
+
+
+def test_issue_probe_contact_stiffness_1e9_is_refused_not_nonsense(new):
+    """Before: |theta_dot| = 1480 rad/s with status OK (RK4 at 1 ms on a 22 µs mode)."""
+    seg = new()
+    seg.instantiate()
+    seg.set({"contact_stiffness": 1e9, "theta": 0.2, "obstacle_present": 1.0})
+    seg.init()
+    fails(seg, lambda: seg.step(0.0, 0.01), "${F}DoStep: RK4 substep 0.001 s", "exceeds the stability limit",
+          "in contact with the plate")

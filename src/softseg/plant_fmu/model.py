@@ -22,6 +22,7 @@ from collections.abc import Mapping
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import variables
 from softseg.plant_fmu.generated import segment_math
+from softseg.plant_fmu.limits import check_physical
 
 __all__ = ["Parameters", "STATE_NAMES", "INPUT_NAMES", "rhs", "rk4_step", "static_theta"]
 
@@ -40,6 +41,7 @@ def _check(values: Mapping[str, float], source: str) -> None:
     for expr, why in variables.RELATIONS:
         if not eval(expr, {"__builtins__": {}}, dict(values)):  # our own fixed expressions
             raise SoftsegError(f"{source}: parameters violate {expr}: {why}")
+    check_physical(values, source)   # alpha, m, I_tip > 0 (limits.py; the FMU refuses the same)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -87,6 +87,8 @@ void glue_reset(glue_instance *S) {
     S->time = S->v[VR_time];
     S->stop_time = 0.0;
     S->stop_time_defined = 0;
+    S->h_stable = 0.0;          /* set when initialization ends */
+    S->h_stable_why[0] = '\0';
     S->state = ST_INSTANTIATED;
 }
 
@@ -202,8 +204,11 @@ static glue_status refresh_checked(glue_instance *S, const char *fn) {
 glue_status glue_exit_init(glue_instance *S, const char *fn) {
     char buf[GLUE_MSG_MAX - 64];
     const char *msg = model_check(S->v, buf, sizeof buf);
+    if (!msg) msg = model_check_physical(S->v, buf, sizeof buf);
     if (msg) return glue_fail(S, "%s: %s", fn, msg);
     if (refresh_checked(S, fn) != GLUE_OK) return GLUE_ERROR;
+    S->h_stable = model_stable_substep(S->v, S->h_stable_why, sizeof S->h_stable_why);
+    glue_debug(S, "%s: RK4 substeps up to %.6g s are stable (%s)", fn, S->h_stable, S->h_stable_why);
     S->state = S->type == GLUE_MODEL_EXCHANGE ? ST_EVENT : ST_STEP;
     glue_debug(S, "%s: initialized at t=%g, now in %s", fn, S->time, glue_state_name(S));
     return GLUE_OK;
@@ -379,6 +384,12 @@ glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h) {
                          model_variable_names[VR_H_MAX], h_max);
     n = (size_t)nd;
     dt = h / (double)n;
+    /* Beyond the limit RK4 amplifies the stiffest mode every substep: the result would be numbers,
+     * finite for a while and OK by status, but not the plant's (docs/model.md, "RK4 stability"). */
+    if (!(dt <= S->h_stable))
+        return glue_fail(S, "%s: RK4 substep %.6g s (h = %g s in %zu) exceeds the stability limit %.6g s of "
+                         "the linearised plant, %s: lower %s or the stiffness", fn, dt, h, n, S->h_stable,
+                         S->h_stable_why, model_variable_names[VR_H_MAX]);
     glue_debug(S, "%s: t=%.15g h=%g in %zu RK4 substeps of %g", fn, t, h, n, dt);
 
     ensure_cache(S);

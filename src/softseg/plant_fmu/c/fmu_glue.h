@@ -81,6 +81,10 @@ typedef struct glue_instance {
     int debug_logging;
     char *instance_name;
     glue_logger log;
+    /* RK4 stability limit of the substep [s] (model_stable_substep), fixed when initialization ends
+     * since every parameter it depends on is fixed then; and what limits it. */
+    double h_stable;
+    char h_stable_why[160];
     /* RK4 work vectors live here rather than on the stack, whose size the
      * host chooses, because N_STATES is the model's to decide. */
     double x0[N_STATES], x[N_STATES], xs[N_STATES], k[4][N_STATES];

@@ -52,4 +52,15 @@ void model_derivatives(double *v);
  * the states, parameters and inputs in v, and writes it into v. */
 void model_outputs(double *v);
 
+/* Physical plausibility beyond model_check's bounds (hand-written in model.c,
+ * the same table as softseg/plant_fmu/limits.py): NULL when valid, otherwise a
+ * one-line message naming the parameter and its value, written into buf. */
+const char *model_check_physical(const double *v, char *buf, size_t size);
+
+/* The largest fixed RK4 substep [s] that is stable for the plant linearised
+ * at its stiffest operating points (docs/model.md, "RK4 stability"); v must
+ * hold valid parameters and the cache (model_precompute).  Writes a short
+ * description of the limiting mode into why. */
+double model_stable_substep(const double *v, char *why, size_t size);
+
 #endif
