@@ -4,6 +4,7 @@ independence of the start, every bad-data case, params.toml round trip, the Fig 
 
 from __future__ import annotations
 
+import dataclasses
 import doctest
 import hashlib
 import math
@@ -358,3 +359,87 @@ def test_result_summary_coverage_and_plot(tmp_path, noisy9_result):
 def test_doctests():
     failures, tried = doctest.testmod(identification)
     assert tried > 0 and failures == 0
+
+
+# ---------------------------------------------------------------------------------------------------- issue 16, item 13
+
+
+def _ms_copy(tmp_path, trials):
+    """The trials written out, then t_s rewritten in milliseconds (the probe)."""
+    out = write_trials(tmp_path / "ms", trials)
+    for f in sorted(out.glob("*.csv")):
+        lines = f.read_text().splitlines()
+        i_t = lines[0].split(",").index("t_s")
+        body = []
+        for line in lines[1:]:
+            cells = line.split(",")
+            cells[i_t] = repr(1000.0 * float(cells[i_t]))
+            body.append(",".join(cells))
+        f.write_text("\n".join([lines[0], *body]) + "\n")
+    return out
+
+
+def test_t_s_in_milliseconds_is_refused_as_an_implausible_sample_rate(tmp_path, clean3):
+    folder = _ms_copy(tmp_path, clean3)
+    with pytest.raises(SoftsegError, match=r"a sample rate of 0\.1 Hz, outside the plausible 5\.\.10000 Hz "
+                                           r"\(is t_s in milliseconds\?\)") as e:
+        load_trials(folder)
+    assert "\n" not in str(e.value) and str(e.value).startswith(str(folder))
+    # the same when the trials come as objects
+    ms = [dataclasses.replace(t, t_s=1000.0 * t.t_s) for t in clean3]
+    with pytest.raises(SoftsegError, match="milliseconds"):
+        identify(ms)
+
+
+def test_an_estimate_on_the_search_bound_is_a_failed_identification(clean3):
+    box = {"k": (1.0, 2.0)}                       # the truth k = 0.6 is outside: the fit must end at 1.0
+    with pytest.raises(identification.PoorFitError, match=r"k ended on the search box bound \(k in \(1\.0, 2\.0\)\)"):
+        identify(clean3, search_box=box, start={"k": 1.5})
+    r = identify(clean3, search_box=box, start={"k": 1.5}, allow_poor_fit=True)
+    assert np.allclose(r.estimates[:, 0], 1.0) and all("k" in a for a in r.active)
+    assert any(n.startswith("accepted: ") and "search box bound" in n for n in r.notes)
+    assert identification.fit_problems(identify(clean3)) == []   # the truth inside the box: no problem
+
+
+def test_a_poor_fit_is_a_failed_identification(clean3):
+    rng = np.random.default_rng(0)
+    bad = [dataclasses.replace(t, theta_rad=t.theta_rad + rng.normal(0.0, 0.5 * np.std(t.theta_rad), t.theta_rad.size))
+           for t in clean3]                      # noise at half the signal: NRMSE ~ 0.45 > 0.2
+    with pytest.raises(identification.PoorFitError, match=r"NRMSE 0\.\d+ is above 0\.2"):
+        identify(bad)
+    r = identify(bad, allow_poor_fit=True)
+    assert np.all(r.nrmse > identification.MAX_NRMSE)
+
+
+def test_oversized_trials_are_refused_with_the_reason(tmp_path, clean3, monkeypatch):
+    folder = write_trials(tmp_path / "big", clean3)
+    size = max(f.stat().st_size for f in folder.glob("*.csv"))
+    monkeypatch.setattr(identification, "MAX_TRIAL_BYTES", size - 1)   # the mechanism, not a 64 MiB file
+    with pytest.raises(SoftsegError, match="the fit solves the model at every sample"):
+        load_trials(folder)
+    monkeypatch.setattr(identification, "MAX_TRIAL_BYTES", size)
+    monkeypatch.setattr(identification, "MAX_TRIAL_ROWS", clean3[0].t_s.size - 1)
+    with pytest.raises(SoftsegError, match=rf"{clean3[0].t_s.size} rows is more than the"):
+        load_trials(folder)
+
+
+def test_cli_identify_exit_status_of_a_failed_fit(tmp_path, clean3):
+    import contextlib
+    import io
+
+    from softseg import cli
+
+    rng = np.random.default_rng(1)
+    bad = [dataclasses.replace(t, theta_rad=t.theta_rad + rng.normal(0.0, 0.5 * np.std(t.theta_rad), t.theta_rad.size))
+           for t in clean3]
+    folder = write_trials(tmp_path / "bad", bad)
+    out = tmp_path / "params.toml"
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        assert cli.main(["identify", "--data", str(folder), "--out", str(out)]) == 1
+    assert not out.exists() and "identification failed" in err.getvalue()
+    with contextlib.redirect_stdout(io.StringIO()) as so:
+        assert cli.main(["identify", "--data", str(folder), "--out", str(out), "--allow-poor-fit"]) == 0
+    assert out.exists() and "warning: accepted: " in so.getvalue()
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert cli.main(["identify", "--data", str(_ms_copy(tmp_path, clean3)), "--out", str(out)]) == 2

@@ -113,9 +113,16 @@ def _identify(args) -> int:
                                     params=params)
         trials = identification.synthetic_trials(plan, _parse_truth(args.truth), noise_deg=args.noise_deg,
                                                  seed=args.seed, fmu=args.fmu)
-    result = identification.identify(trials, params)
+    try:
+        result = identification.identify(trials, params, allow_poor_fit=args.allow_poor_fit)
+    except identification.PoorFitError as exc:   # a failed identification, not bad input: exit 1
+        print(f"softseg: identification failed: {exc}", file=sys.stderr)
+        return 1
     identification.write_params(out, result)
     print(result.summary())
+    for note in result.notes:
+        if note.startswith("accepted: "):
+            print(f"warning: {note}")
     print(f"wrote {out}")
     return 0
 
@@ -344,6 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--out", help="params.toml to write (default ./softseg-out/params.toml)")
     idp.add_argument("--fmu", help="FMU for synthetic trials (default: build ./softseg-out/softseg_segment.fmu)")
     idp.add_argument("--overwrite", action="store_true", help="with --plan: replace an existing folder")
+    idp.add_argument("--allow-poor-fit", action="store_true",
+                     help="write params.toml even when an estimate ends on the search box bound or a trial's NRMSE "
+                          "is above 0.2 (otherwise exit 1)")
     idp.set_defaults(func=_identify)
 
     de = sub.add_parser("design", help="choose SMCNDO/SMCWNDOS gains with margins at every corner of the box")

@@ -101,6 +101,10 @@ __all__ = [
     "synthetic_trials",
     "simulate_reduced",
     "identify",
+    "check_trial",
+    "fit_problems",
+    "PoorFitError",
+    "MAX_NRMSE",
     "write_params",
     "load_params",
 ]
@@ -118,6 +122,19 @@ DEFAULT_SEARCH_BOX: dict[str, tuple[float, float]] = {"k": (1e-3, 20.0), "d": (1
 _SYNTHETIC_TOML = "synthetic.toml"
 _THETA_LIMIT = {"theta_rad": (-math.pi, math.pi, "degrees instead of radians?")}
 _COND_MAX = 1e8  # condition number of the column-scaled Jacobian above which a trial is refused
+#: Plausible sample rates of a trial [Hz] (the rig logs at 120 Hz, plans are written at 100 Hz): outside,
+#: ``t_s`` is in other units (milliseconds give 0.12 Hz) or the file is not a trial.
+SAMPLE_RATE_RANGE_HZ = (5.0, 10_000.0)
+#: The largest trial file read [bytes] and the most rows fitted: the fit solves the model at every sample
+#: (a 108 MB file gave no result in 120 s).  A 60 s trial at 120 Hz is ~7200 rows and ~2 MB of telemetry.
+MAX_TRIAL_BYTES = 64 * 1024 * 1024
+MAX_TRIAL_ROWS = 200_000
+#: A trial fitted worse than this NRMSE (fit below 80 %) is a failed identification unless allowed.
+MAX_NRMSE = 0.2
+
+
+class PoorFitError(SoftsegError):
+    """The fit ended on a search bound or explains the data poorly: a failed identification (exit status 1)."""
 
 
 # ---------------------------------------------------------------------------------------------------- data
@@ -240,11 +257,64 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike]) -> list[T
             raise SoftsegError("load_trials: no files given")
     trials = []
     for f in files:
+        _check_file_size(f)
         cols, digest = read_numeric_csv(f, TELEMETRY_COLUMNS, limits=_THETA_LIMIT)
         th = cols["theta_rad"]
         p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
-        trials.append(Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise))
+        tr = Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise)
+        check_trial(tr)
+        trials.append(tr)
     return trials
+
+
+def _check_file_size(path: Path) -> None:
+    """Refuse a file larger than :data:`MAX_TRIAL_BYTES` before reading it (the reason in the message)."""
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
+    if size > MAX_TRIAL_BYTES:
+        raise SoftsegError(f"{path}: {size / 2**20:.0f} MiB is more than the {MAX_TRIAL_BYTES / 2**20:.0f} MiB a trial "
+                           "may have (the fit solves the model at every sample): split it into trials or keep "
+                           "only the columns t_s, p_1..3_psi, theta_rad")
+
+
+def check_trial(tr: Trial) -> None:
+    """Refuse a trial whose sample rate is implausible (``t_s`` in ms?) or that has too many rows to fit.
+
+    Raises
+    ------
+    SoftsegError
+        One line naming the trial, the median step and the rate it means, or the row count.
+    """
+    lo, hi = SAMPLE_RATE_RANGE_HZ
+    t = np.asarray(tr.t_s, dtype=float)
+    if t.size >= 2:
+        step = float(np.median(np.diff(t)))
+        rate = 1.0 / step if step > 0 else math.inf
+        if not lo <= rate <= hi:
+            hint = " (is t_s in milliseconds?)" if 1e-3 * lo <= rate < lo else ""
+            raise SoftsegError(f"{_label(tr)}: t_s steps by {step:.6g} (median), a sample rate of {rate:.6g} Hz, "
+                               f"outside the plausible {lo:g}..{hi:g} Hz{hint}")
+    if t.size > MAX_TRIAL_ROWS:
+        raise SoftsegError(f"{_label(tr)}: {t.size} rows is more than the {MAX_TRIAL_ROWS} a trial may have (the fit "
+                           "solves the model at every sample): split it into trials or decimate it")
+
+
+def fit_problems(result: IdentificationResult, max_nrmse: float = MAX_NRMSE) -> list[str]:
+    """What makes ``result`` a failed identification: estimates on the search box's bound, poor fits.
+
+    An estimate on a bound is the box's value, not the data's; a poor fit (NRMSE above ``max_nrmse``)
+    is data the model does not explain (units, a wrong column, a different plant).
+    """
+    out = []
+    for name, active, q in zip(result.names, result.active, result.nrmse):
+        if active:
+            out.append(f"{name}: {', '.join(active)} ended on the search box bound "
+                       f"({', '.join(f'{a} in {result.search_box[a]}' for a in active)})")
+        if not q <= max_nrmse:
+            out.append(f"{name}: NRMSE {q:.3g} is above {max_nrmse:g} (fit {100 * (1 - q):.0f} %)")
+    return out
 
 
 def write_trials(out_dir: str | os.PathLike, trials: Sequence[Trial], *, overwrite: bool = False) -> Path:
@@ -630,6 +700,8 @@ class IdentificationResult:
         Model evaluations per trial.
     elapsed_s : float
         Wall time of the identification.
+    active : tuple of tuple of str
+        Per trial, the estimates that ended on the search box's bound (:func:`fit_problems`).
     notes : tuple of str
         Things to know (estimates on the box, resampled data, one trial only, ...).
     model : str
@@ -653,6 +725,7 @@ class IdentificationResult:
     elapsed_s: float
     notes: tuple[str, ...] = ()
     model: str = ""
+    active: tuple[tuple[str, ...], ...] = ()   # per trial: the estimates that ended on the search box's bound
 
     @property
     def n_trials(self) -> int:
@@ -814,7 +887,8 @@ def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np
 
 def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | None = None, *,
              start: Mapping[str, float] | None = None, search_box: Mapping[str, Sequence[float]] | None = None,
-             task_deg: tuple[float, float] = TASK_RANGE_DEG) -> IdentificationResult:
+             task_deg: tuple[float, float] = TASK_RANGE_DEG, allow_poor_fit: bool = False,
+             max_nrmse: float = MAX_NRMSE) -> IdentificationResult:
     """Estimate k, d, alpha per trial and their nominal values and bounds.
 
     Parameters
@@ -831,6 +905,10 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
         ``{name: (lower, upper)}`` overriding :data:`DEFAULT_SEARCH_BOX`.
     task_deg : (float, float), optional
         The bend range the controller will use, for the coverage report.
+    allow_poor_fit : bool, optional
+        Return a result whose estimates ended on the search box's bound or
+        whose NRMSE is above ``max_nrmse`` (:func:`fit_problems`) instead of
+        raising :class:`PoorFitError`; the problems are in its notes.
 
     Returns
     -------
@@ -839,8 +917,12 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
     Raises
     ------
     SoftsegError
-        Bad data (see :func:`load_trials`), a start outside the box, or a
-        trial from which k, d and alpha cannot be told apart.
+        Bad data (see :func:`load_trials`, :func:`check_trial`), a start
+        outside the box, or a trial from which k, d and alpha cannot be told
+        apart.
+    PoorFitError
+        The fit ended on a search bound or fits poorly (unless
+        ``allow_poor_fit``).
 
     Notes
     -----
@@ -855,6 +937,8 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
     trials = tuple(trials)
     if not trials:
         raise SoftsegError("identify: no trials")
+    for tr in trials:
+        check_trial(tr)
     P = params if params is not None else Parameters()
     box = _check_box(search_box or {})
     st = {name: float(getattr(P, name)) for name in ESTIMATED}
@@ -871,9 +955,10 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
     hi = np.array([math.log(box[n][1]) for n in ESTIMATED] + [math.pi / 2])
     x0 = np.clip(np.array([math.log(st[n]) for n in ESTIMATED] + [0.0]), lo, hi)
 
-    est, th0, nrmse, std, nfev, fits, notes = [], [], [], [], [], [], []
+    est, th0, nrmse, std, nfev, fits, notes, on_bound = [], [], [], [], [], [], [], []
     for tr in trials:
         e, t0, q, s, nf, fit, resampled, active, status, fallbacks = _fit_trial(tr, P, row, x0, lo, hi)
+        on_bound.append(tuple(active))
         est.append(e)
         th0.append(t0)
         nrmse.append(q)
@@ -914,9 +999,17 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
                    count_covering(ranges, task))
     model = ("reduced first-order model d theta' = alpha R(psi) p - k theta - g(theta) driven by the measured "
              "pressures (inertia and Coriolis neglected), trapezoidal rule at the data's sample rate")
-    return IdentificationResult(
+    result = IdentificationResult(
         tuple(tr.name for tr in trials), E, np.array(th0), np.array(nrmse), np.array(std), nominal, bounds, Pn, cov,
-        tuple(fits), trials, st, box, tuple(nfev), time.perf_counter() - wall0, tuple(notes), model)
+        tuple(fits), trials, st, box, tuple(nfev), time.perf_counter() - wall0, tuple(notes), model,
+        tuple(on_bound))
+    problems = fit_problems(result, max_nrmse)
+    if problems and not allow_poor_fit:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise PoorFitError(f"identify: {problems[0]}{more}; no parameters written (--allow-poor-fit keeps them)")
+    if problems:
+        result = dataclasses.replace(result, notes=result.notes + tuple(f"accepted: {p}" for p in problems))
+    return result
 
 
 # ---------------------------------------------------------------------------------------------------- params.toml
