@@ -18,6 +18,8 @@ from softseg.design.loop import uncertainty_corners
 from softseg.design.scenario import PlantOverride, load_scenario
 from softseg.design.sweep import (
     _CORNERS,
+    FORMAT_VERSION,
+    METRICS,
     SUMMARY_METRICS,
     _FmuBlob,
     _local_fmu,
@@ -381,3 +383,68 @@ def test_a_file_being_written_is_refused(tmp_path, short, fmu2):
             run_sweep(CONTROLLER, short, out, samples=2, seed=SEED, workers=0, fmu=fmu2, progress=False)
     r = run_sweep(CONTROLLER, short, out, samples=2, seed=SEED, workers=0, fmu=fmu2, progress=False)
     assert (r.n_skipped, r.n_run) == (1, 1)  # extending a sweep: only the new sample runs
+
+
+# ---------------------------------------------------------------------------------------------------- issue 16, item 14
+
+
+def _hand_file(path: Path, n: int = 12) -> list[bytes]:
+    """A sweep file written by hand: a header, n "ok" records; returns its lines."""
+    lines = [json.dumps({"softseg_sweep": FORMAT_VERSION, "controller": "smc"})]
+    for i in range(n):
+        metrics = dict.fromkeys(METRICS, None) | {"mpo_deg": 0.1 * i, "rmse_deg": 1.0 + 0.01 * i, "np": i % 3}
+        lines.append(json.dumps({"id": f"random:{i}", "index": i, "k": 0.5, "d": 0.9 + 0.01 * i, "alpha": 0.02,
+                                 "status": "ok", "metrics": metrics, "error": None, "wall_time_s": 0.5,
+                                 "worker": "w"}))
+    data = [line.encode() for line in lines]
+    path.write_bytes(b"".join(line + b"\n" for line in data))
+    return data
+
+
+def test_a_bad_record_is_a_one_line_error_and_repair_keeps_the_rest(tmp_path, capsys):
+    from softseg import cli
+    from softseg.design.sweep import repair_sweep
+
+    f = tmp_path / "s.jsonl"
+    lines = _hand_file(f)
+    bad = json.loads(lines[5])
+    bad["metrics"]["mpo_deg"] = "abc"            # the probe: a non-numeric metric
+    corrupt = [*lines[:5], json.dumps(bad).encode(), *lines[6:9], b"{not json", *lines[9:]]
+    cut = lines[-1][:30]                          # and a last line cut short by a kill
+    original = b"".join(line + b"\n" for line in corrupt) + cut
+    f.write_bytes(original)
+    with pytest.raises(SoftsegError, match=r'line 6 is not a sample record \(metrics\.mpo_deg = "abc" is not a '
+                                           r'number\); softseg sweep --repair') as e:
+        summarize(f)                              # before: ValueError traceback from float('abc')
+    assert "\n" not in str(e.value)
+    assert cli.main(["sweep", "--summary", str(f)]) == 2
+    assert "--repair" in capsys.readouterr().err
+    r = repair_sweep(f)
+    assert r.kept == 11 and [n for n, _ in r.rejected] == [6, 10, 15]
+    assert "metrics.mpo_deg" in r.rejected[0][1] and "not valid JSON" in r.rejected[1][1]
+    assert "cut short" in r.rejected[2][1]
+    # nothing lost: the kept and the rejected lines are the original lines
+    kept = f.read_bytes().split(b"\n")[:-1]
+    rejected = (tmp_path / "s.jsonl.rejected").read_bytes().split(b"\n")[:-1]
+    assert sorted(kept + rejected) == sorted([*corrupt, cut])
+    assert rejected == [json.dumps(bad).encode(), b"{not json", cut]
+    # the summary now works, and is that of the valid records
+    valid = [json.loads(line) for line in lines[1:] if json.loads(line)["id"] != "random:4"]
+    s, ref = summarize(f), summarize(valid)
+    assert s.n_samples == 11 and s.metrics["mpo_deg"].p95 == ref.metrics["mpo_deg"].p95
+    assert s.metrics["mpo_deg"].p95 == float(np.percentile([rec["metrics"]["mpo_deg"] for rec in valid], 95))
+    assert len(read_sweep(f).records) == 11      # what a resume reads
+    # a clean file is left as it is; the CLI says so
+    before = f.read_bytes()
+    assert cli.main(["sweep", "--repair", str(f)]) == 0
+    assert "nothing to repair" in capsys.readouterr().out and f.read_bytes() == before
+
+
+def test_repair_refuses_what_is_not_a_sweep_file(tmp_path):
+    from softseg.design.sweep import repair_sweep
+
+    f = tmp_path / "x.jsonl"
+    f.write_bytes(b'{"hello": 1}\n{"id": "random:0"}\n')
+    with pytest.raises(SoftsegError, match="not a sweep file softseg can repair"):
+        repair_sweep(f)
+    assert f.read_bytes() == b'{"hello": 1}\n{"id": "random:0"}\n' and not (tmp_path / "x.jsonl.rejected").exists()

@@ -288,8 +288,13 @@ def _rig_virtual(args) -> int:
 
 
 def _sweep(args) -> int:
-    from softseg.design.sweep import run_sweep, summarize
+    from softseg.design.sweep import repair_sweep, run_sweep, summarize
 
+    if args.repair:
+        if args.controller or args.scenario or args.summary:
+            raise SoftsegError("--repair mends a sweep file: drop --controller/--scenario/--summary")
+        print(repair_sweep(args.repair).format())
+        return 0
     if args.summary:
         if args.controller or args.scenario:
             raise SoftsegError("--summary reads a finished sweep file: drop --controller/--scenario")
@@ -412,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     sw.add_argument("--quiet", action="store_true", help="no progress line")
     sw.add_argument("--summary", metavar="FILE", help="print percentiles and the worst case per metric of FILE")
+    sw.add_argument("--repair", metavar="FILE", help="keep FILE's valid records; move every other line to "
+                                                     "FILE.rejected (nothing is deleted)")
     sw.set_defaults(func=_sweep)
 
     rg = sub.add_parser("rig", help="the rig's programs: the low- and high-level Pis, the virtual rig")

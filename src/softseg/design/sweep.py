@@ -97,7 +97,7 @@ from softseg.realtime.status import file_sha256
 
 __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "Sample", "SweepSpec",
            "SweepResult", "SweepFile", "MetricSummary", "SweepSummary", "box_samples", "run_sweep", "read_sweep",
-           "summarize", "default_sweep_path"]
+           "summarize", "default_sweep_path", "record_problem", "repair_sweep", "RepairResult"]
 
 #: Version of the file layout (the header's ``softseg_sweep``).
 FORMAT_VERSION = 1
@@ -545,7 +545,8 @@ def read_sweep(path: str | os.PathLike) -> SweepFile:
             obj = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise SoftsegError(f"{path}: line {lineno} is not valid JSON ({exc}); only the last line may be cut "
-                               f"short by a kill") from None
+                               f"short by a kill (softseg sweep --repair {path} moves such lines to "
+                               f"{_rejected_path(path).name})") from None
         if header is None:
             if not isinstance(obj, dict) or obj.get("softseg_sweep") is None:
                 raise SoftsegError(f"{path}: not a softseg sweep file (line {lineno} is not a sweep header)")
@@ -554,14 +555,147 @@ def read_sweep(path: str | os.PathLike) -> SweepFile:
                                    f"{FORMAT_VERSION}")
             header = obj
             continue
-        if not (isinstance(obj, dict) and isinstance(obj.get("id"), str) and obj.get("status") in STATUSES):
-            raise SoftsegError(f"{path}: line {lineno} is not a sample record (needs an id and a status in "
-                               f"{', '.join(STATUSES)})")
+        problem = record_problem(obj)
+        if problem:
+            raise SoftsegError(f"{path}: line {lineno} is not a sample record ({problem}); "
+                               f"softseg sweep --repair {path} keeps the valid records and moves the rest to "
+                               f"{_rejected_path(path).name}")
         if obj["id"] not in seen:  # never written twice by run_sweep; keep the first should someone append
             seen.add(obj["id"])
             records.append(obj)
     records.sort(key=_order)
     return SweepFile(path, header, records, n_cut, end)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def record_problem(obj: Any) -> str | None:
+    """Why a parsed line is not a sample record that the summary and resume can use (None: it is one).
+
+    The fields written by :func:`run_sweep`: ``id`` (str), ``status`` (one of :data:`STATUSES`),
+    ``index`` (int or null), ``k``, ``d``, ``alpha`` (finite numbers), ``metrics`` (null or a table of
+    numbers / nulls), ``wall_time_s`` (number or null), ``error`` (string or null).
+    """
+    if not isinstance(obj, dict):
+        return f"a JSON {type(obj).__name__}, not an object"
+    if not isinstance(obj.get("id"), str):
+        return f"id = {_short(obj.get('id'))} is not a string"
+    if obj.get("status") not in STATUSES:
+        return f"status = {_short(obj.get('status'))} is not one of {', '.join(STATUSES)}"
+    if obj.get("index") is not None and not (isinstance(obj["index"], int) and not isinstance(obj["index"], bool)):
+        return f"index = {_short(obj['index'])} is not an integer"
+    for key in ("k", "d", "alpha"):
+        if not (_is_number(obj.get(key)) and math.isfinite(obj[key])):
+            return f"{key} = {_short(obj.get(key))} is not a finite number"
+    metrics = obj.get("metrics")
+    if metrics is not None:
+        if not isinstance(metrics, dict):
+            return f"metrics = {_short(metrics)} is not a table"
+        for name, v in metrics.items():
+            if v is not None and not _is_number(v):
+                return f"metrics.{name} = {_short(v)} is not a number"
+    if obj.get("wall_time_s") is not None and not _is_number(obj["wall_time_s"]):
+        return f"wall_time_s = {_short(obj['wall_time_s'])} is not a number"
+    if obj.get("error") is not None and not isinstance(obj["error"], str):
+        return f"error = {_short(obj['error'])} is not a string"
+    return None
+
+
+def _rejected_path(path: Path) -> Path:
+    return path.with_name(path.name + ".rejected")
+
+
+@dataclass
+class RepairResult:
+    """What :func:`repair_sweep` did: records kept, lines moved to ``rejected_path`` with their reasons."""
+
+    path: Path
+    rejected_path: Path
+    kept: int
+    rejected: list[tuple[int, str]]
+
+    def format(self, max_lines: int = 20) -> str:
+        if not self.rejected:
+            return f"{self.path}: {self.kept} valid records, nothing to repair"
+        lines = [f"{self.path}: kept the header and {self.kept} records; moved {len(self.rejected)} line(s) to "
+                 f"{self.rejected_path} (appended, as they were):"]
+        lines += [f"  line {n}: {why}" for n, why in self.rejected[:max_lines]]
+        if len(self.rejected) > max_lines:
+            lines.append(f"  ... and {len(self.rejected) - max_lines} more")
+        return "\n".join(lines)
+
+
+def repair_sweep(path: str | os.PathLike) -> RepairResult:
+    """Keep the header and the valid records of a sweep file; move every other line to ``FILE.rejected``.
+
+    Nothing is deleted: the bad lines (invalid JSON, records :func:`record_problem` refuses, a last line
+    cut short by a kill) are appended as they were to ``FILE.rejected`` (written and synced first), then
+    the file is replaced, in one rename, by its header and valid lines in their order.  Refused while a
+    sweep is writing the file (its lock), and when the first line is not a sweep header (not a sweep file).
+    """
+    path = Path(path)
+    try:
+        fh = open(path, "rb")
+    except FileNotFoundError:
+        raise SoftsegError(f"{path}: no such sweep file") from None
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the sweep file ({exc.strerror or exc})") from None
+    with fh:
+        try:
+            import fcntl
+
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except ImportError:
+            pass
+        except OSError:
+            raise SoftsegError(f"{path}: a sweep is writing this file; repair it when the sweep has stopped") from None
+        data = fh.read()
+        kept_lines, bad_lines, rejected, header_seen = [], [], [], False
+        lines = data.split(b"\n")
+        for lineno, raw in enumerate(lines, start=1):
+            last = lineno == len(lines)
+            if not raw.strip():
+                continue
+            obj = None
+            if last:   # after the final newline: a line a kill cut short, whatever it parses as
+                why = "cut short (no newline at the end: a kill)"
+            else:
+                try:
+                    obj = json.loads(raw)
+                    why = record_problem(obj) if header_seen else None
+                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                    why = f"not valid JSON ({exc})"
+            if not header_seen:
+                if why is not None or not (isinstance(obj, dict) and obj.get("softseg_sweep") == FORMAT_VERSION):
+                    raise SoftsegError(f"{path}: line {lineno} is not a sweep header of format {FORMAT_VERSION}: "
+                                       "not a sweep file softseg can repair")
+                header_seen = True
+                kept_lines.append(raw)
+                continue
+            if why is None:
+                kept_lines.append(raw)
+            else:
+                bad_lines.append(raw)
+                rejected.append((lineno, why))
+        rej_path = _rejected_path(path)
+        if rejected:
+            try:
+                with open(rej_path, "ab") as rf:
+                    rf.write(b"".join(line + b"\n" for line in bad_lines))
+                    rf.flush()
+                    os.fsync(rf.fileno())
+                tmp = path.with_name(path.name + ".repair-tmp")
+                with open(tmp, "wb") as tf:
+                    tf.write(b"".join(line + b"\n" for line in kept_lines))
+                    tf.flush()
+                    os.fsync(tf.fileno())
+                os.replace(tmp, path)
+            except OSError as exc:
+                raise SoftsegError(f"{path}: cannot write the repaired file or {rej_path.name} "
+                                   f"({exc.strerror or exc}); the sweep file is unchanged") from None
+    return RepairResult(path, rej_path, len(kept_lines) - (1 if header_seen else 0), rejected)
 
 
 def _first_difference(old: Any, new: Any, key: str) -> tuple[str, Any, Any] | None:
