@@ -332,3 +332,28 @@ def test_cheap_checks_cost_no_hmac():
     finally:
         raw.close()
         rx.close()
+
+
+def test_run_high_is_not_ended_by_a_spoofed_timestamp():
+    """The probe through run_high: before the fix one 1e9 stamp ended the run at once as a normal finish."""
+    from softseg.realtime.highlevel import run_high
+
+    class Client:
+        frames = malformed = 0
+
+        def __init__(self):
+            self.k, self.t0 = 0, time.monotonic()
+
+        def receive(self, timeout_s=0.1):
+            self.k += 1
+            time.sleep(max(0.0, self.t0 + self.k / 120 - time.monotonic()))
+            # paced frames never run ahead of the local clock (a stall only delays them); the third is spoofed
+            return _frame(self.k, 1e9 if self.k == 3 else self.k / 120)
+
+    cfg = _cfg(safety={"mocap_timeout_ms": 100.0})
+    tx = FakeSender(time.monotonic)
+    st = run_high(cfg, client=Client(), sender=tx, duration_s=0.5, telemetry_path="", realtime=False,
+                  log=lambda m: None, handle_signals=False)
+    assert st["counts"]["bad_timestamp"] == 1 and st["counts"]["frames"] >= 2
+    assert 0.5 < st["t_s"] < 1.0 and st["stopped_by"] == "duration"
+    assert max(max(p) for _, p, f in tx.sent if f == 0) < 16.0
