@@ -33,6 +33,7 @@ import threading
 import time
 from pathlib import Path
 
+from softseg.plant_fmu.generated import segment_math
 from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
 from softseg.realtime.reference import trapezoid
 from softseg.realtime.status import EventRing
@@ -211,8 +212,6 @@ class HighLevel:
         leaves the reference where it was, so a one-frame jump is dropped and the next genuine frame
         is compared with the last genuine one.
         """
-        from softseg.plant_fmu.generated import segment_math
-
         x, y, z = position
         theta = segment_math.theta_from_tip(x, y, z, self.est.params)
         if not abs(theta) <= self.max_theta:
