@@ -124,9 +124,16 @@ def _identify(args) -> int:
                                     params=params)
         trials = identification.synthetic_trials(plan, _parse_truth(args.truth), noise_deg=args.noise_deg,
                                                  seed=args.seed, fmu=args.fmu)
-    result = identification.identify(trials, params)
+    try:
+        result = identification.identify(trials, params, allow_poor_fit=args.allow_poor_fit)
+    except identification.PoorFitError as exc:   # a failed identification, not bad input: exit 1
+        print(f"softseg: identification failed: {exc}", file=sys.stderr)
+        return 1
     identification.write_params(out, result)
     print(result.summary())
+    for note in result.notes:
+        if note.startswith("accepted: "):
+            print(f"warning: {note}")
     print(f"wrote {out}")
     return 0
 
@@ -357,8 +364,13 @@ def _rig_virtual(args) -> int:
 
 
 def _sweep(args) -> int:
-    from softseg.design.sweep import run_sweep, summarize
+    from softseg.design.sweep import repair_sweep, run_sweep, summarize
 
+    if args.repair:
+        if args.controller or args.scenario or args.summary:
+            raise SoftsegError("--repair mends a sweep file: drop --controller/--scenario/--summary")
+        print(repair_sweep(args.repair).format())
+        return 0
     if args.summary:
         if args.controller or args.scenario:
             raise SoftsegError("--summary reads a finished sweep file: drop --controller/--scenario")
@@ -422,6 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--out", help="params.toml to write (default ./softseg-out/params.toml)")
     idp.add_argument("--fmu", help="FMU for synthetic trials (default: build ./softseg-out/softseg_segment.fmu)")
     idp.add_argument("--overwrite", action="store_true", help="with --plan: replace an existing folder")
+    idp.add_argument("--allow-poor-fit", action="store_true",
+                     help="write params.toml even when an estimate ends on the search box bound or a trial's NRMSE "
+                          "is above 0.2 (otherwise exit 1)")
     idp.set_defaults(func=_identify)
 
     de = sub.add_parser("design", help="choose SMCNDO/SMCWNDOS gains with margins at every corner of the box")
@@ -480,6 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     sw.add_argument("--quiet", action="store_true", help="no progress line")
     sw.add_argument("--summary", metavar="FILE", help="print percentiles and the worst case per metric of FILE")
+    sw.add_argument("--repair", metavar="FILE", help="keep FILE's valid records; move every other line to "
+                                                     "FILE.rejected (nothing is deleted)")
     sw.set_defaults(func=_sweep)
 
     rg = sub.add_parser("rig", help="the rig's programs: the low- and high-level Pis, the virtual rig")
