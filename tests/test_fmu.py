@@ -99,24 +99,29 @@ def test_me_derivatives_match_the_python_model_at_1000_states(fmu):
         m.updateDiscreteStates()
     m.enterContinuousTimeMode()
     inputs = [VR["p_cmd_1_psi"], VR["p_cmd_2_psi"], VR["p_cmd_3_psi"], VR["obstacle_present"]]
-    got = np.empty((5, n))
-    x = np.empty(5)
+    nx = len(variables.STATES)  # the five of the nominal model, then the effect states (0: off)
+    got = np.empty((nx, n))
+    x = np.zeros(nx)
     from ctypes import POINTER, c_double
 
-    dx = np.empty(5)
+    dx = np.empty(nx)
     for i in range(n):
         set_real(inputs, [*pts["p_cmd"][:, i], pts["obstacle"][i]])
-        x[:] = [pts["theta"][i], pts["theta_dot"][i], *pts["p"][:, i]]
-        m.setContinuousStates(x.ctypes.data_as(POINTER(c_double)), 5)
+        x[:5] = [pts["theta"][i], pts["theta_dot"][i], *pts["p"][:, i]]
+        m.setContinuousStates(x.ctypes.data_as(POINTER(c_double)), nx)
         if md.fmiVersion == "2.0":
-            m.getDerivatives(dx.ctypes.data_as(POINTER(c_double)), 5)
+            m.getDerivatives(dx.ctypes.data_as(POINTER(c_double)), nx)
         else:
-            m.getContinuousStateDerivatives(dx.ctypes.data_as(POINTER(c_double)), 5)
+            m.getContinuousStateDerivatives(dx.ctypes.data_as(POINTER(c_double)), nx)
         got[:, i] = dx
     tip = get_real([VR["tip_x"], VR["tip_y"], VR["tip_z"]])  # outputs follow the last state set
     m.terminate()
     m.freeInstance()
-    want = np.array(N.derivatives(pts["theta"], pts["theta_dot"], *pts["p"], *pts["p_cmd"], pts["obstacle"], P))
+    relaxed = np.zeros((nx - 5, n))
+    want = np.array([np.broadcast_to(w, n) for w in N.derivatives(
+        pts["theta"], pts["theta_dot"], *pts["p"], *relaxed, *pts["p_cmd"], pts["obstacle"], P)])
+    assert not np.any(got[5:]) and not np.any(want[5:])  # effects off: their states do not move
+    got, want = got[:5], want[:5]
     scale = np.maximum(np.abs(want), 1e-12 * np.max(np.abs(want), axis=1, keepdims=True))
     assert np.max(np.abs(got - want) / scale) < 1e-9
     assert tip == pytest.approx(S.tip_position(pts["theta"][-1], P), rel=1e-12, abs=1e-15)

@@ -29,6 +29,7 @@ START = {v.name: v.start for v in VARIABLES if v.start is not None}  # parameter
 STATE_NAMES = [v.name for v in STATES]
 INPUT_NAMES = [v.name for v in INPUTS]
 X0 = tuple(START[n] for n in STATE_NAMES)
+RELAXED = tuple(START[n] for n in STATE_NAMES[5:])  # the unmodelled effects' states (0: off)
 U0 = tuple(START[n] for n in INPUT_NAMES)
 NAN, INF = math.nan, math.inf
 OK, WARNING, ERROR = 0, 1, 3
@@ -514,6 +515,7 @@ def test_me_derivatives_match_python_model(new, changes):
     seg.init()
     seg.to_continuous()
     for t, (x, u) in enumerate(ME_STATES):
+        x = (*x[:5], *RELAXED)
         seg.fmu.setTime(0.1 * t)
         seg.set(dict(zip(INPUT_NAMES, u)))
         seg.set_states(x)
@@ -530,11 +532,12 @@ def _me_do_step(seg):
 
 
 ME_BAD = [  # id, in continuous-time mode?, the refused call, message fragment
-    ("state-nan", True, lambda s: s.set_states((0.0, 0.0, NAN, 1.0, 1.0)),
+    ("state-nan", True, lambda s: s.set_states((0.0, 0.0, NAN, 1.0, 1.0, *RELAXED)),
      "SetContinuousStates: state 'p_1_psi' (vr 3) = nan is not finite"),
-    ("state-inf", True, lambda s: s.set_states((INF, 0.0, 1.0, 1.0, 1.0)),
+    ("state-inf", True, lambda s: s.set_states((INF, 0.0, 1.0, 1.0, 1.0, *RELAXED)),
      "SetContinuousStates: state 'theta' (vr 1) = inf is not finite"),
-    ("state-count", True, lambda s: s.set_states((0.0, 0.0, 1.0, 1.0)), "called with 4 elements, the FMU has 5"),
+    ("state-count", True, lambda s: s.set_states(X0[:-1]),
+     f"called with {len(X0) - 1} elements, the FMU has {len(X0)}"),
     ("time-inf", True, lambda s: s.fmu.setTime(INF), "SetTime: time = inf is not finite"),
     ("input-nan", True, lambda s: s.set({"p_cmd_3_psi": NAN}), "$SET: 'p_cmd_3_psi' (vr 8) = nan is not finite"),
     ("parameter-after-init", True, lambda s: s.set({"d": 1.0}),
@@ -555,7 +558,7 @@ def test_me_bad_inputs(new, continuous, call, message):
 
 
 def test_me_nonfinite_derivative_is_an_error(new):
-    x = (0.0, 1e200, 1.0, 1.0, 1.0)  # finite, but theta_dot^2 overflows
+    x = (0.0, 1e200, 1.0, 1.0, 1.0, *RELAXED)  # finite, but theta_dot^2 overflows
     assert not all(map(math.isfinite, segment_math.derivatives(*x, *U0, Parameters())))
     seg = new("me")
     seg.instantiate()

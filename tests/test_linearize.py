@@ -17,7 +17,7 @@ from softseg.design.linearize import (
     with_net_input,
 )
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, rhs, segment_math
+from softseg.plant_fmu import Parameters, rhs, segment_math, variables
 from softseg.realtime.gains import Bounds
 
 P = Parameters()
@@ -44,6 +44,9 @@ def test_fmu_and_numpy_linearisations_agree(fmu_lin, plant, deg):
     assert a.input_labels == ["p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi"] and a.output_labels == ["theta"]
 
 
+RELAXED = (0.0,) * len(variables.EFFECT_STATES)  # the unmodelled effects' states (off)
+
+
 @pytest.mark.parametrize("deg", ANGLES)
 def test_operating_point_is_an_equilibrium_from_the_allocation(deg):
     op = operating_point(math.radians(deg))
@@ -51,7 +54,7 @@ def test_operating_point_is_an_equilibrium_from_the_allocation(deg):
     assert op.u0 == pytest.approx((P.k * op.theta0 + segment_math.gravity(op.theta0, P)) / P.alpha)
     assert sum(r * p for r, p in zip(op.row, op.p0)) == pytest.approx(op.u0, abs=1e-12)
     assert min(op.p0) >= 1.0 - 1e-12  # the 1 psi pre-inflation floor holds
-    d = segment_math.derivatives(*op.x0, *op.p0, 0.0, P)
+    d = segment_math.derivatives(*op.x0, *RELAXED, *op.p0, 0.0, P)
     assert max(abs(v) for v in d) < 1e-9
 
 

@@ -36,7 +36,8 @@ def test_non_si_units_are_in_the_name():
     for v in variables.VARIABLES:
         if v.unit in ("psi", "psi/s", "deg"):
             unit = {"psi": "psi", "psi/s": "psi", "deg": "deg"}[v.unit]
-            assert v.name.endswith(f"_{unit}") or v.name.startswith("der("), v.name
+            suffix = "_psi_s" if v.unit == "psi/s" and not v.name.startswith("der(") else f"_{unit}"
+            assert v.name.endswith(suffix) or v.name.startswith("der("), v.name
             assert unit in v.name
 
 

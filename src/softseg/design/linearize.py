@@ -63,8 +63,10 @@ from softseg.realtime.allocation import PressureAllocator
 __all__ = ["STATES", "INPUTS", "NET_STATES", "OperatingPoint", "operating_point", "linearize_numpy",
            "FMULinearizer", "linearize_fmu", "allocation_gain", "with_net_input", "reduce_to_net", "net_plant"]
 
-#: State names of the full linear plant (the FMU's states).
+#: State names of the full linear plant (the FMU's states of the nominal model; the effect states are held at 0).
 STATES = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi")
+_N_FMU_STATES = len(variables.STATES)
+_N_EFFECT_STATES = _N_FMU_STATES - len(STATES)  # the unmodelled effects' states (tau_hyst, p_hyst_*)
 #: Inputs of the full linear plant (the FMU's pressure commands).
 INPUTS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 #: States of the net-actuation plant (:func:`reduce_to_net`).
@@ -216,7 +218,9 @@ def linearize_numpy(op: OperatingPoint, *, rel_step: float = 1e-6):
     steps = _steps(op, rel_step)
 
     def fun(Z):
-        out = segment_numpy.derivatives(*Z, np.zeros(Z.shape[1]), P)
+        # the effect states (hysteresis) held at their relaxed value 0: the linear plant is the nominal one's
+        relaxed = np.zeros((_N_EFFECT_STATES, Z.shape[1]))
+        out = segment_numpy.derivatives(*Z[:5], *relaxed, *Z[5:], np.zeros(Z.shape[1]), P)[:5]
         return np.array([np.broadcast_to(np.asarray(o, dtype=float), Z.shape[1]) for o in out])
 
     J = _central_jacobian(fun, z0, steps)
@@ -253,8 +257,8 @@ class FMULinearizer:
                               modelIdentifier=md.modelExchange.modelIdentifier, instanceName="linearize")
         self._fmu.instantiate()
         self._params: dict | None = None
-        self._x = (ctypes.c_double * 5)()
-        self._dx = (ctypes.c_double * 5)()
+        self._x = (ctypes.c_double * _N_FMU_STATES)()
+        self._dx = (ctypes.c_double * _N_FMU_STATES)()
         self._in_vr = [_VR[n] for n in (*INPUTS, "obstacle_present")]
 
     def close(self) -> None:
@@ -295,10 +299,10 @@ class FMULinearizer:
         self._setup(params or Parameters())
         f = self._fmu
         f.setReal(self._in_vr, [float(c) for c in p_cmd] + [0.0])
-        self._x[:] = [float(v) for v in x]
-        f.setContinuousStates(self._x, 5)
-        f.getDerivatives(self._dx, 5)
-        return np.array(self._dx[:])
+        self._x[:] = [float(v) for v in x] + [0.0] * _N_EFFECT_STATES  # effect states relaxed, as linearize_numpy
+        f.setContinuousStates(self._x, _N_FMU_STATES)
+        f.getDerivatives(self._dx, _N_FMU_STATES)
+        return np.array(self._dx[:5])
 
     def linearize(self, op: OperatingPoint, *, rel_step: float = 1e-6):
         """Linear plant at ``op`` by central differences of the FMU's derivatives.

@@ -80,6 +80,9 @@ class _CPrinter(C99CodePrinter):
             return f"sqrt({self._print(expr.base)})"
         if expr.exp == -sp.Rational(1, 2):  # pow() would tie the FMU to glibc >= 2.29
             return f"(1.0/sqrt({self._print(expr.base)}))"
+        if expr.exp == 2 and not expr.base.is_Symbol:  # a square of a sum: no pow() (and no libm symbol)
+            b = self.parenthesize(expr.base, 100)
+            return f"({b}*{b})"
         return _int_power(self, expr, "*") or super()._print_Pow(expr)
 
     def _print_Pi(self, expr):  # M_PI is not C99
@@ -142,7 +145,8 @@ def _functions(e: symbolic.SegmentExpressions):
     pc = [e.inputs[f"p_cmd_{i}_psi"] for i in (1, 2, 3)]
     obst = e.inputs["obstacle_present"]
     u = sum(ri * pi for ri, pi in zip(e.actuation_row, e.pressures))
-    accel = e.theta_ddot.subs({e.u: u, e.tau_ext_sym: e.tau_ext})
+    accel = e.theta_ddot_plant.subs({e.u: u, e.tau_ext_sym: e.tau_ext})
+    fx = e.effect_states
     drift = (-(e.coriolis + e.params["d"]) * thd - e.params["k"] * th - e.gravity) / e.mass
     tx, ty, tz = sp.symbols("tip_x tip_y tip_z", real=True)
     return [
@@ -166,8 +170,10 @@ def _functions(e: symbolic.SegmentExpressions):
          "Inverse kinematics: theta [rad] from the tip position in the bending plane psi of P."),
         ("contact", [th, thd, obst], [e.tau_ext, e.in_contact],
          "Plate contact: (tau_ext [N m], in_contact 0/1)."),
-        ("derivatives", [th, thd, p1, p2, p3, *pc, obst], [thd, accel, *e.pressure_rates],
-         "State derivatives (theta', theta_dot', p_1', p_2', p_3') -- the FMU's equations."),
+        ("elastic_torque", [th, p1, p2, p3], [e.elastic_torque],
+         "Fabric spring torque [N m]: (k + k_bend theta^2 + k_press_per_psi mean(p)) theta; k theta by default."),
+        ("derivatives", [th, thd, p1, p2, p3, *fx, *pc, obst], [thd, accel, *e.pressure_rates, *e.effect_rates],
+         "State derivatives (theta', theta_dot', p_1', p_2', p_3', tau_hyst', p_hyst_1'..3') -- the FMU's equations."),
     ]
 
 

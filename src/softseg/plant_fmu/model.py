@@ -23,7 +23,7 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import variables
 from softseg.plant_fmu.generated import segment_math
 
-__all__ = ["Parameters", "STATE_NAMES", "INPUT_NAMES", "rhs", "rk4_step", "static_theta"]
+__all__ = ["Parameters", "STATE_NAMES", "INPUT_NAMES", "N_RIGID_STATES", "rhs", "rk4_step", "static_theta"]
 
 STATE_NAMES = tuple(v.name for v in variables.STATES)
 INPUT_NAMES = tuple(v.name for v in variables.INPUTS)
@@ -86,15 +86,45 @@ Parameters.__doc__ = "Plant parameters; see docs/model.md for units and provenan
 )
 
 
+#: Number of states of the reduced model (theta, theta_dot, p_1..p_3): the effect states follow them.
+N_RIGID_STATES = 5
+_N_STATES = len(STATE_NAMES)
+_EFFECT_START = _DEFAULT_STATE[N_RIGID_STATES:]
+_STATEFUL_EFFECTS = ("fabric_hyst_torque", "reg_hyst_psi")  # amplitudes of the Dahl states
+
+
+def _padding(P, n: int, source: str) -> tuple[float, ...]:
+    """Effect states to append to a reduced state of length ``n`` (none for a full state).
+
+    A reduced state (the five states of the nominal model, as before the effects existed) is exact only
+    while every effect with a state is off: their states then stay at their start values (0).
+    """
+    if n == _N_STATES:
+        return ()
+    if n != N_RIGID_STATES:
+        raise SoftsegError(f"{source}: a state has {N_RIGID_STATES} or {_N_STATES} entries ({', '.join(STATE_NAMES)}), "
+                           f"not {n}")
+    on = [name for name in _STATEFUL_EFFECTS if getattr(P, name) != 0.0]
+    if on:
+        raise SoftsegError(f"{source}: parameter {on[0]!r} = {getattr(P, on[0])!r} gives the plant effect states; "
+                           f"pass all {_N_STATES} states")
+    return _EFFECT_START
+
+
 def rhs(P, p_cmd_psi=(1.0, 1.0, 1.0), obstacle_present: float = 0.0):
     """Right-hand side ``f(t, x)`` for :func:`scipy.integrate.solve_ivp`.
 
-    ``x`` = (theta, theta_dot, p_1_psi, p_2_psi, p_3_psi); inputs constant.
+    ``x`` = (theta, theta_dot, p_1_psi, p_2_psi, p_3_psi, tau_hyst, p_hyst_1_psi .. p_hyst_3_psi), or only
+    its first five entries while the hysteresis effects are off (their states then stay 0); ``f``
+    returns as many entries as ``x`` has.  Inputs constant.
     """
     c1, c2, c3 = (float(c) for c in p_cmd_psi)
+    der = segment_math.derivatives
 
     def f(t, x):
-        return list(segment_math.derivatives(x[0], x[1], x[2], x[3], x[4], c1, c2, c3, obstacle_present, P))
+        n = len(x)
+        full = (*x, *_padding(P, n, "rhs"))
+        return list(der(*full, c1, c2, c3, obstacle_present, P))[:n]
 
     return f
 
@@ -103,30 +133,36 @@ def rk4_step(x, inputs, h: float, P, h_max_s: float | None = None):
     """One co-simulation step of length ``h`` [s] exactly as the FMU takes it:
     ``ceil(h / h_max_s)`` classic RK4 substeps with inputs held constant.
 
-    Pure Python (the benchmark baseline and a reference for the C code).
+    ``x`` has all the FMU's states, or the first five while the hysteresis effects are off (as
+    :func:`rhs`); the result has as many.  Pure Python (the benchmark baseline and a reference for
+    the C code).
     """
     n = max(1, math.ceil(h / (h_max_s or P.h_max_s) - 1e-12))
     dt = h / n
     der = segment_math.derivatives
-    x = tuple(x)
+    size = len(x)
+    x = (*x, *_padding(P, size, "rk4_step"))
     for _ in range(n):
         k1 = der(*x, *inputs, P)
         k2 = der(*(xi + 0.5 * dt * ki for xi, ki in zip(x, k1)), *inputs, P)
         k3 = der(*(xi + 0.5 * dt * ki for xi, ki in zip(x, k2)), *inputs, P)
         k4 = der(*(xi + dt * ki for xi, ki in zip(x, k3)), *inputs, P)
         x = tuple(xi + dt / 6.0 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4))
-    return x
+    return x[:size]
 
 
 def static_theta(p_psi, P, lo: float = -math.pi / 2, hi: float = math.pi / 2) -> float:
-    """Bending angle [rad] where k theta + g(theta) = alpha R(psi) p, by bisection.
+    """Bending angle [rad] where the spring torque plus g(theta) equals alpha R(psi) p, by bisection.
 
-    Without gravity this is alpha R p / k, the hand formula.
+    The spring torque is :func:`segment_math.elastic_torque` (k theta, plus the stiffening with bend
+    and pressure when it is on); hysteresis is taken as relaxed (tau_hyst = 0).  Without gravity and
+    stiffening this is alpha R p / k, the hand formula.
     """
     u = sum(r * p for r, p in zip(segment_math.actuation_row(P), p_psi))
+    p1, p2, p3 = (float(p) for p in p_psi)
 
     def residual(th):
-        return P.k * th + segment_math.gravity(th, P) - P.alpha * u
+        return segment_math.elastic_torque(th, p1, p2, p3, P) + segment_math.gravity(th, P) - P.alpha * u
 
     if residual(lo) > 0 or residual(hi) < 0:
         raise SoftsegError(f"static_theta: no equilibrium in [{lo:.3g}, {hi:.3g}] rad for u = {u:.4g} psi")

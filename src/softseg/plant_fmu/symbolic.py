@@ -22,6 +22,14 @@ Conventions (docs/model.md has the derivation and the reasoning):
 * Point mass m at the chord midpoint (after the first prismatic joint),
   m_tip and I_tip at the tip.  M = J^T B J, C from the chain's Christoffel
   symbols plus J^T B Jdot, G = J^T G_xi.
+* Unmodelled effects (docs/model.md, "Unmodelled fabric effects"), all off at
+  their defaults with the old plant's floating-point operations unchanged:
+  fabric hysteresis (a Dahl state tau_hyst), stiffening with bend and mean
+  chamber pressure, and a regulator with a C1 dead band on its error, a smooth
+  rate limit and a Dahl-type hysteresis of its pressure sensing (states
+  p_hyst_i_psi).  Every effect enters as a term that is exactly 0 (an added
+  zero or a zero state) or through a Piecewise on its parameter whose "off"
+  branch is the old expression.
 """
 
 from __future__ import annotations
@@ -29,6 +37,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import sympy as sp
+
+from softseg.plant_fmu.variables import EFFECT_PARAMETERS
 
 __all__ = ["SincD", "TriangleRadius", "SegmentExpressions", "build"]
 
@@ -95,9 +105,14 @@ class SegmentExpressions:
     tip_jacobian: tuple[sp.Expr, sp.Expr, sp.Expr]
     tau_ext: sp.Expr
     in_contact: sp.Expr
-    theta_ddot: sp.Expr  # in terms of u and tau_ext_sym
+    theta_ddot: sp.Expr  # in terms of u and tau_ext_sym: the nominal model (no unmodelled effects)
     pressure_rates: tuple[sp.Expr, sp.Expr, sp.Expr]
     theta_from_tip: sp.Expr
+    # -- unmodelled effects: the plant the FMU simulates ---------------------
+    effect_states: tuple[sp.Symbol, ...] = ()   # tau_hyst, p_hyst_1_psi, p_hyst_2_psi, p_hyst_3_psi
+    elastic_torque: sp.Expr = sp.S.Zero          # (k + k_bend theta^2 + k_press_per_psi pbar) theta [N m]
+    theta_ddot_plant: sp.Expr = sp.S.Zero        # theta_ddot with the effects (in terms of u and tau_ext_sym)
+    effect_rates: tuple[sp.Expr, ...] = ()       # derivatives of effect_states
 
 
 def _planar_chain(gamma, m, m_tip, I_tip):
@@ -129,6 +144,64 @@ def _christoffel_matrix(B, gamma, gamma_dot):
     return C
 
 
+def dahl_rate(z, rate, amplitude, width):
+    """Dahl's rate-independent hysteresis: dz/dt = (amplitude * rate - |rate| * z) / width.
+
+    z tends to +amplitude while the driving coordinate increases and to
+    -amplitude while it decreases, over a travel of about ``width``; the
+    initial slope dz/dx is amplitude/width.  With amplitude 0 and z(0) = 0 the
+    rate is exactly 0 (0*x - |x|*0), so z stays 0: the effect is off without
+    any branch.  |rate| is continuous (a kink at rate = 0, where dz/dt = 0
+    from both sides), so RK4 sees a Lipschitz right-hand side.
+    """
+    return (amplitude * rate - sp.Abs(rate) * z) / width
+
+
+def _positive_or_one(x):
+    """A denominator for a branch that is only used when x > 0.
+
+    The numpy module evaluates every branch and the hoisted parameter-only subexpressions are
+    computed whatever the branch, so 1/x must stay finite at x = 0 (the effect off).  A floor of
+    1e-200 keeps (e / floor) finite for any error e below 1e100 psi; for x > 1e-200 it is x itself.
+    (A Piecewise would not do: sympy turns 1/Piecewise into a Piecewise of 1/x.)
+    """
+    return sp.Max(x, sp.Float("1e-200"))
+
+
+def c1_dead_band(e, width):
+    """Dead band of half-width ``width`` > 0 with quadratic corners: C1, exactly 0 for |e| <= width.
+
+    0 for |e| <= w, sign(e) (|e| - w)^2 / (2 w) for w < |e| <= 2 w, and e - 1.5 w sign(e) beyond:
+    value and slope are continuous at |e| = w and 2 w (slope 0 and 1), so RK4 keeps its order
+    except for a bounded third-order defect at the corners, and nothing creeps inside the band.
+    """
+    w = width
+    w_div = _positive_or_one(width)  # the same as w wherever the quadratic corners are used
+    return sp.Piecewise(
+        (e + sp.Rational(3, 2) * w, e < -2 * w),
+        (-(e + w) ** 2 / (2 * w_div), e < -w),
+        (0, e <= w),
+        ((e - w) ** 2 / (2 * w_div), e <= 2 * w),
+        (e - sp.Rational(3, 2) * w, True),
+    )
+
+
+def regulator_rate(error, P):
+    """Pressure rate [psi/s] of one regulator for the error [psi] between the (clamped) command and
+    the pressure it senses.
+
+    error / tau_reg_s through a dead band (``reg_deadband_psi`` > 0, :func:`c1_dead_band`) and a
+    smooth rate limit R tanh(rate / R) (``reg_rate_psi_s`` > 0: |rate| < R always, slope 1 at 0,
+    no corner).  A parameter <= 0 switches its stage off: the Piecewise returns its argument, so
+    the default path is the first-order lag's operations exactly.
+    """
+    band = P["reg_deadband_psi"]
+    limit = P["reg_rate_psi_s"]
+    rate = sp.Piecewise((error, band <= 0), (c1_dead_band(error, band), True)) / P["tau_reg_s"]
+    r = _positive_or_one(limit)
+    return sp.Piecewise((rate, limit <= 0), (r * sp.tanh(rate / r), True))
+
+
 def build() -> SegmentExpressions:
     """Derive every expression of the segment model.
 
@@ -140,7 +213,8 @@ def build() -> SegmentExpressions:
     """
     theta, theta_dot = sp.symbols("theta theta_dot", real=True)
     names = ["L", "m", "m_tip", "I_tip", "l_rect", "k", "d", "alpha", "psi", "g", "gravity_angle_deg",
-             "tau_reg_s", "p_max_psi", "obstacle_deg", "contact_stiffness", "contact_damping", "theta_s"]
+             "tau_reg_s", "p_max_psi", "obstacle_deg", "contact_stiffness", "contact_damping", "theta_s",
+             *EFFECT_PARAMETERS]
     P = {n: sp.Symbol(n, real=True) for n in names}
     p = sp.symbols("p_1_psi p_2_psi p_3_psi", real=True)
     p_cmd = sp.symbols("p_cmd_1_psi p_cmd_2_psi p_cmd_3_psi", real=True)
@@ -210,11 +284,28 @@ def build() -> SegmentExpressions:
     in_contact = sp.Piecewise((1, touching), (0, True))
 
     # -- dynamics (eq 7) and the regulators ----------------------------------------
-    theta_ddot = (P["alpha"] * u_sym + tau_ext_sym - coriolis * theta_dot - gravity
-                  - P["k"] * theta - P["d"] * theta_dot) / mass
+    torque = (P["alpha"] * u_sym + tau_ext_sym - coriolis * theta_dot - gravity
+              - P["k"] * theta - P["d"] * theta_dot)
+    theta_ddot = torque / mass
+    # -- unmodelled effects (the plant; the nominal expressions above stay as they were) -------
+    tau_hyst = sp.Symbol("tau_hyst", real=True)
+    p_hyst = sp.symbols("p_hyst_1_psi p_hyst_2_psi p_hyst_3_psi", real=True)
+    mean_p = (p[0] + p[1] + p[2]) / 3
+    # Absolute stiffness increments (not relative to k): no product shares both k and theta with the old
+    # term k*theta, which the CSE would otherwise rewrite as a symbol, reordering the old sum.
+    stiffening = P["k_bend"] * theta**3 + P["k_press_per_psi"] * mean_p * theta
+    elastic = P["k"] * theta + stiffening
+    # added to the numerator: both terms are exactly 0 with the effects off
+    theta_ddot_plant = (torque - stiffening - tau_hyst) / mass
+    # each regulator: first-order lag on the error between the clamped command and the pressure it
+    # senses (p + p_hyst), through the dead band and the rate limit
     pressure_rates = tuple(
-        (sp.Min(sp.Max(pc, 0), P["p_max_psi"]) - pi) / P["tau_reg_s"] for pc, pi in zip(p_cmd, p)
+        regulator_rate(sp.Min(sp.Max(pc, 0), P["p_max_psi"]) - pi - hi, P)
+        for pc, pi, hi in zip(p_cmd, p, p_hyst)
     )
+    effect_rates = (dahl_rate(tau_hyst, theta_dot, P["fabric_hyst_torque"], P["fabric_hyst_theta"]),
+                    *(dahl_rate(hi, ri, P["reg_hyst_psi"], P["reg_hyst_memory_psi"])
+                      for hi, ri in zip(p_hyst, pressure_rates)))
 
     return SegmentExpressions(
         theta=theta, theta_dot=theta_dot, params=P,
@@ -224,4 +315,6 @@ def build() -> SegmentExpressions:
         actuation_row=actuation_row, tip=tip, tip_jacobian=tip_jacobian,
         tau_ext=tau_ext, in_contact=in_contact, theta_ddot=theta_ddot,
         pressure_rates=pressure_rates, theta_from_tip=theta_from_tip,
+        effect_states=(tau_hyst, *p_hyst), elastic_torque=elastic,
+        theta_ddot_plant=theta_ddot_plant, effect_rates=effect_rates,
     )

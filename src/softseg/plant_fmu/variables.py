@@ -24,6 +24,8 @@ __all__ = [
     "INPUTS",
     "OUTPUTS",
     "DEFAULT_PARAMETERS",
+    "EFFECT_PARAMETERS",
+    "EFFECT_STATES",
     "by_name",
 ]
 
@@ -129,7 +131,43 @@ VARIABLES: tuple[Variable, ...] = (
     _der("p_1_psi", "psi/s"),
     _der("p_2_psi", "psi/s"),
     _der("p_3_psi", "psi/s"),
+    # -- unmodelled fabric effects (docs/model.md): every default switches its effect off exactly ----
+    _state("tau_hyst", "N.m", 0.0, "fabric hysteresis torque (Dahl state), opposes the bending motion",
+           "assumed: relaxed fabric"),
+    _state("p_hyst_1_psi", "psi", 0.0, "chamber 1 regulator: hysteresis of its pressure sensing (Dahl state)",
+           "assumed: relaxed"),
+    _state("p_hyst_2_psi", "psi", 0.0, "chamber 2 regulator: hysteresis of its pressure sensing (Dahl state)",
+           "assumed: relaxed"),
+    _state("p_hyst_3_psi", "psi", 0.0, "chamber 3 regulator: hysteresis of its pressure sensing (Dahl state)",
+           "assumed: relaxed"),
+    _p("fabric_hyst_torque", "N.m", 0.0, "fabric hysteresis: torque amplitude of the Dahl loop (0 = off)",
+       "assumed: off; lab fabric 0.02 N.m", ">=0"),
+    _p("fabric_hyst_theta", "rad", 0.05, "fabric hysteresis: bend over which the loop torque builds up",
+       "assumed: 3 deg", ">0"),
+    _p("k_bend", "N.m/rad3", 0.0,
+       "stiffening with bend: k_eff = k + k_bend theta^2 + k_press_per_psi pbar (pbar the mean chamber pressure)",
+       "assumed: off; lab fabric 0.5", ">=0"),
+    _p("k_press_per_psi", "N.m/rad/psi", 0.0, "stiffening with the mean chamber pressure (inflated fabric stiffens)",
+       "assumed: off; lab fabric 0.015", ">=0"),
+    _p("reg_deadband_psi", "psi", 0.0, "regulator dead band (sensitivity) on its error, C1 corners (0 = off)",
+       "assumed: off; ITV sensitivity 0.2 % F.S.", ">=0"),
+    _p("reg_rate_psi_s", "psi/s", 0.0, "regulator rate limit, smooth R tanh(rate/R) (0 = no limit)",
+       "assumed: off", ">=0"),
+    _p("reg_hyst_psi", "psi", 0.0, "regulator hysteresis: half-width of its command-to-pressure loop (0 = off)",
+       "assumed: off; ITV hysteresis 0.5 % F.S.", ">=0"),
+    _p("reg_hyst_memory_psi", "psi", 0.1, "regulator hysteresis: pressure change over which the loop reverses",
+       "assumed", ">0"),
+    _der("tau_hyst", "N.m/s"),
+    _der("p_hyst_1_psi", "psi/s"),
+    _der("p_hyst_2_psi", "psi/s"),
+    _der("p_hyst_3_psi", "psi/s"),
 )
+
+#: Parameters of the unmodelled effects (all off at their defaults).
+EFFECT_PARAMETERS: tuple[str, ...] = ("fabric_hyst_torque", "fabric_hyst_theta", "k_bend", "k_press_per_psi",
+                                      "reg_deadband_psi", "reg_rate_psi_s", "reg_hyst_psi", "reg_hyst_memory_psi")
+#: States of the unmodelled effects (start 0; they stay 0 while their effect is off).
+EFFECT_STATES: tuple[str, ...] = ("tau_hyst", "p_hyst_1_psi", "p_hyst_2_psi", "p_hyst_3_psi")
 
 if VARIABLES[0].name != "time":  # the C glue keeps v[0] equal to the instance time
     raise AssertionError("value reference 0 must be time")
