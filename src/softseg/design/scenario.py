@@ -43,6 +43,8 @@ Scenarios can also be read from TOML files (:func:`load_scenario`)::
     k = 0.9                       # N.m/rad
     d = 0.5                       # N.m.s/rad
     alpha = 0.03                  # N.m/psi
+    fabric_hyst_torque = 0.006    # N.m; and the other unmodelled effects
+                                  # (examples/lab_fabric.toml, docs/model.md)
 
     [sensor]
     latency_s = 0.005
@@ -73,6 +75,7 @@ from typing import Any
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.plant_fmu import variables
 from softseg.realtime.reference import trapezoid_deg
 
 __all__ = [
@@ -99,7 +102,9 @@ _RULES: dict[str, dict[str, tuple[str, str | None]]] = {
     "reference": {"start_deg": ("float", None), "peak_deg": ("float", None), "rate_deg_s": ("float", ">0"),
                   "t_start_s": ("float", ">=0"), "hold_s": ("float", ">=0")},
     "obstacle": {"angle_deg": ("float", None), "remove_at_s": ("float", ">=0")},
-    "plant": {"k": ("float?", ">=0"), "d": ("float?", ">=0"), "alpha": ("float?", ">0")},
+    "plant": {"k": ("float?", ">=0"), "d": ("float?", ">=0"), "alpha": ("float?", ">0"),
+              # the unmodelled fabric effects, with the variable table's bounds (docs/model.md)
+              **{name: ("float?", variables.by_name(name)[1].lower or None) for name in variables.EFFECT_PARAMETERS}},
     "sensor": {"latency_s": ("float", ">=0"), "noise_deg": ("float", ">=0")},
 }
 _TABLES = ("reference", "obstacle", "plant", "sensor")
@@ -274,11 +279,24 @@ class PlantOverride:
     alpha : float or None
         Actuation gain [N.m/psi], > 0 (a non-positive gain bends the wrong
         way or not at all).
+    fabric_hyst_torque, fabric_hyst_theta, k_bend, k_press_per_psi, reg_deadband_psi, reg_rate_psi_s, \
+reg_hyst_psi, reg_hyst_memory_psi : float or None
+        The unmodelled fabric effects (units and ranges in docs/model.md,
+        "Unmodelled fabric effects"; ``examples/lab_fabric.toml`` is one set).
+        None = the plant's value (off by default).
     """
 
     k: float | None = None
     d: float | None = None
     alpha: float | None = None
+    fabric_hyst_torque: float | None = None
+    fabric_hyst_theta: float | None = None
+    k_bend: float | None = None
+    k_press_per_psi: float | None = None
+    reg_deadband_psi: float | None = None
+    reg_rate_psi_s: float | None = None
+    reg_hyst_psi: float | None = None
+    reg_hyst_memory_psi: float | None = None
 
     def __post_init__(self):
         _check_fields(self, "plant")
