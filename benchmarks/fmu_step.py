@@ -11,7 +11,10 @@ default h_max_s = 1 ms that is one RK4 substep.  Measured in one run:
 * C      -- a small C program, compiled now, that dlopens the same binary and
   times the same calls with clock_gettime;
 * Python -- the baseline: :func:`softseg.plant_fmu.rk4_step` on the generated
-  model (no FMU).
+  model (no FMU);
+* effects -- the C host and the raw fmpy path again on an instance with every
+  unmodelled effect on (``examples/lab_fabric.toml``), against the same paths
+  with all off (the defaults), in the same run.
 
 The commands switch between two sets every 1024 steps, as a controller would
 move them, and keep every chamber above 0 psi: a chamber held at 0 psi decays
@@ -46,6 +49,7 @@ from softseg.plant_fmu.variables import STATES, by_name
 H = 1e-3  # communication step [s]
 TARGET_FMPY_US = 3.0
 TARGET_C_US = 0.5
+TARGET_EFFECTS_RATIO = 1.5  # a step with every unmodelled effect on, against all off (C host)
 P_CMD = ((2.0, 1.0, 8.0), (1.0, 2.0, 4.0))  # psi; the set in use switches every 1024 steps
 SWITCH_SHIFT = 10  # step i uses P_CMD[(i >> SWITCH_SHIFT) & 1]
 VR_IN = tuple(by_name(f"p_cmd_{i}_psi")[0] for i in (1, 2, 3))
@@ -82,7 +86,7 @@ static void *need(void *lib, const char *name) {
     return f;
 }
 
-/* argv: LIB TOKEN STEPS REPEATS */
+/* argv: LIB TOKEN STEPS REPEATS [VR=VALUE ...] (parameters set before initialization) */
 int main(int argc, char **argv) {
     static const fmi2CallbackFunctions cb = {logger, calloc, free, NULL, NULL};
     const fmi2ValueReference vr_in[3] = {VR_IN0, VR_IN1, VR_IN2}, vr_out[2] = {VR_OUT0, VR_OUT1};
@@ -100,7 +104,7 @@ int main(int argc, char **argv) {
     long steps, repeats, r, i;
     double t = 0.0;
     int bad = 0;
-    if (argc != 5) { fprintf(stderr, "usage: %s LIB TOKEN STEPS REPEATS\n", argv[0]); return 2; }
+    if (argc < 5) { fprintf(stderr, "usage: %s LIB TOKEN STEPS REPEATS [VR=VALUE ...]\n", argv[0]); return 2; }
     steps = atol(argv[3]);
     repeats = atol(argv[4]);
     lib = dlopen(argv[1], RTLD_NOW | RTLD_LOCAL);
@@ -113,7 +117,14 @@ int main(int argc, char **argv) {
     *(void **)&get_real = need(lib, "fmi2GetReal");
     *(void **)&do_step = need(lib, "fmi2DoStep");
     c = instantiate("bench", fmi2CoSimulation, argv[2], NULL, &cb, fmi2False, fmi2False);
-    if (!c || setup(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) || enter(c) || leave(c)) return 1;
+    if (!c) return 1;
+    for (i = 5; i < argc; i++) {
+        char *eq;
+        const fmi2ValueReference vr = (fmi2ValueReference)strtoul(argv[i], &eq, 10);
+        const fmi2Real value = strtod(eq + 1, NULL);
+        if (*eq != '=' || set_real(c, &vr, 1, &value)) { fprintf(stderr, "bad parameter %s\n", argv[i]); return 1; }
+    }
+    if (setup(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) || enter(c) || leave(c)) return 1;
     for (r = -1; r < repeats; r++) { /* r = -1: warm-up, not reported */
         const long n = r < 0 ? steps / 10 : steps;
         const double t0 = now_ns();
@@ -156,15 +167,20 @@ def python_loop():
     return loop
 
 
-def fmpy_loops(fmu: Path, workdir: Path):
-    """(the FMU2Slave, {variant: loop(n)}) for the raw ctypes, method and list paths."""
+def fmpy_loops(fmu: Path, workdir: Path, params: dict[str, float] | None = None, tag: str = "fmpy"):
+    """(the FMU2Slave, {variant: loop(n)}) for the raw ctypes, method and list paths.
+
+    ``params`` are set before initialization (the effects-on run); ``tag`` names its own unzip folder.
+    """
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
     md = read_model_description(str(fmu))
-    slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(workdir / "fmpy")),
-                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName="bench")
+    slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(workdir / tag)),
+                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName=tag)
     slave.instantiate()
+    if params:
+        slave.setReal([by_name(n)[0] for n in params], list(params.values()))
     slave.setupExperiment(startTime=0.0)
     slave.enterInitializationMode()
     slave.exitInitializationMode()
@@ -231,8 +247,10 @@ def c_timer(lib: Path, token: str, workdir: Path):
         raise RuntimeError(f"compiling the C timer failed:\n{proc.stderr}")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()
 
-    def run(n):
-        proc = subprocess.run([str(exe), str(lib), token, str(n), "1"], capture_output=True, text=True, timeout=300)
+    def run(n, params=None):
+        extra = [f"{by_name(name)[0]}={value!r}" for name, value in (params or {}).items()]
+        proc = subprocess.run([str(exe), str(lib), token, str(n), "1", *extra], capture_output=True, text=True,
+                              timeout=300)
         if proc.returncode != 0:
             raise RuntimeError(f"the C timer failed:\n{proc.stderr}")
         return float(proc.stdout)
@@ -247,22 +265,33 @@ def measure(fmu: Path, workdir: Path, args) -> tuple[dict[str, list[float]], str
     """
     token = guid_of(fmu)  # checks first that it is an FMI 2.0 FMU
     slave, loops = fmpy_loops(fmu, workdir)
+    slave_on, loops_on = fmpy_loops(fmu, workdir, params=lab_fabric(), tag="fmpy_effects")
+    loops["fmpy_effects"] = loops_on["fmpy"]
     loops["python"] = python_loop()
     steps = {"fmpy": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4, "fmpy_lists": args.fmpy_steps // 4,
-             "python": args.python_steps}
+             "fmpy_effects": args.fmpy_steps, "python": args.python_steps}
     c_run, compiler = c_timer(extract_binary(fmu, workdir), token, workdir)
     for name, loop in loops.items():  # warm-up
         loop(steps[name] // 10)
-    runs = {name: [] for name in (*loops, "c")}
+    runs = {name: [] for name in (*loops, "c", "c_effects")}
     for _ in range(args.repeats):
         for name, loop in loops.items():
             t0 = time.perf_counter()
             loop(steps[name])
             runs[name].append((time.perf_counter() - t0) / steps[name] * 1e6)
         runs["c"].append(c_run(args.c_steps))  # the timer warms up by itself
-    slave.terminate()
-    slave.freeInstance()
+        runs["c_effects"].append(c_run(args.c_steps, lab_fabric()))
+    for s in (slave, slave_on):
+        s.terminate()
+        s.freeInstance()
     return runs, compiler
+
+
+def lab_fabric() -> dict[str, float]:
+    """Every unmodelled effect on: the [plant] table of examples/lab_fabric.toml."""
+    from softseg.design.scenario import load_scenario
+
+    return load_scenario(Path(__file__).resolve().parents[1] / "examples" / "lab_fabric.toml").plant.as_dict()
 
 
 def extract_binary(fmu: Path, workdir: Path) -> Path:
@@ -297,6 +326,8 @@ def main(argv=None) -> int:
     best = {name: min(r) for name, r in runs.items()}
     ratio_fmpy, ratio_c = best["python"] / best["fmpy"], best["python"] / best["c"]
     ok_fmpy, ok_c = best["fmpy"] <= TARGET_FMPY_US, best["c"] <= TARGET_C_US
+    effects_c, effects_fmpy = best["c_effects"] / best["c"], best["fmpy_effects"] / best["fmpy"]
+    ok_effects = effects_c <= TARGET_EFFECTS_RATIO
     verdict = {True: "PASS", False: "MISS"}
 
     print(f"segment FMU, one {H * 1e3:g} ms doStep (+ SetReal x3, GetReal x2); "
@@ -310,6 +341,9 @@ def main(argv=None) -> int:
         ("  (fmpy setReal/doStep/getReal lists)", best["fmpy_lists"], f"{best['python'] / best['fmpy_lists']:.0f}x",
          ""),
         ("C host, dlopen + clock_gettime", best["c"], f"{ratio_c:.0f}x", f"<= {TARGET_C_US:g}  {verdict[ok_c]}"),
+        ("C host, every effect on (lab fabric)", best["c_effects"], f"({effects_c:.2f})",
+         f"<= {TARGET_EFFECTS_RATIO:g}x  {verdict[ok_effects]}"),
+        ("fmpy raw, every effect on (lab fabric)", best["fmpy_effects"], f"({effects_fmpy:.2f})", "(on/off in brackets)"),
     ]
     for name, us, speedup, target in rows:
         print(f"  {name:<38}{us:>9.3f}{speedup:>10}  {target}")
@@ -323,13 +357,16 @@ def main(argv=None) -> int:
         report = {
             "h_s": H, "p_cmd_psi": P_CMD, "p_cmd_switch_every_steps": 1 << SWITCH_SHIFT,
             "repeats": args.repeats, "statistic": "best of repeats",
-            "steps": {"c": args.c_steps, "fmpy": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4,
+            "steps": {"c": args.c_steps, "c_effects": args.c_steps, "fmpy": args.fmpy_steps,
+                      "fmpy_effects": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4,
                       "fmpy_lists": args.fmpy_steps // 4, "python": args.python_steps},
+            "effects": {"params": lab_fabric(), "c_on_over_off": effects_c, "fmpy_on_over_off": effects_fmpy},
             "us_per_step": best,
             "runs_us_per_step": runs,
             "ratios": {"baseline_over_fmpy": ratio_fmpy, "baseline_over_c": ratio_c},
             "targets_us": {"fmpy": TARGET_FMPY_US, "c": TARGET_C_US},
-            "pass": {"fmpy": ok_fmpy, "c": ok_c},
+            "target_effects_ratio": TARGET_EFFECTS_RATIO,
+            "pass": {"fmpy": ok_fmpy, "c": ok_c, "effects": ok_effects},
             "environment": {"machine": platform.machine(), "python": platform.python_version(),
                             "fmpy": fmpy.__version__, "compiler": compiler,
                             "fmu": str(args.fmu) if args.fmu else "built into a temporary directory"},
