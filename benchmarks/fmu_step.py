@@ -258,6 +258,32 @@ def c_timer(lib: Path, token: str, workdir: Path):
     return run, (version[0] if version else cc)
 
 
+def instructions_per_step(lib: Path, token: str, workdir: Path, params=None, steps: int = 20_000) -> float | None:
+    """Machine instructions per step of the C host under valgrind (None without valgrind).
+
+    A count, not a time: it does not depend on how busy the machine is, so the effects-on/off ratio
+    it gives is reproducible where the timed one is not (shared cores).  The timer runs a warm-up of
+    n/10 steps and then n, so one step is the difference of two runs over 1.1 * (n2 - n1).
+    """
+    import re
+    import shutil
+
+    if shutil.which("valgrind") is None:
+        return None
+    exe = workdir / "fmu_step_timer"
+    extra = [f"{by_name(name)[0]}={value!r}" for name, value in (params or {}).items()]
+
+    def count(n):
+        proc = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", str(exe), str(lib),
+                               token, str(n), "1", *extra], capture_output=True, text=True, timeout=600)
+        found = re.search(r"Collected : (\d+)", proc.stderr)
+        if proc.returncode != 0 or not found:
+            raise RuntimeError(f"valgrind failed:\n{proc.stderr[-2000:]}")
+        return int(found.group(1))
+
+    return (count(2 * steps) - count(steps)) / (1.1 * steps)
+
+
 def measure(fmu: Path, workdir: Path, args) -> tuple[dict[str, list[float]], str]:
     """{path: [us per step, per run]} over ``args.repeats`` round-robin runs, and the compiler.
 
@@ -315,6 +341,8 @@ def main(argv=None) -> int:
     ap.add_argument("--c-steps", type=int, default=1_000_000)
     ap.add_argument("--fmpy-steps", type=int, default=100_000)
     ap.add_argument("--python-steps", type=int, default=2_000)
+    ap.add_argument("--no-instructions", action="store_true",
+                    help="skip the instruction count of the effects on/off (valgrind, about 20 s)")
     args = ap.parse_args(argv)
 
     started = time.perf_counter()
@@ -322,6 +350,11 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         fmu = args.fmu or build_fmu(tmp / "segment.fmu", fmi_version=2).path
         runs, compiler = measure(fmu, tmp, args)
+        instr = {}
+        if not args.no_instructions:
+            lib, token = extract_binary(fmu, tmp), guid_of(fmu)
+            instr = {"c": instructions_per_step(lib, token, tmp),
+                     "c_effects": instructions_per_step(lib, token, tmp, lab_fabric())}
 
     best = {name: min(r) for name, r in runs.items()}
     ratio_fmpy, ratio_c = best["python"] / best["fmpy"], best["python"] / best["c"]
@@ -343,10 +376,16 @@ def main(argv=None) -> int:
         ("C host, dlopen + clock_gettime", best["c"], f"{ratio_c:.0f}x", f"<= {TARGET_C_US:g}  {verdict[ok_c]}"),
         ("C host, every effect on (lab fabric)", best["c_effects"], f"({effects_c:.2f})",
          f"<= {TARGET_EFFECTS_RATIO:g}x  {verdict[ok_effects]}"),
-        ("fmpy raw, every effect on (lab fabric)", best["fmpy_effects"], f"({effects_fmpy:.2f})", "(on/off in brackets)"),
+        ("fmpy raw, every effect on (lab fabric)", best["fmpy_effects"], f"({effects_fmpy:.2f})",
+         "(on/off in brackets)"),
     ]
     for name, us, speedup, target in rows:
         print(f"  {name:<38}{us:>9.3f}{speedup:>10}  {target}")
+    instr_ratio = None
+    if instr.get("c") and instr.get("c_effects"):
+        instr_ratio = instr["c_effects"] / instr["c"]
+        print(f"  instructions per C-host step (valgrind): {instr['c']:.0f} effects off, {instr['c_effects']:.0f} on: "
+              f"{instr_ratio:.2f}x  <= {TARGET_EFFECTS_RATIO:g}x  {verdict[instr_ratio <= TARGET_EFFECTS_RATIO]}")
     print(f"  ratios: baseline/fmpy = {ratio_fmpy:.1f}, baseline/C = {ratio_c:.1f}; "
           f"{platform.machine()}, Python {platform.python_version()}, {compiler}; "
           f"{time.perf_counter() - started:.0f} s")
@@ -360,7 +399,8 @@ def main(argv=None) -> int:
             "steps": {"c": args.c_steps, "c_effects": args.c_steps, "fmpy": args.fmpy_steps,
                       "fmpy_effects": args.fmpy_steps, "fmpy_methods": args.fmpy_steps // 4,
                       "fmpy_lists": args.fmpy_steps // 4, "python": args.python_steps},
-            "effects": {"params": lab_fabric(), "c_on_over_off": effects_c, "fmpy_on_over_off": effects_fmpy},
+            "effects": {"params": lab_fabric(), "c_on_over_off": effects_c, "fmpy_on_over_off": effects_fmpy,
+                        "instructions_per_step": instr, "instructions_on_over_off": instr_ratio},
             "us_per_step": best,
             "runs_us_per_step": runs,
             "ratios": {"baseline_over_fmpy": ratio_fmpy, "baseline_over_c": ratio_c},
