@@ -451,3 +451,15 @@ def test_plant_override_carries_the_effects_into_the_plant():
     sc = FREE.__class__(name="x", duration_s=1.0, plant=PlantOverride(k_bend=0.5, reg_rate_psi_s=20.0))
     Pl = plant_parameters(Parameters(), sc)
     assert Pl.k_bend == 0.5 and Pl.reg_rate_psi_s == 20.0 and Pl.fabric_hyst_torque == 0.0
+
+
+def test_a_sweep_sample_keeps_the_scenarios_fabric_effects():
+    from softseg.design.sweep import Sample, sample_scenario
+
+    lab = load_scenario(LAB_FABRIC)
+    sc = sample_scenario(lab, Sample("random:0", 0, k=0.3, d=1.2, alpha=0.02))
+    Pl = plant_parameters(Parameters(), sc)
+    assert (Pl.k, Pl.d, Pl.alpha) == (0.3, 1.2, 0.02)
+    assert {n: getattr(Pl, n) for n in variables.EFFECT_PARAMETERS} == lab.plant.as_dict()
+    assert sample_scenario(FREE, Sample("random:0", 0, k=0.3, d=1.2, alpha=0.02)).plant == PlantOverride(
+        k=0.3, d=1.2, alpha=0.02)  # the built-ins: as before, the sample's plant only

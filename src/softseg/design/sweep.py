@@ -15,8 +15,10 @@ Sampling
     extended with a larger ``n`` and a resumed sweep redraws exactly the
     plants it skipped.  The corners (ids ``"corner:soft-light-weak"`` ...,
     the names of :func:`softseg.design.loop.uncertainty_corners`) follow.
-    The scenario's own ``[plant]`` table is replaced by each sample's plant;
-    the controller keeps the nominal model.
+    Each sample's k, d and alpha replace the scenario's own (the rest of its
+    ``[plant]`` table, the unmodelled fabric effects, stays: a sweep on
+    ``examples/lab_fabric.toml`` samples the box on the lab fabric); the
+    controller keeps the nominal model.
 
 Execution
     With ``workers=0`` the runs go one after the other in this process.
@@ -357,11 +359,17 @@ def _record(sample: Sample, status: str, metrics: dict | None, error: str | None
             "worker": worker}
 
 
+def sample_scenario(scenario: Scenario, sample: Sample) -> Scenario:
+    """The scenario on one sample's plant: its k, d, alpha replace the scenario's; the rest of the
+    scenario's ``[plant]`` table (the unmodelled fabric effects, docs/model.md) stays."""
+    return dataclasses.replace(scenario, plant=dataclasses.replace(scenario.plant, **sample.plant().as_dict()))
+
+
 def _run_one(job: _Job, sample: Sample, sim, worker: str) -> dict[str, Any]:
     """Run one sample; every failure becomes the record's status, never an exception."""
     t0 = time.perf_counter()
     try:
-        sc = dataclasses.replace(job.scenario, plant=sample.plant())
+        sc = sample_scenario(job.scenario, sample)
         m = sim.run(job.controller, sc, job.gains, nominal=job.nominal, observer_input=job.observer_input).metrics
         status, metrics, error = "ok", _reduce(m), None
     except SoftsegError as exc:  # the co-simulation's own failures: the FMU refused a step, NaN in the trace
