@@ -58,14 +58,16 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
-from softseg.plant_fmu import Parameters, segment_math, segment_numpy
+from softseg.plant_fmu import Parameters, segment_math, segment_numpy, variables
 from softseg.realtime.allocation import PressureAllocator
 
 __all__ = ["STATES", "INPUTS", "NET_STATES", "OperatingPoint", "operating_point", "linearize_numpy",
            "FMULinearizer", "linearize_fmu", "allocation_gain", "with_net_input", "reduce_to_net", "net_plant"]
 
-#: State names of the full linear plant (the FMU's states).
+#: State names of the full linear plant (the FMU's states of the nominal model; the effect states are held at 0).
 STATES = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi")
+_N_FMU_STATES = len(variables.STATES)   # kept for the relaxed effect states below
+_N_EFFECT_STATES = _N_FMU_STATES - len(STATES)  # the unmodelled effects' states (tau_hyst, p_hyst_*)
 #: Inputs of the full linear plant (the FMU's pressure commands).
 INPUTS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 #: States of the net-actuation plant (:func:`reduce_to_net`).
@@ -216,7 +218,9 @@ def linearize_numpy(op: OperatingPoint, *, rel_step: float = 1e-6):
     steps = _steps(op, rel_step)
 
     def fun(Z):
-        out = segment_numpy.derivatives(*Z, np.zeros(Z.shape[1]), P)
+        # the effect states (hysteresis) held at their relaxed value 0: the linear plant is the nominal one's
+        relaxed = np.zeros((_N_EFFECT_STATES, Z.shape[1]))
+        out = segment_numpy.derivatives(*Z[:5], *relaxed, *Z[5:], np.zeros(Z.shape[1]), P)[:5]
         return np.array([np.broadcast_to(np.asarray(o, dtype=float), Z.shape[1]) for o in out])
 
     J = _central_jacobian(fun, z0, steps)
@@ -269,8 +273,9 @@ class FMULinearizer:
             raise SoftsegError("FMULinearizer: the FMU is closed")
         self._setup(params or Parameters())
         self._inputs.set([float(c) for c in p_cmd] + [0.0])
-        self._inst.set_continuous_states(x)
-        return np.array(self._inst.get_derivatives())
+        # the effect states relaxed (0), as linearize_numpy; the rigid plant's five derivatives
+        self._inst.set_continuous_states([float(v) for v in x] + [0.0] * _N_EFFECT_STATES)
+        return np.array(self._inst.get_derivatives()[:5])
 
     def linearize(self, op: OperatingPoint, *, rel_step: float = 1e-6):
         """Linear plant at ``op`` by central differences of the FMU's derivatives.
