@@ -641,14 +641,24 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
     rel2 = os.readlink(high / "current")
     assert rel2 != rel1 and os.readlink(low / "current") == rel2
 
-    # 3. a broken controller (valid file, absurd gains: the controller overflows on the first frame)
+    # 3a. absurd gains are refused on the workstation, before anything is built or copied
     broken = _controller(ws / "broken.toml", eta=1e308, k_sf=1e308)
     r = _cli("deploy", "--controller", broken, "--rig", rig, cwd=ws)
+    assert r.returncode == 2 and "must be in" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert os.readlink(high / "current") == rel2 and os.readlink(low / "current") == rel2
+    # 3b. a release that does not work on the rig: its rig.toml follows a rigid body Motive does not stream, so
+    # the high level never gets a valid frame (deterministically) and verify fails; both hosts go back to v2
+    wrong_body = ws / "rig-wrong-body.toml"
+    text = rig.read_text()
+    assert "[mocap]\n" in text and "verify_timeout_s = 60.0" in text      # the plant streams body 1 (the default)
+    wrong_body.write_text(text.replace("[mocap]\n", "[mocap]\nrigid_body_id = 7\n", 1)
+                          .replace("verify_timeout_s = 60.0", "verify_timeout_s = 20.0"))
+    r = _cli("deploy", "--controller", v1, "--rig", wrong_body, cwd=ws)
     print(r.stdout, r.stderr)
     assert r.returncode == 1, r.stdout + r.stderr
     err = r.stderr.strip()
     assert len(err.splitlines()) == 1
-    assert "deploy failed at step verify on high" in err and "non-finite or failing controller outputs" in err
+    assert "deploy failed at step verify on" in err, err
     assert f"rolled back to bundle {Path(rel2).name}" in err and f"controller sha256 {sha2[:12]}" in err
     assert os.readlink(high / "current") == rel2 and os.readlink(low / "current") == rel2
     for root, role in ((high, "high"), (low, "low")):

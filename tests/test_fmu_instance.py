@@ -144,10 +144,11 @@ def test_ports_reuse_their_arrays_and_check_the_status(inst):
 
 
 def test_model_exchange_derivatives_equal_the_python_model(fmu2):
-    x = [0.2, -0.3, 2.0, 1.5, 6.0]
+    # the rigid plant's five states, then the unmodelled effects' (off at the defaults, here nonzero anyway)
+    x = [0.2, -0.3, 2.0, 1.5, 6.0, 0.01, 0.1, -0.2, 0.3]
     p_cmd = (1.0, 2.0, 5.0)
     with FmuInstance(fmu2, kind=MODEL_EXCHANGE) as me:
-        assert me.n_states == len(STATES) == 5
+        assert me.n_states == len(STATES) == 9
         me.initialize(PLANT)
         me.set({"p_cmd_1_psi": p_cmd[0], "p_cmd_2_psi": p_cmd[1], "p_cmd_3_psi": p_cmd[2],
                 "obstacle_present": 0.0})
