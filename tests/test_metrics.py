@@ -125,9 +125,10 @@ def test_contact_times_and_mode_switches():
     table = metrics_table([{"controller": "smcwndos", "scenario": "object", **m},
                            {"controller": "smc", "scenario": "free", "metrics": {"np": None, "mpo_deg": 0.1}}])
     lines = table.splitlines()
-    assert len(lines) == 4 and "NP" in lines[0] and "MPO [deg]" in lines[0]
-    assert lines[2].split()[:2] == ["smcwndos", "object"] and lines[2].split()[-1] == "0.500"
-    assert lines[3].split() == ["smc", "free", "-", "0.100", "-", "-"]
+    assert len(lines) == 5 and "NP" in lines[0] and "MPO [deg]" in lines[0] and "sat [-]" in lines[0]
+    assert lines[2].split()[:2] == ["smcwndos", "object"] and lines[2].split()[-3] == "0.500"
+    assert lines[3].split() == ["smc", "free", "-", "0.100", "-", "-", "-", "-"]
+    assert lines[4].startswith('"-": no value')
 
 
 def test_controller_without_modes_and_saturation_fraction():

@@ -76,6 +76,12 @@ def _cosim(args) -> int:
         rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
         print()
         print(metrics_table(rows))
+        diverged = [r for r in rows if r["metrics"]["status"] != "ok"]
+        for r in diverged:
+            print(f"DIVERGED: {r['controller']} on {r['scenario']}: {r['metrics']['diverged_reason']}")
+        if diverged:
+            print(f"softseg: {len(diverged)} of {len(rows)} runs diverged", file=sys.stderr)
+            return 1
         return 0
     if not (args.controller and args.scenario):
         raise SoftsegError("cosim needs --controller and --scenario (or --all)")
@@ -84,6 +90,9 @@ def _cosim(args) -> int:
     m = result.metrics
     print(f"{args.controller} on {result.scenario.name}: wrote {folder / 'trace.csv'} and {folder / 'metrics.json'}")
     print(metrics_table([{"controller": args.controller, "scenario": result.scenario.name, "metrics": m}]))
+    if result.status != "ok":
+        print(f"DIVERGED: {args.controller} on {result.scenario.name}: {result.diverged_reason}")
+        return 1
     return 0
 
 
@@ -141,7 +150,7 @@ def _identify(args) -> int:
 def _design(args) -> int:
     import json
 
-    from softseg.design.tuning import design_gains, load_spec, write_controller
+    from softseg.design.tuning import DesignInfeasibleError, design_gains, load_spec, write_controller
     from softseg.realtime.gains import Bounds
 
     spec = load_spec(args.spec)
@@ -152,7 +161,11 @@ def _design(args) -> int:
         nominal, b = load_params(args.params)
         bounds = Bounds(**b)
     out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "controller.toml"
-    result = design_gains(spec, nominal, bounds, fmu=args.fmu, verify=not args.no_verify, progress=print)
+    try:
+        result = design_gains(spec, nominal, bounds, fmu=args.fmu, verify=not args.no_verify, progress=print)
+    except DesignInfeasibleError as exc:  # a failed check, not bad input: exit 1, nothing written
+        print(f"softseg: design failed: {exc}", file=sys.stderr)
+        return 1
     print(result.table())
     g = result.gains
     print(f"chosen: lambda = {g.smcwndos.lambda_s:g} 1/s, k_sf = {g.smcwndos.k_sf:g} 1/s, eta = {g.smcwndos.eta:g} "
@@ -161,15 +174,27 @@ def _design(args) -> int:
     e = result.eta_check
     print(f"eta = {e['eta']:.4g} rad/s2 against the corrected eq 14 bound along the reference "
           f"(max {e['eq14_bound_max']:.4g}): {'covers it' if e['covers_bound'] else 'the observer carries the rest'}")
-    bad = [r for r in result.verification if r["status"] != "ok"]
+    bad = result.failures
     if result.verification:
-        print(f"verification (object scenario): {len(result.verification) - len(bad)} runs ok, {len(bad)} diverged"
-              + "".join(f"\n  diverged: {r['controller']} at {r['plant']}" for r in bad))
+        print(f"verification (object scenario): {len(result.verification) - len(bad)} runs ok, {len(bad)} failed"
+              + "".join(f"\n  FAILED: {r['controller']} at {r['plant']}: {r['status']} ({r.get('error')})"
+                        for r in bad))
+    if bad and not args.allow_partial:
+        first = bad[0]
+        print(f"softseg: verification failed: {first['controller']} at corner {first['plant']}: {first['status']} "
+              f"({first.get('error')}); wrote nothing (--allow-partial writes the gains with a [verification] "
+              "table)", file=sys.stderr)
+        return 1
     write_controller(out, result, args.params)
-    print(f"wrote {out} in {result.elapsed_s:.1f} s")
+    print(f"wrote {out} in {result.elapsed_s:.1f} s" + (" (FAILED verification: see its [verification] table)"
+                                                         if bad else ""))
     if args.margins_json:
         Path(args.margins_json).write_text(json.dumps(result.as_dict(), indent=2, default=str) + "\n")
         print(f"wrote {args.margins_json}")
+    if bad:  # --allow-partial keeps the file, not the verdict
+        print(f"softseg: verification failed at {len(bad)} run(s); the gains were written as asked "
+              "(--allow-partial)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -446,6 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--margins-json", help="also write the margins and the verification table as JSON")
     de.add_argument("--fmu", help="FMU for the free-motion thresholds and the verification")
     de.add_argument("--no-verify", action="store_true", help="skip the co-simulated verification at the corners")
+    de.add_argument("--allow-partial", action="store_true",
+                    help="write controller.toml even when the verification fails (with a [verification] table "
+                         "listing the failures); the exit status is still 1")
     de.set_defaults(func=_design)
 
     cs = sub.add_parser("cosim", help="co-simulate a controller against the FMU on a scenario")

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from softseg.design.fmu_instance import FmuInstance
-from softseg.design.metrics import compute_metrics
+from softseg.design.metrics import compute_metrics, divergence
 from softseg.design.scenario import Scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
@@ -70,6 +70,16 @@ class CosimResult:
     trace: dict
     metrics: dict
     provenance: dict
+
+    @property
+    def status(self) -> str:
+        """``"ok"`` or ``"diverged"`` (:func:`softseg.design.metrics.divergence`, or the FMU refused a step)."""
+        return self.metrics["status"]
+
+    @property
+    def diverged_reason(self) -> str | None:
+        """One line: why the run diverged; None when it did not."""
+        return self.metrics["diverged_reason"]
 
     def write(self, out_dir: str | Path) -> tuple[Path, Path]:
         """Write ``trace.csv`` and ``metrics.json`` into ``out_dir``; return both paths."""
@@ -141,6 +151,20 @@ class CoSimulation:
             The controller's model of the plant (the table's defaults when omitted).
         observer_input : {"commanded", "applied"}, optional
             Override the observer's input (the saturation-aware variant is "applied").
+
+        Returns
+        -------
+        CosimResult
+            Always a result, also for a run that diverged: then ``metrics["status"]`` is
+            ``"diverged"`` and ``metrics["diverged_reason"]`` says why (the rule of
+            :func:`softseg.design.metrics.divergence`, or the FMU's refusal of a step, whose trace
+            ends at that step); the other metrics are of the trace up to its first non-finite row.
+
+        Raises
+        ------
+        SoftsegError
+            Bad input only: the FMU refuses to initialise on this plant, or the gains/scenario are
+            inconsistent.
         """
         wall0 = time.perf_counter()
         gains = gains or Gains()
@@ -172,6 +196,7 @@ class CoSimulation:
         step = self.start(plant, scenario.duration_s).do_step
         read, read_tip, write = self._read.get, self._tip.get, self._write.write
         rows = []
+        refused = None
         v = read()
         samples = [(v[5], v[6], v[7])]  # tip samples at t_j - frac, newest last
         wv = self._write.values
@@ -193,13 +218,17 @@ class CoSimulation:
                          cmd.u_applied, cmd.saturated, *cmd.p_psi, v[2], v[3], v[4], v[8], v[9], present))
             if k == n - 1:
                 break
-            if frac > 0.0:
-                step(t, T - frac)
-                tip = read_tip()
-                samples.append((tip[0], tip[1], tip[2]))
-                step(t + T - frac, frac)
-            else:
-                step(t, T)
+            try:
+                if frac > 0.0:
+                    step(t, T - frac)
+                    tip = read_tip()
+                    samples.append((tip[0], tip[1], tip[2]))
+                    step(t + T - frac, frac)
+                else:
+                    step(t, T)
+            except SoftsegError as exc:  # the FMU refused the step: a diverged run, its trace up to here
+                refused = " ".join(str(exc).split())
+                break
             if len(samples) > delay_steps + 4:
                 del samples[0]
 
@@ -207,14 +236,23 @@ class CoSimulation:
         trace = {c: np.array(vals, dtype=str if c == "mode" else float) for c, vals in zip(TRACE_COLUMNS, zip(*rows))}
         for c in ("theta_target_deg", "theta_deg", "theta_meas_deg"):
             trace[c] = np.degrees(trace[c])
-        if not np.all(np.isfinite(np.array([trace[c] for c in TRACE_COLUMNS if c != "mode"], dtype=float))):
-            raise SoftsegError(f"{controller} on {scenario.name}: the run produced NaN or infinity")
-        metrics = compute_metrics(trace, scenario, plant.p_max_psi)
+        reason = refused or divergence(trace)
+        metrics = compute_metrics(_finite_prefix(trace), scenario, plant.p_max_psi)
+        metrics["status"] = "ok" if reason is None else "diverged"
+        metrics["diverged_reason"] = reason
         metrics["wall_time_s"] = time.perf_counter() - wall0
         provenance = {"controller": controller, "observer_input": observer_input or getattr(
             getattr(gains, controller, None), "observer_input", None), "scenario": scenario_to_dict(scenario),
             "gains_sha256": gains_hash(gains), "fmu": str(self.fmu_path), "plant": plant.as_dict()}
         return CosimResult(controller, scenario, trace, metrics, provenance)
+
+
+def _finite_prefix(trace: dict) -> dict:
+    """The trace's rows before the first non-finite value (all of it when finite): what metrics can use."""
+    numeric = np.array([trace[c] for c in TRACE_COLUMNS if c != "mode"], dtype=float)
+    bad = ~np.all(np.isfinite(numeric), axis=0)
+    n = int(np.argmax(bad)) if bad.any() else numeric.shape[1]
+    return {c: v[:max(n, 1)] for c, v in trace.items()}
 
 
 #: The rows of the Table 2 analogue: (label, controller, observer input).
@@ -303,7 +341,9 @@ def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | Non
             rows.append({"controller": label, "scenario": sc.name, "metrics": result.metrics,
                          "folder": str(folder)})
             if progress:
-                progress(f"{label:<11} {sc.name:<8} done in {result.metrics['wall_time_s']:.2f} s -> {folder}")
+                verdict = "done" if result.status == "ok" else "DIVERGED"
+                progress(f"{label:<11} {sc.name:<8} {verdict} in {result.metrics['wall_time_s']:.2f} s -> {folder}"
+                         + (f" ({result.diverged_reason})" if result.diverged_reason else ""))
     sim.close()
     (root / "table2.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows

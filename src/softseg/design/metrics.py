@@ -41,7 +41,9 @@ import numpy as np
 from softseg.design.scenario import Scenario
 from softseg.errors import SoftsegError
 
-__all__ = ["MODES", "TRACE_KEYS", "compute_metrics", "metrics_table", "measure_chatter"]
+__all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_ERROR_DEG", "DIVERGED_ERROR_MARGIN_DEG",
+           "TABLE_FOOTNOTE", "compute_metrics", "divergence", "metrics_table",
+           "measure_chatter"]
 
 #: The modes of the switching controller.
 MODES = ("normal", "compliant", "recovery")
@@ -49,6 +51,14 @@ MODES = ("normal", "compliant", "recovery")
 TRACE_KEYS = ("t_s", "theta_ref_deg", "theta_deg", "mode", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
               "saturated")
 
+#: |theta| beyond this [deg] is a diverged run: a quarter turn, six times the draft's 15 deg references.
+DIVERGED_THETA_DEG = 90.0
+#: |theta - theta_ref| beyond this [deg] is a diverged run (for references that peak at or below 15 deg).
+DIVERGED_ERROR_DEG = 20.0
+#: The error bound is the larger of DIVERGED_ERROR_DEG and the reference's largest |angle| plus this [deg]:
+#: a segment that never moves is at most max|theta_ref| behind, so only a run that went the wrong way or
+#: overshot by this much more than the whole reference exceeds it (docs/design.md).
+DIVERGED_ERROR_MARGIN_DEG = 5.0
 _REF_TOLERANCE_DEG = 1e-3  # theta_ref_deg must be the scenario's reference to this
 _CHATTER_MIN_DEG = 0.01  # below this amplitude there is no chatter frequency
 _CHATTER_MIN_HZ = 0.5  # slowest frequency counted as chatter
@@ -91,6 +101,65 @@ def _arrays(trace: Mapping[str, Any], scenario: Scenario) -> dict[str, np.ndarra
     a["in_contact"] = a["in_contact"] > 0.5
     a["saturated"] = a["saturated"] > 0.5
     return a
+
+
+def _first_time(t: np.ndarray, bad: np.ndarray) -> float | None:
+    return float(t[int(np.argmax(bad))]) if bad.any() else None
+
+
+def divergence(trace: Mapping[str, Any]) -> str | None:
+    """Why a run diverged, or None: the one rule every caller applies (docs/design.md, "Divergence").
+
+    A run has diverged at the first sample where any of these holds:
+
+    * a numeric column of the trace is NaN or infinite;
+    * ``|theta_deg| > DIVERGED_THETA_DEG`` (90 deg);
+    * ``|theta_deg - theta_ref_deg|`` exceeds max(``DIVERGED_ERROR_DEG``, max|theta_ref_deg| +
+      ``DIVERGED_ERROR_MARGIN_DEG``), i.e. 20 deg for the draft's references (peak 15 deg).
+
+    Parameters
+    ----------
+    trace : mapping of str to array_like
+        Needs ``t_s``, ``theta_deg`` and ``theta_ref_deg``; every other column except ``mode`` is
+        checked for non-finite values too.
+
+    Returns
+    -------
+    str or None
+        One line naming the criterion, the value and the time [s] of the first violation; None if
+        the run stayed inside every bound.  (An FMU that refuses a step is the fourth way to
+        diverge; :class:`~softseg.design.cosim.CoSimulation` reports that itself.)
+    """
+    missing = [k for k in ("t_s", "theta_deg", "theta_ref_deg") if k not in trace]
+    if missing:
+        raise SoftsegError(f"trace: missing key {missing[0]!r} (divergence needs t_s, theta_deg, theta_ref_deg)")
+    t = np.asarray(trace["t_s"], dtype=float)
+    found: list[tuple[float, str]] = []
+    for key, col in trace.items():
+        if key == "mode":
+            continue
+        x = np.asarray(col, dtype=float)
+        when = _first_time(t, ~np.isfinite(x)) if x.shape == t.shape else None
+        if when is not None:
+            found.append((when, f"{key} is not finite at t = {when:.4g} s"))
+    theta = np.asarray(trace["theta_deg"], dtype=float)
+    ref = np.asarray(trace["theta_ref_deg"], dtype=float)
+    with np.errstate(invalid="ignore"):
+        big = np.abs(theta) > DIVERGED_THETA_DEG
+        when = _first_time(t, big)
+        if when is not None:
+            i = int(np.argmax(big))
+            found.append((when, f"|theta| = {abs(theta[i]):.4g} deg > {DIVERGED_THETA_DEG:g} deg at t = {when:.4g} s"))
+        finite_ref = ref[np.isfinite(ref)]
+        bound = max(DIVERGED_ERROR_DEG, (float(np.max(np.abs(finite_ref))) if finite_ref.size else 0.0)
+                    + DIVERGED_ERROR_MARGIN_DEG)
+        off = np.abs(theta - ref) > bound
+        when = _first_time(t, off)
+        if when is not None:
+            i = int(np.argmax(off))
+            found.append((when, f"tracking error |theta - theta_ref| = {abs(theta[i] - ref[i]):.4g} deg > "
+                                f"{bound:g} deg at t = {when:.4g} s"))
+    return min(found, key=lambda f: f[0])[1] if found else None
 
 
 def measure_chatter(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -> dict[str, Any]:
@@ -276,27 +345,36 @@ def _cell(x, fmt: str) -> str:
     return "-" if x is None else format(x, fmt)
 
 
+#: The footnote under :func:`metrics_table`: what "-" and DIVERGED mean.
+TABLE_FOOTNOTE = ('"-": no value (NP: no plate or no touch; detect delay: no contact or no compliant mode; '
+                  'MPO: no sample after the plate/peak). DIVERGED: the run left the bounds of docs/design.md; '
+                  'its numbers are of the trace up to there and mean nothing as performance.')
+
+
 def metrics_table(rows: Iterable[Mapping[str, Any]]) -> str:
-    """A Table-2-like text table: one line per controller and scenario.
+    """A Table-2-like text table: one line per controller and scenario, and a footnote line.
 
     Parameters
     ----------
     rows : iterable of mappings
         Each with ``controller`` and ``scenario`` (names) and the keys of
-        :func:`compute_metrics`, either flat or under ``metrics``.
+        :func:`compute_metrics`, either flat or under ``metrics``; ``status``
+        ("ok" or "diverged", from the co-simulation) when known.
 
     Returns
     -------
     str
         Columns: controller, scenario, NP (fraction of the pressure limit),
-        MPO [deg], RMSE [deg] and the detection delay
-        ``contact_detected_s - contact_onset_s`` [s]; "-" where a value is
-        None (no plate, no contact, no compliant mode). Rows are grouped by
-        scenario in order of first appearance.
+        MPO [deg], RMSE [deg], the detection delay
+        ``contact_detected_s - contact_onset_s`` [s], the saturation fraction
+        and the status ("ok", "DIVERGED", "-" when not given); "-" where a
+        value is None (no plate, no contact, no compliant mode). Rows are
+        grouped by scenario in order of first appearance. The last line is
+        :data:`TABLE_FOOTNOTE`.
     """
     rows = [{**row, **row.get("metrics", {})} for row in rows]
     scenarios = list(dict.fromkeys(str(row["scenario"]) for row in rows))
-    head = ("controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "detect delay [s]")
+    head = ("controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "detect delay [s]", "sat [-]", "status")
     body = []
     for sc in scenarios:
         for row in rows:
@@ -304,11 +382,15 @@ def metrics_table(rows: Iterable[Mapping[str, Any]]) -> str:
                 continue
             onset, detected = row.get("contact_onset_s"), row.get("contact_detected_s")
             delay = None if onset is None or detected is None else detected - onset
+            status = row.get("status")
             body.append((str(row["controller"]), sc, _cell(row.get("np"), ".3f"), _cell(row.get("mpo_deg"), ".3f"),
-                         _cell(row.get("rmse_deg"), ".3f"), _cell(delay, ".3f")))
+                         _cell(row.get("rmse_deg"), ".3f"), _cell(delay, ".3f"),
+                         _cell(row.get("saturation_fraction"), ".3f"),
+                         "-" if status is None else "DIVERGED" if status == "diverged" else str(status)))
     widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
 
     def line(cells):
-        return "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+        return "  ".join(c.ljust(w) if i < 2 or i == len(cells) - 1 else c.rjust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths)))
 
-    return "\n".join([line(head), "  ".join("-" * w for w in widths), *(line(r) for r in body)])
+    return "\n".join([line(head), "  ".join("-" * w for w in widths), *(line(r) for r in body), TABLE_FOOTNOTE])

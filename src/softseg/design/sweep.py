@@ -46,8 +46,11 @@ The file (JSON lines)
     second), so a kill loses at most the runs in flight.
 
 Statuses (:data:`STATUSES`)
-    ``"ok"``; ``"diverged"`` -- the run raised :class:`SoftsegError` (the FMU
-    refused a step, NaN in the trace); ``"error"`` -- any other exception,
+    ``"ok"``; ``"diverged"`` -- the run broke the divergence rule of
+    :func:`softseg.design.metrics.divergence` (non-finite values, |theta| or the
+    tracking error beyond their bounds; docs/design.md), the FMU refused a step
+    or refused to initialise on that plant; ``error`` holds the reason;
+    ``"error"`` -- any other exception,
     recorded as ``"Type: message"``, or a Dask worker that died running that
     sample alone.  A failing sample never stops the sweep.
 
@@ -370,8 +373,11 @@ def _run_one(job: _Job, sample: Sample, sim, worker: str) -> dict[str, Any]:
     try:
         sc = sample_scenario(job.scenario, sample)
         m = sim.run(job.controller, sc, job.gains, nominal=job.nominal, observer_input=job.observer_input).metrics
-        status, metrics, error = "ok", _reduce(m), None
-    except SoftsegError as exc:  # the co-simulation's own failures: the FMU refused a step, NaN in the trace
+        if m.get("status", "ok") == "ok":
+            status, metrics, error = "ok", _reduce(m), None
+        else:  # the divergence rule (softseg.design.metrics.divergence) or the FMU refused a step
+            status, metrics, error = "diverged", None, _one_line(m.get("diverged_reason") or "diverged")
+    except SoftsegError as exc:  # the FMU refused to initialise on this plant
         status, metrics, error = "diverged", None, _one_line(exc)
     except Exception as exc:  # a sweep records every failure and goes on
         status, metrics, error = "error", None, _one_line(f"{type(exc).__name__}: {exc}")

@@ -37,7 +37,8 @@ from softseg.files import read_toml, toml_value
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
 
-__all__ = ["Spec", "load_spec", "DesignResult", "design_gains", "write_controller", "eta_bound_along"]
+__all__ = ["Spec", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains", "write_controller",
+           "eta_bound_along"]
 
 # candidate grid: K = k_sf + eta/mu [1/s], lambda [1/s], k_w [1/s]; eta/mu : k_sf = 2 : 1 as the hand-tuned set
 K_GRID = tuple(float(k) for k in np.round(np.geomspace(300.0, 6000.0, 10), 0))
@@ -66,6 +67,10 @@ class Spec:
         if not self.angles_deg or any(not (0 < a < 90) for a in self.angles_deg):
             raise SoftsegError(f"{source}: angles_deg = {list(self.angles_deg)} must be angles in (0, 90) deg "
                                "(0 sits in the smooth-sign band, docs/design.md)")
+
+
+class DesignInfeasibleError(SoftsegError):
+    """No gains meet the spec over the box: a failed check (``softseg design`` exits 1), not bad input."""
 
 
 def load_spec(path: str | os.PathLike | None) -> Spec:
@@ -134,6 +139,11 @@ class DesignResult:
             lines.append(f"{c.plant:<20} {c.theta0_deg:>4g} {c.status:<10} {f(c.phase_margin_deg, '7.1f')} "
                          f"{f(c.gain_margin_db, '6.1f')} {f(dm_ms, '6.1f')} {f(c.crossover_hz, '6.2f')}")
         return "\n".join(lines)
+
+    @property
+    def failures(self) -> list[dict]:
+        """The verification rows that did not pass (status other than "ok"), in run order."""
+        return [r for r in self.verification if r["status"] != "ok"]
 
     def as_dict(self) -> dict:
         return {"spec": dataclasses.asdict(self.spec), "gains": self.gains.as_dict(),
@@ -252,11 +262,11 @@ def _free_motion_thresholds(gains: Gains, nominal: Parameters, bounds: Bounds, s
         if not plant.alpha > 0:
             continue
         sc = dataclasses.replace(free, plant=PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha))
-        try:
-            tr = sim.run("smcndo", sc, ndo_gains, nominal=nominal).trace
-        except SoftsegError as exc:
-            per[name] = {"error": str(exc)}
+        res = sim.run("smcndo", sc, ndo_gains, nominal=nominal)
+        if res.status != "ok":
+            per[name] = {"error": f"diverged: {res.diverged_reason}"}
             continue
+        tr = res.trace
         if np.mean(tr["saturated"]) > 0.05:
             per[name] = {"skipped": "saturates in free motion (the task is infeasible there)"}
             continue
@@ -304,8 +314,10 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
 
     Raises
     ------
-    SoftsegError
+    DesignInfeasibleError
         When no candidate meets the spec: names the binding corner, angle and margin.
+    SoftsegError
+        Bad input (spec, gains).
     """
     from softseg.design.cosim import CoSimulation
 
@@ -361,7 +373,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
             best, best_wc = cand, wc
     if best is None:
         _, cand, check, margin = nearest
-        raise SoftsegError(
+        raise DesignInfeasibleError(
             f"no gains meet the spec (PM >= {spec.phase_margin_deg:g} deg, GM >= {spec.gain_margin_db:g} dB, "
             f"delay margin >= {spec.delay_margin_periods:g} periods) over this uncertainty box: the closest "
             f"candidate (K = {cand[0]:g}, lambda = {cand[1]:g}, k_w = {cand[2]:g}) fails the {margin} at corner "
@@ -372,9 +384,10 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     checks = loops.check(ndo, spec, T, stop_early=False, exact=True)  # the reported table: python-control
     failing = [c for c in checks if c.shortfall(spec, T)[1] > 0]
     if failing:
-        raise SoftsegError(f"the chosen gains (K = {K:g}, lambda = {lam:g}, k_w = {kw:g}) meet the spec on the "
-                           f"search grid but not in python-control's margins at corner {failing[0].plant}, "
-                           f"{failing[0].theta0_deg:g} deg ({_describe(failing[0])}); relax the spec slightly")
+        raise DesignInfeasibleError(
+            f"the chosen gains (K = {K:g}, lambda = {lam:g}, k_w = {kw:g}) meet the spec on the search grid but not "
+            f"in python-control's margins at corner {failing[0].plant}, {failing[0].theta0_deg:g} deg "
+            f"({_describe(failing[0])}); relax the spec slightly")
     gains = dataclasses.replace(base, smcndo=dataclasses.replace(ndo, observer_input=base.smcndo.observer_input),
                                 smcwndos=ndo, smc=dataclasses.replace(base.smc, lambda_s=lam))
     if progress:
@@ -423,16 +436,22 @@ def _verify(gains: Gains, nominal: Parameters, bounds: Bounds, sim, progress=Non
         sc = dataclasses.replace(obj, plant=PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha))
         # every corner for SMCWNDOS (the designed controller); the competitors at the nominal plant
         runs = TABLE_RUNS if name == "nominal" else [r for r in TABLE_RUNS if r[0] == "smcwndos"]
+        mine = []
         for label, controller, observer in runs:
-            try:
-                m = sim.run(controller, sc, gains, nominal=nominal, observer_input=observer).metrics
-                rows.append({"plant": name, "controller": label, "status": "ok", "np": m["np"],
+            res = sim.run(controller, sc, gains, nominal=nominal, observer_input=observer)
+            if res.status == "ok":
+                m = res.metrics
+                mine.append({"plant": name, "controller": label, "status": "ok", "np": m["np"],
                              "mpo_deg": m["mpo_deg"], "rmse_deg": m["rmse_deg"],
                              "contact_detected_s": m["contact_detected_s"], "contact_onset_s": m["contact_onset_s"]})
-            except SoftsegError as exc:
-                rows.append({"plant": name, "controller": label, "status": "diverged", "error": str(exc)})
-        if progress:
-            progress(f"verified {name}")
+            else:
+                mine.append({"plant": name, "controller": label, "status": "diverged",
+                             "error": res.diverged_reason})
+        rows += mine
+        if progress:  # "verified" only for a corner whose every run passed
+            failed = [r for r in mine if r["status"] != "ok"]
+            progress(f"verified {name}" if not failed else "verification FAILED at " + "; ".join(
+                f"{name}: {r['controller']} {r['status']} ({r['error']})" for r in failed))
     return rows
 
 
@@ -454,6 +473,11 @@ def write_controller(path: str | os.PathLike, result: DesignResult,
                    "content_sha256": hashlib.sha256(body.encode()).hexdigest()})
     body += "\n[design]  # provenance: not read as gains\n" + "".join(f"{k} = {toml_value(v)}\n"
                                                                        for k, v in design.items())
+    if result.failures:  # written only with --allow-partial: the record of what did not pass
+        failed = [f"{r['controller']} at {r['plant']}: {r['status']} ({r.get('error')})" for r in result.failures]
+        body += ("\n[verification]  # FAILED: these gains did not pass the co-simulated verification\n"
+                 f"status = \"failed\"\nn_runs = {len(result.verification)}\nn_failed = {len(failed)}\n"
+                 f"failures = {toml_value(failed)}\n")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
     with os.fdopen(fd, "w") as fh:

@@ -179,8 +179,9 @@ def load_gains(path: str | Path | None = None) -> Gains:
         return Gains()
     path = Path(path)
     data = read_toml(path, "controller file")
-    if isinstance(data.get("design"), dict):
-        data.pop("design")  # provenance written by softseg design, not gains
+    for table in ("design", "verification"):  # provenance written by softseg design, not gains
+        if isinstance(data.get(table), dict):
+            data.pop(table)
     gains = _build(Gains, data, str(path), "")
     _check_relations(gains, str(path))
     return gains
