@@ -189,7 +189,8 @@ def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float,
         if ob is not None:
             a0.axhline(ob.angle_deg, color="0.4", lw=0.6, ls=":", label="plate")
             a0.axvline(ob.remove_at_s, color="0.4", lw=0.6, ls=":")
-        a0.set_title(LABELS[label], color=colour, fontsize=11, fontweight="bold")
+        a0.set_title(LABELS[label] + ("  DIVERGED" if res.status != "ok" else ""), color=colour, fontsize=11,
+                     fontweight="bold")
         for k, ls in zip((1, 2, 3), ("-", "--", ":")):
             a1.plot(t, tr[f"p_{k}_psi"], color=colour, lw=0.9, ls=ls, label=f"p{k}")
         a1.axhline(p_max_psi, color="k", lw=0.8, label="limit")
@@ -229,7 +230,8 @@ TABLE2_HEAD = ["controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "d
 
 def table2_cells(rows: list[dict]) -> list[list[str]]:
     """The strings of the Table 2 page (also the CSV's formatting)."""
-    return [[LABELS[r["controller"]], r["scenario"], _fmt(r["np"]), _fmt(r["mpo_deg"]), _fmt(r["rmse_deg"]),
+    return [[LABELS[r["controller"]] + (" DIVERGED" if r.get("status") == "diverged" else ""), r["scenario"],
+             _fmt(r["np"]), _fmt(r["mpo_deg"]), _fmt(r["rmse_deg"]),
              _fmt(r["detection_delay_s"]), _fmt(r["max_pressure_psi"], ".2f"), _fmt(r["chatter_deg"])]
             for r in rows]
 
@@ -341,6 +343,10 @@ def robustness_page(samples: list[dict], corners: list[dict], n: int, seed: int)
     ax.axis("off")
     diverged = [s for s in samples if s["status"] != "ok"]
     lines = [f"{len(ok)} of {len(samples)} runs ok, {len(diverged)} diverged."]
+    for d in diverged[:3]:  # the rule's reason, shortened to fit the page
+        why = str(d.get("error") or "")
+        lines.append(f"DIVERGED #{d['index']}: k = {d['k']:.4g}, d = {d['d']:.4g}, alpha = {d['alpha']:.4g}: "
+                     f"{why[:70] + ('...' if len(why) > 70 else '')}")
     for key, unit in (("np", ""), ("mpo_deg", " deg")):
         have = [s for s in ok if s[key] is not None]
         if have:

@@ -284,7 +284,8 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
                                "max_pressure_psi": m["max_pressure_psi"],
                                "saturation_fraction": m["saturation_fraction"],
                                "chatter_deg": m["chatter"]["amplitude_deg"],
-                               "chatter_hz": m["chatter"]["frequency_hz"], "recovered_s": m["recovered_s"]})
+                               "chatter_hz": m["chatter"]["frequency_hz"], "recovered_s": m["recovered_s"],
+                               "status": res.status, "diverged_reason": res.diverged_reason})
         say(f"[4/7] co-simulated {len(table2)} runs (4 controllers x 2 scenarios) in {time.perf_counter() - t0:.1f} s")
 
         # ---- robustness: the sweep library, in this process on the Table 2 master (no cluster start-up for
