@@ -14,7 +14,6 @@ import pytest
 
 from softseg.design.cosim import TRACE_COLUMNS, run_cosim
 from softseg.design.scenario import PlantOverride, Sensor, load_scenario
-from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds
 
@@ -191,12 +190,75 @@ def test_cli_all_prints_the_table(tmp_path, fmu2):
 
 
 def test_a_diverging_run_says_why_and_prints_nothing(sim, capfd):
-    """The FMU's own message ends up in the error, not on stdout (sweep workers share it)."""
+    """An FMU refusal is a result with status diverged (the FMU's own message as the reason, not on stdout:
+    sweep workers share it) and the trace up to the refused step."""
     sc = dataclasses.replace(load_scenario("object"), plant=PlantOverride(k=0.1191, d=0.2944, alpha=0.03516))
-    with pytest.raises(SoftsegError) as e:
-        sim.run("smcwndos", sc)
-    assert "the FMU refused the step at t = " in str(e.value) and "became" in str(e.value)
-    assert "[ERROR]" in str(e.value) and "\n" not in str(e.value)
+    res = sim.run("smcwndos", sc)
+    why = res.diverged_reason
+    assert res.status == "diverged" and res.metrics["status"] == "diverged"
+    assert "the FMU refused the step at t = " in why and "became" in why
+    assert "[ERROR]" in why and "\n" not in why
+    t_refused = float(why.split("t = ")[1].split(" s")[0])
+    assert res.trace["t_s"][-1] == pytest.approx(t_refused, abs=1.0 / sc.controller_rate_hz)
+    assert res.trace["t_s"][-1] < sc.duration_s - 1.0     # cut at the refusal, not run to the end
     out, err = capfd.readouterr()
     assert "became" not in out + err
     assert sim.run("smcwndos", load_scenario("free")).metrics["rmse_deg"] < 0.1   # the instance still works
+
+
+# a soft plant: k = 0.05 N.m/rad (a tenth of the nominal) with the light damper and strong actuator of the
+# draft's box, in a scenario's [plant] table: SMCNDO runs away after the plate (no FMU error), SMCWNDOS
+# makes the FMU refuse a step
+SOFT = """name = "soft"
+[obstacle]
+angle_deg = 10.0
+remove_at_s = 22.0
+[plant]
+k = 0.05
+d = 0.2016
+alpha = 0.0398
+"""
+
+
+def test_a_soft_plant_is_a_diverged_verdict_exit_1(tmp_path, fmu2, capsys):
+    from softseg.cli import main
+
+    scenario = tmp_path / "soft.toml"
+    scenario.write_text(SOFT)
+    out = tmp_path / "soft-smcndo"
+    assert main(["cosim", "--controller", "smcndo", "--scenario", str(scenario), "--fmu", str(fmu2),
+                 "--out", str(out)]) == 1
+    stdout = capsys.readouterr().out
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "diverged" and m["diverged_reason"].startswith("tracking error")
+    assert f"DIVERGED: smcndo on soft: {m['diverged_reason']}" in stdout
+    # the reference: the trace itself, read back from the CSV: the first sample beyond 15 + 45 deg of error
+    with open(out / "trace.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    err = np.array([abs(float(r["theta_deg"]) - float(r["theta_ref_deg"])) for r in rows])
+    first = int(np.argmax(err > 60.0))
+    assert err.max() > 60.0 and f"t = {float(rows[first]['t_s']):.4g} s" in m["diverged_reason"]
+
+    out = tmp_path / "soft-smcwndos"
+    assert main(["cosim", "--controller", "smcwndos", "--scenario", str(scenario), "--fmu", str(fmu2),
+                 "--out", str(out)]) == 1
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "diverged" and "the FMU refused the step" in m["diverged_reason"]
+    assert "DIVERGED" in capsys.readouterr().out
+
+    out = tmp_path / "nominal"
+    assert main(["cosim", "--controller", "smcwndos", "--scenario", "object", "--fmu", str(fmu2),
+                 "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["diverged_reason"] is None
+    assert "DIVERGED:" not in capsys.readouterr().out
+
+
+def test_bad_input_stays_exit_2(tmp_path, fmu2, capsys):
+    from softseg.cli import main
+
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(SOFT.replace("k = 0.05", "k = -1.0"))
+    assert main(["cosim", "--controller", "smcndo", "--scenario", str(scenario), "--fmu", str(fmu2),
+                 "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()

@@ -233,3 +233,56 @@ def test_bad_traces():
         compute_metrics(good, OBJECT, 0.0)
     with pytest.raises(SoftsegError, match="increasing"):
         compute_metrics({k: v[::-1] for k, v in good.items()}, OBJECT, P_MAX)
+
+
+# --------------------------------------------------------------------------- the divergence rule
+def _hand_trace(theta_deg, ref_deg, dt=0.01):
+    """t, theta and ref as given, pressures at 1 psi: only what divergence() reads."""
+    theta = np.asarray(theta_deg, dtype=float)
+    n = len(theta)
+    return {"t_s": np.arange(n) * dt, "theta_deg": theta, "theta_ref_deg": np.broadcast_to(ref_deg, n).astype(float),
+            "mode": np.array(["normal"] * n), "p_1_psi": np.ones(n), "p_2_psi": np.ones(n), "p_3_psi": np.ones(n)}
+
+
+@pytest.mark.parametrize("peak", [15.0, 0.0, 30.0])
+def test_divergence_tracking_error_bound_at_plus_minus_epsilon(peak):
+    from softseg.design.metrics import divergence
+
+    # the bound is max|theta_ref| + 45 deg: 60 deg for the draft's 15 deg references
+    bound, eps = peak + 45.0, 1e-6
+    ref = np.full(200, peak)
+    below = ref.copy()
+    below[120] = peak - (bound - eps)                # passing the path by just under the bound, either side
+    below[130] = peak + (bound - eps) if peak + bound - eps <= 90.0 else peak
+    assert divergence(_hand_trace(below, ref)) is None
+    above = ref.copy()
+    above[150] = peak - (bound + eps)
+    why = divergence(_hand_trace(above, ref))
+    assert why is not None and "tracking error" in why and "t = 1.5 s" in why
+
+
+def test_divergence_theta_bound_at_plus_minus_epsilon():
+    from softseg.design.metrics import divergence
+
+    # a reference at 50 deg puts the error bound at 95 deg, so |theta| = 90 deg binds first
+    ref = np.full(100, 50.0)
+    th = ref.copy()
+    th[40] = 90.0 - 1e-9
+    th[41] = -(90.0 - 1e-9) + 100.0          # 10 deg: an error of 40 deg, inside its bound
+    assert divergence(_hand_trace(th, ref)) is None
+    th[60] = 90.0 + 1e-9
+    why = divergence(_hand_trace(th, ref))
+    assert why is not None and why.startswith("|theta| = 90 deg > 90 deg at t = 0.6 s")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_divergence_non_finite_values_and_the_earliest_reason(bad):
+    from softseg.design.metrics import divergence
+
+    ref = np.full(100, 15.0)
+    tr = _hand_trace(ref.copy(), ref)
+    tr["p_2_psi"][70] = bad
+    why = divergence(tr)
+    assert why is not None and why.startswith("p_2_psi is not finite at t = 0.7 s")
+    tr["theta_deg"][30] = 15.0 + 60.0 + 1e-6   # an earlier violation wins
+    assert "tracking error" in divergence(tr) and "t = 0.3 s" in divergence(tr)

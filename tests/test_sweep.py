@@ -72,11 +72,9 @@ def reference(sim, short):
     out = {}
     for sid, (k, d, alpha) in plants.items():
         run_sc = PlantOverride(k=k, d=d, alpha=alpha)
-        try:
-            m = sim.run(CONTROLLER, _with_plant(sc, run_sc)).metrics
-            out[sid] = (k, d, alpha, "ok", m)
-        except SoftsegError as exc:
-            out[sid] = (k, d, alpha, "diverged", str(exc))
+        res = sim.run(CONTROLLER, _with_plant(sc, run_sc))
+        out[sid] = (k, d, alpha, "ok", res.metrics) if res.status == "ok" else (k, d, alpha, "diverged",
+                                                                                 res.diverged_reason)
     return out
 
 

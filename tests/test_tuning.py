@@ -79,7 +79,9 @@ def test_an_infeasible_spec_names_the_binding_corner_and_writes_nothing(fmu2, tm
     out = tmp_path / "controller.toml"
     r = subprocess.run([sys.executable, "-m", "softseg.cli", "design", "--spec", str(spec), "--out", str(out),
                         "--fmu", str(fmu2), "--no-verify"], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 2 and "no gains meet the spec" in r.stderr and not out.exists()
+    # a spec the box cannot meet is a failed check (exit 1), not bad input (exit 2); nothing is written
+    assert r.returncode == 1 and "no gains meet the spec" in r.stderr and not out.exists()
+    assert "verified" not in r.stdout and "wrote" not in r.stdout
 
 
 def test_bad_spec_file_is_a_one_line_error(tmp_path):

@@ -41,7 +41,7 @@ import numpy as np
 from softseg.design.scenario import Scenario
 from softseg.errors import SoftsegError
 
-__all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_ERROR_DEG", "DIVERGED_ERROR_MARGIN_DEG",
+__all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_OVERSHOOT_DEG",
            "TABLE_FOOTNOTE", "compute_metrics", "divergence", "metrics_table",
            "measure_chatter"]
 
@@ -53,12 +53,11 @@ TRACE_KEYS = ("t_s", "theta_ref_deg", "theta_deg", "mode", "p_1_psi", "p_2_psi",
 
 #: |theta| beyond this [deg] is a diverged run: a quarter turn, six times the draft's 15 deg references.
 DIVERGED_THETA_DEG = 90.0
-#: |theta - theta_ref| beyond this [deg] is a diverged run (for references that peak at or below 15 deg).
-DIVERGED_ERROR_DEG = 20.0
-#: The error bound is the larger of DIVERGED_ERROR_DEG and the reference's largest |angle| plus this [deg]:
-#: a segment that never moves is at most max|theta_ref| behind, so only a run that went the wrong way or
-#: overshot by this much more than the whole reference exceeds it (docs/design.md).
-DIVERGED_ERROR_MARGIN_DEG = 5.0
+#: |theta - theta_ref| beyond max|theta_ref| + this [deg] is a diverged run: 60 deg for the draft's
+#: references (peak 15 deg).  Not smaller: SMCNDO's wind-up after the plate -- the draft's own Table 2
+#: result, a bounded run -- passes the path by 30.5 deg on the nominal plant and up to 48 deg at the
+#: feasible corners of the box; the runs that ran away reached 72 deg, 117 deg or NaN (docs/design.md).
+DIVERGED_OVERSHOOT_DEG = 45.0
 _REF_TOLERANCE_DEG = 1e-3  # theta_ref_deg must be the scenario's reference to this
 _CHATTER_MIN_DEG = 0.01  # below this amplitude there is no chatter frequency
 _CHATTER_MIN_HZ = 0.5  # slowest frequency counted as chatter
@@ -114,8 +113,8 @@ def divergence(trace: Mapping[str, Any]) -> str | None:
 
     * a numeric column of the trace is NaN or infinite;
     * ``|theta_deg| > DIVERGED_THETA_DEG`` (90 deg);
-    * ``|theta_deg - theta_ref_deg|`` exceeds max(``DIVERGED_ERROR_DEG``, max|theta_ref_deg| +
-      ``DIVERGED_ERROR_MARGIN_DEG``), i.e. 20 deg for the draft's references (peak 15 deg).
+    * ``|theta_deg - theta_ref_deg|`` exceeds max|theta_ref_deg| + ``DIVERGED_OVERSHOOT_DEG``, i.e.
+      60 deg for the draft's references (peak 15 deg): the arm is 45 deg beyond the whole path.
 
     Parameters
     ----------
@@ -151,8 +150,7 @@ def divergence(trace: Mapping[str, Any]) -> str | None:
             i = int(np.argmax(big))
             found.append((when, f"|theta| = {abs(theta[i]):.4g} deg > {DIVERGED_THETA_DEG:g} deg at t = {when:.4g} s"))
         finite_ref = ref[np.isfinite(ref)]
-        bound = max(DIVERGED_ERROR_DEG, (float(np.max(np.abs(finite_ref))) if finite_ref.size else 0.0)
-                    + DIVERGED_ERROR_MARGIN_DEG)
+        bound = (float(np.max(np.abs(finite_ref))) if finite_ref.size else 0.0) + DIVERGED_OVERSHOOT_DEG
         off = np.abs(theta - ref) > bound
         when = _first_time(t, off)
         if when is not None:
@@ -347,7 +345,7 @@ def _cell(x, fmt: str) -> str:
 
 #: The footnote under :func:`metrics_table`: what "-" and DIVERGED mean.
 TABLE_FOOTNOTE = ('"-": no value (NP: no plate or no touch; detect delay: no contact or no compliant mode; '
-                  'MPO: no sample after the plate/peak). DIVERGED: the run left the bounds of docs/design.md; '
+                  'MPO: no sample after the plate/peak). DIVERGED means the run left the bounds of docs/design.md; '
                   'its numbers are of the trace up to there and mean nothing as performance.')
 
 
