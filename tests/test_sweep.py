@@ -444,3 +444,26 @@ def test_repair_refuses_what_is_not_a_sweep_file(tmp_path):
     with pytest.raises(SoftsegError, match="not a sweep file softseg can repair"):
         repair_sweep(f)
     assert f.read_bytes() == b'{"hello": 1}\n{"id": "random:0"}\n' and not (tmp_path / "x.jsonl.rejected").exists()
+
+
+def test_a_sample_breaking_the_divergence_rule_is_diverged_and_counted(tmp_path, sim):
+    """SMCNDO on the object scenario at the corners of the draft's box: at soft-light-strong the arm runs
+    away after the plate (no FMU error); the sweep must not count that as "ok"."""
+    out = tmp_path / "smcndo.jsonl"
+    r = run_sweep("smcndo", "object", out, samples=0, corners=True, workers=0, sim=sim, progress=False)
+    recs = {rec["id"]: rec for rec in read_sweep(out).records}
+    bad = recs["corner:soft-light-strong"]
+    assert bad["status"] == "diverged" and bad["error"].startswith("tracking error") and bad["metrics"] is None
+    # the reference: the raw traces of the same plants, with the rule's bound (15 deg peak + 45 deg) by hand
+    sc = load_scenario("object")
+    runaway = set()
+    for name, q in uncertainty_corners(Parameters(), Bounds()).items():
+        if f"corner:{name}" not in recs:
+            continue
+        tr = sim.run("smcndo", _with_plant(sc, PlantOverride(k=q.k, d=q.d, alpha=q.alpha))).trace
+        if not np.all(np.isfinite(tr["theta_deg"])) or np.max(np.abs(tr["theta_deg"] - tr["theta_ref_deg"])) > 60.0:
+            runaway.add(f"corner:{name}")
+    assert runaway == {rid for rid, rec in recs.items() if rec["status"] == "diverged"}
+    s = summarize(out)
+    assert s.counts["diverged"] == len(runaway) == r.counts["diverged"] and s.counts["ok"] == len(recs) - len(runaway)
+    assert {f["id"] for f in s.failures} == runaway and "diverged: tracking error" in s.format()
