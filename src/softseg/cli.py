@@ -385,6 +385,9 @@ def _rig_virtual(args) -> int:
     kind = "lockstep virtual rig" if args.lockstep else "virtual rig"
     print(f"{kind} on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
           f"rmse {m.get('rmse_deg', float('nan')):.3f} deg")
+    if m.get("status", "ok") != "ok":
+        print(f"DIVERGED: {res['scenario']}: {m['diverged_reason']}")
+        return 1
     return 0
 
 

@@ -74,12 +74,12 @@ class CosimResult:
     @property
     def status(self) -> str:
         """``"ok"`` or ``"diverged"`` (:func:`softseg.design.metrics.divergence`, or the FMU refused a step)."""
-        return self.metrics["status"]
+        return self.metrics.get("status", "ok")
 
     @property
     def diverged_reason(self) -> str | None:
         """One line: why the run diverged; None when it did not."""
-        return self.metrics["diverged_reason"]
+        return self.metrics.get("diverged_reason")
 
     def write(self, out_dir: str | Path) -> tuple[Path, Path]:
         """Write ``trace.csv`` and ``metrics.json`` into ``out_dir``; return both paths."""

@@ -137,7 +137,10 @@ def divergence(trace: Mapping[str, Any]) -> str | None:
     for key, col in trace.items():
         if key == "mode":
             continue
-        x = np.asarray(col, dtype=float)
+        try:
+            x = np.asarray(col, dtype=float)
+        except (TypeError, ValueError):  # a text column: nothing to be non-finite
+            continue
         when = _first_time(t, ~np.isfinite(x)) if x.shape == t.shape else None
         if when is not None:
             found.append((when, f"{key} is not finite at t = {when:.4g} s"))

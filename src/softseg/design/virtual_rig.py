@@ -48,7 +48,7 @@ import numpy as np
 
 from softseg.design.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant_parameters
 from softseg.design.i2c_emulator import RigDevices
-from softseg.design.metrics import compute_metrics
+from softseg.design.metrics import compute_metrics, divergence
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
@@ -445,7 +445,10 @@ def rig_result(sc: Scenario, controller: str, duration_s: float, plant_rows, out
     """``trace.csv`` and ``metrics.json`` of a virtual-rig run (real time or lockstep) and its result dict."""
     trace = build_trace(plant_rows, out / "high.csv")
     trace["theta_ref_deg"] = np.asarray(sc.reference.at(trace["t_s"])[0], dtype=float)
+    reason = divergence(trace)  # the co-simulation's rule (docs/design.md); non-finite traces fail below
     metrics = compute_metrics(trace, sc, plant.p_max_psi)
+    metrics["status"] = "ok" if reason is None else "diverged"
+    metrics["diverged_reason"] = reason
     provenance = {"controller": controller, "scenario": scenario_to_dict(sc), "duration_s": duration_s,
                   "fmu": str(sim.fmu_path), **provenance_extra, "low_level_stats": low_stats,
                   "high_level_stats": high_stats,
