@@ -262,3 +262,24 @@ def test_bad_input_stays_exit_2(tmp_path, fmu2, capsys):
     assert main(["cosim", "--controller", "smcndo", "--scenario", str(scenario), "--fmu", str(fmu2),
                  "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_cosim_all_exits_1_and_names_the_diverged_runs(tmp_path, fmu2, capsys, monkeypatch):
+    """cosim --all on the real runs, with one scenario swapped for the soft plant: its diverged rows are
+    named and the exit status is 1 (the table still prints every row)."""
+    import softseg.design.cosim as cosim
+    from softseg.cli import main
+
+    scenario = tmp_path / "soft.toml"
+    scenario.write_text(SOFT)
+    real = cosim.run_table
+    monkeypatch.setattr(cosim, "run_table", lambda *a, **k: real(*a, **{**k, "scenarios": ("free", scenario)}))
+    assert main(["cosim", "--all", "--fmu", str(fmu2), "--out", str(tmp_path / "all")]) == 1
+    out = capsys.readouterr().out
+    rows = json.loads((tmp_path / "all" / "table2.json").read_text())
+    diverged = [r for r in rows if r["metrics"]["status"] == "diverged"]
+    assert {r["scenario"] for r in diverged} == {"soft"} and len(diverged) >= 2      # smcndo and smcwndos
+    for r in diverged:
+        assert f"DIVERGED: {r['controller']} on soft: {r['metrics']['diverged_reason']}" in out
+    assert sum(line.split()[-1] == "DIVERGED" for line in out.splitlines() if line.split()) == len(diverged)
+    assert "sat [-]" in out and '"-": no value' in out
