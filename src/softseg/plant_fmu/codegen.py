@@ -300,7 +300,31 @@ def _python_module(e, numpy: bool) -> str:
     lines += _py_helpers(numpy)
     for name, args, outs, doc in _functions(e):
         lines += _python_function(pr, e, name, args, outs, doc, hoist=not numpy)
+    if not numpy:
+        lines += _dependencies_lines(e)
     return "\n".join(lines).rstrip() + "\n"
+
+
+def dependencies(e) -> dict[str, tuple[str, ...]]:
+    """Which states and inputs each calculated output and each derivative reads directly.
+
+    The structural dependency of the expression the generated C evaluates (its free symbols);
+    a state output depends on itself only.  Parameters are not "knowns" in the FMI sense.
+    """
+    knowns = [v.name for v in variables.VARIABLES if v.is_state or v.causality == "input"]
+    deps = {}
+    for _fn, _doc, names, exprs in _c_functions(e):
+        for name, expr in zip(names, exprs):
+            used = {s.name for s in expr.free_symbols}
+            deps[name] = tuple(k for k in knowns if k in used)
+    return deps
+
+
+def _dependencies_lines(e) -> list[str]:
+    lines = ["", "", "#: Direct dependencies (states and inputs) of each calculated output and derivative:",
+             "#: what the model description's ModelStructure declares.", "DEPENDENCIES = {"]
+    lines += [f"    {name!r}: {deps!r}," for name, deps in dependencies(e).items()]
+    return lines + ["}"]
 
 
 def _python_function(pr, e, name, args, outs, doc, hoist):
@@ -409,6 +433,8 @@ def _model_config_c() -> str:
     lines += [f"    {settable(v)},  /* {v.name} */" for v in V] + ["};", ""]
     lines.append("const unsigned int model_state_vr[N_STATES] = {" + ", ".join(map(str, states)) + "};")
     lines.append("const unsigned int model_derivative_vr[N_STATES] = {" + ", ".join(map(str, derivs)) + "};")
+    nominals = [repr(float(V[vr].nominal if V[vr].nominal is not None else 1.0)) for vr in states]
+    lines.append("const double model_state_nominal[N_STATES] = {" + ", ".join(nominals) + "};")
     lines += ["", *_model_check_c()]
     return "\n".join(lines) + "\n"
 
@@ -490,14 +516,19 @@ def _split_cse_uncached(e):
     return reps, constant, cached, out
 
 
-def _needed(exprs, reps_by_sym):
-    """Subexpression symbols an expression list depends on, transitively."""
+def _needed(exprs, reps_by_sym, cached=frozenset()):
+    """Subexpression symbols an expression list depends on, transitively.
+
+    A ``cached`` symbol is read from the cache, so what it is made of is not needed (declaring it
+    would be an unused variable, which ``-Wall -Werror`` refuses).
+    """
     seen, todo = set(), [s for x in exprs for s in x.free_symbols]
     while todo:
         s = todo.pop()
         if s in reps_by_sym and s not in seen:
             seen.add(s)
-            todo.extend(reps_by_sym[s].free_symbols)
+            if s not in cached:
+                todo.extend(reps_by_sym[s].free_symbols)
     return seen
 
 
@@ -525,7 +556,7 @@ def _segment_equations_c(e) -> str:
         code.append(f"    v[N_VARIABLES + {slot[sym]}] = {sym};")
     code += ["}", ""]
     for name, doc, targets, outs in specs:
-        need = _needed(outs, reps_by_sym)
+        need = _needed(outs, reps_by_sym, cached=frozenset(cached))
         used = [sym for sym, _ in reps if sym in need]
         code += [f"/* {doc} */", f"void segment_{name}(double *v) {{"]
         code += reads([reps_by_sym[s] for s in used if not constant[s]] + list(outs))

@@ -15,6 +15,7 @@ import xml.etree.ElementTree as ET
 
 from softseg import __version__
 from softseg.plant_fmu import variables
+from softseg.plant_fmu.generated.segment_math import DEPENDENCIES
 
 __all__ = ["MODEL_IDENTIFIER", "model_description", "build_description"]
 
@@ -47,6 +48,11 @@ _UNITS = {
 }
 
 
+#: unit -> the display unit importers show it in (docs/fmu.md: angles in degrees)
+_DISPLAY_UNITS = {"rad": "deg", "rad/s": "deg/s", "rad/s2": "deg/s2"}
+_DEG_PER_RAD = 57.29577951308232
+
+
 def _fmt(x: float) -> str:
     return repr(float(x))
 
@@ -64,6 +70,34 @@ def _unit_definitions(parent: ET.Element) -> None:
         if factor != 1.0:
             attrs["factor"] = _fmt(factor)
         ET.SubElement(unit, "BaseUnit", attrs)
+        if name in _DISPLAY_UNITS:
+            ET.SubElement(unit, "DisplayUnit", name=_DISPLAY_UNITS[name], factor=_fmt(_DEG_PER_RAD))
+
+
+def _value_attrs(v: variables.Variable) -> dict[str, str]:
+    """unit, displayUnit, min, max, nominal (the same attribute names in FMI 2 and 3)."""
+    a = {}
+    if v.unit != "1":
+        a["unit"] = v.unit
+    if v.unit in _DISPLAY_UNITS:
+        a["displayUnit"] = _DISPLAY_UNITS[v.unit]
+    if v.declared_min is not None:
+        a["min"] = _fmt(v.declared_min)
+    if v.maximum is not None:
+        a["max"] = _fmt(v.maximum)
+    if v.nominal is not None:
+        a["nominal"] = _fmt(v.nominal)
+    return a
+
+
+def _fmi2_variables(V):
+    """The variables an FMI 2 description lists: all but ``time``.
+
+    FMI 2.0 (2.2.7) lets the independent variable be left out (it is then ``time`` in s), and FMI
+    Library rejects the one it has: it demands a start value that the standard forbids for it.  The
+    value references stay those of variables.py (the binary still answers vr 0 with the time).
+    """
+    return [(vr, v) for vr, v in enumerate(V) if v.causality != "independent"]
 
 
 def _common_attrs(v: variables.Variable) -> dict[str, str]:
@@ -78,7 +112,7 @@ def _common_attrs(v: variables.Variable) -> dict[str, str]:
 def _interfaces(root, fmi_version: int, source_files):
     if fmi_version == 2:
         common = {"modelIdentifier": MODEL_IDENTIFIER, "canNotUseMemoryManagementFunctions": "true",
-                  "canGetAndSetFMUstate": "false", "canSerializeFMUstate": "false",
+                  "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true",
                   "providesDirectionalDerivative": "false"}
         me = ET.SubElement(root, "ModelExchange", common)
         cs = ET.SubElement(root, "CoSimulation", {**common, "canHandleVariableCommunicationStepSize": "true"})
@@ -87,11 +121,47 @@ def _interfaces(root, fmi_version: int, source_files):
             for f in source_files:
                 ET.SubElement(files, "File", name=f)
     else:
-        common = {"modelIdentifier": MODEL_IDENTIFIER, "canGetAndSetFMUState": "false",
-                  "canSerializeFMUState": "false", "providesDirectionalDerivatives": "false"}
+        common = {"modelIdentifier": MODEL_IDENTIFIER, "canGetAndSetFMUState": "true",
+                  "canSerializeFMUState": "true", "providesDirectionalDerivatives": "false"}
         ET.SubElement(root, "ModelExchange", common)
         ET.SubElement(root, "CoSimulation", {**common, "canHandleVariableCommunicationStepSize": "true",
                                              "hasEventMode": "false"})
+
+
+def _dependencies(v: variables.Variable, ref) -> str | None:
+    """The knowns ``v`` depends on directly, as references; None = not declared (depends on all)."""
+    if v.is_state:
+        return ref[v.name]           # a state output is the state itself
+    if v.name in DEPENDENCIES:
+        return " ".join(ref[n] for n in DEPENDENCIES[v.name])
+    return None
+
+
+def _model_structure(root, fmi_version: int, listed, ref) -> None:
+    ms = ET.SubElement(root, "ModelStructure")
+    outputs = [v for v in listed if v.causality == "output"]
+    derivatives = [v for v in listed if v.derivative_of]
+    initial = [v for v in listed if (v.causality == "output" and v.initial == "calculated") or v.derivative_of]
+    if fmi_version == 2:
+        groups = (("Outputs", outputs, True), ("Derivatives", derivatives, True), ("InitialUnknowns", initial, False))
+        for tag, items, with_deps in groups:
+            el = ET.SubElement(ms, tag)
+            for v in items:
+                _unknown(el, "Unknown", {"index": ref[v.name]}, _dependencies(v, ref) if with_deps else None)
+    else:
+        groups = (("Output", outputs, True), ("ContinuousStateDerivative", derivatives, True),
+                  ("InitialUnknown", initial, False))
+        for tag, items, with_deps in groups:
+            for v in items:
+                _unknown(ms, tag, {"valueReference": ref[v.name]}, _dependencies(v, ref) if with_deps else None)
+
+
+def _unknown(parent, tag, attrs, deps) -> None:
+    if deps is not None:
+        attrs["dependencies"] = deps
+        # FMI 2 and 3 both default the kinds to "dependent"; the model has no constant or discrete knowns,
+        # so the dependencies are direct and (for outputs) nonlinear in general: leave the default.
+    ET.SubElement(parent, tag, attrs)
 
 
 def model_description(fmi_version: int, token: str, source_files) -> str:
@@ -124,43 +194,23 @@ def model_description(fmi_version: int, token: str, source_files) -> str:
     ET.SubElement(root, "DefaultExperiment", startTime="0.0", stopTime="10.0", stepSize="0.001")
 
     mv = ET.SubElement(root, "ModelVariables")
-    index = {v.name: i for i, v in enumerate(V)}  # VR == position; FMI 2 index == VR + 1
-    for vr, v in enumerate(V):
+    listed = _fmi2_variables(V) if fmi_version == 2 else list(enumerate(V))
+    # FMI 2 refers to a variable by its 1-based position in ModelVariables, FMI 3 by value reference
+    ref = ({v.name: str(pos + 1) for pos, (_vr, v) in enumerate(listed)} if fmi_version == 2
+           else {v.name: str(vr) for vr, v in listed})
+    for vr, v in listed:
         attrs = _common_attrs(v)
+        attrs["valueReference"] = str(vr)
+        values = _value_attrs(v)
+        if v.start is not None:
+            values["start"] = _fmt(v.start)
+        if v.derivative_of:
+            values["derivative"] = ref[v.derivative_of]
         if fmi_version == 2:
-            attrs["valueReference"] = str(vr)
-            sv = ET.SubElement(mv, "ScalarVariable", attrs)
-            real = {"unit": v.unit} if v.unit != "1" else {}
-            if v.start is not None:
-                real["start"] = _fmt(v.start)
-            if v.derivative_of:
-                real["derivative"] = str(index[v.derivative_of] + 1)
-            ET.SubElement(sv, "Real", real)
+            ET.SubElement(ET.SubElement(mv, "ScalarVariable", attrs), "Real", values)
         else:
-            attrs["valueReference"] = str(vr)
-            if v.unit != "1":
-                attrs["unit"] = v.unit
-            if v.start is not None:
-                attrs["start"] = _fmt(v.start)
-            if v.derivative_of:
-                attrs["derivative"] = str(index[v.derivative_of])
-            ET.SubElement(mv, "Float64", attrs)
-
-    ms = ET.SubElement(root, "ModelStructure")
-    outputs = [i for i, v in enumerate(V) if v.causality == "output"]
-    derivatives = [i for i, v in enumerate(V) if v.derivative_of]
-    initial = [i for i, v in enumerate(V)
-               if (v.causality == "output" and v.initial == "calculated") or v.derivative_of]
-    if fmi_version == 2:
-        for tag, items in (("Outputs", outputs), ("Derivatives", derivatives), ("InitialUnknowns", initial)):
-            el = ET.SubElement(ms, tag)
-            for i in items:
-                ET.SubElement(el, "Unknown", index=str(i + 1))
-    else:
-        for tag, items in (("Output", outputs), ("ContinuousStateDerivative", derivatives),
-                           ("InitialUnknown", initial)):
-            for i in items:
-                ET.SubElement(ms, tag, valueReference=str(i))
+            ET.SubElement(mv, "Float64", {**attrs, **values})
+    _model_structure(root, fmi_version, [v for _vr, v in listed], ref)
 
     ET.indent(root, space="  ")
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"

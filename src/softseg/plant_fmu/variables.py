@@ -51,10 +51,18 @@ class Variable:
     provenance: str = ""
     derivative_of: str = ""
     lower: str = ""  # "", ">0" or ">=0": checked by the FMU and by Parameters
+    nominal: float | None = None  # magnitude for the importer's error control (states)
+    maximum: float | None = None  # declared max in the model description (min comes from lower)
+    minimum: float | None = None  # declared min where there is no checked lower bound
 
     @property
     def is_state(self) -> bool:
         return self.causality == "output" and self.initial == "exact"
+
+    @property
+    def declared_min(self) -> float | None:
+        """The model description's ``min``: 0 for a checked lower bound (FMI min is inclusive)."""
+        return 0.0 if self.lower else self.minimum
 
 
 def _p(name, unit, start, description, provenance, lower=""):
@@ -62,17 +70,19 @@ def _p(name, unit, start, description, provenance, lower=""):
                     lower=lower)
 
 
-def _state(name, unit, start, description, provenance, lower=""):
+def _state(name, unit, start, description, provenance, lower="", nominal=None):
     return Variable(name, "output", "continuous", "exact", unit, float(start), description, provenance,
-                    lower=lower)
+                    lower=lower, nominal=nominal)
 
 
-def _out(name, unit, description):
-    return Variable(name, "output", "continuous", "calculated", unit, None, description)
+def _out(name, unit, description, minimum=None, maximum=None):
+    return Variable(name, "output", "continuous", "calculated", unit, None, description,
+                    minimum=minimum, maximum=maximum)
 
 
-def _in(name, unit, start, description):
-    return Variable(name, "input", "continuous", "", unit, float(start), description)
+def _in(name, unit, start, description, minimum=None, maximum=None):
+    return Variable(name, "input", "continuous", "", unit, float(start), description,
+                    minimum=minimum, maximum=maximum)
 
 
 def _der(state, unit):
@@ -84,22 +94,28 @@ def _der(state, unit):
 VARIABLES: tuple[Variable, ...] = (
     Variable("time", "independent", "continuous", "", "s", None, "simulation time"),
     # -- states (outputs whose start values the user may set) --------------
-    _state("theta", "rad", 0.0, "bending angle in the bending plane", "assumed: straight start"),
-    _state("theta_dot", "rad/s", 0.0, "bending rate", "assumed: at rest"),
-    _state("p_1_psi", "psi", 1.0, "chamber 1 pressure (regulator output)", "draft: 1 psi pre-inflation", ">=0"),
-    _state("p_2_psi", "psi", 1.0, "chamber 2 pressure (regulator output)", "draft: 1 psi pre-inflation", ">=0"),
-    _state("p_3_psi", "psi", 1.0, "chamber 3 pressure (regulator output)", "draft: 1 psi pre-inflation", ">=0"),
+    _state("theta", "rad", 0.0, "bending angle in the bending plane", "assumed: straight start",
+           nominal=0.2),
+    _state("theta_dot", "rad/s", 0.0, "bending rate", "assumed: at rest", nominal=1.0),
+    _state("p_1_psi", "psi", 1.0, "chamber 1 pressure (regulator output)", "draft: 1 psi pre-inflation", ">=0",
+           nominal=10.0),
+    _state("p_2_psi", "psi", 1.0, "chamber 2 pressure (regulator output)", "draft: 1 psi pre-inflation", ">=0",
+           nominal=10.0),
+    _state("p_3_psi", "psi", 1.0, "chamber 3 pressure (regulator output)", "draft: 1 psi pre-inflation", ">=0",
+           nominal=10.0),
     # -- inputs -------------------------------------------------------------
     _in("p_cmd_1_psi", "psi", 1.0, "chamber 1 pressure command to the regulator"),
     _in("p_cmd_2_psi", "psi", 1.0, "chamber 2 pressure command to the regulator"),
     _in("p_cmd_3_psi", "psi", 1.0, "chamber 3 pressure command to the regulator"),
-    _in("obstacle_present", "1", 0.0, "1 = the plate is in place, 0 = removed (threshold 0.5)"),
+    _in("obstacle_present", "1", 0.0, "1 = the plate is in place, 0 = removed (threshold 0.5)",
+        minimum=0.0, maximum=1.0),
     # -- calculated outputs ---------------------------------------------------
     _out("tip_x", "m", "top-plate centre, base frame x (as the motion capture sees it)"),
     _out("tip_y", "m", "top-plate centre, base frame y"),
     _out("tip_z", "m", "top-plate centre, base frame z (segment axis, base to tip)"),
     _out("tau_ext", "N.m", "contact torque on the bending joint, J^T f_ext (eq 4)"),
-    _out("in_contact", "1", "1 while the tip penetrates the plate in place, else 0"),
+    _out("in_contact", "1", "1 while the tip penetrates the plate in place, else 0",
+         minimum=0.0, maximum=1.0),
     # -- parameters -------------------------------------------------------------
     _p("L", "m", 0.22, "length of the inextensible arc", "assumed: fabric segments 0.2-0.25 m", ">0"),
     _p("m", "kg", 0.08, "segment mass, a point at the chord midpoint",
@@ -133,13 +149,13 @@ VARIABLES: tuple[Variable, ...] = (
     _der("p_3_psi", "psi/s"),
     # -- unmodelled fabric effects (docs/model.md): every default switches its effect off exactly ----
     _state("tau_hyst", "N.m", 0.0, "fabric hysteresis torque (Dahl state), opposes the bending motion",
-           "assumed: relaxed fabric"),
+           "assumed: relaxed fabric", nominal=0.01),
     _state("p_hyst_1_psi", "psi", 0.0, "chamber 1 regulator: hysteresis of its pressure sensing (Dahl state)",
-           "assumed: relaxed"),
+           "assumed: relaxed", nominal=0.1),
     _state("p_hyst_2_psi", "psi", 0.0, "chamber 2 regulator: hysteresis of its pressure sensing (Dahl state)",
-           "assumed: relaxed"),
+           "assumed: relaxed", nominal=0.1),
     _state("p_hyst_3_psi", "psi", 0.0, "chamber 3 regulator: hysteresis of its pressure sensing (Dahl state)",
-           "assumed: relaxed"),
+           "assumed: relaxed", nominal=0.1),
     _p("fabric_hyst_torque", "N.m", 0.0, "fabric hysteresis: torque amplitude of the Dahl loop (0 = off)",
        "assumed: off; lab fabric 0.02 N.m", ">=0"),
     _p("fabric_hyst_theta", "rad", 0.05, "fabric hysteresis: bend over which the loop torque builds up",

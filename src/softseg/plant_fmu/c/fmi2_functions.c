@@ -2,7 +2,7 @@
  * FMI 2.0 adapter: every function of fmi2Functions.h, on top of fmu_glue.
  * Allowed states follow the FMI 2.0.4 tables for Model Exchange (3.2.3) and
  * Co-Simulation (4.2.4).  Capability flags the modelDescription must match:
- * canGetAndSetFMUstate, canSerializeFMUstate, providesDirectionalDerivative
+ * canGetAndSetFMUstate and canSerializeFMUstate true; providesDirectionalDerivative
  * and canInterpolateInputs false, maxOutputDerivativeOrder 0,
  * canRunAsynchronuously false.
  */
@@ -138,18 +138,40 @@ NO_VARS(fmi2SetString, "String", const fmi2String, M_SET_OTHER)
         if (!S) return fmi2Error;                    \
         return (fmi2Status)glue_unsupported(S, #name, why); \
     }
-#define FMUSTATE_WHY "canGetAndSetFMUstate is false"
-UNSUPPORTED(fmi2GetFMUstate, FMUSTATE_WHY, (fmi2Component c, fmi2FMUstate *FMUstate), (void)FMUstate)
-UNSUPPORTED(fmi2SetFMUstate, FMUSTATE_WHY, (fmi2Component c, fmi2FMUstate FMUstate), (void)FMUstate)
-UNSUPPORTED(fmi2FreeFMUstate, FMUSTATE_WHY, (fmi2Component c, fmi2FMUstate *FMUstate), (void)FMUstate)
-UNSUPPORTED(fmi2SerializedFMUstateSize, "canSerializeFMUstate is false",
-            (fmi2Component c, fmi2FMUstate FMUstate, size_t *size), (void)FMUstate; (void)size)
-UNSUPPORTED(fmi2SerializeFMUstate, "canSerializeFMUstate is false",
-            (fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size),
-            (void)FMUstate; (void)serializedState; (void)size)
-UNSUPPORTED(fmi2DeSerializeFMUstate, "canSerializeFMUstate is false",
-            (fmi2Component c, const fmi2Byte serializedState[], size_t size, fmi2FMUstate *FMUstate),
-            (void)serializedState; (void)size; (void)FMUstate)
+/* FMU states: everything the instance's future depends on (fmu_glue.h, docs/fmu.md). */
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    BEGIN("fmi2GetFMUstate", ST_ANY);
+    return (fmi2Status)glue_get_fmu_state(S, "fmi2GetFMUstate", (void **)FMUstate);
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
+    BEGIN("fmi2SetFMUstate", ST_ANY);
+    return (fmi2Status)glue_set_fmu_state(S, "fmi2SetFMUstate", FMUstate);
+}
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    BEGIN("fmi2FreeFMUstate", ST_ANY);
+    return (fmi2Status)glue_free_fmu_state(S, "fmi2FreeFMUstate", (void **)FMUstate);
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    BEGIN("fmi2SerializedFMUstateSize", ST_ANY);
+    return (fmi2Status)glue_serialized_state_size(S, "fmi2SerializedFMUstateSize", FMUstate, size);
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[],
+                                 size_t size) {
+    BEGIN("fmi2SerializeFMUstate", ST_ANY);
+    return (fmi2Status)glue_serialize_fmu_state(S, "fmi2SerializeFMUstate", FMUstate, serializedState, size);
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
+                                   fmi2FMUstate *FMUstate) {
+    BEGIN("fmi2DeSerializeFMUstate", ST_ANY);
+    return (fmi2Status)glue_deserialize_fmu_state(S, "fmi2DeSerializeFMUstate", serializedState, size,
+                                                  (void **)FMUstate);
+}
+
 UNSUPPORTED(fmi2GetDirectionalDerivative, "providesDirectionalDerivative is false",
             (fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
              const fmi2ValueReference vKnown_ref[], size_t nKnown, const fmi2Real dvKnown[],

@@ -3,8 +3,8 @@
  * Allowed states follow the FMI 3.0 state machines (2.3 common states,
  * 3.2 Model Exchange, 4.2 Co-Simulation); any call returning fmi3Error
  * leaves the instance in Terminated, as 2.3.1 requires.
- * Capability flags the modelDescription must match: hasEventMode,
- * canGetAndSetFMUState, canSerializeFMUState, providesDirectionalDerivatives,
+ * Capability flags the modelDescription must match: canGetAndSetFMUState and
+ * canSerializeFMUState true; hasEventMode, providesDirectionalDerivatives,
  * providesAdjointDerivatives, providesPerElementDependencies,
  * providesIntermediateUpdate, providesEvaluateDiscreteStates and
  * canReturnEarlyAfterIntermediateUpdate false, maxOutputDerivativeOrder 0,
@@ -274,18 +274,40 @@ UNSUPPORTED(fmi3GetVariableDependencies, "providesPerElementDependencies is fals
              fmi3DependencyKind dependencyKinds[], size_t nDependencies),
             (void)dependent; (void)elementIndicesOfDependent; (void)independents;
             (void)elementIndicesOfIndependents; (void)dependencyKinds; (void)nDependencies)
-#define FMUSTATE_WHY "canGetAndSetFMUState is false"
-UNSUPPORTED(fmi3GetFMUState, FMUSTATE_WHY, (fmi3Instance instance, fmi3FMUState *FMUState), (void)FMUState)
-UNSUPPORTED(fmi3SetFMUState, FMUSTATE_WHY, (fmi3Instance instance, fmi3FMUState FMUState), (void)FMUState)
-UNSUPPORTED(fmi3FreeFMUState, FMUSTATE_WHY, (fmi3Instance instance, fmi3FMUState *FMUState), (void)FMUState)
-UNSUPPORTED(fmi3SerializedFMUStateSize, "canSerializeFMUState is false",
-            (fmi3Instance instance, fmi3FMUState FMUState, size_t *size), (void)FMUState; (void)size)
-UNSUPPORTED(fmi3SerializeFMUState, "canSerializeFMUState is false",
-            (fmi3Instance instance, fmi3FMUState FMUState, fmi3Byte serializedState[], size_t size),
-            (void)FMUState; (void)serializedState; (void)size)
-UNSUPPORTED(fmi3DeserializeFMUState, "canSerializeFMUState is false",
-            (fmi3Instance instance, const fmi3Byte serializedState[], size_t size, fmi3FMUState *FMUState),
-            (void)serializedState; (void)size; (void)FMUState)
+/* FMU states: everything the instance's future depends on (fmu_glue.h, docs/fmu.md). */
+fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
+    BEGIN("fmi3GetFMUState", ST_ANY);
+    return (fmi3Status)glue_get_fmu_state(S, "fmi3GetFMUState", (void **)FMUState);
+}
+
+fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
+    BEGIN("fmi3SetFMUState", ST_ANY);
+    return (fmi3Status)glue_set_fmu_state(S, "fmi3SetFMUState", FMUState);
+}
+
+fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
+    BEGIN("fmi3FreeFMUState", ST_ANY);
+    return (fmi3Status)glue_free_fmu_state(S, "fmi3FreeFMUState", (void **)FMUState);
+}
+
+fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState, size_t *size) {
+    BEGIN("fmi3SerializedFMUStateSize", ST_ANY);
+    return (fmi3Status)glue_serialized_state_size(S, "fmi3SerializedFMUStateSize", FMUState, size);
+}
+
+fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState, fmi3Byte serializedState[],
+                                 size_t size) {
+    BEGIN("fmi3SerializeFMUState", ST_ANY);
+    return (fmi3Status)glue_serialize_fmu_state(S, "fmi3SerializeFMUState", FMUState, (char *)serializedState,
+                                                size);
+}
+
+fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[], size_t size,
+                                   fmi3FMUState *FMUState) {
+    BEGIN("fmi3DeserializeFMUState", ST_ANY);
+    return (fmi3Status)glue_deserialize_fmu_state(S, "fmi3DeserializeFMUState", (const char *)serializedState,
+                                                  size, (void **)FMUState);
+}
 #define DERIVATIVE_ARGS                                                                           \
     fmi3Instance instance, const fmi3ValueReference unknowns[], size_t nUnknowns,                 \
         const fmi3ValueReference knowns[], size_t nKnowns, const fmi3Float64 seed[], size_t nSeed, \

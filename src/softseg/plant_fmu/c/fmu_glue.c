@@ -339,7 +339,7 @@ glue_status glue_get_derivatives(glue_instance *S, const char *fn, double dx[], 
 glue_status glue_get_nominals(glue_instance *S, const char *fn, double x[], size_t nx) {
     size_t i;
     if (!check_nx(S, fn, x, nx, N_STATES)) return GLUE_ERROR;
-    for (i = 0; i < nx; i++) x[i] = 1.0;
+    for (i = 0; i < nx; i++) x[i] = model_state_nominal[i];
     return GLUE_OK;
 }
 
@@ -438,5 +438,192 @@ glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h) {
                              value, t + h);
         }
     }
+    return GLUE_OK;
+}
+
+/* ---- FMU states ---------------------------------------------------------- */
+
+static void snapshot_take(const glue_instance *S, glue_snapshot *Z) {
+    memcpy(Z->v, S->v, sizeof Z->v);
+    Z->cache_valid = S->cache_valid;
+    Z->fresh = S->fresh;
+    Z->time = S->time;
+    Z->stop_time = S->stop_time;
+    Z->stop_time_defined = S->stop_time_defined;
+    Z->state = S->state;
+    Z->h_stable = S->h_stable;
+    memcpy(Z->h_stable_why, S->h_stable_why, sizeof Z->h_stable_why);
+}
+
+static void snapshot_restore(glue_instance *S, const glue_snapshot *Z) {
+    memcpy(S->v, Z->v, sizeof S->v);
+    S->cache_valid = Z->cache_valid;
+    S->fresh = Z->fresh;
+    S->time = Z->time;
+    S->stop_time = Z->stop_time;
+    S->stop_time_defined = Z->stop_time_defined;
+    S->state = Z->state;
+    S->h_stable = Z->h_stable;
+    memcpy(S->h_stable_why, Z->h_stable_why, sizeof S->h_stable_why);
+}
+
+glue_status glue_get_fmu_state(glue_instance *S, const char *fn, void **state) {
+    glue_snapshot *Z;
+    if (!state) return glue_fail(S, "%s: FMUstate pointer is NULL", fn);
+    Z = (glue_snapshot *)*state;
+    if (!Z) {
+        Z = (glue_snapshot *)calloc(1, sizeof *Z);
+        if (!Z) return glue_fail(S, "%s: out of memory", fn);
+        *state = Z;
+    }
+    snapshot_take(S, Z);
+    return GLUE_OK;
+}
+
+glue_status glue_set_fmu_state(glue_instance *S, const char *fn, const void *state) {
+    if (!state) return glue_fail(S, "%s: FMUstate is NULL", fn);
+    snapshot_restore(S, (const glue_snapshot *)state);
+    glue_debug(S, "%s: restored the state at t=%.17g (%s)", fn, S->time, glue_state_name(S));
+    return GLUE_OK;
+}
+
+glue_status glue_free_fmu_state(glue_instance *S, const char *fn, void **state) {
+    (void)S;
+    (void)fn;
+    if (!state) return GLUE_OK; /* FMI 3: NULL is a no-op */
+    free(*state);
+    *state = NULL;
+    return GLUE_OK;
+}
+
+/* Serialized layout: the doubles in this machine's format (a state moves between instances of the same
+ * binary), the ints as 4 little-endian bytes:
+ *   8 bytes  magic "SSEGST1\0"
+ *   8 bytes  the double 1.0/3.0: refuses a state written with another byte order or double format
+ *   64 bytes instantiation token, NUL padded: refuses a state of another build
+ *   4 bytes  N_VALUES
+ *   then the doubles time, stop_time, h_stable, v[N_VALUES]; the ints cache_valid, fresh,
+ *   stop_time_defined, state; and the text h_stable_why. */
+#define SER_MAGIC "SSEGST1"
+#define SER_TOKEN_BYTES 64
+#define SER_WHY_BYTES sizeof(((glue_snapshot *)0)->h_stable_why)
+
+typedef char token_fits_the_serialized_header[sizeof INSTANTIATION_TOKEN <= SER_TOKEN_BYTES ? 1 : -1];
+
+size_t glue_serialized_size(void) {
+    return 8 + sizeof(double) + SER_TOKEN_BYTES + 4 + (3 + N_VALUES) * sizeof(double) + 4 * 4 + SER_WHY_BYTES;
+}
+
+static char *put(char *p, const void *x, size_t n) {
+    memcpy(p, x, n);
+    return p + n;
+}
+
+static const char *take(const char *p, void *x, size_t n) {
+    memcpy(x, p, n);
+    return p + n;
+}
+
+static char *put_int(char *p, int x) {
+    const unsigned long u = (unsigned long)(long)x;
+    unsigned char b[4];
+    b[0] = (unsigned char)(u & 0xffUL);
+    b[1] = (unsigned char)((u >> 8) & 0xffUL);
+    b[2] = (unsigned char)((u >> 16) & 0xffUL);
+    b[3] = (unsigned char)((u >> 24) & 0xffUL);
+    return put(p, b, 4);
+}
+
+static const char *take_int(const char *p, int *x) {
+    unsigned char b[4];
+    unsigned long u;
+    p = take(p, b, 4);
+    u = (unsigned long)b[0] | (unsigned long)b[1] << 8 | (unsigned long)b[2] << 16 | (unsigned long)b[3] << 24;
+    *x = u & 0x80000000UL ? -(int)(0xffffffffUL - u) - 1 : (int)u;
+    return p;
+}
+
+static void padded_token(char token[SER_TOKEN_BYTES]) {
+    memset(token, 0, SER_TOKEN_BYTES);
+    memcpy(token, INSTANTIATION_TOKEN, sizeof INSTANTIATION_TOKEN);
+}
+
+glue_status glue_serialized_state_size(glue_instance *S, const char *fn, const void *state, size_t *size) {
+    if (!state || !size) return glue_fail(S, "%s: FMUstate or size is NULL", fn);
+    *size = glue_serialized_size();
+    return GLUE_OK;
+}
+
+glue_status glue_serialize_fmu_state(glue_instance *S, const char *fn, const void *state, char out[],
+                                     size_t size) {
+    const glue_snapshot *Z = (const glue_snapshot *)state;
+    const double third = 1.0 / 3.0;
+    char magic[8] = SER_MAGIC, token[SER_TOKEN_BYTES];
+    char *p = out;
+    if (!Z || !out) return glue_fail(S, "%s: FMUstate or the byte array is NULL", fn);
+    if (size != glue_serialized_size())
+        return glue_fail(S, "%s: the byte array has %lu bytes, a state has %lu", fn, (unsigned long)size,
+                         (unsigned long)glue_serialized_size());
+    padded_token(token);
+    p = put(p, magic, 8);
+    p = put(p, &third, sizeof third);
+    p = put(p, token, SER_TOKEN_BYTES);
+    p = put_int(p, N_VALUES);
+    p = put(p, &Z->time, sizeof Z->time);
+    p = put(p, &Z->stop_time, sizeof Z->stop_time);
+    p = put(p, &Z->h_stable, sizeof Z->h_stable);
+    p = put(p, Z->v, sizeof Z->v);
+    p = put_int(p, Z->cache_valid);
+    p = put_int(p, Z->fresh);
+    p = put_int(p, Z->stop_time_defined);
+    p = put_int(p, Z->state);
+    (void)put(p, Z->h_stable_why, SER_WHY_BYTES);
+    return GLUE_OK;
+}
+
+static int is_known_state(int st) {
+    return st == ST_INSTANTIATED || st == ST_INIT || st == ST_EVENT || st == ST_CONT || st == ST_STEP ||
+           st == ST_TERMINATED || st == ST_ERROR;
+}
+
+glue_status glue_deserialize_fmu_state(glue_instance *S, const char *fn, const char in[], size_t size,
+                                       void **state) {
+    glue_snapshot Z;
+    char magic[8], token[SER_TOKEN_BYTES], expected[SER_TOKEN_BYTES];
+    double third;
+    int n_values;
+    const char *p = in;
+    if (!in || !state) return glue_fail(S, "%s: the byte array or FMUstate pointer is NULL", fn);
+    if (size != glue_serialized_size())
+        return glue_fail(S, "%s: %lu bytes are not a state of this FMU (it has %lu)", fn, (unsigned long)size,
+                         (unsigned long)glue_serialized_size());
+    p = take(p, magic, 8);
+    p = take(p, &third, sizeof third);
+    p = take(p, token, SER_TOKEN_BYTES);
+    p = take_int(p, &n_values);
+    padded_token(expected);
+    if (memcmp(magic, SER_MAGIC, sizeof SER_MAGIC) != 0)
+        return glue_fail(S, "%s: the bytes are not a serialized softseg FMU state", fn);
+    if (third != 1.0 / 3.0)
+        return glue_fail(S, "%s: the state was written on a machine with another byte order", fn);
+    if (memcmp(token, expected, SER_TOKEN_BYTES) != 0 || n_values != N_VALUES)
+        return glue_fail(S, "%s: the state is of another build (token '%.63s', this one %s)", fn, token,
+                         INSTANTIATION_TOKEN);
+    p = take(p, &Z.time, sizeof Z.time);
+    p = take(p, &Z.stop_time, sizeof Z.stop_time);
+    p = take(p, &Z.h_stable, sizeof Z.h_stable);
+    p = take(p, Z.v, sizeof Z.v);
+    p = take_int(p, &Z.cache_valid);
+    p = take_int(p, &Z.fresh);
+    p = take_int(p, &Z.stop_time_defined);
+    p = take_int(p, &Z.state);
+    (void)take(p, Z.h_stable_why, SER_WHY_BYTES);
+    Z.h_stable_why[SER_WHY_BYTES - 1] = '\0';
+    if (!is_known_state(Z.state)) return glue_fail(S, "%s: the state names an unknown mode %d", fn, Z.state);
+    if (!*state) {
+        *state = malloc(sizeof Z);
+        if (!*state) return glue_fail(S, "%s: out of memory", fn);
+    }
+    memcpy(*state, &Z, sizeof Z);
     return GLUE_OK;
 }

@@ -68,6 +68,23 @@ struct glue_logger {
     const char *instance_name;
 };
 
+/* What a simulation's future depends on: everything an FMU state must capture (get/set FMU state copy
+ * exactly this; serialization writes it field by field).  The RK4 work vectors are not part of it:
+ * every step fills them before reading them. */
+typedef struct glue_snapshot {
+    double v[N_VALUES];    /* every variable, indexed by value reference, then the model's cache */
+    int cache_valid;       /* v[N_VARIABLES..] matches the parameters */
+    int fresh;             /* calculated variables match states, inputs and time */
+    double time;           /* instance time; v[VR_time] mirrors it */
+    double stop_time;
+    int stop_time_defined;
+    int state;             /* one ST_* bit */
+    /* RK4 stability limit of the substep [s] (model_stable_substep), fixed when initialization ends
+     * since every parameter it depends on is fixed then; and what limits it. */
+    double h_stable;
+    char h_stable_why[160];
+} glue_snapshot;
+
 typedef struct glue_instance {
     double v[N_VALUES];    /* every variable, indexed by value reference, then the model's cache */
     int cache_valid;       /* v[N_VARIABLES..] matches the parameters */
@@ -135,5 +152,19 @@ glue_status glue_get_nominals(glue_instance *S, const char *fn, double x[], size
 glue_status glue_get_event_indicators(glue_instance *S, const char *fn, double z[], size_t ni);
 
 glue_status glue_do_step(glue_instance *S, const char *fn, double t, double h);
+
+/* FMU states (FMI 2 fmi2FMUstate, FMI 3 fmi3FMUState) are glue_snapshot pointers.  get allocates a new
+ * one when *state is NULL and overwrites it otherwise; set restores one (mode included); free releases
+ * and NULLs it.  The serialized form is a fixed-size byte string: a header naming the format, the
+ * byte order and this build's instantiation token, then the snapshot's fields (docs/fmu.md). */
+glue_status glue_get_fmu_state(glue_instance *S, const char *fn, void **state);
+glue_status glue_set_fmu_state(glue_instance *S, const char *fn, const void *state);
+glue_status glue_free_fmu_state(glue_instance *S, const char *fn, void **state);
+size_t glue_serialized_size(void);
+glue_status glue_serialized_state_size(glue_instance *S, const char *fn, const void *state, size_t *size);
+glue_status glue_serialize_fmu_state(glue_instance *S, const char *fn, const void *state, char out[],
+                                     size_t size);
+glue_status glue_deserialize_fmu_state(glue_instance *S, const char *fn, const char in[], size_t size,
+                                       void **state);
 
 #endif

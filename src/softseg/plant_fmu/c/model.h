@@ -34,6 +34,7 @@ extern const double model_variable_start[N_VARIABLES];
 extern const unsigned char model_variable_settable[N_VARIABLES]; /* SET_* above */
 extern const unsigned int model_state_vr[N_STATES];      /* x[i] = v[model_state_vr[i]] */
 extern const unsigned int model_derivative_vr[N_STATES]; /* dx[i] = v[model_derivative_vr[i]] */
+extern const double model_state_nominal[N_STATES];     /* the states' nominal values (variables.py) */
 
 /* Checks parameters and start values before the model leaves initialization.
  * Returns NULL when valid; otherwise writes a one-line message naming the
