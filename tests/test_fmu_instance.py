@@ -147,14 +147,16 @@ def test_model_exchange_derivatives_equal_the_python_model(fmu2):
     x = [0.2, -0.3, 2.0, 1.5, 6.0]
     p_cmd = (1.0, 2.0, 5.0)
     with FmuInstance(fmu2, kind=MODEL_EXCHANGE) as me:
-        assert me.n_states == len(STATES) == 5
+        # the nominal model's five states, then the four effect states (relaxed: 0, and off at PLANT's defaults)
+        assert me.n_states == len(STATES) == 9
         me.initialize(PLANT)
         me.set({"p_cmd_1_psi": p_cmd[0], "p_cmd_2_psi": p_cmd[1], "p_cmd_3_psi": p_cmd[2],
                 "obstacle_present": 0.0})
-        me.set_continuous_states(x)
+        me.set_continuous_states([*x, 0.0, 0.0, 0.0, 0.0])
         dx = me.get_derivatives()
     expected = rhs(PLANT, p_cmd, 0.0)(0.0, np.array(x))
-    assert np.allclose(dx, expected, rtol=1e-12, atol=1e-12)
+    assert np.allclose(dx[:5], expected, rtol=1e-12, atol=1e-12)
+    assert not np.any(dx[5:])
 
 
 def test_bad_kind_and_missing_interface_are_one_line_errors(fmu2, fmu3, tmp_path):
