@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import zipfile
 from ctypes import POINTER, c_double
+
 import fmpy
 import numpy as np
 import pytest
@@ -289,3 +290,26 @@ def test_every_c_source_of_the_fmu_is_strict_c99(fmu, tmp_path):
                "-o", str(tmp_path / (c.stem + ".o"))]
         res = subprocess.run(cmd, capture_output=True, text=True)
         assert res.returncode == 0, f"{c.name}:\n{res.stderr}"
+
+
+def test_a_model_exchange_state_is_refused_by_a_co_simulation_instance(fmu2):
+    me = _ME(fmu2, {})
+    try:
+        blob = me.m.serializeFMUstate(me.m.getFMUstate())
+    finally:
+        me.close()
+    messages = []
+    md = fmpy.read_model_description(str(fmu2))
+    cs = fmpy.fmi2.FMU2Slave(unzipDirectory=fmpy.extract(str(fmu2)), modelIdentifier="softseg_segment",
+                             instanceName="cs", guid=md.guid)
+    callbacks = fmpy.fmi2.fmi2CallbackFunctions()
+    callbacks.logger = fmpy.fmi2.fmi2CallbackLoggerTYPE(lambda *args: messages.append(args[-1].decode()))
+    cs.instantiate(callbacks=callbacks)
+    try:
+        state = cs.deSerializeFMUstate(blob)  # the bytes are a valid state of this binary ...
+        with pytest.raises(fmpy.fmi1.FMICallException):
+            cs.setFMUstate(state)              # ... of the other interface
+    finally:
+        cs.freeInstance()
+    assert any("state is of an FMI 2 Model Exchange instance, this one is FMI 2 Co-Simulation" in m
+               for m in messages), messages

@@ -453,6 +453,8 @@ static void snapshot_take(const glue_instance *S, glue_snapshot *Z) {
     Z->state = S->state;
     Z->h_stable = S->h_stable;
     memcpy(Z->h_stable_why, S->h_stable_why, sizeof Z->h_stable_why);
+    Z->type = (int)S->type;
+    Z->fmi_version = S->fmi_version;
 }
 
 static void snapshot_restore(glue_instance *S, const glue_snapshot *Z) {
@@ -481,8 +483,13 @@ glue_status glue_get_fmu_state(glue_instance *S, const char *fn, void **state) {
 }
 
 glue_status glue_set_fmu_state(glue_instance *S, const char *fn, const void *state) {
-    if (!state) return glue_fail(S, "%s: FMUstate is NULL", fn);
-    snapshot_restore(S, (const glue_snapshot *)state);
+    const glue_snapshot *Z = (const glue_snapshot *)state;
+    if (!Z) return glue_fail(S, "%s: FMUstate is NULL", fn);
+    if (Z->type != (int)S->type || Z->fmi_version != S->fmi_version)
+        return glue_fail(S, "%s: the state is of an FMI %d %s instance, this one is FMI %d %s", fn, Z->fmi_version,
+                         Z->type == GLUE_MODEL_EXCHANGE ? "Model Exchange" : "Co-Simulation", S->fmi_version,
+                         S->type == GLUE_MODEL_EXCHANGE ? "Model Exchange" : "Co-Simulation");
+    snapshot_restore(S, Z);
     glue_debug(S, "%s: restored the state at t=%.17g (%s)", fn, S->time, glue_state_name(S));
     return GLUE_OK;
 }
@@ -503,7 +510,7 @@ glue_status glue_free_fmu_state(glue_instance *S, const char *fn, void **state) 
  *   64 bytes instantiation token, NUL padded: refuses a state of another build
  *   4 bytes  N_VALUES
  *   then the doubles time, stop_time, h_stable, v[N_VALUES]; the ints cache_valid, fresh,
- *   stop_time_defined, state; and the text h_stable_why. */
+ *   stop_time_defined, state, type, fmi_version; and the text h_stable_why. */
 #define SER_MAGIC "SSEGST1"
 #define SER_TOKEN_BYTES 64
 #define SER_WHY_BYTES sizeof(((glue_snapshot *)0)->h_stable_why)
@@ -511,7 +518,7 @@ glue_status glue_free_fmu_state(glue_instance *S, const char *fn, void **state) 
 typedef char token_fits_the_serialized_header[sizeof INSTANTIATION_TOKEN <= SER_TOKEN_BYTES ? 1 : -1];
 
 size_t glue_serialized_size(void) {
-    return 8 + sizeof(double) + SER_TOKEN_BYTES + 4 + (3 + N_VALUES) * sizeof(double) + 4 * 4 + SER_WHY_BYTES;
+    return 8 + sizeof(double) + SER_TOKEN_BYTES + 4 + (3 + N_VALUES) * sizeof(double) + 6 * 4 + SER_WHY_BYTES;
 }
 
 static char *put(char *p, const void *x, size_t n) {
@@ -577,6 +584,8 @@ glue_status glue_serialize_fmu_state(glue_instance *S, const char *fn, const voi
     p = put_int(p, Z->fresh);
     p = put_int(p, Z->stop_time_defined);
     p = put_int(p, Z->state);
+    p = put_int(p, Z->type);
+    p = put_int(p, Z->fmi_version);
     (void)put(p, Z->h_stable_why, SER_WHY_BYTES);
     return GLUE_OK;
 }
@@ -617,6 +626,8 @@ glue_status glue_deserialize_fmu_state(glue_instance *S, const char *fn, const c
     p = take_int(p, &Z.fresh);
     p = take_int(p, &Z.stop_time_defined);
     p = take_int(p, &Z.state);
+    p = take_int(p, &Z.type);
+    p = take_int(p, &Z.fmi_version);
     (void)take(p, Z.h_stable_why, SER_WHY_BYTES);
     Z.h_stable_why[SER_WHY_BYTES - 1] = '\0';
     if (!is_known_state(Z.state)) return glue_fail(S, "%s: the state names an unknown mode %d", fn, Z.state);

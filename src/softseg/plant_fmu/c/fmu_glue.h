@@ -83,6 +83,9 @@ typedef struct glue_snapshot {
      * since every parameter it depends on is fixed then; and what limits it. */
     double h_stable;
     char h_stable_why[160];
+    /* not restored but checked: a state only goes back into an instance of the same kind */
+    int type;              /* glue_interface */
+    int fmi_version;
 } glue_snapshot;
 
 typedef struct glue_instance {
