@@ -652,7 +652,7 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
     text = rig.read_text()
     assert "[mocap]\n" in text and "verify_timeout_s = 60.0" in text      # the plant streams body 1 (the default)
     wrong_body.write_text(text.replace("[mocap]\n", "[mocap]\nrigid_body_id = 7\n", 1)
-                          .replace("verify_timeout_s = 60.0", "verify_timeout_s = 20.0"))
+                          .replace("verify_timeout_s = 60.0", "verify_timeout_s = 12.0"))
     r = _cli("deploy", "--controller", v1, "--rig", wrong_body, cwd=ws)
     print(r.stdout, r.stderr)
     assert r.returncode == 1, r.stdout + r.stderr
