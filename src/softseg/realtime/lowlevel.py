@@ -214,6 +214,15 @@ class LowLevel:
             raise last
 
 
+def _release_bus(io: LowLevelIO, bus) -> None:
+    """The safe output is written (or cannot be): no more writes from ``io`` (atexit included), bus closed."""
+    io.closed = True
+    try:
+        bus.close()
+    except OSError:
+        pass
+
+
 def open_bus(config):
     """The rig's bus: ``smbus2.SMBus([i2c] bus)``, or the virtual rig's bus server with ``[i2c] virtual_bus``."""
     if config.i2c.virtual_bus:
@@ -239,11 +248,7 @@ def write_safe_output(config, bus=None) -> int:
     try:
         io.safe(config.safety.p_safe_psi, power_down=power_down)
     finally:
-        io.closed = True
-        try:
-            bus.close()
-        except OSError:
-            pass
+        _release_bus(io, bus)
     return 0 if power_down else config.calibration.dac_code(min(config.safety.p_safe_psi, config.safety.p_max_psi))
 
 
@@ -252,11 +257,7 @@ def _first_safe_output(config, io: LowLevelIO, bus) -> None:
     try:
         io.safe(config.safety.p_safe_psi)
     except I2CFault as e:
-        io.closed = True
-        try:
-            bus.close()
-        except OSError:
-            pass
+        _release_bus(io, bus)
         where = f"i2c.virtual_bus {config.i2c.virtual_bus}" if config.i2c.virtual_bus else f"i2c.bus {config.i2c.bus}"
         raise SoftsegError(f"{config.source}: the I2C bus ({where}) does not take the safe output: {e}; "
                            "the low level did not start") from None
@@ -297,11 +298,7 @@ def power_down_from_raw(path) -> str:
     except I2CFault as e:
         return f"the MCP4725 power-down failed too: {e}"
     finally:
-        io.closed = True
-        try:
-            bus.close()
-        except OSError:
-            pass
+        _release_bus(io, bus)
     return "wrote the MCP4725 power-down (0 V: the regulators vent) to the three DACs instead"
 
 
@@ -356,11 +353,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
                                   fsync_interval_s=config.telemetry.fsync_interval_s)
     except BaseException:
         if io is not None and not io.closed:
-            io.closed = True       # the safe output is written (by _first_safe_output); release the bus
-            try:
-                bus.close()
-            except OSError:
-                pass
+            _release_bus(io, bus)       # the safe output was written by _first_safe_output
         if hasattr(receiver, "close"):
             receiver.close()
         raise
@@ -399,11 +392,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         except I2CFault as e:
             safe_written = False
             log(f"softseg rig low: could not write the safe output: {e}")
-        io.closed = True           # the safe output is written; release the bus
-        try:
-            bus.close()
-        except OSError:
-            pass
+        _release_bus(io, bus)
         for sig, h in old.items():
             signal.signal(sig, h)
         if tel is not None:
