@@ -118,10 +118,12 @@ def test_rig_toml_excite_defaults_and_a_bad_value_in_one_line(tmp_path):
 
 
 def _write_rig_csv(path, t, theta, states, p=(1.0, 1.0, 5.0)):
-    lines = ["t_s,p_1_psi,p_2_psi,p_3_psi,theta_rad,p_cmd_1_psi,p_cmd_2_psi,p_cmd_3_psi,state,seq"]
+    """A trial file as the rig writes it; ``theta`` in radians, written in degrees (docs/rig.md)."""
+    lines = ["t_s,p_1_psi,p_2_psi,p_3_psi,theta_deg,p_cmd_1_psi,p_cmd_2_psi,p_cmd_3_psi,state,seq"]
     for i, (ti, th, st) in enumerate(zip(t, theta, states)):
         pp = p[i] if np.ndim(p) == 2 else p
-        lines.append(",".join(repr(float(x)) for x in (ti, pp[0], pp[1], pp[2], th)) + f",1,1,5,{st},{i}")
+        lines.append(",".join(repr(float(x)) for x in (ti, pp[0], pp[1], pp[2], math.degrees(th)))
+                     + f",1,1,5,{st},{i}")
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -154,7 +156,7 @@ def test_hold_rows_counted_reversed_time_refused_by_line_gap_split(tmp_path):
 
     nan_in_run = theta.copy()
     nan_in_run[5] = math.nan                     # a NaN in a row the rig calls valid is still refused by line
-    with pytest.raises(SoftsegError, match=r"trial_03.csv:7: NaN in column theta_rad"):
+    with pytest.raises(SoftsegError, match=r"trial_03.csv:7: NaN in column theta_deg"):
         read_rig_trial(_write_rig_csv(tmp_path / "trial_03.csv", t, nan_in_run, ["run"] * n))
 
 
@@ -186,14 +188,14 @@ def test_low_level_telemetry_is_refused_with_what_to_use(tmp_path):
     from softseg.design.identification import load_trials
 
     f = tmp_path / "low.csv"
-    f.write_text("t_s,p_1_psi,p_2_psi,p_3_psi,theta_rad,p_cmd_1_psi,p_cmd_2_psi,p_cmd_3_psi,p_target_1_psi,"
+    f.write_text("t_s,p_1_psi,p_2_psi,p_3_psi,theta_deg,p_cmd_1_psi,p_cmd_2_psi,p_cmd_3_psi,p_target_1_psi,"
                  "p_target_2_psi,p_target_3_psi,state,seq,cmd_age_ms,exec_us\n0.0,1,1,1,nan,1,1,1,1,1,1,wait,-1,nan,1\n")
     with pytest.raises(SoftsegError, match=r"low.csv:1: the low level's telemetry .* softseg rig excite"):
         load_trials([f])
     from softseg.realtime.highlevel import HIGH_COLUMNS
 
     f = tmp_path / "high.csv"
-    f.write_text("t_s,p_1_psi,p_2_psi,p_3_psi,theta_rad," + ",".join(HIGH_COLUMNS) + "\n")
+    f.write_text("t_s,p_1_psi,p_2_psi,p_3_psi,theta_deg," + ",".join(HIGH_COLUMNS) + "\n")
     with pytest.raises(SoftsegError, match=r"high.csv:1: the controller's telemetry \(its p_1..3_psi are the "):
         load_trials([f])
 
@@ -204,7 +206,7 @@ def test_trace_csv_is_refused_as_a_result_not_data(tmp_path):
 
     f = tmp_path / "trace.csv"
     f.write_text(",".join(TRACE_COLUMNS) + "\n")
-    with pytest.raises(SoftsegError, match=r"trace.csv:1: a co-simulation or virtual-rig result .*theta_rad"):
+    with pytest.raises(SoftsegError, match=r"trace.csv:1: a co-simulation or virtual-rig result .*not rig data"):
         load_trials([f])
 
 
@@ -301,7 +303,7 @@ def test_bend_limit_ends_the_trial_at_the_safe_pressure_flagged_and_refused(plan
     (rec,) = res["trials"]
     assert rec["status"] == "cut" and rec["reason"].startswith("bend limit: |theta| = ")
     rows = _read(tmp_path / "out" / "trial_02.csv")
-    theta = [float(r["theta_rad"]) for r in rows if r["state"] == "run"]
+    theta = [math.radians(float(r["theta_deg"])) for r in rows if r["state"] == "run"]
     assert max(abs(x) for x in theta) <= math.radians(limit) <= math.radians(
         float(rec["reason"].split("= ")[1].split()[0]) + 5e-5)          # the frame beyond the limit: not a run row
     assert rows[-1]["state"] == "safe" and rec["rows"]["safe"] == 1

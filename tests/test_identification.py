@@ -188,7 +188,7 @@ def test_synthetic_trials_written_and_loaded_back(tmp_path, clean3, fmu2):
         assert np.abs(a.p_psi - b.p_psi).max() < 1e-10
         assert b.truth == TRUTH and b.noise_deg == 0.0
     header = (out / "trial_01.csv").read_text().splitlines()[0].split(",")
-    assert header[:5] == ["t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_rad"]
+    assert header[:5] == ["t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg"]
     with pytest.raises(SoftsegError, match="already exists"):
         write_trials(out, clean3)
 
@@ -206,22 +206,35 @@ def test_synthetic_noise_has_the_asked_standard_deviation(fmu2):
 
 def _valid_rows(n=1201, rate=100.0):
     t = np.arange(n) / rate
-    return ["t_s,p_1_psi,p_2_psi,p_3_psi,theta_rad,extra"] + [
-        f"{x:.4f},1.0,1.0,{2.0 + math.sin(x):.6f},{0.05 * math.sin(x):.6f},note" for x in t]
+    return ["t_s,p_1_psi,p_2_psi,p_3_psi,theta_deg,extra"] + [
+        f"{x:.4f},1.0,1.0,{2.0 + math.sin(x):.6f},{math.degrees(0.05 * math.sin(x)):.6f},note" for x in t]
+
+
+def _legacy(rows):
+    """The same file as softseg 0.x wrote it: the bend as theta_rad, in radians."""
+    head, *data = rows
+    out = [head.replace("theta_deg", "theta_rad")]
+    for line in data:
+        c = line.split(",")
+        c[4] = f"{math.radians(float(c[4])):.9f}"
+        out.append(",".join(c))
+    return out
 
 
 BAD = {
     # name: (edit of the valid rows, expected message, line)
     "nan": (lambda r: r.__setitem__(40, "0.3900,1.0,nan,2.0,0.01,x"), r"NaN in column p_2_psi", 41),
     "empty cell": (lambda r: r.__setitem__(12, "0.1100,1.0,1.0,,0.01,x"), r"empty cell in column p_3_psi", 13),
-    "text": (lambda r: r.__setitem__(300, "2.9900,1.0,1.0,2.0,abc,x"), r"theta_rad = 'abc' is not a number", 301),
+    "text": (lambda r: r.__setitem__(300, "2.9900,1.0,1.0,2.0,abc,x"), r"theta_deg = 'abc' is not a number", 301),
     "inf": (lambda r: r.__setitem__(7, "0.0600,inf,1.0,2.0,0.01,x"), r"p_1_psi = inf is not finite", 8),
     "not increasing": (lambda r: r.__setitem__(500, "4.9800,1.0,1.0,2.0,0.01,x"), r"t_s = 4.98 does not increase",
                        501),
     "cells": (lambda r: r.__setitem__(99, "0.9800,1.0,1.0"), r"3 cells, the header has 6", 100),
-    "degrees": (lambda r: r.__setitem__(20, "0.1900,1.0,1.0,2.0,14.5,x"), r"degrees instead of radians", 21),
+    "not degrees": (lambda r: r.__setitem__(20, "0.1900,1.0,1.0,2.0,214.5,x"), r"not a bend in degrees", 21),
+    "legacy in degrees": (lambda r: (r.__setitem__(slice(0, None), _legacy(r)),
+                                     r.__setitem__(20, "0.1900,1.0,1.0,2.0,14.5,x")), r"degrees instead of radians", 21),
     "gap": (lambda r: r.__setitem__(slice(200, 400), []), r"jumps by 2.01 s .*a gap", 201),
-    "missing column": (lambda r: r.__setitem__(0, "t_s,p_1_psi,p_2_psi,p3,theta_rad,extra"),
+    "missing column": (lambda r: r.__setitem__(0, "t_s,p_1_psi,p_2_psi,p3,theta_deg,extra"),
                        r"missing columns? p_3_psi", 1),
     "few rows": (lambda r: r.__setitem__(slice(60, None), []), r"only 59 data rows, .* at least 100", 60),
     "short": (lambda r: r.__setitem__(slice(0, None), _valid_rows(501, 100.0)), r"cover 5 s, .* at least 10 s",
@@ -266,6 +279,17 @@ def test_a_valid_file_with_extra_columns_and_comments_loads(tmp_path):
     (tr,) = load_trials(path)
     assert tr.t_s.size == 1201 and tr.p_psi.shape == (1201, 3) and tr.truth is None
     assert tr.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_one_angle_column_in_degrees_and_legacy_radian_files_read_alike(tmp_path):
+    """theta_deg is the bend of every file (docs/rig.md); a theta_rad file of softseg 0.x is read in radians."""
+    rows = _valid_rows()
+    (tmp_path / "deg.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "rad.csv").write_text("\n".join(_legacy(rows)) + "\n")
+    (a,), (b,) = load_trials(tmp_path / "deg.csv"), load_trials(tmp_path / "rad.csv")
+    t = np.arange(1201) / 100.0
+    assert np.abs(a.theta_rad - 0.05 * np.sin(np.round(t, 4))).max() < 1e-7   # the 6 decimals of the file
+    assert np.abs(a.theta_rad - b.theta_rad).max() < 1e-8
 
 
 # ---------------------------------------------------------------------------------------------------- params.toml

@@ -454,7 +454,7 @@ def test_high_and_low_on_loopback(tmp_path):
     # real threads and sockets on a shared machine: how many periods ran is scheduling (the lockstep rig counts)
     assert low_out["states"]["run"] > 0 and low_out["link"]["accepted"] > 0 and low_out["link"]["bad_mac"] == 0
     header, rows, _ = read_telemetry(tmp_path / "high.csv")
-    assert header[:5] == ["t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_rad"] and len(rows) >= 60
+    assert header[:5] == ["t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg"] and len(rows) >= 60
     assert [d.code for d in bus.dacs.values()] == [cfg.calibration.dac_code(1.0)] * 3   # safe at the end
 
 

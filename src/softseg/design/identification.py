@@ -43,7 +43,7 @@ Jacobian is numerically rank deficient is refused.
 Data
 ----
 :func:`load_trials` reads the rig's telemetry (one CSV per trial, columns
-``t_s, p_1_psi, p_2_psi, p_3_psi, theta_rad`` at least);
+``t_s, p_1_psi, p_2_psi, p_3_psi, theta_deg`` at least; the one angle column of every file, docs/rig.md);
 :func:`synthetic_trials` makes the same from a plan with the FMU.
 
 Examples
@@ -107,8 +107,11 @@ __all__ = [
     "load_params",
 ]
 
-#: Columns every telemetry file must have (others are ignored).
-TELEMETRY_COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_rad")
+#: Columns every telemetry file must have (others are ignored).  The bend is in degrees, as in trace.csv and
+#: the draft's tables (docs/rig.md, "The angle column"); :data:`LEGACY_THETA` files are read in radians.
+TELEMETRY_COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg")
+#: The angle column of the files softseg 0.x wrote before one angle column was chosen (radians).
+LEGACY_THETA = "theta_rad"
 #: Columns of the synthetic telemetry files (the required ones, then the commands).
 SYNTHETIC_COLUMNS = TELEMETRY_COLUMNS + ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 #: The estimated parameters, in the order of :attr:`IdentificationResult.estimates`.
@@ -118,7 +121,8 @@ UNITS = {"k": "N.m/rad", "d": "N.m.s/rad", "alpha": "N.m/psi"}
 #: The box the search stays in (lower, upper), in the units of :data:`UNITS`; all > 0.
 DEFAULT_SEARCH_BOX: dict[str, tuple[float, float]] = {"k": (1e-3, 20.0), "d": (1e-3, 50.0), "alpha": (1e-5, 1.0)}
 _SYNTHETIC_TOML = "synthetic.toml"
-_THETA_LIMIT = {"theta_rad": (-math.pi, math.pi, "degrees instead of radians?")}
+_THETA_LIMIT = {"theta_deg": (-180.0, 180.0, "not a bend in degrees"),
+                LEGACY_THETA: (-math.pi, math.pi, "degrees instead of radians?")}
 _COND_MAX = 1e8  # condition number of the column-scaled Jacobian above which a trial is refused
 #: Plausible sample rates of a trial [Hz] (the rig logs at 120 Hz, plans are written at 100 Hz): outside,
 #: ``t_s`` is in other units (milliseconds give 0.12 Hz) or the file is not a trial.
@@ -192,7 +196,7 @@ class Trial:
 
     def csv_text(self) -> str:
         """The trial as a telemetry CSV (what :func:`write_trials` writes)."""
-        cols = [self.t_s, *self.p_psi.T, self.theta_rad]
+        cols = [self.t_s, *self.p_psi.T, np.degrees(self.theta_rad)]
         names = TELEMETRY_COLUMNS
         if self.p_cmd_psi is not None:
             cols += list(self.p_cmd_psi.T)
@@ -290,7 +294,7 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
     if header is None or "state" not in header:
         raise SoftsegError(f"{path}:1: no state column: not a trial file of softseg rig excite")
     j = header.index("state")
-    if "theta_ref_rad" in header:
+    if "theta_ref_deg" in header or "theta_ref_rad" in header:
         raise SoftsegError(f"{path}:1: the controller's telemetry (its p_1..3_psi are the commands, not measured): "
                            "identify from the trial files of softseg rig excite")
     if "p_target_1_psi" in header:
@@ -314,7 +318,8 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
         if state != "run":
             raise SoftsegError(f"{path}:{n}: state = {state!r} (a row is run, {', '.join(RIG_DROPPED_STATES)})")
         kept_lines.append(line)
-    cols, _ = read_numeric_csv(path, TELEMETRY_COLUMNS, data="\n".join(kept_lines).encode(), limits=_THETA_LIMIT,
+    required, theta_of = _angle_column(header)
+    cols, _ = read_numeric_csv(path, required, data="\n".join(kept_lines).encode(), limits=_THETA_LIMIT,
                                max_gap_factor=math.inf, min_rows=2, min_duration_s=0.0)
     t = cols["t_s"]
     dt = np.diff(t)
@@ -327,7 +332,7 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
         raise SoftsegError(f"{path}: {rows} usable rows over {span:.4g} s (after dropping {sum(dropped.values())} "
                            f"rows/pieces), a trial needs at least {MIN_TRIAL_ROWS} rows and {MIN_TRIAL_S:g} s")
     p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
-    return Trial(path.name, t, p, cols["theta_rad"], str(path), hashlib.sha256(raw).hexdigest(),
+    return Trial(path.name, t, p, theta_of(cols), str(path), hashlib.sha256(raw).hexdigest(),
                  pieces=tuple(pieces) if len(pieces) > 1 or pieces[0] != (0, t.size) else (),
                  dropped={k: v for k, v in dropped.items() if v})
 
@@ -390,17 +395,25 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
             check_trial(tr)
             trials.append(tr)
             continue
-        if header is not None and "theta_deg" in header and "theta_rad" not in header:
-            raise SoftsegError(f"{f}:1: a co-simulation or virtual-rig result (trace.csv: the plant's bend in "
-                               "degrees), not rig data; identify from the trial files of softseg rig excite "
-                               "(theta_rad, docs/rig.md)")
-        cols, digest = read_numeric_csv(f, TELEMETRY_COLUMNS, limits=_THETA_LIMIT)
-        th = cols["theta_rad"]
+        if header is not None and "theta_meas_deg" in header:
+            raise SoftsegError(f"{f}:1: a co-simulation or virtual-rig result (trace.csv: the plant's true bend), "
+                               "not rig data; identify from the trial files of softseg rig excite (docs/rig.md)")
+        required, theta_of = _angle_column(header)
+        cols, digest = read_numeric_csv(f, required, limits=_THETA_LIMIT)
+        th = theta_of(cols)
         p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
         tr = Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise)
         check_trial(tr)
         trials.append(tr)
     return trials
+
+
+def _angle_column(header: Sequence[str] | None):
+    """The columns to require and how to get the bend [rad] from them: ``theta_deg``, or the legacy
+    ``theta_rad`` of older files (radians; the column name says which, so nothing is guessed)."""
+    if header is not None and LEGACY_THETA in header and "theta_deg" not in header:
+        return TELEMETRY_COLUMNS[:-1] + (LEGACY_THETA,), lambda cols: cols[LEGACY_THETA]
+    return TELEMETRY_COLUMNS, lambda cols: np.radians(cols["theta_deg"])
 
 
 def _check_file_size(path: Path) -> None:
@@ -412,7 +425,7 @@ def _check_file_size(path: Path) -> None:
     if size > MAX_TRIAL_BYTES:
         raise SoftsegError(f"{path}: {size / 2**20:.0f} MiB is more than the {MAX_TRIAL_BYTES / 2**20:.0f} MiB a trial "
                            "may have (the fit solves the model at every sample): split it into trials or keep "
-                           "only the columns t_s, p_1..3_psi, theta_rad")
+                           "only the columns t_s, p_1..3_psi, theta_deg")
 
 
 def check_trial(tr: Trial) -> None:

@@ -300,13 +300,12 @@ def build_trace(plant_rows, high_csv) -> dict:
         col = _column(ctrl, header, name, conv)
         return [col[i] for i in idx]
 
-    deg = math.degrees
-    theta_meas = pick("theta_rad")
+    theta_meas = pick("theta_deg")
     last = 0.0
     meas = []
     for x in theta_meas:       # hold/safe rows have no measurement: keep the last one
         last = x if math.isfinite(x) else last
-        meas.append(deg(last))
+        meas.append(last)
 
     def fin(col):
         out, last = [], 0.0
@@ -317,7 +316,7 @@ def build_trace(plant_rows, high_csv) -> dict:
 
     trace = {
         "t_s": t, "theta_deg": np.degrees(p[:, 1]), "theta_meas_deg": np.array(meas),
-        "theta_target_deg": np.degrees(fin(pick("theta_target_rad"))),
+        "theta_target_deg": np.array(fin(pick("theta_target_deg"))),
         "mode": np.array(pick("mode", str), dtype=str), "delta_hat": np.array(fin(pick("delta_hat"))),
         "u": np.array(fin(pick("u"))), "u_applied": np.array(fin(pick("u_applied"))),
         "saturated": np.array(pick("saturated")),

@@ -49,7 +49,7 @@ from softseg.realtime.telemetry import TelemetryWriter
 __all__ = ["EXCITE_COLUMNS", "EXCITE_SUMMARY", "ROW_STATES", "PlanCommands", "TrialRecord", "Exciter",
            "read_plan_commands", "select_trials", "write_summary", "schedule_s", "estimator_from", "run_excite"]
 
-#: Columns of a trial file after t_s, p_1..3_psi (measured by the low level), theta_rad (motion capture).
+#: Columns of a trial file after t_s, p_1..3_psi (measured by the low level), theta_deg (motion capture).
 EXCITE_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "state", "seq", "applied_seq", "low_state",
                   "report_age_ms", "frame", "t_local_s", "tip_x", "tip_y", "tip_z")
 #: The states of a row; identification keeps ``run`` only.
@@ -290,7 +290,7 @@ class Exciter:
         if meas is None:
             meas = ((math.nan,) * 3, -1, "none", math.nan, False)
         pm, applied, low_state, age_ms, _ = meas
-        self.tel.log((self.t, *pm, theta, *p, state, seq, applied, low_state, age_ms, frame_no,
+        self.tel.log((self.t, *pm, math.degrees(theta), *p, state, seq, applied, low_state, age_ms, frame_no,
                       now - self.t0_local, *tip))
 
     # ---- per frame ----

@@ -41,7 +41,8 @@ from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high"]
 
-HIGH_COLUMNS = ("theta_dot_rad_s", "theta_ref_rad", "theta_target_rad", "mode", "delta_hat", "u", "u_applied",
+#: Angles in degrees like every file's bend (docs/rig.md, "The angle column"); the loop itself works in radians.
+HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "u", "u_applied",
                 "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
 
 
@@ -127,12 +128,13 @@ class HighLevel:
     def _log(self, now, p, theta, theta_dot, ref, cmd, seq, frame_no, tip, step_us):
         if self.tel is None:
             return
+        deg = math.degrees
         if cmd is None:
-            row = (math.nan, ref, math.nan, self.mode, math.nan, math.nan, math.nan, 0)
+            row = (math.nan, deg(ref), math.nan, self.mode, math.nan, math.nan, math.nan, 0)
         else:
-            row = (theta_dot, ref, cmd.theta_target, cmd.mode, cmd.delta_hat_nm, cmd.u, cmd.u_applied,
+            row = (deg(theta_dot), deg(ref), deg(cmd.theta_target), cmd.mode, cmd.delta_hat_nm, cmd.u, cmd.u_applied,
                    int(cmd.saturated))
-        self.tel.log((self.t, *p, theta, *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us))
+        self.tel.log((self.t, *p, deg(theta), *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us))
 
     def on_frame(self, frame, now: float, t_arrival_ns: int | None = None) -> bool:
         """Handle one frame; True if it gave a new command."""

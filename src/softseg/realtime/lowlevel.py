@@ -52,7 +52,7 @@ from softseg.realtime.telemetry import TelemetryWriter
 __all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "power_down_from_raw", "write_safe_output"]
 
 STATES = ("wait", "run", "watchdog", "safe_request", "flood", "fault_nonfinite", "fault_i2c")
-#: Telemetry columns after t_s, p_1..3_psi (measured), theta_rad (not known here: NaN).
+#: Telemetry columns after t_s, p_1..3_psi (measured), theta_deg (not known here: NaN).
 LOW_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_target_1_psi", "p_target_2_psi", "p_target_3_psi",
                "state", "seq", "cmd_age_ms", "exec_us")
 

@@ -11,7 +11,7 @@ with ``os.write`` every ``flush_interval_s`` (default 0.1 s), and calls
 * the power goes: every row logged more than about ``fsync_interval_s``
   before is on the card.
 
-The file starts with the header ``t_s,p_1_psi,p_2_psi,p_3_psi,theta_rad``
+The file starts with the header ``t_s,p_1_psi,p_2_psi,p_3_psi,theta_deg``
 then the extra columns given at construction.  Lines are written whole by
 one ``os.write`` per batch, so a kill leaves complete lines; only a power
 loss or a short write can leave a truncated last line (no final newline).
@@ -47,7 +47,8 @@ from softseg.errors import SoftsegError
 __all__ = ["COLUMNS", "TelemetryError", "TelemetryWriter", "read_telemetry", "recover"]
 
 #: The columns every telemetry file starts with (softseg.design.identification.TELEMETRY_COLUMNS).
-COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_rad")
+#: The bend is in degrees in every file (as trace.csv and the draft's tables; docs/rig.md "The angle column").
+COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg")
 
 _STOP = object()
 
