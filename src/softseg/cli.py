@@ -73,7 +73,9 @@ def _cosim(args) -> int:
     if args.all:
         if args.controller or args.scenario or args.observer_input:
             raise SoftsegError("--all runs every controller on both scenarios: drop --controller/--scenario")
-        rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
+        scenarios = tuple(_true_plant_scenario(name, args.plant) for name in ("free", "object"))
+        rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print, params=args.params,
+                         scenarios=scenarios)
         print()
         print(metrics_table(rows))
         diverged = [r for r in rows if r["metrics"]["status"] != "ok"]
@@ -85,8 +87,8 @@ def _cosim(args) -> int:
         return 0
     if not (args.controller and args.scenario):
         raise SoftsegError("cosim needs --controller and --scenario (or --all)")
-    result, folder = run_cosim(args.controller, args.scenario, args.gains, args.out, fmu=args.fmu,
-                               observer_input=args.observer_input, params=args.params)
+    result, folder = run_cosim(args.controller, _true_plant_scenario(args.scenario, args.plant), args.gains, args.out,
+                               fmu=args.fmu, observer_input=args.observer_input, params=args.params)
     m = result.metrics
     print(f"{args.controller} on {result.scenario.name}: wrote {folder / 'trace.csv'} and {folder / 'metrics.json'}")
     print(metrics_table([{"controller": args.controller, "scenario": result.scenario.name, "metrics": m}]))
@@ -111,12 +113,26 @@ def _parse_truth(text: str | None) -> dict[str, float]:
     return truth
 
 
+def _synthetic_truth(plant_file: str | None, truth_text: str | None) -> tuple[dict[str, float], str]:
+    """The true plant of synthetic trials: the lab fabric (or ``--plant FILE``), ``--truth`` k, d, alpha on top."""
+    from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
+
+    plant = load_plant_file(plant_file) if plant_file else lab_fabric()
+    extra = _parse_truth(truth_text)
+    source = plant_file or LAB_FABRIC_NAME
+    if extra:
+        source += " with --truth " + ", ".join(f"{k}={v:g}" for k, v in extra.items())
+    return {**plant.as_dict(), **extra}, source
+
+
 def _identify(args) -> int:
     from softseg.design import excitation, identification
 
     modes = [bool(args.plan), bool(args.data), bool(args.synthetic)]
     if sum(modes) != 1:
         raise SoftsegError("identify needs exactly one of --plan DIR, --data DIR or --synthetic")
+    if args.plant and not args.synthetic:
+        raise SoftsegError("--plant FILE sets the true plant of --synthetic trials: drop it with --plan/--data")
     params = identification.load_params(args.params)[0] if args.params else None
     if args.plan:
         out = excitation.write_plan(args.plan, kind=args.kind, n_trials=args.trials, duration_s=args.duration_s,
@@ -129,10 +145,12 @@ def _identify(args) -> int:
     if args.data:
         trials = identification.load_trials(args.data, allow_cut=args.allow_cut)
     else:
+        truth, source = _synthetic_truth(args.plant, args.truth)
         plan = excitation.make_plan(args.kind, n_trials=args.trials, duration_s=args.duration_s, seed=args.seed,
                                     params=params)
-        trials = identification.synthetic_trials(plan, _parse_truth(args.truth), noise_deg=args.noise_deg,
-                                                 seed=args.seed, fmu=args.fmu)
+        print(f"synthetic trials on {source}")
+        trials = identification.synthetic_trials(plan, truth, noise_deg=args.noise_deg, seed=args.seed, fmu=args.fmu,
+                                                 truth_source=source)
     try:
         result = identification.identify(trials, params, allow_poor_fit=args.allow_poor_fit)
     except identification.PoorFitError as exc:   # a failed identification, not bad input: exit 1
@@ -202,7 +220,7 @@ def _report(args) -> int:
     from softseg.reports.report import build_report
 
     r = build_report(args.out, params=args.params, data=args.data, quick=args.quick, progress=print, fmu=args.fmu,
-                     seed=args.seed)
+                     seed=args.seed, box=args.box, plant=args.plant)
     print(f"report: {r.pdf} ({r.n_pages} pages)")
     print(f"figures: {len(r.pngs)} PNG files beside it, e.g. {r.pngs[0]}")
     print("tables: " + ", ".join(str(p) for p in r.csvs))
@@ -355,13 +373,10 @@ def _excite_verdict(records, out) -> int:
 
 
 def _rig_virtual_excite(args) -> int:
-    from softseg.design.lockstep import read_plant_file, run_lockstep_excite
-    from softseg.design.scenario import load_scenario
+    from softseg.design.lockstep import run_lockstep_excite
 
-    if args.plant and args.scenario:
-        raise SoftsegError("rig virtual --excite: give --plant FILE or --scenario FILE (its [plant]), not both")
-    plant = read_plant_file(args.plant) if args.plant else (
-        load_scenario(args.scenario).plant.as_dict() if args.scenario else {})
+    # the hidden truth: the scenario's [plant] and/or the --plant file's (its keys win), as everywhere else
+    plant = _true_plant_scenario(args.scenario or "free", args.plant).plant.as_dict()
     if not args.out:
         raise SoftsegError("rig virtual --excite needs --out DIR (where the trial files go)")
     res = run_lockstep_excite(args.excite, args.out, plant=plant, trials=args.trials, fmu=args.fmu, progress=print)
@@ -379,7 +394,8 @@ def _rig_virtual(args) -> int:
         from softseg.design.virtual_rig import run_virtual_rig as run
 
     _run_seconds(args.duration)   # before any file of the run is written
-    res = run(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
+    res = run(_true_plant_scenario(args.scenario, args.plant), duration_s=args.duration, out_dir=args.out,
+              controller=args.controller,
               gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
     m = res["metrics"]
     kind = "lockstep virtual rig" if args.lockstep else "virtual rig"
@@ -389,6 +405,22 @@ def _rig_virtual(args) -> int:
         print(f"DIVERGED: {res['scenario']}: {m['diverged_reason']}")
         return 1
     return 0
+
+
+def _true_plant_scenario(scenario: str, plant_file: str | None):
+    """The scenario, on the plant of ``--plant FILE`` when given: the file's [plant] keys win, the scenario's
+    other [plant] keys stay (docs/design.md, "The true plant"); says which of its keys the file replaced."""
+    from softseg.design.scenario import load_plant_file, load_scenario, plant_overridden, with_plant
+
+    sc = load_scenario(scenario)
+    if not plant_file:
+        return sc
+    plant = load_plant_file(plant_file)
+    replaced = plant_overridden(sc, plant)
+    if replaced:
+        print(f"note: --plant {plant_file} replaces the scenario's [plant] {', '.join(replaced)}")
+    print(f"true plant: {sc.name} with the [plant] table of {plant_file}")
+    return with_plant(sc, plant)
 
 
 def _sweep(args) -> int:
@@ -409,9 +441,16 @@ def _sweep(args) -> int:
     workers = 0 if args.serial else args.workers
     if args.serial and args.workers not in (None, 0):
         raise SoftsegError("--serial runs in this process: drop --workers")
+    from softseg.design.box import load_box
+
+    box = load_box(args.box or ("identified" if args.params else "draft"), params=args.params)
+    print(f"box: {box.describe()}")
+    scenario = _true_plant_scenario(args.scenario, args.plant)
+    if args.plant and any(k in scenario.plant.as_dict() for k in ("k", "d", "alpha")):
+        print("note: each sample's k, d, alpha replace the plant's; its other [plant] keys stay")
     try:
-        r = run_sweep(args.controller, args.scenario, args.out, samples=args.samples, corners=args.corners,
-                      seed=args.seed, gains=args.gains, params=args.params, observer_input=args.observer_input,
+        r = run_sweep(args.controller, scenario, args.out, samples=args.samples, corners=args.corners,
+                      seed=args.seed, gains=args.gains, box=box, observer_input=args.observer_input,
                       workers=workers, scheduler=args.scheduler, fmu=args.fmu, batch_size=args.batch_size,
                       progress=not args.quiet)
     except KeyboardInterrupt:
@@ -451,7 +490,12 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--synthetic", action="store_true", help="identify from synthetic trials run on the FMU")
     idp.add_argument("--allow-cut", action="store_true", help="with --data: use trials that excite.toml flags as "
                                                                "cut short (bend limit, motion capture lost)")
-    idp.add_argument("--truth", help="synthetic truth, e.g. k=0.6,d=1.0,alpha=0.024 (default: the documented plant)")
+    idp.add_argument("--truth", help="synthetic truth's k, d, alpha, e.g. k=0.6,d=1.0,alpha=0.024 (default: the "
+                                     "documented values, with the plant's fabric effects)")
+    idp.add_argument("--plant", metavar="FILE", help="with --synthetic: the true plant, a TOML whose [plant] table "
+                                                     "(a scenario's) sets it (default: the lab fabric, "
+                                                     "examples/lab_fabric.toml; an empty [plant] is the reduced "
+                                                     "model itself)")
     idp.add_argument("--noise-deg", type=float, default=0.0, help="synthetic motion-capture noise [deg]")
     idp.add_argument("--kind", choices=("draft", "coverage"), default="draft",
                      help="excitation: the draft's eq 21, or one covering the controller's range")
@@ -489,6 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--out", help="output folder (default ./softseg-out/cosim/...)")
     cs.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     cs.add_argument("--all", action="store_true", help="every controller on both scenarios: the Table 2 analogue")
+    cs.add_argument("--plant", metavar="FILE", help="the true plant: a TOML whose [plant] table (a scenario's, e.g. "
+                                                    "examples/lab_fabric.toml) overrides the scenario's, key by key")
     cs.set_defaults(func=_cosim)
 
     fr = sub.add_parser("free-response", help="build the FMU and print a free-response summary")
@@ -505,6 +551,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--quick", action="store_true", help="fewer, shorter synthetic trials and robustness samples")
     rp.add_argument("--seed", type=int, default=0, help="excitation, noise and robustness seed (default 0)")
     rp.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    rp.add_argument("--box", default="identified", metavar="identified|draft|FILE",
+                    help="the box the design, margins and robustness hold over: the identified plant box (default), "
+                         "the draft's eq 8 around the identified nominal, or a box TOML ([box], docs/design.md)")
+    rp.add_argument("--plant", metavar="FILE", help="the true plant of the synthetic trials: a TOML whose [plant] "
+                                                    "table sets it (default: the lab fabric, "
+                                                    "examples/lab_fabric.toml)")
     rp.set_defaults(func=_report)
 
     sw = sub.add_parser("sweep", help="run a scenario on plants drawn from the uncertainty box (Dask), "
@@ -515,6 +567,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--params", help="params.toml from softseg identify: the box's centre and bounds "
                                      "(default: the documented plant, the draft's bounds)")
     sw.add_argument("--observer-input", choices=("commanded", "applied"), help="SMCNDO/SMCWNDOS observer input")
+    sw.add_argument("--box", metavar="identified|draft|FILE",
+                    help="the box the plants are drawn from: the plant box of --params (default with --params), "
+                         "the draft's eq 8 (default without; around --params' nominal when given) or a box TOML")
+    sw.add_argument("--plant", metavar="FILE", help="the true plant: a TOML whose [plant] table (a scenario's, e.g. "
+                                                    "examples/lab_fabric.toml) overrides the scenario's, key by key; "
+                                                    "each sample's k, d, alpha replace its own")
     sw.add_argument("--samples", type=int, default=100, help="plants drawn uniformly from the box (default 100)")
     sw.add_argument("--corners", action="store_true", help="also the box's 8 corners")
     sw.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
@@ -571,8 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
     vr.add_argument("--scenario", help="free, object or a scenario TOML (with --excite: its [plant] is the truth)")
     vr.add_argument("--excite", metavar="PLAN_DIR", help="play an identification plan open loop (softseg rig "
                     "excite on the FMU, always lockstep) and write the trial files into --out")
-    vr.add_argument("--plant", metavar="FILE", help="with --excite: a TOML whose [plant] table (k, d, alpha) "
-                    "sets the hidden truth")
+    vr.add_argument("--plant", metavar="FILE", help="the true plant: a TOML whose [plant] table (a scenario's, e.g. "
+                    "examples/lab_fabric.toml) overrides the scenario's, key by key (with --excite: the hidden "
+                    "truth)")
     vr.add_argument("--trials", help="with --excite: the trials to play, e.g. 1,3,5 (default all)")
     vr.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     vr.add_argument("--out", help="output folder (default ./softseg-out/rig/<scenario>)")

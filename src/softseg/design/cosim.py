@@ -330,7 +330,7 @@ def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | Non
 
     root = Path(out_dir) if out_dir is not None else default_cosim_dir()
     g = gains if isinstance(gains, Gains) else load_gains(gains)
-    loaded = [load_scenario(s) for s in scenarios]  # bad files fail before any run
+    loaded = [s if isinstance(s, Scenario) else load_scenario(s) for s in scenarios]  # bad files: before any run
     nominal = _nominal(params)
     sim = CoSimulation(fmu)
     rows = []

@@ -103,6 +103,8 @@ __all__ = [
     "fit_problems",
     "PoorFitError",
     "MAX_NRMSE",
+    "PLANT_BOX_METHOD",
+    "CONFIDENCE_METHOD",
     "write_params",
     "load_params",
 ]
@@ -128,7 +130,16 @@ SAMPLE_RATE_RANGE_HZ = (5.0, 10_000.0)
 MAX_TRIAL_BYTES = 64 * 1024 * 1024
 MAX_TRIAL_ROWS = 200_000
 #: A trial fitted worse than this NRMSE (fit below 80 %) is a failed identification unless allowed.
+#: The same for rig data and for synthetic trials on the lab fabric (NRMSE 0.03 to 0.05 there, docs/model.md):
+#: the model error the fabric effects leave is well inside it, so no check is relaxed for them.
 MAX_NRMSE = 0.2
+#: How the plant box (``delta_*``) is made: what a design must hold over.
+PLANT_BOX_METHOD = ("largest |trial - mean| of the per-trial estimates (the draft's method): how much the plant "
+                    "the reduced model stands for changes from one excitation to the next")
+#: How the estimator confidence (``conf_*``) is made: what the measurement noise alone allows.
+CONFIDENCE_METHOD = ("2 sigma of one trial's estimate, the largest over the trials, from the Gauss-Newton "
+                     "covariance sigma^2 (J^T J)^-1 with sigma^2 the residual variance (an upper bound on the "
+                     "noise's share when the residual holds model error)")
 
 
 class PoorFitError(SoftsegError):
@@ -168,6 +179,8 @@ class Trial:
     dropped : dict or None
         Rig trials: the rows left out, by the state the rig marked them with (``hold``, ``invalid``,
         ``safe``), and ``short_pieces``.
+    truth_source : str or None
+        Synthetic only: where the truth came from (the lab fabric, a ``--plant`` file, ``--truth``).
     """
 
     name: str
@@ -181,6 +194,7 @@ class Trial:
     p_cmd_psi: np.ndarray | None = None
     pieces: tuple[tuple[int, int], ...] = ()
     dropped: dict | None = None
+    truth_source: str | None = None
 
     @property
     def duration_s(self) -> float:
@@ -200,10 +214,10 @@ class Trial:
         return csv_text(names, cols)
 
 
-_SYN_KEYS = {"noise_deg", "seed", "plan", "fmu", "provenance", "truth"}
+_SYN_KEYS = {"noise_deg", "seed", "plan", "fmu", "provenance", "truth", "truth_source"}
 
 
-def _read_synthetic_toml(path: Path) -> tuple[dict, float]:
+def _read_synthetic_toml(path: Path) -> tuple[dict, float, str | None]:
     d = read_toml(path, "synthetic data")
     unknown = sorted(set(d) - _SYN_KEYS)
     if unknown:
@@ -215,7 +229,10 @@ def _read_synthetic_toml(path: Path) -> tuple[dict, float]:
     noise = d.get("noise_deg", 0.0)
     if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise >= 0:
         raise SoftsegError(f"{path}: noise_deg = {noise!r} must be a number >= 0")
-    return {k: float(v) for k, v in truth.items()}, float(noise)
+    source = d.get("truth_source")
+    if source is not None and not isinstance(source, str):
+        raise SoftsegError(f"{path}: truth_source = {source!r} must be a string")
+    return {k: float(v) for k, v in truth.items()}, float(noise), source
 
 
 #: The states (column ``state``) of the rig's rows that are not data: dropped and counted.
@@ -364,7 +381,7 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
     >>> [t.name for t in trials]                             # doctest: +SKIP
     ['trial_01.csv', ...]
     """
-    truth, noise = None, None
+    truth, noise, truth_source = None, None, None
     if isinstance(path, (str, os.PathLike)) and (Path(path) / _EXCITE_SUMMARY).is_file():
         return [read_rig_trial(f) for f in _rig_summary(Path(path), allow_cut)]
     if isinstance(path, (str, os.PathLike)):
@@ -374,7 +391,7 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
             if not files:
                 raise SoftsegError(f"{p}: no *.csv telemetry files in this folder")
             if (p / _SYNTHETIC_TOML).is_file():
-                truth, noise = _read_synthetic_toml(p / _SYNTHETIC_TOML)
+                truth, noise, truth_source = _read_synthetic_toml(p / _SYNTHETIC_TOML)
         else:
             files = [p]
     else:
@@ -397,7 +414,8 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
         cols, digest = read_numeric_csv(f, TELEMETRY_COLUMNS, limits=_THETA_LIMIT)
         th = cols["theta_rad"]
         p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
-        tr = Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise)
+        tr = Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise,
+                   truth_source=truth_source)
         check_trial(tr)
         trials.append(tr)
     return trials
@@ -472,7 +490,10 @@ def write_trials(out_dir: str | os.PathLike, trials: Sequence[Trial], *, overwri
     if syn:
         tr = syn[0]
         text = "# softseg synthetic telemetry: FMU runs of an identification plan\n"
-        text += toml_table({"noise_deg": float(tr.noise_deg or 0.0), "provenance": _provenance("synthetic_trials")})
+        head = {"noise_deg": float(tr.noise_deg or 0.0), "provenance": _provenance("synthetic_trials")}
+        if tr.truth_source:
+            head["truth_source"] = tr.truth_source
+        text += toml_table(head)
         text += "\n[truth]  # overrides of Parameters() in the FMU (units: docs/model.md)\n" + toml_table(tr.truth)
         files[_SYNTHETIC_TOML] = text
     return atomic_dir(Path(out_dir), files, overwrite)
@@ -528,7 +549,8 @@ class _FmuPlayer:
 
 def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[str, float] | None = None, *,
                      noise_deg: float = 0.0, seed: int = 0, fmu: str | os.PathLike | None = None,
-                     out_dir: str | os.PathLike | None = None, overwrite: bool = False) -> list[Trial]:
+                     out_dir: str | os.PathLike | None = None, overwrite: bool = False,
+                     truth_source: str | None = None) -> list[Trial]:
     """Synthetic telemetry: a plan's commands played through the segment FMU.
 
     Parameters
@@ -549,6 +571,9 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
         Also write the trials there (:func:`write_trials`).
     overwrite : bool, optional
         Replace an existing ``out_dir``.
+    truth_source : str, optional
+        Where ``truth`` came from, for the provenance (``softseg identify --synthetic`` and the report
+        draw from the lab fabric, :func:`softseg.design.scenario.lab_fabric`, unless told otherwise).
 
     Returns
     -------
@@ -579,7 +604,7 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
             if noise_deg > 0:
                 theta = theta + math.radians(noise_deg) * rng.standard_normal(theta.shape)
             t = Trial(tr.file, tr.t_s.copy(), out[:, 1:].copy(), theta, "synthetic", "", dict(truth),
-                      float(noise_deg), tr.p_cmd_psi.copy())
+                      float(noise_deg), tr.p_cmd_psi.copy(), truth_source=truth_source)
             trials.append(dataclasses.replace(t, sha256=hashlib.sha256(t.csv_text().encode()).hexdigest()))
     finally:
         player.close()
@@ -667,6 +692,48 @@ class IdentificationResult:
         return self.trials[0].noise_deg if self.trials else None
 
     @property
+    def truth_source(self) -> str | None:
+        """Where the synthetic truth came from (None for rig data or when not said)."""
+        return self.trials[0].truth_source if self.trials else None
+
+    @property
+    def truth_plant(self) -> Parameters | None:
+        """The synthetic trials' plant: ``Parameters()`` with the truth's overrides (None for rig data).
+
+        Its k, d, alpha are the reduced model's part; the fabric effects (stiffening, hysteresis, the
+        regulator) add to them, so the identified mean need not equal them (docs/model.md)."""
+        return None if self.truth is None else Parameters.from_mapping(self.truth, "truth")
+
+    @property
+    def confidence(self) -> dict[str, float]:
+        """The estimator confidence ``conf_k, conf_d, conf_alpha`` (absolute, units of :data:`UNITS`).
+
+        :data:`CONFIDENCE_METHOD`: what the noise alone allows, kept apart from the plant box
+        (:attr:`bounds`, :data:`PLANT_BOX_METHOD`), which is what a design must hold over."""
+        absolute = 2.0 * self.std_rel * self.estimates
+        return {f"conf_{n}": float(np.max(absolute[:, j])) for j, n in enumerate(ESTIMATED)}
+
+    def relative_pct(self, half_widths: Mapping[str, float], prefix: str) -> dict[str, float]:
+        """Half-widths ``{prefix + name: value}`` as percentages of the nominal."""
+        return {n: 100.0 * half_widths[prefix + n] / self.nominal[n] for n in ESTIMATED}
+
+    def box_lines(self) -> list[str]:
+        """The plant box and the estimator confidence, on two lines with units and percentages."""
+        def fmt(values, prefix):
+            pct = self.relative_pct(values, prefix)
+            return ", ".join(f"{n} +/- {values[prefix + n]:.3g} {UNITS[n]} ({pct[n]:.1f} %)" for n in ESTIMATED)
+
+        return [f"plant box (largest |trial - mean|: what the design must hold over): {fmt(self.bounds, 'delta_')}",
+                f"estimator confidence (2 sigma of one trial's fit: what the noise allows): "
+                f"{fmt(self.confidence, 'conf_')}"]
+
+    def nrmse_line(self) -> str:
+        """The fit quality of every trial on one line."""
+        q = self.nrmse
+        return (f"NRMSE per trial {', '.join(f'{x:.3f}' for x in q)} (fit {100 * (1 - q.max()):.1f} to "
+                f"{100 * (1 - q.min()):.1f} %; a trial above {MAX_NRMSE:g} fails)")
+
+    @property
     def per_trial(self) -> list[dict]:
         """One row per trial: name, k, d, alpha, theta0_rad, nrmse, the bend range and the data hash."""
         rows = []
@@ -690,10 +757,15 @@ class IdentificationResult:
         nom, b = self.nominal, self.bounds
         lines.append(f"{'nominal':<16} {nom['k']:12.5g} {nom['d']:14.5g} {nom['alpha']:16.5g}")
         lines.append(f"{'bound (+/-)':<16} {b['delta_k']:12.5g} {b['delta_d']:14.5g} {b['delta_alpha']:16.5g}")
-        if self.truth:
-            tr = self.params.replace(**self.truth) if self.truth else self.params
+        if self.truth is not None:
+            tr = self.truth_plant
+            effects = sorted(set(self.truth) & set(variables.EFFECT_PARAMETERS))
             lines.append(f"{'truth':<16} {tr.k:12.5g} {tr.d:14.5g} {tr.alpha:16.5g}   "
-                         f"(noise {self.noise_deg or 0:g} deg)")
+                         f"(noise {self.noise_deg or 0:g} deg"
+                         + (f"; plus {len(effects)} fabric effects the reduced model leaves out" if effects else "")
+                         + (f"; from {self.truth_source}" if self.truth_source else "") + ")")
+        lines += self.box_lines()
+        lines.append(self.nrmse_line())
         lines.append(self.coverage.text)
         lines += list(self.notes)
         lines.append(f"{self.n_trials} trials identified in {self.elapsed_s:.2f} s")
@@ -728,7 +800,7 @@ class IdentificationResult:
                 ax.set_xlabel("t [s]")
         axes[0].legend(fontsize="x-small")
         left.suptitle("Fit per trial (reduced model driven by the measured pressures)")
-        truth = self.params.replace(**self.truth) if self.truth else None
+        truth = self.truth_plant
         idx = np.arange(1, n + 1)
         for j, (ax, name) in enumerate(zip(right.subplots(3, 1, sharex=True), ESTIMATED)):
             nom, dl = self.nominal[name], self.bounds[f"delta_{name}"]
@@ -736,7 +808,7 @@ class IdentificationResult:
             ax.axhline(nom, color="C1", lw=1.2, label="nominal")
             ax.plot(idx, self.estimates[:, j], "o", color="C0", label="trial")
             if truth is not None:
-                ax.axhline(getattr(truth, name), color="k", ls="--", lw=1.0, label="truth")
+                ax.axhline(getattr(truth, name), color="k", ls="--", lw=1.0, label="truth (reduced part)")
             ax.set_ylabel(f"{name} [{UNITS[name]}]")
             if j == 0:
                 ax.legend(fontsize="x-small")
@@ -965,10 +1037,13 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
 # ---------------------------------------------------------------------------------------------------- params.toml
 
 _TOP_KEYS = ("k", "d", "alpha", "delta_k", "delta_d", "delta_alpha")
-_TOP_OPTIONAL = {"provenance", "fit", "model", "truth", "trial"}
-_FIT_KEYS = {"model", "method", "n_trials", "nrmse_max", "elapsed_s", "coverage", "covers_task", "task_deg",
-             "theta_min_deg", "theta_max_deg", "u_min_psi", "u_max_psi", "theta_static_min_deg",
+_TOP_OPTIONAL = {"provenance", "fit", "model", "truth", "trial", "plant_box", "confidence"}
+_FIT_KEYS = {"model", "method", "n_trials", "nrmse_max", "nrmse_min", "elapsed_s", "coverage", "covers_task",
+             "task_deg", "theta_min_deg", "theta_max_deg", "u_min_psi", "u_max_psi", "theta_static_min_deg",
              "theta_static_max_deg", "start", "search_box_k", "search_box_d", "search_box_alpha", "notes"}
+# the two tables that keep the plant box and the estimator confidence apart (older files have neither)
+_PLANT_BOX_KEYS = {"method", "units", "delta_k_pct", "delta_d_pct", "delta_alpha_pct"}
+_CONFIDENCE_KEYS = {"method", "units", "conf_k", "conf_d", "conf_alpha", "conf_k_pct", "conf_d_pct", "conf_alpha_pct"}
 _TRIAL_KEYS = {"name", "file", "sha256", "k", "d", "alpha", "theta0_rad", "nrmse", "std_rel_k", "std_rel_d",
                "std_rel_alpha", "theta_min_deg", "theta_max_deg", "n_samples", "duration_s"}
 
@@ -977,8 +1052,11 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
     """Write ``params.toml``: nominal k, d, alpha, their bounds, the per-trial table and the provenance.
 
     Keys at the top: ``k`` [N.m/rad], ``d`` [N.m.s/rad], ``alpha`` [N.m/psi]
-    and ``delta_k``, ``delta_d``, ``delta_alpha`` (absolute, same units);
-    tables ``[fit]`` (model, method, coverage), ``[model]`` (the known plant
+    and ``delta_k``, ``delta_d``, ``delta_alpha`` (absolute, same units: the
+    plant box); tables ``[plant_box]`` (how it was made, the half-widths in %),
+    ``[confidence]`` (the estimator confidence ``conf_k``, ``conf_d``,
+    ``conf_alpha``: what the noise alone allows, kept apart from the box),
+    ``[fit]`` (model, method, coverage), ``[model]`` (the known plant
     parameters the fit assumed), ``[truth]`` (synthetic data: the truth and
     ``noise_deg``) and ``[[trial]]`` (estimates, NRMSE, data SHA-256).  The
     file is written beside ``path`` and renamed into place (an existing file
@@ -999,13 +1077,23 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
     text += f"k = {toml_value(nom['k'])}  # N.m/rad, mean over the trials\n"
     text += f"d = {toml_value(nom['d'])}  # N.m.s/rad\n"
     text += f"alpha = {toml_value(nom['alpha'])}  # N.m/psi\n"
-    text += f"delta_k = {toml_value(b['delta_k'])}  # N.m/rad, largest |trial - mean|\n"
+    text += f"delta_k = {toml_value(b['delta_k'])}  # N.m/rad, the plant box: largest |trial - mean|\n"
     text += f"delta_d = {toml_value(b['delta_d'])}  # N.m.s/rad\n"
     text += f"delta_alpha = {toml_value(b['delta_alpha'])}  # N.m/psi, absolute (not relative to alpha)\n"
+    box_pct, conf = r.relative_pct(b, "delta_"), r.confidence
+    text += ("\n[plant_box]  # what a design must hold over: the half-widths delta_* above (softseg design, sweep "
+             "and report --box identified)\n")
+    text += toml_table({"method": PLANT_BOX_METHOD, "units": "delta_k N.m/rad, delta_d N.m.s/rad, delta_alpha N.m/psi",
+                        **{f"delta_{n}_pct": box_pct[n] for n in ESTIMATED}})
+    text += "\n[confidence]  # what the noise alone allows (not a box to design for)\n"
+    conf_pct = r.relative_pct(conf, "conf_")
+    text += toml_table({"method": CONFIDENCE_METHOD, "units": "conf_k N.m/rad, conf_d N.m.s/rad, conf_alpha N.m/psi",
+                        **conf, **{f"conf_{n}_pct": conf_pct[n] for n in ESTIMATED}})
     fit = {"model": r.model,
            "method": "scipy.optimize.least_squares (trf) per trial in log k, log d, log alpha and theta0; "
                      "exact sensitivity Jacobian",
-           "n_trials": r.n_trials, "nrmse_max": float(np.max(r.nrmse)), "elapsed_s": float(r.elapsed_s),
+           "n_trials": r.n_trials, "nrmse_max": float(np.max(r.nrmse)), "nrmse_min": float(np.min(r.nrmse)),
+           "elapsed_s": float(r.elapsed_s),
            "coverage": cov.text, "covers_task": bool(cov.covers_task), "task_deg": list(cov.task_deg),
            "theta_min_deg": cov.theta_min_deg, "theta_max_deg": cov.theta_max_deg, "u_min_psi": cov.u_min_psi,
            "u_max_psi": cov.u_max_psi,
@@ -1020,7 +1108,8 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
     text += toml_table({k: v for k, v in r.params.as_dict().items() if k not in ESTIMATED})
     if r.truth is not None:
         text += "\n[truth]  # synthetic data: the FMU's overrides of Parameters() and the noise on theta\n"
-        text += toml_table({**r.truth, "noise_deg": float(r.noise_deg or 0.0)})
+        text += toml_table({**r.truth, "noise_deg": float(r.noise_deg or 0.0),
+                            **({"source": r.truth_source} if r.truth_source else {})})
     for row in r.per_trial:
         text += "\n[[trial]]\n" + toml_table(row)
     tmp = None
@@ -1075,7 +1164,8 @@ def load_params(path: str | os.PathLike) -> tuple[Parameters, dict[str, float]]:
         if key not in d:
             raise SoftsegError(f"{src}: missing key {key!r}")
     vals = {k: _number(src, "", k, d[k], k in ESTIMATED) for k in _TOP_KEYS}
-    for table, known in (("fit", _FIT_KEYS), ("truth", set(variables.DEFAULT_PARAMETERS) | {"noise_deg"})):
+    for table, known in (("fit", _FIT_KEYS), ("truth", set(variables.DEFAULT_PARAMETERS) | {"noise_deg", "source"}),
+                         ("plant_box", _PLANT_BOX_KEYS), ("confidence", _CONFIDENCE_KEYS)):
         if table in d:
             if not isinstance(d[table], dict):
                 raise SoftsegError(f"{src}: [{table}] must be a table")

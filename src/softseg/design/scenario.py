@@ -66,6 +66,7 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 import unicodedata
@@ -91,6 +92,12 @@ __all__ = [
     "BUILTIN_SCENARIOS",
     "load_scenario",
     "scenario_to_dict",
+    "load_plant_file",
+    "with_plant",
+    "plant_overridden",
+    "LAB_FABRIC_FILE",
+    "LAB_FABRIC_NAME",
+    "lab_fabric",
 ]
 
 # --------------------------------------------------------------------------- checks
@@ -516,3 +523,74 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     out["plant"] = scenario.plant.as_dict()
     out["sensor"] = {f.name: getattr(scenario.sensor, f.name) for f in fields(Sensor)}
     return out
+
+
+# --------------------------------------------------------------------------- --plant FILE
+#: The lab fabric shipped with the package (a copy of ``examples/lab_fabric.toml``, kept identical by
+#: tests/test_box_plant.py): the true plant of synthetic identification unless ``--plant FILE`` names another.
+LAB_FABRIC_FILE = Path(__file__).resolve().parent / "data" / "lab_fabric.toml"
+#: How the tools name it in their provenance (no absolute path: the same on every machine).
+LAB_FABRIC_NAME = "the lab fabric (softseg/design/data/lab_fabric.toml = examples/lab_fabric.toml)"
+
+
+def lab_fabric() -> PlantOverride:
+    """The lab fabric's ``[plant]`` table (:data:`LAB_FABRIC_FILE`; docs/model.md, "Unmodelled fabric effects").
+
+    Examples
+    --------
+    >>> lab_fabric().fabric_hyst_torque
+    0.006
+    """
+    return load_plant_file(LAB_FABRIC_FILE)
+
+
+def load_plant_file(path: str | Path) -> PlantOverride:
+    """The ``[plant]`` table of a TOML file: the true plant of ``--plant FILE`` (cosim, sweep, rig virtual,
+    identify --synthetic).
+
+    The file is read as a scenario file (:func:`load_scenario`: the same schema, the same one-line errors
+    naming the file and the key), so ``examples/lab_fabric.toml`` serves both as a scenario and as a plant;
+    only its ``[plant]`` table is used, and a file without one is refused (an empty table is the documented
+    plant itself).
+
+    Raises
+    ------
+    SoftsegError
+        One line naming the file and the key: unreadable or invalid TOML, no ``[plant]`` table, an unknown key
+        or a bad value.
+
+    Examples
+    --------
+    >>> load_plant_file("examples/lab_fabric.toml").k_bend     # doctest: +SKIP
+    0.5
+    """
+    if isinstance(path, str) and path in BUILTIN_SCENARIOS:
+        path = Path(path)   # --plant names a file, never a built-in scenario
+    sc = load_scenario(Path(path))
+    with open(path, "rb") as f:      # load_scenario read it: valid TOML
+        data = tomllib.load(f)
+    if "plant" not in data:
+        raise SoftsegError(f"{path}: no [plant] table (a plant file is a scenario file with a [plant] table, "
+                           "e.g. examples/lab_fabric.toml)")
+    return sc.plant
+
+
+def with_plant(scenario: Scenario, plant: PlantOverride) -> Scenario:
+    """``scenario`` on the plant of a ``--plant`` file: the file's keys win, key by key.
+
+    The scenario's own ``[plant]`` keys that the file does not set stay (a scenario's ``k = 0.9`` with the lab
+    fabric's effects is the stiff plant with the lab fabric's effects); docs/design.md, "The true plant".
+
+    Examples
+    --------
+    >>> sc = with_plant(FREE, PlantOverride(k=0.9))
+    >>> sc.plant.k, sc.name
+    (0.9, 'free')
+    """
+    return dataclasses.replace(scenario, plant=dataclasses.replace(scenario.plant, **plant.as_dict()))
+
+
+def plant_overridden(scenario: Scenario, plant: PlantOverride) -> list[str]:
+    """The scenario's own ``[plant]`` keys a ``--plant`` file replaces with a different value (for the note)."""
+    own, new = scenario.plant.as_dict(), plant.as_dict()
+    return [k for k in own if k in new and new[k] != own[k]]

@@ -52,7 +52,11 @@ Statuses (:data:`STATUSES`)
     or refused to initialise on that plant; ``error`` holds the reason;
     ``"error"`` -- any other exception,
     recorded as ``"Type: message"``, or a Dask worker that died running that
-    sample alone.  A failing sample never stops the sweep.
+    sample alone; ``"infeasible"`` -- a corner at which the task cannot be done
+    at all (the chambers at p_max hold the arm short of the reference's peak or
+    of the plate: :func:`softseg.design.box.infeasible_reason`), not run,
+    ``error`` holding the reason; it is counted apart and is neither a pass nor
+    a failure (docs/design.md).  A failing sample never stops the sweep.
 
 Resume
     Running the same sweep again on the same file skips the samples already
@@ -101,7 +105,7 @@ from softseg.realtime.status import file_sha256
 
 __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "Sample", "SweepSpec",
            "SweepResult", "SweepFile", "MetricSummary", "SweepSummary", "box_samples", "run_sweep", "read_sweep",
-           "summarize", "default_sweep_path", "record_problem", "repair_sweep", "RepairResult"]
+           "summarize", "default_sweep_path", "record_problem", "repair_sweep", "RepairResult", "infeasible_corners"]
 
 #: Version of the file layout (the header's ``softseg_sweep``).
 FORMAT_VERSION = 1
@@ -113,7 +117,7 @@ METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction
 SUMMARY_METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_detected_s",
                    "detection_delay_s", "recovered_s", "chatter_deg", "wall_time_s")
 #: What a sample's ``status`` can be.
-STATUSES = ("ok", "diverged", "error")
+STATUSES = ("ok", "diverged", "error", "infeasible")
 #: Header keys that must match for a file to be resumed.
 IDENTITY_KEYS = ("softseg_sweep", "controller", "observer_input", "scenario", "gains_sha256", "nominal", "box",
                  "seed", "fmu_sha256")
@@ -225,12 +229,13 @@ class SweepSpec:
     bounds: Bounds
     seed: int = 0
     observer_input: str | None = None
+    box_source: str | None = None   # Box.describe() of a declared box, for the header (not its identity)
 
     @classmethod
     def create(cls, controller: str, scenario: str | os.PathLike | Scenario, *,
                gains: str | os.PathLike | Gains | None = None, params: str | os.PathLike | None = None,
                nominal: Parameters | None = None, bounds: Bounds | None = None, seed: int = 0,
-               observer_input: str | None = None) -> SweepSpec:
+               observer_input: str | None = None, box=None) -> SweepSpec:
         """Load and check a sweep's definition.
 
         Parameters
@@ -246,6 +251,9 @@ class SweepSpec:
             the documented plant and the draft's bounds, as ``softseg design``).
         seed : int
         observer_input : {"commanded", "applied"}, optional
+        box : softseg.design.box.Box, optional
+            The declared box (``--box``): its nominal and half-widths unless
+            `nominal` / `bounds` are given; its description goes into the header.
 
         Raises
         ------
@@ -264,13 +272,16 @@ class SweepSpec:
         seed = _check_int(seed, "seed", 0)
         sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         g = gains if isinstance(gains, Gains) else load_gains(gains)
+        if box is not None:
+            nominal, bounds = nominal or box.nominal, bounds or box.bounds
         if params is not None:
             from softseg.design.identification import load_params
 
             p_nominal, b = load_params(params)
             nominal = nominal or p_nominal
             bounds = bounds or Bounds(**b)
-        spec = cls(controller, sc, g, nominal or Parameters(), bounds or Bounds(), seed, observer_input)
+        spec = cls(controller, sc, g, nominal or Parameters(), bounds or Bounds(), seed, observer_input,
+                   None if box is None else box.describe())
         spec._check_box()
         return spec
 
@@ -304,6 +315,9 @@ class SweepSpec:
                 "scenario": scenario_to_dict(self.scenario), "gains_sha256": gains_hash(self.gains),
                 "nominal": self.nominal.as_dict(), "box": self.box(), "seed": self.seed, "fmu_sha256": fmu_sha256,
                 "sampling": "random:i = row i of numpy default_rng(seed).uniform(-1, 1, (n, 3)) scaled into the box",
+                "box_source": self.box_source or "the draft's bounds around the documented plant, or params.toml's",
+                "feasibility": "corners at which the task cannot be done are recorded as infeasible, not run "
+                               "(softseg.design.box.infeasible_reason)",
                 "softseg_version": __version__,
                 "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
 
@@ -365,6 +379,23 @@ def sample_scenario(scenario: Scenario, sample: Sample) -> Scenario:
     """The scenario on one sample's plant: its k, d, alpha replace the scenario's; the rest of the
     scenario's ``[plant]`` table (the unmodelled fabric effects, docs/model.md) stays."""
     return dataclasses.replace(scenario, plant=dataclasses.replace(scenario.plant, **sample.plant().as_dict()))
+
+
+def infeasible_corners(spec: SweepSpec, samples: Sequence[Sample]) -> dict[str, str]:
+    """The corner samples whose true plant cannot do the scenario's task, with the reason (id -> reason).
+
+    The true plant is the nominal with the scenario's ``[plant]`` table and the sample's k, d, alpha (as the
+    run would have it); the rule is :func:`softseg.design.box.infeasible_reason` (static reach at p_max)."""
+    from softseg.design.box import infeasible_reason
+    from softseg.design.cosim import plant_parameters
+
+    out = {}
+    for s in samples:
+        if s.index is None:
+            why = infeasible_reason(plant_parameters(spec.nominal, sample_scenario(spec.scenario, s)), spec.scenario)
+            if why:
+                out[s.id] = why
+    return out
 
 
 def _run_one(job: _Job, sample: Sample, sim, worker: str) -> dict[str, Any]:
@@ -1084,7 +1115,7 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
               samples: int = 100, corners: bool = False, seed: int = 0,
               gains: str | os.PathLike | Gains | None = None, params: str | os.PathLike | None = None,
               nominal: Parameters | None = None, bounds: Bounds | None = None, observer_input: str | None = None,
-              workers: int | None = None, scheduler: str | None = None, client=None,
+              box=None, workers: int | None = None, scheduler: str | None = None, client=None,
               fmu: str | os.PathLike | None = None, batch_size: int | None = None,
               progress: bool | TextIO | None = True, sim=None, overwrite: bool = False) -> SweepResult:
     """Run a scenario on plants drawn from the uncertainty box and stream the results to a JSON-lines file.
@@ -1111,6 +1142,8 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     nominal, bounds : Parameters, Bounds, optional
         Override the box's centre and half-widths.
     observer_input : {"commanded", "applied"}, optional
+    box : softseg.design.box.Box, optional
+        The declared box (:func:`softseg.design.box.load_box`): its centre and half-widths.
     workers : int, optional
         0: in this process, no Dask.  N >= 1: a LocalCluster of N
         single-threaded worker processes.  Default: one per core (or, with
@@ -1151,7 +1184,7 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     """
     t_start = time.perf_counter()
     spec = SweepSpec.create(controller, scenario, gains=gains, params=params, nominal=nominal, bounds=bounds,
-                            seed=seed, observer_input=observer_input)
+                            seed=seed, observer_input=observer_input, box=box)
     todo = spec.samples(samples, corners)
     if not todo:
         raise SoftsegError("nothing to run: samples = 0 and no corners")
@@ -1185,7 +1218,17 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
         sink.begin(header)
         pending = [s for s in todo if s.id not in sink.done]
         counts = dict.fromkeys(STATUSES, 0)
-        bar = _Progress(stream, len(todo), len(todo) - len(pending))
+        n_skipped = len(todo) - len(pending)
+        bar = _Progress(stream, len(todo), n_skipped)
+        # corners that cannot do the task: recorded with the reason, not run, counted apart (never silently)
+        infeasible = infeasible_corners(spec, pending)
+        for s in pending:
+            if s.id in infeasible:
+                rec = _record(s, "infeasible", None, infeasible[s.id], 0.0, "not run")
+                sink.write(rec)
+                counts["infeasible"] += 1
+        pending = [s for s in pending if s.id not in infeasible]
+        bar.done += len(infeasible)
         marks = {"start": time.perf_counter(), "end": None}
 
         def on_record(rec: dict) -> None:
@@ -1214,7 +1257,7 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     finally:
         sink.close(failed)
     run_s = (marks["end"] - marks["start"]) if marks["end"] is not None else 0.0
-    return SweepResult(path, len(todo), len(todo) - len(pending), counts, time.perf_counter() - t_start, run_s,
+    return SweepResult(path, len(todo), n_skipped, counts, time.perf_counter() - t_start, run_s,
                        threads, where)
 
 
@@ -1262,19 +1305,24 @@ class SweepSummary:
     metrics: dict[str, MetricSummary]
     failures: list[dict]
     n_cut: int = 0
+    infeasible: list[dict] = field(default_factory=list)   # not run, neither pass nor failure
 
     def as_dict(self) -> dict[str, Any]:
         return {"path": None if self.path is None else str(self.path), "n_samples": self.n_samples,
                 "counts": self.counts, "metrics": {k: dataclasses.asdict(v) for k, v in self.metrics.items()},
-                "failures": self.failures, "n_cut": self.n_cut}
+                "failures": self.failures, "n_cut": self.n_cut, "infeasible": self.infeasible}
 
     def format(self, max_failures: int = 10) -> str:
         """The summary as text: one line per metric, then the failed samples."""
         h = self.header or {}
         sc = (h.get("scenario") or {}).get("name", "?")
         counts = ", ".join(f"{self.counts.get(s, 0)} {s}" for s in STATUSES)
+        n_judged = self.n_samples - len(self.infeasible)
         lines = [f"{self.path}: {h.get('controller', '?')} on {sc!r}, seed {h.get('seed', '?')}: "
-                 f"{self.n_samples} samples ({counts})"]
+                 f"{self.n_samples} samples ({counts}); {n_judged} judged, {len(self.infeasible)} infeasible "
+                 "left out"]
+        if h.get("box_source"):
+            lines.append(f"box from: {h['box_source']}")
         box = h.get("box")
         if box:
             lines.append(f"box: k = {box['k']:.4g} +/- {box['delta_k']:.4g} N.m/rad, d = {box['d']:.4g} +/- "
@@ -1296,6 +1344,12 @@ class SweepSummary:
         for r in [head, *rows]:  # names left-aligned, numbers right-aligned
             lines.append("  ".join(c.ljust(w) if i in (0, 7) else c.rjust(w)
                                    for i, (c, w) in enumerate(zip(r, widths))))
+        if self.infeasible:
+            lines.append(f"infeasible corners ({len(self.infeasible)}, not run: the task cannot be done there, "
+                         "so neither a pass nor a failure):")
+            for f in self.infeasible:
+                lines.append(f"  {f['id']} (k = {f['k']:.4g}, d = {f['d']:.4g}, alpha = {f['alpha']:.4g}): "
+                             f"{f['error']}")
         if self.failures:
             lines.append(f"failed samples ({len(self.failures)}):")
             for f in self.failures[:max_failures]:
@@ -1358,5 +1412,7 @@ def summarize(source: str | os.PathLike | SweepFile | Sequence[Mapping[str, Any]
         out[name] = MetricSummary(name, len(have), len(ok) - len(have), p5, p50, p95, worst, worst_rec["id"],
                                   {k: worst_rec.get(k) for k in ("k", "d", "alpha")})
     failures = [{k: r.get(k) for k in ("id", "status", "error", "k", "d", "alpha")} for r in records
-                if r["status"] != "ok"]
-    return SweepSummary(path, header, len(records), counts, out, failures, n_cut)
+                if r["status"] not in ("ok", "infeasible")]
+    infeasible = [{k: r.get(k) for k in ("id", "status", "error", "k", "d", "alpha")} for r in records
+                  if r["status"] == "infeasible"]
+    return SweepSummary(path, header, len(records), counts, out, failures, n_cut, infeasible)

@@ -1,9 +1,13 @@
 """``softseg report``: the whole pipeline into one multi-page PDF, with PNGs, CSVs and metrics.json beside it.
 
 Pipeline: build the FMU (cached); identify k, d, alpha (synthetic trials of
-the draft's excitation by default, or the rig's telemetry); design the
-SMCNDO/SMCWNDOS gains on the identified plant and box (verified by
-co-simulation at the corners); co-simulate the four Table 2 runs on both
+the draft's excitation on the lab fabric by default -- the FMU with the
+unmodelled fabric effects of ``examples/lab_fabric.toml``, so the trials spread
+as a real arm's do -- or the rig's telemetry); choose the box
+(:func:`softseg.design.box.load_box`: ``identified``, ``draft`` or a file;
+its corners that cannot do the task are flagged and left out of the worst
+corner); design the SMCNDO/SMCWNDOS gains on its nominal plant and box
+(verified by co-simulation at the corners); co-simulate the four Table 2 runs on both
 scenarios; margins per corner; SMC chattering predicted vs co-simulated; a
 robustness sample of plants drawn uniformly from the box (:mod:`softseg.design.sweep`,
 in-process; its JSON lines beside the PDF as ``<stem>_robustness.jsonl``).
@@ -70,7 +74,7 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _check_inputs(out_pdf, params, data) -> tuple[Path, Path | None, Path | None]:
+def _check_inputs(out_pdf, params, data, box="identified") -> tuple[Path, Path | None, Path | None]:
     """Every check that can fail on the user's input, before any work or any file is written."""
     out = Path(out_pdf) if out_pdf is not None else Path.cwd() / "softseg-out" / "report.pdf"
     if out.suffix.lower() != ".pdf":
@@ -95,6 +99,10 @@ def _check_inputs(out_pdf, params, data) -> tuple[Path, Path | None, Path | None
             raise SoftsegError(f"{data_path}: no such data folder")
         if not os.access(data_path, os.R_OK | os.X_OK):
             raise SoftsegError(f"{data_path}: cannot read the data folder")
+    from softseg.design.box import BOX_CHOICES, Box, load_box
+
+    if not isinstance(box, Box) and box not in BOX_CHOICES:
+        load_box(str(box))   # a box file: bad keys / values, one line naming the file and the key
     return out, params_path, data_path
 
 
@@ -125,9 +133,17 @@ def _clean(x):
     return x
 
 
-def _corner_rows(mt) -> list[dict]:
-    """Per plant, the smallest margins over the operating points (unstable if any point is)."""
+#: The status of a corner that cannot do the task (softseg.design.box.infeasible_reason): left out of the worst corner.
+TASK_INFEASIBLE = "task infeasible"
+
+
+def _corner_rows(mt, feasibility: dict[str, str | None] | None = None) -> list[dict]:
+    """Per plant, the smallest margins over the operating points (unstable if any point is).
+
+    A plant ``feasibility`` gives a reason for has the status :data:`TASK_INFEASIBLE` and the reason in
+    ``infeasible_reason`` (its margins are kept, for information)."""
     out = []
+    feasibility = feasibility or {}
     for plant in dict.fromkeys(r["plant"] for r in mt.rows):
         rows = [r for r in mt.rows if r["plant"] == plant]
         stable = [r for r in rows if r["status"] == "stable"]
@@ -140,8 +156,30 @@ def _corner_rows(mt) -> list[dict]:
             row[key] = min(vals) if vals and key != "crossover_hz" else (max(vals) if vals else None)
         worst_pm = min(stable, key=lambda r: r["phase_margin_deg"]) if stable else rows[0]
         row["worst_theta0_deg"] = worst_pm["theta0_deg"]
+        row["infeasible_reason"] = feasibility.get(plant)
+        if row["infeasible_reason"]:
+            row["status"] = TASK_INFEASIBLE
         out.append(row)
     return out
+
+
+def _wrapped(lines: list[tuple[str, str]], width: int = 95) -> list[tuple[str, str]]:
+    """Long values of the title page over several lines (the page does not wrap them)."""
+    import textwrap
+
+    out = []
+    for key, value in lines:
+        parts = textwrap.wrap(value, width) or [""]
+        out += [(key, parts[0])] + [("", p) for p in parts[1:]]
+    return out
+
+
+def _half_widths(values: dict, prefix: str, ident=None, box=None) -> str:
+    """``k +/- 0.437 N.m/rad (66.4 %), ...`` for the title page."""
+    from softseg.design.identification import ESTIMATED, UNITS
+
+    pct = ident.relative_pct(values, prefix) if ident is not None else box.relative_pct()
+    return ", ".join(f"{n} +/- {values[prefix + n]:.3g} {UNITS[n]} ({pct[n]:.3g} %)" for n in ESTIMATED)
 
 
 def _robustness_row(rec: dict) -> dict:
@@ -157,7 +195,7 @@ def _robustness_row(rec: dict) -> dict:
 
 
 def build_report(out_pdf=None, params=None, data=None, quick: bool = False, progress=print, *,
-                 fmu=None, seed: int = 0) -> ReportResult:
+                 fmu=None, seed: int = 0, box="identified", plant=None) -> ReportResult:
     """Run the pipeline and write the report.
 
     Parameters
@@ -178,16 +216,29 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         The segment FMU (default: built, cached, under ``./softseg-out/``).
     seed : int
         Excitation phases, synthetic noise and the robustness sample.
+    box : {"identified", "draft"}, path or Box
+        The box the design, the margins and the robustness sample hold over
+        (:func:`softseg.design.box.load_box`, around the identified nominal): the
+        plant box of this report's identification (default), the draft's eq 8, or a
+        box file.  The title page says which and where it came from.
+    plant : path, optional
+        The true plant of the synthetic trials: a TOML whose ``[plant]`` table
+        sets it (default: the lab fabric, :data:`softseg.design.scenario.LAB_FABRIC_FILE`).
 
     Raises
     ------
     SoftsegError
         Bad inputs (one line, before any work): a missing or invalid params file,
-        a missing or unreadable data folder, an output that is not a writable .pdf path.
+        a missing or unreadable data folder, an output that is not a writable .pdf path,
+        an invalid box or plant file.
     """
     t_start = time.perf_counter()
     say = progress or (lambda _msg: None)
-    out, params_path, data_path = _check_inputs(out_pdf, params, data)
+    out, params_path, data_path = _check_inputs(out_pdf, params, data, box)
+    from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
+
+    truth_plant = load_plant_file(plant) if plant is not None else lab_fabric()  # bad file: before any work
+    truth_source = str(plant) if plant is not None else LAB_FABRIC_NAME
     from softseg.design.identification import identify, load_params, load_trials
 
     trials = load_trials(data_path) if data_path is not None else None  # bad CSV files: fail before any work
@@ -204,14 +255,14 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     from softseg.design.cosim import TABLE_RUNS, CoSimulation
     from softseg.design.describing import describing_function_chatter, sampled_relay_chatter
     from softseg.design.excitation import make_plan
-    from softseg.design.identification import synthetic_trials, write_params
+    from softseg.design.identification import CONFIDENCE_METHOD, PLANT_BOX_METHOD, synthetic_trials, write_params
     from softseg.design.loop import margin_table, uncertainty_corners
     from softseg.design.scenario import load_scenario
     from softseg.design.sweep import read_sweep, run_sweep
     from softseg.design.tuning import Spec, design_gains, write_controller
     from softseg.plant_fmu import Parameters, segment_numpy
     from softseg.plant_fmu.build import build_fmu
-    from softseg.realtime.gains import Bounds, gains_hash
+    from softseg.realtime.gains import gains_hash
     from softseg.reports import figures
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -234,22 +285,30 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     n_trials, duration = _PLAN_QUICK if quick else _PLAN_FULL
     if trials is None:
         defaults = Parameters().as_dict()
+        # the known plant's geometry, and the fabric effects of the lab fabric (or `plant`): the trials see a
+        # plant the reduced model leaves things out of, as a real arm's do (docs/model.md)
         truth = {k: v for k, v in known_plant.as_dict().items() if v != defaults[k]}
+        truth.update(truth_plant.as_dict())
         plan = make_plan("draft", n_trials=n_trials, duration_s=duration, seed=seed, params=known_plant)
-        trials = synthetic_trials(plan, truth, noise_deg=NOISE_DEG, seed=seed, fmu=fmu_path)
-        source = (f"synthetic: draft excitation (eq 21), {n_trials} trials x {duration:g} s, noise {NOISE_DEG:g} deg,"
-                  f" seed {seed}")
+        trials = synthetic_trials(plan, truth, noise_deg=NOISE_DEG, seed=seed, fmu=fmu_path, truth_source=truth_source)
+        source = (f"synthetic on {truth_source}: draft excitation (eq 21), {n_trials} trials x {duration:g} s, "
+                  f"noise {NOISE_DEG:g} deg, seed {seed}")
     else:
         source = f"rig data: {len(trials)} trials from {data_path}"
     ident = identify(trials, known_plant)
     params_toml = write_params(folder / "params.toml", ident)
     result.params_toml = params_toml
-    nominal = ident.params
-    bounds = Bounds(**ident.bounds)
-    nom, bd = ident.nominal, ident.bounds
-    say(f"[2/7] identified from {source}: k = {nom['k']:.4g} +/- {bd['delta_k']:.2g} N.m/rad, "
-        f"d = {nom['d']:.4g} +/- {bd['delta_d']:.2g} N.m.s/rad, alpha = {nom['alpha']:.4g} +/- "
-        f"{bd['delta_alpha']:.2g} N.m/psi ({time.perf_counter() - t0:.1f} s)")
+    nom, bd, conf = ident.nominal, ident.bounds, ident.confidence
+    say(f"[2/7] identified from {source} ({time.perf_counter() - t0:.1f} s)")
+    for line in (*ident.box_lines(), ident.nrmse_line()):
+        say(f"      {line}")
+
+    # ---- the box: the identified plant box, the draft's or a file's, around the identified nominal
+    from softseg.design.box import Box, corner_feasibility, load_box
+
+    the_box = box if isinstance(box, Box) else load_box(str(box), params=params_toml)
+    nominal, bounds = the_box.nominal, the_box.bounds
+    say(f"      {the_box.describe()}")
 
     # ---- design
     t0 = time.perf_counter()
@@ -304,8 +363,12 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     # ---- margins and chattering
     t0 = time.perf_counter()
     corners = uncertainty_corners(nominal, bounds)
+    # a corner that cannot do the object task at all (the peak or the plate out of the chambers' reach) is
+    # flagged and left out of the worst corner, with its reason on the title page (docs/design.md)
+    feasibility = corner_feasibility(corners, scenarios["object"])
+    infeasible = {name: why for name, why in feasibility.items() if why}
     mt = margin_table(spec.angles_deg, corners, nominal=nominal, gains=gains, controller="smcwndos")
-    corner_rows = _corner_rows(mt)
+    corner_rows = _corner_rows(mt, feasibility)
     unstable = [r for r in corner_rows if r["status"] == "unstable"]
     cands = unstable or [r for r in corner_rows if r["status"] == "stable" and r["plant"] != "nominal"]
     worst_row = (unstable[0] if unstable else min(cands, key=lambda r: r["phase_margin_deg"])) if cands else \
@@ -324,8 +387,10 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
             chatter_rows.append({"source": f"co-sim {figures.LABELS[r['controller']]}",
                                  "amplitude_deg": r["chatter_deg"], "frequency_hz": r["chatter_hz"],
                                  "colour": figures.COLOURS[r["controller"]]})
-    say(f"[6/7] margins at {len(corners)} plants x {len(spec.angles_deg)} angles (worst corner {worst}), "
-        f"chattering predictions ({time.perf_counter() - t0:.1f} s)")
+    say(f"[6/7] margins at {len(corners)} plants x {len(spec.angles_deg)} angles (worst corner {worst}; "
+        f"{len(infeasible)} infeasible, left out), chattering predictions ({time.perf_counter() - t0:.1f} s)")
+    for name, why in infeasible.items():
+        say(f"      infeasible corner {name}: {why}")
 
     # ---- metrics.json (no wall times, no paths, no dates: reproducible)
     ok = [s for s in samples if s["status"] == "ok"]
@@ -338,8 +403,14 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         "softseg_version": __version__, "quick": quick, "seed": seed, "fmu_sha256": fmu_sha,
         "gains_sha256": gains_hash(gains),
         "identification": {"source": source if data_path is None else f"rig data: {len(trials)} trials",
-                           "nominal": nom, "bounds": bd,
-                           "trials": [{"name": t.name, "sha256": t.sha256} for t in trials]},
+                           "nominal": nom, "bounds": bd, "plant_box": bd,
+                           "plant_box_pct": ident.relative_pct(bd, "delta_"), "plant_box_method": PLANT_BOX_METHOD,
+                           "confidence": conf, "confidence_pct": ident.relative_pct(conf, "conf_"),
+                           "confidence_method": CONFIDENCE_METHOD,
+                           "trials": [{"name": t.name, "sha256": t.sha256, "nrmse": float(q)}
+                                      for t, q in zip(trials, ident.nrmse)]},
+        "box": {k: v for k, v in the_box.as_dict().items() if k not in ("source", "nominal_source")},
+        "infeasible_corners": infeasible,
         "table2": table2,
         "verification": design.verification,
         "margins": corner_rows, "worst_corner": worst,
@@ -378,7 +449,14 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
              ("known plant", params_desc),
              ("identified from", source),
              ("nominal k, d, alpha", f"{nom['k']:.5g} N.m/rad, {nom['d']:.5g} N.m.s/rad, {nom['alpha']:.5g} N.m/psi"),
-             ("bounds delta_k, d, alpha", f"{bd['delta_k']:.3g}, {bd['delta_d']:.3g}, {bd['delta_alpha']:.3g}"),
+             ("fit per trial", f"NRMSE {', '.join(f'{q:.3f}' for q in ident.nrmse)}"),
+             ("plant box (identified)", _half_widths(bd, "delta_", ident) + "; largest |trial - mean|"),
+             ("estimator confidence", _half_widths(conf, "conf_", ident) + "; 2 sigma of one trial's fit (noise)"),
+             ("box used", f"{the_box.kind}: {_half_widths(the_box.as_dict(), 'delta_', None, the_box)}"),
+             ("box from", f"{the_box.source}; nominal from {the_box.nominal_source}"),
+             ("box provenance", the_box.provenance),
+             ("infeasible corners", ("; ".join(f"{n}: {why}" for n, why in infeasible.items()) or "none")
+              + " (left out of the worst corner)"),
              ("params.toml", f"{params_toml.name}  sha256 {_sha256(params_toml)}"),
              ("FMU", f"{fmu_path.name}  sha256 {fmu_sha}"),
              ("controller.toml", f"sha256 {controller_sha}"),
@@ -387,6 +465,7 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
                        f"{', '.join(f'{n} {s.seed}' for n, s in scenarios.items())}"),
              ("spec", f"PM >= {spec.phase_margin_deg:g} deg, GM >= {spec.gain_margin_db:g} dB, delay margin >= "
                       f"{spec.delay_margin_periods:g} periods at {', '.join(f'{a:g}' for a in spec.angles_deg)} deg")]
+    lines = _wrapped(lines)
     shown = list(trials)[:12]
     for t in shown:
         lines.append((f"data {t.name}", f"sha256 {t.sha256}"))
