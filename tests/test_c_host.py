@@ -125,3 +125,26 @@ def test_binary_without_libm_is_refused_at_load(host, binary, fmu2, tmp_path):
     bad = subprocess.run([str(host), "step", str(src / "nolibm.so"), token, "0", "1", "1", "1", "1", "1e-3"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "undefined symbol" in bad.stderr, bad.stderr
+
+
+@pytest.mark.parametrize("case", ["release", "step3", "negative"])
+def test_c_host_with_the_effects_at_their_defaults_reproduces_the_pre_effects_plant(host, binary, case):
+    """Issue 12, "defaults off" from the C host: the FMU (every effect parameter left at its default) gives the
+    trajectories tests/golden/default_trajectories.csv recorded from main before the effects existed."""
+    import csv
+
+    golden = Path(__file__).resolve().parent / "golden" / "default_trajectories.csv"
+    rows = [r for r in csv.DictReader(line for line in golden.read_text().splitlines() if not line.startswith("#"))
+            if r["case"] == case]
+    # make_default_trajectories.CASES (constant inputs); what a case leaves out keeps its start value
+    given = {"release": {"theta": 0.3}, "step3": {"p_cmd_3_psi": 9.0},
+             "negative": {"theta": -0.1, "p_cmd_1_psi": 4.0, "p_cmd_2_psi": 6.0}}[case]
+    start = tuple(given.get(n, by_name(n)[1].start) for n in ("theta", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi"))
+    steps, h = len(rows) - 1, 0.01
+    lib, token = binary
+    c = run_host(host, "step", lib, token, *map(repr, start), steps, repr(h))
+    last = rows[-1]
+    assert float(last["time"]) == pytest.approx(steps * h)
+    assert c["theta"] == pytest.approx(float(last["theta"]), rel=0, abs=1e-12)
+    assert c["tip_z"] == pytest.approx(float(last["tip_z"]), rel=0, abs=1e-12)
+    assert abs(float(last["theta"]) - start[0]) > 0.01   # the plant moved

@@ -65,8 +65,11 @@ def test_bad_free_response_argument_is_a_one_line_error(tmp_path):
 
 def test_identify_synthetic_then_cosim_with_the_identified_params(tmp_path):
     out = tmp_path / "params.toml"
+    # an empty [plant] table: the reduced model itself (the default, the lab fabric, is not what is fitted:
+    # tests/test_box_plant.py), so the identification finds the truth
+    (tmp_path / "reduced.toml").write_text("[plant]\n")
     r = softseg("identify", "--synthetic", "--truth", "k=0.6,d=1.0", "--trials", "3", "--duration-s", "30",
-                "--out", str(out), cwd=tmp_path)
+                "--plant", str(tmp_path / "reduced.toml"), "--out", str(out), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     import tomllib
 

@@ -61,7 +61,14 @@ def short(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def reference(sim, short):
-    """id -> (k, d, alpha, status, raw metrics or error): a plain loop of CoSimulation.run, no sweep code."""
+    """id -> (k, d, alpha, status, raw metrics or error): a plain loop of CoSimulation.run, no sweep code.
+
+    A corner the static reach rule (softseg.design.box, checked by hand in tests/test_box.py) says cannot do
+    the task is "infeasible" with that reason, not run (the draft's stiff-weak corners: 5.3 deg < the 8 deg
+    peak)."""
+    from softseg.design.box import infeasible_reason
+    from softseg.design.cosim import plant_parameters
+
     sc = load_scenario(short)
     P, B = Parameters(), Bounds()
     u = np.random.default_rng(SEED).uniform(-1.0, 1.0, size=(N_REF, 3))
@@ -72,6 +79,10 @@ def reference(sim, short):
     out = {}
     for sid, (k, d, alpha) in plants.items():
         run_sc = PlantOverride(k=k, d=d, alpha=alpha)
+        why = infeasible_reason(plant_parameters(P, _with_plant(sc, run_sc)), sc)
+        if sid.startswith("corner:") and why:
+            out[sid] = (k, d, alpha, "infeasible", why)
+            continue
         res = sim.run(CONTROLLER, _with_plant(sc, run_sc))
         out[sid] = (k, d, alpha, "ok", res.metrics) if res.status == "ok" else (k, d, alpha, "diverged",
                                                                                  res.diverged_reason)
@@ -165,7 +176,7 @@ def test_an_exception_is_recorded_and_the_sweep_goes_on(tmp_path, sim, short, re
 
     out = tmp_path / "flaky.jsonl"
     r = run_sweep(CONTROLLER, short, out, samples=4, seed=SEED, workers=0, sim=Flaky(), progress=False)
-    assert r.counts == {"ok": 3, "diverged": 0, "error": 1}
+    assert r.counts == {"ok": 3, "diverged": 0, "error": 1, "infeasible": 0}
     recs = {rec["id"]: rec for rec in read_sweep(out).records}
     assert recs[victim.id]["status"] == "error" and recs[victim.id]["error"] == "RuntimeError: boom"
     _assert_matches([rec for rid, rec in recs.items() if rid != victim.id], reference)
@@ -212,7 +223,7 @@ def test_a_sample_that_kills_its_worker_is_recorded(tmp_path, fmu2, short, refer
                           preload=[str(preload)]) as cluster, Client(cluster) as client:
             r = run_sweep(CONTROLLER, short, tmp_path / "killed.jsonl", samples=3, seed=SEED, client=client,
                           fmu=fmu2, batch_size=3, progress=False)
-    assert r.counts == {"ok": 2, "diverged": 0, "error": 1}
+    assert r.counts == {"ok": 2, "diverged": 0, "error": 1, "infeasible": 0}
     recs = {rec["id"]: rec for rec in read_sweep(r.path).records}
     assert recs["random:1"]["status"] == "error" and "KilledWorker" in recs["random:1"]["error"]
     _assert_matches([recs["random:0"], recs["random:2"]], reference)  # the batch's other samples, rerun alone
@@ -286,7 +297,8 @@ def test_summary_percentiles_and_worst_case(cluster_sweep, capsys):
     records = [json.loads(line) for line in out.read_text().splitlines()[1:]]
     s = summarize(out)
     ok = [rec for rec in records if rec["status"] == "ok"]
-    assert s.n_samples == 14 and s.counts["ok"] == len(ok) and s.counts["diverged"] == 14 - len(ok)
+    assert s.counts["infeasible"] == 2 == len(s.infeasible)  # the draft's stiff-weak corners, counted apart
+    assert s.n_samples == 14 and s.counts["ok"] == len(ok) and s.counts["diverged"] == 14 - len(ok) - 2
     for name in SUMMARY_METRICS:
         have = [(rec, rec["wall_time_s"] if name == "wall_time_s" else rec["metrics"][name]) for rec in ok]
         have = [(rec, v) for rec, v in have if v is not None]
@@ -298,7 +310,10 @@ def test_summary_percentiles_and_worst_case(cluster_sweep, capsys):
         assert m.worst == worst and m.worst_id in {rec["id"] for rec, v in have if v == worst}
         rec = next(rec for rec in ok if rec["id"] == m.worst_id)
         assert m.worst_plant == {"k": rec["k"], "d": rec["d"], "alpha": rec["alpha"]}
-    assert [f["id"] for f in s.failures] == [rec["id"] for rec in _canonical(records) if rec["status"] != "ok"]
+    assert [f["id"] for f in s.failures] == [rec["id"] for rec in _canonical(records)
+                                             if rec["status"] not in ("ok", "infeasible")]
+    assert [f["id"] for f in s.infeasible] == [rec["id"] for rec in _canonical(records)
+                                               if rec["status"] == "infeasible"]
 
     assert main(["sweep", "--summary", str(out)]) == 0
     text = capsys.readouterr().out
@@ -458,12 +473,15 @@ def test_a_sample_breaking_the_divergence_rule_is_diverged_and_counted(tmp_path,
     sc = load_scenario("object")
     runaway = set()
     for name, q in uncertainty_corners(Parameters(), Bounds()).items():
-        if f"corner:{name}" not in recs:
+        if f"corner:{name}" not in recs or recs[f"corner:{name}"]["status"] == "infeasible":
             continue
         tr = sim.run("smcndo", _with_plant(sc, PlantOverride(k=q.k, d=q.d, alpha=q.alpha))).trace
         if not np.all(np.isfinite(tr["theta_deg"])) or np.max(np.abs(tr["theta_deg"] - tr["theta_ref_deg"])) > 60.0:
             runaway.add(f"corner:{name}")
     assert runaway == {rid for rid, rec in recs.items() if rec["status"] == "diverged"}
     s = summarize(out)
-    assert s.counts["diverged"] == len(runaway) == r.counts["diverged"] and s.counts["ok"] == len(recs) - len(runaway)
+    infeasible = {rid for rid, rec in recs.items() if rec["status"] == "infeasible"}
+    assert infeasible == {"corner:stiff-light-weak", "corner:stiff-damped-weak"}   # tests/test_box.py's hand rule
+    assert s.counts["diverged"] == len(runaway) == r.counts["diverged"]
+    assert s.counts["ok"] == len(recs) - len(runaway) - len(infeasible)
     assert {f["id"] for f in s.failures} == runaway and "diverged: tracking error" in s.format()

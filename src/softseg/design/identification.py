@@ -804,9 +804,11 @@ class IdentificationResult:
         idx = np.arange(1, n + 1)
         for j, (ax, name) in enumerate(zip(right.subplots(3, 1, sharex=True), ESTIMATED)):
             nom, dl = self.nominal[name], self.bounds[f"delta_{name}"]
-            ax.axhspan(nom - dl, nom + dl, color="C1", alpha=0.2, label="nominal +/- Delta")
+            ax.axhspan(nom - dl, nom + dl, color="C1", alpha=0.2, label="plant box: nominal +/- Delta")
             ax.axhline(nom, color="C1", lw=1.2, label="nominal")
-            ax.plot(idx, self.estimates[:, j], "o", color="C0", label="trial")
+            # the estimator confidence of each trial (2 sigma, what the noise allows): apart from the box
+            ax.errorbar(idx, self.estimates[:, j], yerr=2.0 * self.std_rel[:, j] * self.estimates[:, j], fmt="o",
+                        color="C0", capsize=2, label="trial +/- 2 sigma (noise)")
             if truth is not None:
                 ax.axhline(getattr(truth, name), color="k", ls="--", lw=1.0, label="truth (reduced part)")
             ax.set_ylabel(f"{name} [{UNITS[name]}]")
@@ -814,7 +816,7 @@ class IdentificationResult:
                 ax.legend(fontsize="x-small")
         ax.set_xlabel("trial")
         ax.set_xticks(idx)
-        right.suptitle("Estimates and bounds")
+        right.suptitle("Estimates, plant box and confidence")
         return fig
 
 
