@@ -170,10 +170,17 @@ def test_cli_identify_synthetic_draws_from_the_lab_fabric_or_the_plant_file(tmp_
 
 @pytest.mark.parametrize("text, key", [("[plant]\nk_bend = -1\n", "k_bend"), ("[plant]\nkk = 1\n", "'kk'"),
                                        ("name = 'x'\n", "no [plant] table"), ("[plant\n", "invalid TOML")])
-def test_a_malformed_plant_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, key):
+def test_a_malformed_plant_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, key, monkeypatch):
+    import softseg.plant_fmu.build as build
+
+    def boom(*a, **k):
+        raise AssertionError("work started on a bad plant file")
+
+    monkeypatch.setattr(build, "build_fmu", boom)
     bad = tmp_path / "plant.toml"
     bad.write_text(text)
     for argv in (["identify", "--synthetic", "--plant", str(bad)],
+                 ["report", "--quick", "--out", str(tmp_path / "r.pdf"), "--plant", str(bad)],
                  ["cosim", "--controller", "smc", "--scenario", "free", "--plant", str(bad)],
                  ["sweep", "--controller", "smc", "--scenario", "free", "--plant", str(bad), "--serial"],
                  ["rig", "virtual", "--scenario", "free", "--lockstep", "--plant", str(bad)]):
