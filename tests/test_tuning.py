@@ -22,7 +22,8 @@ NARROW = Bounds(delta_k=0.04345, delta_d=0.066, delta_alpha=0.1 * Bounds().delta
 
 @pytest.fixture(scope="module")
 def designed(fmu2):
-    return design_gains(Spec(), P, NARROW, fmu=fmu2, verify=True)
+    # margins, command noise and the free-motion thresholds; the co-simulated verification: tests/test_verify.py
+    return design_gains(Spec(n_samples=0), P, NARROW, fmu=fmu2, verify=False)
 
 
 def test_every_corner_meets_the_spec(designed):
@@ -42,17 +43,6 @@ def test_margins_agree_with_an_independent_margin_table(designed):
         mine = next(c for c in designed.checks if c.plant == row["plant"] and c.theta0_deg == 10.0)
         assert row["phase_margin_deg"] == pytest.approx(mine.phase_margin_deg, abs=0.5)
         assert row["phase_margin_deg"] >= 45.0 - 0.5
-
-
-def test_the_designed_gains_keep_the_drafts_ordering_and_nothing_diverges(designed):
-    rows = designed.verification
-    assert rows and all(r["status"] == "ok" for r in rows)
-    nominal = {r["controller"]: r for r in rows if r["plant"] == "nominal"}
-    w = nominal["smcwndos"]
-    assert w["np"] <= min(r["np"] for r in nominal.values())
-    assert w["mpo_deg"] <= min(r["mpo_deg"] for r in nominal.values()) + 0.1
-    assert nominal["smcndo"]["mpo_deg"] == max(r["mpo_deg"] for r in nominal.values())
-    assert 0 <= w["contact_detected_s"] - w["contact_onset_s"] <= 1.0
 
 
 def test_controller_toml_round_trip(designed, tmp_path):
@@ -103,25 +93,3 @@ def test_eta_bound_is_the_corrected_eq_14(designed):
     m0 = P.m * P.L**2 / 16 + P.m_tip * P.L**2 / 4 + P.I_tip
     assert b[0] == pytest.approx((NARROW.tau_m_nm / m0) / (1 - alpha_m), rel=1e-9)
     assert math.isfinite(designed.eta_check["eq14_bound_max"])
-
-
-def test_a_failed_verification_exits_1_names_the_corner_and_writes_nothing(fmu2, tmp_path):
-    """The draft's full box: the soft-light-strong corner cannot be verified (docs/controllers.md says why
-    the weak-actuator / stiff and light / strong corners are infeasible); the verdict must say so."""
-    out = tmp_path / "controller.toml"
-    cmd = [sys.executable, "-m", "softseg.cli", "design", "--out", str(out), "--fmu", str(fmu2)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
-    assert r.returncode == 1, r.stderr
-    assert not out.exists() and not (tmp_path / "softseg-out").exists()
-    failed = [line for line in r.stdout.splitlines() if line.startswith("verification FAILED at ")]
-    assert failed, r.stdout
-    corner = failed[0].split("verification FAILED at ")[1].split(":")[0]
-    assert f"verified {corner}" not in r.stdout          # "verified" only for the corners that passed
-    assert "verification failed" in r.stderr and f"at corner {corner}" in r.stderr and "diverged" in r.stderr
-
-    r2 = subprocess.run(cmd + ["--allow-partial"], capture_output=True, text=True, timeout=900, cwd=tmp_path)
-    assert r2.returncode == 1 and out.exists()           # the file as asked; the verdict unchanged
-    ver = tomllib.loads(out.read_text())["verification"]
-    assert ver["status"] == "failed" and ver["n_failed"] == len(ver["failures"]) >= 1
-    assert any(f.startswith(f"smcwndos at {corner}: diverged") for f in ver["failures"])
-    assert gains_hash(load_gains(out)) == tomllib.loads(out.read_text())["design"]["gains_sha256"]

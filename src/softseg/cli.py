@@ -150,19 +150,18 @@ def _identify(args) -> int:
 def _design(args) -> int:
     import json
 
+    from softseg.design.box import load_box
     from softseg.design.tuning import DesignInfeasibleError, design_gains, load_spec, write_controller
-    from softseg.realtime.gains import Bounds
 
     spec = load_spec(args.spec)
-    nominal, bounds = None, None
-    if args.params:
-        from softseg.design.identification import load_params
-
-        nominal, b = load_params(args.params)
-        bounds = Bounds(**b)
+    box = load_box(args.box or ("identified" if args.params else "draft"), params=args.params)
+    if args.workers is not None and args.workers < 0:
+        raise SoftsegError(f"--workers {args.workers}: must be >= 0 (0 runs in this process)")
     out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "controller.toml"
+    print(box.describe())
     try:
-        result = design_gains(spec, nominal, bounds, fmu=args.fmu, verify=not args.no_verify, progress=print)
+        result = design_gains(spec, box=box, fmu=args.fmu, verify=not args.no_verify, progress=print,
+                              workers=args.workers)
     except DesignInfeasibleError as exc:  # a failed check, not bad input: exit 1, nothing written
         print(f"softseg: design failed: {exc}", file=sys.stderr)
         return 1
@@ -171,19 +170,28 @@ def _design(args) -> int:
     print(f"chosen: lambda = {g.smcwndos.lambda_s:g} 1/s, k_sf = {g.smcwndos.k_sf:g} 1/s, eta = {g.smcwndos.eta:g} "
           f"rad/s2, mu = {g.smcwndos.mu:g} rad/s, k_w = {g.smcwndos.k_w:g} 1/s; e_th = {g.modes.e_th_deg:g} deg, "
           f"delta_th1 = {g.modes.delta_th1_nm:g} N.m, delta_th2 = {g.modes.delta_th2_nm:g} N.m")
+    for note in result.grid_edges:
+        print(f"note: {note} (the answer may lie beyond it)")
     e = result.eta_check
     print(f"eta = {e['eta']:.4g} rad/s2 against the corrected eq 14 bound along the reference "
           f"(max {e['eq14_bound_max']:.4g}): {'covers it' if e['covers_bound'] else 'the observer carries the rest'}")
-    bad = result.failures
-    if result.verification:
-        print(f"verification (object scenario): {len(result.verification) - len(bad)} runs ok, {len(bad)} failed"
-              + "".join(f"\n  FAILED: {r['controller']} at {r['plant']}: {r['status']} ({r.get('error')})"
-                        for r in bad))
+    print("command noise at the nominal plant: " + ", ".join(f"{x:.3g}" for x in result.command_noise_psi)
+          + f" psi RMS per chamber (limit {spec.command_noise_psi:g})")
+    v, bad = result.verify, result.failures
+    if v is not None:
+        for name, why in v.excluded.items():
+            print(f"excluded {name}: {why}")
+        print(f"verification over the {box.kind} box: {v.summary()}; {len(v.excluded)} plants excluded as "
+              "infeasible" + "".join(f"\n  FAILED: {r['controller']} at {r['plant']} on {r['scenario']}: "
+                                      f"{r['error']}" for r in bad))
+        if not bad:
+            print(f"verified: every criterion at {v.n_plants} plants (nominal, feasible corners, "
+                  f"{spec.n_samples} samples{', lab fabric' if v.lab_fabric else ''})")
     if bad and not args.allow_partial:
         first = bad[0]
-        print(f"softseg: verification failed: {first['controller']} at corner {first['plant']}: {first['status']} "
-              f"({first.get('error')}); wrote nothing (--allow-partial writes the gains with a [verification] "
-              "table)", file=sys.stderr)
+        print(f"softseg: verification failed: criterion '{first['criterion']}' at corner {first['plant']} "
+              f"({first['controller']} on {first['scenario']}: {first.get('error')}); wrote nothing "
+              "(--allow-partial writes the gains with a [verification] table)", file=sys.stderr)
         return 1
     write_controller(out, result, args.params)
     print(f"wrote {out} in {result.elapsed_s:.1f} s" + (" (FAILED verification: see its [verification] table)"
@@ -192,7 +200,7 @@ def _design(args) -> int:
         Path(args.margins_json).write_text(json.dumps(result.as_dict(), indent=2, default=str) + "\n")
         print(f"wrote {args.margins_json}")
     if bad:  # --allow-partial keeps the file, not the verdict
-        print(f"softseg: verification failed at {len(bad)} run(s); the gains were written as asked "
+        print(f"softseg: verification failed at {len(bad)} criteria; the gains were written as asked "
               "(--allow-partial)", file=sys.stderr)
         return 1
     return 0
@@ -468,8 +476,13 @@ def build_parser() -> argparse.ArgumentParser:
     idp.set_defaults(func=_identify)
 
     de = sub.add_parser("design", help="choose SMCNDO/SMCWNDOS gains with margins at every corner of the box")
-    de.add_argument("--params", help="params.toml from softseg identify (default: the documented plant, draft bounds)")
-    de.add_argument("--spec", help="spec TOML: phase_margin_deg, gain_margin_db, delay_margin_periods, angles_deg")
+    de.add_argument("--params", help="params.toml from softseg identify: the nominal plant (default: the documented "
+                                     "plant)")
+    de.add_argument("--box", help="the uncertainty box: identified (the params.toml's; the default with --params), "
+                                  "draft (the draft's eq 8; the default without) or a box TOML file")
+    de.add_argument("--spec", help="spec TOML: margins and acceptance criteria (docs/design.md, 'Verification')")
+    de.add_argument("--workers", type=int, default=None,
+                    help="Dask worker processes for the verification (default: one per core; 0 = in this process)")
     de.add_argument("--out", help="controller.toml to write (default ./softseg-out/controller.toml)")
     de.add_argument("--margins-json", help="also write the margins and the verification table as JSON")
     de.add_argument("--fmu", help="FMU for the free-motion thresholds and the verification")

@@ -20,6 +20,7 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import itertools
@@ -41,9 +42,11 @@ __all__ = ["Spec", "load_spec", "DesignInfeasibleError", "DesignResult", "design
            "eta_bound_along"]
 
 # candidate grid: K = k_sf + eta/mu [1/s], lambda [1/s], k_w [1/s]; eta/mu : k_sf = 2 : 1 as the hand-tuned set
-K_GRID = tuple(float(k) for k in np.round(np.geomspace(300.0, 6000.0, 10), 0))
-LAMBDA_GRID = (1.0, 2.0, 4.0)
-KW_GRID = (2.0, 4.0, 8.0, 15.0)
+# wide enough that the answer lies inside (docs/design.md): the command noise bounds K from above, the
+# margins and the detection delay from below; the chosen point is reported when it sits on an edge
+K_GRID = tuple(float(k) for k in np.round(np.geomspace(100.0, 12000.0, 13), 0))
+LAMBDA_GRID = (0.5, 1.0, 2.0, 4.0, 8.0)
+KW_GRID = (1.0, 2.0, 4.0, 8.0, 15.0, 30.0)
 MU = 0.05  # boundary layer [rad/s]: about 10x the rate noise of 0.03 deg at 120 Hz through the 12 Hz filter
 SPLIT = 1.0 / 3.0  # k_sf share of K
 PROBE_PUSH_NM = 0.03  # Compliant push against the plate: 2.5x delta_th2 of the hand-tuned set
@@ -51,19 +54,42 @@ PROBE_PUSH_NM = 0.03  # Compliant push against the plate: 2.5x delta_th2 of the 
 
 @dataclass(frozen=True)
 class Spec:
-    """What the loop must meet at every feasible corner and operating point."""
+    """What the design must meet: the linear margins at every feasible corner and operating point, and the
+    co-simulated acceptance criteria over the box (docs/design.md, "Verification"; every key is a spec file
+    key)."""
 
     phase_margin_deg: float = 45.0
     gain_margin_db: float = 6.0
     delay_margin_periods: float = 2.0
     angles_deg: tuple[float, ...] = (5.0, 10.0, 15.0)
     threshold_margin: float = 2.0  # SMCWNDOS thresholds = this x what free motion shows
+    # the co-simulated acceptance criteria (softseg.design.verify.Criteria)
+    free_rmse_deg: float = 0.5
+    detect_s: float = 1.0
+    np_ratio: float = 0.5
+    mpo_deg: float = 0.5
+    recover_s: float = 10.0
+    command_noise_psi: float = 0.5
+    # how the verification samples the box, and how many margin-passing candidates it may co-simulate
+    n_samples: int = 32
+    seed: int = 0
+    max_verified: int = 4
+
+    def criteria(self):
+        from softseg.design.verify import Criteria
+
+        return Criteria(**{f.name: getattr(self, f.name) for f in dataclasses.fields(Criteria)})
 
     def check(self, source: str = "spec") -> None:
-        for name in ("phase_margin_deg", "gain_margin_db", "delay_margin_periods", "threshold_margin"):
+        for name in ("phase_margin_deg", "gain_margin_db", "delay_margin_periods", "threshold_margin",
+                     "free_rmse_deg", "detect_s", "np_ratio", "mpo_deg", "recover_s", "command_noise_psi"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise SoftsegError(f"{source}: {name} = {v!r} must be a finite number >= 0")
+        for name, low in (("n_samples", 0), ("seed", 0), ("max_verified", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise SoftsegError(f"{source}: {name} = {v!r} must be an integer >= {low}")
         if not self.angles_deg or any(not (0 < a < 90) for a in self.angles_deg):
             raise SoftsegError(f"{source}: angles_deg = {list(self.angles_deg)} must be angles in (0, 90) deg "
                                "(0 sits in the smooth-sign band, docs/design.md)")
@@ -84,6 +110,9 @@ def load_spec(path: str | os.PathLike | None) -> Spec:
         if key not in known:
             raise SoftsegError(f"{path}: unknown key {key!r} (known: {', '.join(sorted(known))})")
     if "angles_deg" in data:
+        if not isinstance(data["angles_deg"], list) or not all(
+                isinstance(a, (int, float)) and not isinstance(a, bool) for a in data["angles_deg"]):
+            raise SoftsegError(f"{path}: angles_deg = {data['angles_deg']!r} must be a list of angles [deg]")
         data["angles_deg"] = tuple(float(a) for a in data["angles_deg"])
     spec = Spec(**data)
     spec.check(str(path))
@@ -129,6 +158,11 @@ class DesignResult:
     eta_check: dict = field(default_factory=dict)
     candidates_tried: int = 0
     elapsed_s: float = 0.0
+    box: object = None                  # the declared box (softseg.design.box.Box)
+    command_noise_psi: list = field(default_factory=list)
+    grid_edges: list = field(default_factory=list)
+    candidates_verified: int = 0
+    verify: object = None               # softseg.design.verify.Verification, None without verification
 
     def table(self) -> str:
         lines = [f"{'plant':<20} {'deg':>4} {'status':<10} {'PM deg':>7} {'GM dB':>6} {'DM ms':>6} {'wc Hz':>6}"]
@@ -142,14 +176,19 @@ class DesignResult:
 
     @property
     def failures(self) -> list[dict]:
-        """The verification rows that did not pass (status other than "ok"), in run order."""
-        return [r for r in self.verification if r["status"] != "ok"]
+        """The failed criteria of the verification (``plant``, ``scenario``, ``controller``, ``criterion``,
+        ``status``, ``error``), in run order; empty without verification."""
+        return list(self.verify.failures) if self.verify is not None else []
 
     def as_dict(self) -> dict:
+        v = self.verify
         return {"spec": dataclasses.asdict(self.spec), "gains": self.gains.as_dict(),
+                "box": None if self.box is None else self.box.as_dict(),
                 "margins": [dataclasses.asdict(c) for c in self.checks], "free_motion": self.free_motion,
-                "eta_check": self.eta_check, "verification": self.verification,
-                "candidates_tried": self.candidates_tried, "elapsed_s": self.elapsed_s}
+                "eta_check": self.eta_check, "verification": self.verification, "failures": self.failures,
+                "excluded": {} if v is None else v.excluded, "command_noise_psi": self.command_noise_psi,
+                "grid_edges": self.grid_edges, "candidates_tried": self.candidates_tried,
+                "candidates_verified": self.candidates_verified, "elapsed_s": self.elapsed_s}
 
 
 def _ndo(K: float, lam: float, kw: float, base: NDOGains) -> NDOGains:
@@ -248,28 +287,33 @@ def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, duration_s: 
     return out
 
 
-def _free_motion_thresholds(gains: Gains, nominal: Parameters, bounds: Bounds, spec: Spec, sim) -> tuple[ModeGains,
-                                                                                                          dict]:
-    """SMCWNDOS thresholds from free motion at every corner (SMCNDO runs: the same law without modes)."""
-    from softseg.design.loop import uncertainty_corners
+def _free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None) -> tuple[ModeGains, dict]:
+    """SMCWNDOS thresholds from free motion (SMCNDO runs: the same law without modes) at the nominal plant,
+    every feasible corner of the box and the lab fabric; the infeasible corners are left out."""
+    from softseg.design.box import infeasible_reason
+    from softseg.design.cosim import plant_parameters
     from softseg.design.scenario import PlantOverride, load_scenario
 
     free = load_scenario("free")
+    nominal = box.nominal
     worst_e, worst_d, per = 0.0, 0.0, {}
     ndo_gains = dataclasses.replace(gains, smcndo=gains.smcwndos)
     T = 1.0 / free.controller_rate_hz
-    for name, plant in uncertainty_corners(nominal, bounds).items():
-        if not plant.alpha > 0:
+    plants = {"nominal": PlantOverride(), **{name: PlantOverride(k=P.k, d=P.d, alpha=P.alpha)
+                                            for name, P in box.corners().items()}}
+    if fabric is not None:
+        plants["lab-fabric"] = fabric
+    for name, plant in plants.items():
+        sc = dataclasses.replace(free, plant=plant)
+        why = infeasible_reason(plant_parameters(nominal, sc), free)
+        if why:
+            per[name] = {"skipped": f"infeasible: {why}"}
             continue
-        sc = dataclasses.replace(free, plant=PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha))
         res = sim.run("smcndo", sc, ndo_gains, nominal=nominal)
         if res.status != "ok":
             per[name] = {"error": f"diverged: {res.diverged_reason}"}
             continue
         tr = res.trace
-        if np.mean(tr["saturated"]) > 0.05:
-            per[name] = {"skipped": "saturates in free motion (the task is infeasible there)"}
-            continue
         e = np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])
         dh = tr["delta_hat"]
         # the baseline the mode machine keeps: a first-order low-pass of delta_hat
@@ -293,126 +337,220 @@ def _free_motion_thresholds(gains: Gains, nominal: Parameters, bounds: Bounds, s
     return modes, {"per_corner": per, "max_error_deg": worst_e, "max_evidence_nm": worst_d}
 
 
+def _as_box(nominal, bounds, box):
+    from softseg.design.box import Box, draft_box
+
+    if box is not None:
+        if nominal is not None or bounds is not None:
+            raise SoftsegError("design_gains: give a box, or nominal and bounds, not both")
+        return box
+    if bounds is None:
+        return draft_box(nominal, "the caller's nominal" if nominal is not None else "the documented plant")
+    return Box(nominal or Parameters(), bounds, "file", "given by the caller", "given by the caller",
+               "bounds given by the caller")
+
+
+@contextlib.contextmanager
+def _dask(workers: int | None):
+    """A LocalCluster of ``workers`` single-threaded processes for the verification sweeps (None: one per
+    core; 0: none, the runs go in this process)."""
+    if workers == 0:
+        yield None
+        return
+    import dask
+    from distributed import Client, LocalCluster
+
+    n = workers or len(os.sched_getaffinity(0))
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+    with cluster, Client(cluster) as c:
+        yield c
+
+
+def _grid_edges(K: float, lam: float, kw: float) -> list[str]:
+    out = []
+    for name, v, grid in (("K", K, K_GRID), ("lambda", lam, LAMBDA_GRID), ("k_w", kw, KW_GRID)):
+        if v <= min(grid) or v >= max(grid):
+            out.append(f"{name} = {v:g} is at the edge of its search grid [{min(grid):g}, {max(grid):g}]")
+    return out
+
+
+def _dominated(cand, failed) -> bool:
+    """A candidate at least as aggressive as one whose command noise failed: the noise grows with K, lambda and
+    k_w (the loop's gain from the sensor to the command), so it fails too."""
+    return any(all(c >= f for c, f in zip(cand, bad)) for bad in failed)
+
+
 def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bounds: Bounds | None = None,
-                 base: Gains | None = None, fmu=None, verify: bool = True, progress=None) -> DesignResult:
-    """Choose lambda, k_sf, eta, mu, k_w and the SMCWNDOS thresholds.
+                 base: Gains | None = None, fmu=None, verify: bool = True, progress=None, *, box=None,
+                 workers: int | None = 0, lab_fabric=True) -> DesignResult:
+    """Choose lambda, k_sf, eta, mu, k_w and the SMCWNDOS thresholds, verified by co-simulation over the box.
+
+    The candidates of the grid (:data:`K_GRID` x :data:`LAMBDA_GRID` x :data:`KW_GRID`) are ranked by their
+    nominal crossover, widest first; the linear margins at every corner and angle filter them; the pressure
+    command's noise at the scenario's sensor noise (nominal plant) filters them again; then up to
+    ``spec.max_verified`` of them are co-simulated over the box (:func:`softseg.design.verify.verify_gains`)
+    and the first that meets every criterion wins.  When none does, the one with the fewest failures is
+    returned with its failures (``result.failures``: ``softseg design`` exits 1 and writes nothing unless
+    ``--allow-partial``).
 
     Parameters
     ----------
     spec : Spec, optional
-        Margins to meet (default: PM >= 45 deg, GM >= 6 dB, delay margin >= 2 periods).
-    nominal : Parameters, optional
-        The controller's model (e.g. from ``params.toml``).
-    bounds : Bounds, optional
-        The uncertainty box (default: the draft's bounds).
+        Margins and acceptance criteria (defaults: docs/design.md).
+    nominal, bounds : Parameters, Bounds, optional
+        The box as a centre and half-widths (default: the draft's box around the documented plant); or
+    box : softseg.design.box.Box, optional
+        The declared box (:func:`softseg.design.box.load_box`).
     base : Gains, optional
-        Gains not chosen here (SMC, sensing, rate) are taken from it.
+        Gains not chosen here (SMC's epsilon, sensing, rate) are taken from it; its bounds are replaced by
+        the box's, so SMC's eta (eq 14) is the draft's over the declared box.
     fmu : path, optional
-        For the free-motion thresholds and the verification runs.
+        For the co-simulations.
     verify : bool
-        Co-simulate the ``object`` scenario at every corner with the result.
+        Co-simulate over the box (False: margins and command noise only; the thresholds still come from
+        free motion).
+    workers : int or None
+        Dask worker processes for the verification sweeps: 0 in this process (default), None one per core.
+    lab_fabric : PlantOverride, True or False
+        The lab-fabric plant to verify on (True: examples/lab_fabric.toml's [plant]).
 
     Raises
     ------
     DesignInfeasibleError
-        When no candidate meets the spec: names the binding corner, angle and margin.
+        When no candidate meets the margins (names the binding corner, angle and margin) or the command
+        noise (names the nominal plant and the criterion).
     SoftsegError
         Bad input (spec, gains).
     """
     from softseg.design.cosim import CoSimulation
+    from softseg.design.verify import command_noise, lab_fabric_plant, verify_gains
 
     t0 = time.perf_counter()
     spec = spec or Spec()
     spec.check()
-    nominal = nominal or Parameters()
-    bounds = bounds or Bounds()
+    box = _as_box(nominal, bounds, box)
+    nominal, bounds = box.nominal, box.bounds
     base = dataclasses.replace(base or Gains(), bounds=bounds)
     T = 1.0 / base.controller_rate_hz
     loops = _Loops(nominal, bounds, base, spec)
+    fabric = lab_fabric_plant() if lab_fabric is True else (lab_fabric or None)
+    say = progress or (lambda _msg: None)
 
     ref_key = ("nominal", spec.angles_deg[len(spec.angles_deg) // 2])
-    tried = 0
+    ranked = []
+    for cand in itertools.product(K_GRID, LAMBDA_GRID, KW_GRID):
+        if cand[2] * T >= 2.0:
+            continue
+        c = loops.one(ref_key, _ndo(*cand, base.smcwndos))
+        if c.status == "stable" and c.crossover_hz is not None:
+            ranked.append((c.crossover_hz, cand))
+    ranked.sort(reverse=True)
     nearest = [math.inf, None, None, ""]  # worst deficit, candidate, check, margin: for the infeasible message
-
-    def search(candidates):
-        """The candidate with the widest nominal crossover that meets the spec everywhere, or None.
-
-        Candidates are ranked by their nominal crossover (one loop each) and checked in that order, so
-        the first that passes is the answer and most are never checked at every corner."""
-        nonlocal tried
-        ranked = []
-        for cand in candidates:
-            if cand[2] * T >= 2.0:
-                continue
-            c = loops.one(ref_key, _ndo(*cand, base.smcwndos))
-            if c.status == "stable" and c.crossover_hz is not None:
-                ranked.append((c.crossover_hz, cand))
-        for wc, cand in sorted(ranked, reverse=True):
-            tried += 1
-            checks = loops.check(_ndo(*cand, base.smcwndos), spec, T)
-            deficits = [c.shortfall(spec, T) for c in checks]
-            worst = max(range(len(checks)), key=lambda i: deficits[i][1])
-            if deficits[worst][1] <= 0:
-                return cand, wc
-            if deficits[worst][1] < 0.1:  # a near miss: its true worst corner decides where to refine
-                checks = loops.check(_ndo(*cand, base.smcwndos), spec, T, stop_early=False)
+    tried = margins_ok = 0
+    noisy: list[tuple] = []
+    noise_fail = None
+    tried_verify: list[tuple] = []   # (n failures, order, candidate, gains, free, checks, verification, noise)
+    sim = CoSimulation(fmu)
+    try:
+        with _dask(workers if verify else 0) as client:
+            for wc, cand in ranked:
+                if _dominated(cand, noisy):
+                    continue
+                tried += 1
+                ndo = _ndo(*cand, base.smcwndos)
+                checks = loops.check(ndo, spec, T)
                 deficits = [c.shortfall(spec, T) for c in checks]
                 worst = max(range(len(checks)), key=lambda i: deficits[i][1])
-            if deficits[worst][1] < nearest[0]:
-                nearest[:] = [deficits[worst][1], cand, checks[worst], deficits[worst][0]]
-        return None, -1.0
-
-    best, best_wc = search(itertools.product(K_GRID, LAMBDA_GRID, KW_GRID))
-    around = best or nearest[1]
-    if around is not None:  # refine around the coarse answer (or the nearest miss)
-        K0, l0, w0 = around
-        fine = itertools.product([K0 * f for f in (0.8, 0.9, 1.0, 1.12, 1.25)], [l0 * f for f in (0.7, 1.0, 1.4)],
-                                 [w0 * f for f in (0.7, 1.0, 1.4)])
-        cand, wc = search(fine)
-        if cand is not None and wc > best_wc:
-            best, best_wc = cand, wc
-    if best is None:
+                if deficits[worst][1] > 0:
+                    if deficits[worst][1] < nearest[0]:
+                        nearest[:] = [deficits[worst][1], cand, checks[worst], deficits[worst][0]]
+                    continue
+                checks = loops.check(ndo, spec, T, stop_early=False, exact=True)  # python-control's margins
+                failing = [c for c in checks if c.shortfall(spec, T)[1] > 0]
+                if failing:
+                    if nearest[1] is None:
+                        nearest[:] = [0.0, cand, failing[0], failing[0].shortfall(spec, T)[0]]
+                    continue
+                margins_ok += 1
+                K, lam, kw = cand
+                gains = dataclasses.replace(base, smcndo=dataclasses.replace(
+                    ndo, observer_input=base.smcndo.observer_input), smcwndos=ndo,
+                    smc=dataclasses.replace(base.smc, lambda_s=lam))
+                noise = command_noise(dataclasses.replace(gains, smcndo=gains.smcwndos), nominal, sim,
+                                      controller="smcndo")
+                if max(noise) > spec.command_noise_psi:
+                    noisy.append(cand)
+                    if noise_fail is None or max(noise) < noise_fail[1]:
+                        noise_fail = (cand, max(noise))
+                    continue
+                say(f"candidate K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s (nominal crossover "
+                    f"{wc:.2f} Hz): margins met at every feasible corner, command noise "
+                    f"{max(noise):.3g} psi RMS")
+                modes, free = _free_motion_thresholds(gains, box, spec, sim, fabric)
+                m0 = nominal.alpha / segment_math.input_gain(math.radians(spec.angles_deg[0]), nominal)
+                probe_rad = PROBE_PUSH_NM / (m0 * lam * K)  # the Compliant probe pushes with about PROBE_PUSH_NM
+                modes = dataclasses.replace(modes, probe_deg=round(math.degrees(probe_rad), 4))
+                gains = dataclasses.replace(gains, modes=modes)
+                check_gains(gains, "designed gains")
+                ver = None
+                if verify:
+                    ver = verify_gains(gains, box, spec.criteria(), n_samples=spec.n_samples, seed=spec.seed,
+                                       sim=sim, fmu=fmu, client=client, lab_fabric=fabric if fabric else False,
+                                       progress=say, stop_early=True)
+                tried_verify.append((0 if ver is None or ver.ok else 1, len(tried_verify), cand, gains, free,
+                                     checks, ver, noise, wc))
+                if ver is None or ver.ok or len(tried_verify) >= spec.max_verified:
+                    break
+            best = min(tried_verify, key=lambda x: (x[0], x[1])) if tried_verify else None
+            if best is not None and best[6] is not None and not best[6].ok:
+                # none passed: the widest candidate's whole verification, every failure recorded
+                say("no candidate met every criterion; the widest one's full verification:")
+                full = verify_gains(best[3], box, spec.criteria(), n_samples=spec.n_samples, seed=spec.seed,
+                                    sim=sim, fmu=fmu, client=client, lab_fabric=fabric if fabric else False,
+                                    progress=say)
+                tried_verify = [best[:6] + (full,) + best[7:]]
+    finally:
+        sim.close()
+    if not tried_verify:
+        if margins_ok and noise_fail is not None:
+            cand, worst = noise_fail
+            raise DesignInfeasibleError(
+                f"no gains meet the margins and the command noise over this box: of {margins_ok} candidates that "
+                f"meet the margins the quietest (K = {cand[0]:g}, lambda = {cand[1]:g}, k_w = {cand[2]:g}) fails "
+                f"criterion 'command noise' at the nominal plant ({worst:.3g} psi RMS against "
+                f"{spec.command_noise_psi:g}); relax command_noise_psi or narrow the box")
         _, cand, check, margin = nearest
+        if cand is None:
+            raise DesignInfeasibleError("no candidate of the search grid has a stable nominal loop")
         raise DesignInfeasibleError(
             f"no gains meet the spec (PM >= {spec.phase_margin_deg:g} deg, GM >= {spec.gain_margin_db:g} dB, "
             f"delay margin >= {spec.delay_margin_periods:g} periods) over this uncertainty box: the closest "
             f"candidate (K = {cand[0]:g}, lambda = {cand[1]:g}, k_w = {cand[2]:g}) fails the {margin} at corner "
             f"{check.plant}, {check.theta0_deg:g} deg ({_describe(check)}); narrow the bounds (identify on more "
             "data) or relax the spec")
-    K, lam, kw = best
-    ndo = _ndo(K, lam, kw, base.smcwndos)
-    checks = loops.check(ndo, spec, T, stop_early=False, exact=True)  # the reported table: python-control
-    failing = [c for c in checks if c.shortfall(spec, T)[1] > 0]
-    if failing:
-        raise DesignInfeasibleError(
-            f"the chosen gains (K = {K:g}, lambda = {lam:g}, k_w = {kw:g}) meet the spec on the search grid but not "
-            f"in python-control's margins at corner {failing[0].plant}, {failing[0].theta0_deg:g} deg "
-            f"({_describe(failing[0])}); relax the spec slightly")
-    gains = dataclasses.replace(base, smcndo=dataclasses.replace(ndo, observer_input=base.smcndo.observer_input),
-                                smcwndos=ndo, smc=dataclasses.replace(base.smc, lambda_s=lam))
-    if progress:
-        progress(f"margins: {tried} candidates, chose K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s "
-                 f"(nominal crossover {best_wc:.2f} Hz)")
-    sim = CoSimulation(fmu)
-    modes, free = _free_motion_thresholds(gains, nominal, bounds, spec, sim)
-    # the Compliant probe pushes with about PROBE_PUSH_NM inside the boundary layer, whatever K and lambda are
-    m0 = nominal.alpha / segment_math.input_gain(math.radians(spec.angles_deg[0]), nominal)
-    probe_rad = PROBE_PUSH_NM / (m0 * lam * K)
-    modes = dataclasses.replace(modes, probe_deg=round(math.degrees(probe_rad), 4))
-    gains = dataclasses.replace(gains, modes=modes)
-    check_gains(gains, "designed gains")
+    _, _, cand, gains, free, checks, ver, noise, wc = min(tried_verify, key=lambda x: (x[0], x[1]))
+    K, lam, kw = cand
+    say(f"margins: {tried} candidates checked, {margins_ok} met the margins, {len(noisy)} too noisy, "
+        f"{len(tried_verify)} co-simulated; chose K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s "
+        f"(nominal crossover {wc:.2f} Hz)")
     from softseg.design.scenario import load_scenario
 
     free_sc = load_scenario("free")
     eta14 = eta_bound_along(free_sc.reference, nominal, bounds, free_sc.duration_s, bounds.tau_m_nm)
+    ndo = gains.smcwndos
     eta_check = {"eta": ndo.eta, "eq14_bound_max": float(eta14.max()), "eq14_bound_median": float(np.median(eta14)),
                  "covers_bound": bool(ndo.eta >= eta14.max()),
                  "note": "inside the boundary layer the observer carries the disturbance; eta covers only "
                          "what it has not estimated yet (docs/design.md)"}
     result = DesignResult(gains, spec, checks, free, eta_check=eta_check, candidates_tried=tried)
-    if verify:
-        result.verification = _verify(gains, nominal, bounds, sim, progress)
-    sim.close()
+    result.box = box
+    result.command_noise_psi = noise
+    result.grid_edges = _grid_edges(K, lam, kw)
+    result.candidates_verified = len(tried_verify)
+    if ver is not None:
+        result.verify = ver
+        result.verification = ver.runs
     result.elapsed_s = time.perf_counter() - t0
     return result
 
@@ -422,39 +560,6 @@ def _describe(c: CornerCheck) -> str:
         return f"closed loop {c.status}"
     return (f"PM {c.phase_margin_deg:.1f} deg, GM {c.gain_margin_db if c.gain_margin_db is not None else math.inf:.1f}"
             f" dB, delay margin {1e3 * c.delay_margin_s:.1f} ms")
-
-
-def _verify(gains: Gains, nominal: Parameters, bounds: Bounds, sim, progress=None) -> list[dict]:
-    """The designed gains on the object scenario at every corner, every controller."""
-    from softseg.design.cosim import TABLE_RUNS
-    from softseg.design.loop import uncertainty_corners
-    from softseg.design.scenario import PlantOverride, load_scenario
-
-    obj = load_scenario("object")
-    rows = []
-    for name, plant in uncertainty_corners(nominal, bounds).items():
-        sc = dataclasses.replace(obj, plant=PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha))
-        # every corner for SMCWNDOS (the designed controller); the competitors at the nominal plant
-        runs = TABLE_RUNS if name == "nominal" else [r for r in TABLE_RUNS if r[0] == "smcwndos"]
-        mine = []
-        for label, controller, observer in runs:
-            res = sim.run(controller, sc, gains, nominal=nominal, observer_input=observer)
-            if res.status == "ok":
-                m = res.metrics
-                mine.append({"plant": name, "controller": label, "status": "ok", "np": m["np"],
-                             "mpo_deg": m["mpo_deg"], "rmse_deg": m["rmse_deg"],
-                             "contact_detected_s": m["contact_detected_s"], "contact_onset_s": m["contact_onset_s"]})
-            else:
-                mine.append({"plant": name, "controller": label, "status": "diverged",
-                             "error": res.diverged_reason})
-        rows += mine
-        if progress:  # "verified" only for a corner whose every run passed
-            failed = [r for r in mine if r["status"] != "ok"]
-            progress(f"verified {name}" if not failed else "verification FAILED at " + "; ".join(
-                f"{name}: {r['controller']} {r['status']} ({r['error']})" for r in failed))
-    return rows
-
-
 
 
 def write_controller(path: str | os.PathLike, result: DesignResult,
@@ -474,7 +579,8 @@ def write_controller(path: str | os.PathLike, result: DesignResult,
     body += "\n[design]  # provenance: not read as gains\n" + "".join(f"{k} = {toml_value(v)}\n"
                                                                        for k, v in design.items())
     if result.failures:  # written only with --allow-partial: the record of what did not pass
-        failed = [f"{r['controller']} at {r['plant']}: {r['status']} ({r.get('error')})" for r in result.failures]
+        failed = [f"{r['controller']} at {r['plant']} on {r['scenario']}: {r['status']}: {r['criterion']} "
+                  f"({r.get('error')})" for r in result.failures]
         body += ("\n[verification]  # FAILED: these gains did not pass the co-simulated verification\n"
                  f"status = \"failed\"\nn_runs = {len(result.verification)}\nn_failed = {len(failed)}\n"
                  f"failures = {toml_value(failed)}\n")

@@ -1,0 +1,321 @@
+"""Nonlinear verification of a gain set over a declared box: the acceptance criteria of `softseg design`.
+
+:func:`verify_gains` co-simulates the gains on the plants that matter -- the nominal plant, every corner of
+the box that can do the task at all (:func:`softseg.design.box.corner_feasibility`; the others are excluded
+with their reason), ``n_samples`` plants drawn uniformly from the box and the lab-fabric plant
+(``examples/lab_fabric.toml``) -- on the ``free`` and ``object`` scenarios with their sensor noise and
+latency.  The box's plants go through the sweep library (:func:`softseg.design.sweep.run_sweep`: Dask, or
+in-process with ``workers=0``); the nominal and lab-fabric plants run in this process.  Every run is judged
+against the :class:`Criteria` (docs/design.md, "Verification"):
+
+* every run: no divergence (:func:`softseg.design.metrics.divergence`);
+* ``free``, SMCWNDOS: RMSE <= ``free_rmse_deg`` and never out of Normal mode (no false contact);
+* ``object``, SMCWNDOS: contact detected within ``detect_s`` of the touch; NP <= ``np_ratio`` x
+  min(NP(SMC), NP(SMCNDO)) on the same plant; MPO <= ``mpo_deg``; back within 0.5 deg of the path
+  (:func:`softseg.design.metrics.compute_metrics`' ``recovered_s``) within ``recover_s`` of the removal;
+* the nominal plant: the pressure command's noise (the run with the scenario's sensor noise minus the same
+  run without it), RMS per chamber, <= ``command_noise_psi``.
+
+Examples
+--------
+>>> from softseg.design.verify import Criteria, judge_plant
+>>> runs = {("object", "smc"): {"status": "ok", "np": 0.99}, ("object", "smcndo"): {"status": "ok", "np": 0.97},
+...         ("object", "smcwndos"): {"status": "ok", "np": 0.30, "mpo_deg": 0.04, "detection_delay_s": 0.4,
+...                                  "recovered_s": 24.0}, ("free", "smcwndos"): {"status": "ok", "rmse_deg": 0.1,
+...                                  "contact_detected_s": None}}
+>>> [f["criterion"] for f in judge_plant("nominal", runs, Criteria(), remove_at_s=22.0)]
+[]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from softseg.design.box import Box, infeasible_reason
+from softseg.design.scenario import PlantOverride, Scenario, load_scenario
+from softseg.errors import SoftsegError
+from softseg.plant_fmu import Parameters
+from softseg.realtime.gains import Gains
+
+__all__ = ["Criteria", "Verification", "verify_gains", "judge_plant", "command_noise", "lab_fabric_plant",
+           "VERIFY_RUNS", "LAB_FABRIC"]
+
+#: The runs every verified plant gets: (scenario, label, controller, observer input).
+VERIFY_RUNS = (("free", "smcwndos", "smcwndos", None), ("object", "smc", "smc", None),
+               ("object", "smcndo", "smcndo", "commanded"), ("object", "smcwndos", "smcwndos", None))
+#: The lab-fabric scenario file (a source checkout's examples/; docs/model.md "Unmodelled fabric effects").
+LAB_FABRIC = Path(__file__).resolve().parents[3] / "examples" / "lab_fabric.toml"
+
+
+@dataclass(frozen=True)
+class Criteria:
+    """The acceptance criteria (the spec file's keys of the same names; docs/design.md)."""
+
+    free_rmse_deg: float = 0.5       # free motion: RMS tracking error, SMCWNDOS
+    detect_s: float = 1.0            # plate: contact detected within this of the touch
+    np_ratio: float = 0.5            # plate: NP(SMCWNDOS) <= this x min(NP(SMC), NP(SMCNDO))
+    mpo_deg: float = 0.5             # plate: overshoot after the removal
+    recover_s: float = 10.0          # plate: back within 0.5 deg of the path within this of the removal
+    command_noise_psi: float = 0.5   # RMS of the command's noise per chamber at the scenario's sensor noise
+
+
+def lab_fabric_plant(path: str | os.PathLike | None = None) -> PlantOverride | None:
+    """The lab-fabric plant: the ``[plant]`` table of ``examples/lab_fabric.toml`` (None when the file is not
+    there, e.g. an installed package without the examples; the verification then says it skipped it)."""
+    p = Path(path) if path is not None else LAB_FABRIC
+    if not p.is_file():
+        if path is not None:
+            raise SoftsegError(f"{p}: no such plant file")
+        return None
+    return load_scenario(p).plant
+
+
+@dataclass
+class Verification:
+    """What the co-simulated verification ran and found.
+
+    Attributes
+    ----------
+    runs : list of dict
+        One per (plant, scenario, controller): ``plant``, ``scenario``, ``controller``, ``k``, ``d``,
+        ``alpha``, ``status`` and the sweep's metrics (:data:`softseg.design.sweep.METRICS`).
+    failures : list of dict
+        One per failed criterion: ``plant``, ``scenario``, ``controller``, ``criterion``, ``value``,
+        ``limit``, ``status`` ("failed" or "diverged") and ``error`` (one line).
+    excluded : dict of str to str
+        Plants left out because the task is infeasible there, with the reason.
+    command_noise_psi : list of float
+        The nominal plant's command noise per chamber [psi RMS].
+    n_plants : int
+        Plants verified (excluded ones not counted).
+    lab_fabric : bool
+        Whether the lab-fabric plant was among them.
+    """
+
+    runs: list[dict] = field(default_factory=list)
+    failures: list[dict] = field(default_factory=list)
+    excluded: dict[str, str] = field(default_factory=dict)
+    command_noise_psi: list[float] = field(default_factory=list)
+    n_plants: int = 0
+    lab_fabric: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+    def summary(self) -> str:
+        """One line: plants, runs, exclusions and failures."""
+        parts = [f"{self.n_plants} plants x {len(VERIFY_RUNS)} runs ({len(self.runs)} runs)"]
+        if self.excluded:
+            parts.append(f"{len(self.excluded)} excluded as infeasible")
+        parts.append(f"{len(self.failures)} failed criteria" if self.failures else "every criterion met")
+        return ", ".join(parts)
+
+
+def _fail(plant, scenario, controller, criterion, value, limit, status="failed", error=None) -> dict:
+    if error is None:
+        v = "none" if value is None else f"{value:.4g}"
+        error = f"{criterion}: {v} against {limit}"
+    return {"plant": plant, "scenario": scenario, "controller": controller, "criterion": criterion,
+            "value": value, "limit": limit, "status": status, "error": error}
+
+
+def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
+                free_ok: bool = True, object_ok: bool = True) -> list[dict]:
+    """The failed criteria of one plant's runs ``{(scenario, label): metrics with status}`` (see module)."""
+    out = []
+    for (sc, label), m in runs.items():
+        if m.get("status") != "ok":
+            out.append(_fail(plant, sc, label, "no divergence", None, "ok", "diverged",
+                             f"{label} on {sc} diverged ({m.get('error') or m.get('diverged_reason')})"))
+    c = criteria
+    f = runs.get(("free", "smcwndos"))
+    if free_ok and f is not None and f.get("status") == "ok":
+        if not f["rmse_deg"] <= c.free_rmse_deg:
+            out.append(_fail(plant, "free", "smcwndos", "free RMSE [deg]", f["rmse_deg"], f"<= {c.free_rmse_deg:g}"))
+        if f.get("contact_detected_s") is not None:
+            out.append(_fail(plant, "free", "smcwndos", "no false contact", f["contact_detected_s"], "never",
+                             error=f"no false contact: SMCWNDOS left Normal at t = {f['contact_detected_s']:.3g} s "
+                                   "in free motion"))
+    w = runs.get(("object", "smcwndos"))
+    if object_ok and w is not None and w.get("status") == "ok":
+        delay = w.get("detection_delay_s")
+        if delay is None or not delay <= c.detect_s:
+            out.append(_fail(plant, "object", "smcwndos", "detection delay [s]", delay, f"<= {c.detect_s:g}"))
+        others = [runs.get(("object", k)) for k in ("smc", "smcndo")]
+        if all(o is not None and o.get("status") == "ok" and o.get("np") is not None for o in others) \
+                and w.get("np") is not None:
+            limit = c.np_ratio * min(o["np"] for o in others)
+            if not w["np"] <= limit:
+                out.append(_fail(plant, "object", "smcwndos", "NP ratio", w["np"],
+                                 f"<= {c.np_ratio:g} x min(NP(SMC), NP(SMCNDO)) = {limit:.3g}"))
+        if not (w.get("mpo_deg") is not None and w["mpo_deg"] <= c.mpo_deg):
+            out.append(_fail(plant, "object", "smcwndos", "MPO [deg]", w.get("mpo_deg"), f"<= {c.mpo_deg:g}"))
+        rec = w.get("recovered_s")
+        back = None if rec is None else rec - remove_at_s
+        if back is None or not back <= c.recover_s:
+            out.append(_fail(plant, "object", "smcwndos", "back within 0.5 deg after removal [s]", back,
+                             f"<= {c.recover_s:g}"))
+    return out
+
+
+#: The command noise is measured over the first this many seconds of the scenario: the rise and most of the
+#: hold, where the law sits inside its boundary layer and the noise passes linearly (a longer run changes it
+#: by the noise's sampling scatter only).
+NOISE_WINDOW_S = 20.0
+
+
+def command_noise(gains: Gains, nominal: Parameters, sim, scenario: Scenario | None = None,
+                  controller: str = "smcwndos", settle_s: float = 1.0) -> list[float]:
+    """RMS [psi] per chamber of the pressure command's noise: the run with the scenario's sensor noise minus
+    the same run with a noise-free sensor (same latency), from ``settle_s`` to :data:`NOISE_WINDOW_S`."""
+    sc = scenario or load_scenario("free")
+    sc = dataclasses.replace(sc, duration_s=min(sc.duration_s, NOISE_WINDOW_S))
+    quiet = dataclasses.replace(sc, sensor=dataclasses.replace(sc.sensor, noise_deg=0.0))
+    noisy_t = sim.run(controller, sc, gains, nominal=nominal).trace
+    quiet_t = sim.run(controller, quiet, gains, nominal=nominal).trace
+    n = min(len(noisy_t["t_s"]), len(quiet_t["t_s"]))
+    sel = noisy_t["t_s"][:n] >= settle_s
+    return [float(np.sqrt(np.mean((noisy_t[f"p_cmd_{i}_psi"][:n][sel] - quiet_t[f"p_cmd_{i}_psi"][:n][sel]) ** 2)))
+            for i in (1, 2, 3)]
+
+
+def _flat(rec_metrics: dict | None) -> dict:
+    return dict(rec_metrics or {})
+
+
+def _run_here(sim, gains, nominal, scenario, plant: PlantOverride, label, controller, observer) -> dict:
+    sc = dataclasses.replace(scenario, plant=plant)
+    try:
+        res = sim.run(controller, sc, gains, nominal=nominal, observer_input=observer)
+    except SoftsegError as exc:   # the FMU refused to initialise on this plant
+        return {"status": "diverged", "error": " ".join(str(exc).split())}
+    m = res.metrics
+    onset, det = m["contact_onset_s"], m["contact_detected_s"]
+    return {"status": res.status, "error": res.diverged_reason, "np": m["np"], "mpo_deg": m["mpo_deg"],
+            "rmse_deg": m["rmse_deg"], "max_pressure_psi": m["max_pressure_psi"],
+            "saturation_fraction": m["saturation_fraction"], "contact_onset_s": onset, "contact_detected_s": det,
+            "detection_delay_s": None if onset is None or det is None else det - onset,
+            "recovered_s": m["recovered_s"], "chatter_deg": m["chatter"]["amplitude_deg"],
+            "chatter_hz": m["chatter"]["frequency_hz"]}
+
+
+def _plant_set(box: Box, fabric) -> dict[str, PlantOverride]:
+    """The nominal plant, the eight corners and the lab fabric (when given), as scenario [plant] tables."""
+    out = {"nominal": PlantOverride()}
+    out.update({name: PlantOverride(k=P.k, d=P.d, alpha=P.alpha) for name, P in box.corners().items()})
+    if fabric is not None:
+        out["lab-fabric"] = dataclasses.replace(fabric, k=None, d=None, alpha=None)
+    return out
+
+
+def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_samples: int = 32, seed: int = 0,
+                 fmu=None, sim=None, client=None, workers: int = 0, lab_fabric: PlantOverride | None | bool = True,
+                 progress=None, stop_early: bool = False) -> Verification:
+    """Co-simulate ``gains`` over ``box`` and judge every run against ``criteria`` (module docstring).
+
+    Two stages: the nominal plant, the feasible corners and the lab fabric in this process (with
+    ``stop_early``, ending at the first plant that fails a criterion: the search's cheap rejection), then the
+    ``n_samples`` plants drawn from the box through the sweep library.
+
+    Parameters
+    ----------
+    gains : Gains
+        Every controller's gains (SMC's eta comes from ``gains.bounds``, eq 14).
+    box : Box
+        The declared box: its nominal is the controller's model and the centre of the draw.
+    criteria : Criteria, optional
+    n_samples : int
+        Plants drawn uniformly from the box (:func:`softseg.design.sweep.box_samples`, ``seed``).
+    fmu : path, optional
+        The FMU (or ``sim``, a CoSimulation, for the in-process runs).
+    client : distributed.Client, optional
+        Run the samples' sweeps on this Dask client; else ``workers`` (0: in this process).
+    lab_fabric : PlantOverride, True or False
+        The lab-fabric plant (True: :func:`lab_fabric_plant`; False: skip it).
+    progress : callable, optional
+        One line at the end.
+    stop_early : bool
+        Stop at the first failing plant (the result then lists that plant's failures only).
+    """
+    from softseg.design.cosim import CoSimulation, plant_parameters
+    from softseg.design.sweep import read_sweep, run_sweep
+
+    criteria = criteria or Criteria()
+    scenarios = {"free": load_scenario("free"), "object": load_scenario("object")}
+    remove_at = scenarios["object"].obstacle.remove_at_s
+    nominal = box.nominal
+    own = sim is None
+    sim = sim or CoSimulation(fmu)
+    out = Verification()
+    fabric = lab_fabric_plant() if lab_fabric is True else (lab_fabric or None)
+    out.lab_fabric = fabric is not None
+    if progress and fabric is None and lab_fabric is True:
+        progress(f"lab fabric skipped: {LAB_FABRIC} not found")
+
+    def judge(name: str, P: Parameters, runs: dict) -> bool:
+        why = {sc: infeasible_reason(P, scenarios[sc]) for sc in scenarios}
+        if why["free"] or why["object"]:
+            out.excluded[name] = why["object"] or why["free"]
+            return True
+        out.n_plants += 1
+        for (sc_name, label), m in runs.items():
+            out.runs.append({"plant": name, "scenario": sc_name, "controller": label, "k": P.k, "d": P.d,
+                             "alpha": P.alpha, **m})
+        failed = judge_plant(name, runs, criteria, remove_at)
+        out.failures += failed
+        return not failed
+
+    try:
+        out.command_noise_psi = command_noise(gains, nominal, sim, scenarios["free"])
+        worst = max(out.command_noise_psi)
+        if not worst <= criteria.command_noise_psi:
+            out.failures.append(_fail("nominal", "free", "smcwndos", "command noise [psi RMS]", worst,
+                                      f"<= {criteria.command_noise_psi:g} per chamber"))
+            if stop_early:
+                return out
+        # stage 1, here: the nominal, the corners (the infeasible ones are not run) and the lab fabric
+        for name, plant in _plant_set(box, fabric).items():
+            P = plant_parameters(nominal, dataclasses.replace(scenarios["free"], plant=plant))
+            if any(infeasible_reason(P, sc) for sc in scenarios.values()):
+                judge(name, P, {})
+                continue
+            runs = {(sc_name, label): _run_here(sim, gains, nominal, scenarios[sc_name], plant, label, controller,
+                                                observer)
+                    for sc_name, label, controller, observer in VERIFY_RUNS}
+            if not judge(name, P, runs) and stop_early:
+                return out
+        # stage 2, through the sweep library: the samples drawn from the box
+        if n_samples:
+            per_plant: dict[str, dict] = {}
+            plants: dict[str, Parameters] = {}
+            with tempfile.TemporaryDirectory(prefix="softseg-verify-") as tmp:
+                for sc_name, label, controller, observer in VERIFY_RUNS:
+                    kw = dict(samples=n_samples, seed=seed, gains=gains, nominal=nominal, bounds=box.bounds,
+                              observer_input=observer, progress=False, overwrite=True)
+                    if client is not None:
+                        kw["client"] = client
+                    elif workers:
+                        kw["workers"] = workers
+                    else:
+                        kw.update(workers=0, sim=sim)
+                    r = run_sweep(controller, scenarios[sc_name], Path(tmp) / f"{sc_name}_{label}.jsonl", **kw)
+                    for rec in read_sweep(r.path).records:
+                        plants.setdefault(rec["id"], nominal.replace(k=rec["k"], d=rec["d"], alpha=rec["alpha"]))
+                        per_plant.setdefault(rec["id"], {})[sc_name, label] = {
+                            "status": rec["status"], "error": rec["error"], **_flat(rec["metrics"])}
+            for name, runs in per_plant.items():
+                judge(name, plants[name], runs)
+    finally:
+        if own:
+            sim.close()
+        if progress:
+            progress("verification: " + out.summary() + (f"; excluded: {', '.join(out.excluded)}"
+                                                           if out.excluded else ""))
+    return out

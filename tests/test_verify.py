@@ -1,0 +1,163 @@
+"""The co-simulated verification of `softseg design` (softseg.design.verify) and its honest verdicts.
+
+The designed gains are checked here by a loop of this file's own: the co-simulation's raw traces, reduced by
+hand-written formulas (not softseg.design.metrics, not the design's verdict), at every feasible corner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from softseg.cli import main
+from softseg.design.box import Box, corner_feasibility
+from softseg.design.scenario import PlantOverride, load_scenario
+from softseg.design.tuning import Spec, design_gains
+from softseg.design.verify import Criteria, command_noise, judge_plant
+from softseg.plant_fmu import Parameters
+from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
+
+P = Parameters()
+# a tenth of the draft's box: what identification on good data gives.  Over it SMC's eta (eq 14) is small,
+# so SMC pushes the plate at NP ~ 0.4 and the default NP-ratio criterion (0.5 x min(NP(SMC), NP(SMCNDO)))
+# cannot hold (SMCWNDOS needs ~0.3 just to hold the arm at the plate): these tests relax it to 1.0,
+# "SMCWNDOS pushes least", and keep every other default (docs/design.md, "Verification").
+NARROW = Box(P, Bounds(delta_k=0.04345, delta_d=0.066, delta_alpha=0.1 * Bounds().delta_alpha), "file",
+             "tests", "the documented plant", "a tenth of the draft's box")
+SPEC = Spec(np_ratio=1.0, n_samples=2, max_verified=2)
+
+
+@pytest.fixture(scope="module")
+def designed(fmu2):
+    return design_gains(SPEC, box=NARROW, fmu=fmu2, verify=True, workers=0)
+
+
+def _own_reduction(tr, scenario, p_max):
+    """Table 2's quantities from a raw trace, written out here (the draft's definitions, docs/design.md)."""
+    t, th, ref = tr["t_s"], tr["theta_deg"], tr["theta_ref_deg"]
+    e = th - ref
+    out = {"rmse": math.sqrt(float(np.mean(e * e))), "left_normal": bool(np.any(tr["mode"] != "normal")),
+           "finite": bool(np.all(np.isfinite(th))), "max_abs_theta": float(np.max(np.abs(th)))}
+    ob = scenario.obstacle
+    if ob is None:
+        return out
+    touch = np.nonzero(tr["in_contact"] > 0.5)[0]
+    comp = np.nonzero(tr["mode"] == "compliant")[0]
+    out["detect_delay"] = None if len(touch) == 0 or len(comp) == 0 else t[comp[0]] - t[touch[0]]
+    during = (t >= t[touch[0]]) & (t < ob.remove_at_s)
+    pmax = np.max(np.stack([tr["p_1_psi"], tr["p_2_psi"], tr["p_3_psi"]]), axis=0)
+    out["np"] = float(np.mean(pmax[during])) / p_max
+    after = (t >= ob.remove_at_s) & (t <= scenario.reference.t_hold_end_s)
+    out["mpo"] = max(float(np.max(e[after])), 0.0)            # the peak lies above the plate: passing = e > 0
+    bad = np.nonzero(after & (np.abs(e) > 0.5))[0]
+    out["back_after_s"] = 0.0 if len(bad) == 0 else t[bad[-1] + 1] - ob.remove_at_s
+    return out
+
+
+def test_design_meets_every_criterion_by_an_independent_loop_at_every_feasible_corner(designed, sim):
+    assert not designed.failures, designed.failures[:3]
+    g, spec = designed.gains, SPEC
+    assert g.bounds == NARROW.bounds          # SMC's eta (eq 14) from the declared box
+    free, obj = load_scenario("free"), load_scenario("object")
+    feasible = [n for n, why in corner_feasibility(NARROW.corners(), obj).items() if why is None]
+    assert len(feasible) == 8
+    for name in ["nominal", *feasible]:
+        plant = NARROW.nominal if name == "nominal" else NARROW.corners()[name]
+        over = PlantOverride(k=plant.k, d=plant.d, alpha=plant.alpha)
+        f = _own_reduction(sim.run("smcwndos", dataclasses.replace(free, plant=over), g, nominal=P).trace, free,
+                           P.p_max_psi)
+        assert f["finite"] and f["max_abs_theta"] < 90.0, name
+        assert f["rmse"] <= spec.free_rmse_deg and not f["left_normal"], (name, f)
+        o = {c: _own_reduction(sim.run(c, dataclasses.replace(obj, plant=over), g, nominal=P,
+                                       observer_input=obs).trace, obj, P.p_max_psi)
+             for c, obs in (("smc", None), ("smcndo", "commanded"), ("smcwndos", None))}
+        assert all(r["finite"] and r["max_abs_theta"] < 90.0 for r in o.values()), name
+        w = o["smcwndos"]
+        assert w["detect_delay"] is not None and 0.0 <= w["detect_delay"] <= spec.detect_s, (name, w)
+        assert w["np"] <= spec.np_ratio * min(o["smc"]["np"], o["smcndo"]["np"]), (name, w, o)
+        assert w["mpo"] <= spec.mpo_deg and w["back_after_s"] <= spec.recover_s, (name, w)
+    # the command noise, measured here: the same run with and without the sensor's noise
+    quiet = dataclasses.replace(free, sensor=dataclasses.replace(free.sensor, noise_deg=0.0))
+    a, b = (sim.run("smcwndos", s, g, nominal=P).trace for s in (free, quiet))
+    sel = a["t_s"] >= 1.0
+    for i in (1, 2, 3):
+        rms = math.sqrt(float(np.mean((a[f"p_cmd_{i}_psi"][sel] - b[f"p_cmd_{i}_psi"][sel]) ** 2)))
+        assert rms <= spec.command_noise_psi
+
+
+def test_design_reports_its_search_and_the_box(designed):
+    d = designed.as_dict()
+    assert d["box"]["delta_k"] == NARROW.bounds.delta_k and d["failures"] == []
+    assert designed.verify.n_plants == 9 + SPEC.n_samples + 1     # nominal, 8 corners, samples, lab fabric
+    assert designed.verify.lab_fabric
+    # margins hold at every corner and angle (python-control's, the reported table)
+    T = 1.0 / designed.gains.controller_rate_hz
+    for c in designed.checks:
+        if c.status != "infeasible":
+            assert c.phase_margin_deg >= 45.0 and c.gain_margin_db >= 6.0 and c.delay_margin_s >= 2 * T
+
+
+def test_command_noise_is_zero_without_noise_and_grows_with_it(sim):
+    free = load_scenario("free")
+    short = dataclasses.replace(free, duration_s=4.0)
+    g = Gains()
+    zero = command_noise(g, P, sim, dataclasses.replace(short, sensor=dataclasses.replace(short.sensor,
+                                                                                          noise_deg=0.0)))
+    assert zero == [0.0, 0.0, 0.0]
+    one = command_noise(g, P, sim, short)
+    two = command_noise(g, P, sim, dataclasses.replace(short, sensor=dataclasses.replace(short.sensor,
+                                                                                         noise_deg=0.02)))
+    # inside the boundary layer the law is linear: twice the noise, about twice the command noise
+    assert one[2] > 0 and two[2] / one[2] == pytest.approx(2.0, rel=0.15)
+
+
+_GOOD = {("object", "smc"): {"status": "ok", "np": 0.9}, ("object", "smcndo"): {"status": "ok", "np": 0.8},
+         ("object", "smcwndos"): {"status": "ok", "np": 0.4, "mpo_deg": 0.5, "detection_delay_s": 1.0,
+                                  "recovered_s": 32.0},
+         ("free", "smcwndos"): {"status": "ok", "rmse_deg": 0.5, "contact_detected_s": None}}
+
+
+@pytest.mark.parametrize("where, key, value, criterion", [
+    (("object", "smcwndos"), "np", 0.4001, "NP ratio"),
+    (("object", "smcwndos"), "mpo_deg", 0.5001, "MPO [deg]"),
+    (("object", "smcwndos"), "detection_delay_s", 1.0001, "detection delay [s]"),
+    (("object", "smcwndos"), "detection_delay_s", None, "detection delay [s]"),
+    (("object", "smcwndos"), "recovered_s", 32.001, "back within 0.5 deg after removal [s]"),
+    (("object", "smcwndos"), "recovered_s", None, "back within 0.5 deg after removal [s]"),
+    (("free", "smcwndos"), "rmse_deg", 0.5001, "free RMSE [deg]"),
+    (("free", "smcwndos"), "contact_detected_s", 12.0, "no false contact"),
+    (("object", "smc"), "status", "diverged", "no divergence"),
+])
+def test_each_criterion_at_its_limit(where, key, value, criterion):
+    assert judge_plant("p", _GOOD, Criteria(), remove_at_s=22.0) == []    # every value exactly at its limit
+    runs = {k: dict(v) for k, v in _GOOD.items()}
+    runs[where][key] = value
+    failed = judge_plant("p", runs, Criteria(), remove_at_s=22.0)
+    assert [f["criterion"] for f in failed] == [criterion]
+    assert failed[0]["plant"] == "p" and "\n" not in failed[0]["error"]
+
+
+def test_an_infeasible_spec_exits_1_names_corner_and_criterion_and_writes_nothing(fmu2, tmp_path, capsys):
+    box = tmp_path / "box.toml"
+    box.write_text("[box]\ndelta_k = 0.04345\ndelta_d = 0.066\ndelta_alpha = 0.0017773\n")
+    spec = tmp_path / "spec.toml"
+    spec.write_text("detect_s = 0.001\nnp_ratio = 1.0\nn_samples = 0\nmax_verified = 1\n")
+    out = tmp_path / "controller.toml"
+    args = ["design", "--box", str(box), "--spec", str(spec), "--out", str(out), "--fmu", str(fmu2),
+            "--workers", "0"]
+    assert main(args) == 1
+    cap = capsys.readouterr()
+    assert not out.exists()
+    assert "criterion 'detection delay [s]' at corner nominal" in cap.err
+    assert "verified:" not in cap.out and "wrote" not in cap.out
+    assert main(args + ["--allow-partial"]) == 1
+    assert out.exists()
+    data = tomllib.loads(out.read_text())
+    ver = data["verification"]
+    assert ver["status"] == "failed" and ver["n_failed"] == len(ver["failures"]) >= 9  # every feasible plant
+    assert any(f.startswith("smcwndos at nominal on object: failed: detection delay") for f in ver["failures"])
+    assert gains_hash(load_gains(out)) == data["design"]["gains_sha256"]
