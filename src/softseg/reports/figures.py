@@ -236,33 +236,71 @@ def table2_cells(rows: list[dict]) -> list[list[str]]:
             for r in rows]
 
 
-def table2_page(rows: list[dict]) -> Figure:
-    fig = _page("7  Table 2 analogue: every controller on both scenarios (designed gains)")
-    gs = fig.add_gridspec(2, 2, height_ratios=[1.0, 1.1])
-    ax = fig.add_subplot(gs[0, :])
+def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: float = 0.0,
+                excluded: dict | None = None, smc_eta: dict | None = None, failures: list | None = None) -> Figure:
+    """Table 2 on the nominal plant, then the draft's claims as PASS/FAIL on the nominal plant, every feasible
+    corner and the lab fabric (``claims``: [{"plant", claim: bool | None}]), with the MPO floor and SMC's eta."""
+    fig = _page("7  Table 2: the draft's claims on the nominal plant, the feasible corners and the lab fabric")
+    gs = fig.add_gridspec(3, 1, height_ratios=[1.0, 1.25, 0.45])
+    ax = fig.add_subplot(gs[0])
     ax.axis("off")
-    cells = table2_cells(rows)
-    tab = ax.table(cellText=cells, colLabels=TABLE2_HEAD, loc="center", cellLoc="center",
-                   colWidths=[0.2, 0.09, 0.09, 0.1, 0.1, 0.15, 0.14, 0.12])
+    head = ("controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "detect delay [s]", "sat [-]",
+            "steady err [deg]", "status")
+    cells = []
+    for r in rows:
+        onset, det = r.get("contact_onset_s"), r.get("contact_detected_s")
+        delay = None if onset is None or det is None else det - onset
+        cells.append([LABELS[r["controller"]], r["scenario"], _fmt(r["np"]), _fmt(r["mpo_deg"]),
+                      _fmt(r["rmse_deg"]), _fmt(delay), _fmt(r.get("saturation_fraction")),
+                      _fmt(r.get("steady_error_deg")), "DIVERGED" if r.get("status") == "diverged" else "ok"])
+    tab = ax.table(cellText=cells, colLabels=head, loc="center", cellLoc="center")
     tab.auto_set_font_size(False)
-    tab.set_fontsize(10)
-    tab.scale(1.0, 1.5)
+    tab.set_fontsize(8)
+    tab.scale(1.0, 1.3)
     for (i, j), cell in tab.get_celld().items():
         if i == 0:
             cell.set_facecolor("#dddddd")
         elif j == 0:
             cell.get_text().set_color(COLOURS[rows[i - 1]["controller"]])
-    ax.set_title("NP: mean max chamber pressure / limit from the first touch to the plate's removal;  "
-                 "MPO: overshoot after the removal; values as in metrics.json", fontsize=9)
-    obj = [r for r in rows if r["scenario"] == "object"]
-    for k, (key, unit) in enumerate((("np", "NP [-]"), ("mpo_deg", "MPO [deg]"))):
-        a = fig.add_subplot(gs[1, k])
-        vals = [r[key] if r[key] is not None else 0.0 for r in obj]
-        a.bar([LABELS[r["controller"]] for r in obj], vals, color=[COLOURS[r["controller"]] for r in obj])
-        a.set_ylabel(unit)
-        a.set_title(f"{unit.split()[0]} on the 'object' scenario", fontsize=10)
-        a.tick_params(axis="x", labelsize=8)
-        a.grid(alpha=0.3, axis="y")
+    ax.set_title("nominal plant; NP: mean max chamber pressure / limit from the first touch to the removal; MPO: "
+                 "overshoot after the removal; steady err: mean |e| over the hold's last 5 s", fontsize=8)
+    ax2 = fig.add_subplot(gs[1])
+    ax2.axis("off")
+    claims = claims or []
+    if claims:
+        names = [k for k in claims[0] if k != "plant"]
+        ccells = [[c["plant"]] + ["-" if c[k] is None else ("PASS" if c[k] else "FAIL") for k in names]
+                  for c in claims]
+        t2 = ax2.table(cellText=ccells, colLabels=["plant", *[n.replace(" (ties", "\n(ties") for n in names]],
+                       loc="center", cellLoc="center")
+        t2.auto_set_font_size(False)
+        t2.set_fontsize(7)
+        t2.scale(1.0, 1.25)
+        for (i, j), cell in t2.get_celld().items():
+            if i == 0:
+                cell.set_facecolor("#dddddd")
+                cell.set_height(cell.get_height() * 1.8)
+            elif j > 0:
+                txt = cell.get_text().get_text()
+                cell.set_facecolor("#c8efc8" if txt == "PASS" else "#f6c4c4" if txt == "FAIL" else "white")
+    ax2.set_title(f"the draft's claims (PASS/FAIL; '-': a run diverged); MPO ties below the resolution floor "
+                  f"{floor_deg:.3g} deg (the largest MPO of the free runs: noise, nothing pushes)", fontsize=8)
+    ax3 = fig.add_subplot(gs[2])
+    ax3.axis("off")
+    lines = []
+    if smc_eta:
+        lines.append(f"SMC as the draft designs it: eta from eq 14 (corrected factor 1/(1 - alpha_m)) over the "
+                     f"declared box, median {smc_eta['median']:.4g}, max {smc_eta['max']:.4g} rad/s2 along the "
+                     f"reference:")
+        lines.append(f"  a relay of about +-{smc_eta['push_psi']:.3g} psi around u_eq at the hold, so NP(SMC) "
+                     "follows the box (a narrow box: a small push, a low NP).")
+        lines.append("  box: " + smc_eta["box"][:150])
+    for name, why in (excluded or {}).items():
+        lines.append(f"excluded {name}: {why}")
+    if failures:
+        lines.append(f"design verification: {len(failures)} failed criteria, e.g. {failures[0]['error'][:110]}")
+    ax3.text(0.0, 1.0, "\n".join(lines[:8]), va="top", ha="left", fontsize=7, family="monospace",
+             transform=ax3.transAxes, color="#b00000" if failures else "black")
     return fig
 
 
@@ -273,21 +311,26 @@ def chatter_page(rows: list[dict], df_pred, relay_pred, theta0_deg: float) -> Fi
     gs = fig.add_gridspec(2, 2)
     a_amp = fig.add_subplot(gs[0, 0])
     a_f = fig.add_subplot(gs[0, 1])
-    names = [r["source"].replace("co-sim ", "co-sim\n").replace(" (", "\n(").replace("describing function",
-             "describing\nfunction").replace("sampled relay", "sampled\nrelay") for r in rows]
+    names = [(r["source"].replace("co-sim ", "co-sim\n").replace("describing function", "describing\nfunction")
+              .replace("sampled relay", "sampled\nrelay")) + f"\nnoise {r.get('noise', '?')}" for r in rows]
     cols = [r["colour"] for r in rows]
     a_amp.bar(names, [r["amplitude_deg"] or 0.0 for r in rows], color=cols)
     a_amp.set_ylabel("chatter amplitude [deg]")
     a_amp.set_title("amplitude (co-simulation: half the 1-99 % range of the error)", fontsize=9)
-    a_f.bar(names, [r["frequency_hz"] or 0.0 for r in rows], color=cols)
+    a_f.bar(names, [r["frequency_hz"] if r.get("frequency", "") != "none" and r["frequency_hz"] else 0.0
+                    for r in rows], color=cols)
     a_f.set_ylabel("chatter frequency [Hz]")
-    a_f.set_title("frequency (0: none detected)", fontsize=9)
+    a_f.set_title("frequency ('none': no peak, or the peak at the analysis floor)", fontsize=9)
     for a in (a_amp, a_f):
-        a.tick_params(axis="x", labelsize=7)
+        a.tick_params(axis="x", labelsize=6)
         a.grid(alpha=0.3, axis="y")
         for i, r in enumerate(rows):
-            v = r["amplitude_deg"] if a is a_amp else r["frequency_hz"]
-            a.annotate(_fmt(v, ".3g"), (i, v or 0.0), ha="center", va="bottom", fontsize=7)
+            if a is a_amp:
+                a.annotate(_fmt(r["amplitude_deg"], ".3g"), (i, r["amplitude_deg"] or 0.0), ha="center",
+                           va="bottom", fontsize=7)
+            else:
+                a.annotate(r.get("frequency", _fmt(r["frequency_hz"], ".3g")), (i, r["frequency_hz"] or 0.0),
+                           ha="center", va="bottom", fontsize=7)
     a_df = fig.add_subplot(gs[1, 0])
     if df_pred is not None and df_pred.frequency_hz is not None:
         df_pred.plot(ax=a_df)
@@ -318,46 +361,54 @@ def chatter_page(rows: list[dict], df_pred, relay_pred, theta0_deg: float) -> Fi
 
 
 # --------------------------------------------------------------------------- 9 robustness
-def robustness_page(samples: list[dict], corners: list[dict], n: int, seed: int) -> Figure:
-    fig = _page(f"9  Robustness: SMCWNDOS on 'object', {n} plants drawn uniformly from the box (seed {seed})")
-    gs = fig.add_gridspec(2, 2, height_ratios=[1.0, 0.55])
+def robustness_page(samples: list[dict], lab: list[dict], n: int, seed: int, spec=None,
+                    excluded: dict | None = None) -> Figure:
+    """Histograms of the box's samples and corners against the spec's limits, on fixed axes (the limit
+    inside the axis, values beyond it piled in the last bin), and the counts."""
+    fig = _page(f"9  Robustness: SMCWNDOS, {n} plants drawn from the box + its corners (seed {seed}) + lab fabric")
+    gs = fig.add_gridspec(3, 2, height_ratios=[1.0, 1.0, 0.6])
     ok = [s for s in samples if s["status"] == "ok"]
-    for k, (key, unit) in enumerate((("np", "NP [-]"), ("mpo_deg", "MPO [deg]"))):
-        a = fig.add_subplot(gs[0, k])
-        vals = np.array([s[key] for s in ok if s[key] is not None], dtype=float)
+    lab_obj = next((r for r in lab if r.get("scenario") == "object" and r.get("controller") == "smcwndos"), None)
+    mpo_lim = getattr(spec, "mpo_deg", 0.5)
+    det_lim = getattr(spec, "detect_s", 1.0)
+    rec_lim = getattr(spec, "recover_s", 10.0)
+    panels = (("np", "NP [-]", (0.0, 1.0), None),
+              ("mpo_deg", "MPO [deg]", (0.0, 4 * mpo_lim), mpo_lim),
+              ("detection_delay_s", "detection delay [s]", (0.0, 4 * det_lim), det_lim),
+              ("back_s", "back within 0.5 deg after removal [s]", (0.0, 2 * rec_lim), rec_lim))
+    for s in ok:
+        s["back_s"] = None if s.get("recovered_s") is None else s["recovered_s"] - 22.0
+    for k, (key, unit, (lo, hi), limit) in enumerate(panels):
+        a = fig.add_subplot(gs[k // 2, k % 2])
+        vals = np.array([s[key] for s in ok if s.get(key) is not None], dtype=float)
+        missing = sum(1 for s in ok if s.get(key) is None)
         if vals.size:
-            a.hist(vals, bins=min(12, max(4, vals.size // 3)), color=COLOURS["smcwndos"], alpha=0.75,
-                   edgecolor="white", label="random plants")
-            worst = max((s for s in ok if s[key] is not None), key=lambda s: s[key])
-            a.axvline(worst[key], color="k", lw=1.5, ls="--",
-                      label=f"worst sample {worst[key]:.3f} (#{worst['index']})")
-        cv = [c[key] for c in corners if c.get(key) is not None]
-        if cv:
-            a.plot(cv, np.zeros(len(cv)), "k^", ms=7, clip_on=False, label="box corners (verification)")
-        a.set_xlabel(unit)
-        a.set_ylabel("number of plants [-]")
-        a.set_title(f"distribution of {unit.split()[0]}", fontsize=10)
-        a.legend(fontsize=8)
+            a.hist(np.clip(vals, lo, hi), bins=np.linspace(lo, hi, 21), color=COLOURS["smcwndos"], alpha=0.75,
+                   edgecolor="white", label=f"{vals.size} plants")
+        if limit is not None:
+            a.axvline(limit, color="#b00000", lw=1.5, label=f"spec limit {limit:g}")
+        if lab_obj is not None and lab_obj.get(key.replace("back_s", "recovered_s")) is not None:
+            v = lab_obj[key] if key != "back_s" else lab_obj["recovered_s"] - 22.0
+            a.axvline(min(max(v, lo), hi), color="k", ls="--", lw=1.2, label=f"lab fabric {v:.3g}")
+        a.set_xlim(lo, hi)
+        a.set_xlabel(unit + (f"  ({missing} none)" if missing else ""))
+        a.set_ylabel("plants [-]")
+        a.legend(fontsize=7)
         a.grid(alpha=0.3)
-    ax = fig.add_subplot(gs[1, :])
+    ax = fig.add_subplot(gs[2, :])
     ax.axis("off")
     diverged = [s for s in samples if s["status"] != "ok"]
-    lines = [f"{len(ok)} of {len(samples)} runs ok, {len(diverged)} diverged."]
-    for d in diverged[:3]:  # the rule's reason, shortened to fit the page
+    false = [s for s in samples if s.get("false_detection")]
+    lines = [f"{len(samples)} plants ({n} drawn, 8 corners): {len(ok)} ok, {len(diverged)} diverged on 'object'; "
+             f"{len(false)} false detections on 'free' (left Normal without a plate).",
+             "axes fixed by the spec (values beyond the axis counted in the last bin), not autoscaled."]
+    for d in diverged[:3]:
         why = str(d.get("error") or "")
-        lines.append(f"DIVERGED #{d['index']}: k = {d['k']:.4g}, d = {d['d']:.4g}, alpha = {d['alpha']:.4g}: "
-                     f"{why[:70] + ('...' if len(why) > 70 else '')}")
-    for key, unit in (("np", ""), ("mpo_deg", " deg")):
-        have = [s for s in ok if s[key] is not None]
-        if have:
-            w = max(have, key=lambda s: s[key])
-            lines.append(f"worst {key}: {w[key]:.4f}{unit} at sample #{w['index']}: k = {w['k']:.4g} N.m/rad, "
-                         f"d = {w['d']:.4g} N.m.s/rad, alpha = {w['alpha']:.4g} N.m/psi")
-    worst_c = [c for c in corners if c.get("mpo_deg") is not None]
-    if worst_c:
-        w = max(worst_c, key=lambda c: c["mpo_deg"])
-        lines.append(f"verification at the box corners: worst MPO {w['mpo_deg']:.4f} deg at {w['plant']}; "
-                     f"{sum(c['status'] != 'ok' for c in corners)} corner runs diverged")
-    ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=10, family="monospace",
+        lines.append(f"DIVERGED {d.get('id', d['index'])}: k = {d['k']:.4g}, d = {d['d']:.4g}, alpha = "
+                     f"{d['alpha']:.4g}: {why[:60] + ('...' if len(why) > 60 else '')}")
+    if excluded:
+        lines.append(f"infeasible corners (the design excludes them; here they are run and counted): "
+                     f"{', '.join(excluded)}")
+    ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=8, family="monospace",
             transform=ax.transAxes)
     return fig

@@ -23,6 +23,7 @@ Examples
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime
 import hashlib
 import json
@@ -34,13 +35,25 @@ from pathlib import Path
 
 import numpy as np
 
+from softseg.design.scenario import OPTITRACK
+from softseg.design.tuning import Spec
 from softseg.errors import SoftsegError
 
-__all__ = ["ReportResult", "build_report", "N_ROBUSTNESS", "N_ROBUSTNESS_QUICK", "NOISE_DEG"]
+__all__ = ["ReportResult", "build_report", "N_ROBUSTNESS", "N_ROBUSTNESS_QUICK", "NOISE_DEG", "REPORT_SPEC",
+           "table2_claims", "mpo_floor", "chatter_frequency_label"]
 
-N_ROBUSTNESS = 30        # plants of the robustness sample
-N_ROBUSTNESS_QUICK = 8
-NOISE_DEG = 0.03         # synthetic motion-capture noise on theta [deg]
+N_ROBUSTNESS = 200       # plants of the robustness sample (and the box's corners, and the lab fabric)
+N_ROBUSTNESS_QUICK = 16
+ROBUSTNESS_WORKERS = None  # Dask worker processes for the robustness sweeps (None: one per core)
+#: The synthetic identification's motion-capture noise on theta [deg]: the one sensor model, the built-in
+#: scenarios' (softseg.design.scenario.OPTITRACK, docs/design.md "Sensor model").
+NOISE_DEG = OPTITRACK.noise_deg
+#: The report's design: the spec's defaults, with the co-simulated verification at the nominal plant, the
+#: feasible corners and the lab fabric; the samples drawn from the box are the robustness page's (200 of them,
+#: on Dask) rather than the design's 32, which would double the report's time (docs/design.md).
+REPORT_SPEC = Spec(n_samples=0, max_verified=1)
+#: Below this [deg] a chatter spectrum's peak is the analysis floor's slow wander, not a limit cycle.
+CHATTER_NONE_BELOW_HZ = 1.0
 _PLAN_FULL = (9, 60.0)   # synthetic trials: number, length [s] (the draft's)
 _PLAN_QUICK = (3, 30.0)
 
@@ -150,14 +163,78 @@ def _robustness_row(rec: dict) -> dict:
     if rec["status"] == "ok":
         m = rec["metrics"]
         row.update(np=m["np"], mpo_deg=m["mpo_deg"], rmse_deg=m["rmse_deg"],
-                   contact_detected_s=m["contact_detected_s"], contact_onset_s=m["contact_onset_s"])
+                   contact_detected_s=m["contact_detected_s"], contact_onset_s=m["contact_onset_s"],
+                   detection_delay_s=m.get("detection_delay_s"), recovered_s=m.get("recovered_s"),
+                   saturation_fraction=m.get("saturation_fraction"))
     else:
         row.update(np=None, mpo_deg=None, rmse_deg=None, error=rec["error"])
     return row
 
 
+def mpo_floor(free_rows: list[dict]) -> float:
+    """The MPO resolution floor [deg]: the largest MPO of the free runs, where nothing pushes the arm past
+    the path but the sensor noise (and chatter); at least 0.01 deg.  Differences below it are ties."""
+    vals = [r["mpo_deg"] for r in free_rows if r.get("status", "ok") == "ok" and r.get("mpo_deg") is not None]
+    return max([0.01, *vals])
+
+
+def table2_claims(runs: dict[str, dict], floor_deg: float, np_ratio: float = 0.5) -> dict:
+    """The draft's Table 2 claims on one plant's object runs ``{"smc": m, "smcndo": m, "smcwndos": m}``.
+
+    Returns ``{claim: True | False | None}`` (None: not decidable, a run diverged or has no value):
+    ``NP(SMC) >= 0.8`` and ``NP(SMCNDO) >= 0.8`` (both push near the limit), ``NP(SMCWNDOS) <= np_ratio x
+    both`` (the significant reduction), ``MPO(SMCNDO) largest`` (its wind-up) and ``MPO(SMCWNDOS)
+    smallest`` (within ``floor_deg``: a tie).
+
+    Examples
+    --------
+    >>> m = {"smc": {"np": 0.99, "mpo_deg": 0.0}, "smcndo": {"np": 0.97, "mpo_deg": 30.0},
+    ...      "smcwndos": {"np": 0.30, "mpo_deg": 0.04}}
+    >>> sorted(k for k, v in table2_claims(m, 0.05).items() if v)[:2]
+    ['MPO(SMCNDO) largest', 'MPO(SMCWNDOS) smallest (ties within the floor)']
+    """
+    ok = {k: v for k, v in runs.items() if v is not None and v.get("status", "ok") == "ok"}
+
+    def val(c, key):
+        return (ok.get(c) or {}).get(key)
+
+    out = {}
+    for c in ("smc", "smcndo"):
+        v = val(c, "np")
+        out[f"NP({c.upper()}) >= 0.8"] = None if v is None else v >= 0.8
+    nw, ns, nn = val("smcwndos", "np"), val("smc", "np"), val("smcndo", "np")
+    out[f"NP(SMCWNDOS) <= {np_ratio:g} x both"] = None if None in (nw, ns, nn) else nw <= np_ratio * min(ns, nn)
+    mpo = {c: val(c, "mpo_deg") for c in ("smc", "smcndo", "smcwndos")}
+    if None in mpo.values():
+        out["MPO(SMCNDO) largest"] = out["MPO(SMCWNDOS) smallest (ties within the floor)"] = None
+    else:
+        out["MPO(SMCNDO) largest"] = mpo["smcndo"] >= max(mpo.values())
+        out["MPO(SMCWNDOS) smallest (ties within the floor)"] = mpo["smcwndos"] <= min(mpo.values()) + floor_deg
+    return out
+
+
+def chatter_frequency_label(frequency_hz: float | None) -> str:
+    """The chatter frequency as the page shows it: "none" without a peak or with the peak at the analysis
+    floor (below :data:`CHATTER_NONE_BELOW_HZ`: the slow wander of the noise, not a limit cycle)."""
+    if frequency_hz is None or frequency_hz < CHATTER_NONE_BELOW_HZ:
+        return "none"
+    return f"{frequency_hz:.3g} Hz"
+
+
+def _steady_error(trace, scenario) -> float | None:
+    """Mean |theta - theta_ref| [deg] over the last 5 s of the hold after the plate's removal."""
+    r, ob = scenario.reference, scenario.obstacle
+    if ob is None:
+        return None
+    t = trace["t_s"]
+    sel = (t >= max(ob.remove_at_s, r.t_hold_end_s - 5.0)) & (t <= r.t_hold_end_s)
+    if not sel.any():
+        return None
+    return float(np.mean(np.abs(trace["theta_deg"][sel] - trace["theta_ref_deg"][sel])))
+
+
 def build_report(out_pdf=None, params=None, data=None, quick: bool = False, progress=print, *,
-                 fmu=None, seed: int = 0) -> ReportResult:
+                 fmu=None, seed: int = 0, box=None) -> ReportResult:
     """Run the pipeline and write the report.
 
     Parameters
@@ -178,6 +255,9 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         The segment FMU (default: built, cached, under ``./softseg-out/``).
     seed : int
         Excitation phases, synthetic noise and the robustness sample.
+    box : softseg.design.box.Box, optional
+        The declared box the design, Table 2 (SMC's eta), the corners and the robustness sample use
+        (default: the identified one).
 
     Raises
     ------
@@ -206,10 +286,10 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     from softseg.design.excitation import make_plan
     from softseg.design.identification import synthetic_trials, write_params
     from softseg.design.loop import margin_table, uncertainty_corners
-    from softseg.design.scenario import load_scenario
+    from softseg.design.scenario import Sensor, load_scenario
     from softseg.design.sweep import read_sweep, run_sweep
-    from softseg.design.tuning import Spec, design_gains, write_controller
-    from softseg.plant_fmu import Parameters, segment_numpy
+    from softseg.design.tuning import design_gains, write_controller
+    from softseg.plant_fmu import Parameters, segment_math, segment_numpy
     from softseg.plant_fmu.build import build_fmu
     from softseg.realtime.gains import Bounds, gains_hash
     from softseg.reports import figures
@@ -253,16 +333,20 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
 
     # ---- design
     t0 = time.perf_counter()
-    spec = Spec()
-    design = design_gains(spec, nominal, bounds, fmu=fmu_path, verify=True)
+    spec = REPORT_SPEC
+    if box is None:
+        from softseg.design.box import Box
+
+        box = Box(nominal, bounds, "identified", str(params_toml), "identification",
+                  "the spread of the per-trial estimates")
+    nominal, bounds = box.nominal, box.bounds
+    design = design_gains(spec, box=box, fmu=fmu_path, verify=True, workers=0)
     gains = design.gains
     controller_toml = write_controller(folder / "controller.toml", design, params_toml)
     result.controller_toml = controller_toml
-    bad = [r for r in design.verification if r["status"] != "ok"]
     g = gains.smcwndos
     say(f"[3/7] designed lambda = {g.lambda_s:g}, k_sf = {g.k_sf:g}, eta = {g.eta:g}, k_w = {g.k_w:g}; "
-        f"verification {len(design.verification) - len(bad)} ok, {len(bad)} diverged "
-        f"({time.perf_counter() - t0:.1f} s)")
+        f"verification: {design.verify.summary()} ({time.perf_counter() - t0:.1f} s)")
 
     # ---- co-simulation: Table 2
     t0 = time.perf_counter()
@@ -285,19 +369,33 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
                                "saturation_fraction": m["saturation_fraction"],
                                "chatter_deg": m["chatter"]["amplitude_deg"],
                                "chatter_hz": m["chatter"]["frequency_hz"], "recovered_s": m["recovered_s"],
+                               "steady_error_deg": _steady_error(res.trace, sc),
                                "status": res.status, "diverged_reason": res.diverged_reason})
         say(f"[4/7] co-simulated {len(table2)} runs (4 controllers x 2 scenarios) in {time.perf_counter() - t0:.1f} s")
 
-        # ---- robustness: the sweep library, in this process on the Table 2 master (no cluster start-up for
-        # a few dozen runs); its JSON-lines file sits beside the report for `softseg sweep --summary`
+        # ---- robustness: the sweep library over the declared box and its corners, on Dask (in this process
+        # for --quick); 'object' for NP, MPO, detection and recovery, 'free' at the same plants for false
+        # detections; the lab fabric from the design's verification
         t0 = time.perf_counter()
         n_rob = N_ROBUSTNESS_QUICK if quick else N_ROBUSTNESS
-        sweep = run_sweep("smcwndos", scenarios["object"], folder / f"{stem}_robustness.jsonl", samples=n_rob,
-                          seed=seed, gains=gains, nominal=nominal, bounds=bounds, workers=0, sim=sim,
-                          progress=False, overwrite=True)
+        rob_kw = dict(samples=n_rob, corners=True, seed=seed, gains=gains, nominal=nominal, bounds=bounds,
+                      progress=False, overwrite=True)
+        rob_kw.update(workers=0, sim=sim) if quick else rob_kw.update(workers=ROBUSTNESS_WORKERS)
+        sweep = run_sweep("smcwndos", scenarios["object"], folder / f"{stem}_robustness.jsonl", **rob_kw)
+        sweep_free = run_sweep("smcwndos", scenarios["free"], folder / f"{stem}_robustness_free.jsonl", **rob_kw)
         result.robustness_jsonl = sweep.path
-        samples = [_robustness_row(r) for r in read_sweep(sweep.path).records]
-        say(f"[5/7] robustness: {n_rob} plants from the box, SMCWNDOS on 'object' ({time.perf_counter() - t0:.1f} s)")
+        free_by_id = {r["id"]: r for r in read_sweep(sweep_free.path).records}
+        samples = []
+        for r in read_sweep(sweep.path).records:
+            row = _robustness_row(r)
+            f = free_by_id.get(r["id"]) or {}
+            row["id"] = r["id"]
+            row["free_status"] = f.get("status")
+            row["false_detection"] = bool(f.get("status") == "ok" and (f.get("metrics") or {}).get(
+                "contact_detected_s") is not None)
+            samples.append(row)
+        say(f"[5/7] robustness: {n_rob} plants from the box and its 8 corners, SMCWNDOS on 'object' and 'free' "
+            f"({time.perf_counter() - t0:.1f} s)")
     finally:
         sim.close()
 
@@ -313,17 +411,50 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     worst = worst_row["plant"]
     theta_margin = worst_row["worst_theta0_deg"]
     hold_deg = scenarios["free"].reference.peak_deg
-    df_pred = describing_function_chatter(math.radians(hold_deg), nominal=nominal, gains=gains)
-    relay_pred = sampled_relay_chatter(math.radians(hold_deg), nominal=nominal, gains=gains)
-    chatter_rows = [{"source": "describing function", "amplitude_deg": df_pred.amplitude_deg,
-                     "frequency_hz": df_pred.frequency_hz, "colour": "0.35"},
-                    {"source": "sampled relay", "amplitude_deg": relay_pred.amplitude_deg,
-                     "frequency_hz": relay_pred.frequency_hz, "colour": "0.65"}]
-    for r in table2:
-        if r["scenario"] == "free":
-            chatter_rows.append({"source": f"co-sim {figures.LABELS[r['controller']]}",
-                                 "amplitude_deg": r["chatter_deg"], "frequency_hz": r["chatter_hz"],
-                                 "colour": figures.COLOURS[r["controller"]]})
+    # like against like: the predictions and a co-simulation without sensor noise, then both with it
+    quiet = Sensor(scenarios["free"].sensor.latency_s, 0.0)
+    df_pred = describing_function_chatter(math.radians(hold_deg), nominal=nominal, gains=gains, sensor=quiet)
+    relay_pred = sampled_relay_chatter(math.radians(hold_deg), nominal=nominal, gains=gains, sensor=quiet)
+    relay_noisy = sampled_relay_chatter(math.radians(hold_deg), nominal=nominal, gains=gains)
+    csim = CoSimulation(fmu_path)
+    try:
+        quiet_free = dataclasses.replace(scenarios["free"], sensor=quiet)
+        cosim_quiet = csim.run("smc", quiet_free, gains, nominal=nominal).metrics["chatter"]
+    finally:
+        csim.close()
+    smc_free = next(r for r in table2 if r["scenario"] == "free" and r["controller"] == "smc")
+    chatter_rows = [
+        {"source": "describing function", "noise": "none", "amplitude_deg": df_pred.amplitude_deg,
+         "frequency_hz": df_pred.frequency_hz, "colour": "0.35"},
+        {"source": "sampled relay", "noise": "none", "amplitude_deg": relay_pred.amplitude_deg,
+         "frequency_hz": relay_pred.frequency_hz, "colour": "0.65"},
+        {"source": "co-sim SMC", "noise": "none", "amplitude_deg": cosim_quiet["amplitude_deg"],
+         "frequency_hz": cosim_quiet["frequency_hz"], "colour": figures.COLOURS["smc"]},
+        {"source": "sampled relay", "noise": f"{scenarios['free'].sensor.noise_deg:g} deg",
+         "amplitude_deg": relay_noisy.amplitude_deg, "frequency_hz": relay_noisy.frequency_hz, "colour": "0.65"},
+        {"source": "co-sim SMC", "noise": f"{scenarios['free'].sensor.noise_deg:g} deg",
+         "amplitude_deg": smc_free["chatter_deg"], "frequency_hz": smc_free["chatter_hz"],
+         "colour": figures.COLOURS["smc"]},
+    ]
+    for r in chatter_rows:
+        r["frequency"] = chatter_frequency_label(r["frequency_hz"])
+    # ---- Table 2 claims: nominal (the runs above), every feasible corner and the lab fabric (the design's
+    # verification runs, same gains, same scenarios)
+    floor = mpo_floor([r for r in table2 if r["scenario"] == "free"])
+    by_plant: dict[str, dict] = {"nominal": {r["controller"]: r for r in table2 if r["scenario"] == "object"}}
+    for r in design.verification:
+        if r["scenario"] == "object" and r["plant"] != "nominal" and not r["plant"].startswith("random:"):
+            by_plant.setdefault(r["plant"], {})[r["controller"]] = r
+    claims = [{"plant": name, **table2_claims(rs, floor)} for name, rs in by_plant.items()]
+    excluded = dict(design.verify.excluded)
+    from softseg.design.tuning import eta_bound_along
+
+    eta14 = eta_bound_along(scenarios["free"].reference, nominal, bounds, scenarios["free"].duration_s,
+                            bounds.tau_m_nm, epsilon=gains.smc.epsilon)
+    m_hold = nominal.alpha / segment_math.input_gain(math.radians(hold_deg), nominal)
+    smc_eta = {"median": float(np.median(eta14)), "max": float(eta14.max()),
+               "push_psi": float(np.median(eta14)) * m_hold / nominal.alpha,
+               "box": box.describe()}
     say(f"[6/7] margins at {len(corners)} plants x {len(spec.angles_deg)} angles (worst corner {worst}), "
         f"chattering predictions ({time.perf_counter() - t0:.1f} s)")
 
@@ -340,15 +471,20 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         "identification": {"source": source if data_path is None else f"rig data: {len(trials)} trials",
                            "nominal": nom, "bounds": bd,
                            "trials": [{"name": t.name, "sha256": t.sha256} for t in trials]},
+        "box": box.as_dict(),
         "table2": table2,
-        "verification": design.verification,
+        "table2_claims": {"mpo_floor_deg": floor, "plants": claims, "excluded": excluded, "smc_eta": smc_eta},
+        "verification": design.verification, "verification_failures": design.failures,
         "margins": corner_rows, "worst_corner": worst,
         "chatter": {"theta0_deg": hold_deg, "describing_function": {"amplitude_deg": df_pred.amplitude_deg,
                                                                       "frequency_hz": df_pred.frequency_hz},
                     "sampled_relay": {"amplitude_deg": relay_pred.amplitude_deg,
-                                      "frequency_hz": relay_pred.frequency_hz}},
+                                      "frequency_hz": relay_pred.frequency_hz},
+                    "rows": [{k: v for k, v in r.items() if k != "colour"} for r in chatter_rows]},
         "robustness": {"n": len(samples), "seed": seed, "controller": "smcwndos", "scenario": "object",
-                       "n_ok": len(ok), "worst_np": worst_of("np"), "worst_mpo": worst_of("mpo_deg"),
+                       "n_ok": len(ok), "n_diverged": sum(s["status"] != "ok" for s in samples),
+                       "n_false_detections": sum(s["false_detection"] for s in samples),
+                       "worst_np": worst_of("np"), "worst_mpo": worst_of("mpo_deg"),
                        "samples": samples},
     })
     metrics_path = folder / "metrics.json"
@@ -409,10 +545,11 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         ("margins", lambda: figures.margins_page(mt, corner_rows, worst, theta_margin)),
         ("tracking_free", lambda: figures.tracking_page(5, "free", runs["free"], nominal.p_max_psi, gains)),
         ("tracking_object", lambda: figures.tracking_page(6, "object", runs["object"], nominal.p_max_psi, gains)),
-        ("table2", lambda: figures.table2_page(table2)),
+        ("table2", lambda: figures.table2_page(table2, claims, floor, excluded, smc_eta, design.failures)),
         ("chatter", lambda: figures.chatter_page(chatter_rows, df_pred, relay_pred, hold_deg)),
         ("robustness", lambda: figures.robustness_page(samples, [r for r in design.verification
-                                                                 if r["controller"] == "smcwndos"], n_rob, seed)),
+                                                                 if r["plant"] == "lab-fabric"], n_rob, seed,
+                                                       design.spec, excluded)),
     ]
     hashes = f"FMU sha256 {fmu_sha}; controller.toml sha256 {controller_sha}; gains {gains_hash(gains)}"
     meta = {"Title": f"softseg {__version__} design report", "Author": f"softseg {__version__}",
