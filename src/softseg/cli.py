@@ -131,7 +131,10 @@ def _identify(args) -> int:
     else:
         plan = excitation.make_plan(args.kind, n_trials=args.trials, duration_s=args.duration_s, seed=args.seed,
                                     params=params)
-        trials = identification.synthetic_trials(plan, _parse_truth(args.truth), noise_deg=args.noise_deg,
+        from softseg.design.scenario import OPTITRACK
+
+        noise = OPTITRACK.noise_deg if args.noise_deg is None else args.noise_deg  # one sensor model
+        trials = identification.synthetic_trials(plan, _parse_truth(args.truth), noise_deg=noise,
                                                  seed=args.seed, fmu=args.fmu)
     try:
         result = identification.identify(trials, params, allow_poor_fit=args.allow_poor_fit)
@@ -460,7 +463,9 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--allow-cut", action="store_true", help="with --data: use trials that excite.toml flags as "
                                                                "cut short (bend limit, motion capture lost)")
     idp.add_argument("--truth", help="synthetic truth, e.g. k=0.6,d=1.0,alpha=0.024 (default: the documented plant)")
-    idp.add_argument("--noise-deg", type=float, default=0.0, help="synthetic motion-capture noise [deg]")
+    idp.add_argument("--noise-deg", type=float, default=None,
+                     help="synthetic motion-capture noise [deg] (default: the scenarios' sensor, 0.01 deg; "
+                          "docs/design.md 'Sensor model')")
     idp.add_argument("--kind", choices=("draft", "coverage"), default="draft",
                      help="excitation: the draft's eq 21, or one covering the controller's range")
     idp.add_argument("--trials", type=int, default=9, help="number of trials (default 9)")
