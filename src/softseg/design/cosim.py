@@ -53,6 +53,12 @@ TRACE_COLUMNS = ("t_s", "theta_ref_deg", "theta_target_deg", "theta_deg", "theta
                  "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present")
 
 
+# the columns the loop writes per step, in radians where TRACE_COLUMNS says degrees (converted once at the end)
+_STEP_COLUMNS = ("theta_target_deg", "theta_deg", "theta_meas_deg", "delta_hat", "u", "u_applied", "saturated",
+                 "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
+                 "tau_ext")
+
+
 def plant_parameters(nominal: Parameters, scenario: Scenario) -> Parameters:
     """The true plant of a scenario: the nominal one with its [plant] overrides and the plate angle."""
     changes = {k: v for k, v in dataclasses.asdict(scenario.plant).items() if v is not None}
@@ -185,55 +191,67 @@ class CoSimulation:
         rng = np.random.default_rng(scenario.seed)
         # the noise acts on the tip position, scaled so that theta's noise has the asked standard deviation
         pos_sd = math.radians(scenario.sensor.noise_deg) * nominal.L / 2.0
-        noise = (rng.standard_normal((n + delay_steps + 2, 3)) * pos_sd).tolist()
+        noise = rng.standard_normal((n + delay_steps + 2, 3)) * pos_sd
+        nx, ny, nz = (noise[:n, i].tolist() for i in range(3))   # floats made once, not per step
         # the reference is known in advance: evaluate it once, vectorised, in radians
         times = np.arange(n) * T
         ref_deg = scenario.reference.at(times)
         refs = list(zip(*(np.radians(r).tolist() for r in ref_deg)))
-        ref_col = np.asarray(ref_deg[0], dtype=float).tolist()
         remove_at = scenario.obstacle.remove_at_s if scenario.obstacle else -1.0
+        present_col = [1.0 if k * T < remove_at else 0.0 for k in range(n)]
 
-        step = self.start(plant, scenario.duration_s).do_step
-        read, read_tip, write = self._read.get, self._tip.get, self._write.write
-        rows = []
+        self.start(plant, scenario.duration_s)
+        period = self.instance.period(self._write, self._tip, self._read, T, frac)
+        run_period = period.run
+        v, wv, tip = self._read.values, self._write.values, self._tip.values
+        self._read.get()
+        # the latency buffer: a ring of the last delay_steps + 1 tip samples (sample j in slot j % size),
+        # primed with the sample at t = 0, which stands for every sample before it
+        size = delay_steps + 1
+        ring_x, ring_y, ring_z = [v[5]] * size, [v[6]] * size, [v[7]] * size
+        # the trace: one preallocated list of W floats per step, made into a (n, W) array at the end
+        W = len(_STEP_COLUMNS)
+        flat = [0.0] * (n * W)
+        modes = [""] * n
         refused = None
-        v = read()
-        samples = [(v[5], v[6], v[7])]  # tip samples at t_j - frac, newest last
-        wv = self._write.values
+        step_fn, update = ctrl.step, est.update
+        last = n - 1
+        j = 0
         for k in range(n):
             t = k * T
-            v = read()
-            if frac == 0.0 and k > 0:
-                samples.append((v[5], v[6], v[7]))
-            x, y, z = samples[max(0, len(samples) - 1 - delay_steps)]
-            nz = noise[k]
-            theta_m, theta_dot_m = est.update(x + nz[0], y + nz[1], z + nz[2])
-            cmd = ctrl.step(t, theta_m, theta_dot_m, refs[k])
-            present = 1.0 if t < remove_at else 0.0
-            wv[0], wv[1], wv[2] = cmd.p_psi
-            wv[3] = present
-            write()
-
-            rows.append((t, ref_col[k], cmd.theta_target, v[0], theta_m, cmd.mode, cmd.delta_hat_nm, cmd.u,
-                         cmd.u_applied, cmd.saturated, *cmd.p_psi, v[2], v[3], v[4], v[8], v[9], present))
-            if k == n - 1:
+            if k > 0:   # the newest sample: at t_k (no fractional latency) or t_k - frac (read mid-period)
+                slot = k % size
+                if frac == 0.0:
+                    ring_x[slot], ring_y[slot], ring_z[slot] = v[5], v[6], v[7]
+                else:
+                    ring_x[slot], ring_y[slot], ring_z[slot] = tip[0], tip[1], tip[2]
+            slot = (k - delay_steps) % size if k >= delay_steps else 0
+            theta_m, theta_dot_m = update(ring_x[slot] + nx[k], ring_y[slot] + ny[k], ring_z[slot] + nz[k])
+            p_psi, u, u_applied, saturated, mode, delta_hat, theta_target, _ = step_fn(t, theta_m, theta_dot_m,
+                                                                                         refs[k])
+            wv[0], wv[1], wv[2] = p_psi
+            wv[3] = present_col[k]
+            flat[j:j + W] = (theta_target, v[0], theta_m, delta_hat, u, u_applied, saturated, *p_psi,
+                             v[2], v[3], v[4], v[8], v[9])
+            j += W
+            modes[k] = mode
+            if k == last:
+                self._write.write()
                 break
             try:
-                if frac > 0.0:
-                    step(t, T - frac)
-                    tip = read_tip()
-                    samples.append((tip[0], tip[1], tip[2]))
-                    step(t + T - frac, frac)
-                else:
-                    step(t, T)
+                run_period(t)
             except SoftsegError as exc:  # the FMU refused the step: a diverged run, its trace up to here
                 refused = " ".join(str(exc).split())
                 break
-            if len(samples) > delay_steps + 4:
-                del samples[0]
 
-        # columns once at the end: appending 19 lists per step would cost more than the controller
-        trace = {c: np.array(vals, dtype=str if c == "mode" else float) for c, vals in zip(TRACE_COLUMNS, zip(*rows))}
+        rows = k + 1
+        table = np.array(flat[:rows * W], dtype=float).reshape(rows, W)
+        trace = {"t_s": times[:rows], "theta_ref_deg": np.asarray(ref_deg[0], dtype=float)[:rows].copy()}
+        for i, c in enumerate(_STEP_COLUMNS):
+            trace[c] = table[:, i].copy()
+        trace["mode"] = np.array(modes[:rows], dtype=str)
+        trace["obstacle_present"] = np.array(present_col[:rows], dtype=float)
+        trace = {c: trace[c] for c in TRACE_COLUMNS}
         for c in ("theta_target_deg", "theta_deg", "theta_meas_deg"):
             trace[c] = np.degrees(trace[c])
         reason = refused or divergence(trace)

@@ -22,6 +22,15 @@ FMU's messages, initialisation, resets and clean-up are written once.
   variable names and the library's own fmi2GetReal / fmi2SetReal, so that
   an inner loop makes no Python allocation per call.  By-name access
   (:meth:`FmuInstance.get`, :meth:`FmuInstance.set`) is for the rest.
+* **One call per period.**  :meth:`FmuInstance.period` returns an
+  :class:`FmuPeriod`: a controller period's FMU calls (fmi2SetReal of the
+  commands, one or two fmi2DoStep with an fmi2GetReal between them, the
+  fmi2GetReal of the outputs) made by a small C helper in one ctypes call,
+  in the order the Python loop makes them, so the results are the same to
+  the bit.  The helper is compiled on first use (the C compiler that builds
+  the FMU) and kept in the temporary directory; without a compiler, or with
+  ``SOFTSEG_PURE_PYTHON=1`` in the environment, the same calls are made from
+  Python through the ports.
 * **Clean-up.**  :meth:`FmuInstance.close` frees the instance, unloads the
   library and deletes the extracted folder; it may be called more than once,
   and the instance is a context manager.
@@ -53,9 +62,12 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import hashlib
 import itertools
 import os
 import shutil
+import subprocess
+import tempfile
 import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -64,7 +76,8 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.plant_fmu.variables import by_name
 
-__all__ = ["FmuInstance", "FmuPort", "CO_SIMULATION", "MODEL_EXCHANGE"]
+__all__ = ["FmuInstance", "FmuPort", "FmuPeriod", "CO_SIMULATION", "MODEL_EXCHANGE", "PURE_PYTHON_ENV",
+           "pure_python"]
 
 CO_SIMULATION = "CoSimulation"
 MODEL_EXCHANGE = "ModelExchange"
@@ -73,6 +86,14 @@ _STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 _CALLBACKS = None                       # one set for the process: fmpy's logger proxy keeps one Python logger
 _MESSAGES: dict[bytes, collections.deque] = {}   # instance name -> that instance's recent FMU messages
 _INSTANCES = itertools.count()
+
+#: Set to 1 (or any value but "" and "0") to use no compiled helper: the plain-Python paths throughout.
+PURE_PYTHON_ENV = "SOFTSEG_PURE_PYTHON"
+
+
+def pure_python() -> bool:
+    """True when ``$SOFTSEG_PURE_PYTHON`` asks for the plain-Python paths (no compiled helpers)."""
+    return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
 
 
 def _collecting_callbacks():
@@ -192,6 +213,172 @@ class FmuPort:
         self.write()
 
 
+# One controller period's FMU calls, in the order of FmuPeriod.python_period.  The times are computed
+# as Python computes them (t + T - frac is (t + T) - frac); -ffp-contract=off keeps every operation
+# a separately rounded IEEE double one.  The return value is 0, or (status << 4) | stage.
+_PERIOD_C = r"""
+#include <stddef.h>
+typedef int (*set_fn)(void *, const unsigned int *, size_t, const double *);
+typedef int (*get_fn)(void *, const unsigned int *, size_t, double *);
+typedef int (*step_fn)(void *, double, double, int);
+typedef struct {
+    void *c; set_fn set; get_fn get; step_fn step;
+    const unsigned int *vr_w; const double *w; size_t n_w;
+    const unsigned int *vr_m; double *m; size_t n_m;
+    const unsigned int *vr_r; double *r; size_t n_r;
+    double T, frac;
+} period_t;
+
+int softseg_period(const period_t *p, double t) {
+    int s;
+    if ((s = p->set(p->c, p->vr_w, p->n_w, p->w))) return (s << 4) | 1;
+    if (p->frac > 0.0) {
+        if ((s = p->step(p->c, t, p->T - p->frac, 1))) return (s << 4) | 2;
+        if ((s = p->get(p->c, p->vr_m, p->n_m, p->m))) return (s << 4) | 3;
+        if ((s = p->step(p->c, t + p->T - p->frac, p->frac, 1))) return (s << 4) | 4;
+    } else if ((s = p->step(p->c, t, p->T, 1))) {
+        return (s << 4) | 2;
+    }
+    if ((s = p->get(p->c, p->vr_r, p->n_r, p->r))) return (s << 4) | 5;
+    return 0;
+}
+"""
+
+
+class _PeriodStruct(ctypes.Structure):
+    _fields_ = [("c", ctypes.c_void_p), ("set", ctypes.c_void_p), ("get", ctypes.c_void_p),
+                ("step", ctypes.c_void_p),
+                ("vr_w", ctypes.c_void_p), ("w", ctypes.c_void_p), ("n_w", ctypes.c_size_t),
+                ("vr_m", ctypes.c_void_p), ("m", ctypes.c_void_p), ("n_m", ctypes.c_size_t),
+                ("vr_r", ctypes.c_void_p), ("r", ctypes.c_void_p), ("n_r", ctypes.c_size_t),
+                ("T", ctypes.c_double), ("frac", ctypes.c_double)]
+
+
+_PERIOD_LIB: list = []     # [the loaded helper, or None when it cannot be built]
+
+
+def _period_function():
+    """The compiled ``softseg_period`` (ctypes), or None: no compiler, a failed build, or pure Python asked."""
+    if pure_python():
+        return None
+    if not _PERIOD_LIB:
+        _PERIOD_LIB.append(_load_period_lib())
+    return _PERIOD_LIB[0]
+
+
+def _load_period_lib():
+    from softseg.plant_fmu.build import find_compiler
+
+    try:
+        cc = find_compiler()
+    except SoftsegError:
+        return None
+    flags = ["-O2", "-fPIC", "-shared", "-ffp-contract=off"]
+    key = hashlib.sha256("\0".join([_PERIOD_C, cc, *flags]).encode()).hexdigest()[:16]
+    lib = Path(tempfile.gettempdir()) / f"softseg-period-{os.getuid()}-{key}.so"
+    if not lib.exists():
+        with tempfile.TemporaryDirectory(prefix="softseg-period-") as tmp:
+            src, out = Path(tmp) / "period.c", Path(tmp) / "period.so"
+            src.write_text(_PERIOD_C)
+            try:
+                proc = subprocess.run([cc, *flags, str(src), "-o", str(out)], capture_output=True, timeout=120)
+            except (OSError, subprocess.SubprocessError):
+                return None
+            if proc.returncode != 0:
+                return None
+            os.replace(out, lib)   # atomic: concurrent workers each build and one file wins
+    try:
+        fn = ctypes.CDLL(str(lib)).softseg_period
+    except OSError:
+        return None
+    fn.argtypes, fn.restype = (ctypes.POINTER(_PeriodStruct), ctypes.c_double), ctypes.c_int
+    return fn
+
+
+class FmuPeriod:
+    """One controller period's FMU calls in one call (made by :meth:`FmuInstance.period`).
+
+    A period from ``t`` is: fmi2SetReal of ``write``; then with ``frac > 0``
+    fmi2DoStep(t, T - frac), fmi2GetReal of ``mid`` (the values at
+    t + T - frac) and fmi2DoStep(t + T - frac, frac), else fmi2DoStep(t, T);
+    then fmi2GetReal of ``read`` (the values at t + T).  Set the commands in
+    ``write.values`` before, read the results from ``mid.values`` and
+    ``read.values`` after.
+
+    Attributes
+    ----------
+    compiled : bool
+        True when the C helper makes the calls (one ctypes call per period),
+        False when :meth:`python_period` does (five ctypes calls); the calls
+        and so the results are the same.
+    write, mid, read : FmuPort
+    """
+
+    def __init__(self, owner: FmuInstance, write: FmuPort, mid: FmuPort, read: FmuPort, T: float, frac: float):
+        self.write, self.mid, self.read, self.T, self.frac = write, mid, read, float(T), float(frac)
+        self._owner = owner
+        fn = _period_function()
+        self.compiled = fn is not None
+        if fn is None:
+            self.run = self.python_period
+            return
+        st = self._struct = _PeriodStruct()
+        addr = ctypes.addressof
+        fmu = owner._fmu
+        dll = fmu.dll
+        st.c = owner._component
+        st.set, st.get, st.step = (ctypes.cast(getattr(dll, f), ctypes.c_void_p).value
+                                   for f in ("fmi2SetReal", "fmi2GetReal", "fmi2DoStep"))
+        st.vr_w, st.w, st.n_w = addr(write.vr), addr(write.values), len(write.names)
+        st.vr_m, st.m, st.n_m = addr(mid.vr), addr(mid.values), len(mid.names)
+        st.vr_r, st.r, st.n_r = addr(read.vr), addr(read.values), len(read.names)
+        st.T, st.frac = self.T, self.frac
+        ref, messages = ctypes.byref(st), owner.messages
+        stage_names = {1: ("fmi2SetReal", write.names), 3: ("fmi2GetReal", mid.names),
+                       5: ("fmi2GetReal", read.names)}
+        T_, frac_ = self.T, self.frac
+
+        def run(t):
+            code = fn(ref, t)
+            if code:
+                status, stage = code >> 4, code & 15
+                if stage in (2, 4):
+                    t_step = t if stage == 2 else t + T_ - frac_
+                    why = f": {messages[-1]}" if messages else " (diverged?)"
+                    raise SoftsegError(f"the FMU refused the step at t = {t_step:.4f} s{why}")
+                function, names = stage_names[stage]
+                owner._fail(function, status, names)
+
+        run.__doc__ = FmuPeriod.run.__doc__
+        self.run = run
+
+    def _disable(self, why: str) -> None:
+        self.run = _refuse(why)
+
+    def run(self, t: float) -> None:
+        """The period from ``t``: set, step(s), get (see the class).
+
+        Raises
+        ------
+        SoftsegError
+            The FMU refused a step ("the FMU refused the step at t = ... s: <its last message>"), or a
+            get/set failed, or the instance is closed.
+        """
+
+    def python_period(self, t: float) -> None:
+        """The same calls as :meth:`run`, made from Python through the ports and ``do_step``."""
+        self._owner._check_open()
+        self.write.write()
+        step, T, frac = self._owner.do_step, self.T, self.frac
+        if frac > 0.0:
+            step(t, T - frac)
+            self.mid.get()
+            step(t + T - frac, frac)
+        else:
+            step(t, T)
+        self.read.get()
+
+
 class FmuInstance:
     """One instance of an FMI 2.0 segment FMU (Co-Simulation or Model Exchange).
 
@@ -263,7 +450,7 @@ class FmuInstance:
         dll = self._fmu.dll
         self._component = self._fmu.component
         self._get_real, self._set_real = dll.fmi2GetReal, dll.fmi2SetReal
-        self._ports: weakref.WeakSet[FmuPort] = weakref.WeakSet()   # disabled by close()
+        self._ports: weakref.WeakSet[FmuPort | FmuPeriod] = weakref.WeakSet()   # disabled by close()
         if kind == CO_SIMULATION:
             self.do_step = self._bound_do_step(dll.fmi2DoStep)
         else:
@@ -371,6 +558,16 @@ class FmuInstance:
         port = FmuPort(self, names)
         self._ports.add(port)
         return port
+
+    def period(self, write: FmuPort, mid: FmuPort, read: FmuPort, T: float, frac: float = 0.0) -> FmuPeriod:
+        """The calls of one controller period of ``T`` [s] as one call (see :class:`FmuPeriod`).
+
+        Made after :meth:`initialize` (it holds the component); valid until :meth:`close`.
+        """
+        self._check_open()
+        period = FmuPeriod(self, write, mid, read, T, frac)
+        self._ports.add(period)    # disabled by close() like the ports: it holds the component
+        return period
 
     def set(self, values: Mapping[str, float]) -> None:
         """fmi2SetReal of ``{name: value}`` (not for inner loops: use a :meth:`port`)."""
