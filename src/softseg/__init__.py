@@ -10,7 +10,10 @@ Subpackages, with dependencies pointing one way only
 * :mod:`softseg.reports` -- the PDF report.
 """
 
+from softseg import accel as _accel
 from softseg.errors import SoftsegError
+
+_accel.install_finder()   # the compiled controllers when built (softseg.accel); a no-op on the Pi
 
 __version__ = "0.1.0"
 __all__ = ["SoftsegError", "__version__"]

@@ -248,7 +248,7 @@ def _py_helpers(numpy: bool):
         closed = pr.doprint(symbolic.SincD(n, sp.Symbol("x")).closed_form())
         series = _horner(coeffs, "x2", lambda c: repr(float(c)))
         lead = "x * " if parity else ""
-        lines.append(f"def sinc_d{n}(x):")
+        lines.append(f"def sinc_d{n}(x):" if numpy else f"def sinc_d{n}(x: float):")
         lines.append(f'    """{n}-th derivative of sin(x)/x; Taylor series for |x| < {SERIES_SWITCH}."""')
         if numpy:
             lines += [
@@ -269,7 +269,7 @@ def _py_helpers(numpy: bool):
         lines += ["", ""]
     mod = "numpy.mod" if numpy else "math.fmod"
     lines += [
-        "def triangle_radius(l_rect, phi):",
+        "def triangle_radius(l_rect, phi):" if numpy else "def triangle_radius(l_rect: float, phi: float):",
         '    """Eq 1: centre-to-triangle distance at azimuth phi [rad] for side l_rect [m]."""',
         "    sector = 2.0 * math.pi / 3.0",
         f"    a = {mod}(phi, sector)",
@@ -327,10 +327,20 @@ def _dependencies_lines(e) -> list[str]:
     return lines + ["}"]
 
 
+def _float_ann(val) -> str:
+    """``": float"`` for a real-valued subexpression (not for a condition: it stays a bool)."""
+    return "" if isinstance(val, sp.logic.boolalg.Boolean) else ": float"
+
+
 def _python_function(pr, e, name, args, outs, doc, hoist):
     """One generated function.  With ``hoist`` the subexpressions of the parameters alone are computed
-    once per parameter object (a one-entry memo keyed by identity: Parameters is frozen)."""
-    sig = ", ".join([str(a) for a in args] + ["P"])
+    once per parameter object (a one-entry memo keyed by identity: Parameters is frozen).
+
+    The scalar module (``hoist``) annotates its arguments and parameter locals as ``float``: no-ops for
+    the interpreter, C doubles for the compiled build (:mod:`softseg.accel`), which then does the
+    arithmetic the interpreter does, in the same order, without boxing each intermediate."""
+    ann = ": float" if hoist else ""
+    sig = ", ".join([f"{a}{ann}" for a in args] + ["P"])
     reps, reduced = _cse(outs)
     params = set(e.params.values())
     constant = {}
@@ -344,8 +354,8 @@ def _python_function(pr, e, name, args, outs, doc, hoist):
     if hoisted:
         const_params = _param_symbols([val for sym, val in reps if sym in hoisted], e)
         lines.append(f"def _constants_{name}(P):")
-        lines += [f"    {p} = P.{p}" for p in const_params]
-        lines += [f"    {sym} = {pr.doprint(val)}" for sym, val in reps if sym in hoisted]
+        lines += [f"    {p}{ann} = P.{p}" for p in const_params]
+        lines += [f"    {sym}{_float_ann(val)} = {pr.doprint(val)}" for sym, val in reps if sym in hoisted]
         lines.append("    return (" + ", ".join(str(s) for s in hoisted) + ",)")
         lines += ["", "", f"_memo_{name} = [(None, None)]", "", ""]
     lines.append(f"def {name}({sig}):")
@@ -356,12 +366,14 @@ def _python_function(pr, e, name, args, outs, doc, hoist):
             "    if key is not P:",
             f"        consts = _constants_{name}(P)",
             f"        _memo_{name}[0] = (P, consts)  # one reference swap: safe across threads",
-            "    " + ", ".join(str(s) for s in hoisted) + ", = consts",
         ]
+        value_of = dict(reps)
+        lines += [f"    {s}{_float_ann(value_of[s])}" for s in hoisted if _float_ann(value_of[s])]
+        lines.append("    " + ", ".join(str(s) for s in hoisted) + ", = consts")
     for p in used_params:
-        lines.append(f"    {p} = P.{p}")
+        lines.append(f"    {p}{ann} = P.{p}")
     for sym, val in body_reps:
-        lines.append(f"    {sym} = {pr.doprint(val)}")
+        lines.append(f"    {sym}{_float_ann(val) if hoist else ''} = {pr.doprint(val)}")
     printed = [pr.doprint(r) for r in reduced]
     if not hoist:
         # a constant output (e.g. 1/2 of J_gamma) must still broadcast like theta

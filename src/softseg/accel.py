@@ -1,0 +1,235 @@
+"""The Pi's controller source, compiled on the workstation (Cython), used automatically when built.
+
+The controllers, the pressure allocation, the sensing, the reference and the
+scalar segment model they call are plain Python files: that is what runs on
+the rig's Raspberry Pis (stdlib, numpy, smbus2), and they stay the source of
+truth.  On a workstation :func:`build` compiles the files of
+:data:`MODULES`, unchanged, with Cython (pure-Python mode: no ``.pyx``; the
+``float`` annotations the code generator writes are no-ops for the
+interpreter and C doubles for Cython) into one extension module per file, in
+a cache folder outside the package; a finder installed when :mod:`softseg`
+is imported then loads the extension in place of the ``.py`` file.
+
+:data:`MODULES` is the scalar segment model
+(:mod:`softseg.plant_fmu.generated.segment_math`), where a controller step
+spends most of its arithmetic: compiled, ``drift_and_gain`` is about 4x
+faster.  :data:`CANDIDATES` are the other hot-path files: compiled the same
+way they are *slower* than CPython 3.11's specialising interpreter (their
+time goes to attribute look-ups and small objects, which untyped Cython does
+generically), so they are not compiled; docs/performance.md has the figures.
+
+* The cache folder is ``$SOFTSEG_ACCEL_DIR``, else
+  ``$XDG_CACHE_HOME/softseg/accel`` (``~/.cache/softseg/accel``); a build is
+  kept in a sub-folder named by the hash of the sources and the
+  interpreter's extension suffix, so an edited source or another Python
+  never loads a stale extension: it falls back to the ``.py`` until rebuilt.
+* ``SOFTSEG_PURE_PYTHON=1`` in the environment (before :mod:`softseg` is
+  imported) forces the plain-Python path everywhere (also the
+  co-simulation's C helper, :class:`softseg.design.fmu_instance.FmuPeriod`).
+* Nothing is compiled at install time: ``pip install`` stays pure Python;
+  ``python -m softseg.build_accel`` (needs ``pip install cython`` and a C
+  compiler) builds, ``python -m softseg.build_accel --status`` says what is
+  in use.  The Pi never has a cache folder, so it imports the
+  ``.py`` files as before.
+
+docs/performance.md says why Cython and not mypyc, and how the compiled and
+the pure path are kept bit-identical (``-ffp-contract=off``, no C-level
+typing of floats: every float operation goes through the same CPython
+routines as in the interpreter).
+
+Examples
+--------
+>>> from softseg import accel
+>>> accel.MODULES
+('softseg.plant_fmu.generated.segment_math',)
+>>> accel.status()["modules"]["softseg.plant_fmu.generated.segment_math"] in ("compiled", "pure")
+True
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import os
+import sys
+import sysconfig
+from pathlib import Path
+
+__all__ = ["MODULES", "CANDIDATES", "PURE_PYTHON_ENV", "ACCEL_DIR_ENV", "accel_root", "build_dir", "build", "status",
+           "compiled_modules", "install_finder"]
+
+#: The modules compiled.
+MODULES = ("softseg.plant_fmu.generated.segment_math",)
+#: The other files of the controller's hot path: they compile (``build(modules=MODULES + CANDIDATES)``) and give
+#: the same bits, but run slower than the interpreter (docs/performance.md), so they are not in MODULES.
+CANDIDATES = ("softseg.realtime.allocation", "softseg.realtime.sensing", "softseg.realtime.reference",
+              "softseg.realtime.controllers")
+PURE_PYTHON_ENV = "SOFTSEG_PURE_PYTHON"
+ACCEL_DIR_ENV = "SOFTSEG_ACCEL_DIR"
+#: Extra C flags: no fused multiply-add contraction (each float operation rounded on its own, as in CPython),
+#: and pow() called, not folded into x * x (CPython calls the C library's pow for x ** 2).
+CFLAGS = ("-O2", "-ffp-contract=off", "-fno-builtin-pow", "-fno-strict-aliasing")
+
+_PACKAGE = Path(__file__).resolve().parent
+_SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]
+
+
+def _pure() -> bool:
+    return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
+
+
+def _source(module: str) -> Path:
+    return _PACKAGE.joinpath(*module.split(".")[1:]).with_suffix(".py")
+
+
+def accel_root() -> Path:
+    """The cache folder of the builds (``$SOFTSEG_ACCEL_DIR``, else the user's cache folder)."""
+    if os.environ.get(ACCEL_DIR_ENV):
+        return Path(os.environ[ACCEL_DIR_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "softseg" / "accel"
+
+
+def _key(modules=MODULES) -> str:
+    h = hashlib.sha256()
+    for m in modules:
+        h.update(m.encode() + b"\0" + _source(m).read_bytes() + b"\0")
+    h.update(_SUFFIX.encode() + b"\0" + " ".join(CFLAGS).encode())
+    return h.hexdigest()[:16]
+
+
+def build_dir(root: str | os.PathLike | None = None, modules=MODULES) -> Path:
+    """The folder, under ``root`` (default :func:`accel_root`), of the build of ``modules`` that matches the
+    current sources and interpreter (it may not exist)."""
+    tag = sysconfig.get_config_var("SOABI") or "py"
+    return (Path(root) if root is not None else accel_root()) / f"{tag}-{_key(modules)}"
+
+
+def _extension(folder: Path, module: str) -> Path:
+    return folder / (module + _SUFFIX)
+
+
+def compiled_modules(root: str | os.PathLike | None = None) -> dict[str, Path]:
+    """{module: extension path} of the current build (empty when there is none)."""
+    try:
+        folder = build_dir(root)
+    except OSError:        # a source file cannot be read (an unusual install): no build matches
+        return {}
+    if not folder.is_dir():
+        return {}
+    found = {m: _extension(folder, m) for m in MODULES}
+    return found if all(p.is_file() for p in found.values()) else {}
+
+
+class _Finder(importlib.abc.MetaPathFinder):
+    """Loads the compiled extension of a module of :data:`MODULES` in place of its ``.py``."""
+
+    def __init__(self, extensions: dict[str, Path]):
+        self.extensions = extensions
+
+    def find_spec(self, name, path=None, target=None):
+        ext = self.extensions.get(name)
+        if ext is None:
+            return None
+        loader = importlib.machinery.ExtensionFileLoader(name, str(ext))
+        return importlib.util.spec_from_file_location(name, str(ext), loader=loader)
+
+
+def install_finder() -> bool:
+    """Install the finder when a matching build exists and pure Python is not asked; True if installed.
+
+    Called by ``import softseg``; modules already imported are not replaced.
+    """
+    if _pure() or any(isinstance(f, _Finder) for f in sys.meta_path):
+        return False
+    root = accel_root()
+    if not root.is_dir():    # the Pi, and every machine without a build: no hashing, nothing to do
+        return False
+    found = compiled_modules()
+    if not found:
+        return False
+    sys.meta_path.insert(0, _Finder(found))
+    return True
+
+
+def status() -> dict:
+    """What is in use: ``{"build_dir", "built", "pure_python_forced", "modules": {name: "compiled"|"pure"}}``.
+
+    A module not yet imported is reported as what its import would give.
+    """
+    found = compiled_modules()
+    finder = any(isinstance(f, _Finder) for f in sys.meta_path)
+    modules = {}
+    for m in MODULES:
+        mod = sys.modules.get(m)
+        if mod is not None:
+            modules[m] = "compiled" if str(getattr(mod, "__file__", "")).endswith(_SUFFIX) else "pure"
+        else:
+            modules[m] = "compiled" if (finder and m in found) else "pure"
+    return {"build_dir": str(build_dir()), "built": bool(found), "pure_python_forced": _pure(), "modules": modules}
+
+
+def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool = True) -> Path:
+    """Compile ``modules`` (default :data:`MODULES`) with Cython into :func:`build_dir` under ``root``; return
+    the folder (only a build of :data:`MODULES` is loaded by ``import softseg``).
+
+    The ``.py`` files are compiled as they are (Cython's pure-Python mode, language level 3).  The
+    result is used from the next ``import softseg`` on (not by modules already imported).
+
+    Raises
+    ------
+    SoftsegError
+        Cython is not installed, no C compiler, or the compilation failed (its output in the message).
+    """
+    import shutil
+    import subprocess
+    import tempfile
+
+    from softseg.errors import SoftsegError
+
+    try:
+        import Cython  # noqa: F401
+    except ImportError:
+        raise SoftsegError("building the compiled controllers needs Cython: pip install cython") from None
+    from softseg.plant_fmu.build import find_compiler
+
+    cc = find_compiler()
+    modules = tuple(modules)
+    unknown = [m for m in modules if m not in MODULES + CANDIDATES]
+    if unknown:
+        raise SoftsegError(f"softseg.accel.build: cannot compile {', '.join(unknown)} (only "
+                           f"{', '.join(MODULES + CANDIDATES)})")
+    out = build_dir(root, modules)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="softseg-accel-", dir=out.parent))
+    try:
+        for m in modules:
+            c_file = work / f"{m}.c"
+            proc = subprocess.run([sys.executable, "-m", "cython", "-3", "--module-name", m, "-o", str(c_file),
+                                   str(_source(m))], capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise SoftsegError(f"cython {m} failed: {(proc.stderr or proc.stdout).strip()}")
+        include = sysconfig.get_paths()["include"]
+        procs = []
+        for m in modules:   # the C compilations in parallel: they are independent
+            cmd = [cc, *CFLAGS, "-fPIC", "-shared", f"-I{include}", str(work / f"{m}.c"), "-o",
+                   str(work / (m + _SUFFIX))]
+            procs.append((m, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
+        for m, p in procs:
+            text, _ = p.communicate()
+            if p.returncode != 0:
+                raise SoftsegError(f"compiling {m} failed: {text.strip()}")
+        final = work / "final"
+        final.mkdir()
+        for m in modules:
+            os.replace(work / (m + _SUFFIX), _extension(final, m))
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(final, out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    if not quiet:
+        print(f"built {', '.join(modules)} into {out}")
+    return out
