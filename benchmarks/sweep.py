@@ -15,7 +15,9 @@ the ratio of the best rates, which come from different rounds, is shown beside i
   start-up and the workers' FMU loading are reported separately, as the end-to-end rate.
 
 Targets (issue 8): >= 1000 runs/min with 2 workers on this 2-core machine, and an efficiency
-rate(2) / (2 rate(1)) >= 85 %.  The ratios are against the serial loop measured in the same run.  The
+rate(2) / (2 rate(1)) >= 85 %.  The ratios are against the serial loop measured in the same run.  The sweep's
+own cost per run (scheduling, serialisation, the JSON-lines writing; issue 19: <= 10 % of a run) is measured
+apart as the 1-worker sweep's time less the serial loop's, per run, within each round (median over the rounds).  The
 sweeps' metrics are checked equal to the serial loop's.
 
     python benchmarks/sweep.py [--runs 40] [--rounds 5] [--fmu PATH] [--json PATH]
@@ -50,6 +52,7 @@ SCENARIO = "object"
 SEED = 0
 TARGET_RATE = 1000.0      # runs/min with 2 workers: at least
 TARGET_EFFICIENCY = 0.85  # rate(2) / (2 rate(1)): at least
+TARGET_OVERHEAD = 0.10    # the sweep's own cost per run (1 worker - serial loop), as a fraction of a run: at most
 KEYS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_detected_s",
         "recovered_s")
 
@@ -139,7 +142,13 @@ def main(argv=None) -> int:
     per_round = sorted(r[2]["rate"] / (2.0 * r[1]["rate"]) for r in rounds)
     efficiency = float(np.median(per_round))
     best_ratio = r2 / (2.0 * r1)
+    # the sweep's own cost per run (scheduling, serialisation, the JSON-lines file), measured apart: the
+    # 1-worker sweep's time per run less the serial loop's in the same round, as a fraction of a run
+    overhead = sorted((r[1]["run_s"] - r["serial_s"]) / r["serial_s"] for r in rounds)
+    overhead_frac = float(np.median(overhead))
+    overhead_ms = float(np.median([(r[1]["run_s"] - r["serial_s"]) / n * 1e3 for r in rounds]))
     ok_rate, ok_eff = r2 >= TARGET_RATE, efficiency >= TARGET_EFFICIENCY
+    ok_over = overhead_frac <= TARGET_OVERHEAD
     verdict = {True: "PASS", False: "MISS"}
     print(f"{CONTROLLER} on {SCENARIO!r} (50 s at 120 Hz), {n} plants from the draft's box (seed {SEED}); best of "
           f"{args.rounds} interleaved rounds; {os.cpu_count()} cores")
@@ -152,6 +161,9 @@ def main(argv=None) -> int:
           f"{100 * TARGET_EFFICIENCY:g} %  {verdict[ok_eff]}")
     spread = f"{100 * per_round[0]:.0f}-{100 * per_round[-1]:.0f}%"
     print(f"  {'  (range over the rounds; of the best rates)':<44}{spread:>10}{100 * best_ratio:>9.1f}%")
+    print(f"  {'sweep overhead per run, 1 worker - serial':<44}{overhead_ms:>8.1f}ms{100 * overhead_frac:>9.1f}%  "
+          f"<= {100 * TARGET_OVERHEAD:g} % of a run  {verdict[ok_over]}")
+    print(f"  {'  (range over the rounds, % of a run)':<44}{100 * overhead[0]:>9.1f}%{100 * overhead[-1]:>9.1f}%")
     print(f"  {'  (end to end, with cluster start-up: 1 worker)':<44}{best[1]['rate_end_to_end']:>10.0f}"
           f"{best[1]['rate_end_to_end'] / serial:>10.2f}  start-up {best[1]['elapsed_s'] - best[1]['run_s']:.1f} s")
     print(f"  {'  (end to end, with cluster start-up: 2 workers)':<44}{best[2]['rate_end_to_end']:>10.0f}"
@@ -165,6 +177,8 @@ def main(argv=None) -> int:
                    "serial loop of CoSimulation.run", ok_rate),
             figure("efficiency 1 -> 2 workers", 100 * efficiency, "%", f">= {100 * TARGET_EFFICIENCY:g}",
                    100.0, "perfect scaling, 2 x the 1-worker rate", ok_eff),
+            figure("sweep overhead per run (1 worker - serial loop)", 100 * overhead_frac, "% of a run",
+                   f"<= {100 * TARGET_OVERHEAD:g}", None, None, ok_over),
             figure("object runs/min, sweep on 1 worker", r1, "runs/min", None, serial,
                    "serial loop of CoSimulation.run"),
             figure("object runs/min, serial loop (baseline)", serial, "runs/min"),

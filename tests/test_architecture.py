@@ -4,7 +4,8 @@
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
 * one module drives FMUs through fmpy's low-level classes (softseg.design.fmu_instance);
 * the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``reports``, and the shared
-  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``) import no layer and only the
+  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.accel``,
+  ``softseg.build_accel``) import no layer and only the
   standard library (``softseg.cli``, the shell, may import every layer).
 
 Every check runs on the real tree and on synthetic sources that break it, so each is seen to fail.
@@ -20,7 +21,7 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = ("plant_fmu", "realtime", "design", "reports")  # each may import only those before it
-SHARED = ("softseg", "softseg.errors", "softseg.files")  # outside the layers: stdlib (and each other) only
+SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.accel", "softseg.build_accel")  # stdlib + each other
 SHELL = ("softseg.cli",)                                 # outside the layers: may import everything
 
 Sources = dict[str, tuple[str, bool]]   # module name -> (source text, is a package's __init__)

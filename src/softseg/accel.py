@@ -76,6 +76,19 @@ _PACKAGE = Path(__file__).resolve().parent
 _SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]
 
 
+def _compiler() -> str:
+    """``$CC``, else cc, gcc or clang on PATH (what the FMU build uses; this module imports no layer)."""
+    import shutil
+
+    from softseg.errors import SoftsegError
+
+    for c in [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]:
+        found = shutil.which(c)
+        if found:
+            return found
+    raise SoftsegError("building the compiled controllers needs a C compiler (apt-get install gcc) or $CC")
+
+
 def _pure() -> bool:
     return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
 
@@ -189,13 +202,9 @@ def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool
 
     from softseg.errors import SoftsegError
 
-    try:
-        import Cython  # noqa: F401
-    except ImportError:
-        raise SoftsegError("building the compiled controllers needs Cython: pip install cython") from None
-    from softseg.plant_fmu.build import find_compiler
-
-    cc = find_compiler()
+    if importlib.util.find_spec("Cython") is None:   # run as `python -m cython` below: not imported here
+        raise SoftsegError("building the compiled controllers needs Cython: pip install cython")
+    cc = _compiler()
     modules = tuple(modules)
     unknown = [m for m in modules if m not in MODULES + CANDIDATES]
     if unknown:
