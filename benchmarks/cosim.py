@@ -34,7 +34,7 @@ Figures:
   gc off; p50, p99 and max each of its best round.  Target: default p50 <= 1.5 us.
 
 ``--profile`` also prints a cProfile of one closed-loop run (default
-configuration, in this process): the stages (cumulative) and the top
+configuration, in a child): the stages (cumulative) and the top
 functions by own time.  ctypes calls are not seen by cProfile: their time is
 the own time of their caller (``FmuPeriod.run``: one call per period).
 
@@ -457,7 +457,7 @@ def measure(fmu: Path, workdir: Path, repeats: int, baseline_rev: str | None):
         if child["theta_end"] != float(warm.trace["theta_deg"][-1]):
             raise RuntimeError(f"{name}: the closed loop ended at another theta ({child['theta_end']!r})")
     info.update(scenario=scenario, steps=len(warm.trace["t_s"]), closed_loop_modes=mode_entries(warm.trace),
-                configs=[c.name for c in configs], chost_periods=chost.n)
+                configs=[c.name for c in configs], chost_periods=chost.n, default_config=configs[0])
     return runs, info, gains
 
 # --------------------------------------------------------------------------- profile
@@ -536,6 +536,19 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.child:
         kind, path, n = args.child
+        if kind == "profile":
+            import contextlib
+            import io
+
+            buf = io.StringIO()
+            sim = CoSimulation(Path(path))
+            gains = dataclasses.replace(Gains(), controller_rate_hz=RATE_HZ)
+            sim.run(CONTROLLER, scenario_at_rate(), gains)   # warm-up (the C helper's first load)
+            with contextlib.redirect_stdout(buf):
+                prof = profile(sim, gains, int(n))
+            sim.close()
+            print(json.dumps({**prof, "text": buf.getvalue().rstrip()}))
+            return 0
         print(json.dumps(child_closed(Path(path), int(n)) if kind == "closed" else
                          child_controller(Path(path), int(n))))
         return 0
@@ -548,14 +561,9 @@ def main(argv=None) -> int:
         fmu = args.fmu or build_fmu(tmp / "segment.fmu", fmi_version=2).path
         runs, info, gains = measure(fmu, tmp, args.repeats, args.baseline_rev)
         timer_ns = timer_overhead_ns()
-        if args.profile:
-            print()
-            sim = CoSimulation(fmu)
-            try:
-                prof = profile(sim, gains, args.top)
-            finally:
-                sim.close()
-            print()
+        if args.profile:   # in a child of the default configuration (its compiled model, if any)
+            prof = info["default_config"].child("profile", fmu, args.top)
+            print("\n" + prof.pop("text") + "\n")
 
     sc, steps = info["scenario"], info["steps"]
     best = {k: min(v) for k, v in runs.items() if not k.startswith("ctrl/")}

@@ -320,7 +320,7 @@ class FmuPeriod:
         fn = _period_function()
         self.compiled = fn is not None
         if fn is None:
-            self.run = self.python_period
+            self.run = self._python_closure()
             return
         st = self._struct = _PeriodStruct()
         addr = ctypes.addressof
@@ -368,15 +368,25 @@ class FmuPeriod:
     def python_period(self, t: float) -> None:
         """The same calls as :meth:`run`, made from Python through the ports and ``do_step``."""
         self._owner._check_open()
-        self.write.write()
-        step, T, frac = self._owner.do_step, self.T, self.frac
-        if frac > 0.0:
-            step(t, T - frac)
-            self.mid.get()
-            step(t + T - frac, frac)
-        else:
-            step(t, T)
-        self.read.get()
+        self._python_closure()(t)
+
+    def _python_closure(self):
+        # the calls bound once (no attribute look-up per period), as the loop made them before the helper
+        write, mid_get, read_get, step = self.write.write, self.mid.get, self.read.get, self._owner.do_step
+        T, frac = self.T, self.frac
+
+        def python_period(t):
+            write()
+            if frac > 0.0:
+                step(t, T - frac)
+                mid_get()
+                step(t + T - frac, frac)
+            else:
+                step(t, T)
+            read_get()
+
+        python_period.__doc__ = FmuPeriod.python_period.__doc__
+        return python_period
 
 
 class FmuInstance:
