@@ -3,7 +3,7 @@
 * no import cycle among softseg's modules;
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
 * one module drives FMUs through fmpy's low-level classes (softseg.design.fmu_instance);
-* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``reports``, and the shared
+* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``live`` <- ``reports``, and the shared
   modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``) import no layer and only the
   standard library (``softseg.cli``, the shell, may import every layer).
 
@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-LAYERS = ("plant_fmu", "realtime", "design", "reports")  # each may import only those before it
+LAYERS = ("plant_fmu", "realtime", "design", "live", "reports")  # each may import only those before it
 SHARED = ("softseg", "softseg.errors", "softseg.files")  # outside the layers: stdlib (and each other) only
 SHELL = ("softseg.cli",)                                 # outside the layers: may import everything
 

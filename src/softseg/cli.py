@@ -70,7 +70,10 @@ def _cosim(args) -> int:
     from softseg.design.cosim import run_cosim, run_table
     from softseg.design.metrics import metrics_table
 
+    _watch_options(args)
     if args.all:
+        if args.watch:
+            raise SoftsegError("--watch replays one run: drop --all")
         if args.controller or args.scenario or args.observer_input:
             raise SoftsegError("--all runs every controller on both scenarios: drop --controller/--scenario")
         rows = run_table(args.out, gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
@@ -92,8 +95,30 @@ def _cosim(args) -> int:
     print(metrics_table([{"controller": args.controller, "scenario": result.scenario.name, "metrics": m}]))
     if result.status != "ok":
         print(f"DIVERGED: {args.controller} on {result.scenario.name}: {result.diverged_reason}")
-        return 1
-    return 0
+    if args.watch:
+        from softseg.live.watch import watch_replay
+        from softseg.plant_fmu import Parameters
+
+        # the plant's regulator clamp (the controller's allocation clamps to the same documented value)
+        watch_replay(folder / "trace.csv", port=args.port, speed=args.speed, gains=args.gains,
+                     p_max_psi=Parameters().p_max_psi)
+    return 0 if result.status == "ok" else 1
+
+
+def _watch_options(args) -> None:
+    """--port and --speed belong to --watch; checked before anything runs."""
+    if not args.watch and (args.port is not None or args.speed != 1.0):
+        raise SoftsegError("--port and --speed go with --watch")
+    if args.port is not None and not 1 <= args.port <= 65535:
+        raise SoftsegError(f"--port {args.port}: must be in 1..65535")
+    if not (math.isfinite(args.speed) and 0.0 < args.speed <= 1000.0):
+        raise SoftsegError(f"--speed {args.speed!r}: must be a number > 0 and at most 1000")
+
+
+def _add_watch_options(p, what: str) -> None:
+    p.add_argument("--watch", action="store_true", help=f"{what} on the live page (Bokeh) on 127.0.0.1")
+    p.add_argument("--port", type=int, help="with --watch: the page's TCP port (default 5006)")
+    p.add_argument("--speed", type=float, default=1.0, help="with --watch: times real time (default 1)")
 
 
 def _parse_truth(text: str | None) -> dict[str, float]:
@@ -201,12 +226,15 @@ def _design(args) -> int:
 def _report(args) -> int:
     from softseg.reports.report import build_report
 
+    kw = {"html": True} if args.html else {}
     r = build_report(args.out, params=args.params, data=args.data, quick=args.quick, progress=print, fmu=args.fmu,
-                     seed=args.seed)
+                     seed=args.seed, **kw)
     print(f"report: {r.pdf} ({r.n_pages} pages)")
     print(f"figures: {len(r.pngs)} PNG files beside it, e.g. {r.pngs[0]}")
     print("tables: " + ", ".join(str(p) for p in r.csvs))
     print(f"metrics: {r.metrics_json}; params: {r.params_toml}; gains: {r.controller_toml}")
+    if getattr(r, "html", None):
+        print(f"interactive: {r.html}")
     return 0
 
 
@@ -379,6 +407,14 @@ def _rig_virtual(args) -> int:
         from softseg.design.virtual_rig import run_virtual_rig as run
 
     _run_seconds(args.duration)   # before any file of the run is written
+    _watch_options(args)
+    if args.watch:
+        from softseg.live.watch import watch_virtual
+
+        return watch_virtual(args.scenario, port=args.port, lockstep=args.lockstep, speed=args.speed,
+                             run_kwargs={"duration_s": args.duration, "out_dir": args.out,
+                                         "controller": args.controller, "gains": args.gains, "fmu": args.fmu,
+                                         "progress": print, "params": args.params})
     res = run(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
               gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
     m = res["metrics"]
@@ -389,6 +425,15 @@ def _rig_virtual(args) -> int:
         print(f"DIVERGED: {res['scenario']}: {m['diverged_reason']}")
         return 1
     return 0
+
+
+def _rig_watch(args) -> int:
+    from softseg.live.watch import watch_rig
+    from softseg.realtime.rigconfig import load_rig_config
+
+    if args.port is not None and not 1 <= args.port <= 65535:
+        raise SoftsegError(f"--port {args.port}: must be in 1..65535")
+    return watch_rig(load_rig_config(args.rig), port=args.port if args.port is not None else 5006)
 
 
 def _sweep(args) -> int:
@@ -413,7 +458,8 @@ def _sweep(args) -> int:
         r = run_sweep(args.controller, args.scenario, args.out, samples=args.samples, corners=args.corners,
                       seed=args.seed, gains=args.gains, params=args.params, observer_input=args.observer_input,
                       workers=workers, scheduler=args.scheduler, fmu=args.fmu, batch_size=args.batch_size,
-                      progress=not args.quiet)
+                      progress=not args.quiet,
+                      dashboard=(lambda url: print(f"Dask dashboard: {url}", flush=True)) if args.dashboard else None)
     except KeyboardInterrupt:
         print("softseg: interrupted; the finished samples are in the file: run the same command to continue",
               file=sys.stderr)
@@ -489,6 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--out", help="output folder (default ./softseg-out/cosim/...)")
     cs.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     cs.add_argument("--all", action="store_true", help="every controller on both scenarios: the Table 2 analogue")
+    _add_watch_options(cs, "then replay the run")
     cs.set_defaults(func=_cosim)
 
     fr = sub.add_parser("free-response", help="build the FMU and print a free-response summary")
@@ -505,6 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--quick", action="store_true", help="fewer, shorter synthetic trials and robustness samples")
     rp.add_argument("--seed", type=int, default=0, help="excitation, noise and robustness seed (default 0)")
     rp.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    rp.add_argument("--html", action="store_true",
+                    help="also an interactive, self-contained report.html beside the PDF")
     rp.set_defaults(func=_report)
 
     sw = sub.add_parser("sweep", help="run a scenario on plants drawn from the uncertainty box (Dask), "
@@ -525,6 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", help="JSON-lines file, resumed if it exists (default ./softseg-out/sweep/...)")
     sw.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
     sw.add_argument("--quiet", action="store_true", help="no progress line")
+    sw.add_argument("--dashboard", action="store_true", help="serve Dask's dashboard on 127.0.0.1 and print its URL")
     sw.add_argument("--summary", metavar="FILE", help="print percentiles and the worst case per metric of FILE")
     sw.add_argument("--repair", metavar="FILE", help="keep FILE's valid records; move every other line to "
                                                      "FILE.rejected (nothing is deleted)")
@@ -584,7 +634,12 @@ def build_parser() -> argparse.ArgumentParser:
     vr.add_argument("--lockstep", action="store_true",
                     help="both programs and the FMU on one simulated clock in this process: faster than real "
                          "time and the same trace for the same seed (docs/rig.md)")
+    _add_watch_options(vr, "stream the run")
     vr.set_defaults(func=_rig_virtual)
+    wa = rsub.add_parser("watch", help="the live view of the rig in the browser (the high level's [watch] stream)")
+    wa.add_argument("--rig", required=True, help="rig.toml ([watch] host, port, rate_hz, window_s)")
+    wa.add_argument("--port", type=int, help="the page's TCP port on 127.0.0.1 (default 5006)")
+    wa.set_defaults(func=_rig_watch)
 
     dp = sub.add_parser("deploy", help="bundle, copy, install, restart and verify the controller on the rig's Pis")
     dp.add_argument("--controller", required=True, help="controller.toml (from softseg design)")

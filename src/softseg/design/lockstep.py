@@ -196,7 +196,8 @@ def _timed_events(faults: dict, duration_s: float) -> list[tuple[float, int, str
 
 def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
                      gains=None, fmu=None, sim: CoSimulation | None = None, faults: dict | None = None,
-                     safety: dict | None = None, progress=None, params=None) -> dict:
+                     safety: dict | None = None, progress=None, params=None, watch=None,
+                     speed: float | None = None) -> dict:
     """Run the virtual rig in lockstep (simulated time, one process); the same result as ``run_virtual_rig``.
 
     Parameters
@@ -216,6 +217,12 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
         level stops at that time without a word (as on SIGKILL); ``natnet_junk`` datagrams, spread over
         ``natnet_junk_window`` (default (1, duration - 1)); ``i2c_bursts`` [(t, n)]: the bus's next n calls
         fail from time t.
+    watch : WatchPublisher, optional
+        The high level's live stream (:mod:`softseg.realtime.watch`, rated on the simulated clock); the low
+        level's reports reach it over a second in-memory channel (measured pressures, its state).
+    speed : float, optional
+        Pace the run at ``speed`` times real time (for a live view); default as fast as it goes.  The
+        trace does not depend on it.
 
     Returns
     -------
@@ -247,6 +254,9 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
     say(f"lockstep virtual rig: {controller} on {sc.name} for {dur:g} s of simulated time")
     try:
         run = _Lockstep(sc, cfg, key, sim, dur, faults, link_faults, out)
+        if watch is not None:
+            _attach_watch(run, cfg, key, watch)
+        run.speed = speed
         run.run()
     finally:
         if own_sim:
@@ -255,6 +265,21 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
                         "bus_requests": len(run.devices.bus.log)}
     return rig_result(sc, controller, dur, run.rows, out, run.plant, sim, run.low_stats, run.high_stats,
                       faults, run.info, provenance_extra)
+
+
+def _attach_watch(run, cfg, key, watch) -> None:
+    """The live stream on the high level, and the low level's reports to it (a second in-memory channel)."""
+    from softseg.realtime.link import ReportReceiver, ReportSender
+
+    run.high.watch = watch
+    if watch.reports is None:
+        report_net = MemoryNetwork(run.clock)
+        run.low.reporter = ReportSender(key, (cfg.high.host, cfg.high.report_port), start_seq=5000,
+                                        clock=run.clock.wall, sock=report_net)
+        watch.reports = ReportReceiver(key, (cfg.high.bind, cfg.high.report_port),
+                                       max_age_s=cfg.link.max_age_ms / 1e3,
+                                       future_tolerance_s=cfg.link.future_tolerance_ms / 1e3, clock=run.clock.wall,
+                                       sock=report_net)
 
 
 class _Lockstep:
@@ -290,6 +315,7 @@ class _Lockstep:
                              p_safe_psi=cfg.safety.p_safe_psi, sleep=self.bus_clock.sleep, register_atexit=False)
         self.low = LowLevel(cfg, self.io, self.receiver, clock=self.clock, telemetry=self.low_tel)
         self.safe_code = cfg.calibration.dac_code(min(cfg.safety.p_safe_psi, cfg.safety.p_max_psi))
+        self.speed: float | None = None      # real-time factor of the pacing (None: as fast as it goes)
 
     def _reference(self):
         from softseg.realtime.reference import trapezoid
@@ -352,10 +378,13 @@ class _Lockstep:
         self.low_fault: str | None = None
         self.j_low, self.t_low = 0, LOW_PHASE_S
         i_ev = 0
+        pace = _Pacer(self.speed)
         try:
             self.io.safe(self.cfg.safety.p_safe_psi)          # the low level starts from the safe output
             for k in range(n + 1):
                 t = self.clock.t = k * h
+                if k % FRAME_EVERY == 0:
+                    pace(t)
                 v = self.fmu.read()
                 self.devices.set_chamber_pressures(v[2:5])
                 p_cmd = self.devices.dac_psi()                 # what the regulators hold during this step
@@ -412,6 +441,25 @@ class _Lockstep:
         self.info["dacs_at_safe_at_exit"] = self.devices.dacs_at_code(self.safe_code)
         if not math.isfinite(self.high.t):
             raise SoftsegError("lockstep rig: the high level's time is not finite")
+
+
+class _Pacer:
+    """Sleeps so that simulated time ``t`` is reached no sooner than ``t / speed`` of wall time (None: no-op)."""
+
+    def __init__(self, speed: float | None):
+        import time
+
+        if speed is not None and not (math.isfinite(speed) and speed > 0):
+            raise SoftsegError(f"speed {speed!r} must be a finite number > 0")
+        self.speed, self._time = speed, time
+        self.t0 = time.monotonic()
+
+    def __call__(self, t: float) -> None:
+        if self.speed is None:
+            return
+        wait = self.t0 + t / self.speed - self._time.monotonic()
+        if wait > 0:
+            self._time.sleep(wait)
 
 
 # ---------------------------------------------------------------------------------------------------- excite

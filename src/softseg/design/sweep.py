@@ -966,9 +966,15 @@ def _batches(items: Sequence[Sample], threads: int, size: int | None) -> list[li
 
 
 @contextlib.contextmanager
-def _dask_client(workers: int | None, scheduler: str | None, client):
-    """The client to use: the caller's, one connected to `scheduler`, or a LocalCluster's (closed afterwards)."""
+def _dask_client(workers: int | None, scheduler: str | None, client, dashboard: Callable | None = None):
+    """The client to use: the caller's, one connected to `scheduler`, or a LocalCluster's (closed afterwards).
+
+    ``dashboard``: the LocalCluster serves Dask's dashboard on 127.0.0.1 (a free port) and its URL is passed to
+    this callable (a given scheduler's or client's dashboard, if it has one, likewise).
+    """
     if client is not None:
+        if dashboard is not None:
+            dashboard(getattr(client, "dashboard_link", None) or "no dashboard")
         yield client, str(getattr(getattr(client, "scheduler", None), "address", None) or "client")
         return
     from distributed import Client, LocalCluster
@@ -979,6 +985,8 @@ def _dask_client(workers: int | None, scheduler: str | None, client):
         except (OSError, TimeoutError, ValueError) as exc:
             raise SoftsegError(f"{scheduler}: cannot reach the Dask scheduler ({_one_line(exc)})") from None
         with c:
+            if dashboard is not None:
+                dashboard(c.dashboard_link or "no dashboard")
             yield c, scheduler
         return
     import dask
@@ -988,9 +996,12 @@ def _dask_client(workers: int | None, scheduler: str | None, client):
     # Ctrl-C reaches the whole process group: the workers ignore it and this process closes the cluster
     # (otherwise every worker prints its own KeyboardInterrupt traceback).
     with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address="127.0.0.1:0" if dashboard is not None else None,
                                preload=["import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)"])
     with cluster, Client(cluster) as c:
+        if dashboard is not None:
+            dashboard(c.dashboard_link)
         yield c, "LocalCluster"
 
 
@@ -1013,10 +1024,11 @@ def _preflight(client, job, blob) -> None:
 
 
 def _run_dask(job: _Job, pending: Sequence[Sample], blob: _FmuBlob, on_record: Callable, *, workers: int | None,
-              scheduler: str | None, client, batch_size: int | None, started: Callable) -> tuple[int, str]:
+              scheduler: str | None, client, batch_size: int | None, started: Callable,
+              dashboard: Callable | None = None) -> tuple[int, str]:
     from distributed import KilledWorker, as_completed
 
-    with _dask_client(workers, scheduler, client) as (c, where):
+    with _dask_client(workers, scheduler, client, dashboard) as (c, where):
         try:
             c.wait_for_workers(1, timeout=120)
         except TimeoutError:
@@ -1086,7 +1098,8 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
               nominal: Parameters | None = None, bounds: Bounds | None = None, observer_input: str | None = None,
               workers: int | None = None, scheduler: str | None = None, client=None,
               fmu: str | os.PathLike | None = None, batch_size: int | None = None,
-              progress: bool | TextIO | None = True, sim=None, overwrite: bool = False) -> SweepResult:
+              progress: bool | TextIO | None = True, sim=None, overwrite: bool = False,
+              dashboard: Callable[[str], None] | None = None) -> SweepResult:
     """Run a scenario on plants drawn from the uncertainty box and stream the results to a JSON-lines file.
 
     Samples already in `out` (same sweep) are skipped: run the same call again
@@ -1129,6 +1142,9 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
         With ``workers=0``: run on this co-simulation master (its FMU).
     overwrite : bool
         Start the file afresh instead of resuming it.
+    dashboard : callable, optional
+        Serve Dask's dashboard (the LocalCluster's on 127.0.0.1, a free port; needs Bokeh) and call this
+        with its URL once the cluster is up.  Refused with ``workers=0`` (no Dask).
 
     Returns
     -------
@@ -1169,6 +1185,13 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     use_dask = scheduler is not None or client is not None or workers != 0
     if sim is not None and use_dask:
         raise SoftsegError("a CoSimulation (sim=) runs in this process: use workers=0 with it")
+    if dashboard is not None:
+        if not use_dask:
+            raise SoftsegError("--dashboard is Dask's: drop --serial / --workers 0")
+        import importlib.util
+
+        if importlib.util.find_spec("bokeh") is None:   # Dask would start without a dashboard and say nothing
+            raise SoftsegError("the Dask dashboard (--dashboard) needs Bokeh: pip install 'softseg[live]'")
     if workers is None and not (scheduler is not None or client is not None):
         workers = _default_workers()
     path = Path(out) if out is not None else default_sweep_path(spec)
@@ -1207,7 +1230,8 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
                     _run_serial(job, pending, blob, sim, on_record)
                 else:
                     threads, where = _run_dask(job, pending, blob, on_record, workers=workers, scheduler=scheduler,
-                                               client=client, batch_size=batch_size, started=started)
+                                               client=client, batch_size=batch_size, started=started,
+                                               dashboard=dashboard)
             finally:
                 bar.close()
         failed = False

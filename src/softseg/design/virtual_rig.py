@@ -76,11 +76,21 @@ def _free_udp_port() -> int:
 
 def rig_toml_text(out: Path, *, low_port: int, mocap_port: int, data_port: int, controller: str,
                   gains: str | None, duration_s: float, safety: dict | None = None, virtual_bus: str = "",
-                  params: str | None = None) -> str:
+                  params: str | None = None, watch_port: int | None = None, report_port: int = 0) -> str:
     """A rig.toml for the loopback rig (key file, telemetry and ports in ``out``).
 
     ``params``: the params.toml the gains were designed for (the high level's nominal plant), else the defaults.
+    ``watch_port``: the high level streams to 127.0.0.1 on that UDP port (``[watch]``, 30 Hz), with the low
+    level's reports on ``report_port`` (0: none) for the measured pressures.
     """
+    watch = "" if watch_port is None else f"""[watch]
+enabled = true
+host = "127.0.0.1"
+port = {int(watch_port)}
+[high]
+bind = "127.0.0.1"
+report_port = {int(report_port)}
+"""
     s = {"p_max_psi": 25.0, "p_safe_psi": 1.0, "watchdog_ms": 25.0, "mocap_timeout_ms": 100.0,
          "slew_psi_s": 500.0, "safe_slew_psi_s": 1000.0, **(safety or {})}
     cal = "\n".join(f"{k} = {v!r}" for k, v in CALIBRATION.items())
@@ -118,7 +128,7 @@ duration_s = {float(duration_s)!r}
 name = "{controller}"
 file = "{gains or ''}"
 params = "{params or ''}"
-"""
+{watch}"""
 
 
 class VirtualRig:
@@ -330,7 +340,7 @@ def build_trace(plant_rows, high_csv) -> dict:
 
 def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
                     gains=None, fmu=None, sim: CoSimulation | None = None, progress=None, faults=None,
-                    safety: dict | None = None, params=None) -> dict:
+                    safety: dict | None = None, params=None, watch_port: int | None = None) -> dict:
     """Run the virtual rig in real time with the unchanged high level and low level as separate processes.
 
     ``params``: the params.toml the gains were designed for (``softseg deploy --params``): the high
@@ -368,7 +378,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     try:
         common = {"mocap_port": mocap_port, "data_port": data_port, "controller": controller,
                   "gains": str(Path(gains).resolve()) if gains else None, "duration_s": dur, "safety": safety,
-                  "params": str(Path(params).resolve()) if params else None}
+                  "params": str(Path(params).resolve()) if params else None, "watch_port": watch_port,
+                  "report_port": _free_udp_port() if watch_port else 0}
         # the same rig.toml for both (the low level's names its bus server, the high level's does not)
         low_path, high_path = out / "rig.toml", out / "rig_high.toml"
         # the bus server needs the config's calibration: two passes (the port is known after binding)

@@ -39,7 +39,7 @@ from softseg.realtime.reference import trapezoid
 from softseg.realtime.status import EventRing
 from softseg.realtime.telemetry import TelemetryWriter
 
-__all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high"]
+__all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher"]
 
 HIGH_COLUMNS = ("theta_dot_rad_s", "theta_ref_rad", "theta_target_rad", "mode", "delta_hat", "u", "u_applied",
                 "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
@@ -83,8 +83,10 @@ class HighLevel:
     """Per-frame logic (no sockets of its own): ``sender`` has ``send(pressures, flags) -> seq``."""
 
     def __init__(self, config, controller, estimator, sender, reference, *, clock=time.monotonic, telemetry=None,
-                 time_origin: float | None = None, clock_ns=time.perf_counter_ns):
+                 time_origin: float | None = None, clock_ns=time.perf_counter_ns, watch=None):
         self.cfg = config
+        # watch: a softseg.realtime.watch.WatchPublisher (the live stream; rate-limited, never blocks) or None
+        self.watch = watch
         self.ctrl, self.est, self.tx, self.ref = controller, estimator, sender, reference
         self.clock, self.clock_ns, self.tel = clock, clock_ns, telemetry
         self.body = config.mocap.rigid_body_id
@@ -125,6 +127,8 @@ class HighLevel:
         return seq
 
     def _log(self, now, p, theta, theta_dot, ref, cmd, seq, frame_no, tip, step_us):
+        if self.watch is not None:
+            self.watch.publish(now, self, p, theta, ref, cmd, frame_no, seq, step_us)
         if self.tel is None:
             return
         if cmd is None:
@@ -283,7 +287,7 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
              duration_s: float | None = None, key: bytes | None = None, client=None, sender=None,
              telemetry_path=None, time_origin: float | None = None, realtime: bool = True,
              handle_signals: bool = True, log=print, status_path=None, clock=time.monotonic,
-             clock_ns=time.perf_counter_ns) -> dict:
+             clock_ns=time.perf_counter_ns, watch=None) -> dict:
     """Run the high level for ``duration_s`` of controller time (default rig.toml's reference.duration_s).
 
     ``reference`` is a callable ``t -> (theta, theta_dot, theta_ddot)`` [rad] (default: rig.toml's
@@ -292,6 +296,7 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
     The wall time is bounded too: ``duration_s`` + 10 s.  ``status_path``: the status file
     (:mod:`softseg.realtime.status`), rewritten every second.  ``clock`` [s] and ``clock_ns`` [ns] are
     the monotonic clocks of the loop and its timing (tests pass a simulated one with a fake client).
+    ``watch``: a WatchPublisher to use instead of rig.toml's ``[watch]`` (:func:`watch_publisher`).
     """
     from softseg.realtime.natnet import NatNetClient
     from softseg.realtime.scheduler import try_realtime
@@ -323,8 +328,9 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
         path.parent.mkdir(parents=True, exist_ok=True)
         tel = TelemetryWriter(path, HIGH_COLUMNS, flush_interval_s=config.telemetry.flush_interval_s,
                               fsync_interval_s=config.telemetry.fsync_interval_s)
+    pub = watch_publisher(config, ctrl) if watch is None else watch
     hl = HighLevel(config, ctrl, est, sender, reference, telemetry=tel, time_origin=time_origin, clock=clock,
-                   clock_ns=clock_ns)
+                   clock_ns=clock_ns, watch=pub)
     reporter = None
     if status_path:
         reporter = _status_reporter(status_path, config, controller_toml, hl).start()
@@ -363,6 +369,8 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
             client.close()
         if own_sender:
             sender.close()
+        if pub is not None and watch is None:
+            pub.close()
     lat = sorted(hl.frames.since(0)[2])
 
     def pct(q):
@@ -372,7 +380,37 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
             "stopped_by": stopped_by or ("stop" if stop.is_set() else "duration"),
             "frame_to_send_us_p50": pct(50), "frame_to_send_us_p99": pct(99),
             "natnet": {k: getattr(client, k, None) for k in ("frames", "malformed", "foreign", "unsolicited")},
-            "realtime_refused": msgs, "telemetry_path": str(path) if path else None}
+            "realtime_refused": msgs, "telemetry_path": str(path) if path else None,
+            "watch": pub.stats() if pub is not None else None}
+
+
+def watch_publisher(config, ctrl, *, reports: bool = True, sock=None):
+    """The :class:`~softseg.realtime.watch.WatchPublisher` of rig.toml's ``[watch]``, or None when it is off.
+
+    With ``reports`` and ``[high] report_port``, the low level's reports (measured pressures, its state)
+    are received on ``([high] bind, report_port)`` for the stream; a port that cannot be bound leaves the
+    stream without them (the loop does not depend on them).
+    """
+    w = config.watch
+    if w is None or not w.enabled:
+        return None
+    from softseg.realtime.link import LinkError, ReportReceiver
+    from softseg.realtime.watch import WatchPublisher
+
+    rx = None
+    if reports and config.high.report_port:
+        try:
+            rx = ReportReceiver(load_key(config.link.key_file), (config.high.bind, config.high.report_port),
+                                max_age_s=config.link.max_age_ms / 1e3,
+                                future_tolerance_s=config.link.future_tolerance_ms / 1e3,
+                                # what arrives between two datagrams (twice, for jitter); only the newest matters
+                                max_drain=min(4096, 2 * math.ceil(config.low.rate_hz / w.rate_hz) + 4),
+                                max_mac=2)
+        except LinkError:
+            rx = None
+    modes = ctrl.gains.modes
+    return WatchPublisher((w.host, w.port), w.rate_hz, p_max_psi=config.safety.p_max_psi,
+                          delta_th1_nm=modes.delta_th1_nm, delta_th2_nm=modes.delta_th2_nm, reports=rx, sock=sock)
 
 
 def frame_window(arrival_ns, latency_ns, rate_hz: float) -> dict:

@@ -75,6 +75,10 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                   "hold_s": ("float", (0.0, _DAY_S), 15.0), "duration_s": ("float", (0.01, _DAY_S), 50.0)},
     # softseg rig excite: open-loop identification trials (docs/rig.md)
     "excite": {"bend_limit_deg": ("float", (0.0, 90.0), 60.0), "rest_s": ("float", (0.0, _DAY_S), 30.0)},
+    # softseg rig watch: the high level's live UDP stream (softseg.realtime.watch; docs/rig.md "Live view")
+    "watch": {"enabled": ("bool", None, False), "host": ("str", "host", "127.0.0.1"),
+              "port": ("int", (1, 65535), 9872), "rate_hz": ("float", (1.0, 1000.0), 30.0),
+              "window_s": ("float", (1.0, 3600.0), 30.0)},
     "controller": {"name": ("str", None, "smcwndos"), "file": ("path", None, ""), "params": ("path", None, "")},
     # softseg deploy (workstation side; the Pis ignore it).  Remote paths are kept as written (str).
     "deploy": {"user": ("str", "user", ""), "ssh_port": ("int", (1, 65535), 22),
@@ -133,6 +137,7 @@ class RigConfig:
     deploy: _Section
     calibration: Calibration
     excite: _Section | None = None
+    watch: _Section | None = None
 
     @property
     def natnet_version(self) -> tuple[int, int]:
@@ -326,6 +331,9 @@ def rig_config_from_dict(data: dict, source: str = "rig.toml", base: str | Path 
             raise SoftsegError(f"{source}: i2c.virtual_bus = {_show(vb)} must be \"host:port\" (or \"\" for smbus2)")
     if not sections["excite"].bend_limit_deg > 0:
         raise SoftsegError(f"{source}: excite.bend_limit_deg must be > 0")
+    if sections["watch"].rate_hz > sections["mocap"].rate_hz:
+        raise SoftsegError(f"{source}: watch.rate_hz = {sections['watch'].rate_hz:g} must not exceed "
+                           f"mocap.rate_hz = {sections['mocap'].rate_hz:g} (one datagram per period at most)")
     t = sections["telemetry"]
     if t.flush_interval_s > t.fsync_interval_s:
         raise SoftsegError(f"{source}: telemetry.flush_interval_s must not exceed telemetry.fsync_interval_s")

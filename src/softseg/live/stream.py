@@ -1,0 +1,187 @@
+"""The watcher's side of the high level's stream: receive, decode, keep a rolling window, derive events.
+
+:class:`WatchBuffer` holds the last samples (each the dict :func:`softseg.realtime.watch.unpack_watch`
+gives), numbered from the start so that every page session reads "what came after sample n" without
+copying the window; :meth:`WatchBuffer.add` derives the events the page lists (mode switches, the high
+level's state, the low level's watchdog and faults, counters that moved, datagrams lost).
+:class:`UdpWatchReceiver` fills it from a UDP port (junk is counted, never shown);
+:func:`replay_trace` fills it from a finished co-simulation's ``trace.csv`` at ``speed`` times real time.
+
+Examples
+--------
+>>> from softseg.live.stream import WatchBuffer
+>>> b = WatchBuffer(maxlen=100)
+>>> base = {"seq": 0, "t_s": 0.0, "mode": "normal", "state": "run", "low_state": None}
+>>> b.add(dict(base))
+>>> b.add({**base, "seq": 1, "t_s": 0.5, "mode": "compliant"})
+>>> n, rows = b.since(0)
+>>> n, [r["mode"] for r in rows], [e[1] for e in b.events_list()]
+(2, ['normal', 'compliant'], ['mode normal -> compliant'])
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import socket
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+from softseg.realtime.watch import COUNTERS, unpack_watch
+
+__all__ = ["UdpWatchReceiver", "WatchBuffer", "replay_trace"]
+
+#: Counters whose increase is an event on the page (the others grow every period).
+_EVENT_COUNTERS = tuple(c for c in COUNTERS if c not in ("frames", "sent", "hold", "safe"))
+
+
+class WatchBuffer:
+    """A thread-safe rolling window of decoded samples, numbered from 0, and the last events."""
+
+    def __init__(self, maxlen: int = 4000, max_events: int = 40):
+        self._rows: deque = deque(maxlen=int(maxlen))
+        self._events: deque = deque(maxlen=int(max_events))
+        self._lock = threading.Lock()
+        self.n = 0              # samples added since the start
+        self.junk = 0           # datagrams that did not decode
+        self.lost = 0           # datagrams missing between two sequence numbers
+        self.last: dict | None = None
+
+    def add(self, d: dict) -> None:
+        with self._lock:
+            prev = self.last
+            if prev is not None:
+                gap = d["seq"] - prev["seq"] - 1
+                if gap > 0:
+                    self.lost += gap
+                self._derive_events(prev, d)
+            self._rows.append(d)
+            self.last = d
+            self.n += 1
+
+    def _derive_events(self, a: dict, b: dict) -> None:
+        t = b["t_s"]
+        for key, label in (("mode", "mode"), ("state", "high level"), ("low_state", "low level")):
+            if b.get(key) != a.get(key) and b.get(key) is not None:
+                self._events.append((t, f"{label} {a.get(key) or 'none'} -> {b[key]}"))
+        for c in _EVENT_COUNTERS:
+            k = f"n_{c}"
+            if k in b and b[k] > a.get(k, b[k]):
+                self._events.append((t, f"{c} +{b[k] - a[k]} (total {b[k]})"))
+
+    def since(self, n: int) -> tuple[int, list[dict]]:
+        """(samples added so far, the samples numbered ``n`` and later that are still in the window)."""
+        with self._lock:
+            first = self.n - len(self._rows)
+            start = max(n, first) - first
+            return self.n, list(self._rows)[start:] if start < len(self._rows) else []
+
+    def events_list(self) -> list[tuple[float, str]]:
+        with self._lock:
+            return list(self._events)
+
+
+class UdpWatchReceiver:
+    """A thread that reads datagrams on ``bind`` into ``buffer`` (``start()``/``stop()``)."""
+
+    def __init__(self, buffer: WatchBuffer, bind: tuple[str, int]):
+        self.buffer = buffer
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind((bind[0], int(bind[1])))
+        except OSError as e:
+            self._sock.close()
+            from softseg.errors import SoftsegError
+
+            raise SoftsegError(f"rig watch: cannot listen on UDP {bind[0]}:{bind[1]} ({e.strerror})") from None
+        self._sock.settimeout(0.1)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="softseg-watch-rx", daemon=True)
+        self.received = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self._sock.getsockname()[:2]
+
+    def start(self) -> UdpWatchReceiver:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(2048)
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            self.received += 1
+            try:
+                d = unpack_watch(data)
+            except ValueError:
+                self.buffer.junk += 1
+                continue
+            self.buffer.add(d)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._sock.close()
+
+
+def _num(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
+def trace_samples(trace_csv, *, rate_hz: float = 30.0, p_max_psi: float = math.nan,
+                  delta_th1_nm: float = math.nan, delta_th2_nm: float = math.nan) -> list[dict]:
+    """A co-simulation's ``trace.csv`` as watch samples, decimated to ``rate_hz`` (the page's fields)."""
+    rows = list(csv.DictReader(open(Path(trace_csv), newline="")))
+    out: list[dict] = []
+    next_t = -math.inf
+    for r in rows:
+        t = _num(r["t_s"])
+        if t + 1e-9 < next_t:
+            continue
+        next_t = t + 1.0 / rate_hz
+        d = {"seq": len(out), "t_s": t, "frame": len(out), "mode": r.get("mode") or None, "state": "run",
+             "low_state": None, "saturated": _num(r.get("saturated", "0")) > 0,
+             "theta_rad": math.radians(_num(r["theta_deg"])), "theta_ref_rad": math.radians(_num(r["theta_ref_deg"])),
+             "theta_target_rad": math.radians(_num(r["theta_target_deg"])), "delta_hat_nm": _num(r["delta_hat"]),
+             "u": _num(r["u"]), "u_applied": _num(r["u_applied"]), "p_max_psi": p_max_psi,
+             "delta_th1_nm": delta_th1_nm, "delta_th2_nm": delta_th2_nm, "step_us": math.nan, "link_seq": -1,
+             "n_reports": 0, "publish_errors": 0}
+        for i in (1, 2, 3):
+            d[f"p_cmd_{i}_psi"] = _num(r[f"p_cmd_{i}_psi"])
+            d[f"p_{i}_psi"] = _num(r[f"p_{i}_psi"])
+        for c in COUNTERS:
+            d[f"n_{c}"] = 0
+        out.append(d)
+    return out
+
+
+def replay_trace(buffer: WatchBuffer, samples: list[dict], *, speed: float = 1.0, stop: threading.Event | None = None,
+                 clock=time.monotonic) -> int:
+    """Feed ``samples`` into ``buffer`` at ``speed`` times real time (their ``t_s``); returns how many went in."""
+    if not (math.isfinite(speed) and speed > 0):
+        from softseg.errors import SoftsegError
+
+        raise SoftsegError(f"--speed {speed!r} must be a finite number > 0")
+    stop = stop or threading.Event()
+    t0 = clock()
+    t_first = samples[0]["t_s"] if samples else 0.0
+    n = 0
+    for d in samples:
+        wait = t0 + (d["t_s"] - t_first) / speed - clock()
+        if wait > 0 and stop.wait(wait):
+            break
+        if stop.is_set():
+            break
+        buffer.add(d)
+        n += 1
+    return n

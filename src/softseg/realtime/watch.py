@@ -1,0 +1,197 @@
+"""The high level's live stream for ``softseg rig watch``: one fixed-format UDP datagram per published period.
+
+Read-only and best effort.  :class:`WatchPublisher` is called by
+:class:`~softseg.realtime.highlevel.HighLevel` once per handled period with what the loop already has;
+it publishes at most ``[watch] rate_hz`` datagrams a second (measured on the loop's own clock, so the
+lockstep rig streams deterministically), on a non-blocking socket that is never read: a send that would
+block, a refused or unreachable destination, a dead or absent watcher are counted (``errors``) and
+forgotten; nothing is retried, nothing waits.  The socket is bound to an ephemeral port with the smallest
+receive buffer, and the high level never reads it, so junk sent to it changes nothing either.
+
+The datagram (:data:`PACKET`) is a ``struct`` with an explicit little-endian layout of standard sizes
+(``<``: no native sizes, no padding), :data:`FIELDS` in order; :func:`unpack_watch` decodes it exactly
+(every float a float64, so the values are bit for bit the loop's) and refuses anything else with
+:class:`ValueError`.
+
+Examples
+--------
+>>> from softseg.realtime.watch import FIELDS, PACKET, pack_watch, unpack_watch
+>>> values = {name: 0 for name, _ in FIELDS[2:]}
+>>> values.update(t_s=1.25, theta_rad=0.1, mode="compliant", state="run")
+>>> d = unpack_watch(pack_watch(values))
+>>> d["t_s"], d["theta_rad"], d["mode"], d["state"], PACKET.size
+(1.25, 0.1, 'compliant', 'run', 220)
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+
+__all__ = ["FIELDS", "MAGIC", "MODES", "PACKET", "STATES", "LOW_STATES", "VERSION", "WatchPublisher",
+           "pack_watch", "unpack_watch"]
+
+MAGIC = b"SSWT"
+VERSION = 1
+#: The controller's modes and the high level's states, as the datagram numbers them (255: unknown).
+MODES = ("normal", "compliant", "recovery")
+STATES = ("wait", "run", "hold", "safe")
+#: The low level's state from its last report (softseg.realtime.link.REPORT_STATES, same order); 255: none.
+LOW_STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
+#: The high level's counters the datagram carries (uint64 each).
+COUNTERS = ("frames", "invalid", "sent", "hold", "safe", "nonfinite", "send_errors", "bad_timestamp",
+            "implausible")
+
+#: (name, struct code) in datagram order.  Angles [rad], torques [N.m], pressures [psi], times [s], [µs].
+FIELDS: tuple[tuple[str, str], ...] = (
+    ("magic", "4s"), ("version", "H"),
+    ("seq", "Q"),                      # the publisher's datagram number (gaps = datagrams lost on the way)
+    ("t_s", "d"), ("frame", "q"),      # controller time; NatNet frame number (-1: no frame, a held period)
+    ("theta_rad", "d"), ("theta_ref_rad", "d"), ("theta_target_rad", "d"), ("delta_hat_nm", "d"),
+    ("p_cmd_1_psi", "d"), ("p_cmd_2_psi", "d"), ("p_cmd_3_psi", "d"),
+    ("p_1_psi", "d"), ("p_2_psi", "d"), ("p_3_psi", "d"),      # measured (the low level's report); NaN: none
+    ("u", "d"), ("u_applied", "d"),
+    ("p_max_psi", "d"), ("delta_th1_nm", "d"), ("delta_th2_nm", "d"),
+    ("step_us", "d"),                  # the controller's step in this period
+    ("link_seq", "q"),                 # the command's link sequence number (-1: the send failed)
+    *((f"n_{c}", "Q") for c in COUNTERS),
+    ("n_reports", "Q"),                # reports accepted from the low level
+    ("publish_errors", "Q"),           # earlier datagrams this publisher could not hand to the kernel
+    ("mode", "B"), ("state", "B"), ("low_state", "B"), ("saturated", "B"),
+)
+PACKET = struct.Struct("<" + "".join(code for _, code in FIELDS))
+_NAMES = tuple(name for name, _ in FIELDS)
+_ENUMS = {"mode": MODES, "state": STATES, "low_state": LOW_STATES}
+_UNKNOWN = 255
+
+
+def _code(table: tuple[str, ...], value) -> int:
+    try:
+        return table.index(value)
+    except ValueError:
+        return _UNKNOWN
+
+
+def pack_watch(values: dict) -> bytes:
+    """The datagram of ``values`` (every name of :data:`FIELDS` after magic and version; enums as strings)."""
+    row = [MAGIC, VERSION]
+    for name in _NAMES[2:]:
+        v = values[name]
+        row.append(_code(_ENUMS[name], v) if name in _ENUMS else v)
+    return PACKET.pack(*row)
+
+
+def unpack_watch(data: bytes) -> dict:
+    """The values of one datagram; ValueError for a wrong size, magic or version (junk)."""
+    if len(data) != PACKET.size:
+        raise ValueError(f"watch datagram of {len(data)} bytes, not {PACKET.size}")
+    row = PACKET.unpack(data)
+    if row[0] != MAGIC or row[1] != VERSION:
+        raise ValueError("not a softseg watch datagram (magic or version)")
+    out = dict(zip(_NAMES, row))
+    for name, table in _ENUMS.items():
+        k = out[name]
+        out[name] = table[k] if k < len(table) else None
+    out["saturated"] = bool(out["saturated"])
+    return out
+
+
+class WatchPublisher:
+    """Rate-limited, non-blocking publisher of the high level's periods (never raises on the network).
+
+    Parameters
+    ----------
+    address : (host, port)
+        The watcher (``[watch] host``, ``port``).
+    rate_hz : float
+        At most this many datagrams a second of the loop's clock (the first period is published).
+    p_max_psi, delta_th1_nm, delta_th2_nm : float
+        The limits the page draws (carried in every datagram: a watcher that starts late needs no file).
+    reports : ReportReceiver-like, optional
+        The low level's reports (``poll(0)``, ``latest()``): measured pressures and its state; polled only
+        when a datagram goes out.
+    sock : optional
+        A socket-like object with ``sendto`` (tests); default a non-blocking UDP socket.
+    """
+
+    def __init__(self, address, rate_hz: float, *, p_max_psi: float = math.nan, delta_th1_nm: float = math.nan,
+                 delta_th2_nm: float = math.nan, reports=None, sock=None):
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"watch rate_hz = {rate_hz!r} must be > 0")
+        self.address = (str(address[0]), int(address[1]))
+        self.period_s = 1.0 / float(rate_hz)
+        self.limits = (float(p_max_psi), float(delta_th1_nm), float(delta_th2_nm))
+        self.reports = reports
+        self.sent = self.errors = self.report_errors = 0
+        self._next = -math.inf
+        self._own = sock is None
+        if sock is None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)   # never read: keep nothing
+            sock.setblocking(False)
+        self._sock = sock
+
+    def due(self, now: float) -> bool:
+        """True when a datagram is due at ``now`` (and takes the slot); phase-locked to the rate."""
+        # a microsecond of slack: frames at k/120 s and a period of 4/120 s must not slip to the 5th frame
+        if now + 1e-6 < self._next:
+            return False
+        nxt = self._next + self.period_s
+        self._next = nxt if nxt > now else now + self.period_s
+        return True
+
+    def _low(self):
+        r = self.reports
+        if r is None:
+            return (math.nan,) * 3, None, 0
+        try:
+            r.poll(0.0)
+        except OSError:
+            self.report_errors += 1
+        last = r.latest()
+        n = r.counters.get("accepted", 0) if hasattr(r, "counters") else 0
+        if last is None:
+            return (math.nan,) * 3, None, n
+        return last[0].pressures_psi, last[0].state, n
+
+    def publish(self, now: float, hl, p, theta: float, ref: float, cmd, frame_no: int, link_seq: int,
+                step_us: float) -> bool:
+        """Offer one period of ``hl`` (a HighLevel); True if a datagram went to the kernel."""
+        if not self.due(now):
+            return False
+        p_meas, low_state, n_reports = self._low()
+        c = hl.counts
+        nan = math.nan
+        values = {
+            "seq": self.sent + self.errors, "t_s": hl.t, "frame": frame_no, "theta_rad": theta,
+            "theta_ref_rad": ref, "theta_target_rad": cmd.theta_target if cmd is not None else nan,
+            "delta_hat_nm": cmd.delta_hat_nm if cmd is not None else nan,
+            "p_cmd_1_psi": p[0], "p_cmd_2_psi": p[1], "p_cmd_3_psi": p[2],
+            "p_1_psi": p_meas[0], "p_2_psi": p_meas[1], "p_3_psi": p_meas[2],
+            "u": cmd.u if cmd is not None else nan, "u_applied": cmd.u_applied if cmd is not None else nan,
+            "p_max_psi": self.limits[0], "delta_th1_nm": self.limits[1], "delta_th2_nm": self.limits[2],
+            "step_us": step_us, "link_seq": link_seq, "n_reports": n_reports, "publish_errors": self.errors,
+            "mode": hl.mode, "state": hl.state, "low_state": low_state,
+            "saturated": int(bool(cmd.saturated)) if cmd is not None else 0,
+        }
+        for name in COUNTERS:
+            values[f"n_{name}"] = c[name]
+        data = pack_watch(values)
+        try:
+            self._sock.sendto(data, self.address)
+        except OSError:       # EAGAIN (buffer full), ECONNREFUSED, ENETUNREACH...: the watcher's loss only
+            self.errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def stats(self) -> dict:
+        return {"sent": self.sent, "errors": self.errors, "report_errors": self.report_errors,
+                "address": f"{self.address[0]}:{self.address[1]}", "rate_hz": 1.0 / self.period_s}
+
+    def close(self) -> None:
+        if self._own:
+            self._sock.close()
+        if self.reports is not None and hasattr(self.reports, "close"):
+            self.reports.close()
