@@ -132,6 +132,14 @@ class WatchPublisher:
             sock.setblocking(False)
         self._sock = sock
 
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """The publisher's own (ephemeral) address, once the first datagram bound it; None for an injected sock."""
+        try:
+            return self._sock.getsockname()[:2]
+        except (AttributeError, OSError):
+            return None
+
     def due(self, now: float) -> bool:
         """True when a datagram is due at ``now`` (and takes the slot); phase-locked to the rate."""
         # a microsecond of slack: frames at k/120 s and a period of 4/120 s must not slip to the 5th frame
