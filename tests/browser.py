@@ -13,7 +13,6 @@ import asyncio
 import base64
 import itertools
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -21,7 +20,20 @@ import tempfile
 import time
 import urllib.request
 
-__all__ = ["Chromium", "find_chromium"]
+__all__ = ["Chromium", "SHOW_TAB", "TABLE2_PROBE", "find_chromium"]
+
+#: JavaScript: the rows of the report's ``#table2`` (Bokeh renders a Div inside a shadow root, so the search
+#: goes through them): [{c: controller, s: scenario, cells: {key: [data-value or null, text shown]}}], or null.
+TABLE2_PROBE = (
+    "(() => { const find = (root) => { const t = root.querySelector('#table2'); if (t) return t;"
+    " for (const el of root.querySelectorAll('*')) { if (el.shadowRoot) { const f = find(el.shadowRoot);"
+    " if (f) return f; } } return null; }; const t = find(document); if (!t) return null;"
+    " const rows = Array.from(t.querySelectorAll('tr[data-controller]')).map(tr => ({c: tr.dataset.controller,"
+    " s: tr.dataset.scenario, cells: Object.fromEntries(Array.from(tr.querySelectorAll('td')).map(td =>"
+    " [td.dataset.key, [td.dataset.value === undefined ? null : Number(td.dataset.value), td.textContent]]))}));"
+    " return rows.length ? rows : null })()")
+SHOW_TAB = ("(() => {{ const t = Bokeh.documents[0].roots()[0]; t.active = t.tabs.findIndex(p => p.title === '{}');"
+            " return t.active }})()")
 
 _CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 
@@ -152,8 +164,6 @@ class Chromium:
                     self.proc.kill()
                     self.proc.wait()
             shutil.rmtree(self._profile, ignore_errors=True)
-            if os.path.exists(self._profile):
-                pass
 
     def __enter__(self):
         return self

@@ -140,3 +140,81 @@ def test_rig_watch_page_follows_the_virtual_rig(watch_rig, tmp_path, fmu2):
         shot.parent.mkdir(exist_ok=True)
         browser.screenshot(shot)
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cosim_watch_replays_the_run_on_the_page(tmp_path, fmu2):
+    """``softseg cosim ... --watch --speed 8``: the page replays the finished run's trace, every sample of it."""
+    from softseg.live.stream import trace_samples
+
+    scenario = tmp_path / "demo.toml"
+    scenario.write_text(DEMO)
+    http = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    proc = subprocess.Popen([sys.executable, "-m", "softseg.cli", "cosim", "--controller", "smcwndos", "--scenario",
+                             str(scenario), "--fmu", str(fmu2), "--out", str(tmp_path / "run"), "--watch", "--port",
+                             str(http), "--speed", "8"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    url = f"http://127.0.0.1:{http}/"
+    try:
+        _wait_http(url, proc, timeout_s=60)
+        n_samples = len(trace_samples(tmp_path / "run" / "trace.csv"))
+        assert n_samples == 196     # 6.5 s at 30 Hz, both ends: 6.5 * 30 + 1
+        with Chromium() as browser:
+            browser.navigate(url)
+            n1 = browser.wait_for(f"typeof Bokeh !== 'undefined' && Bokeh.documents.length > 0 && {THETA_POINTS}",
+                                  timeout_s=20)
+            assert n1, "no θ point on the page"
+            n_end = browser.wait_for(f"{THETA_POINTS} >= {n_samples} && {THETA_POINTS}", timeout_s=20)
+            assert n_end == n_samples
+            modes = browser.evaluate(MODES)
+            assert modes["mode"][:1] == ["compliant"]
+            assert browser.console_errors() == []
+    finally:
+        proc.send_signal(2)
+        out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0, err
+    assert "live view: " + url in out
+
+
+def test_report_html_opens_without_errors_and_shows_its_table(tmp_path, sim):
+    """write_report_html on two runs: self-contained, no console error, the table's values are the rows'."""
+    import json
+
+    from softseg.design.scenario import load_scenario
+    from softseg.live.html import write_report_html
+    from softseg.realtime.gains import Gains
+    from tests.browser import SHOW_TAB, TABLE2_PROBE
+
+    (tmp_path / "demo.toml").write_text(DEMO)
+    sc = load_scenario(tmp_path / "demo.toml")
+    runs, rows = [], []
+    for name in ("smc", "smcwndos"):
+        res = sim.run(name, sc, Gains())
+        runs.append((name, res))
+        m = res.metrics
+        rows.append({"controller": name, "scenario": sc.name, "np": m["np"], "mpo_deg": m["mpo_deg"],
+                     "rmse_deg": m["rmse_deg"], "contact_onset_s": m["contact_onset_s"],
+                     "contact_detected_s": m["contact_detected_s"], "status": res.status})
+    (tmp_path / "metrics.json").write_text(json.dumps({"table2": rows}))
+    samples = [{"index": i, "k": 0.5 + i, "d": 1.0, "alpha": 0.02, "np": 0.1 * i, "mpo_deg": 0.2, "status": "ok"}
+               for i in range(3)]
+    path = write_report_html(tmp_path / "report.html", runs={sc.name: runs}, table2=rows, samples=samples,
+                             p_max_psi=25.0, thresholds=(0.04, 0.015))
+    assert "cdn.bokeh.org" not in path.read_text()
+    expected = json.loads((tmp_path / "metrics.json").read_text())["table2"]
+    with Chromium() as browser:
+        browser.navigate(path.as_uri())
+        assert browser.wait_for("typeof Bokeh !== 'undefined' && Bokeh.documents.length > 0", timeout_s=20)
+        browser.evaluate(SHOW_TAB.format("Table 2"))
+        shown = browser.wait_for(TABLE2_PROBE, timeout_s=15)
+        browser.evaluate(SHOW_TAB.format("robustness"))
+        assert browser.evaluate("Bokeh.documents[0].get_model_by_name('robustness').data.k.length") == 3
+        assert browser.console_errors() == []
+    assert [(p["c"], p["s"]) for p in shown] == [(r["controller"], r["scenario"]) for r in expected]
+    for row, page in zip(expected, shown):
+        for key in ("np", "mpo_deg", "rmse_deg", "contact_onset_s", "contact_detected_s"):
+            value, text = page["cells"][key]
+            if row[key] is None:
+                assert (value, text) == (None, "–")
+            else:
+                assert value == row[key] and text == format(row[key], ".4g"), key

@@ -35,7 +35,10 @@ def report(tmp_path_factory, fmu2):
     out = tmp_path_factory.mktemp("report") / "report.pdf"
     t0 = time.perf_counter()
     lines = []
-    r = build_report(out, quick=True, fmu=fmu2, progress=lines.append)
+    import importlib.util
+
+    html = importlib.util.find_spec("bokeh") is not None     # the interactive version too (issue 20)
+    r = build_report(out, quick=True, fmu=fmu2, progress=lines.append, html=html)
     return r, time.perf_counter() - t0, lines
 
 
@@ -140,3 +143,35 @@ def test_bad_inputs_fail_fast(case, tmp_path, capsys, no_work):
     err = capsys.readouterr().err
     assert err.startswith("softseg: error: ") and err.count("\n") == 1, err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_html_report_in_the_browser(report):
+    """report.html opens from disk in headless Chromium with no console error and shows metrics.json's Table 2."""
+    from tests.browser import SHOW_TAB, TABLE2_PROBE, Chromium, find_chromium
+
+    r, _, _ = report
+    if r.html is None:
+        pytest.skip("no Bokeh: report --html needs it (the test extra has it)")
+    if find_chromium() is None:
+        pytest.skip("no chromium on PATH: apt-get install chromium (.ci/run installs it)")
+    text = r.html.read_text()
+    assert "<script" in text and "cdn.bokeh.org" not in text          # self-contained: Bokeh's JS inlined
+    rows = json.loads(r.metrics_json.read_text())["table2"]
+    with Chromium() as browser:
+        browser.navigate(r.html.as_uri())
+        assert browser.wait_for("typeof Bokeh !== 'undefined' && Bokeh.documents.length > 0", timeout_s=20)
+        browser.evaluate(SHOW_TAB.format("Table 2"))     # the DOM of an inactive tab is not rendered
+        shown = browser.wait_for(TABLE2_PROBE, timeout_s=15)
+        assert browser.evaluate("Bokeh.documents[0].get_model_by_name('trace_object_smcwndos').data.t.length") > 100
+        assert browser.console_errors() == []
+    assert shown is not None and len(shown) == len(rows) == 8
+    for row, page in zip(rows, shown):
+        assert (page["c"], page["s"]) == (row["controller"], row["scenario"])
+        for key in ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "contact_onset_s"):
+            value, text_shown = page["cells"][key]
+            if row[key] is None:
+                assert value is None and text_shown == "–"
+            else:
+                assert value == pytest.approx(row[key], rel=1e-11), (row["controller"], row["scenario"], key)
+                assert text_shown == format(row[key], ".4g")

@@ -283,3 +283,63 @@ def test_watch_publisher_of_rig_toml(tmp_path):
         pub.close()
     (tmp_path / "rig.toml").write_text(text.replace("enabled = true", "enabled = false"))
     assert watch_publisher(load_rig_config(tmp_path / "rig.toml"), ctrl) is None
+
+
+# ---- the watcher's buffer, events and replay (no browser) ----------------------------------------------
+
+def _sample(seq, t, **over):
+    d = _values(seq=seq, t_s=t)
+    d.update(over)
+    return unpack_watch(pack_watch(d))
+
+
+def test_watch_buffer_window_events_and_losses():
+    from softseg.live.stream import WatchBuffer
+
+    b = WatchBuffer(maxlen=5)
+    b.add(_sample(0, 0.0))
+    b.add(_sample(1, 0.1, n_invalid=2))
+    b.add(_sample(4, 0.4, mode="compliant", n_invalid=2))            # datagrams 2 and 3 lost
+    b.add(_sample(5, 0.5, mode="compliant", state="hold", low_state="watchdog"))
+    for k in range(6, 10):
+        b.add(_sample(k, k / 10, mode="recovery"))
+    n, rows = b.since(0)
+    assert n == 8 and [r["seq"] for r in rows] == [5, 6, 7, 8, 9]    # the window keeps the last 5
+    assert [r["seq"] for r in b.since(6)[1]] == [8, 9] and b.since(8)[1] == []
+    assert b.lost == 2
+    assert [e[1] for e in b.events_list()] == [
+        "invalid +2 (total 2)", "mode normal -> compliant", "high level run -> hold", "low level none -> watchdog",
+        "mode compliant -> recovery", "high level hold -> run"]
+
+
+def test_mode_intervals_by_hand():
+    from softseg.live.server import mode_intervals
+
+    rows = [{"t_s": t, "mode": m} for t, m in [(0, "normal"), (1, "compliant"), (2, "compliant"), (3, "recovery"),
+                                               (4, "normal"), (5, "compliant")]]
+    assert mode_intervals(rows) == {"x0": [1, 3, 5], "x1": [3, 4, 5], "mode": ["compliant", "recovery", "compliant"],
+                                    "color": ["#ff7f0e", "#2ca02c", "#ff7f0e"]}
+
+
+def test_replay_goes_at_the_asked_speed_on_a_simulated_clock():
+    from softseg.live.stream import WatchBuffer, replay_trace
+
+    now = [0.0]
+    waits = []
+
+    class Stop:
+        def wait(self, dt):
+            waits.append(dt)
+            now[0] += dt
+            return False
+
+        def is_set(self):
+            return False
+
+    b = WatchBuffer()
+    samples = [_sample(k, 10.0 + k / 30) for k in range(31)]
+    assert replay_trace(b, samples, speed=3.0, stop=Stop(), clock=lambda: now[0]) == 31
+    assert now[0] == pytest.approx(1.0 / 3.0) and b.n == 31          # 1 s of run at 3x: a third of a second
+    assert all(w == pytest.approx(1 / 90) for w in waits)
+    with pytest.raises(SoftsegError, match="--speed"):
+        replay_trace(b, samples, speed=0.0)

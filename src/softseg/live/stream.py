@@ -143,12 +143,14 @@ def trace_samples(trace_csv, *, rate_hz: float = 30.0, p_max_psi: float = math.n
     """A co-simulation's ``trace.csv`` as watch samples, decimated to ``rate_hz`` (the page's fields)."""
     rows = list(csv.DictReader(open(Path(trace_csv), newline="")))
     out: list[dict] = []
+    period = 1.0 / rate_hz
     next_t = -math.inf
     for r in rows:
         t = _num(r["t_s"])
-        if t + 1e-9 < next_t:
+        # trace.csv keeps 9 significant digits (1e-8 s after 1 s): a tenth of a millisecond of slack
+        if t + 1e-4 < next_t:
             continue
-        next_t = t + 1.0 / rate_hz
+        next_t = next_t + period if next_t + period > t else t + period     # phase-locked to the first row
         d = {"seq": len(out), "t_s": t, "frame": len(out), "mode": r.get("mode") or None, "state": "run",
              "low_state": None, "saturated": _num(r.get("saturated", "0")) > 0,
              "theta_rad": math.radians(_num(r["theta_deg"])), "theta_ref_rad": math.radians(_num(r["theta_ref_deg"])),

@@ -58,12 +58,13 @@ class ReportResult:
     robustness_jsonl: Path | None = None
     elapsed_s: float = 0.0
     n_pages: int = 0
+    html: Path | None = None        # with html=True: the interactive, self-contained report.html
 
     @property
     def paths(self) -> list[Path]:
         return [self.pdf, *self.pngs, *self.csvs,
-                *(p for p in (self.metrics_json, self.params_toml, self.controller_toml, self.robustness_jsonl)
-                  if p is not None)]
+                *(p for p in (self.metrics_json, self.params_toml, self.controller_toml, self.robustness_jsonl,
+                              self.html) if p is not None)]
 
 
 def _sha256(path: Path) -> str:
@@ -157,7 +158,7 @@ def _robustness_row(rec: dict) -> dict:
 
 
 def build_report(out_pdf=None, params=None, data=None, quick: bool = False, progress=print, *,
-                 fmu=None, seed: int = 0) -> ReportResult:
+                 fmu=None, seed: int = 0, html: bool = False) -> ReportResult:
     """Run the pipeline and write the report.
 
     Parameters
@@ -178,6 +179,9 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         The segment FMU (default: built, cached, under ``./softseg-out/``).
     seed : int
         Excitation phases, synthetic noise and the robustness sample.
+    html : bool
+        Also ``<stem>.html`` beside the PDF: the tracking, Table 2 and robustness pages, interactive and
+        self-contained (:func:`softseg.live.html.write_report_html`; needs Bokeh).
 
     Raises
     ------
@@ -188,6 +192,10 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     t_start = time.perf_counter()
     say = progress or (lambda _msg: None)
     out, params_path, data_path = _check_inputs(out_pdf, params, data)
+    if html:
+        from softseg.live import require_bokeh
+
+        require_bokeh("softseg report --html")   # before any work
     from softseg.design.identification import identify, load_params, load_trials
 
     trials = load_trials(data_path) if data_path is not None else None  # bad CSV files: fail before any work
@@ -433,6 +441,14 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         if tmp_pdf.exists():
             tmp_pdf.unlink()
     result.n_pages = len(pages)
+    if html:
+        from softseg.live.html import write_report_html
+
+        result.html = write_report_html(folder / f"{stem}.html", runs=runs, table2=table2, samples=samples,
+                                        p_max_psi=nominal.p_max_psi,
+                                        thresholds=(gains.modes.delta_th1_nm, gains.modes.delta_th2_nm),
+                                        labels=figures.LABELS, colours=figures.COLOURS,
+                                        title=f"softseg {__version__} design report")
     result.elapsed_s = time.perf_counter() - t_start
     say(f"[7/7] wrote {len(pages)} pages in {result.elapsed_s:.1f} s")
     return result
