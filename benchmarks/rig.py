@@ -22,7 +22,12 @@
   the output swings (run -> another state -> run) and the period's exec time.  Also the receiver's cost per
   datagram on a full queue: cheap checks only, and cheap checks + HMAC.
 
-    python benchmarks/rig.py [--seconds 60] [--json PATH] [--only controller,low,high,latency,flood,virtual]
+* watch -- the live stream's cost per period (``WatchPublisher.publish`` as ``HighLevel`` calls it, 120 Hz of
+  the loop's clock, gc disabled): a datagram every period to a live watcher on loopback, to a port where nobody
+  listens, to a watcher flooded by junk, with one low-level report to verify per datagram, and at 30 Hz (the
+  default: most periods only check the rate).  Target p99 <= 20 µs.
+
+    python benchmarks/rig.py [--seconds 60] [--json PATH] [--only controller,low,high,latency,flood,virtual,watch]
 """
 
 from __future__ import annotations
@@ -361,11 +366,96 @@ def bench_flood(seconds, rates=(0, 10_000, 25_000, 40_000, 135_000, 400_000, 0))
     return out
 
 
+class _HL:
+    """What WatchPublisher.publish reads of a HighLevel."""
+
+    t, mode, state = 0.0, "normal", "run"
+    counts = {"frames": 0, "invalid": 0, "sent": 0, "hold": 0, "safe": 0, "nonfinite": 0, "send_errors": 0,
+              "bad_timestamp": 0, "implausible": 0}
+
+
+def _watch_case(n, rate_hz, target, reports=None, report_tx=None):
+    from softseg.realtime.controllers import Command
+    from softseg.realtime.watch import WatchPublisher
+
+    pub = WatchPublisher(target, rate_hz, p_max_psi=25.0, delta_th1_nm=0.04, delta_th2_nm=0.015, reports=reports)
+    hl = _HL()
+    cmd = Command((1.0, 2.0, 3.0), 1.5, 1.5, False, "normal", 0.01, 0.2, 0.0)
+    out = []
+    gc.disable()
+    try:
+        for k in range(n):
+            now = k / 120
+            hl.t = now
+            hl.counts["frames"] = k
+            if report_tx is not None:
+                report_tx.send_report("run", k, (1.0, 2.0, 3.0), 1.0)   # what the low level sends each period
+            t0 = time.perf_counter_ns()
+            pub.publish(now, hl, (1.0, 2.0, 3.0), 0.19, 0.2, cmd, k, k, 12.0)
+            out.append(time.perf_counter_ns() - t0)
+    finally:
+        gc.enable()
+        pub.close()
+    return {"n": n, "rate_hz": rate_hz, "sent": pub.sent, "errors": pub.errors, "p50_us": _pct(out, 50) / 1e3,
+            "p99_us": _pct(out, 99) / 1e3, "max_us": max(out) / 1e3}
+
+
+_WATCHER = """
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", 0))
+print(s.getsockname()[1], flush=True)
+while True:
+    s.recv(2048)
+"""
+_FLOODER = """
+import os, socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+port = int(sys.argv[1])
+while True:
+    s.sendto(os.urandom(64), ("127.0.0.1", port))
+"""
+
+
+def bench_watch(n=20000):
+    """The watcher (and the flooder) in processes of their own, as on the rig where they are another machine."""
+    import subprocess
+
+    from softseg.realtime.link import ReportReceiver, ReportSender
+
+    res = {}
+    watcher = subprocess.Popen([sys.executable, "-c", _WATCHER], stdout=subprocess.PIPE, text=True)
+    flooder = None
+    try:
+        target = ("127.0.0.1", int(watcher.stdout.readline()))
+        res["live_watcher_120hz"] = _watch_case(n, 120.0, target)
+        res["live_watcher_30hz"] = _watch_case(n, 30.0, target)
+        res["absent_watcher_120hz"] = _watch_case(n, 120.0, ("127.0.0.1", _port()))
+        flooder = subprocess.Popen([sys.executable, "-c", _FLOODER, str(target[1])])
+        time.sleep(0.5)
+        res["flooded_watcher_120hz"] = _watch_case(n, 120.0, target)
+        flooder.kill()
+        flooder.wait()
+        flooder = None
+        reports = ReportReceiver(KEY, ("127.0.0.1", 0), max_age_s=1.0, max_drain=6, max_mac=2)
+        tx = ReportSender(KEY, reports.address)
+        res["with_reports_120hz"] = _watch_case(n, 120.0, target, reports=reports, report_tx=tx)
+        res["with_reports_30hz"] = _watch_case(n, 30.0, target, reports=reports, report_tx=tx)
+        tx.close()
+        reports.close()
+    finally:
+        for proc in (watcher, flooder):
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+    return res
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each loop measurement (default 60)")
     ap.add_argument("--json", help="also write the figures as JSON")
-    ap.add_argument("--only", default="controller,low,high,latency,flood,virtual",
+    ap.add_argument("--only", default="controller,low,high,latency,flood,virtual,watch",
                     help="comma-separated sections (default all)")
     a = ap.parse_args(argv)
     only = set(a.only.split(","))
@@ -390,6 +480,10 @@ def main(argv=None):
     if "virtual" in only:
         res["virtual_rig_processes"] = bench_virtual_rig_processes(min(a.seconds, 10.0))
         print("virtual rig, programs as processes, high level SIGKILLed:", json.dumps(res["virtual_rig_processes"]))
+    if "watch" in only:
+        res["watch"] = bench_watch()
+        for name, r in res["watch"].items():
+            print(f"watch stream, {name}:", json.dumps(r))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")
 

@@ -343,3 +343,28 @@ def test_replay_goes_at_the_asked_speed_on_a_simulated_clock():
     assert all(w == pytest.approx(1 / 90) for w in waits)
     with pytest.raises(SoftsegError, match="--speed"):
         replay_trace(b, samples, speed=0.0)
+
+
+def test_the_stream_needs_nothing_the_pi_has_not():
+    """realtime.watch and the high level with it import and publish with the design stack and Bokeh blocked."""
+    from tests.blocked import PI_BLOCKED, run_blocked
+
+    code = """
+import math
+from softseg.realtime.highlevel import watch_publisher
+from softseg.realtime.watch import WatchPublisher, unpack_watch
+sent = []
+class Sock:
+    def sendto(self, data, address):
+        sent.append(data)
+class HL:
+    t, mode, state = 0.5, "normal", "run"
+    counts = dict.fromkeys(("frames", "invalid", "sent", "hold", "safe", "nonfinite", "send_errors",
+                            "bad_timestamp", "implausible"), 0)
+pub = WatchPublisher(("127.0.0.1", 9), 30.0, sock=Sock())
+assert pub.publish(0.0, HL(), (1.0, 2.0, 3.0), 0.1, 0.2, None, 7, 8, 9.0)
+d = unpack_watch(sent[0])
+assert (d["t_s"], d["p_cmd_2_psi"], d["frame"], d["link_seq"]) == (0.5, 2.0, 7, 8) and math.isnan(d["u"])
+"""
+    r = run_blocked(code, PI_BLOCKED | {"bokeh", "tornado", "jinja2"})
+    assert r.returncode == 0, r.stderr

@@ -64,6 +64,8 @@ PACKET = struct.Struct("<" + "".join(code for _, code in FIELDS))
 _NAMES = tuple(name for name, _ in FIELDS)
 _ENUMS = {"mode": MODES, "state": STATES, "low_state": LOW_STATES}
 _UNKNOWN = 255
+_MODE_CODE, _STATE_CODE, _LOW_CODE = ({v: i for i, v in enumerate(t)} for t in (MODES, STATES, LOW_STATES))
+assert _NAMES[22:31] == tuple(f"n_{c}" for c in COUNTERS)   # WatchPublisher.publish packs them in this order
 
 
 def _code(table: tuple[str, ...], value) -> int:
@@ -171,21 +173,19 @@ class WatchPublisher:
         p_meas, low_state, n_reports = self._low()
         c = hl.counts
         nan = math.nan
-        values = {
-            "seq": self.sent + self.errors, "t_s": hl.t, "frame": frame_no, "theta_rad": theta,
-            "theta_ref_rad": ref, "theta_target_rad": cmd.theta_target if cmd is not None else nan,
-            "delta_hat_nm": cmd.delta_hat_nm if cmd is not None else nan,
-            "p_cmd_1_psi": p[0], "p_cmd_2_psi": p[1], "p_cmd_3_psi": p[2],
-            "p_1_psi": p_meas[0], "p_2_psi": p_meas[1], "p_3_psi": p_meas[2],
-            "u": cmd.u if cmd is not None else nan, "u_applied": cmd.u_applied if cmd is not None else nan,
-            "p_max_psi": self.limits[0], "delta_th1_nm": self.limits[1], "delta_th2_nm": self.limits[2],
-            "step_us": step_us, "link_seq": link_seq, "n_reports": n_reports, "publish_errors": self.errors,
-            "mode": hl.mode, "state": hl.state, "low_state": low_state,
-            "saturated": int(bool(cmd.saturated)) if cmd is not None else 0,
-        }
-        for name in COUNTERS:
-            values[f"n_{name}"] = c[name]
-        data = pack_watch(values)
+        if cmd is None:
+            target = dh = u = ua = nan
+            sat = 0
+        else:
+            target, dh, u, ua, sat = cmd.theta_target, cmd.delta_hat_nm, cmd.u, cmd.u_applied, 1 if cmd.saturated else 0
+        # the tuple in FIELDS order, packed at once (a dict per period would double the cost)
+        data = PACKET.pack(
+            MAGIC, VERSION, self.sent + self.errors, hl.t, frame_no, theta, ref, target, dh, p[0], p[1], p[2],
+            p_meas[0], p_meas[1], p_meas[2], u, ua, *self.limits, step_us, link_seq,
+            c["frames"], c["invalid"], c["sent"], c["hold"], c["safe"], c["nonfinite"], c["send_errors"],
+            c["bad_timestamp"], c["implausible"], n_reports, self.errors,
+            _MODE_CODE.get(hl.mode, _UNKNOWN), _STATE_CODE.get(hl.state, _UNKNOWN),
+            _LOW_CODE.get(low_state, _UNKNOWN), sat)
         try:
             self._sock.sendto(data, self.address)
         except OSError:       # EAGAIN (buffer full), ECONNREFUSED, ENETUNREACH...: the watcher's loss only
