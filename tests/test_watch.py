@@ -368,3 +368,37 @@ assert (d["t_s"], d["p_cmd_2_psi"], d["frame"], d["link_seq"]) == (0.5, 2.0, 7, 
 """
     r = run_blocked(code, PI_BLOCKED | {"bokeh", "tornado", "jinja2"})
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["cosim", "--controller", "smc", "--scenario", "free", "--port", "5006"], "--port and --speed go with --watch"),
+    (["cosim", "--all", "--watch"], "--watch replays one run: drop --all"),
+    (["cosim", "--controller", "smc", "--scenario", "free", "--watch", "--speed", "0"], "--speed 0.0: must be"),
+    (["rig", "virtual", "--scenario", "free", "--watch", "--port", "70000"], "--port 70000: must be in 1..65535"),
+    (["rig", "virtual", "--scenario", "free", "--speed", "2"], "--port and --speed go with --watch"),
+    (["rig", "watch", "--rig", "no-such-rig.toml"], "no-such-rig.toml"),
+])
+def test_bad_watch_options_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
+    from softseg.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "softseg-out").exists()
+
+
+def test_rig_watch_on_a_taken_udp_port_is_a_one_line_error(tmp_path, capsys):
+    from softseg.cli import main
+    from softseg.design.virtual_rig import rig_toml_text
+
+    pytest.importorskip("bokeh")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        (tmp_path / "rig.toml").write_text(rig_toml_text(tmp_path, low_port=9, mocap_port=9, data_port=9,
+                                                         controller="smcwndos", gains=None, duration_s=5.0,
+                                                         watch_port=port))
+        assert main(["rig", "watch", "--rig", str(tmp_path / "rig.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"cannot listen on UDP 127.0.0.1:{port}" in err[0], err
