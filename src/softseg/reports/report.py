@@ -75,12 +75,13 @@ class ReportResult:
     robustness_jsonl: Path | None = None
     elapsed_s: float = 0.0
     n_pages: int = 0
+    html: Path | None = None        # with html=True: the interactive, self-contained report.html
 
     @property
     def paths(self) -> list[Path]:
         return [self.pdf, *self.pngs, *self.csvs,
-                *(p for p in (self.metrics_json, self.params_toml, self.controller_toml, self.robustness_jsonl)
-                  if p is not None)]
+                *(p for p in (self.metrics_json, self.params_toml, self.controller_toml, self.robustness_jsonl,
+                              self.html) if p is not None)]
 
 
 def _sha256(path: Path) -> str:
@@ -272,7 +273,7 @@ def _steady_error(trace, scenario) -> float | None:
 
 
 def build_report(out_pdf=None, params=None, data=None, quick: bool = False, progress=print, *,
-                 fmu=None, seed: int = 0, box="identified", plant=None) -> ReportResult:
+                 fmu=None, seed: int = 0, box="identified", plant=None, html: bool = False) -> ReportResult:
     """Run the pipeline and write the report.
 
     Parameters
@@ -301,6 +302,9 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     plant : path, optional
         The true plant of the synthetic trials: a TOML whose ``[plant]`` table
         sets it (default: the lab fabric, :data:`softseg.design.scenario.LAB_FABRIC_FILE`).
+    html : bool
+        Also ``<stem>.html`` beside the PDF: the tracking, Table 2 and robustness pages, interactive and
+        self-contained (:func:`softseg.live.html.write_report_html`; needs Bokeh).
 
     Raises
     ------
@@ -316,6 +320,10 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
 
     truth_plant = load_plant_file(plant) if plant is not None else lab_fabric()  # bad file: before any work
     truth_source = str(plant) if plant is not None else LAB_FABRIC_NAME
+    if html:
+        from softseg.live import require_bokeh
+
+        require_bokeh("softseg report --html")   # before any work
     from softseg.design.identification import identify, load_params, load_trials
 
     trials = load_trials(data_path) if data_path is not None else None  # bad CSV files: fail before any work
@@ -639,6 +647,14 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         if tmp_pdf.exists():
             tmp_pdf.unlink()
     result.n_pages = len(pages)
+    if html:
+        from softseg.live.html import write_report_html
+
+        result.html = write_report_html(folder / f"{stem}.html", runs=runs, table2=table2, samples=samples,
+                                        p_max_psi=nominal.p_max_psi,
+                                        thresholds=(gains.modes.delta_th1_nm, gains.modes.delta_th2_nm),
+                                        labels=figures.LABELS, colours=figures.COLOURS,
+                                        title=f"softseg {__version__} design report")
     result.elapsed_s = time.perf_counter() - t_start
     say(f"[7/7] wrote {len(pages)} pages in {result.elapsed_s:.1f} s")
     return result
