@@ -27,22 +27,22 @@ def test_version_and_help():
 
 
 def test_main_job_builds_into_softseg_out_and_prints_the_free_response(tmp_path):
-    r = softseg("free-response", "--stop-time-s", "3", cwd=tmp_path)
+    r = softseg("free-response", "--duration-s", "3", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "softseg-out" / "softseg_segment.fmu").is_file()
     assert "time to theta0/e" in r.stdout
     diff = float(r.stdout.split("largest |theta_FMU - theta_python| = ")[1].split()[0])
     assert diff < 1e-6
-    again = softseg("free-response", "--stop-time-s", "1", cwd=tmp_path)
+    again = softseg("free-response", "--duration-s", "1", cwd=tmp_path)
     assert "cached" in again.stdout  # the second run reuses the FMU
 
 
 def test_fmu_build_and_check(tmp_path):
     out = tmp_path / "seg3.fmu"
-    r = softseg("fmu", "build", "--out", str(out), "--fmi-version", "3")
+    r = softseg("fmu", "build", "--out-file", str(out), "--fmi-version", "3")
     assert r.returncode == 0, r.stderr
     assert "FMI 3.0" in r.stdout and out.is_file()
-    r = softseg("fmu", "check", str(out), "--run-seconds", "1")
+    r = softseg("fmu", "check", str(out), "--duration-s", "1")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "fmpy validation: passed" in r.stdout and "result: OK" in r.stdout
 
@@ -59,14 +59,14 @@ def test_check_bad_file_is_a_one_line_error(tmp_path, make):
 
 
 def test_bad_free_response_argument_is_a_one_line_error(tmp_path):
-    r = softseg("free-response", "--stop-time-s", "-1", "--fmu", str(tmp_path / "none.fmu"))
+    r = softseg("free-response", "--duration-s", "-1", "--fmu", str(tmp_path / "none.fmu"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_identify_synthetic_then_cosim_with_the_identified_params(tmp_path):
     out = tmp_path / "params.toml"
     r = softseg("identify", "--synthetic", "--truth", "k=0.6,d=1.0", "--trials", "3", "--duration-s", "30",
-                "--out", str(out), cwd=tmp_path)
+                "--out-file", str(out), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     import tomllib
 

@@ -236,12 +236,12 @@ def test_units_have_restart_realtime_limits_and_the_safe_stop_action():
     cfg = load_rig_config(EXAMPLE_RIG)
     low = unit_text("low", "/opt/softseg", cfg)
     high = unit_text("high", "/opt/softseg", cfg)
-    assert "ExecStopPost=/opt/softseg/current/venv/bin/softseg rig safe --config /opt/softseg/current/rig.toml" in low
+    assert "ExecStopPost=/opt/softseg/current/venv/bin/softseg rig safe --rig /opt/softseg/current/rig.toml" in low
     assert "ExecStopPost" not in high
     for text in (low, high):
         assert "Restart=on-failure" in text and "LimitMEMLOCK=infinity" in text and "LimitRTPRIO=" in text
         assert "--status /opt/softseg/state/" in text
-    assert "--controller-file /opt/softseg/current/controller.toml" in high
+    assert "--gains /opt/softseg/current/controller.toml" in high
 
 
 # ---- health judgement (hand-written statuses) -----------------------------------------------------------
@@ -381,7 +381,7 @@ def test_rig_safe_writes_the_safe_output_to_every_dac(power_down):
 def test_rig_safe_cli_reports_a_missing_bus_in_one_line(tmp_path):
     text = EXAMPLE_RIG.read_text().replace("bus = 1 ", "bus = 97 ")
     (tmp_path / "rig.toml").write_text(text)
-    r = _cli("rig", "safe", "--config", tmp_path / "rig.toml")
+    r = _cli("rig", "safe", "--rig", tmp_path / "rig.toml")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "softseg: error:" in r.stderr
 
 
@@ -575,7 +575,7 @@ def test_dry_run_changes_nothing_and_a_secret_is_refused(loopback):
     ws, rig, base = loopback["ws"], loopback["rig"], loopback["base"]
     ctrl = _controller(ws / "dry.toml", k_sf=550.0)
     before = {p: _tree(base / p) for p in ("pi-high", "pi-low")}
-    r = _cli("deploy", "--controller", ctrl, "--rig", rig, "--dry-run", cwd=ws)
+    r = _cli("deploy", "--gains", ctrl, "--rig", rig, "--dry-run", cwd=ws)
     assert r.returncode == 0, r.stderr
     assert "dry run: nothing is changed" in r.stdout and "would be created (0600)" in r.stdout
     assert "Python 3.11" in r.stdout and "current release none" in r.stdout
@@ -583,7 +583,7 @@ def test_dry_run_changes_nothing_and_a_secret_is_refused(loopback):
     assert not (ws / "link.key").exists() and not (ws / "softseg-out").exists()
     secret = ws / "secret-rig.toml"
     secret.write_text(rig.read_text().replace("[link]\n", "[link]\nhmac_key = \"00112233\"\n"))
-    r = _cli("deploy", "--controller", ctrl, "--rig", secret, cwd=ws)
+    r = _cli("deploy", "--gains", ctrl, "--rig", secret, cwd=ws)
     assert r.returncode == 2 and "link.hmac_key looks like key material" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
@@ -601,7 +601,7 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
 
     # 1. the first deploy: the key is created once (0600, never printed), both hosts verified
     v1 = _controller(ws / "v1.toml", k_sf=600.0)
-    r = _cli("deploy", "--controller", v1, "--rig", rig, cwd=ws)
+    r = _cli("deploy", "--gains", v1, "--rig", rig, cwd=ws)
     print(r.stdout, r.stderr)     # in the CI log when something later fails
     assert r.returncode == 0, r.stdout + r.stderr
     key = (ws / "link.key").read_bytes()
@@ -628,9 +628,9 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
     params = _params(ws / "params.toml")
     v2 = _designed_for(_controller(ws / "v2.toml", k_sf=500.0, eta=50.0), params)
     key_mtime = (ws / "link.key").stat().st_mtime_ns
-    r = _cli("deploy", "--controller", v2, "--rig", rig, cwd=ws)       # designed for params.toml: refused
+    r = _cli("deploy", "--gains", v2, "--rig", rig, cwd=ws)       # designed for params.toml: refused
     assert r.returncode == 2 and "pass it with --params" in r.stderr
-    r = _cli("deploy", "--controller", v2, "--rig", rig, "--params", params, cwd=ws)
+    r = _cli("deploy", "--gains", v2, "--rig", rig, "--params", params, cwd=ws)
     assert r.returncode == 0, r.stdout + r.stderr
     assert _status(high, "high")["params_sha256"] == hashlib.sha256(params.read_bytes()).hexdigest()
     assert "venv reused" in r.stdout and (ws / "link.key").stat().st_mtime_ns == key_mtime
@@ -643,7 +643,7 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
 
     # 3a. absurd gains are refused on the workstation, before anything is built or copied
     broken = _controller(ws / "broken.toml", eta=1e308, k_sf=1e308)
-    r = _cli("deploy", "--controller", broken, "--rig", rig, cwd=ws)
+    r = _cli("deploy", "--gains", broken, "--rig", rig, cwd=ws)
     assert r.returncode == 2 and "must be in" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert os.readlink(high / "current") == rel2 and os.readlink(low / "current") == rel2
     # 3b. a release that does not work on the rig: its rig.toml follows a rigid body Motive does not stream, so
@@ -653,7 +653,7 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
     assert "[mocap]\n" in text and "verify_timeout_s = 60.0" in text      # the plant streams body 1 (the default)
     wrong_body.write_text(text.replace("[mocap]\n", "[mocap]\nrigid_body_id = 7\n", 1)
                           .replace("verify_timeout_s = 60.0", "verify_timeout_s = 12.0"))
-    r = _cli("deploy", "--controller", v1, "--rig", wrong_body, cwd=ws)
+    r = _cli("deploy", "--gains", v1, "--rig", wrong_body, cwd=ws)
     print(r.stdout, r.stderr)
     assert r.returncode == 1, r.stdout + r.stderr
     err = r.stderr.strip()
@@ -666,7 +666,7 @@ def test_deploy_changed_then_broken_controller_rolls_back(loopback):
         assert st["controller_sha256"] == sha2 and st["running"]
 
     # 4. back to v1: its release is still there (not copied again); the broken one is pruned (keep 2)
-    r = _cli("deploy", "--controller", v1, "--rig", rig, cwd=ws)
+    r = _cli("deploy", "--gains", v1, "--rig", rig, cwd=ws)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "high already there, low already there" in r.stdout
     for root, role in ((high, "high"), (low, "low")):
@@ -696,7 +696,7 @@ def test_deploy_with_systemd_runs_the_unit_sequence(loopback):
         for root in (base / "pi-high", base / "pi-low"):
             supervise.stop(name, root / "state", timeout_s=10)
     ctrl = _controller(ws / "sd.toml", k_sf=450.0)
-    r = _cli("deploy", "--controller", ctrl, "--rig", rig, cwd=ws)
+    r = _cli("deploy", "--gains", ctrl, "--rig", rig, cwd=ws)
     print(r.stdout, r.stderr)
     assert r.returncode == 0, r.stdout + r.stderr
     calls = (units / "calls.log").read_text().splitlines()
@@ -728,6 +728,6 @@ def test_rig_status_and_dry_run_name_an_unreachable_host(tmp_path):
     r = _cli("rig", "status", "--rig", rig)
     assert r.returncode == 1 and r.stdout.count("unreachable: ssh failed") == 2, r.stdout + r.stderr
     ctrl = _controller(tmp_path / "c.toml", k_sf=500.0)
-    r = _cli("deploy", "--controller", ctrl, "--rig", rig, "--dry-run", cwd=tmp_path)
+    r = _cli("deploy", "--gains", ctrl, "--rig", rig, "--dry-run", cwd=tmp_path)
     assert r.returncode == 1 and "deploy failed at step preflight on" in r.stderr and "ssh failed" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "softseg-out").exists()

@@ -215,7 +215,7 @@ def test_cli_excite_errors_are_one_line(tmp_path, capsys):
     rig = tmp_path / "rig.toml"
     cal = "".join(f"{k} = {v!r}\n" for k, v in CALIBRATION.items())
     rig.write_text(f"[high]\nreport_port = 0\n[i2c.calibration]\n{cal}[safety]\np_max_psi = 25.0\n")
-    assert main(["rig", "excite", "--plan", str(tmp_path / "nope"), "--config", str(rig)]) == 2
+    assert main(["rig", "excite", "--plan", str(tmp_path / "nope"), "--rig", str(rig)]) == 2
     err = capsys.readouterr().err
     assert "nope/plan.toml: no such plan file" in err and len(err.strip().splitlines()) == 1
     assert main(["rig", "virtual", "--excite", str(tmp_path / "nope")]) == 2

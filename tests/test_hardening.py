@@ -196,12 +196,12 @@ def test_units_quote_spaces_and_percent_and_the_supervisor_reads_them_as_written
         path.write_text(text)
         u = supervise.parse_unit(path)
         cur = f"{ROOT_WITH_SPACES}/current"
-        want = [f"{cur}/venv/bin/softseg", "rig", role, "--config", f"{cur}/rig.toml"]
+        want = [f"{cur}/venv/bin/softseg", "rig", role, "--rig", f"{cur}/rig.toml"]
         if role == "low":
             want += ["--status", f"{ROOT_WITH_SPACES}/state/low.json"]
-            assert u.exec_stop_post == [[f"{cur}/venv/bin/softseg", "rig", "safe", "--config", f"{cur}/rig.toml"]]
+            assert u.exec_stop_post == [[f"{cur}/venv/bin/softseg", "rig", "safe", "--rig", f"{cur}/rig.toml"]]
         else:
-            want += ["--controller-file", f"{cur}/controller.toml", "--status", f"{ROOT_WITH_SPACES}/state/high.json"]
+            want += ["--gains", f"{cur}/controller.toml", "--status", f"{ROOT_WITH_SPACES}/state/high.json"]
         assert u.exec_start == want
         assert u.working_directory == ROOT_WITH_SPACES
 
@@ -286,7 +286,7 @@ def test_bad_calibration_is_exit_2_naming_the_key_and_rig_safe_still_vents(tmp_p
     text = re.sub(rf"^{key} = .*$", bad, text, flags=re.M) if re.search(rf"^{key} = ", text, re.M) else \
         text.replace("[i2c.calibration]\n", f"[i2c.calibration]\n{bad}\n")
     rig.write_text(text)
-    r = _cli("rig", "safe", "--config", rig)
+    r = _cli("rig", "safe", "--rig", rig)
     if key in ("dac_channels", "mux_address"):       # where the DACs are is itself unknown: nothing to write to
         _one_line_exit_2(r, key, "nothing was written")
         assert all(d.code == 4000 and not d.power_down for d in bus_server.bus.dacs.values())
@@ -298,7 +298,7 @@ def test_bad_calibration_is_exit_2_naming_the_key_and_rig_safe_still_vents(tmp_p
 def test_rig_safe_on_a_good_rig_writes_the_code_of_p_safe(tmp_path, bus_server):
     """Reference: D = round((offset + p_safe k) / gain / vref * 4096) by hand, p_safe = 1 psi."""
     rig = _rig_file(tmp_path, i2c={"virtual_bus": bus_server.address})
-    r = _cli("rig", "safe", "--config", rig)
+    r = _cli("rig", "safe", "--rig", rig)
     assert r.returncode == 0, r.stderr
     want = round((0.0 + 1.0 * 0.2) / 3.0303 / 3.3 * 4096)
     assert [d.code for d in bus_server.bus.dacs.values()] == [want] * 3
@@ -584,23 +584,23 @@ def test_a_restarted_low_level_writes_a_new_file_beside_the_old_one(tmp_path):
 
 def test_rig_low_with_a_bus_nobody_serves_is_one_line_and_leaves_nothing(tmp_path):
     rig = _rig_file(tmp_path, i2c={"virtual_bus": f"127.0.0.1:{_closed_port()}"})
-    _one_line_exit_2(_cli("rig", "low", "--config", rig, "--no-realtime"), "I2C bus", "did not start")
+    _one_line_exit_2(_cli("rig", "low", "--rig", rig, "--no-realtime"), "I2C bus", "did not start")
     assert not (tmp_path / "low.csv").exists()
 
 
 def test_rig_low_with_a_bus_number_that_cannot_exist_is_one_line(tmp_path):
     rig = _rig_file(tmp_path, i2c={"bus": 1023})
-    _one_line_exit_2(_cli("rig", "low", "--config", rig, "--no-realtime"), "i2c-1023")
+    _one_line_exit_2(_cli("rig", "low", "--rig", rig, "--no-realtime"), "i2c-1023")
     assert not (tmp_path / "low.csv").exists()
 
 
 def test_rig_low_link_and_telemetry_errors_are_one_line(tmp_path, bus_server):
     rig = _rig_file(tmp_path, i2c={"virtual_bus": bus_server.address})
     os.chmod(tmp_path / "link.key", 0o644)
-    _one_line_exit_2(_cli("rig", "low", "--config", rig, "--no-realtime"), "chmod 600")
+    _one_line_exit_2(_cli("rig", "low", "--rig", rig, "--no-realtime"), "chmod 600")
     os.chmod(tmp_path / "link.key", 0o600)
     (tmp_path / "taken.csv").write_text("keep me\n")
-    _one_line_exit_2(_cli("rig", "low", "--config", rig, "--no-realtime", "--telemetry", tmp_path / "taken.csv"),
+    _one_line_exit_2(_cli("rig", "low", "--rig", rig, "--no-realtime", "--telemetry", tmp_path / "taken.csv"),
                      "already exists")
     assert (tmp_path / "taken.csv").read_text() == "keep me\n"
     want = round((0.0 + 1.0 * 0.2) / 3.0303 / 3.3 * 4096)        # left at the safe output (p_safe = 1 psi)
@@ -610,11 +610,11 @@ def test_rig_low_link_and_telemetry_errors_are_one_line(tmp_path, bus_server):
 @pytest.mark.parametrize("value", ["-1", "0", "nan", "inf", "1e300"])
 def test_rig_virtual_and_high_durations_are_checked_before_anything_is_written(tmp_path, value):
     out = tmp_path / "out"
-    _one_line_exit_2(_cli("rig", "virtual", "--scenario", "object", "--duration", value, "--out", out,
+    _one_line_exit_2(_cli("rig", "virtual", "--scenario", "object", "--duration-s", value, "--out", out,
                           cwd=tmp_path), "--duration")
     assert not out.exists() and not (tmp_path / "softseg-out").exists()
     rig = _rig_file(tmp_path)
-    _one_line_exit_2(_cli("rig", "high", "--config", rig, "--duration", value, "--no-realtime"), "--duration")
+    _one_line_exit_2(_cli("rig", "high", "--rig", rig, "--duration-s", value, "--no-realtime"), "--duration")
     assert not (tmp_path / "high.csv").exists()
 
 

@@ -436,10 +436,10 @@ def test_cli_identify_exit_status_of_a_failed_fit(tmp_path, clean3):
     out = tmp_path / "params.toml"
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-        assert cli.main(["identify", "--data", str(folder), "--out", str(out)]) == 1
+        assert cli.main(["identify", "--data", str(folder), "--out-file", str(out)]) == 1
     assert not out.exists() and "identification failed" in err.getvalue()
     with contextlib.redirect_stdout(io.StringIO()) as so:
-        assert cli.main(["identify", "--data", str(folder), "--out", str(out), "--allow-poor-fit"]) == 0
+        assert cli.main(["identify", "--data", str(folder), "--out-file", str(out), "--allow-poor-fit"]) == 0
     assert out.exists() and "warning: accepted: " in so.getvalue()
     with contextlib.redirect_stderr(io.StringIO()):
-        assert cli.main(["identify", "--data", str(_ms_copy(tmp_path, clean3)), "--out", str(out)]) == 2
+        assert cli.main(["identify", "--data", str(_ms_copy(tmp_path, clean3)), "--out-file", str(out)]) == 2

@@ -44,17 +44,17 @@ def test_plan_excite_identify_design_deploy_track(loopback, fmu2, sim, tmp_path,
     assert main(["identify", "--plan", "plan", "--trials", "2", "--duration-s", "20", "--seed", "5"]) == 0
     assert main(["rig", "virtual", "--excite", "plan", "--plant", "plant.toml", "--out", "data",
                  "--fmu", str(fmu2)]) == 0
-    assert main(["identify", "--data", "data", "--out", "params.toml"]) == 0
+    assert main(["identify", "--data", "data", "--out-file", "params.toml"]) == 0
     found, bounds = load_params(tmp_path / "params.toml")
     for name, value in TRUTH.items():
         assert getattr(found, name) == pytest.approx(value, rel=0.02), name
     # 4. design on the identified plant (the co-simulated check at the corners is skipped for time; step 6 is
     # the closed-loop check, on the rig's programs)
-    assert main(["design", "--params", "params.toml", "--out", "controller.toml", "--fmu", str(fmu2),
+    assert main(["design", "--params", "params.toml", "--out-file", "controller.toml", "--fmu", str(fmu2),
                  "--no-verify"]) == 0
     # 5. deploy to the loopback rig
     ws = loopback["ws"]
-    r = _cli("deploy", "--controller", tmp_path / "controller.toml", "--params", tmp_path / "params.toml",
+    r = _cli("deploy", "--gains", tmp_path / "controller.toml", "--params", tmp_path / "params.toml",
              "--rig", loopback["rig"], cwd=ws)
     print(r.stdout, r.stderr)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -120,7 +120,7 @@ def no_work(monkeypatch):
                                   "not-pdf"])
 def test_bad_inputs_fail_fast(case, tmp_path, capsys, no_work):
     out = tmp_path / "out" / "report.pdf"
-    argv = ["report", "--quick", "--out", str(out)]
+    argv = ["report", "--quick", "--out-file", str(out)]
     if case == "missing-params":
         argv += ["--params", str(tmp_path / "nope.toml")]
     elif case == "bad-params":
@@ -135,7 +135,7 @@ def test_bad_inputs_fail_fast(case, tmp_path, capsys, no_work):
         (tmp_path / "empty").mkdir()
         argv += ["--data", str(tmp_path / "empty")]
     elif case == "not-pdf":
-        argv[argv.index("--out") + 1] = str(tmp_path / "out" / "report.png")
+        argv[argv.index("--out-file") + 1] = str(tmp_path / "out" / "report.png")
     assert main(argv) == 2              # refused before any work (no output folder below)
     err = capsys.readouterr().err
     assert err.startswith("softseg: error: ") and err.count("\n") == 1, err

@@ -469,11 +469,11 @@ def test_cli_rig_errors_are_one_line(tmp_path):
     bad = tmp_path / "rig.toml"
     bad.write_text('[safety]\np_max_psi = 25.0\nwatchdog = 1\n')
     for action in ("low", "high"):
-        r = _cli("rig", action, "--config", str(bad), "--no-realtime")
+        r = _cli("rig", action, "--rig", str(bad), "--no-realtime")
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "safety.watchdog" in r.stderr
     ok = _rig_file(tmp_path, _free_port())
     os.chmod(tmp_path / "link.key", 0o644)
-    r = _cli("rig", "low", "--config", str(ok), "--no-realtime")
+    r = _cli("rig", "low", "--rig", str(ok), "--no-realtime")
     assert r.returncode == 2 and "chmod 600" in r.stderr and r.stderr.count("\n") == 1
 
 

@@ -240,7 +240,7 @@ def test_resume_after_a_kill_loses_nothing_and_duplicates_nothing(tmp_path, fmu2
     out = tmp_path / "killed.jsonl"
     n = N_REF
     args = ["sweep", "--controller", CONTROLLER, "--scenario", str(short), "--samples", str(n), "--corners",
-            "--seed", str(SEED), "--workers", "1", "--batch-size", "1", "--fmu", str(fmu2), "--out", str(out)]
+            "--seed", str(SEED), "--workers", "1", "--batch-size", "1", "--fmu", str(fmu2), "--out-file", str(out)]
     # its own session, so that SIGKILL reaches the CLI and its worker processes
     proc = subprocess.Popen(_cli(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
@@ -312,8 +312,8 @@ def test_summary_percentiles_and_worst_case(cluster_sweep, capsys):
                                   "negative-workers", "box"])
 def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, cluster_sweep):
     out = tmp_path / "out.jsonl"
-    base = ["sweep", "--controller", CONTROLLER, "--scenario", str(short), "--fmu", str(fmu2), "--out", str(out),
-            "--samples", "2", "--serial", "--quiet"]
+    base = ["sweep", "--controller", CONTROLLER, "--scenario", str(short), "--fmu", str(fmu2), "--out-file", str(out),
+            "--samples", "2", "--workers", "0", "--quiet"]
     argv, word = list(base), None
     if case == "controller":
         argv[argv.index(CONTROLLER)] = "pid"
@@ -330,7 +330,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
         argv += ["--seed", str(SEED + 1)]
         word = f"seed = {SEED} there, {SEED + 1} now"
     elif case == "workers-and-scheduler":
-        argv.remove("--serial")
+        del argv[argv.index("--workers"):argv.index("--workers") + 2]
         argv += ["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]
         word = "--workers"
     elif case == "nothing":
@@ -349,7 +349,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
         argv = ["sweep", "--summary", str(out)]
         word = "line 4 is not valid JSON"
     elif case == "negative-workers":
-        argv.remove("--serial")
+        del argv[argv.index("--workers"):argv.index("--workers") + 2]
         argv += ["--workers", "-1"]
         word = "workers = -1"
     elif case == "box":

@@ -77,7 +77,7 @@ def test_an_infeasible_spec_names_the_binding_corner_and_writes_nothing(fmu2, tm
     spec = tmp_path / "spec.toml"
     spec.write_text("gain_margin_db = 80.0\n")
     out = tmp_path / "controller.toml"
-    r = subprocess.run([sys.executable, "-m", "softseg.cli", "design", "--spec", str(spec), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "softseg.cli", "design", "--spec", str(spec), "--out-file", str(out),
                         "--fmu", str(fmu2), "--no-verify"], capture_output=True, text=True, timeout=600)
     # a spec the box cannot meet is a failed check (exit 1), not bad input (exit 2); nothing is written
     assert r.returncode == 1 and "no gains meet the spec" in r.stderr and not out.exists()
@@ -109,7 +109,7 @@ def test_a_failed_verification_exits_1_names_the_corner_and_writes_nothing(fmu2,
     """The draft's full box: the soft-light-strong corner cannot be verified (docs/controllers.md says why
     the weak-actuator / stiff and light / strong corners are infeasible); the verdict must say so."""
     out = tmp_path / "controller.toml"
-    cmd = [sys.executable, "-m", "softseg.cli", "design", "--out", str(out), "--fmu", str(fmu2)]
+    cmd = [sys.executable, "-m", "softseg.cli", "design", "--out-file", str(out), "--fmu", str(fmu2)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 1, r.stderr
     assert not out.exists() and not (tmp_path / "softseg-out").exists()

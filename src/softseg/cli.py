@@ -1,34 +1,145 @@
 """The ``softseg`` command: a thin shell over the library functions.
 
-Every subcommand calls one library function that notebooks can call too;
-failures the user can fix are one line on stderr and exit status 2.
+Every subcommand calls one library function that notebooks can call too (:mod:`softseg.api`).
+
+One grammar (README, "The command line"): ``--rig FILE`` is rig.toml, ``--controller NAME`` a controller's
+name, ``--gains FILE`` a controller.toml, ``--duration-s`` a run length, ``--overwrite`` replaces, ``--out``
+is a folder (files named inside it) unless the option is ``--out-file``, ``--workers 0`` runs serially.
+Exit status: 0 success, 1 a check or verification failed (a diverged run, a failed design or deploy),
+2 bad input or usage (one line on stderr). The old spellings (``--config``, ``--controller-file``,
+``--duration``, ``--force``, ``--serial``, a file given to ``--out``, ...) keep working for one release
+and print one deprecation line on stderr each.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import math
+import os
 import sys
 from pathlib import Path
 
 from softseg import SoftsegError, __version__
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "WORKSPACE"]
+
+#: The CLI's default output folder, and its workspace: design, cosim, sweep and rig virtual pick up
+#: ``params.toml`` and ``controller.toml`` from it when present (``--no-workspace`` turns that off).
+WORKSPACE = "softseg-out"
+
+_warned: set[str] = set()
+
+
+def _deprecation(old: str, new: str) -> None:
+    """One stderr line per old spelling and process."""
+    if old not in _warned:
+        _warned.add(old)
+        print(f"softseg: warning: {old} is deprecated and goes in the next release: use {new}", file=sys.stderr)
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling kept for one release: stores into the new option's ``dest`` and says so on stderr."""
+
+    def __init__(self, option_strings, dest, new: str, fixed=None, **kw):
+        self.new, self.fixed = new, fixed
+        if fixed is not None:
+            kw["nargs"] = 0
+        super().__init__(option_strings, dest, help=argparse.SUPPRESS, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        _deprecation(option_string, self.new)
+        setattr(namespace, self.dest, self.fixed if self.fixed is not None else values)
+
+
+def _old(p, old: str, new: str, dest: str, **kw) -> None:
+    """Keep ``old`` working as ``new`` (same ``dest``; add it after the new option so its default wins)."""
+    p.add_argument(old, action=_Deprecated, new=new, dest=dest, **kw)
+
+
+def _out_file(args, suffix: str, name: str) -> Path:
+    """The file a command writes: ``--out-file``, else ``--out DIR``/``name``, else ./softseg-out/``name``.
+
+    A ``--out`` ending in ``suffix`` is the old spelling (``--out`` was a file for this command): it still
+    names the file, with a deprecation line.
+    """
+    if getattr(args, "out_file", None):
+        if args.out:
+            raise SoftsegError("give --out DIR or --out-file FILE, not both")
+        return Path(args.out_file)
+    if args.out:
+        if Path(args.out).suffix.lower() == suffix:
+            _deprecation(f"--out {Path(args.out).name}", f"--out-file {Path(args.out).name} (--out is a folder)")
+            return Path(args.out)
+        return Path(args.out) / name
+    return Path.cwd() / WORKSPACE / name
+
+
+def _need(value, flag: str, command: str):
+    if value in (None, ""):
+        raise SoftsegError(f"{command} needs {flag}")
+    return value
+
+
+def _sha(path) -> str:
+    """The first 12 hex digits of a file's SHA-256 (what the "used" lines print)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+def _workspace(args) -> None:
+    """Pick up ./softseg-out/params.toml and controller.toml for --params/--gains when not given.
+
+    Records where each came from in ``args.used_from`` for :func:`_say_used`.
+    """
+    args.used_from = {}
+    if getattr(args, "no_workspace", False):
+        return
+    ws = Path.cwd() / WORKSPACE
+    for attr, name in (("params", "params.toml"), ("gains", "controller.toml")):
+        if hasattr(args, attr) and getattr(args, attr) is None and (ws / name).is_file():
+            setattr(args, attr, str(Path(WORKSPACE) / name))
+            args.used_from[attr] = "workspace"
+
+
+_DEFAULTS = {"plant": "the documented plant (docs/model.md)",
+             "box": "the draft's bounds around the plant (docs/model.md)",
+             "gains": "the documented hand-tuned gains (docs/controllers.md)"}
+
+
+def _say_used(args, *what: str) -> None:
+    """The first lines of a command: the plant, box and gains files it uses, with short SHA-256s."""
+    src = {"plant": getattr(args, "params", None), "box": getattr(args, "params", None),
+           "gains": getattr(args, "gains", None)}
+    for key in what:
+        path = src[key]
+        if not path:
+            print(f"{key}: {_DEFAULTS[key]}")
+            continue
+        if not Path(path).is_file():
+            return  # the command's own check names the missing file (exit 2)
+        how = " (from the workspace ./softseg-out/; --no-workspace ignores it)" if (
+            getattr(args, "used_from", {}).get("params" if key != "gains" else "gains") == "workspace") else ""
+        print(f"{key}: {path} (sha256 {_sha(path)}){how}")
 
 
 def _fmu_build(args) -> int:
-    from softseg.plant_fmu.build import build_fmu
+    from softseg.plant_fmu.build import build_fmu, default_fmu_path
 
-    r = build_fmu(args.out, fmi_version=args.fmi_version, force=args.force)
+    out = _out_file(args, ".fmu", default_fmu_path(args.fmi_version).name)
+    r = build_fmu(out, fmi_version=args.fmi_version, force=args.overwrite)
     state = "built" if r.rebuilt else "up to date (sources unchanged)"
     print(f"{r.path}: FMI {r.fmi_version}.0 ME+CS FMU {state}; sha256 {r.sha256}")
     return 0
 
 
 def _fmu_check(args) -> int:
+    from softseg.plant_fmu.build import default_fmu_path
     from softseg.plant_fmu.check import check_fmu
 
-    report = check_fmu(args.file, run_seconds=args.run_seconds)
+    path = args.file or default_fmu_path(2)
+    if args.file is None:
+        print(f"checking {path} (the default FMU; softseg fmu build writes it)")
+    report = check_fmu(path, run_seconds=args.duration_s)
     print(report.format())
     return 0 if report.ok else 1
 
@@ -61,7 +172,7 @@ def _free_response(args) -> int:
         built = build_fmu(None, fmi_version=2)
         print(f"FMU: {built.path} ({'built' if built.rebuilt else 'cached'}, sha256 {built.sha256[:16]})")
         fmu = built.path
-    r = free_response(fmu, theta0_deg=args.theta0_deg, stop_time_s=args.stop_time_s, step_s=args.step_s)
+    r = free_response(fmu, theta0_deg=args.theta0_deg, stop_time_s=args.duration_s, step_s=args.step_s)
     print(r.summary())
     return 0
 
@@ -70,6 +181,8 @@ def _cosim(args) -> int:
     from softseg.design.cosim import run_cosim, run_table
     from softseg.design.metrics import metrics_table
 
+    _workspace(args)
+    _say_used(args, "plant", "gains")
     if args.all:
         if args.controller or args.scenario or args.observer_input:
             raise SoftsegError("--all runs every controller on both scenarios: drop --controller/--scenario")
@@ -118,6 +231,7 @@ def _identify(args) -> int:
     if sum(modes) != 1:
         raise SoftsegError("identify needs exactly one of --plan DIR, --data DIR or --synthetic")
     params = identification.load_params(args.params)[0] if args.params else None
+    _say_used(args, "plant")
     if args.plan:
         out = excitation.write_plan(args.plan, kind=args.kind, n_trials=args.trials, duration_s=args.duration_s,
                                     seed=args.seed, params=params, overwrite=args.overwrite)
@@ -125,7 +239,7 @@ def _identify(args) -> int:
         print(f"wrote the {args.kind} excitation plan ({args.trials} trials of {args.duration_s:g} s) to {out}")
         print(plan.coverage().text)
         return 0
-    out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "params.toml"
+    out = _out_file(args, ".toml", "params.toml")
     if args.data:
         trials = identification.load_trials(args.data, allow_cut=args.allow_cut)
     else:
@@ -153,6 +267,8 @@ def _design(args) -> int:
     from softseg.design.tuning import DesignInfeasibleError, design_gains, load_spec, write_controller
     from softseg.realtime.gains import Bounds
 
+    _workspace(args)
+    _say_used(args, "plant", "box")
     spec = load_spec(args.spec)
     nominal, bounds = None, None
     if args.params:
@@ -160,7 +276,7 @@ def _design(args) -> int:
 
         nominal, b = load_params(args.params)
         bounds = Bounds(**b)
-    out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "controller.toml"
+    out = _out_file(args, ".toml", "controller.toml")
     try:
         result = design_gains(spec, nominal, bounds, fmu=args.fmu, verify=not args.no_verify, progress=print)
     except DesignInfeasibleError as exc:  # a failed check, not bad input: exit 1, nothing written
@@ -201,7 +317,14 @@ def _design(args) -> int:
 def _report(args) -> int:
     from softseg.reports.report import build_report
 
-    r = build_report(args.out, params=args.params, data=args.data, quick=args.quick, progress=print, fmu=args.fmu,
+    _say_used(args, "plant", "box")
+    if args.out_file:
+        pdf = _out_file(args, ".pdf", "report.pdf")
+    elif args.out and Path(args.out).suffix.lower() in (".pdf", ".png"):   # the old spelling: --out FILE.pdf
+        pdf = _out_file(args, Path(args.out).suffix.lower(), "report.pdf")
+    else:   # its own run folder: never beside a designed ./softseg-out/controller.toml
+        pdf = Path(args.out or Path.cwd() / WORKSPACE / "report") / "report.pdf"
+    r = build_report(pdf, params=args.params, data=args.data, quick=args.quick, progress=print, fmu=args.fmu,
                      seed=args.seed)
     print(f"report: {r.pdf} ({r.n_pages} pages)")
     print(f"figures: {len(r.pngs)} PNG files beside it, e.g. {r.pngs[0]}")
@@ -210,12 +333,12 @@ def _report(args) -> int:
     return 0
 
 
-#: The longest run ``--duration`` may ask for [s] (a day; rig.toml's [reference] duration_s has the same bound).
+#: The longest run ``--duration-s`` may ask for [s] (a day; rig.toml's [reference] duration_s has the same bound).
 MAX_RUN_S = 86400.0
 
 
-def _run_seconds(value: float | None, flag: str = "--duration") -> float | None:
-    """``--duration`` checked before anything starts or is written: finite, > 0, at most :data:`MAX_RUN_S`."""
+def _run_seconds(value: float | None, flag: str = "--duration-s") -> float | None:
+    """``--duration-s`` checked before anything starts or is written: finite, > 0, at most :data:`MAX_RUN_S`."""
     if value is not None and not (math.isfinite(value) and 0.0 < value <= MAX_RUN_S):
         raise SoftsegError(f"{flag} {value!r}: must be a number of seconds > 0 and at most {MAX_RUN_S:g}")
     return value
@@ -248,7 +371,7 @@ def _rig_low(args) -> int:
     from softseg.realtime.lowlevel import run_low
     from softseg.realtime.rigconfig import load_rig_config
 
-    cfg = load_rig_config(args.config)
+    cfg = load_rig_config(_need(args.rig, "--rig FILE (rig.toml)", "rig low"))
     with _rig_errors():
         stats = run_low(cfg, telemetry_path=args.telemetry, realtime=not args.no_realtime, status_path=args.status)
     print(json.dumps(stats, indent=2, default=str))
@@ -261,15 +384,20 @@ def _rig_high(args) -> int:
     from softseg.realtime.highlevel import reference_from_toml, run_high
     from softseg.realtime.rigconfig import load_rig_config
 
-    _run_seconds(args.duration)
-    cfg = load_rig_config(args.config)
+    _run_seconds(args.duration_s)
+    cfg = load_rig_config(_need(args.rig, "--rig FILE (rig.toml)", "rig high"))
+    print(f"rig: {args.rig} (sha256 {_sha(args.rig)})")
+    if args.gains and Path(args.gains).is_file():
+        print(f"gains: {args.gains} (sha256 {_sha(args.gains)})")
+    elif not args.gains:
+        print("gains: rig.toml's [controller] file")
     ref, dur = (None, None)
     if args.scenario:
         ref, dur = reference_from_toml(args.scenario)
-    if args.duration is not None:
-        dur = args.duration
+    if args.duration_s is not None:
+        dur = args.duration_s
     with _rig_errors():
-        stats = run_high(cfg, args.controller_file, reference=ref, duration_s=dur, telemetry_path=args.telemetry,
+        stats = run_high(cfg, args.gains, reference=ref, duration_s=dur, telemetry_path=args.telemetry,
                          time_origin=args.time_origin, realtime=not args.no_realtime, status_path=args.status)
     print(json.dumps(stats, indent=2, default=str))
     return 0
@@ -280,10 +408,11 @@ def _rig_safe(args) -> int:
     from softseg.realtime.lowlevel import power_down_from_raw, write_safe_output
     from softseg.realtime.rigconfig import load_rig_config
 
+    _need(args.rig, "--rig FILE (rig.toml)", "rig safe")
     try:
-        cfg = load_rig_config(args.config)
+        cfg = load_rig_config(args.rig)
     except SoftsegError as e:   # the unit's stop action: reach a safe output whenever one can be reached
-        raise SoftsegError(f"{e}; {power_down_from_raw(args.config)}") from None
+        raise SoftsegError(f"{e}; {power_down_from_raw(args.rig)}") from None
     with _rig_errors():
         try:
             code = write_safe_output(cfg)
@@ -299,7 +428,7 @@ def _rig_status(args) -> int:
 
     from softseg.realtime.deploy import rig_status
 
-    st = rig_status(args.rig)
+    st = rig_status(_need(args.rig, "--rig FILE (rig.toml)", "rig status"))
     print(json.dumps(st.as_dict(), indent=2, default=str) if args.json else st.format())
     return 0 if not st.errors else 1
 
@@ -307,8 +436,13 @@ def _rig_status(args) -> int:
 def _deploy(args) -> int:
     from softseg.realtime.deploy import DeployError, deploy
 
+    _need(args.rig, "--rig FILE (rig.toml)", "deploy")
+    _need(args.gains, "--gains FILE (controller.toml from softseg design)", "deploy")
+    for what, path in (("rig", args.rig), ("gains", args.gains), ("plant", args.params)):
+        if path and Path(path).is_file():
+            print(f"{what}: {path} (sha256 {_sha(path)})")
     try:
-        res = deploy(args.rig, args.controller, params_path=args.params, dry_run=args.dry_run,
+        res = deploy(args.rig, args.gains, params_path=args.params, dry_run=args.dry_run,
                      work_dir=args.work_dir, say=print)
     except DeployError as e:
         print(f"softseg: error: {e}", file=sys.stderr)
@@ -333,8 +467,8 @@ def _rig_excite(args) -> int:
     from softseg.realtime.excite import run_excite
     from softseg.realtime.rigconfig import load_rig_config
 
-    cfg = load_rig_config(args.config)
-    out = Path(args.out) if args.out else Path.cwd() / "softseg-out" / "excite"
+    cfg = load_rig_config(_need(args.rig, "--rig FILE (rig.toml)", "rig excite"))
+    out = Path(args.out) if args.out else Path.cwd() / WORKSPACE / "excite"
     with _rig_errors():
         res = run_excite(cfg, args.plan, out, trials=args.trials, realtime=not args.no_realtime)
     print(json.dumps(res, indent=2, default=str))
@@ -378,17 +512,33 @@ def _rig_virtual(args) -> int:
     else:
         from softseg.design.virtual_rig import run_virtual_rig as run
 
-    _run_seconds(args.duration)   # before any file of the run is written
-    res = run(args.scenario, duration_s=args.duration, out_dir=args.out, controller=args.controller,
+    _run_seconds(args.duration_s)   # before any file of the run is written
+    _workspace(args)
+    _say_used(args, "plant", "gains")
+    res = run(args.scenario, duration_s=args.duration_s, out_dir=args.out, controller=args.controller,
               gains=args.gains, fmu=args.fmu, progress=print, params=args.params)
     m = res["metrics"]
     kind = "lockstep virtual rig" if args.lockstep else "virtual rig"
     print(f"{kind} on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
           f"rmse {m.get('rmse_deg', float('nan')):.3f} deg")
+    _contact_note(args.scenario, m, args.duration_s)
     if m.get("status", "ok") != "ok":
         print(f"DIVERGED: {res['scenario']}: {m['diverged_reason']}")
         return 1
     return 0
+
+
+def _contact_note(scenario, metrics: dict, duration_s: float | None) -> None:
+    """Say why the contact metrics are "-" when a plate was there but the run never touched it."""
+    from softseg.design.scenario import load_scenario
+
+    sc = load_scenario(scenario)
+    if sc.obstacle is None or metrics.get("contact_onset_s") is not None:
+        return
+    end = duration_s if duration_s is not None else sc.duration_s
+    print(f"note: the plate at {sc.obstacle.angle_deg:g} deg was never touched in this {end:g} s run "
+          f"(the {sc.duration_s:g} s scenario's contact metrics need the whole run): NP, the detection delay "
+          "and the recovery are '-'")
 
 
 def _sweep(args) -> int:
@@ -406,11 +556,19 @@ def _sweep(args) -> int:
         return 0
     if not (args.controller and args.scenario):
         raise SoftsegError("sweep needs --controller and --scenario (or --summary FILE)")
-    workers = 0 if args.serial else args.workers
-    if args.serial and args.workers not in (None, 0):
-        raise SoftsegError("--serial runs in this process: drop --workers")
+    _workspace(args)
+    _say_used(args, "plant", "box", "gains")
+    out = None
+    if args.out or args.out_file:   # else the library's ./softseg-out/sweep/<controller>_<scenario>.jsonl
+        import re
+
+        from softseg.design.scenario import load_scenario
+
+        name = re.sub(r"[^A-Za-z0-9._-]+", "-", load_scenario(args.scenario).name).strip("-") or "scenario"
+        out = _out_file(args, ".jsonl", f"{args.controller}_{name}.jsonl")
+    workers = args.workers
     try:
-        r = run_sweep(args.controller, args.scenario, args.out, samples=args.samples, corners=args.corners,
+        r = run_sweep(args.controller, args.scenario, out, samples=args.samples, corners=args.corners,
                       seed=args.seed, gains=args.gains, params=args.params, observer_input=args.observer_input,
                       workers=workers, scheduler=args.scheduler, fmu=args.fmu, batch_size=args.batch_size,
                       progress=not args.quiet)
@@ -424,28 +582,89 @@ def _sweep(args) -> int:
     return 0
 
 
+def _plot(args) -> int:
+    from softseg.design.plotting import plot_file
+
+    path = Path(args.file)
+    out = Path(args.out_file) if args.out_file else path.with_name(path.stem + ".png")
+    if out.suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise SoftsegError(f"--out-file {out}: must end in .png, .pdf or .svg")
+    if args.show:   # a pyplot figure: it has a window
+        import matplotlib.pyplot as plt
+
+        plot_file(path, fig=plt.figure(figsize=(8.0, 7.0), layout="constrained"))
+        plt.show()
+        return 0
+    fig = plot_file(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd(sub, name: str, summary: str, description: str, example: str) -> argparse.ArgumentParser:
+    """A subcommand with a one-line summary (the parent's list), a paragraph and an example (its --help)."""
+    return sub.add_parser(name, help=summary, description=description, epilog="example:\n  " + example,
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def _fmu_option(p) -> None:
+    p.add_argument("--fmu", metavar="FILE", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+
+
+def _workspace_option(p) -> None:
+    p.add_argument("--no-workspace", action="store_true",
+                   help="do not pick up ./softseg-out/params.toml and controller.toml for --params/--gains")
+
+
+CONTROLLERS = ("smc", "smcndo", "smcwndos")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.")
+    ap = argparse.ArgumentParser(prog="softseg", description="Design tool for pneumatic fabric soft-arm segments.",
+                                 epilog="exit status: 0 success, 1 a check or verification failed, 2 bad input or "
+                                        "usage. Outputs go where --out/--out-file say, else under ./softseg-out/.")
     ap.add_argument("--version", action="version", version=f"softseg {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    fmu = sub.add_parser("fmu", help="build, check or regenerate the segment FMU")
+    fmu = _cmd(sub, "fmu", "build, check or regenerate the segment FMU",
+               "The segment model as a portable FMU (FMI 2.0/3.0, Model Exchange and Co-Simulation): build it from "
+               "the C sources, check one, or regenerate the C and Python code from the symbolic model.",
+               "softseg fmu build --fmi-version 3 --out build/")
     fsub = fmu.add_subparsers(dest="fmu_command", required=True, metavar="ACTION")
-    b = fsub.add_parser("build", help="build the ME+CS FMU from C source (skipped when up to date)")
-    b.add_argument("--out", help="FMU file to write (default ./softseg-out/softseg_segment[_fmi3].fmu)")
+    b = _cmd(fsub, "build", "build the ME+CS FMU from C source (skipped when up to date)",
+             "Compiles the generated model equations and the FMI glue with the C compiler and packs the FMU "
+             "(softseg_segment.fmu, softseg_segment_fmi3.fmu for FMI 3). Nothing is rebuilt while the sources, "
+             "flags and compiler are unchanged.",
+             "softseg fmu build --out build/            # build/softseg_segment.fmu")
+    b.add_argument("--out", metavar="DIR", help="folder for the FMU (default ./softseg-out/)")
+    b.add_argument("--out-file", metavar="FILE", help="the .fmu file to write instead")
     b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
-    b.add_argument("--force", action="store_true", help="rebuild even when the sources are unchanged")
+    b.add_argument("--overwrite", action="store_true", help="rebuild even when the sources are unchanged")
+    _old(b, "--force", "--overwrite", "overwrite", fixed=True)
     b.set_defaults(func=_fmu_build)
-    c = fsub.add_parser("check", help="validate an FMU, list its symbols, run a short free response")
-    c.add_argument("file", help="the .fmu file")
-    c.add_argument("--run-seconds", type=float, default=2.0, help="free-response length [s] (0 = skip)")
+    c = _cmd(fsub, "check", "validate an FMU, list its symbols, run a short free response",
+             "fmpy's validation of the modelDescription, the binary's exported and undefined symbols (libc and "
+             "libm only), and a short free response compared with the Python model. Exit 1 when a check fails.",
+             "softseg fmu check softseg-out/softseg_segment.fmu --duration-s 1")
+    c.add_argument("file", nargs="?", help="the .fmu file (default ./softseg-out/softseg_segment.fmu)")
+    c.add_argument("--duration-s", type=float, default=2.0, help="free-response length [s] (0 = skip; default 2)")
+    _old(c, "--run-seconds", "--duration-s", "duration_s", type=float)
     c.set_defaults(func=_fmu_check)
-    g = fsub.add_parser("generate", help="regenerate the C and Python code from the symbolic model "
-                                         "(source checkout with sympy)")
-    g.add_argument("--check", action="store_true", help="only list stale generated files")
+    g = _cmd(fsub, "generate", "regenerate the C and Python code from the symbolic model (source checkout, sympy)",
+             "Writes the generated model files (C equations, model config, Python scalar and numpy modules) from "
+             "symbolic.py and variables.py. With --check only lists the stale ones (exit 1 if any) and otherwise "
+             "says they are up to date.",
+             "softseg fmu generate --check")
+    g.add_argument("--check", action="store_true", help="only list stale generated files (exit 1 if any)")
     g.set_defaults(func=_fmu_generate)
 
-    idp = sub.add_parser("identify", help="grey-box identification of k, d, alpha (eq 21 sum of sines)")
+    idp = _cmd(sub, "identify", "grey-box identification of k, d, alpha (eq 21 sum of sines)",
+               "Three steps of the lab procedure: --plan DIR writes the excitation trials for the rig; --data DIR "
+               "identifies k, d and alpha (with bounds) from the rig's recorded trials; --synthetic does the same on "
+               "trials run on the FMU. Writes params.toml (exit 1 when an estimate ends on the search bound or a fit "
+               "is poor).",
+               "softseg identify --synthetic --noise-deg 0.03 --out softseg-out/")
     idp.add_argument("--plan", metavar="DIR", help="write the excitation files for the rig into DIR")
     idp.add_argument("--data", metavar="DIR", help="identify from the rig's telemetry CSV files in DIR")
     idp.add_argument("--synthetic", action="store_true", help="identify from synthetic trials run on the FMU")
@@ -458,152 +677,255 @@ def build_parser() -> argparse.ArgumentParser:
     idp.add_argument("--trials", type=int, default=9, help="number of trials (default 9)")
     idp.add_argument("--duration-s", type=float, default=60.0, help="trial length [s] (default 60)")
     idp.add_argument("--seed", type=int, default=0, help="phases and noise seed (default 0)")
-    idp.add_argument("--params", help="known plant (geometry, masses, psi) from a params.toml")
-    idp.add_argument("--out", help="params.toml to write (default ./softseg-out/params.toml)")
-    idp.add_argument("--fmu", help="FMU for synthetic trials (default: build ./softseg-out/softseg_segment.fmu)")
+    idp.add_argument("--params", metavar="FILE", help="known plant (geometry, masses, psi) from a params.toml")
+    idp.add_argument("--out", metavar="DIR", help="folder for params.toml (default ./softseg-out/)")
+    idp.add_argument("--out-file", metavar="FILE", help="the params.toml to write instead")
+    _fmu_option(idp)
     idp.add_argument("--overwrite", action="store_true", help="with --plan: replace an existing folder")
     idp.add_argument("--allow-poor-fit", action="store_true",
                      help="write params.toml even when an estimate ends on the search box bound or a trial's NRMSE "
                           "is above 0.2 (otherwise exit 1)")
     idp.set_defaults(func=_identify)
 
-    de = sub.add_parser("design", help="choose SMCNDO/SMCWNDOS gains with margins at every corner of the box")
-    de.add_argument("--params", help="params.toml from softseg identify (default: the documented plant, draft bounds)")
-    de.add_argument("--spec", help="spec TOML: phase_margin_deg, gain_margin_db, delay_margin_periods, angles_deg")
-    de.add_argument("--out", help="controller.toml to write (default ./softseg-out/controller.toml)")
-    de.add_argument("--margins-json", help="also write the margins and the verification table as JSON")
-    de.add_argument("--fmu", help="FMU for the free-motion thresholds and the verification")
+    de = _cmd(sub, "design", "choose SMCNDO/SMCWNDOS gains with margins at every corner of the box",
+              "Chooses the gains on python-control loop margins (phase, gain, delay) at every corner of the "
+              "uncertainty box and verifies them by co-simulation. Uses ./softseg-out/params.toml when present "
+              "(and says so). Exit 1 and nothing written when the spec cannot be met or a verification run "
+              "diverges.",
+              "softseg design --params softseg-out/params.toml --out softseg-out/")
+    de.add_argument("--params", metavar="FILE", help="params.toml from softseg identify (default: "
+                    "./softseg-out/params.toml if present, else the documented plant and the draft's bounds)")
+    de.add_argument("--spec", metavar="FILE", help="spec TOML: phase_margin_deg, gain_margin_db, "
+                    "delay_margin_periods, angles_deg")
+    de.add_argument("--out", metavar="DIR", help="folder for controller.toml (default ./softseg-out/)")
+    de.add_argument("--out-file", metavar="FILE", help="the controller.toml to write instead")
+    de.add_argument("--margins-json", metavar="FILE", help="also write the margins and the verification as JSON")
+    _fmu_option(de)
+    _workspace_option(de)
     de.add_argument("--no-verify", action="store_true", help="skip the co-simulated verification at the corners")
     de.add_argument("--allow-partial", action="store_true",
                     help="write controller.toml even when the verification fails (with a [verification] table "
                          "listing the failures); the exit status is still 1")
     de.set_defaults(func=_design)
 
-    cs = sub.add_parser("cosim", help="co-simulate a controller against the FMU on a scenario")
-    cs.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), help="the controller")
+    cs = _cmd(sub, "cosim", "co-simulate a controller against the FMU on a scenario",
+              "One closed-loop run of a controller against the segment FMU on a scenario (or, with --all, every "
+              "controller on both: the draft's Table 2); writes trace.csv and metrics.json per run. Uses "
+              "./softseg-out/params.toml and controller.toml when present (and says so). Exit 1 when a run "
+              "diverged.",
+              "softseg cosim --controller smcwndos --scenario object --out softseg-out/cosim/")
+    cs.add_argument("--controller", choices=CONTROLLERS, help="the controller's name")
     cs.add_argument("--scenario", help="free, object, or a scenario TOML file")
-    cs.add_argument("--gains", help="controller.toml (default: the documented hand-tuned set)")
-    cs.add_argument("--params", help="params.toml: the controller's nominal model (default: the documented plant)")
+    cs.add_argument("--gains", metavar="FILE", help="controller.toml (default: ./softseg-out/controller.toml if "
+                                                     "present, else the documented hand-tuned set)")
+    cs.add_argument("--params", metavar="FILE", help="params.toml: the controller's nominal model (default: "
+                                                      "./softseg-out/params.toml if present, else the documented "
+                                                      "plant)")
     cs.add_argument("--observer-input", choices=("commanded", "applied"),
                     help="SMCNDO/SMCWNDOS observer input: commanded (the draft) or applied (saturation-aware)")
-    cs.add_argument("--out", help="output folder (default ./softseg-out/cosim/...)")
-    cs.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    cs.add_argument("--out", metavar="DIR", help="output folder (default ./softseg-out/cosim/...)")
+    _fmu_option(cs)
+    _workspace_option(cs)
     cs.add_argument("--all", action="store_true", help="every controller on both scenarios: the Table 2 analogue")
     cs.set_defaults(func=_cosim)
 
-    fr = sub.add_parser("free-response", help="build the FMU and print a free-response summary")
-    fr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    fr = _cmd(sub, "free-response", "build the FMU and print a free-response summary",
+              "Builds the FMU (cached under ./softseg-out/) and releases the segment from a bend: prints the time "
+              "constant and the largest difference between the FMU and the Python model.",
+              "softseg free-response --theta0-deg 15 --duration-s 3")
+    _fmu_option(fr)
     fr.add_argument("--theta0-deg", type=float, default=10.0, help="initial bend [deg] (default 10)")
-    fr.add_argument("--stop-time-s", type=float, default=5.0, help="duration [s] (default 5)")
+    fr.add_argument("--duration-s", type=float, default=5.0, help="duration [s] (default 5)")
+    _old(fr, "--stop-time-s", "--duration-s", "duration_s", type=float)
     fr.add_argument("--step-s", type=float, default=0.01, help="communication step [s] (default 0.01)")
     fr.set_defaults(func=_free_response)
 
-    rp = sub.add_parser("report", help="run the pipeline and write a PDF report (with PNGs, CSVs, metrics.json)")
+    rp = _cmd(sub, "report", "run the pipeline and write a PDF report (with PNGs, CSVs, metrics.json)",
+              "The whole pipeline on one set of inputs: the FMU, identification (synthetic, or --data), gain "
+              "design, the co-simulations, a robustness sample; writes report.pdf with every figure as PNG, the "
+              "tables as CSV and the report's own params.toml and controller.toml into its run folder "
+              "(default ./softseg-out/report/: a designed ./softseg-out/controller.toml is never overwritten).",
+              "softseg report --quick --out softseg-out/report-quick/")
     rp.add_argument("--params", metavar="FILE", help="params.toml: the known plant (default: the documented plant)")
     rp.add_argument("--data", metavar="DIR", help="identify from the rig's telemetry in DIR (default: synthetic)")
-    rp.add_argument("--out", default=None, help="the PDF to write (default ./softseg-out/report.pdf)")
+    rp.add_argument("--out", metavar="DIR", help="the run folder (default ./softseg-out/report/)")
+    rp.add_argument("--out-file", metavar="FILE", help="the PDF to write instead (its files go beside it)")
     rp.add_argument("--quick", action="store_true", help="fewer, shorter synthetic trials and robustness samples")
     rp.add_argument("--seed", type=int, default=0, help="excitation, noise and robustness seed (default 0)")
-    rp.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    _fmu_option(rp)
     rp.set_defaults(func=_report)
 
-    sw = sub.add_parser("sweep", help="run a scenario on plants drawn from the uncertainty box (Dask), "
-                                      "or summarise a sweep file")
-    sw.add_argument("--controller", help="smc, smcndo or smcwndos")
+    sw = _cmd(sub, "sweep", "run a scenario on plants drawn from the uncertainty box (Dask), or summarise a sweep",
+              "Runs a controller on a scenario at plants drawn uniformly from the uncertainty box (and its "
+              "corners), on a Dask LocalCluster or an existing scheduler; one JSON line per run, resumed after an "
+              "interruption. --summary FILE prints percentiles and the worst case per metric, --repair FILE moves "
+              "bad lines aside. Uses ./softseg-out/params.toml and controller.toml when present (and says so).",
+              "softseg sweep --controller smcwndos --scenario object --samples 200 --corners --workers 0")
+    sw.add_argument("--controller", choices=CONTROLLERS, help="the controller's name")
     sw.add_argument("--scenario", help="free, object, or a scenario TOML file")
-    sw.add_argument("--gains", help="controller.toml (default: the documented hand-tuned set)")
-    sw.add_argument("--params", help="params.toml from softseg identify: the box's centre and bounds "
-                                     "(default: the documented plant, the draft's bounds)")
+    sw.add_argument("--gains", metavar="FILE", help="controller.toml (default: ./softseg-out/controller.toml if "
+                                                     "present, else the documented hand-tuned set)")
+    sw.add_argument("--params", metavar="FILE", help="params.toml from softseg identify: the box's centre and "
+                    "bounds (default: ./softseg-out/params.toml if present, else the documented plant and the "
+                    "draft's bounds)")
     sw.add_argument("--observer-input", choices=("commanded", "applied"), help="SMCNDO/SMCWNDOS observer input")
     sw.add_argument("--samples", type=int, default=100, help="plants drawn uniformly from the box (default 100)")
     sw.add_argument("--corners", action="store_true", help="also the box's 8 corners")
     sw.add_argument("--seed", type=int, default=0, help="seed of the draw (default 0)")
-    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core; 0 = serial)")
-    sw.add_argument("--serial", action="store_true", help="run in this process, without Dask")
+    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core; "
+                                                "0 = serial, in this process without Dask)")
+    _old(sw, "--serial", "--workers 0", "workers", fixed=0)
     sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     sw.add_argument("--batch-size", type=int, help="runs per Dask task (default: guided, up to 16)")
-    sw.add_argument("--out", help="JSON-lines file, resumed if it exists (default ./softseg-out/sweep/...)")
-    sw.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    sw.add_argument("--out", metavar="DIR", help="folder for <controller>_<scenario>.jsonl, resumed if it exists "
+                                                 "(default ./softseg-out/sweep/)")
+    sw.add_argument("--out-file", metavar="FILE", help="the JSON-lines file instead")
+    _fmu_option(sw)
+    _workspace_option(sw)
     sw.add_argument("--quiet", action="store_true", help="no progress line")
     sw.add_argument("--summary", metavar="FILE", help="print percentiles and the worst case per metric of FILE")
     sw.add_argument("--repair", metavar="FILE", help="keep FILE's valid records; move every other line to "
                                                      "FILE.rejected (nothing is deleted)")
     sw.set_defaults(func=_sweep)
 
-    rg = sub.add_parser("rig", help="the rig's programs: the low- and high-level Pis, the virtual rig")
+    pl = _cmd(sub, "plot", "draw a trace.csv, metrics.json or sweep .jsonl file to a PNG (or a window)",
+              "The report's figures for one run or one sweep, drawn from the file (nothing is re-run): a "
+              "trace.csv gives theta and its reference, the pressures and the observer's estimate (with the "
+              "plate and the pressure limit from the metrics.json beside it); a metrics.json the Table 2 "
+              "quantities; a sweep file the NP and MPO distributions.",
+              "softseg plot softseg-out/cosim/smcwndos_object/trace.csv --out-file trace.png")
+    pl.add_argument("file", help="trace.csv, metrics.json or a sweep .jsonl file")
+    pl.add_argument("--out-file", metavar="FILE", help="the image to write (default: FILE with .png, beside it)")
+    pl.add_argument("--show", action="store_true", help="open a window instead of writing a file")
+    pl.set_defaults(func=_plot)
+
+    rg = _cmd(sub, "rig", "the rig's programs: the low- and high-level Pis, the virtual rig",
+              "The programs of the rig's two Raspberry Pis, their status, the link key, identification trials on "
+              "the rig, and the virtual rig (the FMU behind an emulated I2C bus and NatNet server).",
+              "softseg rig virtual --scenario object --lockstep")
     rsub = rg.add_subparsers(dest="rig_command", required=True, metavar="ACTION")
-    lo = rsub.add_parser("low", help="the low-level Pi: link commands -> DACs, pressures read (fixed rate)")
-    lo.add_argument("--config", required=True, help="rig.toml")
+
+    def rig_option(p, what: str = "rig.toml") -> None:
+        p.add_argument("--rig", metavar="FILE", help=what)
+        _old(p, "--config", "--rig", "rig")
+
+    lo = _cmd(rsub, "low", "the low-level Pi: link commands -> DACs, pressures read (fixed rate)",
+              "The low-level Pi's program: receives the high level's pressure commands over the authenticated "
+              "link, writes the three DACs, reads the pressures, and falls back to the safe output on a watchdog "
+              "timeout. Exit 1 after an I2C fault.",
+              "softseg rig low --rig rig.toml")
+    rig_option(lo)
     lo.add_argument("--telemetry", help="telemetry CSV (default: rig.toml's [telemetry] low; '' for none)")
     lo.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall / affinity")
     lo.add_argument("--status", help="status file (JSON, rewritten every second) for deploy and rig status")
     lo.set_defaults(func=_rig_low)
-    hi = rsub.add_parser("high", help="the high-level Pi: NatNet -> controller -> commands")
-    hi.add_argument("--config", required=True, help="rig.toml")
-    hi.add_argument("--controller-file", help="controller.toml (default: rig.toml's [controller] file)")
+    hi = _cmd(rsub, "high", "the high-level Pi: NatNet -> controller -> commands",
+              "The high-level Pi's program: motion capture frames in (NatNet), the controller of rig.toml (or "
+              "--gains), pressure commands out to the low level, for rig.toml's reference or a scenario's.",
+              "softseg rig high --rig rig.toml --gains controller.toml --scenario object")
+    rig_option(hi)
+    hi.add_argument("--gains", metavar="FILE", help="controller.toml (default: rig.toml's [controller] file)")
+    _old(hi, "--controller-file", "--gains", "gains")
     hi.add_argument("--scenario", help="take the reference and duration from a scenario (free, object or TOML)")
-    hi.add_argument("--duration", type=float, help="run length [s] of controller time")
+    hi.add_argument("--duration-s", type=float, help="run length [s] of controller time")
+    _old(hi, "--duration", "--duration-s", "duration_s", type=float)
     hi.add_argument("--telemetry", help="telemetry CSV (default: rig.toml's [telemetry] high; '' for none)")
     hi.add_argument("--time-origin", type=float, help="controller time = frame timestamp - this "
                                                        "(default: the first frame's timestamp)")
     hi.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall / affinity")
     hi.add_argument("--status", help="status file (JSON, rewritten every second) for deploy and rig status")
     hi.set_defaults(func=_rig_high)
-    sf = rsub.add_parser("safe", help="write the safe output to the three DACs once (the low unit's stop action)")
-    sf.add_argument("--config", required=True, help="rig.toml")
+    sf = _cmd(rsub, "safe", "write the safe output to the three DACs once (the low unit's stop action)",
+              "Writes rig.toml's safe output (power-down or the p_safe_psi code) to the three DACs once; the "
+              "low-level unit runs it after every end of the program. With a broken rig.toml it still tries "
+              "the power-down.",
+              "softseg rig safe --rig rig.toml")
+    rig_option(sf)
     sf.set_defaults(func=_rig_safe)
-    st = rsub.add_parser("status", help="per host: the deployed release and controller hash, unit state, timing")
-    st.add_argument("--rig", required=True, help="rig.toml")
+    st = _cmd(rsub, "status", "per host: the deployed release and controller hash, unit state, timing",
+              "Asks each Pi (over ssh, read only) for the deployed release, the controller's SHA-256, the units' "
+              "state and the last second of loop timing. Exit 1 when a host cannot be read.",
+              "softseg rig status --rig rig.toml --json")
+    rig_option(st, "rig.toml ([deploy] says how to reach the Pis)")
     st.add_argument("--json", action="store_true", help="print JSON")
     st.set_defaults(func=_rig_status)
-    kg = rsub.add_parser("keygen", help="create the link key file (0600, never overwritten)")
+    kg = _cmd(rsub, "keygen", "create the link key file (0600, never overwritten)",
+              "Creates the shared key that authenticates the link between the two Pis (mode 0600; an existing "
+              "file is never overwritten). Copy it to the other Pi with scp -p.",
+              "softseg rig keygen link.key")
     kg.add_argument("file", help="the key file to create")
     kg.set_defaults(func=_rig_keygen)
-    ex = rsub.add_parser("excite", help="the high-level Pi plays an identification plan open loop and records "
-                                        "the trials for softseg identify --data")
-    ex.add_argument("--plan", required=True, help="plan folder (softseg identify --plan DIR)")
-    ex.add_argument("--config", required=True, help="rig.toml ([excite] bend_limit_deg, rest_s)")
+    ex = _cmd(rsub, "excite", "the high-level Pi plays an identification plan open loop and records the trials",
+              "On the high-level Pi: plays the trials of an identification plan open loop (bend limit and "
+              "motion-capture timeout of rig.toml's [excite]) and writes the trial files softseg identify --data "
+              "reads. Exit 1 when a trial was cut short (kept and flagged).",
+              "softseg rig excite --plan plan --rig rig.toml --out data")
+    ex.add_argument("--plan", required=True, metavar="DIR", help="plan folder (softseg identify --plan DIR)")
+    rig_option(ex, "rig.toml ([excite] bend_limit_deg, rest_s)")
     ex.add_argument("--trials", help="the trials to play, e.g. 1,3,5 (default all)")
-    ex.add_argument("--out", help="folder for the trial files (default ./softseg-out/excite)")
+    ex.add_argument("--out", metavar="DIR", help="folder for the trial files (default ./softseg-out/excite)")
     ex.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO / mlockall")
     ex.set_defaults(func=_rig_excite)
-    vr = rsub.add_parser("virtual", help="the FMU as a virtual rig, running the unchanged high and low levels")
+    vr = _cmd(rsub, "virtual", "the FMU as a virtual rig, running the unchanged high and low levels",
+              "Runs the segment FMU behind an emulated I2C bus and NatNet server with the unchanged high- and "
+              "low-level programs (real time, or --lockstep on one simulated clock); writes trace.csv and "
+              "metrics.json. --excite plays an identification plan instead. Uses ./softseg-out/params.toml and "
+              "controller.toml when present (and says so). Exit 1 when the run diverged.",
+              "softseg rig virtual --scenario object --lockstep --out softseg-out/rig/object")
     vr.add_argument("--scenario", help="free, object or a scenario TOML (with --excite: its [plant] is the truth)")
     vr.add_argument("--excite", metavar="PLAN_DIR", help="play an identification plan open loop (softseg rig "
                     "excite on the FMU, always lockstep) and write the trial files into --out")
     vr.add_argument("--plant", metavar="FILE", help="with --excite: a TOML whose [plant] table (k, d, alpha) "
                     "sets the hidden truth")
     vr.add_argument("--trials", help="with --excite: the trials to play, e.g. 1,3,5 (default all)")
-    vr.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
-    vr.add_argument("--out", help="output folder (default ./softseg-out/rig/<scenario>)")
-    vr.add_argument("--controller", choices=("smc", "smcndo", "smcwndos"), default="smcwndos")
-    vr.add_argument("--gains", help="controller.toml (default: the documented gains)")
-    vr.add_argument("--params", help="params.toml the gains were designed for: the high level's model of the "
-                                     "plant (default: the documented plant)")
-    vr.add_argument("--fmu", help="use this FMU instead of building ./softseg-out/softseg_segment.fmu")
+    vr.add_argument("--duration-s", type=float, help="run length [s] (default: the scenario's)")
+    _old(vr, "--duration", "--duration-s", "duration_s", type=float)
+    vr.add_argument("--out", metavar="DIR", help="output folder (default ./softseg-out/rig/<scenario>)")
+    vr.add_argument("--controller", choices=CONTROLLERS, default="smcwndos",
+                    help="the controller the high level runs (default smcwndos)")
+    vr.add_argument("--gains", metavar="FILE", help="controller.toml (default: ./softseg-out/controller.toml if "
+                                                     "present, else the documented gains)")
+    vr.add_argument("--params", metavar="FILE", help="params.toml the gains were designed for: the high level's "
+                    "model of the plant (default: ./softseg-out/params.toml if present, else the documented plant)")
+    _fmu_option(vr)
+    _workspace_option(vr)
     vr.add_argument("--lockstep", action="store_true",
                     help="both programs and the FMU on one simulated clock in this process: faster than real "
                          "time and the same trace for the same seed (docs/rig.md)")
     vr.set_defaults(func=_rig_virtual)
 
-    dp = sub.add_parser("deploy", help="bundle, copy, install, restart and verify the controller on the rig's Pis")
-    dp.add_argument("--controller", required=True, help="controller.toml (from softseg design)")
-    dp.add_argument("--rig", required=True, help="rig.toml ([deploy] says how to reach the Pis)")
-    dp.add_argument("--params", help="params.toml the controller was designed for (the high level's nominal "
-                                     "plant; required when controller.toml names one)")
+    dp = _cmd(sub, "deploy", "bundle, copy, install, restart and verify the controller on the rig's Pis",
+              "Checks rig.toml, controller.toml and the link key, probes both Pis over ssh, builds a "
+              "content-addressed bundle, copies and installs it, restarts the units and waits until each Pi "
+              "reports the controller's SHA-256 and healthy timing; rolls back on failure. Exit 1 when a step "
+              "failed on a host, 2 when an input is bad.",
+              "softseg deploy --gains softseg-out/controller.toml --params softseg-out/params.toml --rig rig.toml "
+              "--dry-run")
+    dp.add_argument("--gains", metavar="FILE", help="controller.toml (from softseg design)")
+    _old(dp, "--controller", "--gains", "gains")
+    dp.add_argument("--rig", metavar="FILE", help="rig.toml ([deploy] says how to reach the Pis)")
+    dp.add_argument("--params", metavar="FILE", help="params.toml the controller was designed for (the high "
+                    "level's nominal plant; required when controller.toml names one)")
     dp.add_argument("--dry-run", action="store_true", help="check, probe the hosts and print the plan; change nothing")
-    dp.add_argument("--work-dir", help="bundles and logs (default ./softseg-out/deploy)")
+    dp.add_argument("--work-dir", metavar="DIR", help="bundles and logs (default ./softseg-out/deploy)")
     dp.set_defaults(func=_deploy)
     return ap
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # the CLI's FMU cache is the workspace (the library's is the user cache folder); restored for in-process calls
+    saved = os.environ.get("SOFTSEG_FMU_DIR")
+    if saved is None:
+        os.environ["SOFTSEG_FMU_DIR"] = str(Path.cwd() / WORKSPACE)
     try:
         return args.func(args)
     except SoftsegError as exc:
         print(f"softseg: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if saved is None:
+            os.environ.pop("SOFTSEG_FMU_DIR", None)
 
 
 if __name__ == "__main__":

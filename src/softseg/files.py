@@ -121,7 +121,7 @@ def atomic_dir(out_dir: str | os.PathLike, files: Mapping[str, str], overwrite: 
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
-        raise SoftsegError(f"{out_dir}: already exists (pass overwrite=True to replace it)")
+        raise SoftsegError(f"{out_dir}: already exists (--overwrite, or overwrite=True from Python, replaces it)")
     if out_dir.exists() and not out_dir.is_dir():
         raise SoftsegError(f"{out_dir}: exists and is not a folder")
     parent = out_dir.parent

@@ -103,7 +103,7 @@ class CoSimulation:
     ----------
     fmu : path, optional
         FMI 2 Co-Simulation FMU of the segment; built (cached) under
-        ``./softseg-out/`` when omitted.
+        the user cache folder (``softseg.plant_fmu.build.fmu_cache_dir``) when omitted.
 
     Attributes
     ----------

@@ -198,7 +198,7 @@ class FmuInstance:
     Parameters
     ----------
     fmu : path, optional
-        The ``.fmu``; built (cached) under ``./softseg-out/`` when omitted.
+        The ``.fmu``; built (cached) in the user cache folder (``fmu_cache_dir``) when omitted.
     kind : {"CoSimulation", "ModelExchange"}, optional
         The interface to instantiate (default Co-Simulation).
     name : str, optional

@@ -544,7 +544,7 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
         Seed of the noise.
     fmu : path, optional
         FMI 2 Co-Simulation FMU of the segment; built (cached) under
-        ``./softseg-out/`` when omitted.
+        the user cache folder (``fmu_cache_dir``) when omitted.
     out_dir : path, optional
         Also write the trials there (:func:`write_trials`).
     overwrite : bool, optional

@@ -234,7 +234,7 @@ class FMULinearizer:
     ----------
     fmu : path, optional
         An FMI 2.0 FMU of the segment with Model Exchange; built (cached)
-        under ``./softseg-out/`` when omitted.
+        in the user cache folder (``fmu_cache_dir``) when omitted.
 
     Examples
     --------

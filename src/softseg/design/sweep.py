@@ -1120,7 +1120,7 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     client : distributed.Client, optional
         An existing client to submit to.
     fmu : path, optional
-        The segment FMU (default: built, cached, under ``./softseg-out/``).
+        The segment FMU (default: built, cached, in the user cache folder).
     batch_size : int, optional
         Runs per Dask task (default: guided, up to 16).
     progress : bool or text stream

@@ -12,12 +12,12 @@ What runs where (one machine, loopback only):
   NAT_CONNECT with NAT_SERVERINFO and streaming the tip position at 120 Hz
   (:func:`~softseg.realtime.natnet.build_frame`, timestamp = FMU time); the
   plate schedule of the scenario;
-* a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --config
+* a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --rig
   <out>/rig.toml`` (the low-level Pi's entry point); its rig.toml has ``[i2c] virtual_bus``, so its bus is a
   :class:`~softseg.realtime.remote_bus.RemoteBus` whose calls this process serves from the emulated bus
   (one loopback round trip per SMBus call);
 * a **separate process**: the unchanged high-level program,
-  ``python -m softseg.cli rig high --config <out>/rig_high.toml`` (the high-level Pi's entry point;
+  ``python -m softseg.cli rig high --rig <out>/rig_high.toml`` (the high-level Pi's entry point;
   rig_high.toml is rig.toml without the bus server).
 
 At the end the low level gets SIGTERM, as on the Pi, and must leave the DACs at the safe output.
@@ -352,7 +352,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     dur = float(duration_s if duration_s is not None else sc.duration_s)
     if dur > sc.duration_s:
-        raise SoftsegError(f"--duration {dur:g} s is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
+        raise SoftsegError(f"--duration-s {dur:g} is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
     out = Path(out_dir).resolve() if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
@@ -384,7 +384,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         rig.start()
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[2]),
                                                             os.environ.get("PYTHONPATH", "")])}
-        cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--config", str(low_path), "--no-realtime"]
+        cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--rig", str(low_path), "--no-realtime"]
         say("starting: softseg " + " ".join(cmd[3:]))
         procs["low"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         t_wait = time.monotonic() + 30.0
@@ -392,7 +392,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
             if procs["low"].poll() is not None or time.monotonic() > t_wait:
                 raise SoftsegError("the low level did not start: " + (
                     procs["low"].stderr.read().strip()[-500:] if procs["low"].poll() is not None else "timeout"))
-        cmd = [sys.executable, "-m", "softseg.cli", "rig", "high", "--config", str(high_path), "--scenario",
+        cmd = [sys.executable, "-m", "softseg.cli", "rig", "high", "--rig", str(high_path), "--scenario",
                str(scen_path), "--time-origin", "0", "--no-realtime"]
         say("starting: softseg " + " ".join(cmd[3:]))
         procs["high"] = proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

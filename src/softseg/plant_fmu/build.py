@@ -31,7 +31,8 @@ from pathlib import Path
 from softseg.errors import SoftsegError
 from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_description, model_description
 
-__all__ = ["BuildResult", "build_fmu", "default_fmu_path", "find_compiler", "binary_platform", "resolve_fmu", "C_DIR"]
+__all__ = ["BuildResult", "build_fmu", "default_fmu_path", "fmu_cache_dir", "find_compiler", "binary_platform",
+           "resolve_fmu", "C_DIR"]
 
 C_DIR = Path(__file__).resolve().parent / "c"
 COMMON_SOURCES = ("fmu_glue.c", "model.c", "model_config.c", "segment_equations.c")
@@ -60,10 +61,34 @@ class BuildResult:
     fmi_version: int
 
 
+def fmu_cache_dir() -> Path:
+    """Where the default FMU is built: ``$SOFTSEG_FMU_DIR``, else the user cache folder (platformdirs).
+
+    A library call never writes into the working directory unless given a path; the ``softseg`` command
+    sets ``SOFTSEG_FMU_DIR`` to ``./softseg-out`` (its documented output folder) for its own run.
+
+    Examples
+    --------
+    >>> import os
+    >>> os.environ["SOFTSEG_FMU_DIR"] = "/tmp/fmus"
+    >>> str(fmu_cache_dir())
+    '/tmp/fmus'
+    >>> del os.environ["SOFTSEG_FMU_DIR"]
+    >>> fmu_cache_dir().name
+    'fmu'
+    """
+    env = os.environ.get("SOFTSEG_FMU_DIR")
+    if env:
+        return Path(env)
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("softseg", appauthor=False)) / "fmu"
+
+
 def default_fmu_path(fmi_version: int = 2) -> Path:
-    """``./softseg-out/softseg_segment.fmu`` (``_fmi3`` suffix for FMI 3)."""
+    """:func:`fmu_cache_dir` / ``softseg_segment.fmu`` (``_fmi3`` suffix for FMI 3)."""
     suffix = "" if fmi_version == 2 else "_fmi3"
-    return Path.cwd() / "softseg-out" / f"{MODEL_IDENTIFIER}{suffix}.fmu"
+    return fmu_cache_dir() / f"{MODEL_IDENTIFIER}{suffix}.fmu"
 
 
 def find_compiler() -> str:
@@ -176,7 +201,10 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
             first = " | ".join(proc.stderr.strip().splitlines()[:3])
             raise SoftsegError(f"compiling the FMU failed ({' '.join(cmd)}): {first}")
         out.parent.mkdir(parents=True, exist_ok=True)
-        partial = out.with_name(out.name + ".partial")
+        # a unique partial name: two processes may build the same cached FMU at once
+        fd, partial = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
+        os.close(fd)
+        partial = Path(partial)
         with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
             z.comment = _HASH_PREFIX + build_hash.encode()
             _add(z, "modelDescription.xml", md)
@@ -186,6 +214,7 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
             if fmi_version == 3:
                 _add(z, "sources/buildDescription.xml", build_description(sources).encode())
             _add(z, "documentation/README.txt", _readme(cmd, plat).encode())
+        os.chmod(partial, 0o644)
         partial.replace(out)  # never leave a half-written FMU under the final name
     return BuildResult(out, True, build_hash, _sha256(out), fmi_version)
 

@@ -301,14 +301,14 @@ def unit_text(role: str, root: str, cfg) -> str:
              "StartLimitIntervalSec=30", "StartLimitBurst=5", "", "[Service]", "Type=simple",
              f"WorkingDirectory={systemd_text(root, where)}", "Environment=PYTHONUNBUFFERED=1"]
     if role == "low":
-        lines += ["ExecStart=" + systemd_exec([exe, "rig", "low", "--config", f"{cur}/rig.toml",
+        lines += ["ExecStart=" + systemd_exec([exe, "rig", "low", "--rig", f"{cur}/rig.toml",
                                                "--status", f"{root}/state/low.json"], where),
                   # systemd runs it after every end of ExecStart (stop, crash, SIGKILL): the MCP4725 would
                   # otherwise keep its last output
-                  "ExecStopPost=" + systemd_exec([exe, "rig", "safe", "--config", f"{cur}/rig.toml"], where)]
+                  "ExecStopPost=" + systemd_exec([exe, "rig", "safe", "--rig", f"{cur}/rig.toml"], where)]
     else:
-        lines += ["ExecStart=" + systemd_exec([exe, "rig", "high", "--config", f"{cur}/rig.toml",
-                                               "--controller-file", f"{cur}/controller.toml",
+        lines += ["ExecStart=" + systemd_exec([exe, "rig", "high", "--rig", f"{cur}/rig.toml",
+                                               "--gains", f"{cur}/controller.toml",
                                                "--status", f"{root}/state/high.json"], where)]
     lines += ["Restart=on-failure", "RestartSec=1", "TimeoutStopSec=5", "KillSignal=SIGTERM",
               # the program asks for SCHED_FIFO at [high|low] rt_priority for its loop thread only (not the

@@ -80,6 +80,13 @@ def _check_inputs(out_pdf, params, data) -> tuple[Path, Path | None, Path | None
     parent = next((p for p in (out.parent, *out.parent.parents) if p.exists()), None)
     if parent is not None and (not parent.is_dir() or not os.access(parent, os.W_OK)):
         raise SoftsegError(f"{out.parent}: cannot write the report there")
+    # the report writes its own params.toml and controller.toml beside the PDF: never over a designed or
+    # identified one (a folder holding them without this PDF is not an earlier run of this report)
+    for name in ("controller.toml", "params.toml"):
+        if (out.parent / name).is_file() and not out.is_file():
+            raise SoftsegError(f"{out.parent / name}: exists and is not this report's (softseg design or "
+                               "identify wrote it?); the report writes its own: give the report its own folder "
+                               "(softseg report --out DIR)")
     params_path = None
     if params is not None:
         params_path = Path(params)
@@ -175,7 +182,7 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     progress : callable or None
         Called with one line per step.
     fmu : path, optional
-        The segment FMU (default: built, cached, under ``./softseg-out/``).
+        The segment FMU (default: built, cached, in the user cache folder).
     seed : int
         Excitation phases, synthetic noise and the robustness sample.
 
