@@ -21,7 +21,7 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = ("plant_fmu", "realtime", "design", "reports")  # each may import only those before it
 SHARED = ("softseg", "softseg.errors", "softseg.files")  # outside the layers: stdlib (and each other) only
-SHELL = ("softseg.cli",)                                 # outside the layers: may import everything
+SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
 
 Sources = dict[str, tuple[str, bool]]   # module name -> (source text, is a package's __init__)
 

@@ -583,7 +583,7 @@ def _sweep(args) -> int:
 
 
 def _plot(args) -> int:
-    from softseg.design.plotting import plot_file
+    from softseg.reports.plot import plot_file
 
     path = Path(args.file)
     out = Path(args.out_file) if args.out_file else path.with_name(path.stem + ".png")

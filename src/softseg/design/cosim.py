@@ -81,6 +81,32 @@ class CosimResult:
         """One line: why the run diverged; None when it did not."""
         return self.metrics.get("diverged_reason")
 
+    def to_text(self) -> str:
+        """The run's row of the Table 2 analogue (:func:`~softseg.design.metrics.metrics_table`); ``str(result)``."""
+        from softseg.design.metrics import metrics_table
+
+        return metrics_table([{"controller": self.controller, "scenario": self.scenario.name,
+                               "metrics": self.metrics}])
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The trace as a pandas DataFrame, one row per controller step (pandas imported here: optional)."""
+        from softseg.design.plotting import to_frame
+
+        return to_frame({c: np.asarray(v) for c, v in self.trace.items()})
+
+    def plot(self, fig=None):
+        """theta, the pressures and Delta_hat of this run (:func:`softseg.design.plotting.plot_trace`)."""
+        from softseg.design.plotting import plot_trace
+
+        ob = self.scenario.obstacle
+        return plot_trace(self.trace, title=f"{self.controller} on {self.scenario.name}"
+                          + ("  DIVERGED" if self.status != "ok" else ""),
+                          obstacle_deg=ob.angle_deg if ob else None, remove_at_s=ob.remove_at_s if ob else None,
+                          p_max_psi=(self.provenance.get("plant") or {}).get("p_max_psi"), fig=fig)
+
     def write(self, out_dir: str | Path) -> tuple[Path, Path]:
         """Write ``trace.csv`` and ``metrics.json`` into ``out_dir``; return both paths."""
         out = Path(out_dir)

@@ -683,6 +683,13 @@ class Coverage:
         """True when the bend reached spans the task range."""
         return self.theta_min_deg <= self.task_deg[0] + 1e-9 and self.theta_max_deg >= self.task_deg[1] - 1e-9
 
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(coverage)`` (the ``text`` property is the old name)."""
+        return self.text
+
+    def __str__(self) -> str:
+        return self.to_text()
+
     @property
     def text(self) -> str:
         """One paragraph for a report: the ranges, and whether k and alpha are extrapolated to the task."""

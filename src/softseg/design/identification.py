@@ -681,6 +681,19 @@ class IdentificationResult:
                          "sha256": self.trials[i].sha256, "file": self.trials[i].source})
         return rows
 
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``summary()`` is the old name)."""
+        return self.summary()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The per-trial estimates as a pandas DataFrame (pandas imported here: optional)."""
+        from softseg.design.plotting import to_frame
+
+        return to_frame(self.per_trial)
+
     def summary(self) -> str:
         """A plain-text table of the estimates, the nominal values and the bounds."""
         lines = [f"{'trial':<16} {'k [N.m/rad]':>12} {'d [N.m.s/rad]':>14} {'alpha [N.m/psi]':>16} {'NRMSE':>8}"]

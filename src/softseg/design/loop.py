@@ -778,6 +778,15 @@ class MarginTable:
         stable = [r for r in self.rows if r["status"] == "stable"]
         return {k: (min(r[k] for r in stable) if stable else None) for k in keys}
 
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The table's rows as a pandas DataFrame (pandas imported here: optional)."""
+        from softseg.design.plotting import to_frame
+
+        return to_frame(self.rows)
+
     def to_text(self) -> str:
         """A fixed-width table, one line per (plant, theta0)."""
         head = (f"{'plant':<20} {'th0':>4} {'u0':>6} {'status':<10} {'GM dB':>6} {'GMred':>6} {'PM deg':>6} "

@@ -1,8 +1,9 @@
 """Figures of one run, one metrics file or one sweep, drawn from what was recorded (never recomputed).
 
 The same quantities, colours and mode shading as the report's tracking and robustness pages
-(:mod:`softseg.reports.figures`); ``softseg plot FILE`` and the result objects' ``.plot()`` use these.
-matplotlib is imported when a figure is drawn (the Agg backend unless one is chosen already).
+(:mod:`softseg.reports.figures`); ``softseg plot FILE`` (:func:`softseg.reports.plot.plot_file`) and the
+result objects' ``.plot()`` use these. matplotlib is imported when a figure is drawn; the figures are not
+registered with pyplot (no window, no global state; a notebook shows the returned Figure).
 
 Examples
 --------
@@ -18,7 +19,6 @@ Examples
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,7 +29,8 @@ import numpy as np
 from softseg.errors import SoftsegError
 from softseg.files import decode_utf8, read_bytes
 
-__all__ = ["plot_trace", "plot_metrics", "plot_sweep", "plot_file", "read_trace_csv", "MODE_COLOURS"]
+__all__ = ["plot_trace", "plot_metrics", "plot_sweep", "plot_margins", "read_trace_csv", "sweep_rows", "to_frame",
+           "MODE_COLOURS"]
 
 #: Background of the SMCWNDOS modes (as on the report's tracking pages).
 MODE_COLOURS = {"compliant": "#ffd8b0", "recovery": "#c8e6c9"}
@@ -193,39 +194,61 @@ def plot_sweep(records: Sequence[Mapping[str, Any]], *, title: str | None = None
     return fig
 
 
-def plot_file(path, fig=None):
-    """The figure of a ``trace.csv`` (with its ``metrics.json`` beside it, if any), ``metrics.json`` or
-    sweep ``.jsonl`` file.
+def plot_margins(checks: Sequence[Mapping[str, Any]], pm_spec_deg: float | None = None, *, fig=None):
+    """Phase margin against the bend at every corner of the box (from a design's margin checks).
+
+    Parameters
+    ----------
+    checks : sequence of mapping
+        Rows with ``plant``, ``theta0_deg`` and ``phase_margin_deg`` (None when unstable).
+    pm_spec_deg : float, optional
+        The spec's phase margin (a dashed line).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    if fig is None:
+        fig = _pyplot()(figsize=(7.0, 4.0), layout="constrained")
+    ax = fig.subplots()
+    for plant in dict.fromkeys(c["plant"] for c in checks):
+        rows = [c for c in checks if c["plant"] == plant and c.get("phase_margin_deg") is not None]
+        ax.plot([c["theta0_deg"] for c in rows], [c["phase_margin_deg"] for c in rows], "o-", ms=3, lw=0.8,
+                label=plant)
+    if pm_spec_deg is not None:
+        ax.axhline(pm_spec_deg, color="k", ls="--", lw=1.0, label="spec")
+    ax.set_xlabel("theta0 [deg]")
+    ax.set_ylabel("phase margin [deg]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    return fig
+
+
+def sweep_rows(records: Sequence[Mapping[str, Any]]) -> list[dict]:
+    """Sweep records flattened for a table: index, status, the plant (k, d, alpha) and the scalar metrics.
+
+    >>> sweep_rows([{"index": 0, "status": "ok", "k": 0.6, "d": 1.0, "alpha": 0.02,
+    ...              "metrics": {"np": 0.3, "chatter": {"amplitude_deg": 0.1}}}])
+    [{'index': 0, 'status': 'ok', 'k': 0.6, 'd': 1.0, 'alpha': 0.02, 'np': 0.3}]
+    """
+    out = []
+    for r in records:
+        row = {k: r.get(k) for k in ("index", "status", "k", "d", "alpha")}
+        row.update({k: v for k, v in (r.get("metrics") or {}).items() if v is None or isinstance(v, int | float | str)})
+        out.append(row)
+    return out
+
+
+def to_frame(data):
+    """A pandas DataFrame of rows (list of dicts) or columns (dict of arrays); pandas is imported here.
 
     Raises
     ------
     SoftsegError
-        Another kind of file, or one that cannot be read (one line naming it).
+        pandas is not installed (it is optional: ``pip install pandas``).
     """
-    path = Path(path)
-    kind = path.suffix.lower()
-    if kind == ".csv":
-        trace = read_trace_csv(path)
-        meta = path.with_name("metrics.json")
-        kw: dict[str, Any] = {"title": str(path)}
-        if meta.is_file():
-            m = json.loads(read_text(meta))
-            sc = (m.get("provenance") or {}).get("scenario") or {}
-            ob = sc.get("obstacle") or {}
-            kw.update(obstacle_deg=ob.get("angle_deg"), remove_at_s=ob.get("remove_at_s"),
-                      p_max_psi=((m.get("provenance") or {}).get("plant") or {}).get("p_max_psi"))
-        return plot_trace(trace, fig=fig, **kw)
-    if kind == ".json":
-        try:
-            m = json.loads(read_text(path))
-        except ValueError as exc:
-            raise SoftsegError(f"{path}: not JSON ({exc})") from None
-        if not isinstance(m, dict) or "rmse_deg" not in m:
-            raise SoftsegError(f"{path}: not a softseg metrics.json (no rmse_deg)")
-        return plot_metrics(m, title=str(path), fig=fig)
-    if kind == ".jsonl":
-        from softseg.design.sweep import read_sweep
-
-        sf = read_sweep(path)
-        return plot_sweep(sf.records, title=f"{path}: {len(sf.records)} runs", fig=fig)
-    raise SoftsegError(f"{path}: softseg plot draws a trace.csv, a metrics.json or a sweep .jsonl file")
+    try:
+        import pandas as pd
+    except ImportError:
+        raise SoftsegError("to_pandas() needs pandas (pip install pandas)") from None
+    return pd.DataFrame(data)

@@ -626,6 +626,13 @@ class RepairResult:
     kept: int
     rejected: list[tuple[int, str]]
 
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``format()`` is the old name)."""
+        return self.format()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
     def format(self, max_lines: int = 20) -> str:
         if not self.rejected:
             return f"{self.path}: {self.kept} valid records, nothing to repair"
@@ -917,6 +924,25 @@ class SweepResult:
     def runs_per_min(self) -> float:
         """This call's throughput over :attr:`run_s`."""
         return self.n_run / self.run_s * 60.0 if self.run_s > 0 else 0.0
+
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``format()`` is the old name)."""
+        return self.format()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The sweep file's records (plant and metrics flattened) as a pandas DataFrame (pandas optional)."""
+        from softseg.design.plotting import sweep_rows, to_frame
+
+        return to_frame(sweep_rows(read_sweep(self.path).records))
+
+    def plot(self, fig=None):
+        """NP and MPO over the file's ok runs (:func:`softseg.design.plotting.plot_sweep`)."""
+        from softseg.design.plotting import plot_sweep
+
+        return plot_sweep(read_sweep(self.path).records, fig=fig)
 
     def format(self) -> str:
         """One line for the command line."""
@@ -1267,6 +1293,13 @@ class SweepSummary:
         return {"path": None if self.path is None else str(self.path), "n_samples": self.n_samples,
                 "counts": self.counts, "metrics": {k: dataclasses.asdict(v) for k, v in self.metrics.items()},
                 "failures": self.failures, "n_cut": self.n_cut}
+
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``format()`` is the old name)."""
+        return self.format()
+
+    def __str__(self) -> str:
+        return self.to_text()
 
     def format(self, max_failures: int = 10) -> str:
         """The summary as text: one line per metric, then the failed samples."""

@@ -130,6 +130,25 @@ class DesignResult:
     candidates_tried: int = 0
     elapsed_s: float = 0.0
 
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``table()`` is the old name)."""
+        return self.table()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The margins at every corner and angle as a pandas DataFrame (pandas imported here: optional)."""
+        from softseg.design.plotting import to_frame
+
+        return to_frame([dataclasses.asdict(c) for c in self.checks])
+
+    def plot(self, fig=None):
+        """Phase margin at every corner against the bend, the spec's bound dashed; a matplotlib Figure."""
+        from softseg.design.plotting import plot_margins
+
+        return plot_margins([dataclasses.asdict(c) for c in self.checks], self.spec.phase_margin_deg, fig=fig)
+
     def table(self) -> str:
         lines = [f"{'plant':<20} {'deg':>4} {'status':<10} {'PM deg':>7} {'GM dB':>6} {'DM ms':>6} {'wc Hz':>6}"]
         for c in self.checks:

@@ -457,8 +457,29 @@ def rig_result(sc: Scenario, controller: str, duration_s: float, plant_rows, out
     res = CosimResult(controller, sc, trace, metrics, provenance)
     res.trace = {c: trace[c] for c in TRACE_COLUMNS}
     trace_path, metrics_path = res.write(out)
-    return {"scenario": sc.name, "metrics": metrics, "trace": trace_path, "metrics_json": metrics_path,
-            "out": out, "low": low_stats, "high": high_stats, "faults": info, "result": res}
+    return VirtualRigResult(scenario=sc.name, metrics=metrics, trace=trace_path, metrics_json=metrics_path,
+                            out=out, low=low_stats, high=high_stats, faults=info, result=res)
+
+
+class VirtualRigResult(dict):
+    """A virtual-rig run: the dict it always was (``scenario``, ``metrics``, ``trace``, ``metrics_json``,
+    ``out``, ``low``, ``high``, ``faults``, ``result``) with the result objects' methods."""
+
+    def to_text(self) -> str:
+        """The run's Table 2 row and where its files are (also ``str(result)``)."""
+        return f"{self['result'].to_text()}\nwrote {self['trace']} and {self['metrics_json']}"
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The trace as a pandas DataFrame (pandas optional)."""
+        return self["result"].to_pandas()
+
+    def plot(self, fig=None):
+        """theta, the pressures and Delta_hat of the run (as :meth:`CosimResult.plot`)."""
+        return self["result"].plot(fig=fig)
+
 
 
 def _jsonable_fault(key, value):

@@ -60,6 +60,14 @@ class BuildResult:
     sha256: str
     fmi_version: int
 
+    def to_text(self) -> str:
+        """One line: where the FMU is, whether it was built, its SHA-256 (also ``str(result)``)."""
+        state = "built" if self.rebuilt else "up to date (sources unchanged)"
+        return f"{self.path}: FMI {self.fmi_version}.0 ME+CS FMU {state}; sha256 {self.sha256}"
+
+    def __str__(self) -> str:
+        return self.to_text()
+
 
 def fmu_cache_dir() -> Path:
     """Where the default FMU is built: ``$SOFTSEG_FMU_DIR``, else the user cache folder (platformdirs).

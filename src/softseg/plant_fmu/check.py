@@ -49,6 +49,13 @@ class CheckReport:
     def ok(self) -> bool:
         return not self.problems
 
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``format()`` is the old name)."""
+        return self.format()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
     def format(self) -> str:
         lines = [f"FMU {self.path}: FMI {self.fmi_version}, platforms {', '.join(self.platforms) or 'none'}"]
         lines.append(f"  fmpy validation: {'passed' if not self.validation_problems else 'FAILED'}")

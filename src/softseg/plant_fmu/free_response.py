@@ -55,6 +55,13 @@ class FreeResponse:
         target = fraction * abs(th[0])
         return float(t0 + (y0 - target) / (y0 - y1) * (t1 - t0))
 
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``summary()`` is the old name)."""
+        return self.summary()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
     def summary(self) -> str:
         deg = math.degrees
         t_e, t_e_ref = self.time_to_fraction(), self.time_to_fraction(reference=True)

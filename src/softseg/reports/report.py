@@ -59,6 +59,35 @@ class ReportResult:
     elapsed_s: float = 0.0
     n_pages: int = 0
 
+    def to_text(self) -> str:
+        """Where the report and its files are (also ``str(result)``)."""
+        return "\n".join([f"report: {self.pdf} ({self.n_pages} pages)",
+                          f"figures: {len(self.pngs)} PNG files beside it",
+                          "tables: " + ", ".join(str(p) for p in self.csvs),
+                          f"metrics: {self.metrics_json}; params: {self.params_toml}; gains: {self.controller_toml}"])
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def plot(self, page: str = "table2", fig=None):
+        """One page of the report, from its PNG (``page``: a name such as "table2", "tracking_object").
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        from matplotlib.figure import Figure
+        from matplotlib.image import imread
+
+        found = [p for p in self.pngs if p.stem.endswith(page)]
+        if not found:
+            raise SoftsegError(f"no report page {page!r}: one of " + ", ".join(p.stem for p in self.pngs))
+        fig = fig or Figure(figsize=(8.5, 11.0), layout="constrained")
+        ax = fig.subplots()
+        ax.imshow(imread(found[0]))
+        ax.axis("off")
+        return fig
+
     @property
     def paths(self) -> list[Path]:
         return [self.pdf, *self.pngs, *self.csvs,
