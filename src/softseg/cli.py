@@ -761,7 +761,7 @@ def build_parser() -> argparse.ArgumentParser:
               "interruption. --summary FILE prints percentiles and the worst case per metric, --repair FILE moves "
               "bad lines aside. Uses ./softseg-out/params.toml and controller.toml when present (and says so).",
               "softseg sweep --controller smcwndos --scenario object --samples 200 --corners --workers 0")
-    sw.add_argument("--controller", choices=CONTROLLERS, help="the controller's name")
+    sw.add_argument("--controller", metavar="NAME", help="smc, smcndo or smcwndos")
     sw.add_argument("--scenario", help="free, object, or a scenario TOML file")
     sw.add_argument("--gains", metavar="FILE", help="controller.toml (default: ./softseg-out/controller.toml if "
                                                      "present, else the documented hand-tuned set)")
