@@ -173,3 +173,77 @@ def test_the_readme_table_uses_the_grammar():
     for path in COMMANDS:
         if path not in (("fmu",), ("rig",)):
             assert f"`softseg {' '.join(path)}" in table, path
+
+
+# --------------------------------------------------------------------------- what was used; the workspace
+def _sha12(path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+
+
+def test_cosim_picks_up_the_workspace_and_says_so(tmp_path, fmu2, monkeypatch):
+    import json
+
+    from softseg.realtime.gains import gains_hash, load_gains
+
+    monkeypatch.chdir(tmp_path)
+    ws = tmp_path / "softseg-out"
+    ws.mkdir()
+    (ws / "controller.toml").write_text("[smc]\nlambda_s = 3.0\nepsilon = 20.0\n")
+    code, out, err = _run(["cosim", "--controller", "smc", "--scenario", "free", "--fmu", str(fmu2),
+                           "--out", "run"])
+    assert code == 0, err
+    first = out.splitlines()[:2]
+    assert first[0] == "plant: the documented plant (docs/model.md)"
+    assert first[1].startswith(f"gains: {Path('softseg-out') / 'controller.toml'} (sha256 "
+                               f"{_sha12(ws / 'controller.toml')}) (from the workspace")
+    used = json.loads((tmp_path / "run" / "metrics.json").read_text())["provenance"]["gains_sha256"]
+    assert used == gains_hash(load_gains(ws / "controller.toml"))    # the run really used the file
+    code, out, err = _run(["cosim", "--controller", "smc", "--scenario", "free", "--fmu", str(fmu2),
+                           "--out", "run2", "--no-workspace"])
+    assert code == 0 and out.splitlines()[1] == "gains: the documented hand-tuned gains (docs/controllers.md)"
+    used = json.loads((tmp_path / "run2" / "metrics.json").read_text())["provenance"]["gains_sha256"]
+    assert used == gains_hash(load_gains(None))
+
+
+def test_report_goes_to_its_own_folder_and_never_over_a_designed_controller(tmp_path, monkeypatch):
+    from softseg.reports import report
+
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    monkeypatch.setattr(report, "build_report", lambda pdf, **kw: seen.append(Path(pdf)) or (_ for _ in ()).throw(
+        cli.SoftsegError("stop")))
+    assert _run(["report", "--quick"])[0] == 2
+    assert seen == [tmp_path / "softseg-out" / "report" / "report.pdf"]
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    ws = tmp_path / "softseg-out"
+    ws.mkdir(exist_ok=True)
+    designed = "[smc]\nlambda_s = 3.0\n"
+    (ws / "controller.toml").write_text(designed)
+    code, out, err = _run(["report", "--quick", "--out-file", str(ws / "report.pdf")])
+    assert code == 2 and "controller.toml" in err and "its own folder" in err
+    assert (ws / "controller.toml").read_text() == designed and not (ws / "report.pdf").exists()
+
+
+def test_a_run_that_ends_before_the_plate_says_why_the_contact_metrics_are_missing(capsys):
+    cli._contact_note("object", {"contact_onset_s": None}, 5.0)   # noqa: SLF001
+    out = capsys.readouterr().out
+    assert "never touched" in out and "5 s run" in out and "'-'" in out
+    cli._contact_note("object", {"contact_onset_s": 12.0}, None)   # noqa: SLF001
+    cli._contact_note("free", {"contact_onset_s": None}, 5.0)   # noqa: SLF001 (no plate: nothing to say)
+    assert capsys.readouterr().out == ""
+
+
+def test_softseg_plot_draws_each_kind_of_file(tmp_path, fmu2, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert _run(["cosim", "--controller", "smcwndos", "--scenario", "object", "--fmu", str(fmu2), "--out",
+                 "run"])[0] == 0
+    code, out, err = _run(["plot", "run/trace.csv"])
+    assert code == 0 and (tmp_path / "run" / "trace.png").stat().st_size > 10_000, err
+    code, out, err = _run(["plot", "run/metrics.json", "--out-file", "m.png"])
+    assert code == 0 and (tmp_path / "m.png").is_file()
+    (tmp_path / "x.txt").write_text("nothing")
+    code, out, err = _run(["plot", "x.txt"])
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "x.txt" in err
