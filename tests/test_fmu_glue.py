@@ -225,7 +225,7 @@ NONFINITE_CASES = [  # variable, state it is set in, a valid variable set in the
     ("h_max_s", "InitializationMode", "g"),
     ("theta", "InitializationMode", "theta_dot"),  # a state's start value
     ("p_cmd_2_psi", "StepMode", "p_cmd_1_psi"),  # inputs may be set after initialization
-    ("obstacle_present", "Instantiated", "p_cmd_3_psi"),
+    ("p_cmd_3_psi", "Instantiated", "p_cmd_1_psi"),
 ]
 
 
@@ -677,6 +677,54 @@ def test_default_plant_is_well_inside_the_limit():
     M0 = segment_math.mass(0.0, P)
     free = 2.785293563405282 / max(abs(lam) for lam in np.roots([M0, P.d, P.k]))
     assert P.h_max_s < min(free, _hand_limit(P.replace(g=0.0)))
+
+
+# ----------------------------------------------------------------- obstacle_present, a Boolean input
+
+def _bools(seg):
+    return seg.fmu.getBoolean, seg.fmu.setBoolean   # fmpy's wrappers of fmi2/fmi3 Get/SetBoolean
+
+
+def test_obstacle_present_is_a_boolean_in_the_model_description(new):
+    seg = new()
+    v = next(x for x in seg.md.modelVariables if x.name == "obstacle_present")
+    assert (v.type, v.causality, v.variability, v.start) == ("Boolean", "input", "discrete", "false")
+    assert v.valueReference == VR["obstacle_present"]
+
+
+def test_set_boolean_moves_the_plate_in_and_out(new):
+    """setBoolean(true) puts the plate in place: beyond obstacle_deg the tip is pushed back (tau_ext < 0 for a
+    bend above the plate, eq 4's penalty); false takes it away (no contact torque) -- the physics, not a flag."""
+    seg = new()
+    seg.instantiate()
+    seg.enter()     # FMI 2 reads no value before initialization mode
+    get_b, set_b = _bools(seg)
+    assert get_b([VR["obstacle_present"]]) in ([False], [0])        # the declared start
+    theta = math.radians(START["obstacle_deg"] + 2.0)               # 2 deg into the plate
+    seg.set({"theta": theta})
+    set_b([VR["obstacle_present"]], [True])
+    seg.fmu.exitInitializationMode()
+    assert bool(get_b([VR["obstacle_present"]])[0]) is True and seg.get("obstacle_present") == [1.0]
+    tau_in, contact_in = seg.get("tau_ext", "in_contact")
+    assert tau_in < 0.0 and contact_in == 1.0
+    set_b([VR["obstacle_present"]], [False])
+    tau_out, contact_out = seg.get("tau_ext", "in_contact")
+    assert tau_out == 0.0 and contact_out == 0.0
+    assert bool(get_b([VR["obstacle_present"]])[0]) is False
+
+
+def test_boolean_access_is_checked(new):
+    seg = new()
+    seg.instantiate()
+    get_b, set_b = _bools(seg)
+    fails(seg, lambda: set_b([VR["p_cmd_1_psi"]], [True]), "${F}SetBoolean: 'p_cmd_1_psi'", "is not of type Boolean")
+    seg2 = new()
+    seg2.instantiate()
+    # softseg's own driver writes every input as a Real in one call: 0 and 1 only, nothing stored otherwise
+    seg2.set({"obstacle_present": 1.0})
+    fails(seg2, lambda: seg2.set({"p_cmd_1_psi": 4.0, "obstacle_present": 0.5}),
+          "$SET: 'obstacle_present' (vr 9) is a Boolean: 0.5 is neither 0 nor 1")
+    assert seg2.get("obstacle_present", "p_cmd_1_psi") == [1.0, START["p_cmd_1_psi"]]
 
 
 def test_issue_probe_contact_stiffness_1e9_is_refused_not_nonsense(new):

@@ -170,7 +170,7 @@ def test_ranges_nominals_and_display_units_validate(fmu):
     for c in (1, 2, 3):
         assert float(by[f"p_{c}_psi"].min) == 0.0 and by[f"p_{c}_psi"].max is None  # p_max_psi is a parameter
     assert float(by["p_max_psi"].min) == 0.0
-    assert (float(by["obstacle_present"].min), float(by["obstacle_present"].max)) == (0.0, 1.0)
+    assert by["obstacle_present"].type == "Boolean" and by["obstacle_present"].min is None   # no range on a Boolean
     for s in variables.STATES:
         assert float(by[s.name].nominal) == s.nominal > 0
 

@@ -431,6 +431,8 @@ def _model_config_c() -> str:
     lines += [f"    {start(v)},  /* {v.name} */" for v in V] + ["};", ""]
     lines.append("const unsigned char model_variable_settable[N_VARIABLES] = {")
     lines += [f"    {settable(v)},  /* {v.name} */" for v in V] + ["};", ""]
+    lines.append("const unsigned char model_variable_boolean[N_VARIABLES] = {")
+    lines += [f"    {int(v.type == 'Boolean')},  /* {v.name} */" for v in V] + ["};", ""]
     lines.append("const unsigned int model_state_vr[N_STATES] = {" + ", ".join(map(str, states)) + "};")
     lines.append("const unsigned int model_derivative_vr[N_STATES] = {" + ", ".join(map(str, derivs)) + "};")
     nominals = [repr(float(V[vr].nominal if V[vr].nominal is not None else 1.0)) for vr in states]

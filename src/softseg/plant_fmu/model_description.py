@@ -159,8 +159,8 @@ def _model_structure(root, fmi_version: int, listed, ref) -> None:
 def _unknown(parent, tag, attrs, deps) -> None:
     if deps is not None:
         attrs["dependencies"] = deps
-        # FMI 2 and 3 both default the kinds to "dependent"; the model has no constant or discrete knowns,
-        # so the dependencies are direct and (for outputs) nonlinear in general: leave the default.
+        # FMI 2 and 3 both default the kinds to "dependent" (direct and, for outputs, nonlinear in general;
+        # for the Boolean obstacle_present "dependent" is the only kind FMI allows): leave the default.
     ET.SubElement(parent, tag, attrs)
 
 
@@ -201,6 +201,13 @@ def model_description(fmi_version: int, token: str, source_files) -> str:
     for vr, v in listed:
         attrs = _common_attrs(v)
         attrs["valueReference"] = str(vr)
+        if v.type == "Boolean":   # no unit, range or nominal; start "true"/"false"
+            values = {"start": "true" if v.start else "false"}
+            if fmi_version == 2:
+                ET.SubElement(ET.SubElement(mv, "ScalarVariable", attrs), "Boolean", values)
+            else:
+                ET.SubElement(mv, "Boolean", {**attrs, **values})
+            continue
         values = _value_attrs(v)
         if v.start is not None:
             values["start"] = _fmt(v.start)

@@ -54,6 +54,7 @@ class Variable:
     nominal: float | None = None  # magnitude for the importer's error control (states)
     maximum: float | None = None  # declared max in the model description (min comes from lower)
     minimum: float | None = None  # declared min where there is no checked lower bound
+    type: str = "Real"  # "Real" (FMI 3 Float64) or "Boolean" (stored as 0.0/1.0 in the C value table)
 
     @property
     def is_state(self) -> bool:
@@ -80,9 +81,10 @@ def _out(name, unit, description, minimum=None, maximum=None):
                     minimum=minimum, maximum=maximum)
 
 
-def _in(name, unit, start, description, minimum=None, maximum=None):
-    return Variable(name, "input", "continuous", "", unit, float(start), description,
-                    minimum=minimum, maximum=maximum)
+def _in(name, unit, start, description, minimum=None, maximum=None, type="Real"):
+    # FMI: only a Real may be continuous; a Boolean input changes at discrete instants (between steps)
+    return Variable(name, "input", "continuous" if type == "Real" else "discrete", "", unit, float(start),
+                    description, minimum=minimum, maximum=maximum, type=type)
 
 
 def _der(state, unit):
@@ -107,8 +109,7 @@ VARIABLES: tuple[Variable, ...] = (
     _in("p_cmd_1_psi", "psi", 1.0, "chamber 1 pressure command to the regulator"),
     _in("p_cmd_2_psi", "psi", 1.0, "chamber 2 pressure command to the regulator"),
     _in("p_cmd_3_psi", "psi", 1.0, "chamber 3 pressure command to the regulator"),
-    _in("obstacle_present", "1", 0.0, "1 = the plate is in place, 0 = removed (threshold 0.5)",
-        minimum=0.0, maximum=1.0),
+    _in("obstacle_present", "1", 0.0, "true = the plate is in place, false = removed", type="Boolean"),
     # -- calculated outputs ---------------------------------------------------
     _out("tip_x", "m", "top-plate centre, base frame x (as the motion capture sees it)"),
     _out("tip_y", "m", "top-plate centre, base frame y"),

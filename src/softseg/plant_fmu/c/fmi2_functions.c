@@ -124,10 +124,26 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         return (fmi2Status)glue_no_vars(S, #name, type, nvr, vr);                         \
     }
 NO_VARS(fmi2GetInteger, "Integer", fmi2Integer, M_GET)
-NO_VARS(fmi2GetBoolean, "Boolean", fmi2Boolean, M_GET)
 NO_VARS(fmi2GetString, "String", fmi2String, M_GET)
 NO_VARS(fmi2SetInteger, "Integer", const fmi2Integer, M_SET_OTHER)
-NO_VARS(fmi2SetBoolean, "Boolean", const fmi2Boolean, M_SET_OTHER)
+
+/* obstacle_present is a Boolean (discrete input): not settable in continuous-time mode (M_SET_OTHER). */
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    size_t i;
+    BEGIN("fmi2GetBoolean", M_GET);
+    if (glue_bool_vrs(S, "fmi2GetBoolean", vr, nvr, value, 0) != GLUE_OK) return fmi2Error;
+    for (i = 0; i < nvr; i++) value[i] = glue_bool_value(S, vr[i]) ? fmi2True : fmi2False;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          const fmi2Boolean value[]) {
+    size_t i;
+    BEGIN("fmi2SetBoolean", M_SET_OTHER);
+    if (glue_bool_vrs(S, "fmi2SetBoolean", vr, nvr, value, 1) != GLUE_OK) return fmi2Error;
+    for (i = 0; i < nvr; i++) glue_bool_store(S, vr[i], value[i] != fmi2False);
+    return fmi2OK;
+}
 NO_VARS(fmi2SetString, "String", const fmi2String, M_SET_OTHER)
 
 /* Functions behind capability flags that are false in the modelDescription. */

@@ -177,7 +177,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     return (fmi3Status)glue_set_real(S, "fmi3SetFloat64", VRS(valueReferences), nValueReferences, values);
 }
 
-/* Every variable is a Float64: the other types exist only with nvr == 0. */
+/* Every variable but obstacle_present (a Boolean) is a Float64: the other types exist only with nvr == 0. */
 #define NO_VARS(name, type, T, mask)                                                              \
     fmi3Status name(fmi3Instance instance, const fmi3ValueReference valueReferences[],           \
                     size_t nValueReferences, T values[], size_t nValues) {                       \
@@ -209,7 +209,29 @@ NO_VARS_GET_SET(Int32, fmi3Int32)
 NO_VARS_GET_SET(UInt32, fmi3UInt32)
 NO_VARS_GET_SET(Int64, fmi3Int64)
 NO_VARS_GET_SET(UInt64, fmi3UInt64)
-NO_VARS_GET_SET(Boolean, fmi3Boolean)
+
+/* obstacle_present is a Boolean (discrete input): not settable in continuous-time mode (M_SET_OTHER). */
+fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                          size_t nValueReferences, fmi3Boolean values[], size_t nValues) {
+    size_t i;
+    BEGIN("fmi3GetBoolean", M_GET);
+    if (!scalar_count(S, "fmi3GetBoolean", nValueReferences, nValues)) return fmi3Error;
+    if (glue_bool_vrs(S, "fmi3GetBoolean", VRS(valueReferences), nValueReferences, values, 0) != GLUE_OK)
+        return fmi3Error;
+    for (i = 0; i < nValueReferences; i++) values[i] = glue_bool_value(S, valueReferences[i]) ? fmi3True : fmi3False;
+    return fmi3OK;
+}
+
+fmi3Status fmi3SetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                          size_t nValueReferences, const fmi3Boolean values[], size_t nValues) {
+    size_t i;
+    BEGIN("fmi3SetBoolean", M_SET_OTHER);
+    if (!scalar_count(S, "fmi3SetBoolean", nValueReferences, nValues)) return fmi3Error;
+    if (glue_bool_vrs(S, "fmi3SetBoolean", VRS(valueReferences), nValueReferences, values, 1) != GLUE_OK)
+        return fmi3Error;
+    for (i = 0; i < nValueReferences; i++) glue_bool_store(S, valueReferences[i], values[i] ? 1 : 0);
+    return fmi3OK;
+}
 NO_VARS_GET_SET(String, fmi3String)
 
 fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference valueReferences[],

@@ -258,6 +258,10 @@ glue_status glue_set_real(glue_instance *S, const char *fn, const unsigned int v
         if (!isfinite(value[i]))
             return glue_fail(S, "%s: '%s' (vr %u) = %g is not finite", fn, model_variable_names[r], r,
                              value[i]);
+        /* softseg's own driver writes all inputs in one call; a Boolean then must be 0 or 1 */
+        if (model_variable_boolean[r] && value[i] != 0.0 && value[i] != 1.0)
+            return glue_fail(S, "%s: '%s' (vr %u) is a Boolean: %g is neither 0 nor 1", fn,
+                             model_variable_names[r], r, value[i]);
     }
     for (i = 0; i < nvr; i++) {
         S->v[vr[i]] = value[i];
@@ -265,6 +269,31 @@ glue_status glue_set_real(glue_instance *S, const char *fn, const unsigned int v
     }
     S->fresh = 0;
     return GLUE_OK;
+}
+
+glue_status glue_bool_vrs(glue_instance *S, const char *fn, const unsigned int vr[], size_t nvr,
+                          const void *value, int set) {
+    size_t i;
+    if (nvr == 0) return GLUE_OK;
+    if (!vr || !value) return glue_fail(S, "%s: vr[] or value[] is NULL", fn);
+    for (i = 0; i < nvr; i++) {
+        const unsigned int r = vr[i];
+        if (r >= N_VARIABLES)
+            return glue_fail(S, "%s: unknown value reference %u", fn, r);
+        if (!model_variable_boolean[r])
+            return glue_fail(S, "%s: '%s' (vr %u) is not of type Boolean", fn, model_variable_names[r], r);
+        if (set && model_variable_settable[r] != SET_ANYTIME)
+            return glue_fail(S, "%s: '%s' (vr %u) cannot be set", fn, model_variable_names[r], r);
+    }
+    if (!set && !S->fresh && refresh_checked(S, fn) != GLUE_OK) return GLUE_ERROR;
+    return GLUE_OK;
+}
+
+int glue_bool_value(const glue_instance *S, unsigned int vr) { return S->v[vr] > 0.5; }
+
+void glue_bool_store(glue_instance *S, unsigned int vr, int value) {
+    S->v[vr] = value ? 1.0 : 0.0;
+    S->fresh = 0;
 }
 
 glue_status glue_no_vars(glue_instance *S, const char *fn, const char *type, size_t nvr,

@@ -142,6 +142,12 @@ glue_status glue_get_real(glue_instance *S, const char *fn, const unsigned int v
                           size_t nvr, double value[]);
 glue_status glue_set_real(glue_instance *S, const char *fn, const unsigned int vr[],
                           size_t nvr, const double value[]);
+/* Booleans: glue_bool_vrs checks the call (every vr a Boolean; with set, settable in this state; without,
+ * the outputs refreshed); then glue_bool_value / glue_bool_store read and write the 0.0 / 1.0 of v[]. */
+glue_status glue_bool_vrs(glue_instance *S, const char *fn, const unsigned int vr[], size_t nvr,
+                          const void *value, int set);
+int glue_bool_value(const glue_instance *S, unsigned int vr);
+void glue_bool_store(glue_instance *S, unsigned int vr, int value);
 /* For the types this FMU has no variables of: only nvr == 0 succeeds. */
 glue_status glue_no_vars(glue_instance *S, const char *fn, const char *type, size_t nvr,
                          const unsigned int vr[]);

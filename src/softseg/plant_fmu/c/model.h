@@ -32,6 +32,7 @@
 extern const char *const model_variable_names[N_VARIABLES];
 extern const double model_variable_start[N_VARIABLES];
 extern const unsigned char model_variable_settable[N_VARIABLES]; /* SET_* above */
+extern const unsigned char model_variable_boolean[N_VARIABLES];  /* 1: a Boolean, stored as 0.0 / 1.0 */
 extern const unsigned int model_state_vr[N_STATES];      /* x[i] = v[model_state_vr[i]] */
 extern const unsigned int model_derivative_vr[N_STATES]; /* dx[i] = v[model_derivative_vr[i]] */
 extern const double model_state_nominal[N_STATES];     /* the states' nominal values (variables.py) */
