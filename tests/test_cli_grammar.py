@@ -247,3 +247,12 @@ def test_softseg_plot_draws_each_kind_of_file(tmp_path, fmu2, monkeypatch):
     (tmp_path / "x.txt").write_text("nothing")
     code, out, err = _run(["plot", "x.txt"])
     assert code == 2 and len(err.strip().splitlines()) == 1 and "x.txt" in err
+
+
+def test_identify_plan_names_the_flag_that_replaces_a_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv = ["identify", "--plan", "plan", "--trials", "1", "--duration-s", "20"]
+    assert _run(argv)[0] == 0
+    code, out, err = _run(argv)
+    assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert _run([*argv, "--overwrite"])[0] == 0
