@@ -579,7 +579,7 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
         Seed of the noise.
     fmu : path, optional
         FMI 2 Co-Simulation FMU of the segment; built (cached) under
-        ``./softseg-out/`` when omitted.
+        the user cache folder (``fmu_cache_dir``) when omitted.
     out_dir : path, optional
         Also write the trials there (:func:`write_trials`).
     overwrite : bool, optional
@@ -760,6 +760,19 @@ class IdentificationResult:
                          "n_samples": int(t.size), "duration_s": float(t[-1] - t[0]),
                          "sha256": self.trials[i].sha256, "file": self.trials[i].source})
         return rows
+
+    def to_text(self) -> str:
+        """The plain-text rendering, also ``str(result)`` (``summary()`` is the old name)."""
+        return self.summary()
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The per-trial estimates as a pandas DataFrame (pandas imported here: optional)."""
+        from softseg.design.plotting import to_frame
+
+        return to_frame(self.per_trial)
 
     def summary(self) -> str:
         """A plain-text table of the estimates, the nominal values and the bounds."""

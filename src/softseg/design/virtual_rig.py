@@ -12,12 +12,12 @@ What runs where (one machine, loopback only):
   NAT_CONNECT with NAT_SERVERINFO and streaming the tip position at 120 Hz
   (:func:`~softseg.realtime.natnet.build_frame`, timestamp = FMU time); the
   plate schedule of the scenario;
-* a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --config
+* a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --rig
   <out>/rig.toml`` (the low-level Pi's entry point); its rig.toml has ``[i2c] virtual_bus``, so its bus is a
   :class:`~softseg.realtime.remote_bus.RemoteBus` whose calls this process serves from the emulated bus
   (one loopback round trip per SMBus call);
 * a **separate process**: the unchanged high-level program,
-  ``python -m softseg.cli rig high --config <out>/rig_high.toml`` (the high-level Pi's entry point;
+  ``python -m softseg.cli rig high --rig <out>/rig_high.toml`` (the high-level Pi's entry point;
   rig_high.toml is rig.toml without the bus server).
 
 At the end the low level gets SIGTERM, as on the Pi, and must leave the DACs at the safe output.
@@ -361,7 +361,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     dur = float(duration_s if duration_s is not None else sc.duration_s)
     if dur > sc.duration_s:
-        raise SoftsegError(f"--duration {dur:g} s is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
+        raise SoftsegError(f"--duration-s {dur:g} is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
     out = Path(out_dir).resolve() if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
@@ -394,7 +394,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         rig.start()
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[2]),
                                                             os.environ.get("PYTHONPATH", "")])}
-        cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--config", str(low_path), "--no-realtime"]
+        cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--rig", str(low_path), "--no-realtime"]
         say("starting: softseg " + " ".join(cmd[3:]))
         procs["low"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         t_wait = time.monotonic() + 30.0
@@ -402,7 +402,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
             if procs["low"].poll() is not None or time.monotonic() > t_wait:
                 raise SoftsegError("the low level did not start: " + (
                     procs["low"].stderr.read().strip()[-500:] if procs["low"].poll() is not None else "timeout"))
-        cmd = [sys.executable, "-m", "softseg.cli", "rig", "high", "--config", str(high_path), "--scenario",
+        cmd = [sys.executable, "-m", "softseg.cli", "rig", "high", "--rig", str(high_path), "--scenario",
                str(scen_path), "--time-origin", "0", "--no-realtime"]
         say("starting: softseg " + " ".join(cmd[3:]))
         procs["high"] = proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -467,8 +467,29 @@ def rig_result(sc: Scenario, controller: str, duration_s: float, plant_rows, out
     res = CosimResult(controller, sc, trace, metrics, provenance)
     res.trace = {c: trace[c] for c in TRACE_COLUMNS}
     trace_path, metrics_path = res.write(out)
-    return {"scenario": sc.name, "metrics": metrics, "trace": trace_path, "metrics_json": metrics_path,
-            "out": out, "low": low_stats, "high": high_stats, "faults": info, "result": res}
+    return VirtualRigResult(scenario=sc.name, metrics=metrics, trace=trace_path, metrics_json=metrics_path,
+                            out=out, low=low_stats, high=high_stats, faults=info, result=res)
+
+
+class VirtualRigResult(dict):
+    """A virtual-rig run: the dict it always was (``scenario``, ``metrics``, ``trace``, ``metrics_json``,
+    ``out``, ``low``, ``high``, ``faults``, ``result``) with the result objects' methods."""
+
+    def to_text(self) -> str:
+        """The run's Table 2 row and where its files are (also ``str(result)``)."""
+        return f"{self['result'].to_text()}\nwrote {self['trace']} and {self['metrics_json']}"
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def to_pandas(self):
+        """The trace as a pandas DataFrame (pandas optional)."""
+        return self["result"].to_pandas()
+
+    def plot(self, fig=None):
+        """theta, the pressures and Delta_hat of the run (as :meth:`CosimResult.plot`)."""
+        return self["result"].plot(fig=fig)
+
 
 
 def _jsonable_fault(key, value):

@@ -77,6 +77,35 @@ class ReportResult:
     n_pages: int = 0
     html: Path | None = None        # with html=True: the interactive, self-contained report.html
 
+    def to_text(self) -> str:
+        """Where the report and its files are (also ``str(result)``)."""
+        return "\n".join([f"report: {self.pdf} ({self.n_pages} pages)",
+                          f"figures: {len(self.pngs)} PNG files beside it",
+                          "tables: " + ", ".join(str(p) for p in self.csvs),
+                          f"metrics: {self.metrics_json}; params: {self.params_toml}; gains: {self.controller_toml}"])
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+    def plot(self, page: str = "table2", fig=None):
+        """One page of the report, from its PNG (``page``: a name such as "table2", "tracking_object").
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+        """
+        from matplotlib.figure import Figure
+        from matplotlib.image import imread
+
+        found = [p for p in self.pngs if p.stem.endswith(page)]
+        if not found:
+            raise SoftsegError(f"no report page {page!r}: one of " + ", ".join(p.stem for p in self.pngs))
+        fig = fig or Figure(figsize=(8.5, 11.0), layout="constrained")
+        ax = fig.subplots()
+        ax.imshow(imread(found[0]))
+        ax.axis("off")
+        return fig
+
     @property
     def paths(self) -> list[Path]:
         return [self.pdf, *self.pngs, *self.csvs,
@@ -98,6 +127,13 @@ def _check_inputs(out_pdf, params, data, box="identified") -> tuple[Path, Path |
     parent = next((p for p in (out.parent, *out.parent.parents) if p.exists()), None)
     if parent is not None and (not parent.is_dir() or not os.access(parent, os.W_OK)):
         raise SoftsegError(f"{out.parent}: cannot write the report there")
+    # the report writes its own params.toml and controller.toml beside the PDF: never over a designed or
+    # identified one (a folder holding them without this PDF is not an earlier run of this report)
+    for name in ("controller.toml", "params.toml"):
+        if (out.parent / name).is_file() and not out.is_file():
+            raise SoftsegError(f"{out.parent / name}: exists and is not this report's (softseg design or "
+                               "identify wrote it?); the report writes its own: give the report its own folder "
+                               "(softseg report --out DIR)")
     params_path = None
     if params is not None:
         params_path = Path(params)
@@ -291,7 +327,7 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     progress : callable or None
         Called with one line per step.
     fmu : path, optional
-        The segment FMU (default: built, cached, under ``./softseg-out/``).
+        The segment FMU (default: built, cached, in the user cache folder).
     seed : int
         Excitation phases, synthetic noise and the robustness sample.
     box : {"identified", "draft"}, path or Box
