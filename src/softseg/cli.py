@@ -1019,8 +1019,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "time and the same trace for the same seed (docs/rig.md)")
     _add_watch_options(vr, "stream the run")
     vr.set_defaults(func=_rig_virtual)
-    wa = rsub.add_parser("watch", help="the live view of the rig in the browser (the high level's [watch] stream)")
-    wa.add_argument("--rig", required=True, help="rig.toml ([watch] host, port, rate_hz, window_s)")
+    wa = _cmd(rsub, "watch", "the live view of the rig in the browser (the high level's [watch] stream)",
+              "Listens on rig.toml's [watch] host:port (UDP) for the stream the high level publishes and serves "
+              "a page on 127.0.0.1 with the bend angle, reference, pressures and modes of the last window_s "
+              "seconds. It only listens: nothing is sent to the rig. Ctrl-C stops it.",
+              "softseg rig watch --rig rig.toml --port 5006")
+    wa.add_argument("--rig", metavar="FILE", required=True, help="rig.toml ([watch] host, port, rate_hz, window_s)")
     wa.add_argument("--port", type=int, help="the page's TCP port on 127.0.0.1 (default 5006)")
     wa.set_defaults(func=_rig_watch)
 
