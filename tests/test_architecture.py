@@ -5,7 +5,9 @@
 * one module drives FMUs through fmpy's low-level classes (softseg.design.fmu_instance);
 * the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``reports``, and the shared
   modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``) import no layer and only the
-  standard library (``softseg.cli``, the shell, may import every layer).
+  standard library (``softseg.cli``, the shell, may import every layer);
+* the workstation's rig tooling (``softseg.realtime.deploy``: deploy, bundle, rig status) is a room of its own
+  inside ``realtime``: it may import the Pi's modules, but only the shell imports it (the Pi's programs never do).
 
 Every check runs on the real tree and on synthetic sources that break it, so each is seen to fail.
 """
@@ -22,6 +24,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = ("plant_fmu", "realtime", "design", "reports")  # each may import only those before it
 SHARED = ("softseg", "softseg.errors", "softseg.files")  # outside the layers: stdlib (and each other) only
 SHELL = ("softseg.cli",)                                 # outside the layers: may import everything
+WORKSTATION = ("softseg.realtime.deploy",)               # rooms that only their own modules and the shell import
 
 Sources = dict[str, tuple[str, bool]]   # module name -> (source text, is a package's __init__)
 
@@ -161,6 +164,21 @@ def layer_violations(sources: Sources) -> list[str]:
     return bad
 
 
+def _in_room(name: str, room: str) -> bool:
+    return name == room or name.startswith(room + ".")
+
+
+def room_violations(sources: Sources) -> list[str]:
+    """``a imports b`` for every import of a workstation room from outside it (the shell excepted)."""
+    bad = []
+    for name, targets in import_graph(sources).items():
+        for room in WORKSTATION:
+            if name in SHELL or _in_room(name, room):
+                continue
+            bad += [f"{name} imports {t}" for t in sorted(targets) if _in_room(t, room)]
+    return bad
+
+
 def non_stdlib_imports(name: str, source: str) -> list[str]:
     """Top-level packages other than the standard library and softseg that ``source`` imports."""
     tops = set()
@@ -212,6 +230,10 @@ def test_no_module_uses_another_ones_private_names(tree):
 def test_layers_point_one_way(tree):
     assert layer_violations(tree) == []
     assert all(layer_of(m) or m in SHARED + SHELL for m in tree), "a module outside the layers is not classified"
+
+
+def test_only_the_shell_enters_the_workstation_room(tree):
+    assert any(_in_room(m, WORKSTATION[0]) for m in tree) and room_violations(tree) == []
 
 
 def test_one_module_drives_the_fmu(tree):
@@ -283,6 +305,18 @@ def test_the_shell_and_downward_arrows_are_allowed():
                "softseg.files": ("import tomllib\nfrom softseg.errors import SoftsegError\n", False),
                "softseg.errors": ("", False)}
     assert layer_violations(sources) == []
+
+
+@pytest.mark.parametrize("importer", ["softseg.realtime.lowlevel", "softseg.realtime", "softseg.design.sweep"])
+def test_an_import_of_the_workstation_room_is_found(importer):
+    room = {"softseg.realtime.deploy": ("from softseg.realtime.deploy.steps import deploy\n", True),
+            "softseg.realtime.deploy.steps": ("from softseg.realtime.gains import load_gains\n", False),
+            "softseg.realtime.gains": ("", False), "softseg.cli": ("import softseg.realtime.deploy.steps\n", False)}
+    lazy = "def f():\n    from softseg.realtime.deploy import steps\n"
+    sources = {**room, importer: (lazy, importer == "softseg.realtime")}
+    assert room_violations(sources) == [f"{importer} imports softseg.realtime.deploy.steps"]
+    sources[importer] = ("import softseg.realtime.gains\n", False)
+    assert room_violations(sources) == []
 
 
 def test_a_third_party_import_in_a_shared_module_is_found():

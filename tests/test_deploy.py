@@ -27,8 +27,10 @@ import pytest
 
 from softseg import SoftsegError
 from softseg.realtime import supervise
-from softseg.realtime.bundle import _wheel_tag, build_bundle, repack_installed, unit_text, wheel_content_hash
-from softseg.realtime.deploy import _wheel_fits, judge_status
+from softseg.realtime.deploy.bundle import build_bundle
+from softseg.realtime.deploy.health import judge_status
+from softseg.realtime.deploy.units import unit_text
+from softseg.realtime.deploy.wheels import repack_installed, wheel_content_hash, wheel_fits, wheel_tag
 from softseg.realtime.gains import gains_hash, load_gains
 from softseg.realtime.rigconfig import SCHEMA, load_rig_config, rig_config_toml
 from tests import sshd
@@ -111,31 +113,62 @@ def test_repacked_wheel_holds_exactly_the_recorded_files(tmp_path):
     assert wheel_content_hash(again) == wheel_content_hash(whl)
 
 
-def test_wheel_from_source_holds_what_setuptools_installs(tmp_path):
-    """Reference: the files pip + setuptools installed from this same checkout (CI installs it so)."""
-    import importlib.metadata
+def test_wheel_from_source_is_the_build_backends_of_the_checkout_and_leaves_it_alone(tmp_path):
+    """Reference: the checkout's own files byte for byte, pyproject.toml's metadata, and pip installing the wheel."""
+    import tomllib
 
-    from softseg.realtime.bundle import wheel_from_source
+    from softseg.realtime.deploy.wheels import wheel_from_source
 
-    try:
-        dist = importlib.metadata.distribution("softseg")
-        url = json.loads(dist.read_text("direct_url.json") or "{}").get("url", "")
-    except importlib.metadata.PackageNotFoundError:
-        url = ""
-    if url.rstrip("/") != ROOT.as_uri() or json.loads(dist.read_text("direct_url.json")).get(
-            "dir_info", {}).get("editable"):
-        pytest.skip("softseg is not pip-installed (non-editable) from this checkout")
+    def listing():
+        return sorted(p.name for p in ROOT.iterdir()), sorted(p.name for p in (ROOT / "src").iterdir())
+
+    before = listing()
     whl = wheel_from_source(ROOT, tmp_path)
-    installed = {str(f) for f in dist.files
-                 if not str(f).startswith("..") and "__pycache__" not in str(f) and ".dist-info/" not in str(f)}
+    assert listing() == before                       # no build/ or *.egg-info left in the checkout
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    src = ROOT / "src"
+    want = {p.relative_to(src).as_posix() for p in (src / "softseg").rglob("*.py") if "__pycache__" not in p.parts}
+    for package, globs in meta["tool"]["setuptools"]["package-data"].items():
+        folder = src / Path(*package.split("."))
+        want |= {p.relative_to(src).as_posix() for g in globs for p in folder.glob(g) if p.is_file()}
     with zipfile.ZipFile(whl) as z:
         ours = {n for n in z.namelist() if ".dist-info/" not in n}
-        assert ours == installed
+        assert ours == want
         for name in ours:
-            assert z.read(name) == Path(dist.locate_file(name)).read_bytes(), name
-        eps = z.read(next(n for n in z.namelist() if n.endswith("entry_points.txt"))).decode()
-    assert eps.split() == dist.read_text("entry_points.txt").split()
-    assert wheel_from_source(ROOT, tmp_path / "again").read_bytes() == whl.read_bytes()   # reproducible
+            assert z.read(name) == (src / name).read_bytes(), name
+        info = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA")).rsplit("/", 1)[0]
+        metadata = z.read(f"{info}/METADATA").decode()
+        eps = z.read(f"{info}/entry_points.txt").decode()
+        wheel = z.read(f"{info}/WHEEL").decode()
+    assert whl.name == f"softseg-{meta_version()}-py3-none-any.whl" and "Tag: py3-none-any" in wheel
+    requires = {ln.split(":", 1)[1].strip() for ln in metadata.splitlines() if ln.startswith("Requires-Dist:")}
+    assert set(meta["project"]["dependencies"]) <= {r.replace(" ", "") for r in requires} | requires
+    assert "softseg = softseg.cli:main" in eps
+    # the same sources: the same content (the bundle id and the Pis' venv do not change)
+    assert wheel_content_hash(wheel_from_source(ROOT, tmp_path / "again")) == wheel_content_hash(whl)
+    target = tmp_path / "target"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--target",
+                    str(target), str(whl)], check=True, capture_output=True)
+    assert (target / "softseg" / "realtime" / "lowlevel.py").read_bytes() == \
+        (src / "softseg" / "realtime" / "lowlevel.py").read_bytes()
+
+
+def meta_version() -> str:
+    import softseg
+
+    return softseg.__version__
+
+
+def test_wheel_from_source_names_a_missing_build_backend(tmp_path):
+    from softseg.realtime.deploy.wheels import wheel_from_source
+
+    (tmp_path / "src" / "softseg").mkdir(parents=True)
+    (tmp_path / "src" / "softseg" / "__init__.py").write_text("")
+    (tmp_path / "pyproject.toml").write_text('[build-system]\nrequires = ["nosuchbackend>=1"]\n'
+                                             'build-backend = "nosuchbackend.api"\n[project]\nname = "x"\n')
+    with pytest.raises(SoftsegError, match="nosuchbackend.api failed .*pip install 'nosuchbackend>=1'") as e:
+        wheel_from_source(tmp_path, tmp_path / "out")
+    assert "\n" not in str(e.value) and not list((tmp_path / "out").glob("*.whl"))
 
 
 def test_repack_refuses_a_modified_installation(tmp_path, monkeypatch):
@@ -165,17 +198,17 @@ def test_repack_refuses_a_modified_installation(tmp_path, monkeypatch):
 
 
 def test_wheel_tags_and_platform_fit():
-    assert _wheel_tag("Tag: cp311-cp311-manylinux_2_27_x86_64\nTag: cp311-cp311-manylinux_2_28_x86_64\n") == \
+    assert wheel_tag("Tag: cp311-cp311-manylinux_2_27_x86_64\nTag: cp311-cp311-manylinux_2_28_x86_64\n") == \
         "cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64"
-    assert _wheel_tag("Tag: py2-none-any\nTag: py3-none-any\n") == "py2.py3-none-any"
-    assert _wheel_tag("Tag: cp311-cp311-linux_x86_64\nTag: cp311-abi3-linux_x86_64\nTag: py3-none-any\n") == \
+    assert wheel_tag("Tag: py2-none-any\nTag: py3-none-any\n") == "py2.py3-none-any"
+    assert wheel_tag("Tag: cp311-cp311-linux_x86_64\nTag: cp311-abi3-linux_x86_64\nTag: py3-none-any\n") == \
         "cp311-cp311-linux_x86_64"
     py = (3, 11)
-    assert _wheel_fits("numpy-2.2.0-cp311-cp311-manylinux_2_17_aarch64.manylinux2014_aarch64.whl", "aarch64", py)
-    assert not _wheel_fits("numpy-2.2.0-cp311-cp311-manylinux_2_17_aarch64.whl", "armv7l", py)
-    assert _wheel_fits("numpy-2.2.0-cp311-cp311-linux_armv7l.whl", "armv7l", py)        # piwheels
-    assert not _wheel_fits("numpy-2.2.0-cp312-cp312-linux_armv7l.whl", "armv7l", py)
-    assert _wheel_fits("smbus2-0.5.1-py2.py3-none-any.whl", "armv7l", py)
+    assert wheel_fits("numpy-2.2.0-cp311-cp311-manylinux_2_17_aarch64.manylinux2014_aarch64.whl", "aarch64", py)
+    assert not wheel_fits("numpy-2.2.0-cp311-cp311-manylinux_2_17_aarch64.whl", "armv7l", py)
+    assert wheel_fits("numpy-2.2.0-cp311-cp311-linux_armv7l.whl", "armv7l", py)        # piwheels
+    assert not wheel_fits("numpy-2.2.0-cp312-cp312-linux_armv7l.whl", "armv7l", py)
+    assert wheel_fits("smbus2-0.5.1-py2.py3-none-any.whl", "armv7l", py)
 
 
 # ---- the bundle ----------------------------------------------------------------------------------------
@@ -317,7 +350,8 @@ def _designed_for(ctrl: Path, params: Path | None) -> Path:
 
 
 def test_deploy_refuses_a_nominal_plant_other_than_the_designed_one(tmp_path):
-    from softseg.realtime.deploy import DeployError, _check_params
+    from softseg.realtime.deploy import DeployError
+    from softseg.realtime.deploy.steps import check_params as _check_params
 
     params = _params(tmp_path / "params.toml")
     other = _params(tmp_path / "other.toml", k=0.6)
@@ -433,6 +467,12 @@ def test_supervisor_gives_up_after_the_start_limit(tmp_path):
     supervise.start(u, state)
     st = _wait(lambda: (s := supervise.status("t2", state))["state"] == "failed" and s)
     assert st["result"] == "start-limit-hit" and st["last_exit"] == {"code": 3} and st["restarts"] == 3
+    # stopping a failed unit succeeds (it is not running), as systemctl stop does: a rollback's stop must not
+    # fail on it; reset-failed makes it inactive
+    assert supervise.main(["stop", "t2", "--state-dir", str(state)]) == 0
+    assert supervise.status("t2", state)["state"] == "failed"
+    assert supervise.main(["reset-failed", "t2", "--state-dir", str(state)]) == 0
+    assert supervise.status("t2", state)["state"] == "inactive"
 
 
 def test_supervisor_clean_exit_is_not_restarted(tmp_path):
@@ -711,6 +751,32 @@ def test_deploy_with_systemd_runs_the_unit_sequence(loopback):
     r = _cli("rig", "status", "--rig", rig, cwd=ws)
     assert r.returncode == 0 and r.stdout.count("unit active") == 2 and r.stdout.count(sha[:16]) == 2, r.stdout
 
+    # a release whose low level crash-loops (its bus server address refuses) into start-limit-hit: verify fails
+    # on the failed unit, and the rollback must reset-failed it before systemd starts the previous release again
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:     # a UDP port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        closed = s.getsockname()[1]
+    text = rig.read_text()
+    assert 'virtual_bus = "127.0.0.1:' in text and "verify_timeout_s = 60.0" in text
+    crash = ws / "rig-systemd-crash.toml"
+    crash.write_text(text.replace('virtual_bus = "127.0.0.1:', f'virtual_bus = "127.0.0.1:{closed}" #', 1)
+                     .replace("verify_timeout_s = 60.0", "verify_timeout_s = 120.0"))
+    (units / "calls.log").write_text("")
+    r = _cli("deploy", "--controller", _controller(ws / "sd2.toml", k_sf=470.0), "--rig", crash, cwd=ws)
+    print(r.stdout, r.stderr)
+    err = r.stderr.strip()
+    assert r.returncode == 1 and len(err.splitlines()) == 1, r.stdout + r.stderr
+    assert "deploy failed at step verify on low" in err and "unit failed (start-limit-hit" in err, err
+    assert "rolled back to bundle" in err and f"controller sha256 {sha[:12]}" in err, err
+    calls = (units / "calls.log").read_text().splitlines()
+    last_start = len(calls) - 1 - calls[::-1].index("start softseg-low")
+    assert "reset-failed softseg-low" in calls[:last_start], calls
+    for root, role in ((base / "sd-high", "high"), (base / "sd-low", "low")):
+        st = _status(root, role)
+        assert st["controller_sha256"] == sha and st["running"], st
+
 
 def test_rig_status_and_dry_run_name_an_unreachable_host(tmp_path):
     import shutil
@@ -731,3 +797,113 @@ def test_rig_status_and_dry_run_name_an_unreachable_host(tmp_path):
     r = _cli("deploy", "--controller", ctrl, "--rig", rig, "--dry-run", cwd=tmp_path)
     assert r.returncode == 1 and "deploy failed at step preflight on" in r.stderr and "ssh failed" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "softseg-out").exists()
+
+
+# ---- rehearsal without the Pis, and probes in parallel ----------------------------------------------------
+
+def _invalid_rig(tmp_path: Path, extra: str = "") -> Path:
+    """The example rig with hosts no resolver knows (RFC 6761 .invalid) and a key file under tmp_path."""
+    text = EXAMPLE_RIG.read_text()
+    for old in ('host = "192.168.50.11"', 'host = "192.168.50.12"', 'key_file = "/etc/softseg/link.key"'):
+        assert old in text, old
+    text = (text.replace('host = "192.168.50.11"', 'host = "pi-high.invalid"')
+            .replace('host = "192.168.50.12"', 'host = "pi-low.invalid"')
+            .replace('key_file = "/etc/softseg/link.key"', f'key_file = "{tmp_path / "link.key"}"'))
+    rig = tmp_path / "rig.toml"
+    rig.write_text(text + extra)
+    return rig
+
+
+def _stand_in(bin_dir: Path, name: str, body: str) -> None:
+    bin_dir.mkdir(exist_ok=True)
+    p = bin_dir / name
+    p.write_text(f"#!{sys.executable}\nimport sys, os, time, pathlib\n{body}\n")
+    p.chmod(0o755)
+
+
+def _cli_path(bin_dir: Path, *args, cwd):
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}",
+           "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "softseg.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=120)
+
+
+def test_offline_dry_run_builds_bundle_and_units_and_contacts_no_host(tmp_path):
+    """ssh and rsync on PATH are stand-ins that record the call and fail: an offline rehearsal must not run them."""
+    called = tmp_path / "called.txt"
+    for tool in ("ssh", "rsync"):
+        _stand_in(tmp_path / "bin", tool, f"open({str(called)!r}, 'a').write({tool!r} + ' ' + ' '.join(sys.argv[1:])"
+                                          " + '\\n')\nsys.exit(99)")
+    rig = _invalid_rig(tmp_path)
+    ctrl = _controller(tmp_path / "c.toml", k_sf=500.0)
+    work = tmp_path / "ws"
+    work.mkdir()
+    r = _cli_path(tmp_path / "bin", "deploy", "--controller", ctrl, "--rig", rig, "--dry-run", "--offline", cwd=work)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert not called.exists(), called.read_text()
+    out = r.stdout
+    # the local steps, in order, then the plan: the bundle, both units' command lines, hosts not probed
+    assert out.index("[1/2] check") < out.index("[2/2] bundle") < out.index("deploy plan (dry run")
+    assert "no host contacted" in out and out.count("not probed (--offline)") == 2 and "probing" not in out
+    assert "pi-high.invalid:22" in out and "pi-low.invalid:22" in out
+    assert "ExecStart=/opt/softseg/current/venv/bin/softseg rig low" in out
+    assert "ExecStart=/opt/softseg/current/venv/bin/softseg rig high" in out
+    assert "softseg-0.1.0-py3-none-any.whl" in out and "would be created (0600)" in out
+    assert "placeholder key" in out              # no key yet: the real bundle's id will differ, and says so
+    # nothing written: no key, no softseg-out in the working directory
+    assert not (tmp_path / "link.key").exists() and list(work.iterdir()) == []
+    # with --work-dir the rehearsed bundle is kept there, and with a key it is the bundle a deploy would build
+    from softseg.realtime.link import create_key_file
+
+    create_key_file(tmp_path / "link.key")
+    r = _cli_path(tmp_path / "bin", "deploy", "--controller", ctrl, "--rig", rig, "--dry-run", "--offline",
+                  "--work-dir", tmp_path / "kept", cwd=work)
+    assert r.returncode == 0 and not called.exists(), r.stdout + r.stderr
+    (bundle,) = (tmp_path / "kept" / "bundles").iterdir()
+    assert f"bundle         {bundle.name} (" in r.stdout and "placeholder" not in r.stdout
+    assert sorted(p.name for p in (bundle / "units").iterdir()) == ["softseg-high.service", "softseg-low.service"]
+    assert json.loads((bundle / "manifest.json").read_text())["controller_sha256"] == gains_hash(load_gains(ctrl))
+    # --offline is a rehearsal only
+    r = _cli_path(tmp_path / "bin", "deploy", "--controller", ctrl, "--rig", rig, "--offline", cwd=work)
+    assert r.returncode == 2 and "--dry-run --offline" in r.stderr and not called.exists()
+
+
+#: an ssh stand-in that does not answer until the other host's probe has started too: probes one after the
+#: other would wait here for ever (until the 30 s guard, which marks the run as serial); in parallel both go on
+_BARRIER_SSH = """
+args = sys.argv[1:]
+target = args[args.index("--") + 1]
+d = pathlib.Path({folder!r})
+(d / ("started-" + target)).write_text("")
+end = time.monotonic() + 30
+while len(list(d.glob("started-*"))) < 2:
+    if time.monotonic() > end:
+        (d / "serial").write_text(target)
+        break
+    time.sleep(0.02)
+sys.stderr.write(f"ssh: connect to host {{target}} port 22: Connection refused\\n")
+sys.exit(255)
+"""
+
+
+@pytest.mark.parametrize("command", [("rig", "status"), ("deploy", "--dry-run")])
+def test_hosts_are_probed_in_parallel(tmp_path, command):
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    _stand_in(tmp_path / "bin", "ssh", _BARRIER_SSH.format(folder=str(marks)))
+    _stand_in(tmp_path / "bin", "rsync", "sys.exit(99)")
+    rig = _invalid_rig(tmp_path)
+    args = [*command, "--rig", rig] + (["--controller", _controller(tmp_path / "c.toml")] if command[0] == "deploy"
+                                       else [])
+    r = _cli_path(tmp_path / "bin", *args, cwd=tmp_path)
+    assert not (marks / "serial").exists(), "the second host was probed only after the first one"
+    assert sorted(p.name for p in marks.glob("started-*")) == ["started-pi-high.invalid", "started-pi-low.invalid"]
+    assert r.returncode == 1, r.stdout + r.stderr
+    if command[0] == "rig":
+        assert r.stdout.count("unreachable: ssh failed: ssh: connect to host") == 2, r.stdout
+    else:
+        # the local steps pass and say so, then both probes are announced with their timeout
+        out = r.stdout
+        assert out.index("[1/3] check") < out.index("[2/3] bundle") < out.index("probing high (")
+        assert "probing high (pi-high.invalid:22, timeout 10 s)…" in out and "probing low (pi-low.invalid:22" in out
+        assert "deploy failed at step preflight on high" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -24,7 +24,7 @@ import pytest
 
 from softseg.errors import SoftsegError
 from softseg.realtime import supervise
-from softseg.realtime.bundle import systemd_exec, unit_text
+from softseg.realtime.deploy.units import systemd_exec, unit_text
 from softseg.realtime.link import KEY_MIN_ENTROPY_BITS, Command, LinkError, create_key_file, key_entropy_bits, load_key
 from softseg.realtime.rigconfig import load_rig_config, rig_config_from_dict, rig_config_toml
 
@@ -448,10 +448,10 @@ def test_ssh_options_as_host_or_user_are_refused(key, value):
 
 
 def test_a_host_address_starting_with_dash_is_refused_and_ssh_gets_double_dash(monkeypatch):
-    from softseg.realtime import deploy
+    from softseg.realtime.deploy import remote
 
     with pytest.raises(SoftsegError, match="must not start with '-'"):
-        deploy.Host("high", "-oProxyCommand=x", "/opt/softseg")
+        remote.Host("high", "-oProxyCommand=x", "/opt/softseg")
     with pytest.raises(SoftsegError, match="not a host"):
         _cfg(high={"host": "-oProxyCommand=x"})
     seen = []
@@ -460,9 +460,9 @@ def test_a_host_address_starting_with_dash_is_refused_and_ssh_gets_double_dash(m
         seen.append(cmd)
         return subprocess.CompletedProcess(cmd, 0, "", "")
 
-    monkeypatch.setattr(deploy.subprocess, "run", fake_run)
-    h = deploy.Host("high", "pi-high.local", "/opt/softseg", user="pi")
-    deploy._Remote(h, deploy._Log(None, print)).sh("true")
+    monkeypatch.setattr(remote.subprocess, "run", fake_run)
+    h = remote.Host("high", "pi-high.local", "/opt/softseg", user="pi")
+    remote.Remote(h, remote.DeployLog(None)).sh("true")
     cmd = seen[0]
     assert cmd[0] == "ssh" and cmd[cmd.index("--") + 1] == "pi@pi-high.local"
 

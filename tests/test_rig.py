@@ -85,8 +85,11 @@ def test_rig_toml_file_errors_name_the_file(tmp_path):
 
 
 def test_programs_import_on_a_pi():
-    modules = sorted(f"softseg.realtime.{p.stem}" for p in (SRC / "softseg" / "realtime").glob("*.py"))
-    assert {"softseg.realtime.deploy", "softseg.realtime.supervise", "softseg.realtime.lowlevel"} <= set(modules)
+    # every module of softseg.realtime, the workstation's deploy package too (stdlib only as well)
+    root = SRC / "softseg" / "realtime"
+    modules = sorted(".".join(["softseg", "realtime", *p.relative_to(root).with_suffix("").parts]).removesuffix(
+        ".__init__") for p in root.rglob("*.py"))
+    assert {"softseg.realtime.deploy.steps", "softseg.realtime.supervise", "softseg.realtime.lowlevel"} <= set(modules)
     r = run_blocked("".join(f"import {m}\n" for m in modules))
     assert r.returncode == 0, r.stderr
 

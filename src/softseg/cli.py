@@ -297,7 +297,7 @@ def _rig_safe(args) -> int:
 def _rig_status(args) -> int:
     import json
 
-    from softseg.realtime.deploy import rig_status
+    from softseg.realtime.deploy.rigstatus import rig_status
 
     st = rig_status(args.rig)
     print(json.dumps(st.as_dict(), indent=2, default=str) if args.json else st.format())
@@ -305,11 +305,12 @@ def _rig_status(args) -> int:
 
 
 def _deploy(args) -> int:
-    from softseg.realtime.deploy import DeployError, deploy
+    from softseg.realtime.deploy.remote import DeployError
+    from softseg.realtime.deploy.steps import deploy
 
     try:
         res = deploy(args.rig, args.controller, params_path=args.params, dry_run=args.dry_run,
-                     work_dir=args.work_dir, say=print)
+                     offline=args.offline, work_dir=args.work_dir, say=lambda line: print(line, flush=True))
     except DeployError as e:
         print(f"softseg: error: {e}", file=sys.stderr)
         return 2 if e.step == "check" else 1
@@ -591,7 +592,11 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--rig", required=True, help="rig.toml ([deploy] says how to reach the Pis)")
     dp.add_argument("--params", help="params.toml the controller was designed for (the high level's nominal "
                                      "plant; required when controller.toml names one)")
-    dp.add_argument("--dry-run", action="store_true", help="check, probe the hosts and print the plan; change nothing")
+    dp.add_argument("--dry-run", action="store_true",
+                    help="check, build the bundle and units (in a temporary folder unless --work-dir), probe the "
+                         "hosts read only and print the plan; change nothing")
+    dp.add_argument("--offline", action="store_true",
+                    help="with --dry-run: contact no host (no ssh, no rsync): rehearse without the Pis")
     dp.add_argument("--work-dir", help="bundles and logs (default ./softseg-out/deploy)")
     dp.set_defaults(func=_deploy)
     return ap

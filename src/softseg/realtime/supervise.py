@@ -21,6 +21,10 @@ ignored.  The state is a JSON file ``<state-dir>/<name>.supervisor.json``.
     python -m softseg.realtime.supervise start UNIT --state-dir DIR [--log FILE]
     python -m softseg.realtime.supervise stop NAME --state-dir DIR
     python -m softseg.realtime.supervise status NAME --state-dir DIR
+    python -m softseg.realtime.supervise reset-failed NAME --state-dir DIR
+
+``stop`` succeeds (exit 0) when the program is not running afterwards, a unit that had ``failed`` included
+(as ``systemctl stop`` does); ``reset-failed`` turns a failed unit's state into ``inactive``.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from pathlib import Path
 from softseg.realtime.status import read_status, write_json_atomic
 
 __all__ = ["Unit", "parse_unit", "split_exec", "split_words", "expand_specifiers", "start", "stop", "status",
-           "supervise", "main"]
+           "reset_failed", "supervise", "main"]
 
 
 @dataclass
@@ -228,7 +232,7 @@ def parse_unit(path: str | os.PathLike) -> Unit:
     """Read a systemd unit file (the subset this module honours); ValueError names the file and key.
 
     Lines, quoting, escapes and ``%%`` are read as systemd reads them (:func:`split_exec`), so a value
-    written by :mod:`softseg.realtime.bundle` means the same here as under systemd.
+    written by :mod:`softseg.realtime.deploy.units` means the same here as under systemd.
     """
     path = Path(path)
     name = path.name.removesuffix(".service")
@@ -454,6 +458,18 @@ def stop(name: str, state_dir, timeout_s: float = 30.0) -> dict:
     return status(name, state_dir)
 
 
+def reset_failed(name: str, state_dir) -> dict:
+    """A ``failed`` unit's state becomes ``inactive`` (the last exit kept); any other state is left as it is."""
+    st = status(name, state_dir)
+    if st["state"] == "failed":
+        st = {**st, "state": "inactive", "result": "reset", "main_pid": None}
+        write_json_atomic(_state_path(state_dir, name), st)
+    return st
+
+
+_RUNNING = ("active", "activating", "deactivating")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m softseg.realtime.supervise", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="action", required=True)
@@ -462,7 +478,7 @@ def main(argv=None) -> int:
         p.add_argument("unit")
         p.add_argument("--state-dir", required=True)
         p.add_argument("--log")
-    for action in ("stop", "status"):
+    for action in ("stop", "status", "reset-failed"):
         p = sub.add_parser(action)
         p.add_argument("name")
         p.add_argument("--state-dir", required=True)
@@ -474,6 +490,11 @@ def main(argv=None) -> int:
             st = start(args.unit, args.state_dir, args.log)
         elif args.action == "stop":
             st = stop(args.name, args.state_dir)
+            print(json.dumps(st))
+            # stopped is stopped: a unit that had failed (start-limit-hit) is not running either
+            return 0 if st.get("state") not in _RUNNING and st.get("result") != "stop-timeout" else 1
+        elif args.action == "reset-failed":
+            st = reset_failed(args.name, args.state_dir)
         else:
             st = status(args.name, args.state_dir)
     except (ValueError, RuntimeError, OSError) as e:
