@@ -53,6 +53,24 @@ def test_an_edit_to_the_symbolic_model_makes_the_files_stale(source_tree, tmp_pa
     assert len(stale) == len(codegen.OUTPUTS) and all("inputs changed" in s for s in stale)
 
 
+def test_another_sympy_version_fails_the_check_and_names_the_pin(source_tree, fresh_texts, monkeypatch):
+    """A fresh generation is comparable only under the recorded sympy: another one must not pass silently."""
+    recorded = (source_tree / codegen.OUTPUTS[0]).read_text().split("sympy: ", 1)[1].split()[0]
+    monkeypatch.setattr(codegen.sp, "__version__", "0.0.1")
+    stale = codegen.stale_files(fresh=_fresh_at(source_tree, fresh_texts))
+    assert len(stale) == len(codegen.OUTPUTS)
+    assert all(f"generated with sympy {recorded}, this is sympy 0.0.1" in s and f"sympy=={recorded}" in s
+               for s in stale), stale
+
+
+def test_the_codegen_extra_pins_the_recorded_sympy(source_tree):
+    import tomllib
+
+    extras = tomllib.loads((source_tree.parents[2] / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    recorded = {(source_tree / rel).read_text().split("sympy: ", 1)[1].split()[0] for rel in codegen.OUTPUTS}
+    assert len(recorded) == 1 and extras["codegen"] == [f"sympy=={recorded.pop()}"]
+
+
 def test_a_hand_edit_to_a_generated_file_is_caught(source_tree, fresh_texts, tmp_path, monkeypatch):
     copy = tmp_path / "plant_fmu"
     shutil.copytree(source_tree, copy, ignore=shutil.ignore_patterns("__pycache__"))

@@ -37,7 +37,7 @@ def _fmu_generate(args) -> int:
     try:
         from softseg.plant_fmu import codegen
     except ImportError as exc:
-        raise SoftsegError(f"code generation needs sympy: {exc}") from None
+        raise SoftsegError(f"code generation needs sympy (pip install 'softseg[codegen]'): {exc}") from None
     if not args.check:
         return codegen.main([])
     stale = codegen.stale_files()

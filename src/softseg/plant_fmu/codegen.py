@@ -621,9 +621,11 @@ def stale_files(compare_content: bool = True, fresh: dict[Path, str] | None = No
     """Names of committed generated files that do not match their inputs.
 
     A file is stale when its header's inputs hash differs from the current
-    inputs; with ``compare_content`` (and the same sympy version as recorded)
-    its whole text must also equal a fresh generation (``fresh``, computed
-    when not given).
+    inputs; with ``compare_content`` its whole text must also equal a fresh
+    generation (``fresh``, computed when not given).  sympy's printers change
+    between releases, so a fresh text is only comparable under the sympy the
+    header records (the ``codegen`` extra pins it): under another one the file
+    is reported (not skipped), with the version to install.
     """
     expected = f"inputs-sha256: {inputs_hash()}"
     if compare_content and fresh is None:
@@ -637,7 +639,11 @@ def stale_files(compare_content: bool = True, fresh: dict[Path, str] | None = No
         text = path.read_text()
         if expected not in text:
             stale.append(f"{path.name}: inputs changed since it was generated")
-        elif compare_content and f"sympy: {sp.__version__}" in text and text != fresh[path]:
+        elif compare_content and f"sympy: {sp.__version__}" not in text:
+            recorded = text.split("sympy: ", 1)[1].split()[0] if "sympy: " in text else "unknown"
+            stale.append(f"{path.name}: generated with sympy {recorded}, this is sympy {sp.__version__}: the content "
+                         f"cannot be compared (pip install sympy=={recorded}, the codegen extra's pin)")
+        elif compare_content and text != fresh[path]:
             stale.append(f"{path.name}: content differs from a fresh generation")
     return stale
 

@@ -126,7 +126,7 @@ class PressureAllocator:
             raise ValueError(f"PressureAllocator: row must be a sequence of 3 numbers, got {row!r}") from None
         if len(entries) != 3:
             raise ValueError(f"PressureAllocator: row must have 3 entries, got {len(entries)}")
-        r = tuple(_real(f"row[{i}]", x) for i, x in enumerate(entries))
+        r = (_real("row[0]", entries[0]), _real("row[1]", entries[1]), _real("row[2]", entries[2]))
         scale = max(abs(x) for x in r)
         if scale == 0.0:
             raise ValueError("PressureAllocator: row must have a nonzero entry, got (0, 0, 0)")
@@ -163,10 +163,11 @@ class PressureAllocator:
                     p_ext[i] = 0.0
             u_floor = r[0] * p_floor[0] + r[1] * p_floor[1] + r[2] * p_floor[2]
             u_ext = r[0] * p_ext[0] + r[1] * p_ext[1] + r[2] * p_ext[2]
+            p3 = (p_ext[0], p_ext[1], p_ext[2])
             if sign > 0.0:
-                self._pos, self._hi, self._p_hi, self._hi_floor = tuple(stages), u_ext, tuple(p_ext), u_floor
+                self._pos, self._hi, self._p_hi, self._hi_floor = tuple(stages), u_ext, p3, u_floor
             else:
-                self._neg, self._lo, self._p_lo, self._lo_floor = tuple(stages), u_ext, tuple(p_ext), u_floor
+                self._neg, self._lo, self._p_lo, self._lo_floor = tuple(stages), u_ext, p3, u_floor
 
     @property
     def row(self) -> tuple[float, float, float]:

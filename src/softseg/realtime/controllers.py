@@ -63,6 +63,7 @@ class _SlidingMode:
     """What the three share: the nominal model, the allocation, the period."""
 
     name = ""
+    _section: str   # (annotation only) the gains table of the observer-based ones, SMCNDO and SMCWNDOS
 
     def __init__(self, params, gains: Gains | None = None, allocator: PressureAllocator | None = None):
         self.P = params

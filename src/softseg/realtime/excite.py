@@ -76,7 +76,8 @@ class PlanCommands:
     def command_at(self, t: float) -> tuple[float, float, float]:
         """The command held at trial time ``t`` [s] (sample and hold)."""
         i = int(np.searchsorted(self.t_s, t + 1e-9, side="right")) - 1
-        return tuple(float(x) for x in self.p_cmd_psi[min(max(i, 0), len(self.t_s) - 1)])
+        row = self.p_cmd_psi[min(max(i, 0), len(self.t_s) - 1)]
+        return float(row[0]), float(row[1]), float(row[2])
 
 
 def _read_plan_csv(path: Path, raw: bytes) -> tuple[np.ndarray, np.ndarray]:
@@ -219,11 +220,11 @@ class Exciter:
         self.t = 0.0                     # trial time of the last row [s]
         self.state = "wait"
         self.tel: TelemetryWriter | None = None
-        self.t0_frame = None             # frame timestamp of the trial's first frame
-        self.last_valid = None           # local time of the last valid frame
+        self.t0_frame: float | None = None   # frame timestamp of the trial's first frame
+        self.last_valid: float | None = None  # local time of the last valid frame
         self.last_frame_t = 0.0
         self.last_send = -math.inf
-        self.last_p = self.p_safe
+        self.last_p: tuple[float, ...] = self.p_safe
         self.counts = {"frames": 0, "invalid_frames": 0, "sent": 0, "send_errors": 0, "safe": 0}
         self.t0_local = clock()
 
@@ -234,7 +235,7 @@ class Exciter:
     # ---- the link ----
     def _send(self, p, flags=0) -> int:
         try:
-            seq = self.tx.send(p, flags)
+            seq: int = self.tx.send(p, flags)
         except OSError:
             self.counts["send_errors"] += 1
             return -1
@@ -290,6 +291,7 @@ class Exciter:
         if meas is None:
             meas = ((math.nan,) * 3, -1, "none", math.nan, False)
         pm, applied, low_state, age_ms, _ = meas
+        assert self.tel is not None   # rows are logged during a trial only
         self.tel.log((self.t, *pm, theta, *p, state, seq, applied, low_state, age_ms, frame_no,
                       now - self.t0_local, *tip))
 

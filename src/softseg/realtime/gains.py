@@ -182,7 +182,7 @@ def load_gains(path: str | Path | None = None) -> Gains:
     for table in ("design", "verification"):  # provenance written by softseg design, not gains
         if isinstance(data.get(table), dict):
             data.pop(table)
-    gains = _build(Gains, data, str(path), "")
+    gains: Gains = _build(Gains, data, str(path), "")
     _check_relations(gains, str(path))
     return gains
 
@@ -221,7 +221,9 @@ def load_nominal(path: str | Path | None = None):
     missing = [k for k in ("k", "d", "alpha") if k not in data]
     if missing:
         raise SoftsegError(f"{path}: missing key {missing[0]!r} (the identified value)")
-    return Parameters.from_mapping({**model, **{k: data[k] for k in ("k", "d", "alpha")}}, f"{path}")
+    values = {**model, **{k: data[k] for k in ("k", "d", "alpha")}}
+    # Parameters is a dataclass made at import time (make_dataclass): mypy does not see its methods
+    return Parameters.from_mapping(values, f"{path}")  # type: ignore[attr-defined]
 
 
 def designed_params_sha256(controller_file: str | Path) -> str | None:

@@ -32,6 +32,7 @@ import signal
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from softseg.plant_fmu.generated import segment_math
 from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
@@ -172,7 +173,7 @@ class HighLevel:
         if cmd is None or not _finite(*cmd.p_psi):
             self.counts["nonfinite"] += 1
             self.state = "safe"
-            p = self.p_safe
+            p: tuple[float, ...] = self.p_safe
             seq = self._send(p, FLAG_SAFE)
         else:
             p = tuple(min(max(x, 0.0), self.p_max) for x in cmd.p_psi)
@@ -402,7 +403,7 @@ def _status_reporter(path, config, controller_toml, hl: HighLevel):
             # "defaults" for none, as softseg design writes [design] params_sha256
             "params_sha256": file_sha256(config.controller.params) if config.controller.params else "defaults",
             "rate_hz": config.mocap.rate_hz}
-    seen = {"n": 0, "first": None}
+    seen: dict[str, Any] = {"n": 0, "first": None}
 
     def snapshot() -> dict:
         n_now, arr, lat = hl.frames.since(seen["n"])

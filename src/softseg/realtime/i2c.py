@@ -340,7 +340,7 @@ class LowLevelIO:
         self.bytes = 0                          # bytes on the bus (address bytes included) since start
         self.retries = 0                        # failed attempts since start
         self.last_cycle = CycleStats()
-        self.codes = [None, None, None]         # last written DAC codes
+        self.codes: list[int | None] = [None, None, None]         # last written DAC codes
         self._cfg = [ads1115_config(a, self.cal.adc_pga_fs_v) for a in self.cal.adc_inputs]
         if register_atexit:
             atexit.register(_atexit_safe, weakref.ref(self))
@@ -427,7 +427,8 @@ class LowLevelIO:
 
     def read_pressures(self) -> tuple[float, float, float]:
         """The three monitored pressures [psi]."""
-        return tuple(self.cal.monitor_psi(self.read_volts(i)) for i in range(3))
+        psi = self.cal.monitor_psi
+        return psi(self.read_volts(0)), psi(self.read_volts(1)), psi(self.read_volts(2))
 
     def cycle(self, p) -> tuple[float, float, float]:
         """set_pressures then read_pressures; :attr:`last_cycle` gets its transactions, bytes and seconds."""

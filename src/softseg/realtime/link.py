@@ -389,7 +389,8 @@ class CommandReceiver:
 
     @property
     def address(self) -> tuple[str, int]:
-        return self._sock.getsockname()[:2]
+        host, port = self._sock.getsockname()[:2]
+        return str(host), int(port)
 
     @property
     def last_seq(self) -> int:
@@ -430,7 +431,7 @@ class CommandReceiver:
 
     def _drain(self) -> list[bytes]:
         """Read up to ``max_drain`` datagrams; those passing the cheap checks, oldest first."""
-        candidates = []
+        candidates: list[bytes] = []
         for _ in range(self.max_drain):
             try:
                 data = self._sock.recv(PACKET_SIZE + 1)  # +1: a longer datagram shows up as bad_length

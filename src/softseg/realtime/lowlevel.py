@@ -42,6 +42,7 @@ import os
 import signal
 import threading
 import time
+from typing import Any
 
 from softseg.errors import SoftsegError
 from softseg.realtime.i2c import I2CFault, LowLevelIO
@@ -331,7 +332,6 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         msgs = try_realtime(config.low.rt_priority, cpu)
         for m in msgs:
             log(f"softseg rig low: {m}")
-    own_receiver = receiver is None
     if receiver is None:
         key = key if key is not None else load_key(config.link.key_file)
         receiver = CommandReceiver(key, (config.low.bind, config.low.command_port),
@@ -358,7 +358,7 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
             receiver.close()
         raise
     report_tx = None
-    if config.high.report_port and (own_receiver or key is not None):   # tests with a fake receiver: no reports
+    if config.high.report_port and key is not None:   # own receiver: key loaded above; a fake receiver: no reports
         from softseg.realtime.link import ReportSender
 
         report_tx = ReportSender(key, (config.high.host, config.high.report_port))
@@ -419,7 +419,7 @@ def _status_reporter(path, config, low: LowLevel, loop: FixedRateLoop, receiver,
 
     period_ns = loop.period_ns
     n_first = max(1, round(config.low.rate_hz))
-    seen = {"n": 0, "first": None}
+    seen: dict[str, Any] = {"n": 0, "first": None}
     info = {"program": "low", "pid": os.getpid(), "started_unix": time.time(), "config": config.source,
             "bundle": bundle_of(config.source), "rate_hz": config.low.rate_hz}
     try:   # the low level does not run the controller: its hash only says which release this is

@@ -224,7 +224,7 @@ class _Reader:
         return v
 
     def i32(self, what: str) -> int:
-        return self.unpack(_I32, what)[0]
+        return int(self.unpack(_I32, what)[0])
 
     def count(self, what: str, min_item: int) -> int:
         n = self.i32(what)
@@ -277,7 +277,7 @@ def _skip_analog(r: _Reader, what: str) -> None:
 # --------------------------------------------------------------------- frames
 
 
-def parse_header(data: bytes) -> tuple[int, int]:
+def parse_header(data: bytes | memoryview) -> tuple[int, int]:
     """(message id, payload size) of a NatNet packet; the payload must be all there."""
     if len(data) < _HEADER.size:
         raise NatNetError(f"packet of {len(data)} bytes has no NatNet header")
@@ -335,6 +335,7 @@ def parse_frame(data: bytes, version: tuple[int, int]) -> Frame:
     n_assets = 0
     if sized:  # assets exist from 4.1 on, always with a byte count
         n_assets, end = r.section("asset count", 12, True)
+        assert end is not None   # sized: the count comes with a byte count
         r.skip(end - r.pos, "assets")
 
     n_lm, end = r.section("labeled marker count", _MARKER.size, sized)
@@ -457,10 +458,10 @@ def _name_field(name: str) -> bytes:
 
 
 def _version4(v) -> tuple[int, int, int, int]:
-    v = tuple(int(x) for x in v) + (0, 0, 0, 0)
-    if not all(0 <= x <= 255 for x in v[:4]):
-        raise NatNetError(f"version components must be bytes, got {v[:4]}")
-    return v[:4]
+    w = tuple(int(x) for x in v) + (0, 0, 0, 0)
+    if not all(0 <= x <= 255 for x in w[:4]):
+        raise NatNetError(f"version components must be bytes, got {w[:4]}")
+    return w[0], w[1], w[2], w[3]
 
 
 def pack_connect(natnet_version=(4, 1, 0, 0), app_version=(0, 0, 0, 0), name: str = "softseg") -> bytes:
@@ -576,11 +577,11 @@ class NatNetClient:
 
     @property
     def local_data_port(self) -> int:
-        return self._data.getsockname()[1]
+        return int(self._data.getsockname()[1])
 
     @property
     def local_command_port(self) -> int:
-        return self._cmd.getsockname()[1]
+        return int(self._cmd.getsockname()[1])
 
     def _send(self, packet: bytes) -> None:
         self._cmd.sendto(packet, (self.server_address, self.command_port))

@@ -22,6 +22,7 @@ import re
 import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from softseg.errors import SoftsegError
 from softseg.files import read_toml, toml_value
@@ -107,6 +108,9 @@ class _Section:
 
     def __init__(self, values: dict):
         self.__dict__.update(values)
+
+    if TYPE_CHECKING:   # the table's keys are attributes (checked values: str, int, float, bool, Path, Calibration)
+        def __getattr__(self, name: str) -> Any: ...
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

@@ -191,7 +191,7 @@ class FixedRateLoop:
                     self._jit_max = j
                 if e > self._exe_max:
                     self._exe_max = e
-                if starts is not None:
+                if starts is not None and deadlines is not None:   # both or neither (record)
                     starts.append(start)
                     deadlines.append(deadline)
                 n += 1

@@ -47,7 +47,7 @@ def window_stats(jitter_ns, exec_ns, period_ns: int | None = None) -> dict:
         ``n``, ``overruns`` (with ``period_ns``), and p50/p99/max of both in µs.
     """
     js, es = sorted(jitter_ns), sorted(exec_ns)
-    out = {"n": len(js)}
+    out: dict[str, float] = {"n": len(js)}
     if period_ns is not None:
         out["overruns"] = sum(1 for j, e in zip(jitter_ns, exec_ns) if j + e >= period_ns)
     for name, vals in (("jitter", js), ("exec", es)):
@@ -105,9 +105,10 @@ def _jsonable(v):
 def read_status(path: str | os.PathLike) -> dict | None:
     """The status file's contents; None if missing or unreadable (a program that never started)."""
     try:
-        return json.loads(Path(path).read_text())
+        data: dict | None = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
+    return data
 
 
 def bundle_of(config_path: str | os.PathLike | None) -> str | None:

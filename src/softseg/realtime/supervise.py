@@ -41,6 +41,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from softseg.realtime.status import read_status, write_json_atomic
 
@@ -121,7 +122,8 @@ def split_words(text: str, where: str = "unit") -> list[str]:
 
 def _tokens(text: str, where: str) -> list[tuple[str, str]]:
     """(word, its source text) for each word of ``text`` (see :func:`split_words`)."""
-    words, i, n = [], 0, len(text)
+    words: list[tuple[str, str]] = []
+    i, n = 0, len(text)
     while True:
         while i < n and text[i] in _WS:
             i += 1
@@ -323,8 +325,9 @@ def _preexec(limits: dict[int, int]):
 class _Supervisor:
     def __init__(self, unit: Unit, state_dir):
         self.u, self.path = unit, _state_path(state_dir, unit.name)
-        self.state = {"name": unit.name, "supervisor_pid": os.getpid(), "state": "activating", "main_pid": None,
-                      "restarts": 0, "last_exit": None, "since_unix": time.time(), "result": None}
+        self.state: dict[str, Any] = {"name": unit.name, "supervisor_pid": os.getpid(), "state": "activating",
+                                      "main_pid": None, "restarts": 0, "last_exit": None, "since_unix": time.time(),
+                                      "result": None}
         self.stopping = False
         self.child: subprocess.Popen | None = None
 
@@ -427,9 +430,9 @@ def start(unit_path, state_dir, log_path=None, timeout_s: float = 10.0) -> dict:
                                 stderr=subprocess.STDOUT, start_new_session=True, close_fds=True)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        st = read_status(_state_path(state_dir, unit.name))
-        if st and st.get("state") in ("active", "failed", "inactive"):
-            return st
+        now = read_status(_state_path(state_dir, unit.name))
+        if now and now.get("state") in ("active", "failed", "inactive"):
+            return now
         if proc.poll() is not None:
             break
         time.sleep(0.05)
@@ -442,6 +445,7 @@ def stop(name: str, state_dir, timeout_s: float = 30.0) -> dict:
     pid = st.get("supervisor_pid")
     if st["state"] not in ("active", "activating", "deactivating") or not _alive(pid):
         return st
+    assert pid is not None   # _alive(None) is False
     os.kill(int(pid), signal.SIGTERM)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and _alive(pid):

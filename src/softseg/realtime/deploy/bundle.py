@@ -14,13 +14,14 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from softseg import __version__
 from softseg.errors import SoftsegError
 from softseg.realtime.deploy.units import UNITS, unit_text
 from softseg.realtime.deploy.wheels import softseg_wheel, wheel_content_hash
 from softseg.realtime.gains import check_gains, gains_hash, load_gains
-from softseg.realtime.rigconfig import rig_config_toml
+from softseg.realtime.rigconfig import RigConfig, rig_config_toml
 from softseg.realtime.status import file_sha256
 
 __all__ = ["Bundle", "build_bundle"]
@@ -39,12 +40,15 @@ class Bundle:
     key_created: bool = False
 
     @property
-    def manifest(self) -> dict:
-        return json.loads((self.path / "manifest.json").read_text())
+    def manifest(self) -> dict[str, Any]:
+        manifest: dict[str, Any] = json.loads((self.path / "manifest.json").read_text())
+        return manifest
 
 
-def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, key: bytes | None = None,
-                 softseg_wheel_path: str | os.PathLike[str] | None = None, params_file=None) -> Bundle:
+def build_bundle(cfg: RigConfig, controller_file: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
+                 raw_rig: dict[str, Any] | None = None, key: bytes,
+                 softseg_wheel_path: str | os.PathLike[str] | None = None,
+                 params_file: str | os.PathLike[str] | None = None) -> Bundle:
     """Write the bundle for ``cfg`` (a checked RigConfig) and ``controller_file`` into ``out_dir``/<id>.
 
     Parameters
@@ -64,6 +68,7 @@ def build_bundle(cfg, controller_file, out_dir, *, raw_rig: dict | None = None, 
         params.toml of the plant the controller was designed for: the high level's nominal model
         (``[controller] params``); without it the documented defaults.
     """
+    controller_file = Path(controller_file)
     gains = load_gains(controller_file)
     check_gains(gains, str(controller_file))
     out_dir = Path(out_dir)

@@ -6,14 +6,16 @@ See docs/rig.md, "Deploying" (verify).
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from softseg.realtime.deploy.hostops import read_remote_status
-from softseg.realtime.deploy.remote import DeployError
+from softseg.realtime.deploy.remote import DeployError, Remote
+from softseg.realtime.rigconfig import RigConfig
 
 __all__ = ["judge_status", "verify"]
 
 
-def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None = None,
+def judge_status(role: str, status: dict[str, Any] | None, cfg: RigConfig, *, bundle_id: str | None = None,
                  controller_sha256: str | None = None, params_sha256: str | None = None) -> list[str]:
     """What is wrong with a program's status (empty: the deployed bundle runs with a healthy first second).
 
@@ -75,8 +77,8 @@ def judge_status(role: str, status: dict | None, cfg, *, bundle_id: str | None =
     return problems
 
 
-def verify(remotes, cfg, sudo, bundle_id: str, controller_sha: str, timeout_s: float,
-            params_sha: str | None = None) -> dict[str, dict]:
+def verify(remotes: dict[str, Remote], cfg: RigConfig, sudo: dict[str, str], bundle_id: str, controller_sha: str,
+           timeout_s: float, params_sha: str | None = None) -> dict[str, dict[str, Any]]:
     """Wait for both statuses to show the bundle and a healthy first second; the statuses."""
     end = time.monotonic() + timeout_s
     pending = dict(remotes)

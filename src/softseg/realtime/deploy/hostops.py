@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 from softseg.errors import SoftsegError
+from softseg.realtime.deploy.bundle import Bundle
 from softseg.realtime.deploy.remote import Remote, last_line, shq
 from softseg.realtime.deploy.units import UNITS
 from softseg.realtime.deploy.wheels import wheel_fits
+from softseg.realtime.rigconfig import RigConfig
 
 __all__ = ["sudo_prefix", "preflight", "upload", "install", "activate", "service", "restart_all",
            "read_remote_status", "prune"]
@@ -52,13 +55,14 @@ print(json.dumps({"softseg": softseg.__version__, "numpy": numpy.__version__,
 '''
 
 
-def sudo_prefix(cfg, probe: dict | None) -> str:
+def sudo_prefix(cfg: RigConfig, probe: dict[str, Any] | None) -> str:
+    """``sudo -n `` when the units need root and the deploy user is not root, else ""."""
     if not cfg.deploy.sudo or (probe or {}).get("uid") == 0 or cfg.deploy.user == "root":
         return ""
     return "sudo -n "
 
 
-def preflight(remote: Remote, cfg, wheels: list[str]) -> dict:
+def preflight(remote: Remote, cfg: RigConfig, wheels: list[str]) -> dict[str, Any]:
     h = remote.host
     r = remote.sh(f"{shq(cfg.deploy.python)} - {shq(h.root)} {shq(cfg.deploy.systemctl)} <<'PY'\n{_PROBE}\nPY",
                   timeout_s=60, check=False)
@@ -67,7 +71,7 @@ def preflight(remote: Remote, cfg, wheels: list[str]) -> dict:
     if r.returncode != 0:
         raise SoftsegError(f"{cfg.deploy.python} on the host did not run the probe: "
                            f"{last_line(r.stderr) or last_line(r.stdout)}")
-    probe = json.loads(last_line(r.stdout))
+    probe: dict[str, Any] = json.loads(last_line(r.stdout))
     py = tuple(probe["python"])
     problems = []
     if py < (3, 11):
@@ -91,7 +95,7 @@ def preflight(remote: Remote, cfg, wheels: list[str]) -> dict:
     return probe
 
 
-def upload(remote: Remote, bundle) -> bool:
+def upload(remote: Remote, bundle: Bundle) -> bool:
     """rsync the bundle unless the release is already complete there; True if it was copied."""
     root, bid = remote.host.root, bundle.bundle_id
     rel = f"{root}/releases/{bid}"
@@ -103,7 +107,8 @@ def upload(remote: Remote, bundle) -> bool:
     return True
 
 
-def install(remote: Remote, cfg, bundle) -> dict:
+def install(remote: Remote, cfg: RigConfig, bundle: Bundle) -> dict[str, Any]:
+    """The venv of the bundle's wheel set (made once), then the host loads the release: what it reports."""
     root = remote.host.root
     rel, venv = f"{root}/releases/{bundle.bundle_id}", f"{root}/venvs/{bundle.wheelset}"
     py = cfg.deploy.python
@@ -126,7 +131,7 @@ PY
 touch "$R/.complete"
 """
     r = remote.sh(script, timeout_s=900)
-    got = json.loads(last_line(r.stdout))
+    got: dict[str, Any] = json.loads(last_line(r.stdout))
     if got["controller_sha256"] != bundle.controller_sha256:
         raise SoftsegError(f"the host loads controller sha256 {got['controller_sha256'][:12]}, the bundle has "
                            f"{bundle.controller_sha256[:12]}")
@@ -137,7 +142,7 @@ touch "$R/.complete"
     return got
 
 
-def activate(remote: Remote, cfg, bundle_id: str, sudo: str) -> str | None:
+def activate(remote: Remote, cfg: RigConfig, bundle_id: str, sudo: str) -> str | None:
     """Point ``current`` at the release and install the units; returns the previous release id."""
     root, role = remote.host.root, remote.host.role
     unit = UNITS[role]
@@ -159,7 +164,7 @@ mv -T "$R/current.new" "$R/current"
     return Path(prev).name if prev else None
 
 
-def service(remote: Remote, cfg, action: str, sudo: str) -> None:
+def service(remote: Remote, cfg: RigConfig, action: str, sudo: str) -> None:
     """``action`` (stop, start, restart) the host's unit; with the supervisor, the same unit file."""
     root, unit = remote.host.root, UNITS[remote.host.role]
     state = f"{root}/state"
@@ -194,7 +199,8 @@ def service(remote: Remote, cfg, action: str, sudo: str) -> None:
                   f"{sup} start {shq(root)}/current/units/{unit}.service --state-dir {shq(state)}", timeout_s=60)
 
 
-def restart_all(remotes: dict[str, Remote], cfg, sudo: dict[str, str]) -> None:
+def restart_all(remotes: dict[str, Remote], cfg: RigConfig, sudo: dict[str, str]) -> None:
+    """Stop the high level, restart the low level, start the high level."""
     # the high level stops first (the low level's watchdog then holds the safe output), the low level
     # restarts before the high level starts sending
     service(remotes["high"], cfg, "stop", sudo["high"])
@@ -202,7 +208,8 @@ def restart_all(remotes: dict[str, Remote], cfg, sudo: dict[str, str]) -> None:
     service(remotes["high"], cfg, "start", sudo["high"])
 
 
-def read_remote_status(remote: Remote, cfg, sudo: str) -> dict:
+def read_remote_status(remote: Remote, cfg: RigConfig, sudo: str) -> dict[str, Any]:
+    """The host's current release, its unit's state and its program's status file (None when there is none)."""
     root, role = remote.host.root, remote.host.role
     unit = UNITS[role]
     if cfg.deploy.service_manager == "systemd":
@@ -219,7 +226,7 @@ echo "STATUS=$(cat "$R/state/{role}.json" 2>/dev/null || true)"
     r = remote.sh(script, timeout_s=30, check=False)
     if r.returncode == 255:
         raise SoftsegError(f"ssh failed: {last_line(r.stderr)}")
-    out = {"current": None, "unit": {}, "status": None}
+    out: dict[str, Any] = {"current": None, "unit": {}, "status": None}
     for line in r.stdout.splitlines():
         key, _, value = line.partition("=")
         if key == "CURRENT":
@@ -234,7 +241,7 @@ echo "STATUS=$(cat "$R/state/{role}.json" 2>/dev/null || true)"
     return out
 
 
-def _parse_unit_state(text: str, manager: str) -> dict:
+def _parse_unit_state(text: str, manager: str) -> dict[str, Any]:
     text = text.strip()
     if manager == "systemd":
         kv = dict(item.split("=", 1) for item in text.split() if "=" in item)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import unicodedata
 
 from softseg.errors import SoftsegError
+from softseg.realtime.rigconfig import RigConfig
 
 __all__ = ["UNITS", "unit_text", "systemd_exec", "systemd_text"]
 
@@ -67,7 +68,7 @@ def systemd_exec(argv: list[str], what: str = "command") -> str:
     return " ".join(words)
 
 
-def unit_text(role: str, root: str, cfg) -> str:
+def unit_text(role: str, root: str, cfg: RigConfig) -> str:
     """The systemd unit of ``role`` ("high" or "low") for a Pi whose deploy root is ``root``.
 
     Every value that comes from rig.toml (the rig's name, the root) is escaped as systemd reads it
