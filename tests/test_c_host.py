@@ -119,7 +119,7 @@ def test_binary_without_libm_is_refused_at_load(host, binary, fmu2, tmp_path):
     with zipfile.ZipFile(fmu2) as z:
         z.extractall(tmp_path, [n for n in z.namelist() if n.startswith("sources/")])
     src = tmp_path / "sources"
-    cmd = [CC, *CFLAGS, "-I.", *sorted(p.name for p in src.glob("*.c")), "-o", "nolibm.so"]  # no -lm
+    cmd = [CC, *CFLAGS, "-I.", *sorted(str(p.relative_to(src)) for p in src.rglob("*.c")), "-o", "nolibm.so"]  # no -lm
     proc = subprocess.run(cmd, cwd=src, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     bad = subprocess.run([str(host), "step", str(src / "nolibm.so"), token, "0", "1", "1", "1", "1", "1e-3"],

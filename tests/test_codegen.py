@@ -74,7 +74,7 @@ def test_the_codegen_extra_pins_the_recorded_sympy(source_tree):
 def test_a_hand_edit_to_a_generated_file_is_caught(source_tree, fresh_texts, tmp_path, monkeypatch):
     copy = tmp_path / "plant_fmu"
     shutil.copytree(source_tree, copy, ignore=shutil.ignore_patterns("__pycache__"))
-    target = copy / "c" / "segment_equations.c"
+    target = copy / "c" / "generated" / "segment_equations.c"
     target.write_text(target.read_text().replace("v[VR_der_theta] =", "v[VR_der_theta] = 2.0 *", 1))
     monkeypatch.setattr(codegen, "PACKAGE_DIR", copy)
     assert codegen.stale_files(fresh=_fresh_at(copy, fresh_texts)) == [

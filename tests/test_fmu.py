@@ -34,7 +34,7 @@ def test_fmu_layout_has_binary_sources_and_both_interfaces(fmu2, fmu3):
     for path, plat in ((fmu2, "binaries/linux64/"), (fmu3, "binaries/x86_64-linux/")):
         names = zipfile.ZipFile(path).namelist()
         assert any(n.startswith(plat) and n.endswith("softseg_segment.so") for n in names)
-        assert "sources/segment_equations.c" in names and "sources/fmu_glue.c" in names
+        assert "sources/generated/segment_equations.c" in names and "sources/fmu_glue.c" in names
         md = fmpy.read_model_description(str(path))
         assert md.modelExchange is not None and md.coSimulation is not None
     assert "sources/buildDescription.xml" in zipfile.ZipFile(fmu3).namelist()

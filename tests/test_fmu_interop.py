@@ -283,8 +283,8 @@ def test_every_c_source_of_the_fmu_is_strict_c99(fmu, tmp_path):
     with zipfile.ZipFile(fmu) as z:
         z.extractall(tmp_path, members=[n for n in z.namelist() if n.startswith("sources/")])
     src = tmp_path / "sources"
-    sources = sorted(src.glob("*.c"))
-    assert len(sources) >= 5
+    sources = sorted(src.rglob("*.c"))     # generated/ included
+    assert len(sources) >= 5 and any(c.parent.name == "generated" for c in sources)
     for c in sources:
         cmd = ["gcc", "-std=c99", "-pedantic", "-Werror", "-Wall", "-Wextra", f"-I{src}", "-c", str(c),
                "-o", str(tmp_path / (c.stem + ".o"))]

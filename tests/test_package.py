@@ -52,5 +52,5 @@ def test_installed_distribution_has_one_top_level_package():
     if (dist.read_text("direct_url.json") or "").find('"editable": true') < 0:
         # a non-editable install must carry the C sources the FMU is built from
         names = {str(f) for f in dist.files}
-        assert "softseg/plant_fmu/c/segment_equations.c" in names
+        assert "softseg/plant_fmu/c/generated/segment_equations.c" in names
         assert "softseg/plant_fmu/c/include/fmi2Functions.h" in names

@@ -34,9 +34,10 @@ from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_descript
 __all__ = ["BuildResult", "build_fmu", "default_fmu_path", "find_compiler", "binary_platform", "resolve_fmu", "C_DIR"]
 
 C_DIR = Path(__file__).resolve().parent / "c"
-COMMON_SOURCES = ("fmu_glue.c", "model.c", "model_config.c", "segment_equations.c")
+# paths relative to c/ (and to the FMU's sources/, which mirrors it): the generated ones in generated/
+COMMON_SOURCES = ("fmu_glue.c", "model.c", "generated/model_config.c", "generated/segment_equations.c")
 VERSION_SOURCES = {2: "fmi2_functions.c", 3: "fmi3_functions.c"}
-HEADERS = ("fmu_glue.h", "model.h", "model_config.h", "segment_equations.h")
+HEADERS = ("fmu_glue.h", "model.h", "generated/model_config.h", "generated/segment_equations.h")
 FMI_HEADERS = {
     2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
@@ -99,10 +100,10 @@ def binary_platform(fmi_version: int) -> tuple[str, str]:
 
 
 def _token() -> str:
-    text = (C_DIR / "model_config.h").read_text()
+    text = (C_DIR / "generated" / "model_config.h").read_text()
     match = re.search(r'#define INSTANTIATION_TOKEN "([^"]+)"', text)
     if not match:
-        raise SoftsegError(f"{C_DIR / 'model_config.h'}: no INSTANTIATION_TOKEN (regenerate the code)")
+        raise SoftsegError(f"{C_DIR / 'generated' / 'model_config.h'}: no INSTANTIATION_TOKEN (regenerate the code)")
     return match.group(1)
 
 
@@ -167,6 +168,7 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
     with tempfile.TemporaryDirectory(prefix="softseg-fmu-") as tmp:
         tmp = Path(tmp)
         for name, data in files.items():
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
             (tmp / name).write_bytes(data)
         binary = f"{MODEL_IDENTIFIER}{ext}"
         # relative names: the binary then does not depend on the temporary path
@@ -217,6 +219,7 @@ def _readme(cmd, plat) -> str:
         f"Built for {plat} with:\n    {' '.join(Path(c).name if i == 0 else c for i, c in enumerate(cmd))}\n"
         "run inside sources/.  To rebuild for another platform, run the same command there with\n"
         "that platform's C compiler and put the library under binaries/<platform>/.\n"
-        "The model equations (segment_equations.c) are generated from softseg's symbolic model;\n"
+        "The model equations (generated/segment_equations.c) and the variable table\n"
+        "(generated/model_config.[ch]) are generated from softseg's symbolic model;\n"
         "fmu_glue.c, fmi2_functions.c / fmi3_functions.c are the generic FMI glue.\n"
     )

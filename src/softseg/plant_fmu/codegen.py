@@ -10,9 +10,13 @@ Generated files (committed, so that nothing needs sympy at run time):
 * ``generated/segment_math.py``  -- scalar functions on floats (``math``),
   the controllers' hot path;
 * ``generated/segment_numpy.py`` -- the same functions vectorised (numpy);
-* ``c/segment_equations.c`` -- the FMU's equations on the value array;
-* ``c/model_config.h``, ``c/model_config.c`` -- value references and the
-  variable table for the generic FMI glue.
+* ``c/generated/segment_equations.c`` (and ``.h``) -- the FMU's equations on
+  the value array;
+* ``c/generated/model_config.h``, ``c/generated/model_config.c`` -- value
+  references and the variable table for the generic FMI glue in ``c/``.
+
+(``c/generated/`` mirrors ``generated/``: everything generated is in a folder
+of that name.)
 
 Each file's header names this command, the hash of the inputs (symbolic.py,
 codegen.py, variables.py) and the sympy version; tests fail when a committed
@@ -592,10 +596,10 @@ def _segment_equations_h() -> str:
 OUTPUTS = (
     "generated/segment_math.py",
     "generated/segment_numpy.py",
-    "c/segment_equations.c",
-    "c/segment_equations.h",
-    "c/model_config.h",
-    "c/model_config.c",
+    "c/generated/segment_equations.c",
+    "c/generated/segment_equations.h",
+    "c/generated/model_config.h",
+    "c/generated/model_config.c",
 )
 
 

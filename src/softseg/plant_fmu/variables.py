@@ -2,7 +2,7 @@
 
 Everything that names a plant variable is generated from :data:`VARIABLES`:
 the FMU's ``modelDescription.xml`` (FMI 2.0 and 3.0), the C value-reference
-table (``model_config.[ch]``), and the Python defaults
+table (``c/generated/model_config.[ch]``), and the Python defaults
 (:data:`DEFAULT_PARAMETERS`).  Variable names are an interface that users and
 later modules script against; change them only with care.
 

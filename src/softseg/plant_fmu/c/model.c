@@ -6,7 +6,7 @@
  * stability limit below are hand-written (docs/model.md).
  */
 #include "model.h"
-#include "segment_equations.h"
+#include "generated/segment_equations.h"
 
 #include <math.h>
 #include <stdio.h>

@@ -18,7 +18,7 @@
 #define SET_ANYTIME 2     /* inputs: instantiated, initialization, step complete,
                              event and continuous-time mode */
 
-#include "model_config.h" /* generated from softseg/plant_fmu/variables.py */
+#include "generated/model_config.h" /* generated from softseg/plant_fmu/variables.py */
 
 /* model_config.h defines:
  *   MODEL_IDENTIFIER, MODEL_IDENTIFIER_STRING, INSTANTIATION_TOKEN (string)
