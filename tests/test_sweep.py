@@ -17,17 +17,16 @@ from softseg.cli import main
 from softseg.design.loop import uncertainty_corners
 from softseg.design.scenario import PlantOverride, load_scenario
 from softseg.design.sweep import (
-    _CORNERS,
     FORMAT_VERSION,
     METRICS,
     SUMMARY_METRICS,
-    _FmuBlob,
-    _local_fmu,
     box_samples,
     read_sweep,
     run_sweep,
     summarize,
 )
+from softseg.design.sweep.execute import _FmuBlob, _local_fmu
+from softseg.design.sweep.sampling import CORNERS as _CORNERS
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds
@@ -184,7 +183,7 @@ def test_an_existing_scheduler(tmp_path, fmu2, short, reference):
 KILLER = """# Dask worker preload: the worker process dies (as on a segfault in the FMU) on random sample 1
 import os
 
-import softseg.design.sweep as sweep
+import softseg.design.sweep.execute as sweep
 
 if not hasattr(sweep, "_undying_run_one"):  # the preload may be executed more than once
     sweep._undying_run_one = sweep._run_one
@@ -223,7 +222,7 @@ def test_the_fmu_reaches_a_worker_without_the_file(tmp_path, fmu2, monkeypatch):
 
     data = Path(fmu2).read_bytes()
     blob = _FmuBlob(str(tmp_path / "not-on-this-worker" / "segment.fmu"), hashlib.sha256(data).hexdigest(), data)
-    monkeypatch.setattr("softseg.design.sweep._worker_dir", lambda: tmp_path / "worker")
+    monkeypatch.setattr("softseg.design.sweep.execute._worker_dir", lambda: tmp_path / "worker")
     path = _local_fmu(blob)
     assert path.parent == tmp_path / "worker" / "softseg-fmu" and path.read_bytes() == data
     assert _local_fmu(blob) == path  # written once, then reused
