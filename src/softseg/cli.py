@@ -148,7 +148,7 @@ def _fmu_generate(args) -> int:
     try:
         from softseg.plant_fmu import codegen
     except ImportError as exc:
-        raise SoftsegError(f"code generation needs sympy: {exc}") from None
+        raise SoftsegError(f"code generation needs sympy (pip install 'softseg[codegen]'): {exc}") from None
     if not args.check:
         return codegen.main([])
     stale = codegen.stale_files()
@@ -483,7 +483,7 @@ def _rig_safe(args) -> int:
 def _rig_status(args) -> int:
     import json
 
-    from softseg.realtime.deploy import rig_status
+    from softseg.realtime.deploy.rigstatus import rig_status
 
     st = rig_status(_need(args.rig, "--rig FILE (rig.toml)", "rig status"))
     print(json.dumps(st.as_dict(), indent=2, default=str) if args.json else st.format())
@@ -491,7 +491,8 @@ def _rig_status(args) -> int:
 
 
 def _deploy(args) -> int:
-    from softseg.realtime.deploy import DeployError, deploy
+    from softseg.realtime.deploy.remote import DeployError
+    from softseg.realtime.deploy.steps import deploy
 
     _need(args.rig, "--rig FILE (rig.toml)", "deploy")
     _need(args.gains, "--gains FILE (controller.toml from softseg design)", "deploy")
@@ -500,7 +501,7 @@ def _deploy(args) -> int:
             print(f"{what}: {path} (sha256 {_sha(path)})")
     try:
         res = deploy(args.rig, args.gains, params_path=args.params, dry_run=args.dry_run,
-                     work_dir=args.work_dir, say=print)
+                     offline=args.offline, work_dir=args.work_dir, say=lambda line: print(line, flush=True))
     except DeployError as e:
         print(f"softseg: error: {e}", file=sys.stderr)
         return 2 if e.step == "check" else 1
@@ -1032,15 +1033,19 @@ def build_parser() -> argparse.ArgumentParser:
               "Checks rig.toml, controller.toml and the link key, probes both Pis over ssh, builds a "
               "content-addressed bundle, copies and installs it, restarts the units and waits until each Pi "
               "reports the controller's SHA-256 and healthy timing; rolls back on failure. Exit 1 when a step "
-              "failed on a host, 2 when an input is bad.",
+              "failed on a host, 2 when an input is bad. --dry-run --offline rehearses it without the Pis.",
               "softseg deploy --gains softseg-out/controller.toml --params softseg-out/params.toml --rig rig.toml "
-              "--dry-run")
+              "--dry-run --offline")
     dp.add_argument("--gains", metavar="FILE", help="controller.toml (from softseg design)")
     _old(dp, "--controller", "--gains", "gains")
     dp.add_argument("--rig", metavar="FILE", help="rig.toml ([deploy] says how to reach the Pis)")
     dp.add_argument("--params", metavar="FILE", help="params.toml the controller was designed for (the high "
                     "level's nominal plant; required when controller.toml names one)")
-    dp.add_argument("--dry-run", action="store_true", help="check, probe the hosts and print the plan; change nothing")
+    dp.add_argument("--dry-run", action="store_true",
+                    help="check, build the bundle and units (in a temporary folder unless --work-dir), probe the "
+                         "hosts read only and print the plan; change nothing")
+    dp.add_argument("--offline", action="store_true",
+                    help="with --dry-run: contact no host (no ssh, no rsync): rehearse without the Pis")
     dp.add_argument("--work-dir", metavar="DIR", help="bundles and logs (default ./softseg-out/deploy)")
     dp.set_defaults(func=_deploy)
     return ap

@@ -10,9 +10,13 @@ Generated files (committed, so that nothing needs sympy at run time):
 * ``generated/segment_math.py``  -- scalar functions on floats (``math``),
   the controllers' hot path;
 * ``generated/segment_numpy.py`` -- the same functions vectorised (numpy);
-* ``c/segment_equations.c`` -- the FMU's equations on the value array;
-* ``c/model_config.h``, ``c/model_config.c`` -- value references and the
-  variable table for the generic FMI glue.
+* ``c/generated/segment_equations.c`` (and ``.h``) -- the FMU's equations on
+  the value array;
+* ``c/generated/model_config.h``, ``c/generated/model_config.c`` -- value
+  references and the variable table for the generic FMI glue in ``c/``.
+
+(``c/generated/`` mirrors ``generated/``: everything generated is in a folder
+of that name.)
 
 Each file's header names this command, the hash of the inputs (symbolic.py,
 codegen.py, variables.py) and the sympy version; tests fail when a committed
@@ -606,10 +610,10 @@ def _segment_equations_h() -> str:
 OUTPUTS = (
     "generated/segment_math.py",
     "generated/segment_numpy.py",
-    "c/segment_equations.c",
-    "c/segment_equations.h",
-    "c/model_config.h",
-    "c/model_config.c",
+    "c/generated/segment_equations.c",
+    "c/generated/segment_equations.h",
+    "c/generated/model_config.h",
+    "c/generated/model_config.c",
 )
 
 
@@ -635,9 +639,11 @@ def stale_files(compare_content: bool = True, fresh: dict[Path, str] | None = No
     """Names of committed generated files that do not match their inputs.
 
     A file is stale when its header's inputs hash differs from the current
-    inputs; with ``compare_content`` (and the same sympy version as recorded)
-    its whole text must also equal a fresh generation (``fresh``, computed
-    when not given).
+    inputs; with ``compare_content`` its whole text must also equal a fresh
+    generation (``fresh``, computed when not given).  sympy's printers change
+    between releases, so a fresh text is only comparable under the sympy the
+    header records (the ``codegen`` extra pins it): under another one the file
+    is reported (not skipped), with the version to install.
     """
     expected = f"inputs-sha256: {inputs_hash()}"
     if compare_content and fresh is None:
@@ -651,7 +657,11 @@ def stale_files(compare_content: bool = True, fresh: dict[Path, str] | None = No
         text = path.read_text()
         if expected not in text:
             stale.append(f"{path.name}: inputs changed since it was generated")
-        elif compare_content and f"sympy: {sp.__version__}" in text and text != fresh[path]:
+        elif compare_content and f"sympy: {sp.__version__}" not in text:
+            recorded = text.split("sympy: ", 1)[1].split()[0] if "sympy: " in text else "unknown"
+            stale.append(f"{path.name}: generated with sympy {recorded}, this is sympy {sp.__version__}: the content "
+                         f"cannot be compared (pip install sympy=={recorded}, the codegen extra's pin)")
+        elif compare_content and text != fresh[path]:
             stale.append(f"{path.name}: content differs from a fresh generation")
     return stale
 

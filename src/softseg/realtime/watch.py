@@ -138,9 +138,10 @@ class WatchPublisher:
     def local_address(self) -> tuple[str, int] | None:
         """The publisher's own (ephemeral) address, once the first datagram bound it; None for an injected sock."""
         try:
-            return self._sock.getsockname()[:2]
-        except (AttributeError, OSError):
+            host, port = self._sock.getsockname()[:2]
+        except (AttributeError, OSError, ValueError, TypeError):
             return None
+        return str(host), int(port)
 
     def due(self, now: float) -> bool:
         """True when a datagram is due at ``now`` (and takes the slot); phase-locked to the rate."""
