@@ -30,8 +30,8 @@ def test_the_dashboard_answers_while_the_sweep_runs(tmp_path, fmu2):
 
 
 def test_the_dashboard_needs_dask(tmp_path, capsys, fmu2):
-    rc = main(["sweep", "--controller", "smcwndos", "--scenario", "free", "--samples", "1", "--serial",
-               "--dashboard", "--out", str(tmp_path / "s.jsonl"), "--fmu", str(fmu2)])
+    rc = main(["sweep", "--controller", "smcwndos", "--scenario", "free", "--samples", "1", "--workers", "0",
+               "--dashboard", "--out-file", str(tmp_path / "s.jsonl"), "--fmu", str(fmu2)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--dashboard is Dask's" in err[0]
     assert not (tmp_path / "s.jsonl").exists()
