@@ -153,7 +153,7 @@ def test_cli_identify_synthetic_draws_from_the_lab_fabric_or_the_plant_file(tmp_
 
     args = ["identify", "--synthetic", "--trials", "2", "--duration-s", "20", "--noise-deg", "0.03", "--fmu",
             str(fmu2)]
-    assert main([*args, "--out", str(tmp_path / "lab.toml")]) == 0
+    assert main([*args, "--out-file", str(tmp_path / "lab.toml")]) == 0
     out = capsys.readouterr().out
     assert "lab fabric" in out and "plant box" in out and "estimator confidence" in out and "NRMSE per trial" in out
     lab = tomllib.loads((tmp_path / "lab.toml").read_text())
@@ -161,7 +161,7 @@ def test_cli_identify_synthetic_draws_from_the_lab_fabric_or_the_plant_file(tmp_
     assert "lab fabric" in lab["truth"]["source"]
     # --plant FILE: another plant (here no effects but a stiffer k), --truth on top of it
     (tmp_path / "stiff.toml").write_text("[plant]\nk = 0.7\n")
-    assert main([*args, "--plant", str(tmp_path / "stiff.toml"), "--truth", "d=1.1", "--out",
+    assert main([*args, "--plant", str(tmp_path / "stiff.toml"), "--truth", "d=1.1", "--out-file",
                  str(tmp_path / "stiff_params.toml")]) == 0
     st = tomllib.loads((tmp_path / "stiff_params.toml").read_text())
     assert {k: v for k, v in st["truth"].items() if k not in ("noise_deg", "source")} == {"k": 0.7, "d": 1.1}
@@ -180,9 +180,9 @@ def test_a_malformed_plant_file_is_one_line_naming_file_and_key(tmp_path, capsys
     bad = tmp_path / "plant.toml"
     bad.write_text(text)
     for argv in (["identify", "--synthetic", "--plant", str(bad)],
-                 ["report", "--quick", "--out", str(tmp_path / "r.pdf"), "--plant", str(bad)],
+                 ["report", "--quick", "--out-file", str(tmp_path / "r.pdf"), "--plant", str(bad)],
                  ["cosim", "--controller", "smc", "--scenario", "free", "--plant", str(bad)],
-                 ["sweep", "--controller", "smc", "--scenario", "free", "--plant", str(bad), "--serial"],
+                 ["sweep", "--controller", "smc", "--scenario", "free", "--plant", str(bad), "--workers", "0"],
                  ["rig", "virtual", "--scenario", "free", "--lockstep", "--plant", str(bad)]):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
@@ -233,8 +233,8 @@ def test_rig_virtual_plant_reaches_the_fmu(tmp_path, fmu2):
 # ------------------------------------------------------------------ items 4-5: --box on sweep, infeasible corners
 def test_sweep_box_draft_counts_the_infeasible_corners_apart(tmp_path, fmu2, capsys):
     path = tmp_path / "s.jsonl"
-    assert main(["sweep", "--controller", "smc", "--scenario", "object", "--samples", "0", "--corners", "--serial",
-                 "--quiet", "--box", "draft", "--out", str(path), "--fmu", str(fmu2)]) == 0
+    assert main(["sweep", "--controller", "smc", "--scenario", "object", "--samples", "0", "--corners", "--workers", "0",
+                 "--quiet", "--box", "draft", "--out-file", str(path), "--fmu", str(fmu2)]) == 0
     out = capsys.readouterr().out
     assert "draft box" in out and "infeasible corners (2" in out
     f = read_sweep(path)
@@ -256,8 +256,8 @@ def test_sweep_box_file_sets_the_half_widths(tmp_path, fmu2, capsys):
     box = tmp_path / "box.toml"
     box.write_text("[box]\ndelta_k_pct = 10\ndelta_d = 0.05\ndelta_alpha_pct = 5\nprovenance = 'bench 7'\n")
     path = tmp_path / "s.jsonl"
-    assert main(["sweep", "--controller", "smc", "--scenario", "free", "--samples", "1", "--serial", "--quiet",
-                 "--box", str(box), "--out", str(path), "--fmu", str(fmu2)]) == 0
+    assert main(["sweep", "--controller", "smc", "--scenario", "free", "--samples", "1", "--workers", "0", "--quiet",
+                 "--box", str(box), "--out-file", str(path), "--fmu", str(fmu2)]) == 0
     assert "bench 7" in capsys.readouterr().out
     h = read_sweep(path).header
     P = Parameters()
@@ -268,7 +268,7 @@ def test_sweep_box_file_sets_the_half_widths(tmp_path, fmu2, capsys):
 
 
 def test_sweep_box_identified_needs_params(capsys):
-    assert main(["sweep", "--controller", "smc", "--scenario", "free", "--box", "identified", "--serial"]) == 2
+    assert main(["sweep", "--controller", "smc", "--scenario", "free", "--box", "identified", "--workers", "0"]) == 2
     assert "needs a params.toml" in capsys.readouterr().err
 
 
@@ -282,8 +282,8 @@ def test_a_malformed_box_file_exits_2_naming_the_key(tmp_path, capsys, command, 
     monkeypatch.setattr(build, "build_fmu", boom)
     bad = tmp_path / "box.toml"
     bad.write_text("[box]\ndelta_k = 0.1\ndelta_d = 0.1\ndelta_alpha = 'wide'\n")
-    argv = {"sweep": ["sweep", "--controller", "smc", "--scenario", "free", "--serial"],
-            "report": ["report", "--quick", "--out", str(tmp_path / "out" / "r.pdf")]}[command]
+    argv = {"sweep": ["sweep", "--controller", "smc", "--scenario", "free", "--workers", "0"],
+            "report": ["report", "--quick", "--out-file", str(tmp_path / "out" / "r.pdf")]}[command]
     assert main([*argv, "--box", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert str(bad) in err and "delta_alpha = 'wide'" in err and "\n" not in err
@@ -300,7 +300,7 @@ def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2):
     import subprocess
 
     out = tmp_path / "r" / "report.pdf"
-    assert main(["report", "--quick", "--box", "draft", "--out", str(out), "--fmu", str(fmu2)]) == 0
+    assert main(["report", "--quick", "--box", "draft", "--out-file", str(out), "--fmu", str(fmu2)]) == 0
     m = json.loads((out.parent / "metrics.json").read_text())
     assert m["box"]["kind"] == "draft" and m["box"]["delta_k"] == 0.4345 and m["box"]["delta_d"] == 0.66
     nom = m["identification"]["nominal"]
