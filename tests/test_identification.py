@@ -29,6 +29,7 @@ from softseg.design.identification import (
 )
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math
+from softseg.realtime.gains import load_nominal
 
 P0 = Parameters()
 TRUTH = {"k": 0.6, "d": 1.0, "alpha": 1.1 * P0.alpha}  # none of them the default
@@ -313,6 +314,7 @@ def test_params_toml_round_trip(tmp_path, noisy9_result):
     text = path.read_text()
     assert "# N.m/rad" in text and "# N.m/psi, absolute" in text
     assert [p.name for p in tmp_path.iterdir()] == ["params.toml"]
+    assert load_nominal(path) == P
 
 
 def test_params_hashes_are_those_of_the_data_files(tmp_path, clean3):
@@ -336,11 +338,13 @@ def test_params_hashes_are_those_of_the_data_files(tmp_path, clean3):
     (lambda t: t + "\n[fit2]\nx = 1\n", "unknown key 'fit2'"),
     (lambda t: t + "[[[", "invalid TOML"),
 ])
-def test_load_params_one_line_errors(tmp_path, clean3, edit, match):
+@pytest.mark.parametrize("reader", [load_params, load_nominal], ids=["workstation", "pi"])
+def test_load_params_one_line_errors(tmp_path, clean3, edit, match, reader):
+    # the high level's nominal plant (gains.load_nominal) goes through the same reader: the same refusals
     path = write_params(tmp_path / "params.toml", identify(clean3[:1]))
     path.write_text(edit(path.read_text()))
     with pytest.raises(SoftsegError, match=match) as exc:
-        load_params(path)
+        reader(path)
     assert "\n" not in str(exc.value) and str(path) in str(exc.value)
 
 
@@ -351,7 +355,7 @@ def test_write_params_leaves_the_old_file_when_it_fails(tmp_path, clean3, monkey
     def fail(src, dst):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(identification.os, "replace", fail)
+    monkeypatch.setattr(identification.params.os, "replace", fail)
     with pytest.raises(SoftsegError, match="No space left"):
         write_params(path, identify(clean3[:1]))
     assert path.read_text() == "old\n"
@@ -439,11 +443,11 @@ def test_a_poor_fit_is_a_failed_identification(clean3):
 def test_oversized_trials_are_refused_with_the_reason(tmp_path, clean3, monkeypatch):
     folder = write_trials(tmp_path / "big", clean3)
     size = max(f.stat().st_size for f in folder.glob("*.csv"))
-    monkeypatch.setattr(identification, "MAX_TRIAL_BYTES", size - 1)   # the mechanism, not a 64 MiB file
+    monkeypatch.setattr(identification.trials, "MAX_TRIAL_BYTES", size - 1)   # the mechanism, not a 64 MiB file
     with pytest.raises(SoftsegError, match="the fit solves the model at every sample"):
         load_trials(folder)
-    monkeypatch.setattr(identification, "MAX_TRIAL_BYTES", size)
-    monkeypatch.setattr(identification, "MAX_TRIAL_ROWS", clean3[0].t_s.size - 1)
+    monkeypatch.setattr(identification.trials, "MAX_TRIAL_BYTES", size)
+    monkeypatch.setattr(identification.trials, "MAX_TRIAL_ROWS", clean3[0].t_s.size - 1)
     with pytest.raises(SoftsegError, match=rf"{clean3[0].t_s.size} rows is more than the"):
         load_trials(folder)
 

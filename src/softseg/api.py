@@ -30,6 +30,7 @@ import tempfile
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.realtime.params import load_params  # (Parameters, bounds) of a params.toml
 
 __all__ = ["CONTROLLERS", "build_fmu", "identify", "design", "cosimulate", "sweep", "virtual_rig", "report",
            "load_params", "plot_file"]
@@ -63,13 +64,6 @@ def build_fmu(out_file: str | os.PathLike | None = None, *, fmi_version: int = 2
     from softseg.plant_fmu.build import build_fmu as _build
 
     return _build(out_file, fmi_version=fmi_version, force=overwrite)
-
-
-def load_params(path: str | os.PathLike):
-    """A params.toml (``softseg identify``'s output) as (Parameters, bounds dict)."""
-    from softseg.design.identification import load_params as _load
-
-    return _load(path)
 
 
 def identify(data: str | os.PathLike | None = None, *, synthetic: bool = False, truth: dict | None = None,
@@ -112,7 +106,7 @@ def identify(data: str | os.PathLike | None = None, *, synthetic: bool = False, 
     if (data is None) == (not synthetic):
         raise SoftsegError("identify: give data=FOLDER or synthetic=True")
     if isinstance(params, str | os.PathLike):
-        params = identification.load_params(params)[0]
+        params = load_params(params)[0]
     if data is not None:
         tr = identification.load_trials(data, allow_cut=allow_cut)
     else:

@@ -34,6 +34,7 @@ from softseg.files import read_toml
 from softseg.plant_fmu import Parameters, segment_math, static_theta
 from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Bounds
+from softseg.realtime.params import load_params
 
 __all__ = ["Box", "load_box", "draft_box", "BOX_KEYS", "BOX_CHOICES", "corner_feasibility", "infeasible_reason"]
 
@@ -145,8 +146,6 @@ def load_box(choice: str, params: str | os.PathLike | None = None) -> Box:
     """
     nominal, identified, nominal_source = Parameters(), None, "the documented plant"
     if params is not None:
-        from softseg.design.identification import load_params  # identification pulls in scipy: only when asked
-
         nominal, identified = load_params(params)
         nominal_source = str(params)
     if choice == "draft":

@@ -39,6 +39,7 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.controllers import make_controller
 from softseg.realtime.gains import Gains, gains_hash
+from softseg.realtime.params import load_params
 from softseg.realtime.sensing import ThetaEstimator
 
 __all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "TABLE_RUNS", "plant_parameters", "run_cosim", "run_table",
@@ -356,8 +357,6 @@ def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Pat
 def _nominal(params) -> Parameters | None:
     if params is None or isinstance(params, Parameters):
         return params
-    from softseg.design.identification import load_params
-
     return load_params(params)[0]
 
 

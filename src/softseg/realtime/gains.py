@@ -24,6 +24,8 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
+from softseg.plant_fmu import Parameters
+from softseg.realtime.params import load_params
 
 __all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
            "check_gains", "load_nominal", "designed_params_sha256", "RANGES"]
@@ -205,25 +207,12 @@ def _flatten(d, prefix=""):
 def load_nominal(path: str | Path | None = None):
     """The controller's model of the plant from a ``params.toml`` (``softseg identify``); None: the defaults.
 
-    Only what the controller needs: the identified k, d, alpha (top level) over the ``[model]`` table's
-    known plant.  The full check of the file (bounds, fit, trials) is
-    :func:`softseg.design.identification.load_params`, on the workstation.
+    The identified k, d, alpha over the ``[model]`` table's known plant, read (and checked) by
+    :func:`softseg.realtime.params.load_params`, the one reader of the file.
     """
-    from softseg.plant_fmu import Parameters
-
     if path is None:
         return Parameters()
-    path = Path(path)
-    data = read_toml(path, "parameters file")
-    model = data.get("model", {})
-    if not isinstance(model, dict):
-        raise SoftsegError(f"{path}: [model] must be a table")
-    missing = [k for k in ("k", "d", "alpha") if k not in data]
-    if missing:
-        raise SoftsegError(f"{path}: missing key {missing[0]!r} (the identified value)")
-    values = {**model, **{k: data[k] for k in ("k", "d", "alpha")}}
-    # Parameters is a dataclass made at import time (make_dataclass): mypy does not see its methods
-    return Parameters.from_mapping(values, f"{path}")  # type: ignore[attr-defined]
+    return load_params(path)[0]
 
 
 def designed_params_sha256(controller_file: str | Path) -> str | None:

@@ -42,6 +42,7 @@ import numpy as np
 from softseg.design.scenario import OPTITRACK
 from softseg.design.tuning import Spec
 from softseg.errors import SoftsegError
+from softseg.realtime.params import load_params
 
 __all__ = ["ReportResult", "build_report", "N_ROBUSTNESS", "N_ROBUSTNESS_QUICK", "NOISE_DEG", "REPORT_SPEC",
            "table2_claims", "mpo_floor", "chatter_frequency_label"]
@@ -139,8 +140,6 @@ def _check_inputs(out_pdf, params, data, box="identified") -> tuple[Path, Path |
         params_path = Path(params)
         if not params_path.is_file():
             raise SoftsegError(f"{params_path}: no such parameters file")
-        from softseg.design.identification import load_params
-
         load_params(params_path)  # bad keys / values: one line naming the file
     data_path = None
     if data is not None:
@@ -360,7 +359,7 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         from softseg.live import require_bokeh
 
         require_bokeh("softseg report --html")   # before any work
-    from softseg.design.identification import identify, load_params, load_trials
+    from softseg.design.identification import identify, load_trials
 
     trials = load_trials(data_path) if data_path is not None else None  # bad CSV files: fail before any work
     known = load_params(params_path)[0] if params_path is not None else None

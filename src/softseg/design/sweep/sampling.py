@@ -19,6 +19,7 @@ from softseg.design.scenario import PlantOverride, Scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains, gains_hash
+from softseg.realtime.params import load_params
 
 __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample",
            "SweepSpec", "box_samples", "default_sweep_path", "check_int"]
@@ -189,8 +190,6 @@ class SweepSpec:
         if box is not None:
             nominal, bounds = nominal or box.nominal, bounds or box.bounds
         if params is not None:
-            from softseg.design.identification import load_params
-
             p_nominal, b = load_params(params)
             nominal = nominal or p_nominal
             bounds = bounds or Bounds(**b)
