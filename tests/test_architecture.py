@@ -7,6 +7,8 @@
   modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.accel``,
   ``softseg.build_accel``) import no layer and only the standard library (``softseg.cli`` and ``softseg.api``,
   the shells, may import every layer);
+* one error hierarchy: every exception class softseg defines is a ``softseg.errors.SoftsegError`` (what the
+  command line prints as one line, exit status 2, or what its commands turn into exit status 1);
 * the workstation's rig tooling (``softseg.realtime.deploy``: deploy, bundle, rig status) is a room of its own
   inside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do).
 
@@ -212,6 +214,38 @@ def fmu_drivers(sources: Sources) -> list[str]:
     return sorted(found)
 
 
+def foreign_exceptions(sources: Sources) -> list[str]:
+    """Exception classes (by their bases' names, across the tree) that are not SoftsegErrors."""
+    import builtins
+
+    bases: dict[str, list[str]] = {}
+    where: dict[str, str] = {}
+    for name, (src, _) in sources.items():
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, ast.ClassDef):
+                bases[node.name] = [b.id if isinstance(b, ast.Name) else b.attr if isinstance(b, ast.Attribute)
+                                    else "" for b in node.bases]
+                where[node.name] = name
+
+    def ancestry(cls: str, seen: frozenset = frozenset()) -> set[str]:
+        out = {cls}
+        for b in bases.get(cls, []):
+            if b not in seen:
+                out |= ancestry(b, seen | {cls})
+        return out
+
+    def builtin_exception(n: str) -> bool:
+        obj = getattr(builtins, n, None)
+        return isinstance(obj, type) and issubclass(obj, BaseException)
+
+    found = []
+    for cls in bases:
+        anc = ancestry(cls)
+        if cls != "SoftsegError" and any(builtin_exception(a) for a in anc) and "SoftsegError" not in anc:
+            found.append(f"{where[cls]}.{cls}")
+    return sorted(found)
+
+
 # --------------------------------------------------------------------------- the real tree
 @pytest.fixture(scope="module")
 def tree() -> Sources:
@@ -239,6 +273,10 @@ def test_only_the_shell_enters_the_workstation_room(tree):
 
 def test_one_module_drives_the_fmu(tree):
     assert fmu_drivers(tree) == []
+
+
+def test_every_error_is_a_softseg_error(tree):
+    assert foreign_exceptions(tree) == []
 
 
 @pytest.mark.parametrize("module", SHARED)
@@ -330,3 +368,12 @@ def test_a_second_fmu_driver_is_found(source):
     sources = _snippets(softseg__design__other=source, softseg__design__fmu_instance=source)
     assert fmu_drivers(sources) == ["softseg.design.other"]
     assert fmu_drivers(_snippets(softseg__design__other="import fmpy\nfmpy.simulate_fmu('x.fmu')\n")) == []
+
+
+def test_an_error_outside_the_hierarchy_is_found():
+    sources = _snippets(softseg__errors="class SoftsegError(Exception):\n    pass\n",
+                        softseg__realtime__a="class BusError(RuntimeError):\n    pass\n"
+                                             "class Late(BusError):\n    pass\n"
+                                             "class Fine(errors.SoftsegError, ValueError):\n    pass\n"
+                                             "class Plain:\n    pass\n")
+    assert foreign_exceptions(sources) == ["softseg.realtime.a.BusError", "softseg.realtime.a.Late"]

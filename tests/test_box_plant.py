@@ -233,8 +233,8 @@ def test_rig_virtual_plant_reaches_the_fmu(tmp_path, fmu2):
 # ------------------------------------------------------------------ items 4-5: --box on sweep, infeasible corners
 def test_sweep_box_draft_counts_the_infeasible_corners_apart(tmp_path, fmu2, capsys):
     path = tmp_path / "s.jsonl"
-    assert main(["sweep", "--controller", "smc", "--scenario", "object", "--samples", "0", "--corners", "--workers", "0",
-                 "--quiet", "--box", "draft", "--out-file", str(path), "--fmu", str(fmu2)]) == 0
+    assert main(["sweep", "--controller", "smc", "--scenario", "object", "--samples", "0", "--corners", "--workers",
+                 "0", "--quiet", "--box", "draft", "--out-file", str(path), "--fmu", str(fmu2)]) == 0
     out = capsys.readouterr().out
     assert "draft box" in out and "infeasible corners (2" in out
     f = read_sweep(path)

@@ -764,7 +764,7 @@ def test_deploy_with_systemd_runs_the_unit_sequence(loopback):
     crash.write_text(text.replace('virtual_bus = "127.0.0.1:', f'virtual_bus = "127.0.0.1:{closed}" #', 1)
                      .replace("verify_timeout_s = 60.0", "verify_timeout_s = 120.0"))
     (units / "calls.log").write_text("")
-    r = _cli("deploy", "--controller", _controller(ws / "sd2.toml", k_sf=470.0), "--rig", crash, cwd=ws)
+    r = _cli("deploy", "--gains", _controller(ws / "sd2.toml", k_sf=470.0), "--rig", crash, cwd=ws)
     print(r.stdout, r.stderr)
     err = r.stderr.strip()
     assert r.returncode == 1 and len(err.splitlines()) == 1, r.stdout + r.stderr
@@ -838,7 +838,7 @@ def test_offline_dry_run_builds_bundle_and_units_and_contacts_no_host(tmp_path):
     ctrl = _controller(tmp_path / "c.toml", k_sf=500.0)
     work = tmp_path / "ws"
     work.mkdir()
-    r = _cli_path(tmp_path / "bin", "deploy", "--controller", ctrl, "--rig", rig, "--dry-run", "--offline", cwd=work)
+    r = _cli_path(tmp_path / "bin", "deploy", "--gains", ctrl, "--rig", rig, "--dry-run", "--offline", cwd=work)
     assert r.returncode == 0, r.stdout + r.stderr
     assert not called.exists(), called.read_text()
     out = r.stdout
@@ -856,7 +856,7 @@ def test_offline_dry_run_builds_bundle_and_units_and_contacts_no_host(tmp_path):
     from softseg.realtime.link import create_key_file
 
     create_key_file(tmp_path / "link.key")
-    r = _cli_path(tmp_path / "bin", "deploy", "--controller", ctrl, "--rig", rig, "--dry-run", "--offline",
+    r = _cli_path(tmp_path / "bin", "deploy", "--gains", ctrl, "--rig", rig, "--dry-run", "--offline",
                   "--work-dir", tmp_path / "kept", cwd=work)
     assert r.returncode == 0 and not called.exists(), r.stdout + r.stderr
     (bundle,) = (tmp_path / "kept" / "bundles").iterdir()
@@ -864,7 +864,7 @@ def test_offline_dry_run_builds_bundle_and_units_and_contacts_no_host(tmp_path):
     assert sorted(p.name for p in (bundle / "units").iterdir()) == ["softseg-high.service", "softseg-low.service"]
     assert json.loads((bundle / "manifest.json").read_text())["controller_sha256"] == gains_hash(load_gains(ctrl))
     # --offline is a rehearsal only
-    r = _cli_path(tmp_path / "bin", "deploy", "--controller", ctrl, "--rig", rig, "--offline", cwd=work)
+    r = _cli_path(tmp_path / "bin", "deploy", "--gains", ctrl, "--rig", rig, "--offline", cwd=work)
     assert r.returncode == 2 and "--dry-run --offline" in r.stderr and not called.exists()
 
 
@@ -893,7 +893,7 @@ def test_hosts_are_probed_in_parallel(tmp_path, command):
     _stand_in(tmp_path / "bin", "ssh", _BARRIER_SSH.format(folder=str(marks)))
     _stand_in(tmp_path / "bin", "rsync", "sys.exit(99)")
     rig = _invalid_rig(tmp_path)
-    args = [*command, "--rig", rig] + (["--controller", _controller(tmp_path / "c.toml")] if command[0] == "deploy"
+    args = [*command, "--rig", rig] + (["--gains", _controller(tmp_path / "c.toml")] if command[0] == "deploy"
                                        else [])
     r = _cli_path(tmp_path / "bin", *args, cwd=tmp_path)
     assert not (marks / "serial").exists(), "the second host was probed only after the first one"

@@ -1,5 +1,8 @@
 """The ``softseg`` command: a thin shell over the library functions.
 
+Why one module of this size: it is the shell, the parser and one short function per command (arguments in, one
+library call, its lines out); the command table reads best in one place, and nothing else imports it.
+
 Every subcommand calls one library function that notebooks can call too (:mod:`softseg.api`).
 
 One grammar (README, "The command line"): ``--rig FILE`` is rig.toml, ``--controller NAME`` a controller's
@@ -14,13 +17,13 @@ and print one deprecation line on stderr each.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import math
 import os
 import sys
 from pathlib import Path
 
 from softseg import SoftsegError, __version__
+from softseg.files import file_sha256
 
 __all__ = ["main", "build_parser", "WORKSPACE"]
 
@@ -83,7 +86,7 @@ def _need(value, flag: str, command: str):
 
 def _sha(path) -> str:
     """The first 12 hex digits of a file's SHA-256 (what the "used" lines print)."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    return file_sha256(path)[:12]
 
 
 def _workspace(args) -> None:
@@ -402,18 +405,16 @@ def _run_seconds(value: float | None, flag: str = "--duration-s") -> float | Non
 
 
 class _rig_errors:
-    """Key file, telemetry, bus and NatNet set-up failures as one-line SoftsegErrors."""
+    """The operating system's set-up failures (sockets, devices, a missing smbus2) as one-line SoftsegErrors."""
 
     def __enter__(self):
         return self
 
     def __exit__(self, typ, exc, tb):
-        from softseg.realtime.link import LinkError
-        from softseg.realtime.telemetry import TelemetryError
-
+        # softseg's own errors (link, telemetry, bus, NatNet) are SoftsegErrors already: main() prints them
         if exc is None:
             return False
-        if isinstance(exc, LinkError | TelemetryError | TimeoutError):
+        if isinstance(exc, TimeoutError):
             raise SoftsegError(str(exc)) from None
         if isinstance(exc, ImportError) and "smbus2" in str(exc):
             raise SoftsegError("the low level needs smbus2 (pip install smbus2) on the Pi") from None
@@ -510,12 +511,9 @@ def _deploy(args) -> int:
 
 
 def _rig_keygen(args) -> int:
-    from softseg.realtime.link import LinkError, create_key_file
+    from softseg.realtime.link import create_key_file
 
-    try:
-        print(f"wrote {create_key_file(args.file)} (mode 0600); copy it to the other Pi with scp -p")
-    except LinkError as e:
-        raise SoftsegError(str(e)) from None
+    print(f"wrote {create_key_file(args.file)} (mode 0600); copy it to the other Pi with scp -p")
     return 0
 
 

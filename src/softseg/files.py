@@ -22,6 +22,7 @@ t_s,theta_rad
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import math
 import numbers
@@ -34,10 +35,20 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 
-__all__ = ["read_bytes", "decode_utf8", "read_toml", "toml_value", "toml_table", "csv_text", "atomic_dir"]
+__all__ = ["file_sha256", "read_bytes", "decode_utf8", "read_toml", "toml_value", "toml_table", "csv_text",
+           "atomic_dir"]
 
 
 # ---------------------------------------------------------------------------------------------------- reading
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes, hex (read in 1 MiB chunks: wheels and FMUs can be large)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def read_bytes(path: str | os.PathLike, what: str = "file") -> bytes:
     """The bytes of ``path``; an unreadable file raises SoftsegError naming it and ``what`` it is."""
     path = Path(path)

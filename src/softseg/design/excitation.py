@@ -23,7 +23,9 @@ offset per trial, the parameters used, the files' SHA-256).  Two kinds:
 
 :func:`plan_coverage` reports the range of u, of the static bend and of the
 bend the reduced model predicts, against the task's 0..15 deg, and says
-when k and alpha would be extrapolated.
+when k and alpha would be extrapolated.  It lives in :mod:`softseg.design.coverage`
+and the strict CSV reader in :mod:`softseg.design.numeric_csv`; both are
+re-exported here.
 
 Examples
 --------
@@ -37,9 +39,7 @@ True
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -48,10 +48,11 @@ from pathlib import Path
 
 import numpy as np
 
+from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering, plan_coverage, regulated_pressures
+from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
 from softseg.errors import SoftsegError
-from softseg.files import atomic_dir, csv_text, decode_utf8, read_bytes, read_toml, toml_table
-from softseg.plant_fmu import Parameters, segment_math, static_theta
-from softseg.plant_fmu import variables as _variables
+from softseg.files import atomic_dir, csv_text, read_bytes, read_toml, toml_table
+from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.allocation import PressureAllocator
 
 __all__ = [
@@ -77,17 +78,12 @@ __all__ = [
 #: Eq 21's ten frequencies, evenly spaced in [0.001, 0.1] Hz.
 FREQUENCIES_HZ: tuple[float, ...] = tuple(float(f) for f in np.linspace(0.001, 0.1, 10))
 
-#: The bend the controller is asked for in the experiments: a 15 deg trapezoid from straight.
-TASK_RANGE_DEG: tuple[float, float] = (0.0, 15.0)
-
 #: Columns of a plan's trial CSV.
 PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
 
 _KINDS = ("draft", "coverage")
 _DRAFT_AMP_PSI = 1.25
 _DRAFT_OFFSET_PSI = 1.25
-MIN_TRIAL_S = 10.0   # the shortest trial load_trials accepts [s]
-MIN_TRIAL_ROWS = 100  # the fewest rows load_trials accepts
 
 
 # ---------------------------------------------------------------------------------------------------- the signal
@@ -471,95 +467,6 @@ def write_plan(out_dir: str | os.PathLike, plan: ExcitationPlan | None = None, *
 # ---------------------------------------------------------------------------------------------------- reading
 
 
-def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: bytes | None = None,
-                     min_rows: int = MIN_TRIAL_ROWS, min_duration_s: float = MIN_TRIAL_S,
-                     max_gap_factor: float = 10.0,
-                     limits: Mapping[str, tuple[float, float, str]] | None = None) -> tuple[dict[str, np.ndarray], str]:
-    """Read the ``required`` columns of a CSV with a header row, strictly.
-
-    Blank lines and lines starting with ``#`` are skipped; other columns are
-    ignored.  Every failure is a :class:`~softseg.SoftsegError` of one line,
-    ``<file>:<line>: <what>``: missing column, wrong number of cells,
-    non-numeric, empty, NaN or infinite cell, ``t_s`` not increasing or with a
-    gap of more than ``max_gap_factor`` median steps, fewer than ``min_rows``
-    rows or less than ``min_duration_s`` seconds, a value outside
-    ``limits[name] = (lower, upper, hint)``.
-
-    Returns
-    -------
-    (dict, str)
-        Column name -> float array, and the file's SHA-256.
-    """
-    path = Path(path)
-    raw = read_bytes(path) if data is None else data
-    text = decode_utf8(path, raw)
-    reader = csv.reader(io.StringIO(text))
-    header, idx = None, None
-    cols: list[list[float]] = [[] for _ in required]
-    lim = [(limits or {}).get(name) for name in required]
-    lines: list[int] = []
-    for cells in reader:
-        line = reader.line_num
-        if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#"):
-            continue
-        if header is None:
-            header = [c.strip() for c in cells]
-            dup = sorted({c for c in header if header.count(c) > 1})
-            if dup:
-                raise SoftsegError(f"{path}:{line}: column {dup[0]!r} appears twice in the header")
-            missing = [c for c in required if c not in header]
-            if missing:
-                raise SoftsegError(f"{path}:{line}: missing column{'s' if len(missing) > 1 else ''} "
-                                   f"{', '.join(missing)} (the header has {', '.join(header) or 'nothing'})")
-            idx = [header.index(c) for c in required]
-            continue
-        if len(cells) != len(header):
-            raise SoftsegError(f"{path}:{line}: {len(cells)} cells, the header has {len(header)}")
-        for j, (i, name) in enumerate(zip(idx, required)):
-            cell = cells[i].strip()
-            if not cell:
-                raise SoftsegError(f"{path}:{line}: empty cell in column {name}")
-            try:
-                x = float(cell)
-            except ValueError:
-                raise SoftsegError(f"{path}:{line}: {name} = {cell!r} is not a number") from None
-            if math.isnan(x):
-                raise SoftsegError(f"{path}:{line}: NaN in column {name}")
-            if not math.isfinite(x):
-                raise SoftsegError(f"{path}:{line}: {name} = {cell} is not finite")
-            if lim[j] is not None and not lim[j][0] <= x <= lim[j][1]:
-                raise SoftsegError(f"{path}:{line}: {name} = {cell} is outside [{lim[j][0]:.6g}, {lim[j][1]:.6g}]"
-                                   + (f" ({lim[j][2]})" if lim[j][2] else ""))
-            cols[j].append(x)
-        lines.append(line)
-    if header is None:
-        raise SoftsegError(f"{path}:1: empty file, expected a header row with {', '.join(required)}")
-    out = {name: np.array(c, dtype=float) for name, c in zip(required, cols)}
-    last = lines[-1] if lines else reader.line_num
-    if "t_s" in out and len(lines) >= 2:
-        t = out["t_s"]
-        dt = np.diff(t)
-        bad = np.flatnonzero(dt <= 0)
-        if bad.size:
-            i = int(bad[0])
-            raise SoftsegError(f"{path}:{lines[i + 1]}: t_s = {t[i + 1]:.9g} does not increase "
-                               f"(t_s = {t[i]:.9g} at line {lines[i]})")
-        med = float(np.median(dt))
-        gap = np.flatnonzero(dt > max_gap_factor * med)
-        if gap.size:
-            i = int(gap[0])
-            raise SoftsegError(f"{path}:{lines[i + 1]}: t_s jumps by {dt[i]:.4g} s from line {lines[i]} "
-                               f"(median step {med:.4g} s): a gap in the data")
-    if len(lines) < min_rows:
-        raise SoftsegError(f"{path}:{last}: only {len(lines)} data rows, a trial needs at least {min_rows}")
-    if "t_s" in out:
-        span = float(out["t_s"][-1] - out["t_s"][0])
-        if span < min_duration_s:
-            raise SoftsegError(f"{path}:{last}: the data cover {span:.4g} s, a trial needs at least "
-                               f"{min_duration_s:g} s")
-    return out, hashlib.sha256(raw).hexdigest()
-
-
 _PLAN_KEYS = {"kind", "equation", "seed", "n_trials", "duration_s", "sample_rate_hz", "frequencies_hz", "p_pre_psi",
               "p_max_psi", "actuation_row", "u_min_floor_psi", "u_max_floor_psi", "columns", "theta_range_deg",
               "provenance", "parameters", "trial"}
@@ -638,162 +545,3 @@ def load_plan(path: str | os.PathLike) -> ExcitationPlan:
         raise SoftsegError(f"{src}: n_trials = {d['n_trials']} but {len(trials)} [[trial]] tables")
     return ExcitationPlan(kind, seed, duration, fs, freqs, pre, P, tuple(trials), rng_deg,
                           str(d.get("provenance", "")))
-
-
-# ---------------------------------------------------------------------------------------------------- coverage
-
-
-@dataclass(frozen=True)
-class Coverage:
-    """What range of bend an experiment explores, against the task's.
-
-    Attributes
-    ----------
-    source : str
-        What was assessed ("draft plan", "coverage plan", "data").
-    u_min_psi, u_max_psi : float
-        Range of the net actuation u = R(psi) p [psi].
-    theta_static_min_deg, theta_static_max_deg : float
-        Static bend of that u range, k theta + g(theta) = alpha u [deg].
-    theta_min_deg, theta_max_deg : float
-        The bend actually reached: simulated (reduced model, regulator lag)
-        for a plan, measured for data [deg].
-    task_deg : (float, float)
-        The bend range the controller is asked for [deg].
-    dynamic : str
-        "simulated" or "measured".
-    n_trials, n_trials_covering : int
-        How many trials there are, and how many span the task range on their own.
-    """
-
-    source: str
-    u_min_psi: float
-    u_max_psi: float
-    theta_static_min_deg: float
-    theta_static_max_deg: float
-    theta_min_deg: float
-    theta_max_deg: float
-    task_deg: tuple[float, float] = TASK_RANGE_DEG
-    dynamic: str = "simulated"
-    n_trials: int = 0
-    n_trials_covering: int = 0
-
-    @property
-    def covers_task(self) -> bool:
-        """True when the bend reached spans the task range."""
-        return self.theta_min_deg <= self.task_deg[0] + 1e-9 and self.theta_max_deg >= self.task_deg[1] - 1e-9
-
-    def to_text(self) -> str:
-        """The plain-text rendering, also ``str(coverage)`` (the ``text`` property is the old name)."""
-        return self.text
-
-    def __str__(self) -> str:
-        return self.to_text()
-
-    @property
-    def text(self) -> str:
-        """One paragraph for a report: the ranges, and whether k and alpha are extrapolated to the task."""
-        lo, hi = self.task_deg
-
-        def f(x):
-            return f"{round(x, 1) + 0.0:.1f}"
-
-        s = (f"{self.source}: u in [{f(self.u_min_psi)}, {f(self.u_max_psi)}] psi, static bend "
-             f"[{f(self.theta_static_min_deg)}, {f(self.theta_static_max_deg)}] deg, {self.dynamic} bend "
-             f"[{f(self.theta_min_deg)}, {f(self.theta_max_deg)}] deg; ")
-        why = "(only the gravity torque g(theta) is modelled as nonlinear)"
-        if self.covers_task and self.n_trials_covering >= self.n_trials:
-            return s + f"this covers the task's {lo:g}..{hi:g} deg" + (" in every trial." if self.n_trials > 1
-                                                                       else ".")
-        if self.covers_task:
-            return (s + f"together the trials cover the task's {lo:g}..{hi:g} deg, but only {self.n_trials_covering}"
-                    f" of {self.n_trials} on their own: the k and alpha of the others, whose spread makes the bounds, "
-                    f"are extrapolated to the task {why}.")
-        gaps = []
-        if self.theta_max_deg < hi:
-            gaps.append(f"above {f(self.theta_max_deg)} deg")
-        if self.theta_min_deg > lo:
-            gaps.append(f"below {f(self.theta_min_deg)} deg")
-        return (s + f"the task uses {lo:g}..{hi:g} deg, so the linear stiffness k and gain alpha identified from it "
-                f"are extrapolated {' and '.join(gaps)} {why}.")
-
-
-def plan_coverage(plan: ExcitationPlan, params: Parameters | None = None,
-                  task_deg: tuple[float, float] = TASK_RANGE_DEG) -> Coverage:
-    """The range of u, of the static bend and of the simulated bend of a plan.
-
-    Parameters
-    ----------
-    plan : ExcitationPlan
-    params : Parameters, optional
-        The plant to assess it on (default: the plan's).
-    task_deg : (float, float), optional
-        The bend range the controller will use (default 0..15 deg).
-
-    Returns
-    -------
-    Coverage
-        Its ``text`` says whether k and alpha would be extrapolated to the task.
-
-    Notes
-    -----
-    The simulated bend passes the commands through the regulators' first-order
-    lag (``tau_reg_s``, from the pre-inflation) and the reduced model of
-    :mod:`softseg.design.identification`.
-    """
-    from softseg.design.reduced_model import simulate_reduced
-
-    P = params if params is not None else plan.params
-    u_min = min(float(tr.u_psi.min()) for tr in plan.trials)
-    u_max = max(float(tr.u_psi.max()) for tr in plan.trials)
-    s_min = min((tr for tr in plan.trials), key=lambda tr: tr.u_psi.min())
-    s_max = max((tr for tr in plan.trials), key=lambda tr: tr.u_psi.max())
-    th_lo = static_theta(s_min.p_cmd_psi[int(np.argmin(s_min.u_psi))], P)
-    th_hi = static_theta(s_max.p_cmd_psi[int(np.argmax(s_max.u_psi))], P)
-    ranges = []
-    for tr in plan.trials:
-        p = regulated_pressures(tr.t_s, tr.p_cmd_psi, P.tau_reg_s, _start_pressures(), P.p_max_psi)
-        th = np.degrees(simulate_reduced(tr.t_s, p, P))
-        ranges.append((float(th.min()), float(th.max())))
-    task = tuple(float(x) for x in task_deg)
-    return Coverage(f"{plan.kind} plan", u_min, u_max, math.degrees(th_lo), math.degrees(th_hi),
-                    min(r[0] for r in ranges), max(r[1] for r in ranges), task, "simulated", len(ranges),
-                    count_covering(ranges, task))
-
-
-def count_covering(ranges_deg: Sequence[tuple[float, float]], task_deg: tuple[float, float]) -> int:
-    """How many (min, max) bend ranges [deg] span the task range on their own."""
-    return sum(1 for lo, hi in ranges_deg if lo <= task_deg[0] + 1e-9 and hi >= task_deg[1] - 1e-9)
-
-
-def _start_pressures() -> tuple[float, float, float]:
-    by = {v.name: v.start for v in _variables.STATES}
-    return (by["p_1_psi"], by["p_2_psi"], by["p_3_psi"])
-
-
-def regulated_pressures(t_s, p_cmd_psi, tau_reg_s: float, p0_psi=(1.0, 1.0, 1.0), p_max_psi: float = math.inf):
-    """Chamber pressures behind first-order regulators with commands held between samples.
-
-    Exact for zero-order-hold commands: p[n+1] = e^(-h/tau) p[n] + (1 - e^(-h/tau)) clip(c[n]).
-
-    Returns
-    -------
-    ndarray, shape (n, 3)
-        Pressures at the sample times [psi].
-    """
-    from scipy.signal import lfilter
-
-    t = np.asarray(t_s, dtype=float)
-    c = np.clip(np.asarray(p_cmd_psi, dtype=float), 0.0, p_max_psi)
-    p = np.empty_like(c)
-    p[0] = p0_psi
-    dt = np.diff(t)
-    if dt.size and np.ptp(dt) <= 1e-9 * dt.mean():  # uniform grid: one linear filter per chamber
-        a = math.exp(-dt.mean() / tau_reg_s)
-        for i in range(c.shape[1]):
-            p[1:, i], _ = lfilter([1.0 - a], [1.0, -a], c[:-1, i], zi=[a * p[0, i]])
-        return p
-    a = np.exp(-dt / tau_reg_s)
-    for n in range(len(t) - 1):
-        p[n + 1] = a[n] * p[n] + (1.0 - a[n]) * c[n]
-    return p

@@ -1,5 +1,8 @@
 """One instance of the segment FMU, driven through fmpy's loader and raw ctypes calls.
 
+Why one module of this size: it is, by rule (tests/test_architecture.py), the only module that drives the FMU
+through fmpy's low-level classes and ctypes; all of that FFI is here so that nothing else needs it.
+
 Every part of the design stack that runs the FMU -- the co-simulation
 (:mod:`softseg.design.cosim`), the synthetic identification trials
 (:mod:`softseg.design.identification`), the Model Exchange linearisation

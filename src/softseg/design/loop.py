@@ -1,5 +1,9 @@
 """The equivalent linear loop of SMCNDO around a held angle, and its margins.
 
+Why one module of this size: the controller's coefficients, the loop in its three representations, its margins
+and the margin table are one derivation on the same symbols (below); splitting it would split the equations
+from the code that states them.
+
 Inside the boundary layer (``|sigma| <= mu``) the SMCNDO law of
 :mod:`softseg.realtime.controllers` is linear up to the model terms, and
 its observer is a filter.  With e = theta_m - theta_d, sigma = e' + lambda e,

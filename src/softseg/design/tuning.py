@@ -1,5 +1,8 @@
 """Gain selection for SMCNDO / SMCWNDOS with margins over the uncertainty box (`softseg design`).
 
+Why one module of this size: the tuning rule (the candidate search, its corner checks and the SMCWNDOS
+thresholds) and the one result object it returns; the loop itself is :mod:`softseg.design.loop`.
+
 Inside the boundary layer the law is linear (:mod:`softseg.design.loop`), so
 the gains can be chosen on loop margins: for every candidate (lambda,
 K = k_sf + eta/mu, k_w) the sampled loop, broken at the net actuation, is
@@ -34,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
-from softseg.files import read_toml, toml_value
+from softseg.files import file_sha256, read_toml, toml_value
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
 
@@ -591,7 +594,7 @@ def write_controller(path: str | os.PathLike, result: DesignResult,
     for table, values in g.items():
         lines += ["", f"[{table}]"] + [f"{k} = {toml_value(v)}" for k, v in values.items()]
     body = "\n".join(lines) + "\n"
-    params_hash = hashlib.sha256(Path(params_file).read_bytes()).hexdigest() if params_file else "defaults"
+    params_hash = file_sha256(params_file) if params_file else "defaults"
     design = {"spec_" + k: v for k, v in dataclasses.asdict(result.spec).items()}
     design.update({"params_sha256": params_hash, "gains_sha256": gains_hash(result.gains),
                    "content_sha256": hashlib.sha256(body.encode()).hexdigest()})

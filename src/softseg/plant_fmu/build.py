@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.files import file_sha256
 from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_description, model_description
 
 __all__ = ["BuildResult", "build_fmu", "default_fmu_path", "fmu_cache_dir", "find_compiler", "binary_platform",
@@ -196,7 +197,7 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
     build_hash = h.hexdigest()
 
     if not force and out.exists() and _read_build_hash(out) == build_hash:
-        return BuildResult(out, False, build_hash, _sha256(out), fmi_version)
+        return BuildResult(out, False, build_hash, file_sha256(out), fmi_version)
 
     with tempfile.TemporaryDirectory(prefix="softseg-fmu-") as tmp:
         tmp = Path(tmp)
@@ -226,7 +227,7 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
             _add(z, "documentation/README.txt", _readme(cmd, plat).encode())
         os.chmod(partial, 0o644)
         partial.replace(out)  # never leave a half-written FMU under the final name
-    return BuildResult(out, True, build_hash, _sha256(out), fmi_version)
+    return BuildResult(out, True, build_hash, file_sha256(out), fmi_version)
 
 
 def resolve_fmu(fmu: str | os.PathLike | None = None) -> Path:
@@ -244,10 +245,6 @@ def _add(z: zipfile.ZipFile, name: str, data: bytes) -> None:
     info.compress_type = zipfile.ZIP_DEFLATED
     info.external_attr = 0o644 << 16
     z.writestr(info, data)
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _readme(cmd, plat) -> str:

@@ -1,5 +1,8 @@
 """Generate the model's C and Python code from :mod:`softseg.plant_fmu.symbolic`.
 
+Why one module of this size: one generator, run from a checkout; the printers and the writers of the generated
+files share the same expressions, and the freshness check hashes this file as one input.
+
 Run from a source checkout (sympy needed)::
 
     PYTHONPATH=src python -m softseg.plant_fmu.codegen          # rewrite

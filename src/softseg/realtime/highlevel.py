@@ -28,16 +28,18 @@ FMU clock and the reference agree).
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from softseg.files import file_sha256
 from softseg.plant_fmu.generated import segment_math
 from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
 from softseg.realtime.reference import trapezoid
-from softseg.realtime.status import EventRing
+from softseg.realtime.status import EventRing, StatusReporter, bundle_of, controller_sha256
 from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher"]
@@ -432,10 +434,6 @@ def frame_window(arrival_ns, latency_ns, rate_hz: float) -> dict:
 
 def _status_reporter(path, config, controller_toml, hl: HighLevel):
     """The high level's :class:`~softseg.realtime.status.StatusReporter`."""
-    import os
-
-    from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256, file_sha256
-
     cfile = controller_toml if controller_toml else (config.controller.file or None)
     info = {"program": "high", "pid": os.getpid(), "started_unix": time.time(), "config": config.source,
             "bundle": bundle_of(config.source), "controller": config.controller.name,

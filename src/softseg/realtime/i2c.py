@@ -82,6 +82,8 @@ import time
 import weakref
 from dataclasses import dataclass
 
+from softseg.errors import SoftsegError
+
 __all__ = [
     "ADS1115_DR",
     "CALIBRATION_RANGES",
@@ -110,8 +112,12 @@ ADS_POLL_S = 100e-6
 ADS_MAX_POLLS = 20
 
 
-class I2CFault(RuntimeError):
-    """A bus transaction still failed after its retries: go to the safe state."""
+class I2CFault(SoftsegError, RuntimeError):
+    """A bus transaction still failed after its retries: go to the safe state.
+
+    A :class:`~softseg.errors.SoftsegError` (one line naming the device's address); still a ``RuntimeError``
+    for code that caught it as one.
+    """
 
     def __init__(self, what: str, address: int, attempts: int, cause: BaseException | None = None):
         super().__init__(f"I2C {what} at 0x{address:02x} failed after {attempts} attempt(s): {cause!r}")

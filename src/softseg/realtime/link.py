@@ -1,5 +1,9 @@
 """Authenticated UDP pressure commands from the high-level Pi to the low-level Pi.
 
+Why one module of this size: the datagram layout, the key file, the HMAC and the replay and staleness checks
+are the link's security; sender, receiver and reports share them, and one file is what a review of the link
+reads.
+
 One datagram per command, fixed layout, network byte order (``!``, never the
 native sizes, so 32- and 64-bit Raspberry Pi OS agree):
 

@@ -1,5 +1,8 @@
 """NatNet 3.x / 4.x client for OptiTrack Motive: frames of data, connect, server info.
 
+Why one module of this size: one wire protocol, kept in one file beside the layout it parses (below) so that
+it can be read against the NatNet SDK's PacketClient.
+
 Stdlib only (this runs on 32- and 64-bit Raspberry Pi OS): every struct format
 is explicitly little-endian with standard sizes (``'<'``), 64-bit fields use
 ``'Q'`` and never the native ``'L'``.
@@ -38,6 +41,8 @@ import socket
 import struct
 import time
 from dataclasses import dataclass, field
+
+from softseg.errors import SoftsegError
 
 __all__ = [
     "DEFAULT_COMMAND_PORT",
@@ -100,8 +105,12 @@ _SERVERINFO_4 = struct.Struct("<QH?4s")  # clock frequency, data port, multicast
 _NAME_LEN = 256
 
 
-class NatNetError(ValueError):
-    """A malformed or unsupported NatNet packet (or an unsupported version)."""
+class NatNetError(SoftsegError, ValueError):
+    """A malformed or unsupported NatNet packet (or an unsupported version).
+
+    A :class:`~softseg.errors.SoftsegError` like every error a user can cause (a wrong Motive version or
+    port); still a ``ValueError`` for code that caught it as one.
+    """
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,6 @@ allocating; the reporter thread copies what is new.
 from __future__ import annotations
 
 import array
-import hashlib
 import json
 import math
 import os
@@ -27,7 +26,7 @@ from pathlib import Path
 from softseg.realtime.scheduler import percentile
 
 __all__ = ["EventRing", "StatusReporter", "window_stats", "write_json_atomic", "read_status",
-           "bundle_of", "controller_sha256", "file_sha256"]
+           "bundle_of", "controller_sha256"]
 
 
 def window_stats(jitter_ns, exec_ns, period_ns: int | None = None) -> dict:
@@ -117,15 +116,6 @@ def bundle_of(config_path: str | os.PathLike | None) -> str | None:
         return None
     data = read_status(Path(config_path).resolve().parent / "manifest.json")
     return data.get("bundle") if isinstance(data, dict) else None
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes (read in 1 MiB chunks: wheels can be large)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def controller_sha256(controller_file) -> str:

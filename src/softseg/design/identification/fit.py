@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softseg.design.excitation import TASK_RANGE_DEG, Coverage, count_covering
+from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering
 from softseg.design.identification.trials import Trial, check_trial, load_trials, trial_label
 from softseg.design.plotting import to_frame
 from softseg.design.reduced_model import ReducedModel, uniform_grid

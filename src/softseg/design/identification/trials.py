@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from softseg import __version__
-from softseg.design.excitation import MIN_TRIAL_ROWS, MIN_TRIAL_S, ExcitationPlan, load_plan, read_numeric_csv
+from softseg.design.excitation import ExcitationPlan, load_plan
 from softseg.design.fmu_instance import FmuInstance
+from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_text, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math

@@ -1,5 +1,8 @@
 """Running a sweep: one run on a worker (its FMU cached per thread), serial or on Dask, with progress.
 
+Why one module of this size: the worker's side (the job, the per-thread FMU cache) and the driver's (serial,
+Dask, progress, the result) exchange the same job records; one file keeps their format in one place.
+
 Part of :mod:`softseg.design.sweep` (docs/sweeps.md says how workers get the FMU and what a killed worker leaves).
 """
 
@@ -30,9 +33,9 @@ from softseg.design.scenario import Scenario
 from softseg.design.sweep.sampling import IDENTITY_KEYS, STATUSES, Sample, SweepSpec, check_int, default_sweep_path
 from softseg.design.sweep.store import Sink, read_sweep
 from softseg.errors import SoftsegError
+from softseg.files import file_sha256
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains
-from softseg.realtime.status import file_sha256
 
 __all__ = ["SweepResult", "run_sweep", "sample_scenario", "infeasible_corners"]
 

@@ -18,11 +18,11 @@ from typing import Any
 
 from softseg import __version__
 from softseg.errors import SoftsegError
+from softseg.files import file_sha256
 from softseg.realtime.deploy.units import UNITS, unit_text
 from softseg.realtime.deploy.wheels import softseg_wheel, wheel_content_hash
 from softseg.realtime.gains import check_gains, gains_hash, load_gains
 from softseg.realtime.rigconfig import RigConfig, rig_config_toml
-from softseg.realtime.status import file_sha256
 
 __all__ = ["Bundle", "build_bundle"]
 

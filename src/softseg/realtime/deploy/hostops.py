@@ -41,7 +41,8 @@ _CHECK = r'''
 import json, sys
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.link import load_key
-from softseg.realtime.status import controller_sha256, file_sha256
+from softseg.files import file_sha256
+from softseg.realtime.status import controller_sha256
 from softseg.realtime.gains import load_nominal
 import softseg, numpy, smbus2
 import softseg.realtime.highlevel, softseg.realtime.lowlevel

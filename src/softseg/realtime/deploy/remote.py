@@ -142,7 +142,7 @@ def shq(s: object) -> str:
     return shlex.quote(str(s))
 
 
-class HostFailed(Exception):
+class HostFailed(SoftsegError):
     """What :func:`parallel` raises: the role whose call failed first (in role order) and its error."""
 
     def __init__(self, role: str, error: SoftsegError):

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from softseg.errors import SoftsegError
-from softseg.files import read_toml
+from softseg.files import file_sha256, read_toml
 from softseg.realtime.deploy.bundle import Bundle, build_bundle
 from softseg.realtime.deploy.health import verify
 from softseg.realtime.deploy.hostops import (
@@ -48,7 +48,6 @@ from softseg.realtime.deploy.units import UNITS
 from softseg.realtime.gains import check_gains, designed_params_sha256, gains_hash, load_gains, load_nominal
 from softseg.realtime.link import create_key_file, load_key
 from softseg.realtime.rigconfig import load_rig_config
-from softseg.realtime.status import file_sha256
 
 __all__ = ["DeployContext", "DeployResult", "Step", "STEPS", "steps_for", "describe", "deploy", "check_params"]
 
