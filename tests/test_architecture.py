@@ -7,6 +7,9 @@
   modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.accel``,
   ``softseg.build_accel``) import no layer and only the standard library (``softseg.cli`` and ``softseg.api``,
   the shells, may import every layer);
+* softseg's own imports are at module top, where they show the graph: only the shells (``softseg.cli``,
+  ``softseg.api``, which stay quick to start) import softseg modules inside functions, and the modules that
+  need sympy or matplotlib at import (:data:`LAZY_TARGETS`) may be imported late by anyone;
 * one error hierarchy: every exception class softseg defines is a ``softseg.errors.SoftsegError`` (what the
   command line prints as one line, exit status 2, or what its commands turn into exit status 1);
 * the workstation's rig tooling (``softseg.realtime.deploy``: deploy, bundle, rig status) is a room of its own
@@ -214,6 +217,32 @@ def fmu_drivers(sources: Sources) -> list[str]:
     return sorted(found)
 
 
+#: Modules whose import pulls in sympy (the generator) or matplotlib (the report's pages): imported when used.
+LAZY_TARGETS = ("softseg.plant_fmu.codegen", "softseg.plant_fmu.symbolic", "softseg.reports.figures")
+
+
+def late_imports(sources: Sources) -> list[str]:
+    """softseg imports inside functions, outside the shells and of modules not in :data:`LAZY_TARGETS`."""
+    found = []
+    for name, (src, package) in sources.items():
+        if name in SHELL:
+            continue
+        for fn in ast.walk(ast.parse(src)):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom):
+                    target = _absolute(name, package, node)
+                    targets = [target, *(f"{target}.{a.name}" for a in node.names)]
+                elif isinstance(node, ast.Import):
+                    targets = [a.name for a in node.names]
+                else:
+                    continue
+                if any(t.split(".")[0] == "softseg" for t in targets) and not any(t in LAZY_TARGETS for t in targets):
+                    found.append(f"{name}:{node.lineno} imports {targets[0]} inside {fn.name}()")
+    return sorted(set(found))
+
+
 def foreign_exceptions(sources: Sources) -> list[str]:
     """Exception classes (by their bases' names, across the tree) that are not SoftsegErrors."""
     import builtins
@@ -273,6 +302,10 @@ def test_only_the_shell_enters_the_workstation_room(tree):
 
 def test_one_module_drives_the_fmu(tree):
     assert fmu_drivers(tree) == []
+
+
+def test_softseg_imports_are_at_module_top(tree):
+    assert late_imports(tree) == []
 
 
 def test_every_error_is_a_softseg_error(tree):
@@ -377,3 +410,10 @@ def test_an_error_outside_the_hierarchy_is_found():
                                              "class Fine(errors.SoftsegError, ValueError):\n    pass\n"
                                              "class Plain:\n    pass\n")
     assert foreign_exceptions(sources) == ["softseg.realtime.a.BusError", "softseg.realtime.a.Late"]
+
+
+def test_a_late_import_is_found():
+    sources = _snippets(softseg__design__a="def f():\n    from softseg.design import b\n    import numpy\n",
+                        softseg__design__b="def g():\n    from softseg.reports import figures\n",
+                        softseg__cli="def main():\n    from softseg.design import a\n")
+    assert late_imports(sources) == ["softseg.design.a:2 imports softseg.design inside f()"]

@@ -57,6 +57,8 @@ import sys
 import sysconfig
 from pathlib import Path
 
+from softseg.errors import SoftsegError
+
 __all__ = ["MODULES", "CANDIDATES", "PURE_PYTHON_ENV", "ACCEL_DIR_ENV", "accel_root", "build_dir", "build", "status",
            "compiled_modules", "install_finder"]
 
@@ -79,8 +81,6 @@ _SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]
 def _compiler() -> str:
     """``$CC``, else cc, gcc or clang on PATH (what the FMU build uses; this module imports no layer)."""
     import shutil
-
-    from softseg.errors import SoftsegError
 
     for c in [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]:
         found = shutil.which(c)
@@ -199,8 +199,6 @@ def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool
     import shutil
     import subprocess
     import tempfile
-
-    from softseg.errors import SoftsegError
 
     if importlib.util.find_spec("Cython") is None:   # run as `python -m cython` below: not imported here
         raise SoftsegError("building the compiled controllers needs Cython: pip install cython")

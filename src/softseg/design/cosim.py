@@ -33,12 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from softseg.design.fmu_instance import FmuInstance
-from softseg.design.metrics import compute_metrics, divergence
-from softseg.design.scenario import Scenario, scenario_to_dict
+from softseg.design.metrics import compute_metrics, divergence, metrics_table
+from softseg.design.plotting import plot_trace, to_frame
+from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
-from softseg.realtime.controllers import make_controller
-from softseg.realtime.gains import Gains, gains_hash
+from softseg.realtime.controllers import CONTROLLERS, make_controller
+from softseg.realtime.gains import Gains, gains_hash, load_gains
 from softseg.realtime.params import load_params
 from softseg.realtime.sensing import ThetaEstimator
 
@@ -90,7 +91,6 @@ class CosimResult:
 
     def to_text(self) -> str:
         """The run's row of the Table 2 analogue (:func:`~softseg.design.metrics.metrics_table`); ``str(result)``."""
-        from softseg.design.metrics import metrics_table
 
         return metrics_table([{"controller": self.controller, "scenario": self.scenario.name,
                                "metrics": self.metrics}])
@@ -100,13 +100,11 @@ class CosimResult:
 
     def to_pandas(self):
         """The trace as a pandas DataFrame, one row per controller step (pandas imported here: optional)."""
-        from softseg.design.plotting import to_frame
 
         return to_frame({c: np.asarray(v) for c, v in self.trace.items()})
 
     def plot(self, fig=None):
         """theta, the pressures and Delta_hat of this run (:func:`softseg.design.plotting.plot_trace`)."""
-        from softseg.design.plotting import plot_trace
 
         ob = self.scenario.obstacle
         return plot_trace(self.trace, title=f"{self.controller} on {self.scenario.name}"
@@ -335,9 +333,6 @@ def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Pat
     (CosimResult, Path)
         The result and the folder written.
     """
-    from softseg.design.scenario import load_scenario
-    from softseg.realtime.controllers import CONTROLLERS
-    from softseg.realtime.gains import load_gains
 
     if controller not in CONTROLLERS:
         raise SoftsegError(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
@@ -368,8 +363,6 @@ def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | Non
     Writes one folder per run under ``out_dir`` (default ``./softseg-out/cosim``) and
     ``table2.json``; returns the rows (label, controller, scenario, metrics, folder).
     """
-    from softseg.design.scenario import load_scenario
-    from softseg.realtime.gains import load_gains
 
     root = Path(out_dir) if out_dir is not None else default_cosim_dir()
     g = gains if isinstance(gains, Gains) else load_gains(gains)

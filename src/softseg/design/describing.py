@@ -60,6 +60,7 @@ import numpy as np
 
 from softseg.design.linearize import OperatingPoint, linearize_numpy, operating_point, reduce_to_net
 from softseg.design.loop import sampled_plant
+from softseg.design.metrics import measure_chatter
 from softseg.design.scenario import OPTITRACK, PlantOverride, Sensor
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Gains
@@ -524,7 +525,6 @@ def sampled_relay_chatter(theta0: float, plant=None, *, nominal: Parameters | No
     >>> bool(10.0 < p.frequency_hz < 12.0)
     True
     """
-    from softseg.design.metrics import measure_chatter  # the very metric of the co-simulation
 
     relay = smc_relay(theta0, plant, nominal=nominal, gains=gains, sensor=sensor, rate_hz=rate_hz)
     noise_deg = (sensor or OPTITRACK).noise_deg

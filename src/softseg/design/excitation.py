@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softseg import __version__
 from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering, plan_coverage, regulated_pressures
 from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
 from softseg.errors import SoftsegError
@@ -377,7 +378,6 @@ def make_plan(kind: str = "draft", *, n_trials: int = 9, duration_s: float = 60.
         u = np.clip(u, lo_ok, hi_ok)
         p = np.array([alloc.allocate(x).p_psi for x in u.tolist()])
         trials.append(PlanTrial(i, f"trial_{i:02d}.csv", float(amp), float(off), ph, t.copy(), u, p))
-    from softseg import __version__
 
     prov = (f"softseg {__version__} make_plan(kind={kind!r}, n_trials={n_trials}, duration_s={duration_s:g}, "
             f"sample_rate_hz={fs:g}, seed={seed}" + (f", theta_range_deg={range_deg}" if range_deg else "") + ")")

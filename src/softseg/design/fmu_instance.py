@@ -77,6 +77,7 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
+from softseg.plant_fmu.build import find_compiler, resolve_fmu
 from softseg.plant_fmu.variables import by_name
 
 __all__ = ["FmuInstance", "FmuPort", "FmuPeriod", "CO_SIMULATION", "MODEL_EXCHANGE", "PURE_PYTHON_ENV",
@@ -270,8 +271,6 @@ def _period_function():
 
 
 def _load_period_lib():
-    from softseg.plant_fmu.build import find_compiler
-
     try:
         cc = find_compiler()
     except SoftsegError:
@@ -430,8 +429,6 @@ class FmuInstance:
                  name: str = "segment", keep_messages: int = 8):
         import fmpy
         from fmpy.fmi2 import FMU2Model, FMU2Slave
-
-        from softseg.plant_fmu.build import resolve_fmu
 
         if kind not in (CO_SIMULATION, MODEL_EXCHANGE):
             raise SoftsegError(f"FmuInstance: kind must be {CO_SIMULATION!r} or {MODEL_EXCHANGE!r}, not {kind!r}")

@@ -57,6 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softseg.design.fmu_instance import MODEL_EXCHANGE, FmuInstance
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, segment_numpy, variables
 from softseg.realtime.allocation import PressureAllocator
@@ -243,8 +244,6 @@ class FMULinearizer:
     """
 
     def __init__(self, fmu: str | Path | None = None):
-        from softseg.design.fmu_instance import MODEL_EXCHANGE, FmuInstance
-
         self._inst = FmuInstance(fmu, kind=MODEL_EXCHANGE, name="linearize")
         self.fmu_path = self._inst.fmu_path
         self._params: dict | None = None

@@ -22,15 +22,33 @@ from pathlib import Path
 
 from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.i2c_emulator import RigDevices, VirtualClock
-from softseg.design.scenario import Scenario, load_scenario
+from softseg.design.scenario import PlantOverride, Scenario, load_scenario
 from softseg.design.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
+from softseg.files import read_toml
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
+from softseg.realtime.excite import (
+    EXCITE_SUMMARY,
+    Exciter,
+    estimator_from,
+    read_plan_commands,
+    schedule_s,
+    select_trials,
+)
 from softseg.realtime.highlevel import HIGH_COLUMNS, HighLevel, make_controller_from
 from softseg.realtime.i2c import I2CFault, LowLevelIO
-from softseg.realtime.link import CommandReceiver, CommandSender, create_key_file, load_key, pack_command
+from softseg.realtime.link import (
+    CommandReceiver,
+    CommandSender,
+    ReportReceiver,
+    ReportSender,
+    create_key_file,
+    load_key,
+    pack_command,
+)
 from softseg.realtime.lowlevel import LOW_COLUMNS, LowLevel
+from softseg.realtime.reference import trapezoid
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import TelemetryWriter
 
@@ -269,7 +287,6 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
 
 def _attach_watch(run, cfg, key, watch) -> None:
     """The live stream on the high level, and the low level's reports to it (a second in-memory channel)."""
-    from softseg.realtime.link import ReportReceiver, ReportSender
 
     run.high.watch = watch
     if watch.reports is None:
@@ -318,8 +335,6 @@ class _Lockstep:
         self.speed: float | None = None      # real-time factor of the pacing (None: as fast as it goes)
 
     def _reference(self):
-        from softseg.realtime.reference import trapezoid
-
         r = self.sc.reference
         return trapezoid(r.start_deg, r.peak_deg, r.rate_deg_s, r.t_start_s, r.hold_s)
 
@@ -467,8 +482,6 @@ class _Pacer:
 
 def read_plant_file(path) -> dict:
     """The hidden truth of a virtual excite run: the ``[plant]`` table (k, d, alpha) of a TOML file."""
-    from softseg.design.scenario import PlantOverride
-    from softseg.files import read_toml
 
     d = read_toml(path, "plant file")
     table = d.get("plant")
@@ -515,17 +528,6 @@ def run_lockstep_excite(plan_dir, out_dir, *, plant: dict | None = None, trials=
         ``trials`` (each trial's record), ``out``, ``truth``, ``low`` and ``high`` statistics, ``faults``.
     """
     import dataclasses
-
-    from softseg.design.scenario import PlantOverride
-    from softseg.realtime.excite import (
-        EXCITE_SUMMARY,
-        Exciter,
-        estimator_from,
-        read_plan_commands,
-        schedule_s,
-        select_trials,
-    )
-    from softseg.realtime.link import ReportReceiver, ReportSender
 
     say = progress or (lambda m: None)
     head, plan_trials = read_plan_commands(plan_dir)

@@ -86,6 +86,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from softseg.design.linearize import OperatingPoint, linearize_numpy, operating_point, reduce_to_net
+from softseg.design.plotting import to_frame
 from softseg.design.scenario import OPTITRACK, PlantOverride, Sensor
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, NDOGains
@@ -787,7 +788,6 @@ class MarginTable:
 
     def to_pandas(self):
         """The table's rows as a pandas DataFrame (pandas imported here: optional)."""
-        from softseg.design.plotting import to_frame
 
         return to_frame(self.rows)
 

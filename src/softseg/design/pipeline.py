@@ -32,11 +32,13 @@ from softseg.design.identification import (
     write_params,
 )
 from softseg.design.loop import MarginTable, margin_table, uncertainty_corners
-from softseg.design.scenario import OPTITRACK, Scenario, Sensor, load_scenario
+from softseg.design.scenario import LAB_FABRIC_NAME, OPTITRACK, Scenario, Sensor, lab_fabric, load_scenario
 from softseg.design.sweep import read_sweep, run_sweep
 from softseg.design.tuning import DesignResult, Spec, design_gains, eta_bound_along, write_controller
 from softseg.errors import SoftsegError
+from softseg.files import file_sha256
 from softseg.plant_fmu import Parameters, segment_math
+from softseg.plant_fmu.build import build_fmu
 from softseg.realtime.gains import gains_hash
 
 __all__ = ["PipelineResult", "run_pipeline", "N_ROBUSTNESS", "N_ROBUSTNESS_QUICK", "NOISE_DEG", "REPORT_SPEC",
@@ -273,8 +275,6 @@ class PipelineResult:
 
 
 def _fmu(fmu, say) -> tuple[Path, str]:
-    from softseg.files import file_sha256
-    from softseg.plant_fmu.build import build_fmu  # fmpy and a C compiler: only when the pipeline runs
 
     if fmu is None:
         built = build_fmu(None, fmi_version=2)
@@ -330,8 +330,6 @@ def run_pipeline(folder: str | Path, *, trials: list[Trial] | None = None, data_
     from_rig_data = trials is not None
     if trials is None:
         if truth_plant is None:
-            from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric
-
             truth_plant, truth_source = lab_fabric(), truth_source or LAB_FABRIC_NAME
         defaults = Parameters().as_dict()
         # the known plant's geometry, and the fabric effects of the lab fabric (or `plant`): the trials see a

@@ -36,6 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+from softseg.design.box import Box, draft_box, infeasible_reason
+from softseg.design.cosim import CoSimulation, plant_parameters
+from softseg.design.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
+from softseg.design.plotting import plot_margins, to_frame
+from softseg.design.scenario import PlantOverride, load_scenario
+from softseg.design.verify import Criteria, command_noise, lab_fabric_plant, verify_gains
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256, read_toml, toml_value
 from softseg.plant_fmu import Parameters, segment_math
@@ -79,7 +85,6 @@ class Spec:
     max_verified: int = 4
 
     def criteria(self):
-        from softseg.design.verify import Criteria
 
         return Criteria(**{f.name: getattr(self, f.name) for f in dataclasses.fields(Criteria)})
 
@@ -176,13 +181,11 @@ class DesignResult:
 
     def to_pandas(self):
         """The margins at every corner and angle as a pandas DataFrame (pandas imported here: optional)."""
-        from softseg.design.plotting import to_frame
 
         return to_frame([dataclasses.asdict(c) for c in self.checks])
 
     def plot(self, fig=None):
         """Phase margin at every corner against the bend, the spec's bound dashed; a matplotlib Figure."""
-        from softseg.design.plotting import plot_margins
 
         return plot_margins([dataclasses.asdict(c) for c in self.checks], self.spec.phase_margin_deg, fig=fig)
 
@@ -221,7 +224,6 @@ class _Loops:
     """The plant-side loops at every corner and angle, built once; controllers swapped per candidate."""
 
     def __init__(self, nominal: Parameters, bounds: Bounds, gains: Gains, spec: Spec):
-        from softseg.design.loop import linear_loop, uncertainty_corners
 
         self.nominal = nominal
         self.loops = {}
@@ -236,7 +238,6 @@ class _Loops:
 
     def one(self, key, ndo: NDOGains, exact: bool = False) -> CornerCheck:
         """Margins of one corner: python-control's (``exact``) or the search's quick grid reading."""
-        from softseg.design.loop import controller_coefficients, loop_margins
 
         loop = self.loops[key]
         if not loop.op.feasible:
@@ -312,9 +313,6 @@ def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, duration_s: 
 def _free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None) -> tuple[ModeGains, dict]:
     """SMCWNDOS thresholds from free motion (SMCNDO runs: the same law without modes) at the nominal plant,
     every feasible corner of the box and the lab fabric; the infeasible corners are left out."""
-    from softseg.design.box import infeasible_reason
-    from softseg.design.cosim import plant_parameters
-    from softseg.design.scenario import PlantOverride, load_scenario
 
     free = load_scenario("free")
     nominal = box.nominal
@@ -360,8 +358,6 @@ def _free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None) -> 
 
 
 def _as_box(nominal, bounds, box):
-    from softseg.design.box import Box, draft_box
-
     if box is not None:
         if nominal is not None or bounds is not None:
             raise SoftsegError("design_gains: give a box, or nominal and bounds, not both")
@@ -445,8 +441,6 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     SoftsegError
         Bad input (spec, gains).
     """
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.verify import command_noise, lab_fabric_plant, verify_gains
 
     t0 = time.perf_counter()
     spec = spec or Spec()
@@ -556,7 +550,6 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     say(f"margins: {tried} candidates checked, {margins_ok} met the margins, {len(noisy)} too noisy, "
         f"{len(tried_verify)} co-simulated; chose K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s "
         f"(nominal crossover {wc:.2f} Hz)")
-    from softseg.design.scenario import load_scenario
 
     free_sc = load_scenario("free")
     eta14 = eta_bound_along(free_sc.reference, nominal, bounds, free_sc.duration_s, bounds.tau_m_nm)

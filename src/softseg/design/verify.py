@@ -38,7 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from softseg.design.box import Box, infeasible_reason
+from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.scenario import LAB_FABRIC_FILE, PlantOverride, Scenario, lab_fabric, load_scenario
+from softseg.design.sweep import read_sweep, run_sweep
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Gains
@@ -245,8 +247,6 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
     stop_early : bool
         Stop at the first failing plant (the result then lists that plant's failures only).
     """
-    from softseg.design.cosim import CoSimulation, plant_parameters
-    from softseg.design.sweep import read_sweep, run_sweep
 
     criteria = criteria or Criteria()
     scenarios = {"free": load_scenario("free"), "object": load_scenario("object")}

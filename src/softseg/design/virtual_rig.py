@@ -54,6 +54,7 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.link import create_key_file
+from softseg.realtime.remote_bus import serve_request
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import read_telemetry
 
@@ -169,8 +170,6 @@ class VirtualRig:
         return self._bus_sock.getsockname()[1]
 
     def _serve_bus(self):
-        from softseg.realtime.remote_bus import serve_request
-
         sock = self._bus_sock
         while not self._stop.is_set():
             try:

@@ -12,12 +12,13 @@ serve or write a page, never by :mod:`softseg.realtime` (the Pis do not need it)
 
 from __future__ import annotations
 
+from softseg.errors import SoftsegError
+
 __all__ = ["require_bokeh"]
 
 
 def require_bokeh(what: str):
     """Import bokeh or raise a one-line SoftsegError saying how to install it."""
-    from softseg.errors import SoftsegError
 
     try:
         import bokeh

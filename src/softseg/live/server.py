@@ -22,6 +22,7 @@ import html
 import math
 import socket
 
+from softseg.errors import SoftsegError
 from softseg.live import require_bokeh
 
 __all__ = ["MODE_COLORS", "TICK_MS", "free_tcp_port", "make_document", "serve"]
@@ -197,8 +198,6 @@ def serve(buf, *, port: int = 5006, window_s: float = 30.0, rate_hz: float = 30.
         server = Server({"/": Application(FunctionHandler(app))}, port=int(port), address="127.0.0.1",
                         allow_websocket_origin=[f"127.0.0.1:{port}", f"localhost:{port}"])
     except OSError as e:
-        from softseg.errors import SoftsegError
-
         raise SoftsegError(f"rig watch: cannot serve on 127.0.0.1:{port} ({e.strerror})") from None
     server.start()
     return server

@@ -29,6 +29,7 @@ import time
 from collections import deque
 from pathlib import Path
 
+from softseg.errors import SoftsegError
 from softseg.realtime.watch import COUNTERS, unpack_watch
 
 __all__ = ["UdpWatchReceiver", "WatchBuffer", "replay_trace"]
@@ -93,7 +94,6 @@ class UdpWatchReceiver:
             self._sock.bind((bind[0], int(bind[1])))
         except OSError as e:
             self._sock.close()
-            from softseg.errors import SoftsegError
 
             raise SoftsegError(f"rig watch: cannot listen on UDP {bind[0]}:{bind[1]} ({e.strerror})") from None
         self._sock.settimeout(0.1)
@@ -171,8 +171,6 @@ def replay_trace(buffer: WatchBuffer, samples: list[dict], *, speed: float = 1.0
                  clock=time.monotonic) -> int:
     """Feed ``samples`` into ``buffer`` at ``speed`` times real time (their ``t_s``); returns how many went in."""
     if not (math.isfinite(speed) and speed > 0):
-        from softseg.errors import SoftsegError
-
         raise SoftsegError(f"--speed {speed!r} must be a finite number > 0")
     stop = stop or threading.Event()
     t0 = clock()

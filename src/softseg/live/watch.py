@@ -13,9 +13,13 @@ from __future__ import annotations
 import math
 import threading
 
+from softseg.design.lockstep import run_lockstep_rig
+from softseg.design.virtual_rig import run_virtual_rig
 from softseg.errors import SoftsegError
 from softseg.live.server import free_tcp_port, run_until_interrupted, serve
 from softseg.live.stream import UdpWatchReceiver, WatchBuffer, replay_trace, trace_samples
+from softseg.realtime.gains import load_gains
+from softseg.realtime.watch import WatchPublisher
 
 __all__ = ["watch_replay", "watch_rig", "watch_virtual"]
 
@@ -51,7 +55,6 @@ def watch_rig(config, *, port: int | None = 5006, say=print, ready=None) -> int:
 
 
 def _limits(gains, p_max_psi: float) -> dict:
-    from softseg.realtime.gains import load_gains
 
     g = load_gains(gains)
     return {"p_max_psi": p_max_psi, "delta_th1_nm": g.modes.delta_th1_nm, "delta_th2_nm": g.modes.delta_th2_nm}
@@ -63,7 +66,6 @@ def watch_virtual(scenario, *, port: int | None = 5006, lockstep: bool = True, s
 
     ``run_kwargs`` go to :func:`~softseg.design.lockstep.run_lockstep_rig` (or ``run_virtual_rig``).
     """
-    from softseg.realtime.watch import WatchPublisher
 
     port = _check_port(port)
     if not (math.isfinite(speed) and speed > 0):
@@ -79,7 +81,6 @@ def watch_virtual(scenario, *, port: int | None = 5006, lockstep: bool = True, s
     def run() -> None:
         try:
             if lockstep:
-                from softseg.design.lockstep import run_lockstep_rig
 
                 pub = WatchPublisher(("127.0.0.1", udp), rate_hz, **_limits(kw.get("gains"), 25.0))
                 try:
@@ -87,8 +88,6 @@ def watch_virtual(scenario, *, port: int | None = 5006, lockstep: bool = True, s
                 finally:
                     pub.close()
             else:
-                from softseg.design.virtual_rig import run_virtual_rig
-
                 res = run_virtual_rig(scenario, watch_port=udp, **kw)
             m = res["metrics"]
             outcome["status"] = m.get("status", "ok")

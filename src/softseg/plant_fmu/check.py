@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.plant_fmu.free_response import free_response
 
 __all__ = ["CheckReport", "check_fmu", "binary_symbols", "ALLOWED_LIBRARIES"]
 
@@ -148,8 +149,6 @@ def check_fmu(path, run_seconds: float = 2.0) -> CheckReport:
             report.symbol_problems += _symbol_problems(prefix, exp, und, needed)
 
     if run_seconds > 0 and not report.symbol_problems:
-        from softseg.plant_fmu.free_response import free_response
-
         try:
             r = free_response(path, stop_time_s=run_seconds)
         except Exception as exc:  # a check reports, it does not crash

@@ -43,7 +43,11 @@ import numpy as np
 
 from softseg.errors import SoftsegError
 from softseg.files import toml_value
-from softseg.realtime.link import FLAG_SAFE
+from softseg.realtime.gains import load_gains, load_nominal
+from softseg.realtime.link import FLAG_SAFE, CommandSender, ReportReceiver, load_key
+from softseg.realtime.natnet import NatNetClient
+from softseg.realtime.scheduler import try_realtime
+from softseg.realtime.sensing import ThetaEstimator
 from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["EXCITE_COLUMNS", "EXCITE_SUMMARY", "ROW_STATES", "PlanCommands", "TrialRecord", "Exciter",
@@ -381,8 +385,6 @@ def schedule_s(trials, rest_s: float) -> float:
 
 def estimator_from(config):
     """The bend from motion capture: the ThetaEstimator of rig.toml's [controller] params (or the defaults)."""
-    from softseg.realtime.gains import load_gains, load_nominal
-    from softseg.realtime.sensing import ThetaEstimator
 
     cutoff = load_gains(config.controller.file or None).sensing.velocity_cutoff_hz
     return ThetaEstimator(load_nominal(config.controller.params or None), config.mocap.rate_hz, cutoff)
@@ -399,10 +401,6 @@ def run_excite(config, plan_dir, out_dir, *, trials=None, stop: threading.Event 
     ``stop`` (the trial playing is cut), or at the schedule plus 30 s of wall time.
     """
     import signal
-
-    from softseg.realtime.link import CommandSender, ReportReceiver, load_key
-    from softseg.realtime.natnet import NatNetClient
-    from softseg.realtime.scheduler import try_realtime
 
     head, plan_trials = read_plan_commands(plan_dir)
     chosen = select_trials(plan_trials, trials)

@@ -35,12 +35,20 @@ import time
 from pathlib import Path
 from typing import Any
 
-from softseg.files import file_sha256
+from softseg.errors import SoftsegError
+from softseg.files import file_sha256, read_toml
 from softseg.plant_fmu.generated import segment_math
-from softseg.realtime.link import FLAG_SAFE, CommandSender, load_key
+from softseg.realtime.controllers import make_controller
+from softseg.realtime.gains import load_gains, load_nominal
+from softseg.realtime.link import FLAG_SAFE, CommandSender, LinkError, ReportReceiver, load_key
+from softseg.realtime.natnet import NatNetClient
 from softseg.realtime.reference import trapezoid
-from softseg.realtime.status import EventRing, StatusReporter, bundle_of, controller_sha256
+from softseg.realtime.rigconfig import SCHEMA
+from softseg.realtime.scheduler import try_realtime
+from softseg.realtime.sensing import ThetaEstimator
+from softseg.realtime.status import EventRing, StatusReporter, bundle_of, controller_sha256, window_stats
 from softseg.realtime.telemetry import TelemetryWriter
+from softseg.realtime.watch import WatchPublisher
 
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher"]
 
@@ -55,9 +63,6 @@ def reference_from_toml(path) -> tuple:
     Each value must lie in the range of the same key of rig.toml's ``[reference]`` table
     (:data:`softseg.realtime.rigconfig.SCHEMA`); one-line SoftsegError naming the file and key.
     """
-    from softseg.errors import SoftsegError
-    from softseg.files import read_toml
-    from softseg.realtime.rigconfig import SCHEMA
 
     if str(path) in ("free", "object"):
         return trapezoid(), 50.0
@@ -274,10 +279,6 @@ def make_controller_from(config, controller_toml=None):
     """
     import dataclasses
 
-    from softseg.realtime.controllers import make_controller
-    from softseg.realtime.gains import load_gains, load_nominal
-    from softseg.realtime.sensing import ThetaEstimator
-
     path = controller_toml if controller_toml else (config.controller.file or None)
     gains = load_gains(path)
     if gains.controller_rate_hz != config.mocap.rate_hz:
@@ -303,8 +304,6 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
     the monotonic clocks of the loop and its timing (tests pass a simulated one with a fake client).
     ``watch``: a WatchPublisher to use instead of rig.toml's ``[watch]`` (:func:`watch_publisher`).
     """
-    from softseg.realtime.natnet import NatNetClient
-    from softseg.realtime.scheduler import try_realtime
 
     stop = stop or threading.Event()
     msgs = []
@@ -399,8 +398,6 @@ def watch_publisher(config, ctrl, *, reports: bool = True, sock=None):
     w = config.watch
     if w is None or not w.enabled:
         return None
-    from softseg.realtime.link import LinkError, ReportReceiver
-    from softseg.realtime.watch import WatchPublisher
 
     rx = None
     if reports and config.high.report_port:
@@ -420,7 +417,6 @@ def watch_publisher(config, ctrl, *, reports: bool = True, sock=None):
 
 def frame_window(arrival_ns, latency_ns, rate_hz: float) -> dict:
     """Timing of a run of frames: measured rate, the largest gap and frame -> command sent [µs]."""
-    from softseg.realtime.status import window_stats
 
     n = len(arrival_ns)
     gaps = [b - a for a, b in zip(arrival_ns, arrival_ns[1:])]

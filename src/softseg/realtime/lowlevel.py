@@ -45,9 +45,13 @@ import time
 from typing import Any
 
 from softseg.errors import SoftsegError
-from softseg.realtime.i2c import I2CFault, LowLevelIO
-from softseg.realtime.link import CommandReceiver, load_key
+from softseg.files import read_toml
+from softseg.realtime.i2c import Calibration, I2CFault, LowLevelIO
+from softseg.realtime.link import CommandReceiver, ReportSender, load_key
+from softseg.realtime.remote_bus import RemoteBus
+from softseg.realtime.rigconfig import rig_config_from_dict
 from softseg.realtime.scheduler import FixedRateLoop, try_realtime
+from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256, window_stats
 from softseg.realtime.telemetry import TelemetryWriter
 
 __all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "power_down_from_raw", "write_safe_output"]
@@ -227,8 +231,6 @@ def _release_bus(io: LowLevelIO, bus) -> None:
 def open_bus(config):
     """The rig's bus: ``smbus2.SMBus([i2c] bus)``, or the virtual rig's bus server with ``[i2c] virtual_bus``."""
     if config.i2c.virtual_bus:
-        from softseg.realtime.remote_bus import RemoteBus
-
         return RemoteBus(config.i2c.virtual_bus)
     from smbus2 import SMBus
 
@@ -272,9 +274,6 @@ def power_down_from_raw(path) -> str:
     and ``dac_channels`` (each checked as in a full load, defaults where absent).  Returns a sentence
     for the error message: what was written, or why nothing could be.
     """
-    from softseg.files import read_toml
-    from softseg.realtime.i2c import Calibration
-    from softseg.realtime.rigconfig import rig_config_from_dict
 
     try:
         raw = read_toml(path, "rig configuration")
@@ -359,7 +358,6 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
         raise
     report_tx = None
     if config.high.report_port and key is not None:   # own receiver: key loaded above; a fake receiver: no reports
-        from softseg.realtime.link import ReportSender
 
         report_tx = ReportSender(key, (config.high.host, config.high.report_port))
     low = LowLevel(config, io, receiver, telemetry=tel, not_before=started_unix, reporter=report_tx)
@@ -415,7 +413,6 @@ def run_low(config, bus=None, stop: threading.Event | None = None, *, receiver=N
 
 def _status_reporter(path, config, low: LowLevel, loop: FixedRateLoop, receiver, io):
     """The low level's :class:`~softseg.realtime.status.StatusReporter` (first and last second of timing)."""
-    from softseg.realtime.status import StatusReporter, bundle_of, controller_sha256, window_stats
 
     period_ns = loop.period_ns
     n_first = max(1, round(config.low.rate_hz))

@@ -23,6 +23,7 @@ import threading
 import time
 from pathlib import Path
 
+from softseg.realtime.gains import gains_hash, load_gains
 from softseg.realtime.scheduler import percentile
 
 __all__ = ["EventRing", "StatusReporter", "window_stats", "write_json_atomic", "read_status",
@@ -120,7 +121,6 @@ def bundle_of(config_path: str | os.PathLike | None) -> str | None:
 
 def controller_sha256(controller_file) -> str:
     """:func:`~softseg.realtime.gains.gains_hash` of a controller.toml (the documented gains for None)."""
-    from softseg.realtime.gains import gains_hash, load_gains
 
     return gains_hash(load_gains(controller_file or None))
 

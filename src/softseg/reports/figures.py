@@ -12,6 +12,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from softseg.plant_fmu import segment_numpy
+
 __all__ = ["PAGE_SIZE", "COLOURS", "MODE_COLOURS", "LABELS", "title_page", "model_page", "identification_page",
            "margins_page", "tracking_page", "table2_page", "chatter_page", "robustness_page"]
 
@@ -66,7 +68,6 @@ def model_page(params, data_fit=None) -> Figure:
 
     ``data_fit``: None or a list of (name, t_s, measured (x, z)/L, predicted (x, z)/L).
     """
-    from softseg.plant_fmu import segment_numpy
 
     fig = _page("2  Model: tip position over the bending range (eq 1, offset r)")
     ncols = 3 if data_fit else 2

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from softseg.design.plotting import plot_metrics, plot_sweep, plot_trace, read_text, read_trace_csv
+from softseg.design.sweep import read_sweep
 from softseg.errors import SoftsegError
 
 __all__ = ["plot_file"]
@@ -31,7 +32,6 @@ def plot_file(path, fig=None):
         Another kind of file, or one that cannot be read (one line naming it).
     """
     path = Path(path)
-    from softseg.design.sweep import read_sweep
 
     kind = path.suffix.lower()
     if kind == ".csv":

@@ -23,6 +23,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from softseg import __version__
+from softseg.design.box import BOX_CHOICES, Box, load_box
+from softseg.design.identification import load_trials
 from softseg.design.pipeline import (
     CHATTER_NONE_BELOW_HZ,
     N_ROBUSTNESS,
@@ -36,9 +39,15 @@ from softseg.design.pipeline import (
     run_pipeline,
     table2_claims,
 )
+from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
+from softseg.live import require_bokeh
+from softseg.live.html import write_report_html
+from softseg.plant_fmu import segment_numpy
+from softseg.realtime.gains import gains_hash
 from softseg.realtime.params import ESTIMATED, UNITS, load_params
+from softseg.reports import figures
 
 # the pipeline's constants and claims, re-exported: the report's own names since softseg 0.1
 __all__ = ["ReportResult", "build_report", "render_report", "N_ROBUSTNESS", "N_ROBUSTNESS_QUICK", "NOISE_DEG",
@@ -126,7 +135,6 @@ def _check_inputs(out_pdf, params, data, box="identified") -> tuple[Path, Path |
             raise SoftsegError(f"{data_path}: no such data folder")
         if not os.access(data_path, os.R_OK | os.X_OK):
             raise SoftsegError(f"{data_path}: cannot read the data folder")
-    from softseg.design.box import BOX_CHOICES, Box, load_box
 
     if not isinstance(box, Box) and box not in BOX_CHOICES:
         load_box(str(box))   # a box file: bad keys / values, one line naming the file and the key
@@ -205,15 +213,12 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
     t_start = time.perf_counter()
     say = progress or (lambda _msg: None)
     out, params_path, data_path = _check_inputs(out_pdf, params, data, box)
-    from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
 
     truth_plant = load_plant_file(plant) if plant is not None else lab_fabric()  # bad file: before any work
     truth_source = str(plant) if plant is not None else LAB_FABRIC_NAME
     if html:
-        from softseg.live import require_bokeh
 
         require_bokeh("softseg report --html")   # before any work
-    from softseg.design.identification import load_trials
 
     trials = load_trials(data_path) if data_path is not None else None  # bad CSV files: fail before any work
     known = load_params(params_path)[0] if params_path is not None else None
@@ -246,11 +251,6 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
 
     matplotlib.use("Agg", force=False)
     from matplotlib.backends.backend_pdf import PdfPages
-
-    from softseg import __version__
-    from softseg.plant_fmu import segment_numpy
-    from softseg.realtime.gains import gains_hash
-    from softseg.reports import figures
 
     out = Path(out_pdf)
     stem, folder = out.stem, out.parent
@@ -358,8 +358,6 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
             tmp_pdf.unlink()
     result.n_pages = len(pages)
     if html:
-        from softseg.live.html import write_report_html
-
         result.html = write_report_html(folder / f"{stem}.html", runs=runs, table2=run.table2, samples=run.samples,
                                         p_max_psi=nominal.p_max_psi,
                                         thresholds=(gains.modes.delta_th1_nm, gains.modes.delta_th2_nm),

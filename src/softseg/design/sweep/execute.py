@@ -26,8 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from softseg import __version__
 from softseg.design.box import infeasible_reason
-from softseg.design.cosim import plant_parameters
+from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.plotting import plot_sweep, sweep_rows, to_frame
 from softseg.design.scenario import Scenario
 from softseg.design.sweep.sampling import IDENTITY_KEYS, STATUSES, Sample, SweepSpec, check_int, default_sweep_path
@@ -35,6 +36,7 @@ from softseg.design.sweep.store import Sink, read_sweep
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
 from softseg.plant_fmu import Parameters
+from softseg.plant_fmu.build import resolve_fmu
 from softseg.realtime.gains import Bounds, Gains
 
 __all__ = ["SweepResult", "run_sweep", "sample_scenario", "infeasible_corners"]
@@ -170,7 +172,6 @@ def _close_all() -> None:
 
 def _simulation(blob: _FmuBlob):
     """This thread's CoSimulation of the FMU: loaded and instantiated on first use, then reused (reset per run)."""
-    from softseg.design.cosim import CoSimulation
 
     sims = getattr(_LOCAL, "sims", None)
     if sims is None:
@@ -204,8 +205,6 @@ def _prepare_worker(job: _Job, blob: _FmuBlob) -> dict[str, str]:
     `job` is unused: receiving it checks that the worker can unpickle it (softseg installed).
     """
     import platform
-
-    from softseg import __version__
 
     sim = _simulation(blob)
     return {"softseg": __version__, "python": platform.python_version(), "machine": platform.machine(),
@@ -349,7 +348,6 @@ def _default_workers() -> int:
 
 
 def _fmu_blob(fmu: str | os.PathLike | None, sim) -> _FmuBlob:
-    from softseg.plant_fmu.build import resolve_fmu
 
     path = Path(sim.fmu_path) if sim is not None else resolve_fmu(fmu)
     data = path.read_bytes()
@@ -357,8 +355,6 @@ def _fmu_blob(fmu: str | os.PathLike | None, sim) -> _FmuBlob:
 
 
 def _run_serial(job: _Job, pending: Sequence[Sample], blob: _FmuBlob, sim, on_record: Callable) -> None:
-    from softseg.design.cosim import CoSimulation
-
     own = sim is None
     sim = sim if sim is not None else CoSimulation(blob.path)
     try:
@@ -421,7 +417,6 @@ def _dask_client(workers: int | None, scheduler: str | None, client, dashboard: 
 
 def _preflight(client, job, blob) -> None:
     """Load the FMU on every worker before any run: a worker that cannot fails the sweep in one line."""
-    from softseg import __version__
 
     nthreads = client.nthreads()
     futures = {addr: client.submit(_prepare_worker, job, blob, workers=[addr], allow_other_workers=False, pure=False)

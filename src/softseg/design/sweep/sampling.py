@@ -15,10 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from softseg.design.scenario import PlantOverride, Scenario, scenario_to_dict
+from softseg import __version__
+from softseg.design.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
-from softseg.realtime.gains import Bounds, Gains, gains_hash
+from softseg.realtime.controllers import CONTROLLERS
+from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
 from softseg.realtime.params import load_params
 
 __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample",
@@ -176,9 +178,6 @@ class SweepSpec:
             Unknown controller, unreadable or invalid file, a negative seed, a
             box reaching non-physical plants (k or d < 0, alpha <= 0).
         """
-        from softseg.design.scenario import load_scenario
-        from softseg.realtime.controllers import CONTROLLERS
-        from softseg.realtime.gains import load_gains
 
         if controller not in CONTROLLERS:
             raise SoftsegError(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLERS)}")
@@ -222,7 +221,6 @@ class SweepSpec:
 
     def header(self, fmu_sha256: str | None) -> dict[str, Any]:
         """The file's first line (the :data:`IDENTITY_KEYS` and provenance)."""
-        from softseg import __version__
 
         return {"softseg_sweep": FORMAT_VERSION, "controller": self.controller, "observer_input": self.observer_input,
                 "scenario": scenario_to_dict(self.scenario), "gains_sha256": gains_hash(self.gains),
