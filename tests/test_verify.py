@@ -147,7 +147,7 @@ def test_an_infeasible_spec_exits_1_names_corner_and_criterion_and_writes_nothin
     spec = tmp_path / "spec.toml"
     spec.write_text("detect_s = 0.001\nnp_ratio = 1.0\nn_samples = 0\nmax_verified = 1\n")
     out = tmp_path / "controller.toml"
-    args = ["design", "--box", str(box), "--spec", str(spec), "--out", str(out), "--fmu", str(fmu2),
+    args = ["design", "--box", str(box), "--spec", str(spec), "--out-file", str(out), "--fmu", str(fmu2),
             "--workers", "0"]
     assert main(args) == 1
     cap = capsys.readouterr()

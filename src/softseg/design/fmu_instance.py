@@ -3,44 +3,11 @@
 Why one module of this size: it is, by rule (tests/test_architecture.py), the only module that drives the FMU
 through fmpy's low-level classes and ctypes; all of that FFI is here so that nothing else needs it.
 
-Every part of the design stack that runs the FMU -- the co-simulation
-(:mod:`softseg.design.cosim`), the synthetic identification trials
-(:mod:`softseg.design.identification`), the Model Exchange linearisation
-(:mod:`softseg.design.linearize`), the robustness sweep's workers and the
-virtual rig -- goes through :class:`FmuInstance`, so that loading, the
-FMU's messages, initialisation, resets and clean-up are written once.
-
-* **Loading.**  The model description is read once, the modelIdentifier of
-  the chosen interface (Co-Simulation or Model Exchange) comes from it, the
-  archive is extracted into a private temporary folder, and the instance is
-  created with a logger that keeps the FMU's last messages in
-  :attr:`FmuInstance.messages` instead of printing them (sweep workers share
-  stdout; the messages explain the error that follows).
-* **Runs.**  :meth:`FmuInstance.initialize` resets the instance when it has
-  run before, sets the parameters and start values, and runs
-  setupExperiment / enter- / exitInitializationMode (Model Exchange: also
-  the event update and continuous-time mode).
-* **Fast access.**  :meth:`FmuInstance.port` returns an :class:`FmuPort`:
-  preallocated ctypes value-reference and value arrays for a fixed list of
-  variable names and the library's own fmi2GetReal / fmi2SetReal, so that
-  an inner loop makes no Python allocation per call.  By-name access
-  (:meth:`FmuInstance.get`, :meth:`FmuInstance.set`) is for the rest.
-* **One call per period.**  :meth:`FmuInstance.period` returns an
-  :class:`FmuPeriod`: a controller period's FMU calls (fmi2SetReal of the
-  commands, one or two fmi2DoStep with an fmi2GetReal between them, the
-  fmi2GetReal of the outputs) made by a small C helper in one ctypes call,
-  in the order the Python loop makes them, so the results are the same to
-  the bit.  The helper is compiled on first use (the C compiler that builds
-  the FMU) and kept in the temporary directory; without a compiler, or with
-  ``SOFTSEG_PURE_PYTHON=1`` in the environment, the same calls are made from
-  Python through the ports.
-* **Clean-up.**  :meth:`FmuInstance.close` frees the instance, unloads the
-  library and deletes the extracted folder; it may be called more than once,
-  and the instance is a context manager.
-
-Value references come from :func:`softseg.plant_fmu.variables.by_name` (the
-one table of the FMU's variables, which the model description is generated
-from), so a name the table does not know is a ``KeyError`` naming it.
+Everything in the design stack that runs the FMU (co-simulation, synthetic identification trials, the Model
+Exchange linearisation, the sweep's workers, the virtual rig) goes through :class:`FmuInstance`: loading,
+the FMU's messages, initialisation, resets, fast ports (:class:`FmuPort`), one ctypes call per controller
+period (:class:`FmuPeriod`) and clean-up are written once.  docs/architecture.md, "One FMU driver", and
+docs/performance.md, "One ctypes call per controller period", say how and why.
 
 Examples
 --------

@@ -4,65 +4,11 @@ Why one module of this size: the controller's coefficients, the loop in its thre
 and the margin table are one derivation on the same symbols (below); splitting it would split the equations
 from the code that states them.
 
-Inside the boundary layer (``|sigma| <= mu``) the SMCNDO law of
-:mod:`softseg.realtime.controllers` is linear up to the model terms, and
-its observer is a filter.  With e = theta_m - theta_d, sigma = e' + lambda e,
-``K = k_sf + eta / mu`` and ``Delta_hat = z + k_w sigma``:
-
-    u = -(f(theta_m, w) + lambda w - xdd_d + K sigma + Delta_hat) / b(theta_m),
-    z' = -k_w (lambda w - xdd_d + f + b u + Delta_hat) = k_w K sigma,
-
-the second line exactly (substitute u; the commanded u is what the observer
-is fed, the draft's choice, and with the pressures unsaturated it is also the
-applied one).  So the observer is an integral action k_w K / s on sigma, on
-top of the proportional k_w sigma.  The model term f = -((c + d0) theta_dot +
-k0 theta + g(theta)) / m is linearised too: ``-df/dw / b = d0 / alpha0`` is a
-*positive* velocity feedback that cancels the nominal damping through the
-regulator lag -- harmless on the nominal plant, negative net damping where
-the true damping is low and the actuator strong.
-
-What the controller sees and does (as in :mod:`softseg.design.cosim`):
-theta is sampled at the controller rate 1/T with the latency tau (the sample
-at t_k - tau), the rate w is the backward difference through a first-order
-low-pass (pole exp(-2 pi f_c T), :class:`softseg.realtime.sensing.ThetaEstimator`),
-u is held (zero-order hold) and passes the allocation (local gain
-R(psi) . dp/du = 1) and the regulators, whose lag is part of the plant
-(:func:`softseg.design.linearize.reduce_to_net`).
-
-The loop is broken at the pressure command, the net actuation u:
-``L = -C_theta . P_meas`` (negative-feedback convention, ``1 + L``), in
-three representations (``kind``):
-
-``"discrete"`` (default)
-    Exact for the sampled-data loop at the sampling instants: the plant
-    discretised with the zero-order hold, the fractional latency by the
-    modified z-transform (the plant state at t_k - tau), whole periods of
-    latency as unit delays; the controller is the rig's difference
-    equations.  Frequencies up to the Nyquist frequency.
-``"frd"``
-    Continuous frequency response with the delays exact:
-    ``L(jw) = -C(e^{jwT}) e^{-jw tau} (1 - e^{-jwT}) / (jwT) P(jw)`` -- the
-    discrete controller, the latency, the hold with its sinc magnitude and
-    half-period lag, the continuous plant.  It drops the aliased terms of
-    the sampled loop (the plant rolls off as 1/w^3 beyond the regulator
-    corner, so they are small below the Nyquist frequency).  No state-space
-    model: its stability verdict is the discrete one.
-``"pade"``
-    A rational continuous model for poles and step responses: the latency
-    and the hold as one delay tau + T/2 (the hold's average lag) by a Pade
-    approximant of ``pade_order``; the rate estimator as
-    ``s / (1 + s / (2 pi f_c))`` (the backward difference's half-period lag
-    and the filter's use of the current sample cancel to first order: within
-    1 deg up to 6 Hz, 2 deg at 11 Hz); the observer's forward Euler as
-    ``1 / (s (1 + sT/2))`` (its half-period lag).
-
-:func:`loop_margins` always checks the closed loop first and returns the
-margins as None with ``status = "unstable"`` when it is unstable (python-control's
-margins are finite for unstable loops too).  :func:`margin_table` sweeps
-the corners of the uncertainty box (true plant k0 +- dk, d0 +- dd,
-alpha0 +- dalpha of :class:`softseg.realtime.gains.Bounds`, controller
-nominal) and operating points; ``MarginTable.plot`` draws Bode and Nyquist
-with the margins marked.
+The loop is broken at the net actuation u, in three representations (``kind``: ``"discrete"``, exact for the
+sampled loop, the default; ``"frd"``, the continuous response with exact delays; ``"pade"``, a rational model);
+:func:`loop_margins` checks the closed loop's poles before any margin, and :func:`margin_table` sweeps the
+box's corners and operating points.  The derivation (the observer as integral action, the positive velocity
+feedback of the model term) and what each representation keeps are in docs/design.md, "The linear loop".
 
 Examples
 --------

@@ -3,74 +3,10 @@
 Runs on the rig's low-level Raspberry Pi: stdlib and ``smbus2`` only (and
 ``smbus2`` only when :meth:`LowLevelIO.open` is used), plain floats.
 
-Hardware
---------
-* TCA9548A multiplexer (``mux_address``, default 0x70).  Its one control
-  register is written with ``write_byte(addr, 1 << ch)``; 0x00 connects no
-  channel.  The selected channel is cached and re-written only when it
-  changes; any bus error forgets the cache so the next transaction re-selects.
-* Three MCP4725 12-bit DACs, all at ``dac_address`` (default 0x60), one per
-  multiplexer channel in ``dac_channels``, one per pressure regulator.  In the
-  loop they get the *fast-write* command, the frame address + 2 bytes
-  ``[(PD1 PD0 << 4) | D11..D8, D7..D0]`` sent as
-  ``write_i2c_block_data(addr, first_byte, [second_byte])``, with PD = 00.
-  V_out = V_ref * D / 4096 (datasheet eq 6-1; V_ref = V_DD).
-  **The MCP4725 keeps its last output when this process dies**: the safe
-  output is written by :meth:`LowLevelIO.safe` / :meth:`LowLevelIO.close`, by
-  the context manager, by an ``atexit`` hook and (with
-  :func:`install_sigterm_exit`) on SIGTERM.  SIGKILL, a kernel panic or a
-  hung bus cannot be caught in software: the rig needs a hardware dump valve
-  or a watchdog-driven supply cut for those.
-* ADS1115 16-bit ADC (``adc_address``, default 0x48, on the upstream bus
-  unless ``adc_mux_channel`` is given) reading the three pressure monitors on
-  ``adc_inputs`` (AIN0..AIN2) single-shot at 860 SPS: the config register
-  (pointer 0x01) is written OS=1, MUX=single-ended input, PGA, MODE=single
-  shot, DR=860 SPS as two big-endian bytes
-  ``write_i2c_block_data(addr, 0x01, [msb, lsb])``; after 1/860 s (+ the
-  10 % oscillator tolerance) the OS bit is polled, then the conversion
-  register is read as two **big-endian** bytes with
-  ``read_i2c_block_data(addr, 0x00, 2)``.  ``read_word_data`` is never used:
-  an SMBus word is little-endian and would swap the ADS1115's bytes.
-
-Calibration (keys with units, from rig.toml)
---------------------------------------------
-regulator command  V_reg = reg_offset_v + psi * reg_volts_per_psi,
-DAC volts          V_dac = V_reg / opamp_gain (a non-inverting op-amp stage),
-DAC code           D = round(V_dac / dac_vref_v * 4096), clamped to 0..4095
-                   and never above the code of p_max_psi;
-monitor            psi = (V_mon - monitor_offset_v) * monitor_psi_per_volt.
-
-Every value is type-checked and must lie in :data:`CALIBRATION_RANGES`; the code of 0 psi must be
-below that of p_max_psi (so the safe output is never a clamped, full-scale code).
-
-I2C budget (400 kHz, 9 bits a byte with its ACK, + START/STOP)
---------------------------------------------------------------
-==========================  =====  ======  =========
-transaction (x 3 a cycle)   bytes  bits    time
-==========================  =====  ======  =========
-mux select (addr + ctrl)      2     20      50 us
-DAC fast write (addr + 2)     3     29      72.5 us
-ADC config write (addr+3)     4     38      95 us
-ADC OS poll (w ptr, r 2)      5     48     120 us
-ADC conversion read (same)    5     48     120 us
-==========================  =====  ======  =========
-
-One cycle is 15 transactions (12 without the polls), 57 bytes, 1.37 ms of
-bus time; the three conversions take 3 x 1.163 ms = 3.49 ms nominal, ~4.5 ms
-with the oscillator tolerance and the polls (the conversions are sequential:
-one ADS1115, one MUX).  Bus-bound that is ~5.2 ms, i.e. ~190 Hz; with the
-Linux i2c-dev + Python overhead (assumed 50-100 us a transaction; not yet
-measured on the rig's Pi -- check with :attr:`LowLevelIO.last_cycle`) about 6-6.5 ms, i.e. **150-170 Hz achievable**.
-Recommended: run the pressure I/O at the controller's **120 Hz** (8.33 ms),
-which leaves ~2 ms of margin for retries and scheduling jitter; never above
-150 Hz.  :func:`cycle_budget` recomputes these numbers and
-:attr:`LowLevelIO.last_cycle` reports each cycle's transactions, bytes and
-wall time.
-
-Faults
-------
-Every transaction is tried ``attempts`` times (default 3) on ``OSError``;
-then :class:`I2CFault` is raised so the caller goes to its safe state.
+The TCA9548A mux, the three MCP4725 DACs (fast-write; they keep their last output if this process dies, so the
+safe output is written on every way out that software can catch) and the ADS1115 (single shot, read as two
+big-endian bytes, never ``read_word_data``); the calibration, the bus budget and the faults are in docs/rig.md,
+"The I2C devices", "Calibration" and "I2C budget".
 """
 
 from __future__ import annotations
