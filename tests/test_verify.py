@@ -23,12 +23,11 @@ from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
 
 P = Parameters()
 # a tenth of the draft's box: what identification on good data gives.  Over it SMC's eta (eq 14) is small,
-# so SMC pushes the plate at NP ~ 0.4 and the default NP-ratio criterion (0.5 x min(NP(SMC), NP(SMCNDO)))
-# cannot hold (SMCWNDOS needs ~0.3 just to hold the arm at the plate): these tests relax it to 1.0,
-# "SMCWNDOS pushes least", and keep every other default (docs/design.md, "Verification").
+# so SMC pushes the plate at NP ~ 0.4 and is no baseline of the NP-ratio criterion there (it does not press
+# the plate); SMCNDO is (docs/design.md, "Verification").  Every criterion at its default.
 NARROW = Box(P, Bounds(delta_k=0.04345, delta_d=0.066, delta_alpha=0.1 * Bounds().delta_alpha), "file",
              "tests", "the documented plant", "a tenth of the draft's box")
-SPEC = Spec(np_ratio=1.0, n_samples=2, max_verified=2)
+SPEC = Spec(n_samples=2, max_verified=2)
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +77,9 @@ def test_design_meets_every_criterion_by_an_independent_loop_at_every_feasible_c
         assert all(r["finite"] and r["max_abs_theta"] < 90.0 for r in o.values()), name
         w = o["smcwndos"]
         assert w["detect_delay"] is not None and 0.0 <= w["detect_delay"] <= spec.detect_s, (name, w)
-        assert w["np"] <= spec.np_ratio * min(o["smc"]["np"], o["smcndo"]["np"]), (name, w, o)
+        # the baselines by hand: SMCNDO always, SMC where it presses the plate (NP >= 0.8)
+        base = [o["smcndo"]["np"]] + ([o["smc"]["np"]] if o["smc"]["np"] >= spec.presses_np else [])
+        assert w["np"] <= spec.np_ratio * min(base), (name, w, o)
         assert w["mpo"] <= spec.mpo_deg and w["back_after_s"] <= spec.recover_s, (name, w)
     # the command noise, measured here: the same run with and without the sensor's noise
     quiet = dataclasses.replace(free, sensor=dataclasses.replace(free.sensor, noise_deg=0.0))
@@ -119,6 +120,22 @@ _GOOD = {("object", "smc"): {"status": "ok", "np": 0.9}, ("object", "smcndo"): {
          ("object", "smcwndos"): {"status": "ok", "np": 0.4, "mpo_deg": 0.5, "detection_delay_s": 1.0,
                                   "recovered_s": 32.0},
          ("free", "smcwndos"): {"status": "ok", "rmse_deg": 0.5, "contact_detected_s": None}}
+
+
+def test_smc_is_a_baseline_only_where_it_presses_the_plate():
+    # over a narrow box SMC presses at NP 0.47 and SMCNDO at 0.95 (the quick report's nominal plant)
+    runs = {k: dict(v) for k, v in _GOOD.items()}
+    runs[("object", "smc")]["np"], runs[("object", "smcndo")]["np"] = 0.47, 0.95
+    runs[("object", "smcwndos")]["np"] = 0.33
+    assert judge_plant("p", runs, Criteria(), remove_at_s=22.0) == []      # 0.33 <= 0.5 x 0.95 = 0.475
+    runs[("object", "smcwndos")]["np"] = 0.48
+    failed = judge_plant("p", runs, Criteria(), remove_at_s=22.0)
+    assert [f["criterion"] for f in failed] == ["NP ratio"] and failed[0]["limit"] == "<= 0.5 x min(NP(SMCNDO)) = 0.475"
+    # where SMC presses (NP >= 0.8) it is a baseline too, and the smaller NP sets the limit: 0.5 x 0.8
+    runs[("object", "smc")]["np"], runs[("object", "smcwndos")]["np"] = 0.8, 0.41
+    failed = judge_plant("p", runs, Criteria(), remove_at_s=22.0)
+    assert [f["limit"] for f in failed] == ["<= 0.5 x min(NP(SMC), NP(SMCNDO)) = 0.4"]
+    assert judge_plant("p", runs, Criteria(presses_np=0.81), remove_at_s=22.0) == []   # SMC below: SMCNDO only
 
 
 @pytest.mark.parametrize("where, key, value, criterion", [

@@ -275,7 +275,6 @@ class PipelineResult:
 
 
 def _fmu(fmu, say) -> tuple[Path, str]:
-
     if fmu is None:
         built = build_fmu(None, fmi_version=2)
         say(f"[1/7] FMU {built.path} ({'built' if built.rebuilt else 'cached'}), sha256 {built.sha256[:16]}")

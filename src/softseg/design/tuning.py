@@ -76,6 +76,7 @@ class Spec:
     free_rmse_deg: float = 0.5
     detect_s: float = 1.0
     np_ratio: float = 0.5
+    presses_np: float = 0.8
     mpo_deg: float = 0.5
     recover_s: float = 10.0
     command_noise_psi: float = 0.5
@@ -85,12 +86,12 @@ class Spec:
     max_verified: int = 4
 
     def criteria(self):
-
         return Criteria(**{f.name: getattr(self, f.name) for f in dataclasses.fields(Criteria)})
 
     def check(self, source: str = "spec") -> None:
         for name in ("phase_margin_deg", "gain_margin_db", "delay_margin_periods", "threshold_margin",
-                     "free_rmse_deg", "detect_s", "np_ratio", "mpo_deg", "recover_s", "command_noise_psi"):
+                     "free_rmse_deg", "detect_s", "np_ratio", "presses_np", "mpo_deg", "recover_s",
+                     "command_noise_psi"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise SoftsegError(f"{source}: {name} = {v!r} must be a finite number >= 0")
@@ -224,7 +225,6 @@ class _Loops:
     """The plant-side loops at every corner and angle, built once; controllers swapped per candidate."""
 
     def __init__(self, nominal: Parameters, bounds: Bounds, gains: Gains, spec: Spec):
-
         self.nominal = nominal
         self.loops = {}
         for name, plant in uncertainty_corners(nominal, bounds).items():

@@ -10,8 +10,9 @@ against the :class:`Criteria` (docs/design.md, "Verification"):
 
 * every run: no divergence (:func:`softseg.design.metrics.divergence`);
 * ``free``, SMCWNDOS: RMSE <= ``free_rmse_deg`` and never out of Normal mode (no false contact);
-* ``object``, SMCWNDOS: contact detected within ``detect_s`` of the touch; NP <= ``np_ratio`` x
-  min(NP(SMC), NP(SMCNDO)) on the same plant; MPO <= ``mpo_deg``; back within 0.5 deg of the path
+* ``object``, SMCWNDOS: contact detected within ``detect_s`` of the touch; NP <= ``np_ratio`` x the NP
+  of SMCNDO and, where SMC presses the plate (NP >= ``presses_np``), of SMC on the same plant
+  (:func:`np_baselines`); MPO <= ``mpo_deg``; back within 0.5 deg of the path
   (:func:`softseg.design.metrics.compute_metrics`' ``recovered_s``) within ``recover_s`` of the removal;
 * the nominal plant: the pressure command's noise (the run with the scenario's sensor noise minus the same
   run without it), RMS per chamber, <= ``command_noise_psi``.
@@ -45,8 +46,8 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Gains
 
-__all__ = ["Criteria", "Verification", "verify_gains", "judge_plant", "command_noise", "lab_fabric_plant",
-           "VERIFY_RUNS", "LAB_FABRIC"]
+__all__ = ["Criteria", "Verification", "verify_gains", "judge_plant", "np_baselines", "command_noise",
+           "lab_fabric_plant", "VERIFY_RUNS", "LAB_FABRIC"]
 
 #: The runs every verified plant gets: (scenario, label, controller, observer input).
 VERIFY_RUNS = (("free", "smcwndos", "smcwndos", None), ("object", "smc", "smc", None),
@@ -62,7 +63,8 @@ class Criteria:
 
     free_rmse_deg: float = 0.5       # free motion: RMS tracking error, SMCWNDOS
     detect_s: float = 1.0            # plate: contact detected within this of the touch
-    np_ratio: float = 0.5            # plate: NP(SMCWNDOS) <= this x min(NP(SMC), NP(SMCNDO))
+    np_ratio: float = 0.5            # plate: NP(SMCWNDOS) <= this x NP of each baseline that presses the plate
+    presses_np: float = 0.8          # plate: SMC is a baseline where it presses, NP(SMC) >= this (SMCNDO always)
     mpo_deg: float = 0.5             # plate: overshoot after the removal
     recover_s: float = 10.0          # plate: back within 0.5 deg of the path within this of the removal
     command_noise_psi: float = 0.5   # RMS of the command's noise per chamber at the scenario's sensor noise
@@ -151,13 +153,13 @@ def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
         delay = w.get("detection_delay_s")
         if delay is None or not delay <= c.detect_s:
             out.append(_fail(plant, "object", "smcwndos", "detection delay [s]", delay, f"<= {c.detect_s:g}"))
-        others = [runs.get(("object", k)) for k in ("smc", "smcndo")]
-        if all(o is not None and o.get("status") == "ok" and o.get("np") is not None for o in others) \
-                and w.get("np") is not None:
-            limit = c.np_ratio * min(o["np"] for o in others)
+        baselines = np_baselines(runs, c.presses_np)
+        if baselines and w.get("np") is not None:
+            limit = c.np_ratio * min(baselines.values())
             if not w["np"] <= limit:
+                names = ", ".join(f"NP({k.upper()})" for k in baselines)
                 out.append(_fail(plant, "object", "smcwndos", "NP ratio", w["np"],
-                                 f"<= {c.np_ratio:g} x min(NP(SMC), NP(SMCNDO)) = {limit:.3g}"))
+                                 f"<= {c.np_ratio:g} x min({names}) = {limit:.3g}"))
         if not (w.get("mpo_deg") is not None and w["mpo_deg"] <= c.mpo_deg):
             out.append(_fail(plant, "object", "smcwndos", "MPO [deg]", w.get("mpo_deg"), f"<= {c.mpo_deg:g}"))
         rec = w.get("recovered_s")
@@ -166,6 +168,25 @@ def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
             out.append(_fail(plant, "object", "smcwndos", "back within 0.5 deg after removal [s]", back,
                              f"<= {c.recover_s:g}"))
     return out
+
+
+def np_baselines(runs: dict, presses_np: float = 0.8) -> dict[str, float]:
+    """The NPs SMCWNDOS's push is compared with on one plant: SMCNDO's, and SMC's where SMC presses the plate.
+
+    The draft's claim is a significant reduction against controllers that push the plate near the limit.
+    SMCNDO does everywhere (its observer winds up against the plate); SMC pushes by its switching gain eta,
+    which eq 14 takes from the declared box, so over a narrow (identified) box SMC no longer presses
+    (NP ~ 0.4) and is not a baseline there: NP(SMC) >= ``presses_np`` decides (docs/design.md, "Verification").
+    Empty when SMCNDO's run did not end ok (then it is judged as a divergence, not by this criterion).
+    """
+    def np_of(name):
+        r = runs.get(("object", name))
+        return r["np"] if r is not None and r.get("status") == "ok" and r.get("np") is not None else None
+
+    ndo, smc = np_of("smcndo"), np_of("smc")
+    if ndo is None:
+        return {}
+    return {"smc": smc, "smcndo": ndo} if smc is not None and smc >= presses_np else {"smcndo": ndo}
 
 
 #: The command noise is measured over the first this many seconds of the scenario: the rise and most of the

@@ -55,7 +55,6 @@ def watch_rig(config, *, port: int | None = 5006, say=print, ready=None) -> int:
 
 
 def _limits(gains, p_max_psi: float) -> dict:
-
     g = load_gains(gains)
     return {"p_max_psi": p_max_psi, "delta_th1_nm": g.modes.delta_th1_nm, "delta_th2_nm": g.modes.delta_th2_nm}
 

@@ -348,7 +348,6 @@ def _default_workers() -> int:
 
 
 def _fmu_blob(fmu: str | os.PathLike | None, sim) -> _FmuBlob:
-
     path = Path(sim.fmu_path) if sim is not None else resolve_fmu(fmu)
     data = path.read_bytes()
     return _FmuBlob(str(path.resolve()), hashlib.sha256(data).hexdigest(), data)
