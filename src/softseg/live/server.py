@@ -1,15 +1,17 @@
 """The live page of ``softseg rig watch``: a Bokeh server application on 127.0.0.1.
 
-Why Bokeh: it is made for streaming plots (``ColumnDataSource.stream`` with a rollover sends only the new
-points over the session's websocket), it is well kept (NumFOCUS, releases every few months), Dask's
+Why Bokeh: it is made for live plots in the browser (a server pushes data changes over the session's
+websocket), it is well kept (NumFOCUS, releases every few months), Dask's
 dashboard is built on it (``sweep --dashboard`` needs it anyway), and the same figures write standalone
 HTML for ``report --html``.  Pan, zoom, hover and reset are its standard tools.
 
 One page session per browser tab, each reading the shared :class:`~softseg.live.stream.WatchBuffer`
 (filled by the UDP receiver or a replay) every :data:`TICK_MS`: θ, the reference and the target with the
 controller's mode shaded (``vstrip`` per mode interval), the commanded and measured pressures with p_max,
-Δ̂ with ±Δ_th1/±Δ_th2, the link and loop counters, and the last events.  "Pause" stops the page's updates
-(the buffer goes on filling; "Resume" catches up with what is still in the window).
+Δ̂ with ±Δ_th1/±Δ_th2, the link and loop counters, and the last events.  Each tick with new samples sets
+the whole window (not ``ColumnDataSource.stream``: a stream event crossing the page's first pull of the
+document is applied twice, which put 216 points on the page for 196 samples under load).  "Pause" stops the
+page's updates (the buffer goes on filling; "Resume" catches up with what is still in the window).
 
 For tests and scripts the page's data are reachable from JavaScript:
 ``Bokeh.documents[0].get_model_by_name("theta").data.t.length`` (the θ plot's points) and
@@ -156,7 +158,7 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
     events = Div(text=_events_html(buf), width=360)
     pause = Toggle(label="Pause", button_type="default", width=100)
     pause.on_change("active", lambda attr, old, new: setattr(pause, "label", "Resume" if new else "Pause"))
-    state = {"n": n0, "mode_rows": rows[-maxlen:]}
+    state = {"n": n0, "rows": rows[-maxlen:]}
     limit_spans(buf.last)
 
     def tick() -> None:
@@ -169,13 +171,13 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
         state["n"] = n
         if not new:
             return
-        th_new, p_new, d_new = _columns(new)
-        theta_src.stream(th_new, rollover=maxlen)
-        p_src.stream(p_new, rollover=maxlen)
-        d_src.stream(d_new, rollover=maxlen)
-        mrows = (state["mode_rows"] + new)[-maxlen:]
-        state["mode_rows"] = mrows
-        mode_src.data = mode_intervals(mrows)
+        # the whole window is set, not streamed: a stream event that crosses the page's first pull of the
+        # document would be applied twice (seen under load: 216 points on the page for 196 samples), a
+        # replaced window cannot be; at 5 Hz and at most `maxlen` rows it is a few hundred kB/s on loopback
+        window = (state["rows"] + new)[-maxlen:]
+        state["rows"] = window
+        theta_src.data, p_src.data, d_src.data = _columns(window)
+        mode_src.data = mode_intervals(window)
 
     doc.title = title
     doc.add_root(column(row(Div(text=f"<h3 style='margin:4px'>{html.escape(title)}</h3>"), pause),
