@@ -1,41 +1,12 @@
 """The Pi's controller source, compiled on the workstation (Cython), used automatically when built.
 
-The controllers, the pressure allocation, the sensing, the reference and the
-scalar segment model they call are plain Python files: that is what runs on
-the rig's Raspberry Pis (stdlib, numpy, smbus2), and they stay the source of
-truth.  On a workstation :func:`build` compiles the files of
-:data:`MODULES`, unchanged, with Cython (pure-Python mode: no ``.pyx``; the
-``float`` annotations the code generator writes are no-ops for the
-interpreter and C doubles for Cython) into one extension module per file, in
-a cache folder outside the package; a finder installed when :mod:`softseg`
-is imported then loads the extension in place of the ``.py`` file.
-
-:data:`MODULES` is the scalar segment model
-(:mod:`softseg.plant_fmu.generated.segment_math`), where a controller step
-spends most of its arithmetic: compiled, ``drift_and_gain`` is about 4x
-faster.  :data:`CANDIDATES` are the other hot-path files: compiled the same
-way they are *slower* than CPython 3.11's specialising interpreter (their
-time goes to attribute look-ups and small objects, which untyped Cython does
-generically), so they are not compiled; docs/performance.md has the figures.
-
-* The cache folder is ``$SOFTSEG_ACCEL_DIR``, else
-  ``$XDG_CACHE_HOME/softseg/accel`` (``~/.cache/softseg/accel``); a build is
-  kept in a sub-folder named by the hash of the sources and the
-  interpreter's extension suffix, so an edited source or another Python
-  never loads a stale extension: it falls back to the ``.py`` until rebuilt.
-* ``SOFTSEG_PURE_PYTHON=1`` in the environment (before :mod:`softseg` is
-  imported) forces the plain-Python path everywhere (also the
-  co-simulation's C helper, :class:`softseg.design.fmu_instance.FmuPeriod`).
-* Nothing is compiled at install time: ``pip install`` stays pure Python;
-  ``python -m softseg.build_accel`` (needs ``pip install cython`` and a C
-  compiler) builds, ``python -m softseg.build_accel --status`` says what is
-  in use.  The Pi never has a cache folder, so it imports the
-  ``.py`` files as before.
-
-docs/performance.md says why Cython and not mypyc, and how the compiled and
-the pure path are kept bit-identical (``-ffp-contract=off``, no C-level
-typing of floats: every float operation goes through the same CPython
-routines as in the interpreter).
+The controllers, allocation, sensing, reference and scalar segment model stay plain Python (what the Pis
+run); on a workstation :func:`build` compiles the files of :data:`MODULES` (the scalar segment model) unchanged
+with Cython into a cache folder (``$SOFTSEG_ACCEL_DIR``, else the user cache), and a finder installed at
+``import softseg`` loads them in place of the ``.py`` when the build matches the sources and the interpreter.
+``SOFTSEG_PURE_PYTHON=1`` forces the plain path; :data:`CANDIDATES` compile but run slower, so they are not
+loaded.  Why Cython, what is compiled and how both paths stay bit-identical: docs/performance.md, "The
+controllers' hot path compiled on the workstation".
 
 Examples
 --------

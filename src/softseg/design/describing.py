@@ -1,44 +1,10 @@
 """Chattering of the conventional SMC: describing function and the sampled relay.
 
-The SMC of eq 14 (:class:`softseg.realtime.controllers.SMC`) is
-``u = u_lin - (eta / b) sign(sigma)`` with the equivalent control
-``u_lin = (xdd_d - lambda e' - f) / b``, and the allocation clips u to
-[u_min, u_max] (+-25 psi on the default segment).  With the draft's bounds
-eta / b is about 70 psi, far beyond the pressure limits: the applied u is a
-relay between the limits and the linear part drowns in the clipping
-(``regime = "clipped"``).  Smaller bounds give a relay of amplitude
-eta / b around u_lin (``"unclipped"``); in between one level is clipped
-(``"mixed"``).  :func:`smc_relay` says which, at an operating point with
-eta evaluated there at rest.
-
-The linear part the relay drives is the sampled loop of
-:mod:`softseg.design.loop`: the hold, the regulator lag and the plant, the
-latency and the rate estimator, up to sigma = w + lambda e.
-
-* :func:`describing_function_chatter` -- harmonic balance with the relay's
-  describing function, through :func:`control.describing_function_response`.
-  The relay is biased: its mean must hold the arm, so sigma oscillates about
-  an offset sigma_b = beta A with ``asin(beta)`` set by the DC balance, which
-  lowers the first harmonic to ``(4h / (pi A)) sqrt(1 - beta^2)``
-  (:class:`BiasedRelay`) and predicts the steady error beta A / lambda.  The
-  linear part is the exact-delay frequency response (zero-order hold
-  ``(1 - e^{-jwT}) / (jwT)``, latency ``e^{-jw tau}``, discrete estimator at
-  ``e^{jwT}``).  The result is the *first harmonic* of theta.
-* :func:`sampled_relay_chatter` -- the same relay and linear part, without
-  harmonic balance: the relay acts on the samples of sigma of the exactly
-  discretised loop (Tsypkin's setting), solved in time, with the sensor
-  noise if asked, and the chatter measured exactly as
-  :func:`softseg.design.metrics.compute_metrics` does (half the 1-99 %
-  range of theta, dominant frequency).
-
-Why both: at 120 Hz a cycle near 11 Hz lasts about 10.8 samples.  The
-sampled relay cannot lock to such a period; its switching pattern slips
-(7 high + 4 low, then 7 + 3, ...), every slip changes the duty and with it
-the bias, and theta wanders and beats around the cycle.  The describing
-function predicts the first harmonic and the bias; the co-simulation's
-chatter amplitude (the range of theta) is about twice the first harmonic,
-and the motion-capture noise, differentiated by the rate estimator, dithers
-the switching and widens it further.  The sampled relay reproduces both.
+The SMC of eq 14 is a relay on sigma (clipped by the pressure limits or not: :func:`smc_relay`) around the
+sampled loop of :mod:`softseg.design.loop`.  :func:`describing_function_chatter` predicts its first harmonic by
+harmonic balance with a biased relay's describing function; :func:`sampled_relay_chatter` runs the same relay on
+the exactly discretised loop in time and measures the chatter as the co-simulation does.  Why both, and the
+regimes: docs/design.md, "Chattering of the conventional SMC".
 
 Examples
 --------

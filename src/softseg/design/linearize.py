@@ -1,41 +1,11 @@
 """Linearisation of the segment plant at a held bending angle.
 
-An operating point is an equilibrium of eq 7 with the regulators at rest:
-theta = theta0, theta_dot = 0 and chamber pressures p0 that give the net
-actuation ``u0 = (k theta0 + g(theta0)) / alpha`` [psi] (``u = R(psi) . p``),
-chosen by the rig's own least-pressure allocation
-(:class:`softseg.realtime.allocation.PressureAllocator`), with the commands
-equal to the pressures.
-
-The plant is linearised there in two independent ways that must agree:
-
-* :func:`linearize_numpy` -- central finite differences of the generated
-  model (``segment_numpy.derivatives``), all perturbations in one
-  vectorised call;
-* :func:`linearize_fmu` / :class:`FMULinearizer` -- central finite
-  differences of ``fmi2GetDerivatives`` of the Model Exchange FMU, driven
-  through fmpy (a Model Exchange
-  :class:`~softseg.design.fmu_instance.FmuInstance`): what a tool that only
-  has the FMU would do.
-
-Both return a :class:`control.StateSpace` with the states theta, theta_dot,
-p_1_psi, p_2_psi, p_3_psi, the three pressure commands as inputs and theta
-as the output.  :func:`allocation_gain` is the allocation's local gain
-``dp/du`` (R(psi) . dp/du = 1 while it does not saturate) and
-:func:`reduce_to_net` projects the five states onto (theta, theta_dot,
-p_net = R(psi) . p), the minimal model from the net actuation u to theta
-that the loop analysis (:mod:`softseg.design.loop`) uses.
-
-Notes
------
-The Coriolis torque is quadratic in theta_dot, so it drops out at rest; the
-remaining linear plant is
-
-    theta'' = a_theta theta + a_omega theta_dot + (alpha / m(theta0)) p_net,
-    p_net'  = (u - p_net) / tau_reg,
-
-with ``a_omega = -d / m(theta0)`` and ``a_theta = -(k + g'(theta0)) / m(theta0)``
-(the derivative of 1/m multiplies a zero net torque at equilibrium).
+An operating point is an equilibrium of eq 7 with the regulators at rest, its pressures from the rig's own
+allocation; the plant is linearised there twice, independently, from the generated numpy model
+(:func:`linearize_numpy`) and from the Model Exchange FMU (:func:`linearize_fmu`, :class:`FMULinearizer`), both
+as a :class:`control.StateSpace` (states theta, theta_dot, p_1..3, the three commands in, theta out);
+:func:`reduce_to_net` projects it onto the net actuation the loop analysis uses.  The derivation is in
+docs/design.md, "The linearisation".
 
 Examples
 --------

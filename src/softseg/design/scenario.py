@@ -1,58 +1,10 @@
 """Experiment scenarios: the reference path, the plate, plant overrides and the sensor.
 
-A :class:`Scenario` says everything a closed-loop run needs besides the
-controller: how long it lasts, how fast the controller samples, the trapezoid
-reference (:class:`Reference`), the wooden plate (:class:`Obstacle`, or None),
-deviations of the plant from its nominal parameters (:class:`PlantOverride`)
-and the motion-capture sensor (:class:`Sensor`).
-
-The two experiments of the paper draft (section 3) are built in:
-
-* ``"free"`` (:data:`FREE`) -- pre-inflated to 1 psi, a trapezoid from 0 to
-  15 deg at 1 deg/s starting at 2 s, held for 15 s: the peak is reached at
-  17 s, held until 32 s and the segment is back at 0 deg at 47 s; 50 s in all.
-* ``"object"`` (:data:`OBJECT`) -- the same path with the plate at 10 deg,
-  removed at 22 s: the tip touches it on the way up (at about 12 s, when the
-  reference passes 10 deg) and the plate goes while the reference holds its
-  peak.
-
-The draft does not describe its sensor. The built-ins use an OptiTrack-like
-sensor (:data:`OPTITRACK`): 5 ms latency and 0.01 deg of white noise.
-The 1 psi pre-inflation is the plant's start state (``p_*_psi`` in
-:mod:`softseg.plant_fmu.variables`), not a scenario key.
-
-Scenarios can also be read from TOML files (:func:`load_scenario`)::
-
-    name = "stiff plate"          # optional, default the file's stem
-    duration_s = 50.0
-    controller_rate_hz = 120.0
-    seed = 0
-
-    [reference]                   # trapezoid, see Reference
-    start_deg = 0.0
-    peak_deg = 15.0
-    rate_deg_s = 1.0
-    t_start_s = 2.0
-    hold_s = 15.0
-
-    [obstacle]                    # no table = no plate
-    angle_deg = 10.0
-    remove_at_s = 22.0
-
-    [plant]                       # no key = nominal value
-    k = 0.9                       # N.m/rad
-    d = 0.5                       # N.m.s/rad
-    alpha = 0.03                  # N.m/psi
-    fabric_hyst_torque = 0.006    # N.m; and the other unmodelled effects
-                                  # (examples/lab_fabric.toml, docs/model.md)
-
-    [sensor]
-    latency_s = 0.005
-    noise_deg = 0.01
-
-Every key is optional and a missing key takes the built-in value (a file
-with no keys is the ``free`` scenario, one with an empty ``[obstacle]`` table
-is ``object``).
+A :class:`Scenario` is everything a closed-loop run needs besides the controller: duration, controller rate,
+the trapezoid reference (:class:`Reference`), the plate (:class:`Obstacle` or None), the true plant's deviations
+(:class:`PlantOverride`) and the motion-capture sensor (:class:`Sensor`, :data:`OPTITRACK` by default: 5 ms,
+0.01 deg).  The draft's ``"free"`` and ``"object"`` are built in; :func:`load_scenario` reads the same from a
+TOML file, every key optional (the keys and an example: docs/controllers.md, "Scenarios and metrics").
 
 Examples
 --------
