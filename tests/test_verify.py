@@ -162,7 +162,9 @@ def test_an_infeasible_spec_exits_1_names_corner_and_criterion_and_writes_nothin
     box = tmp_path / "box.toml"
     box.write_text("[box]\ndelta_k = 0.04345\ndelta_d = 0.066\ndelta_alpha = 0.0017773\n")
     spec = tmp_path / "spec.toml"
-    spec.write_text("detect_s = 0.001\nnp_ratio = 1.0\nn_samples = 0\nmax_verified = 1\n")
+    # one operating angle: the failing criterion (the detection delay) does not depend on it, and the margin
+    # search over 3 angles was most of this test's time
+    spec.write_text("detect_s = 0.001\nnp_ratio = 1.0\nn_samples = 0\nmax_verified = 1\nangles_deg = [10.0]\n")
     out = tmp_path / "controller.toml"
     args = ["design", "--box", str(box), "--spec", str(spec), "--out-file", str(out), "--fmu", str(fmu2),
             "--workers", "0"]
