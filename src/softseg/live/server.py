@@ -9,9 +9,10 @@ One page session per browser tab, each reading the shared :class:`~softseg.live.
 (filled by the UDP receiver or a replay) every :data:`TICK_MS`: θ, the reference and the target with the
 controller's mode shaded (``vstrip`` per mode interval), the commanded and measured pressures with p_max,
 Δ̂ with ±Δ_th1/±Δ_th2, the link and loop counters, and the last events.  Each tick with new samples sets
-the whole window (not ``ColumnDataSource.stream``: a stream event crossing the page's first pull of the
-document is applied twice, which put 216 points on the page for 196 samples under load).  "Pause" stops the
-page's updates (the buffer goes on filling; "Resume" catches up with what is still in the window).
+the whole window (not ``ColumnDataSource.stream``: once, under load, a streamed page showed 216 points for
+196 samples, most likely a stream event crossing the page's first pull of the document; a set window cannot).
+"Pause" stops the page's updates (the buffer goes on filling; "Resume" catches up with what is still in the
+window).
 
 For tests and scripts the page's data are reachable from JavaScript:
 ``Bokeh.documents[0].get_model_by_name("theta").data.t.length`` (the θ plot's points) and
@@ -171,9 +172,9 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
         state["n"] = n
         if not new:
             return
-        # the whole window is set, not streamed: a stream event that crosses the page's first pull of the
-        # document would be applied twice (seen under load: 216 points on the page for 196 samples), a
-        # replaced window cannot be; at 5 Hz and at most `maxlen` rows it is a few hundred kB/s on loopback
+        # the whole window is set, not streamed: a streamed page once showed 216 points for 196 samples under
+        # load (most likely a stream event crossing the page's first pull of the document); a replaced window
+        # cannot hold more than the buffer; at 5 Hz and at most `maxlen` rows it is a few hundred kB/s on loopback
         window = (state["rows"] + new)[-maxlen:]
         state["rows"] = window
         theta_src.data, p_src.data, d_src.data = _columns(window)
