@@ -391,8 +391,6 @@ def _plan_csv(tr: PlanTrial) -> str:
     return csv_text(PLAN_COLUMNS, [tr.t_s, *tr.p_cmd_psi.T, tr.u_psi])
 
 
-
-
 def _sha256(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 

@@ -45,7 +45,6 @@ INPUTS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 NET_STATES = ("theta", "theta_dot", "p_net_psi")
 
 
-
 @dataclass(frozen=True)
 class OperatingPoint:
     """An equilibrium of the plant holding ``theta0`` (see :func:`operating_point`).

@@ -196,7 +196,6 @@ class PipelineResult:
     fmu_sha256: str
     from_rig_data: bool                  # identified from rig data (else synthetic trials)
     source: str                          # where the trials came from, for the title page
-    metrics_source: str                  # the same for metrics.json (no paths)
     trials: list[Trial]
     ident: IdentificationResult
     params_toml: Path
@@ -233,6 +232,10 @@ class PipelineResult:
     def gains(self):
         return self.design.gains
 
+    def _metrics_source(self) -> str:
+        """Where the trials came from, without the data folder's path (metrics.json is reproducible)."""
+        return f"rig data: {len(self.trials)} trials" if self.from_rig_data else self.source
+
     def metrics(self) -> dict:
         """The numbers of ``metrics.json``: JSON-ready, without wall times, paths or dates (reproducible)."""
         ident, bd, conf = self.ident, self.ident.bounds, self.ident.confidence
@@ -246,7 +249,7 @@ class PipelineResult:
         return clean({
             "softseg_version": __version__, "quick": self.quick, "seed": self.seed, "fmu_sha256": self.fmu_sha256,
             "gains_sha256": gains_hash(self.gains),
-            "identification": {"source": self.metrics_source, "nominal": ident.nominal, "bounds": bd,
+            "identification": {"source": self._metrics_source(), "nominal": ident.nominal, "bounds": bd,
                                "plant_box": bd, "plant_box_pct": ident.relative_pct(bd, "delta_"),
                                "plant_box_method": PLANT_BOX_METHOD,
                                "confidence": conf, "confidence_pct": ident.relative_pct(conf, "conf_"),
@@ -339,10 +342,8 @@ def run_pipeline(folder: str | Path, *, trials: list[Trial] | None = None, data_
         trials = synthetic_trials(plan, truth, noise_deg=NOISE_DEG, seed=seed, fmu=fmu_path, truth_source=truth_source)
         source = (f"synthetic on {truth_source}: draft excitation (eq 21), {n_trials} trials x {duration:g} s, "
                   f"noise {NOISE_DEG:g} deg, seed {seed}")
-        metrics_source = source
     else:
         source = f"rig data: {len(trials)} trials from {data_source}"
-        metrics_source = f"rig data: {len(trials)} trials"
     ident = identify(trials, known_plant)
     params_toml = write_params(folder / "params.toml", ident)
     say(f"[2/7] identified from {source} ({time.perf_counter() - t0:.1f} s)")
@@ -425,8 +426,7 @@ def run_pipeline(folder: str | Path, *, trials: list[Trial] | None = None, data_
 
     return PipelineResult(
         quick=quick, seed=seed, spec=spec, fmu_path=fmu_path, fmu_sha256=fmu_sha, from_rig_data=from_rig_data,
-        source=source,
-        metrics_source=metrics_source, trials=list(trials), ident=ident, params_toml=params_toml, box=box,
+        source=source, trials=list(trials), ident=ident, params_toml=params_toml, box=box,
         design=design, controller_toml=controller_toml, scenarios=scenarios, runs=runs, table2=table2,
         robustness_jsonl=sweep.path, n_robustness=n_rob, samples=samples, corners=corners, infeasible=infeasible,
         margins=mt, corner_rows=rows, worst_corner=worst_row["plant"], worst_theta0_deg=worst_row["worst_theta0_deg"],

@@ -490,7 +490,6 @@ class VirtualRigResult(dict):
         return self["result"].plot(fig=fig)
 
 
-
 def _jsonable_fault(key, value):
     if key == "natnet_junk":
         return {"packets": len(value)}

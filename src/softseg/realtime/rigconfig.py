@@ -350,8 +350,6 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
     return rig_config_from_dict(read_toml(path, "rig configuration"), str(path), path.resolve().parent)
 
 
-
-
 def rig_config_toml(cfg: RigConfig, overrides: dict[str, dict] | None = None, header: str = "") -> str:
     """A rig.toml that loads back to ``cfg`` with ``overrides`` ({table: {key: value}}) applied.
 

@@ -54,6 +54,7 @@ __all__ = ["ReportResult", "build_report", "render_report", "N_ROBUSTNESS", "N_R
            "REPORT_SPEC", "TASK_INFEASIBLE", "CHATTER_NONE_BELOW_HZ", "table2_claims", "mpo_floor",
            "chatter_frequency_label"]
 
+
 @dataclass
 class ReportResult:
     """Where everything was written, and how long it took."""
@@ -135,7 +136,6 @@ def _check_inputs(out_pdf, params, data, box="identified") -> tuple[Path, Path |
             raise SoftsegError(f"{data_path}: no such data folder")
         if not os.access(data_path, os.R_OK | os.X_OK):
             raise SoftsegError(f"{data_path}: cannot read the data folder")
-
     if not isinstance(box, Box) and box not in BOX_CHOICES:
         load_box(str(box))   # a box file: bad keys / values, one line naming the file and the key
     return out, params_path, data_path

@@ -134,7 +134,6 @@ _LOCAL = threading.local()   # per worker thread: {fmu sha256: CoSimulation}
 _OPENED: list = []           # every CoSimulation this process opened, for the exit clean-up
 
 
-
 def _worker_dir() -> Path:
     try:
         from distributed import get_worker

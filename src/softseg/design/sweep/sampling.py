@@ -45,7 +45,6 @@ CORNERS = tuple(f"{kn}-{dn}-{an}" for kn in ("soft", "stiff") for dn in ("light"
                  for an in ("weak", "strong"))
 
 
-
 # --------------------------------------------------------------------------- samples
 @dataclass(frozen=True)
 class Sample:

@@ -20,6 +20,7 @@ from softseg.design.sweep.store import SweepFile, read_sweep, record_order
 
 __all__ = ["MetricSummary", "SweepSummary", "summarize"]
 
+
 # --------------------------------------------------------------------------- summary
 @dataclass(frozen=True)
 class MetricSummary:

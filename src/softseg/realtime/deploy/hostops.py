@@ -255,8 +255,6 @@ def _parse_unit_state(text: str, manager: str) -> dict[str, Any]:
     return {"state": st.get("state"), "sub": st.get("result"), "restarts": st.get("restarts")}
 
 
-
-
 def prune(remote: Remote, keep: int, current: str, previous: str | None) -> None:
     root = remote.host.root
     protect = " ".join(shq(x) for x in (current, previous) if x)
