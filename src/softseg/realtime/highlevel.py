@@ -1,28 +1,10 @@
 """The high-level Pi's program: motion capture in, controller, pressure commands out.
 
-On each NatNet frame: the configured rigid body's position (the top plate's
-centre) -> :class:`~softseg.realtime.sensing.ThetaEstimator` (the model's
-inverse kinematics and a filtered rate) -> the controller's step with the
-reference (a trapezoid from rig.toml's ``[reference]`` or a scenario file,
-or any callable) -> the pressure allocation (inside the controller) ->
-:class:`~softseg.realtime.link.CommandSender`.
-
-Safety (docs/rig.md): a frame without the body, with tracking invalid, a
-non-finite pose, an implausible timestamp (not finite, not increasing, ahead
-of the local clock by more than ``[mocap] max_timestamp_lead_ms``) or an
-implausible pose (outside the workspace ``max_theta_deg`` /
-``max_pose_error_mm``, or a jump above ``max_step_deg`` per frame period)
-counts as missing.  While frames are missing for less than
-``mocap_timeout_ms`` the last command is *held* (re-sent at the frame rate,
-so the low level's watchdog stays quiet); after that the high level sends
-``FLAG_SAFE`` with ``p_safe_psi`` (state ``safe``) until valid frames come
-back, when the rate filter restarts and the controller carries on.  A
-non-finite controller output is sent as ``FLAG_SAFE`` too.  At the end
-(duration, SIGINT/SIGTERM, stop event) a few ``FLAG_SAFE`` commands are sent.
-
-The controller's time is the frame timestamp minus that of the first frame
-(or minus ``time_origin`` when given: the virtual rig passes 0 so that its
-FMU clock and the reference agree).
+On each NatNet frame the rigid body's position goes through the inverse kinematics
+(:class:`~softseg.realtime.sensing.ThetaEstimator`), the controller and its allocation to
+:class:`~softseg.realtime.link.CommandSender`; missing or implausible frames hold the last command, then send
+``FLAG_SAFE``.  The frame, the hold and the controller's clock: docs/rig.md, "The high level's frame"; what
+counts as a missing frame: "Safety behaviour" and "Hostile or broken input".
 """
 
 from __future__ import annotations

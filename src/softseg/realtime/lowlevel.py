@@ -1,38 +1,10 @@
 """The low-level Pi's program: link commands in, DACs out, pressures read, at a fixed rate.
 
-Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop`:
-
-1. drain the link (:class:`~softseg.realtime.link.CommandReceiver`) and take
-   the newest valid command;
-2. choose the target: the command's pressures, or ``p_safe_psi`` when there
-   has been no valid command for ``watchdog_ms`` (state ``watchdog``), before
-   the first command (``wait``) or when the command has ``FLAG_SAFE``
-   (``safe_request``);
-3. slew-limit towards the target (``slew_psi_s``; towards the safe pressure
-   ``safe_slew_psi_s``) and clamp to [0, p_max];
-4. write the DACs and read the three monitors (:class:`LowLevelIO`);
-5. one telemetry row.
-
-A command whose send time is before this program's start is never used (a datagram recorded before a
-restart cannot be replayed to the new process).  The first safe output is written before the telemetry
-file is made: a bus that does not answer is one line of SoftsegError and leaves nothing behind.
-
-Two polls in a row of the link that hit its bounds (``[link] max_drain``
-datagrams or ``max_mac`` HMACs: a flood; :data:`FLOOD_POLLS`) send the target
-to ``p_safe_psi`` for ``flood_hold_ms`` after the last such period (state
-``flood``), so a flood
-that lets some commands through cannot swing the output between them and
-the watchdog's ramp.
-
-Latched faults (the loop stays at the safe output until restarted): a
-non-finite value anywhere (command -- an authenticated one the link counted
-as ``non_finite`` included --, output, measured pressure) writes
-``p_safe_psi`` at once (state ``fault_nonfinite``); an :class:`I2CFault`
-(a transaction still failing after its retries) writes the safe output as
-far as the bus allows and **stops** the loop.  SIGINT / SIGTERM (when run in
-the main thread) stop the loop; the ``finally`` writes the safe output to
-the DACs before returning (``power_down_on_exit`` uses the MCP4725's
-power-down instead).
+Each period of :class:`~softseg.realtime.scheduler.FixedRateLoop` drains the link, chooses the target (the
+newest valid command, or ``p_safe_psi`` in the states ``wait``, ``watchdog``, ``safe_request`` and ``flood``),
+slew-limits and clamps it, writes the DACs, reads the monitors and logs one telemetry row; non-finite values
+and I2C faults latch the safe output.  The period, the states and the faults: docs/rig.md, "The low level's
+period and states"; the safety table: "Safety behaviour".
 """
 
 from __future__ import annotations
