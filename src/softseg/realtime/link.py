@@ -4,27 +4,10 @@ Why one module of this size: the datagram layout, the key file, the HMAC and the
 are the link's security; sender, receiver and reports share them, and one file is what a review of the link
 reads.
 
-One datagram per command, fixed layout, network byte order (``!``, never the
-native sizes, so 32- and 64-bit Raspberry Pi OS agree):
-
-======  ========  =====================================================
-offset  format    field
-======  ========  =====================================================
-0       ``4s``    magic ``b"SSGC"``
-4       ``B``     version (:data:`VERSION`)
-5       ``B``     flags (bit 0: :data:`FLAG_SAFE` "safe state requested")
-6       ``Q``     sequence number (uint64, strictly increasing per sender)
-14      ``d``     send time, the sender's ``time.time()`` [s]
-22      ``3d``    chamber pressures p_1, p_2, p_3 [psi]
-46      ``32s``   HMAC-SHA256 over bytes 0..45 with the shared key
-======  ========  =====================================================
-
-78 bytes in all (:data:`PACKET_SIZE`).  The key is a file of at least 32
-bytes readable by its owner only (:func:`load_key`, :func:`create_key_file`).
-
-The staleness check compares the receiver's ``time.time()`` with the
-sender's, so the two Pis' clocks must be synchronised (chrony / NTP on the
-rig network); ``future_tolerance_s`` absorbs the residual offset.
+One 78-byte datagram per command (network byte order, HMAC-SHA256 with a shared key file of the owner only),
+refused and counted when forged, replayed, out of order, stale or from the future.  The layout and the clocks
+it needs: docs/rig.md, "The command datagram"; floods and non-finite commands: "Hostile or broken input"; the
+key file's checks: "Threat model and limits".
 
 Examples
 --------

@@ -1,37 +1,11 @@
 """NatNet 3.x / 4.x client for OptiTrack Motive: frames of data, connect, server info.
 
-Why one module of this size: one wire protocol, kept in one file beside the layout it parses (below) so that
-it can be read against the NatNet SDK's PacketClient.
+Why one module of this size: one wire protocol, kept in one file so that it can be read against the NatNet
+SDK's PacketClient and the layout it parses (docs/rig.md).
 
-Stdlib only (this runs on 32- and 64-bit Raspberry Pi OS): every struct format
-is explicitly little-endian with standard sizes (``'<'``), 64-bit fields use
-``'Q'`` and never the native ``'L'``.
-
-Wire layout (after the 4-byte header ``<HH`` = message id, payload bytes), as
-in the NatNet SDK's PacketClient / PythonClient, for NAT_FRAMEOFDATA (id 7):
-
-* frame number ``<i``
-* marker sets: count ``<i`` [4.1+: byte count ``<i``], each: NUL-terminated
-  name, marker count ``<i``, markers ``<fff``
-* legacy "other" markers: count [4.1+: byte count], ``<fff`` each
-* rigid bodies: count [4.1+: byte count], each (3.0+): id ``<i``, position
-  ``<fff``, quaternion ``<ffff`` (qx, qy, qz, qw), mean marker error ``<f``,
-  params ``<h`` (bit 0: tracking valid) -- 38 bytes
-* skeletons: count [4.1+: byte count], each: id, rigid-body count, rigid bodies
-* assets (4.1+ only): count, byte count, each: id, n rigid bodies (38 bytes
-  each), n markers (26 bytes each)
-* labeled markers: count [4.1+: byte count], 26 bytes each (3.0+): id, pos,
-  size, params ``<h``, residual
-* force plates, then devices: count [4.1+: byte count], each: id, channel
-  count, per channel: frame count, ``<f`` values
-* suffix: timecode ``<I``, timecode sub ``<I``, timestamp ``<d``, camera
-  mid-exposure / data-received / transmit stamps ``<Q`` x3, [4.1+: precision
-  timestamp seconds and fraction ``<I`` x2], params ``<h`` (bit 0 recording,
-  bit 1 tracked models changed), end-of-data tag ``<i`` (optional on input)
-
-The per-section byte counts start at NatNet **4.1** (the SDK tests
-``major == 4 and minor > 0 or major > 4``); 4.0 frames are laid out as 3.x.
-With byte counts the parser jumps over the skipped sections by them.
+Stdlib only, every struct format explicitly little-endian with standard sizes, so that 32- and 64-bit
+Raspberry Pi OS agree.  The NAT_FRAMEOFDATA layout section by section and the byte counts of NatNet 4.1+:
+docs/rig.md, "The NatNet frame layout"; what the client refuses and counts: "Hostile or broken input".
 """
 
 from __future__ import annotations

@@ -1,24 +1,9 @@
 """Crash-safe CSV telemetry for the rig, in the format ``softseg identify --data`` reads.
 
-:class:`TelemetryWriter` owns a writer thread; :meth:`TelemetryWriter.log`
-only puts the row tuple on a queue (no I/O, no formatting in the control
-loop's thread).  The thread formats whole lines and hands them to the kernel
-with ``os.write`` every ``flush_interval_s`` (default 0.1 s), and calls
-``os.fsync`` every ``fsync_interval_s`` (default 1 s).  So:
-
-* the process is killed (SIGKILL, a crash): every row logged more than
-  about ``flush_interval_s`` before is in the file;
-* the power goes: every row logged more than about ``fsync_interval_s``
-  before is on the card.
-
-The file starts with the header ``t_s,p_1_psi,p_2_psi,p_3_psi,theta_deg``
-then the extra columns given at construction.  Lines are written whole by
-one ``os.write`` per batch, so a kill leaves complete lines; only a power
-loss or a short write can leave a truncated last line (no final newline).
-:func:`read_telemetry` ignores such a line (and says so), and
-:func:`recover` cuts it off the file so that the strict reader of
-``softseg identify --data`` (which would refuse it, or misread a number cut
-short) accepts the file.
+:class:`TelemetryWriter` queues rows from the control loop and writes whole lines from a thread of its own
+(``os.write`` every ``flush_interval_s``, ``os.fsync`` every ``fsync_interval_s``); :func:`read_telemetry`
+ignores a truncated last line and :func:`recover` cuts it off.  What a kill or a power loss leaves in the file:
+docs/rig.md, "Crash-safe telemetry".
 
 Examples
 --------
