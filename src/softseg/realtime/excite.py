@@ -1,30 +1,10 @@
 """The high-level Pi plays an identification plan open loop and records the trials (``softseg rig excite``).
 
-The plan is what ``softseg identify --plan DIR`` wrote: ``plan.toml`` and one ``trial_NN.csv`` of
-chamber-pressure commands per trial (``t_s, p_cmd_1_psi, p_cmd_2_psi, p_cmd_3_psi, u_psi``).  Each trial's
-commands go, sample and hold, through the same authenticated link (:class:`~softseg.realtime.link.CommandSender`)
-to the low level, which applies its own slew limit, clamp and watchdog as for the controller.  Every frame of
-motion capture gives the bend (:class:`~softseg.realtime.sensing.ThetaEstimator`, the model's inverse
-kinematics); the low level's report of the same moment (:class:`~softseg.realtime.link.ReportReceiver`:
-measured pressures, the command it applied, its state) gives the pressures.  One row per frame goes to
-``OUT/trial_NN.csv`` in the format ``softseg identify --data`` reads, and ``OUT/excite.toml`` says, per trial,
-whether it ran to its end (``complete``) or was cut short and why (``cut``).
-
-Rows (column ``state``): ``run`` -- a valid frame and a fresh report of the low level running our
-command; ``invalid`` -- a valid frame but no usable measurement (no report yet, older than
-``[link] max_age_ms``, or the low level not in ``run``); ``hold`` -- no valid frame: the last command
-is re-sent (as the controller does) and the bend is unknown; ``safe`` -- the trial ended at the safe
-pressure.  Identification drops every row but ``run`` and counts them.
-
-Safety (docs/rig.md): ``|theta| > [excite] bend_limit_deg`` or no valid frame for ``[safety]
-mocap_timeout_ms`` ends the trial at once with ``FLAG_SAFE`` (the low level ramps to ``p_safe_psi``);
-the trial is kept, marked ``cut`` with the reason, and identification refuses it unless told
-otherwise.  Between trials the high level sends ``FLAG_SAFE`` for ``[excite] rest_s`` so the fabric
-settles at the safe pressure.
-
-The plan's files are read here with the standard library and numpy (``softseg.realtime`` may not
-import ``softseg.design``); each trial file must have the SHA-256 that ``plan.toml`` records, so what
-is played is what ``write_plan`` wrote and checked.
+Each trial of the plan ``softseg identify --plan`` wrote (its SHA-256s checked) goes, sample and hold, through
+the authenticated link to the low level; every motion-capture frame gives the bend and the low level's newest
+report the measured pressures, one row per frame (``run``, ``invalid``, ``hold``, ``safe``) in
+``OUT/trial_NN.csv``, and ``OUT/excite.toml`` says whether each trial ran to its end or was cut and why.  The
+procedure, the safety cuts, the files and the report link: docs/rig.md, "Identifying the arm on the rig".
 """
 
 from __future__ import annotations

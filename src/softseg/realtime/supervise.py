@@ -1,30 +1,9 @@
 """A small service supervisor that runs the rig's systemd unit files where there is no systemd (stdlib only).
 
-``softseg deploy`` writes one systemd unit per program (``softseg-low.service``,
-``softseg-high.service``).  On the Pis systemd runs them; on a host without
-systemd (a container, the loopback test rig, a Pi booted without it) this
-module runs **the same unit files**, honouring the keys the units use:
-
-* ``ExecStart`` (one command), ``ExecStopPost`` (any number: the low level's
-  "DACs to the safe output" stop action), ``WorkingDirectory``,
-  ``Environment``;
-* ``Restart`` (``no``, ``on-failure``, ``always``), ``RestartSec``,
-  ``StartLimitBurst`` / ``StartLimitIntervalSec`` (then the state is
-  ``failed``), ``TimeoutStopSec``, ``KillSignal``;
-* ``LimitRTPRIO`` and ``LimitMEMLOCK`` (set with ``setrlimit`` in the child;
-  a refused raise is logged, not fatal).
-
-As systemd does, ``ExecStopPost`` runs after **every** end of the main
-process: a clean stop, a crash and a SIGKILL alike.  Other keys are
-ignored.  The state is a JSON file ``<state-dir>/<name>.supervisor.json``.
-
-    python -m softseg.realtime.supervise start UNIT --state-dir DIR [--log FILE]
-    python -m softseg.realtime.supervise stop NAME --state-dir DIR
-    python -m softseg.realtime.supervise status NAME --state-dir DIR
-    python -m softseg.realtime.supervise reset-failed NAME --state-dir DIR
-
-``stop`` succeeds (exit 0) when the program is not running afterwards, a unit that had ``failed`` included
-(as ``systemctl stop`` does); ``reset-failed`` turns a failed unit's state into ``inactive``.
+On a host without systemd it runs **the same unit files** ``softseg deploy`` writes, honouring the keys they
+use (``ExecStopPost`` after every end of the program, as systemd does), with its state in a JSON file per unit
+and the commands ``start``, ``stop``, ``status`` and ``reset-failed``.  The keys, the state file and the
+commands: docs/rig.md, "The supervisor".
 """
 
 from __future__ import annotations
