@@ -1,35 +1,9 @@
 """The virtual rig's I2C bus at register level: TCA9548A + 3 x MCP4725 (same address) + ADS1115.
 
-:class:`EmulatedBus` has the subset of ``smbus2.SMBus``'s API that
-:mod:`softseg.realtime.i2c` uses (and a few more calls, so that wrong usage
-behaves as on the hardware).  Every SMBus call is turned into the raw I2C
-frames the devices see -- a write frame after the address byte, or a write
-of the register pointer then a repeated-start read -- and the devices
-interpret those frames as their datasheets say:
-
-* TCA9548A: one control byte; bit n connects channel n (several may be on).
-  Devices behind the mux answer only when their channel is connected, so a
-  DAC write while the mux selects another channel reaches the *other* DAC;
-  with no device at an address the call raises ``OSError(EREMOTEIO)`` (NACK).
-* MCP4725: fast write (``00 PD1 PD0 D11..D8, D7..D0``, repeatable), write DAC
-  register (``010``) and DAC + EEPROM (``011``); a read returns the status,
-  the DAC register and the EEPROM.  V_out = V_ref * D / 4096, 0 V when
-  powered down.  The output is kept until the next write (as on the chip).
-* ADS1115: pointer register, config (big-endian, OS / MUX / PGA / MODE / DR),
-  conversion register (big-endian, two's complement).  A single-shot
-  conversion starts on a config write with OS = 1, samples its input then and
-  completes 1/SPS later (on the clock given); until then OS reads 0 and the
-  conversion register keeps the previous result.  ``read_word_data`` returns
-  the bytes swapped, as SMBus's little-endian word read does on the chip.
-
-The analog inputs are ``ain`` (four volts, settable) or the ``analog``
-callback ``analog(index) -> volts``.  Faults: ``fail_next(n)`` makes the next
-n calls raise ``OSError`` without any effect on the devices, ``fault_at`` is a
-set of call indices (0-based, over all calls) that fail.  ``log`` records
-every call as ``(method, address, args)``; ``calls`` counts them by method.
-
-The clock is ``time.monotonic`` unless one is given; :class:`VirtualClock`
-is a clock whose ``sleep`` advances it (for fast, deterministic tests).
+:class:`EmulatedBus` has the subset of ``smbus2.SMBus``'s API that :mod:`softseg.realtime.i2c` uses; every call
+becomes the raw I2C frames the devices see, and the devices interpret them as their datasheets say, with
+settable analog inputs, injected faults, a call log and an optional :class:`VirtualClock`.  What each device
+does and how faults are injected: docs/rig.md, "The emulated I2C bus"; the real devices: "The I2C devices".
 """
 
 from __future__ import annotations

@@ -1,34 +1,10 @@
 """The virtual rig: the segment FMU in real time behind the rig's I2C devices and a NatNet server.
 
-What runs where (one machine, loopback only):
-
-* this process: the FMU stepped in real time at 240 Hz (the
-  :class:`~softseg.design.cosim.CoSimulation`'s
-  :class:`~softseg.design.fmu_instance.FmuInstance` and its ports); the
-  :class:`~softseg.design.i2c_emulator.EmulatedBus` whose DAC volts become
-  the FMU's ``p_cmd`` inputs through the calibration (DAC volts x op-amp gain
-  -> regulator volts -> psi) and whose ADS1115 inputs are the FMU's chamber
-  pressures as monitor volts; a NatNet 4.1 server on 127.0.0.1 answering
-  NAT_CONNECT with NAT_SERVERINFO and streaming the tip position at 120 Hz
-  (:func:`~softseg.realtime.natnet.build_frame`, timestamp = FMU time); the
-  plate schedule of the scenario;
-* a **separate process**: the unchanged low-level program, ``python -m softseg.cli rig low --rig
-  <out>/rig.toml`` (the low-level Pi's entry point); its rig.toml has ``[i2c] virtual_bus``, so its bus is a
-  :class:`~softseg.realtime.remote_bus.RemoteBus` whose calls this process serves from the emulated bus
-  (one loopback round trip per SMBus call);
-* a **separate process**: the unchanged high-level program,
-  ``python -m softseg.cli rig high --rig <out>/rig_high.toml`` (the high-level Pi's entry point;
-  rig_high.toml is rig.toml without the bus server).
-
-At the end the low level gets SIGTERM, as on the Pi, and must leave the DACs at the safe output.
-It writes ``trace.csv`` and ``metrics.json`` as ``softseg cosim`` does (plus
-the two programs' telemetry and ``rig.toml``): one trace row per frame
-(120 Hz), the true plant from the FMU, the controller's signals from the
-high level's telemetry (the newest row at or before the frame's time).
-
-Everything here runs on the wall clock and depends on how promptly the machine runs three processes:
-the tests count faults on the lockstep rig (:mod:`softseg.design.lockstep`) instead, and the timing
-figures of this one are in ``benchmarks/rig.py``.
+This process steps the FMU at 240 Hz behind the emulated bus (:class:`~softseg.design.i2c_emulator.EmulatedBus`)
+and streams the tip from a NatNet 4.1 server on loopback; the unchanged low- and high-level programs run as
+separate processes with the Pis' entry points.  It writes ``trace.csv`` and ``metrics.json`` as ``softseg
+cosim`` does.  What runs where, the files and the measured figures: docs/rig.md, "The virtual rig"; the
+deterministic variant the tests use: "The lockstep virtual rig".
 """
 
 from __future__ import annotations
