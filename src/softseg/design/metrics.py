@@ -1,27 +1,10 @@
 """Performance metrics of one closed-loop run, after the paper draft's Table 2.
 
-:func:`compute_metrics` reduces a trace sampled at every controller step to
-the draft's two criteria -- the normalised chamber pressure during contact
-(NP) and the maximum position overshoot after the contact (MPO) -- plus
-tracking error, contact timing, mode switches, saturation, recovery and
-chatter. :func:`metrics_table` prints several runs side by side.
-
-The trace is a mapping of equal-length arrays:
-
-============== ===========================================================
-key            meaning
-============== ===========================================================
-t_s            time [s] of each controller step (increasing)
-theta_ref_deg  the scenario's ORIGINAL reference [deg] (not a path the
-               controller augmented in compliant or recovery mode)
-theta_deg      bending angle [deg], plant truth (not the sensor reading)
-mode           "normal", "compliant" or "recovery" (all "normal" for a
-               controller without modes)
-p_1_psi ...    chamber pressures [psi], plant truth (``p_1_psi``,
-               ``p_2_psi``, ``p_3_psi``)
-in_contact     1 while the tip presses on the plate in place (plant truth)
-saturated      1 while a pressure command was clamped
-============== ===========================================================
+:func:`compute_metrics` reduces a trace sampled at every controller step (a mapping of equal-length arrays:
+time, reference, plant-truth bend and pressures, mode, contact, saturation) to NP and MPO plus tracking error,
+contact timing, mode switches, saturation, recovery and chatter; :func:`metrics_table` prints several runs side
+by side.  The metrics: docs/controllers.md, "Scenarios and metrics"; the trace's keys: "The trace the metrics
+read"; the divergence rule: docs/design.md, "Divergence".
 
 Examples
 --------

@@ -1,30 +1,9 @@
 """Pressure allocation: the three chamber pressures that realise a net actuation u.
 
-The segment's net actuation is the scalar u = R(psi) . p [psi], with R(psi)
-the three entries of eq 6 (``segment_math.actuation_row(P)``); they sum to 0,
-so equal pressures give u = 0. A controller asks for u; this module chooses
-the pressures, in a 120 Hz loop on the rig's Raspberry Pi (stdlib and
-``math`` only, plain floats, no per-call set-up).
-
-The rule. Every chamber stays within [p_pre, p_max] (p_pre the
-pre-inflation) and, among the pressure vectors with R . p = u, the one with
-the least total pressure is chosen. Writing p = p_pre + q with q >= 0 and
-using R . 1 = 0, this is a fractional knapsack, solved exactly by filling the
-chambers whose R entry has the sign of u ("helpers"), in order of decreasing
-|R_i|, each up to its capacity p_max - p_pre. Chambers with equal |R_i| (to
-1e-12 of the largest |R_i|) are filled together and evenly, so that the
-pressures are continuous in u and symmetric. Chambers with |R_i| below that
-tolerance never move from p_pre.
-
-If u is beyond what the helpers can give, the floor of the opposing chambers
-("antagonists", R_i of the other sign) is relaxed down to 0 psi, again in
-order of decreasing |R_i| and equal ones together: deflating an antagonist
-adds torque. This phase keeps the helpers at p_max and relaxes the floor as
-little as possible (the least total floor violation), which keeps the
-pressures continuous in u; the result has ``floor_relaxed`` set. If u is
-still out of reach, the result is the closest reachable u -- helpers at
-p_max, antagonists at 0 psi -- with ``saturated`` set. A non-finite u raises
-ValueError, for the caller to go to its safe state.
+:class:`PressureAllocator` turns the controller's u = R(psi) . p [psi] into chamber pressures within [p_pre,
+p_max] with the least total pressure (a fractional knapsack, solved exactly), relaxing the antagonists' floor
+(``floor_relaxed``) and then saturating (``saturated``) when u is out of reach; stdlib only, for the rig's
+120 Hz loop.  The rule and its phases: docs/controllers.md, "The allocation rule".
 
 Examples
 --------
