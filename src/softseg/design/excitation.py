@@ -1,31 +1,9 @@
 """Identification experiments: the sum-of-sines excitation of eq 21 and its plans.
 
-The draft excites the segment with (eq 21)
-
-    u(t) = sum_{j=1..10} Amp sin(2 pi f_j t + phi_j) + b_off,
-
-ten frequencies f_j evenly spaced in [0.001, 0.1] Hz, random phases phi_j,
-nine trials of 60 s.  Here u is the net actuation R(psi) . p [psi] (eq 6);
-the three chamber-pressure commands that realise it come from the rig's
-allocation (:class:`softseg.realtime.allocation.PressureAllocator`, every
-chamber in [p_pre, p_max]).
-
-A *plan* is what the rig plays: per trial a CSV of the commands over time
-(``trial_01.csv``: ``t_s, p_cmd_1_psi, p_cmd_2_psi, p_cmd_3_psi, u_psi``) and
-a ``plan.toml`` that describes it (frequencies, seeded phases, amplitude and
-offset per trial, the parameters used, the files' SHA-256).  Two kinds:
-
-* ``"draft"`` -- eq 21 as written: Amp = b_off = 1.25 psi for every trial;
-* ``"coverage"`` -- per trial, amplitude and offset chosen so that the static
-  bend (k theta + g(theta) = alpha u, which is alpha u / k without gravity)
-  sweeps exactly ``theta_range_deg`` (default 0..20 deg, the range the
-  controller uses) on the sample grid, without leaving [p_pre, p_max].
-
-:func:`plan_coverage` reports the range of u, of the static bend and of the
-bend the reduced model predicts, against the task's 0..15 deg, and says
-when k and alpha would be extrapolated.  It lives in :mod:`softseg.design.coverage`
-and the strict CSV reader in :mod:`softseg.design.numeric_csv`; both are
-re-exported here.
+:func:`make_plan` builds what the rig plays, per trial the three chamber-pressure commands (through the rig's
+allocation) of a net actuation u of eq 21, as the draft wrote it (``"draft"``) or scaled so that the static
+bend sweeps a chosen range (``"coverage"``); :func:`plan_coverage` and the strict CSV reader are re-exported
+here.  Eq 21, the two kinds and the plan's files: docs/design.md, "Identification".
 
 Examples
 --------

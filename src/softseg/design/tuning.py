@@ -3,16 +3,10 @@
 Why one module of this size: the tuning rule (the candidate search, its corner checks and the SMCWNDOS
 thresholds) and the one result object it returns; the loop itself is :mod:`softseg.design.loop`.
 
-Inside the boundary layer the law is linear (:mod:`softseg.design.loop`), so
-the gains can be chosen on loop margins: for every candidate (lambda,
-K = k_sf + eta/mu, k_w) the sampled loop, broken at the net actuation, is
-checked at every corner of the uncertainty box and at several operating
-points; the candidate that meets the spec everywhere with the widest
-nominal crossover (tracking bandwidth) wins.  The SMCWNDOS thresholds then
-come from a free-motion co-simulation at every corner: what the tracking
-error and the contact evidence reach without contact, times a margin.
-
-docs/design.md explains the loop, the margins and this rule.
+:func:`design_gains` searches the candidates (lambda, K = k_sf + eta/mu, k_w) whose sampled loop meets the
+:class:`Spec` at every corner of the box and operating point, keeps, widest nominal crossover first, the first
+that passes the nonlinear verification, and sets the SMCWNDOS thresholds from free-motion co-simulations at the
+corners.  The spec, the rule, the thresholds and the exit status: docs/design.md, "Gain selection".
 
 Examples
 --------

@@ -1,21 +1,9 @@
 """Nonlinear verification of a gain set over a declared box: the acceptance criteria of `softseg design`.
 
-:func:`verify_gains` co-simulates the gains on the plants that matter -- the nominal plant, every corner of
-the box that can do the task at all (:func:`softseg.design.box.corner_feasibility`; the others are excluded
-with their reason), ``n_samples`` plants drawn uniformly from the box and the lab-fabric plant
-(``examples/lab_fabric.toml``) -- on the ``free`` and ``object`` scenarios with their sensor noise and
-latency.  The box's plants go through the sweep library (:func:`softseg.design.sweep.run_sweep`: Dask, or
-in-process with ``workers=0``); the nominal and lab-fabric plants run in this process.  Every run is judged
-against the :class:`Criteria` (docs/design.md, "Verification"):
-
-* every run: no divergence (:func:`softseg.design.metrics.divergence`);
-* ``free``, SMCWNDOS: RMSE <= ``free_rmse_deg`` and never out of Normal mode (no false contact);
-* ``object``, SMCWNDOS: contact detected within ``detect_s`` of the touch; NP <= ``np_ratio`` x the NP
-  of SMCNDO and, where SMC presses the plate (NP >= ``presses_np``), of SMC on the same plant
-  (:func:`np_baselines`); MPO <= ``mpo_deg``; back within 0.5 deg of the path
-  (:func:`softseg.design.metrics.compute_metrics`' ``recovered_s``) within ``recover_s`` of the removal;
-* the nominal plant: the pressure command's noise (the run with the scenario's sensor noise minus the same
-  run without it), RMS per chamber, <= ``command_noise_psi``.
+:func:`verify_gains` co-simulates the gains on the nominal plant, the box's feasible corners, ``n_samples``
+plants drawn from the box and the lab-fabric plant, on the ``free`` and ``object`` scenarios, and judges every
+run against the :class:`Criteria` (:func:`judge_plant`; the NP baselines: :func:`np_baselines`).  The plants,
+the runs and every criterion with its default: docs/design.md, "Verification: the acceptance criteria".
 
 Examples
 --------
