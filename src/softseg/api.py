@@ -1,20 +1,9 @@
 """softseg from Python: one flat namespace, in python-control's style.
 
-Each function does what the command of the same name does and returns a result object with
-``to_text()`` (also ``str(result)``), ``plot()`` (a matplotlib Figure drawn from the result) and,
-where the result is a table, ``to_pandas()`` (pandas is optional and imported only then).
-Nothing is written into the working directory unless a path is given; the default FMU is built
-once into the user cache folder (:func:`softseg.plant_fmu.build.fmu_cache_dir`).
-
-======================  ==========================================================================
-:func:`build_fmu`       the segment FMU (:class:`~softseg.plant_fmu.build.BuildResult`)
-:func:`identify`        k, d, alpha from trials (:class:`~softseg.design.identification.IdentificationResult`)
-:func:`design`          gains on margins (:class:`~softseg.design.tuning.DesignResult`)
-:func:`cosimulate`      one closed-loop run (:class:`~softseg.design.cosim.CosimResult`)
-:func:`sweep`           runs over the uncertainty box (:class:`~softseg.design.sweep.SweepResult`)
-:func:`virtual_rig`     the rig's programs on the FMU (:class:`~softseg.design.virtual_rig.VirtualRigResult`)
-:func:`report`          the PDF report (:class:`~softseg.reports.report.ReportResult`)
-======================  ==========================================================================
+Each function does what the command of the same name does (:func:`build_fmu`, :func:`identify`, :func:`design`,
+:func:`cosimulate`, :func:`sweep`, :func:`virtual_rig`, :func:`report`, :func:`plot_file`) and returns a result
+object with ``to_text()``, ``plot()`` and, for tables, ``to_pandas()``; nothing is written into the working
+directory unless a path is given.  The functions, their results, files and errors: docs/python.md.
 
 Examples
 --------
