@@ -3,27 +3,9 @@
 Why one module of this size: one generator, run from a checkout; the printers and the writers of the generated
 files share the same expressions, and the freshness check hashes this file as one input.
 
-Run from a source checkout (sympy needed)::
-
-    PYTHONPATH=src python -m softseg.plant_fmu.codegen          # rewrite
-    PYTHONPATH=src python -m softseg.plant_fmu.codegen --check  # list stale files
-
-Generated files (committed, so that nothing needs sympy at run time):
-
-* ``generated/segment_math.py``  -- scalar functions on floats (``math``),
-  the controllers' hot path;
-* ``generated/segment_numpy.py`` -- the same functions vectorised (numpy);
-* ``c/generated/segment_equations.c`` (and ``.h``) -- the FMU's equations on
-  the value array;
-* ``c/generated/model_config.h``, ``c/generated/model_config.c`` -- value
-  references and the variable table for the generic FMI glue in ``c/``.
-
-(``c/generated/`` mirrors ``generated/``: everything generated is in a folder
-of that name.)
-
-Each file's header names this command, the hash of the inputs (symbolic.py,
-codegen.py, variables.py) and the sympy version; tests fail when a committed
-file is stale.
+Run from a source checkout (sympy needed): ``PYTHONPATH=src python -m softseg.plant_fmu.codegen`` rewrites the
+committed files in ``generated/`` and ``c/generated/``, ``--check`` lists the stale ones.  The files, their
+headers and the freshness check: docs/model.md, "The generated code".
 """
 
 from __future__ import annotations

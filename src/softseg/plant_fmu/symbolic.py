@@ -1,35 +1,11 @@
 """The segment model, written once, symbolically (sympy).
 
-This module is the single source of truth for the physics.  ``codegen``
-turns the expressions built here into the C equations compiled into the FMU
-and into the Python functions (``math`` scalars and vectorised numpy) the
-controllers and the analysis use.  It is imported only to generate code:
-nothing at run time needs sympy.
-
-Conventions (docs/model.md has the derivation and the reasoning):
-
-* q = theta, the bending angle [rad] in the bending plane psi [rad].
-* Chamber pressures p [psi]; torque tau = alpha * R(psi) . p  (eqs 5-6).
-  With the draft's R(psi) a positive torque rotates the segment about
-  a = (sin psi, -cos psi, 0), so a positive bend moves the tip towards
-  azimuth psi + pi: psi is the azimuth of the convex (elongated) side.
-* Augmented RPPR chain gamma = [theta/2, b, b, theta/2] with
-  b(theta) = (L/theta - s(theta) r(theta)) sin(theta/2)  (eq 2), written as
-  (L/2) sinc(theta/2) - s r sin(theta/2) so that theta = 0 is regular, and
-  with the smooth sign s = tanh(theta/theta_s).
-* r from eq 1 at the tip's azimuth phi: psi + pi for theta > 0, psi for
-  theta < 0, blended with s so that r is smooth across theta = 0.
-* Point mass m at the chord midpoint (after the first prismatic joint),
-  m_tip and I_tip at the tip.  M = J^T B J, C from the chain's Christoffel
-  symbols plus J^T B Jdot, G = J^T G_xi.
-* Unmodelled effects (docs/model.md, "Unmodelled fabric effects"), all off at
-  their defaults with the old plant's floating-point operations unchanged:
-  fabric hysteresis (a Dahl state tau_hyst), stiffening with bend and mean
-  chamber pressure, and a regulator with a C1 dead band on its error, a smooth
-  rate limit and a Dahl-type hysteresis of its pressure sensing (states
-  p_hyst_i_psi).  Every effect enters as a term that is exactly 0 (an added
-  zero or a zero state) or through a Piecewise on its parameter whose "off"
-  branch is the old expression.
+The single source of truth for the physics: :mod:`softseg.plant_fmu.codegen` turns the expressions built here
+into the FMU's C equations and the Python functions the controllers and the analysis use; it is imported only
+to generate code (nothing at run time needs sympy).  The conventions (q = theta in the bending plane psi, the
+augmented chain with its smooth sign, the masses, M, C and G) and the unmodelled fabric effects, off at their
+defaults: docs/model.md, "Coordinates and signs" to "Unmodelled fabric effects"; the generated files: "The
+generated code".
 """
 
 from __future__ import annotations
