@@ -457,7 +457,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
             ranked.append((c.crossover_hz, cand))
     ranked.sort(reverse=True)
     nearest = [math.inf, None, None, ""]  # worst deficit, candidate, check, margin: for the infeasible message
-    tried = margins_ok = 0
+    tried = screened = margins_ok = 0
     noisy: list[tuple] = []
     noise_fail = None
     tried_verify: list[tuple] = []   # (n failures, order, candidate, gains, free, checks, verification, noise)
@@ -476,17 +476,13 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
                     if deficits[worst][1] < nearest[0]:
                         nearest[:] = [deficits[worst][1], cand, checks[worst], deficits[worst][0]]
                     continue
-                checks = loops.check(ndo, spec, T, stop_early=False, exact=True)  # python-control's margins
-                failing = [c for c in checks if c.shortfall(spec, T)[1] > 0]
-                if failing:
-                    if nearest[1] is None:
-                        nearest[:] = [0.0, cand, failing[0], failing[0].shortfall(spec, T)[0]]
-                    continue
-                margins_ok += 1
+                screened += 1
                 K, lam, kw = cand
                 gains = dataclasses.replace(base, smcndo=dataclasses.replace(
                     ndo, observer_input=base.smcndo.observer_input), smcwndos=ndo,
                     smc=dataclasses.replace(base.smc, lambda_s=lam))
+                # the command noise before python-control's margins: two short runs cost a twentieth of the
+                # exact margins at every corner and angle, and most candidates the screen passes are too noisy
                 noise = command_noise(dataclasses.replace(gains, smcndo=gains.smcwndos), nominal, sim,
                                       controller="smcndo")
                 if max(noise) > spec.command_noise_psi:
@@ -494,6 +490,13 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
                     if noise_fail is None or max(noise) < noise_fail[1]:
                         noise_fail = (cand, max(noise))
                     continue
+                checks = loops.check(ndo, spec, T, stop_early=False, exact=True)  # python-control's margins
+                failing = [c for c in checks if c.shortfall(spec, T)[1] > 0]
+                if failing:
+                    if nearest[1] is None:
+                        nearest[:] = [0.0, cand, failing[0], failing[0].shortfall(spec, T)[0]]
+                    continue
+                margins_ok += 1
                 say(f"candidate K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s (nominal crossover "
                     f"{wc:.2f} Hz): margins met at every feasible corner, command noise "
                     f"{max(noise):.3g} psi RMS")
@@ -523,11 +526,12 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     finally:
         sim.close()
     if not tried_verify:
-        if margins_ok and noise_fail is not None:
+        if noise_fail is not None and len(noisy) == screened:   # every screened candidate was too noisy
             cand, worst = noise_fail
             raise DesignInfeasibleError(
-                f"no gains meet the margins and the command noise over this box: of {margins_ok} candidates that "
-                f"meet the margins the quietest (K = {cand[0]:g}, lambda = {cand[1]:g}, k_w = {cand[2]:g}) fails "
+                f"no gains meet the margins and the command noise over this box: of {screened} candidates that "
+                f"pass the margin screen the quietest (K = {cand[0]:g}, lambda = {cand[1]:g}, k_w = {cand[2]:g}) "
+                "fails "
                 f"criterion 'command noise' at the nominal plant ({worst:.3g} psi RMS against "
                 f"{spec.command_noise_psi:g}); relax command_noise_psi or narrow the box")
         _, cand, check, margin = nearest
@@ -541,9 +545,9 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
             "data) or relax the spec")
     _, _, cand, gains, free, checks, ver, noise, wc = min(tried_verify, key=lambda x: (x[0], x[1]))
     K, lam, kw = cand
-    say(f"margins: {tried} candidates checked, {margins_ok} met the margins, {len(noisy)} too noisy, "
-        f"{len(tried_verify)} co-simulated; chose K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s "
-        f"(nominal crossover {wc:.2f} Hz)")
+    say(f"margins: {tried} candidates checked, {screened} passed the margin screen, {len(noisy)} of them too "
+        f"noisy, {margins_ok} met python-control's margins, {len(tried_verify)} co-simulated; chose K = {K:g} 1/s, "
+        f"lambda = {lam:g} 1/s, k_w = {kw:g} 1/s (nominal crossover {wc:.2f} Hz)")
 
     free_sc = load_scenario("free")
     eta14 = eta_bound_along(free_sc.reference, nominal, bounds, free_sc.duration_s, bounds.tau_m_nm)
