@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 import tomllib
@@ -72,6 +73,17 @@ def test_an_infeasible_spec_names_the_binding_corner_and_writes_nothing(fmu2, tm
     # a spec the box cannot meet is a failed check (exit 1), not bad input (exit 2); nothing is written
     assert r.returncode == 1 and "no gains meet the spec" in r.stderr and not out.exists()
     assert "verified" not in r.stdout and "wrote" not in r.stdout
+
+
+def test_a_command_noise_no_candidate_meets_names_the_quietest(fmu2):
+    # the noise gate runs before python-control's margins: when every screened candidate is too noisy the
+    # message names the quietest one and its noise, which must be above the limit
+    with pytest.raises(SoftsegError) as err:
+        design_gains(Spec(command_noise_psi=0.001), P, NARROW, fmu=fmu2, verify=False)
+    msg = str(err.value)
+    assert "\n" not in msg and "criterion 'command noise' at the nominal plant" in msg and "quietest" in msg
+    m = re.search(r"\(([0-9.e+-]+) psi RMS against 0.001\)", msg)
+    assert m and float(m.group(1)) > 0.001, msg
 
 
 def test_bad_spec_file_is_a_one_line_error(tmp_path):
