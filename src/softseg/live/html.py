@@ -1,16 +1,8 @@
 """The interactive, self-contained HTML version of the report's tracking, Table 2 and robustness pages.
 
-Bokeh's standalone output (``bokeh.embed.file_html`` with the JavaScript inlined: the file opens from disk
-with no network and no server), one tab per page:
-
-* tracking -- per scenario, θ of every controller against the reference, with SMCWNDOS's modes shaded,
-  the chamber pressures with p_max and Δ̂ with the thresholds; the x axes linked; hover gives the values;
-* Table 2 -- the same rows as ``metrics.json``'s ``table2``, as an HTML table (``id="table2"``, every
-  value in a ``data-value`` attribute at full precision) and a sortable Bokeh ``DataTable``;
-* robustness -- the sampled plants (k, d, α) against NP and MPO, hover naming each sample.
-
-The traces are thinned to at most :data:`MAX_POINTS` points per line (every n-th sample) so that the
-file stays a few MB.
+``softseg report --html`` writes it with Bokeh's standalone output (the JavaScript inlined: it opens from disk with
+no network and no server), one tab per page, the traces thinned to :data:`MAX_POINTS` points per line.  The tabs,
+the Table 2 markup and the thinning: docs/rig.md, "The report's HTML".
 """
 
 from __future__ import annotations

@@ -1,22 +1,9 @@
 """The live page of ``softseg rig watch``: a Bokeh server application on 127.0.0.1.
 
-Why Bokeh: it is made for live plots in the browser (a server pushes data changes over the session's
-websocket), it is well kept (NumFOCUS, releases every few months), Dask's
-dashboard is built on it (``sweep --dashboard`` needs it anyway), and the same figures write standalone
-HTML for ``report --html``.  Pan, zoom, hover and reset are its standard tools.
-
-One page session per browser tab, each reading the shared :class:`~softseg.live.stream.WatchBuffer`
-(filled by the UDP receiver or a replay) every :data:`TICK_MS`: θ, the reference and the target with the
-controller's mode shaded (``vstrip`` per mode interval), the commanded and measured pressures with p_max,
-Δ̂ with ±Δ_th1/±Δ_th2, the link and loop counters, and the last events.  Each tick with new samples sets
-the whole window (not ``ColumnDataSource.stream``: once, under load, a streamed page showed 216 points for
-196 samples, most likely a stream event crossing the page's first pull of the document; a set window cannot).
-"Pause" stops the page's updates (the buffer goes on filling; "Resume" catches up with what is still in the
-window).
-
-For tests and scripts the page's data are reachable from JavaScript:
-``Bokeh.documents[0].get_model_by_name("theta").data.t.length`` (the θ plot's points) and
-``...get_model_by_name("modes").data.x0.length`` (the shaded mode intervals).
+One page session per browser tab reads the shared :class:`~softseg.live.stream.WatchBuffer` every :data:`TICK_MS`
+and sets the whole window of θ, reference and target with the mode shaded, the pressures, Δ̂, the counters and the
+last events.  What it shows, Pause, why Bokeh (and why not ``ColumnDataSource.stream``) and the models a script
+reads from JavaScript: docs/rig.md, "The live view" ("Decisions" and "The live page").
 """
 
 from __future__ import annotations

@@ -1,17 +1,9 @@
 """rig.toml: where everything is on the rig, the I2C calibration and the safety limits (stdlib only).
 
-Every table and key is listed in :data:`SCHEMA`; an unknown key, a value of
-the wrong type or out of range is one line of :class:`SoftsegError` naming
-the file and the key.  A rig.toml is meant to be shared (it goes into the
-lab's repository): a field that looks like key material (``key``,
-``secret``, ``password``, ``token``, ``hmac``...) is refused; the link key
-lives in its own 0600 file, ``[link] key_file``.
-
-Relative paths (``key_file``, telemetry) are taken relative to the folder of
-rig.toml.  ``{stamp}`` in a telemetry path becomes the start time
-(``YYYYmmdd-HHMMSS``) so every run gets a new file.
-
-See ``examples/rig.toml`` for the draft's rig.
+Every table and key is in :data:`SCHEMA`; an unknown key or a bad value is one line of :class:`SoftsegError`
+naming the file and the key, and a field that looks like key material is refused (the link key has its own 0600
+file).  The schema, the secrets rule, relative paths and ``{stamp}``: docs/rig.md, "rig.toml"; every range:
+"Threat model and limits"; the draft's rig: ``examples/rig.toml``.
 """
 
 from __future__ import annotations

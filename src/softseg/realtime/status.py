@@ -1,16 +1,9 @@
 """The rig programs' status file: what a deploy verifies and ``softseg rig status`` shows (stdlib only).
 
-Each program (``softseg rig low|high --status FILE``) rewrites one small
-JSON file about once a second, atomically (write, fsync, rename), so a
-reader never sees half a file.  It holds who runs (pid, bundle, the
-controller's SHA-256), the state and counters, and the loop timing of two
-windows: ``first_second`` (the first ``rate_hz`` periods or frames, written
-once) and ``last_second`` (since the previous write).  A final write marks
-``running = false`` with the reason the program stopped.
-
-Timing windows come from :class:`EventRing`, a fixed-size ring of
-(start, duration) pairs in nanoseconds that the loop fills without
-allocating; the reporter thread copies what is new.
+Each program rewrites one small JSON file about once a second, atomically, with who runs, the state, the counters
+and the loop timing of its first and its last second, taken from :class:`EventRing`.  The file's content, the
+windows and the rings: docs/rig.md, "The status files"; what verify checks: "Healthy first second" (in
+"Deploying").
 """
 
 from __future__ import annotations

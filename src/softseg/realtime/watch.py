@@ -1,17 +1,9 @@
 """The high level's live stream for ``softseg rig watch``: one fixed-format UDP datagram per published period.
 
-Read-only and best effort.  :class:`WatchPublisher` is called by
-:class:`~softseg.realtime.highlevel.HighLevel` once per handled period with what the loop already has;
-it publishes at most ``[watch] rate_hz`` datagrams a second (measured on the loop's own clock, so the
-lockstep rig streams deterministically), on a non-blocking socket that is never read: a send that would
-block, a refused or unreachable destination, a dead or absent watcher are counted (``errors``) and
-forgotten; nothing is retried, nothing waits.  The socket is bound to an ephemeral port with the smallest
-receive buffer, and the high level never reads it, so junk sent to it changes nothing either.
-
-The datagram (:data:`PACKET`) is a ``struct`` with an explicit little-endian layout of standard sizes
-(``<``: no native sizes, no padding), :data:`FIELDS` in order; :func:`unpack_watch` decodes it exactly
-(every float a float64, so the values are bit for bit the loop's) and refuses anything else with
-:class:`ValueError`.
+Read-only and best effort: :class:`WatchPublisher` sends at most ``[watch] rate_hz`` datagrams a second on a
+non-blocking socket it never reads, counts what fails and never retries or waits; :func:`unpack_watch` decodes
+:data:`PACKET` bit for bit and refuses anything else.  The fields, the layout and the decisions: docs/rig.md,
+"The live view" ("Decisions": "Read-only and best effort", "Format").
 
 Examples
 --------
@@ -20,7 +12,7 @@ Examples
 >>> values.update(t_s=1.25, theta_rad=0.1, mode="compliant", state="run")
 >>> d = unpack_watch(pack_watch(values))
 >>> d["t_s"], d["theta_rad"], d["mode"], d["state"], PACKET.size
-(1.25, 0.1, 'compliant', 'run', 220)
+(1.25, 0.1, 'compliant', 'run', 258)
 """
 
 from __future__ import annotations
