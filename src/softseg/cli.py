@@ -1,17 +1,9 @@
 """The ``softseg`` command: a thin shell over the library functions.
 
 Why one module of this size: it is the shell, the parser and one short function per command (arguments in, one
-library call, its lines out); the command table reads best in one place, and nothing else imports it.
-
-Every subcommand calls one library function that notebooks can call too (:mod:`softseg.api`).
-
-One grammar (README, "The command line"): ``--rig FILE`` is rig.toml, ``--controller NAME`` a controller's
-name, ``--gains FILE`` a controller.toml, ``--duration-s`` a run length, ``--overwrite`` replaces, ``--out``
-is a folder (files named inside it) unless the option is ``--out-file``, ``--workers 0`` runs serially.
-Exit status: 0 success, 1 a check or verification failed (a diverged run, a failed design or deploy),
-2 bad input or usage (one line on stderr). The old spellings (``--config``, ``--controller-file``,
-``--duration``, ``--force``, ``--serial``, a file given to ``--out``, ...) keep working for one release
-and print one deprecation line on stderr each.
+library call, its lines out); the command table reads best in one place, and nothing else imports it.  Each
+subcommand calls one library function notebooks can call too (:mod:`softseg.api`).  The grammar, the exit status
+and the old spellings: README, "The command line"; the shells among the layers: docs/architecture.md, "Layers".
 """
 
 from __future__ import annotations

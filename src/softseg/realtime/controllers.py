@@ -1,16 +1,10 @@
 """SMC, SMCNDO and SMCWNDOS: the draft's three controllers, in discrete time.
 
-All three work on the model of eq 9,
-``x2' = f(x1, x2) + b(x1) u + Delta`` with ``b = alpha0 / m(x1)`` and
-``u = R(psi) . p`` [psi], using the generated scalar model
-(:mod:`softseg.plant_fmu.generated.segment_math`) with the nominal
-parameters.  Each step takes the measured theta, theta_dot and the original
-reference (value and two analytic derivatives), and returns the three
-chamber-pressure commands of the least-pressure allocation, with the
-saturation reported.  Plain floats only: this is the hot path on the Pi.
-
-docs/controllers.md derives the observer update and explains every choice
-the draft leaves open (the mode machine in particular).
+All three work on the model of eq 9 with the nominal parameters (the generated scalar model): a step takes the
+measured theta, theta_dot and the reference, and returns the three chamber-pressure commands of the least-pressure
+allocation, the saturation reported.  Plain floats only: this is the hot path on the Pi.  docs/controllers.md has
+the step and the model ("What every controller sees and does"), the observer update ("SMCNDO") and every choice
+the draft leaves open (the mode machine in particular: "SMCWNDOS").
 
 Examples
 --------
