@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -292,7 +293,7 @@ def test_a_malformed_box_file_exits_2_naming_the_key(tmp_path, capsys, command, 
 
 # ------------------------------------------------------------------ items 4-5: --box on the report
 @pytest.mark.slow
-def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2):
+def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2, capsys):
     """One quick report on the draft's box around the lab fabric's identified nominal: the title page names
     the box and its origin, metrics.json holds it, and the corners the hand formula says cannot reach the
     15 deg peak are flagged and left out of the worst corner."""
@@ -300,8 +301,20 @@ def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2):
     import subprocess
 
     out = tmp_path / "r" / "report.pdf"
-    assert main(["report", "--quick", "--box", "draft", "--out-file", str(out), "--fmu", str(fmu2)]) == 0
+    # over the draft's box the designed gains fail the verification (docs/design.md, "What it finds"): the report
+    # is written, it says so, and the exit status is 1 (a failed check), not 0
+    assert main(["report", "--quick", "--box", "draft", "--out-file", str(out), "--fmu", str(fmu2)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("softseg: verification failed over the box:") and "failed criteria" in err[-1]
+    assert out.exists() and (out.parent / "controller.toml").exists()
+    ver = tomllib.loads((out.parent / "controller.toml").read_text())["verification"]
+    assert ver["status"] == "failed" and ver["n_failed"] == len(ver["failures"]) > 0
     m = json.loads((out.parent / "metrics.json").read_text())
+    # the exit status agrees with the runs themselves, read here against the spec's default limit: SMCWNDOS on
+    # the plate at the nominal plant detects later than 1 s after the touch
+    row = next(r for r in m["verification"]
+               if (r["plant"], r["scenario"], r["controller"]) == ("nominal", "object", "smcwndos"))
+    assert row["detection_delay_s"] is None or row["detection_delay_s"] > 1.0, row
     assert m["box"]["kind"] == "draft" and m["box"]["delta_k"] == 0.4345 and m["box"]["delta_d"] == 0.66
     nom = m["identification"]["nominal"]
     assert m["box"]["k"] == pytest.approx(nom["k"])              # around the identified nominal

@@ -48,6 +48,8 @@ def test_quick_report_pages_and_files(report):
     print(f"quick report: {elapsed:.1f} s (the time target is in benchmarks/report.py)")
     assert r.pdf.is_file()
     assert r.n_pages == N_PAGES
+    # over the identified box the designed gains pass (what lets `softseg report` exit 0)
+    assert r.verified and r.verification.endswith("every criterion met"), r.verification
     assert _count_pages(r.pdf.read_bytes()) == N_PAGES
     assert len(r.pngs) == N_PAGES and all(p.is_file() and p.stat().st_size > 10_000 for p in r.pngs)
     assert all(p.parent == r.pdf.parent for p in r.pngs + r.csvs)

@@ -382,6 +382,12 @@ def _report(args) -> int:
     print(f"metrics: {r.metrics_json}; params: {r.params_toml}; gains: {r.controller_toml}")
     if getattr(r, "html", None):
         print(f"interactive: {r.html}")
+    if not r.verified:
+        # the report is written (it documents the failure) but the gains in it are not verified: a failed check,
+        # as for design --allow-partial, so that a script cannot take them for verified ones
+        print(f"softseg: verification failed over the box: {r.verification}; controller.toml's [verification] "
+              "table and the report's Table 2 and verification pages list the failures", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -69,6 +69,10 @@ class ReportResult:
     elapsed_s: float = 0.0
     n_pages: int = 0
     html: Path | None = None        # with html=True: the interactive, self-contained report.html
+    #: the design's co-simulated verification over the box: True only when every criterion held on every plant
+    verified: bool = False
+    #: its one-line summary (plants, runs, exclusions, failures)
+    verification: str = ""
 
     def to_text(self) -> str:
         """Where the report and its files are (also ``str(result)``)."""
@@ -256,7 +260,8 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
     stem, folder = out.stem, out.parent
     folder.mkdir(parents=True, exist_ok=True)
     result = ReportResult(out, params_toml=run.params_toml, controller_toml=run.controller_toml,
-                          robustness_jsonl=run.robustness_jsonl)
+                          robustness_jsonl=run.robustness_jsonl, verified=bool(run.design.verify.ok),
+                          verification=run.design.verify.summary())
     ident, box, gains, nominal, spec = run.ident, run.box, run.gains, run.nominal, run.spec
     nom, bd, conf = ident.nominal, ident.bounds, ident.confidence
     chatter_rows = [{**r, "colour": _CHATTER_COLOURS.get(r["source"], figures.COLOURS["smc"])}
