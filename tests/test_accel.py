@@ -1,9 +1,10 @@
 """The compiled controllers' hot path (softseg.accel) against the plain-Python source: the same bits.
 
-The compiled extension is the build of the current sources in the cache folder when there is one, else it is
-built now into a temporary folder (Cython and a C compiler, about 15 s); without Cython these tests skip and
-say so.  The reference is the ``.py`` file itself, loaded under another name, and the closed loop run with
-``SOFTSEG_PURE_PYTHON=1`` in a separate interpreter.
+The compiled extensions are the build of the current sources in the cache folder when there is one, else they
+are built now into a temporary folder (Cython and a C compiler, about 40 s); without Cython these tests skip and
+say so.  The reference is the ``.py`` file itself (the model's functions: loaded under another name), and the
+same calls or closed loop run with ``SOFTSEG_PURE_PYTHON=1`` in a separate interpreter (the allocation, the
+sensing, the reference and the controllers, whose compiled forms load together).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from softseg.plant_fmu import Parameters
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 MODULE = "softseg.plant_fmu.generated.segment_math"
+COMPILED = {m: "compiled" for m in accel.MODULES}
+PURE = {m: "pure" for m in accel.MODULES}
 
 
 @pytest.fixture(scope="session")
@@ -127,16 +130,123 @@ def test_default_scenarios_same_trace_compiled_and_pure(accel_root, fmu2, tmp_pa
     env.pop(accel.PURE_PYTHON_ENV, None)
     compiled = _closed_loop(fmu2, tmp_path / "compiled.json", env)
     pure = _closed_loop(fmu2, tmp_path / "pure.json", {**env, accel.PURE_PYTHON_ENV: "1"})
-    assert compiled.pop("status") == {MODULE: "compiled"}
-    assert pure.pop("status") == {MODULE: "pure"}
+    assert compiled.pop("status") == COMPILED
+    assert pure.pop("status") == PURE
     assert sorted(compiled) == sorted(pure) and len(pure) == 8
     for run in pure:
         for c, values in pure[run].items():
             assert compiled[run][c] == values, (run, c)
 
 
+CALLS = r"""
+# the realtime modules' entry points on many inputs, every result as bits: run compiled and pure, compared
+import json, math, struct, sys
+import numpy as np
+from softseg import accel
+from softseg.plant_fmu import Parameters
+from softseg.plant_fmu.generated import segment_math as S
+from softseg.realtime.allocation import PressureAllocator
+from softseg.realtime.controllers import COMPLIANT, NORMAL, RECOVERY, make_controller
+from softseg.realtime.gains import Gains
+from softseg.realtime.reference import trapezoid, trapezoid_deg
+from softseg.realtime.sensing import ThetaEstimator
+
+def bits(x):
+    if isinstance(x, (tuple, list)):
+        return [type(x).__name__, [bits(v) for v in x]]
+    if isinstance(x, float):
+        return ["f", struct.pack("<d", x).hex()]
+    return [type(x).__name__, x]
+
+def attempt(f, *args):
+    try:
+        return bits(f(*args))
+    except Exception as e:  # the same exception type on both paths (Cython words a ZeroDivisionError its own way)
+        return ["raised", type(e).__name__]
+
+rng = np.random.default_rng(19)
+out = {"status": accel.status()["modules"]}
+P0 = Parameters()
+plants = [P0] + [P0.replace(k=P0.k * s, alpha=P0.alpha * (2 - s), psi=float(psi))
+                 for s, psi in zip(rng.uniform(0.5, 1.5, 3), rng.uniform(0, 2 * math.pi, 3))]
+special = [0.0, -0.0, 1e-300, -1e-300, 1e300, math.inf, -math.inf, math.nan]
+
+rows = [S.actuation_row(P) for P in plants] + [(-0.5, -0.5, 1.0), (1.0, -1.0, 0.0), (0.5, 0.5, -1.0)]
+res = []
+for row in rows:
+    for pre, pmax in ((1.0, 25.0), (0.0, 25.0), (3.0, 4.0)):
+        a = PressureAllocator(row, p_pre_psi=pre, p_max_psi=pmax)
+        us = rng.normal(0.0, 15.0, 300).tolist() + rng.normal(0.0, 1e-6, 20).tolist() + special
+        us += [a.u_max, a.u_min, a.u_max_floor, a.u_min_floor, 3, np.float64(2.5)]
+        res += [attempt(a.allocate, u) for u in us]
+out["allocate"] = res
+
+res = []
+for P in plants:
+    est = ThetaEstimator(P, 120.0, 12.0)
+    for th in rng.normal(0.0, 0.3, 300).tolist() + special:
+        x, y, z = S.tip_position(th, P) if math.isfinite(th) else (th, th, th)
+        res.append(attempt(est.update, x, y, z))
+out["update"] = res
+
+res = []
+for row in rng.normal(0.0, 5.0, (400, 6)).tolist() + [[t, 0.0, 15.0, 1.0, 2.0, 15.0] for t in special]:
+    t, start, peak, rate, t_start, hold = row
+    res.append(attempt(trapezoid_deg, t, start, peak, abs(rate), t_start, abs(hold)))
+    res.append(attempt(trapezoid_deg, t, start, start, 0.0, t_start, hold))   # a zero rate: ZeroDivisionError
+    res.append(attempt(trapezoid(start, peak, abs(rate) + 0.1, t_start, abs(hold)), t))
+out["reference"] = res
+
+for name in ("smc", "smcndo", "smcwndos"):
+    for obs in (None, "applied"):
+        if name == "smc" and obs:
+            continue
+        ctrl = make_controller(name, P0, Gains(), observer_input=obs)
+        res = []
+        for k in range(1500):
+            t = k / 120.0
+            if name == "smcwndos" and k % 100 == 0:   # every mode, from set states (as tests/test_controllers.py)
+                ctrl.mode = (NORMAL, COMPLIANT, RECOVERY)[(k // 100) % 3]
+                ctrl.direction, ctrl.anchor, ctrl.t_anchor = (1.0, -1.0)[(k // 300) % 2], 0.05, t - 0.5
+                ctrl.t_switch, ctrl.baseline = t - 1.0, float(rng.normal(0.0, 2.0))
+            th, thd = float(rng.normal(0.1, 0.1)), float(rng.normal(0.0, 0.5))
+            ref = tuple(rng.normal(0.1, 0.1, 3).tolist())
+            if k % 50 == 7:
+                th = special[(k // 50) % len(special)]
+            res.append(attempt(ctrl.step, t, th, thd, ref))
+            res.append(bits([ctrl.z if name != "smc" else 0.0, getattr(ctrl, "mode", "")]))
+        out[f"{name}/{obs}"] = res
+json.dump(out, open(sys.argv[1], "w"))
+"""
+
+
+def test_realtime_calls_same_bits_compiled_and_pure(accel_root, tmp_path):
+    """Allocation, sensing, reference and every controller (every mode) on many inputs: the same bits."""
+    env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
+    env.pop(accel.PURE_PYTHON_ENV, None)
+    script = tmp_path / "calls.py"
+    script.write_text(CALLS)
+    got = {}
+    for name, extra in (("compiled", {}), ("pure", {accel.PURE_PYTHON_ENV: "1"})):
+        out = tmp_path / f"{name}.json"
+        r = subprocess.run([sys.executable, str(script), str(out)], env={**env, **extra}, capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        got[name] = json.loads(out.read_text())
+    compiled, pure = got["compiled"], got["pure"]
+    assert compiled.pop("status") == COMPILED
+    assert pure.pop("status") == PURE
+    assert sorted(compiled) == sorted(pure) and len(pure) == 8
+    for key in pure:
+        assert len(compiled[key]) == len(pure[key]) > 300
+        for i, (c, p) in enumerate(zip(compiled[key], pure[key])):
+            assert c == p, (key, i)
+    assert any(r[0] == "raised" for r in pure["allocate"]) and any(r[0] == "raised" for r in pure["reference"])
+
+
 def _status(env: dict) -> dict:
-    code = "import json, softseg.plant_fmu.generated.segment_math, softseg.accel as a; print(json.dumps(a.status()))"
+    code = ("import json, softseg.realtime.controllers, softseg.realtime.sensing, softseg.realtime.reference, "
+            "softseg.accel as a; print(json.dumps(a.status()))")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
@@ -145,9 +255,9 @@ def _status(env: dict) -> dict:
 def test_pure_python_is_forced_by_the_environment(accel_root):
     env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
     env.pop(accel.PURE_PYTHON_ENV, None)
-    assert _status(env)["modules"][MODULE] == "compiled"
+    assert _status(env)["modules"] == COMPILED
     forced = _status({**env, accel.PURE_PYTHON_ENV: "1"})
-    assert forced["modules"][MODULE] == "pure" and forced["pure_python_forced"] and forced["built"]
+    assert forced["modules"] == PURE and forced["pure_python_forced"] and forced["built"]
 
 
 def test_without_a_build_the_source_is_imported(tmp_path):
@@ -158,7 +268,7 @@ def test_without_a_build_the_source_is_imported(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(tmp_path)}
     env.pop(accel.PURE_PYTHON_ENV, None)
     st = _status(env)
-    assert st["modules"][MODULE] == "pure" and not st["built"]
+    assert st["modules"] == PURE and not st["built"]
 
 
 def test_build_refuses_a_module_outside_the_hot_path(tmp_path):

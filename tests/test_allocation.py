@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import softseg
 from softseg.plant_fmu.generated import segment_math as S
 from softseg.realtime import allocation
 from softseg.realtime.allocation import Allocation, PressureAllocator
@@ -254,7 +255,8 @@ def test_pressures_are_continuous_in_u(psi):
 # ---------------------------------------------------------------- the Pi's rules
 
 def test_module_imports_only_stdlib_math():
-    tree = ast.parse(Path(allocation.__file__).read_text())
+    # the source, also when the compiled extension is loaded (softseg.accel): its __file__ is the .so
+    tree = ast.parse((Path(softseg.__file__).parent / "realtime" / "allocation.py").read_text())
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):

@@ -1,19 +1,20 @@
 """The Pi's controller source, compiled on the workstation (Cython), used automatically when built.
 
 The controllers, allocation, sensing, reference and scalar segment model stay plain Python (what the Pis
-run); on a workstation :func:`build` compiles the files of :data:`MODULES` (the scalar segment model) unchanged
-with Cython into a cache folder (``$SOFTSEG_ACCEL_DIR``, else the user cache), and a finder installed at
-``import softseg`` loads them in place of the ``.py`` when the build matches the sources and the interpreter.
-``SOFTSEG_PURE_PYTHON=1`` forces the plain path; :data:`CANDIDATES` compile but run slower, so they are not
-loaded.  Why Cython, what is compiled and how both paths stay bit-identical: docs/performance.md, "The
-controllers' hot path compiled on the workstation".
+run); on a workstation :func:`build` compiles the files of :data:`MODULES` with Cython into a cache folder
+(``$SOFTSEG_ACCEL_DIR``, else the user cache), and a finder installed at ``import softseg`` loads them in place
+of the ``.py`` when the build matches the sources and the interpreter.  The ``.py`` files are compiled as they
+are; the ``.pxd`` files beside them (which the Pi's interpreter ignores) declare the classes as extension types
+with C double attributes and the helpers as C functions.  ``SOFTSEG_PURE_PYTHON=1`` forces the plain path.
+Why Cython, what is compiled and how both paths stay bit-identical: docs/performance.md, "The controllers' hot
+path compiled on the workstation".
 
 Examples
 --------
 >>> from softseg import accel
->>> accel.MODULES
-('softseg.plant_fmu.generated.segment_math',)
->>> accel.status()["modules"]["softseg.plant_fmu.generated.segment_math"] in ("compiled", "pure")
+>>> accel.MODULES[0]
+'softseg.plant_fmu.generated.segment_math'
+>>> accel.status()["modules"]["softseg.realtime.controllers"] in ("compiled", "pure")
 True
 """
 
@@ -33,12 +34,18 @@ from softseg.errors import SoftsegError
 __all__ = ["MODULES", "CANDIDATES", "PURE_PYTHON_ENV", "ACCEL_DIR_ENV", "accel_root", "build_dir", "build", "status",
            "compiled_modules", "install_finder"]
 
-#: The modules compiled.
-MODULES = ("softseg.plant_fmu.generated.segment_math",)
-#: The other files of the controller's hot path: they compile (``build(modules=MODULES + CANDIDATES)``) and give
-#: the same bits, but run slower than the interpreter (docs/performance.md), so they are not in MODULES.
-CANDIDATES = ("softseg.realtime.allocation", "softseg.realtime.sensing", "softseg.realtime.reference",
-              "softseg.realtime.controllers")
+#: The modules compiled, built and loaded together: the controllers and sensing call the model's and the
+#: allocation's C functions directly (their ``.pxd`` files cimport those modules).
+MODULES = ("softseg.plant_fmu.generated.segment_math", "softseg.realtime.allocation", "softseg.realtime.sensing",
+           "softseg.realtime.reference", "softseg.realtime.controllers")
+#: Modules that compile (``build(modules=MODULES + CANDIDATES)``) but are not loaded, for measuring one that
+#: would run slower compiled than interpreted (docs/performance.md); none at present.
+CANDIDATES: tuple[str, ...] = ()
+#: Cython directives per module.  The realtime modules' types are their ``.pxd`` declarations only: their
+#: ``float`` annotations (for the reader and mypy) must not make C doubles of arguments that the ``.py`` checks
+#: itself (``PressureAllocator(p_max_psi=None)`` is a ValueError, not Cython's TypeError).  The model's
+#: generated ``float`` annotations are its typing (docs/performance.md).
+DIRECTIVES = {m: ("annotation_typing=False",) for m in MODULES if m.startswith("softseg.realtime.")}
 PURE_PYTHON_ENV = "SOFTSEG_PURE_PYTHON"
 ACCEL_DIR_ENV = "SOFTSEG_ACCEL_DIR"
 #: Extra C flags: no fused multiply-add contraction (each float operation rounded on its own, as in CPython),
@@ -76,11 +83,17 @@ def accel_root() -> Path:
     return Path(base) / "softseg" / "accel"
 
 
+def _declarations(module: str) -> bytes:
+    """The Cython declarations beside a module's ``.py`` (its ``.pxd``: the types), empty when it has none."""
+    pxd = _source(module).with_suffix(".pxd")
+    return pxd.read_bytes() if pxd.is_file() else b""
+
+
 def _key(modules=MODULES) -> str:
     h = hashlib.sha256()
     for m in modules:
-        h.update(m.encode() + b"\0" + _source(m).read_bytes() + b"\0")
-    h.update(_SUFFIX.encode() + b"\0" + " ".join(CFLAGS).encode())
+        h.update(m.encode() + b"\0" + _source(m).read_bytes() + b"\0" + _declarations(m) + b"\0")
+    h.update(_SUFFIX.encode() + b"\0" + " ".join(CFLAGS).encode() + b"\0" + repr(sorted(DIRECTIVES.items())).encode())
     return h.hexdigest()[:16]
 
 
@@ -183,12 +196,17 @@ def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="softseg-accel-", dir=out.parent))
     try:
-        for m in modules:
-            c_file = work / f"{m}.c"
-            proc = subprocess.run([sys.executable, "-m", "cython", "-3", "--module-name", m, "-o", str(c_file),
-                                   str(_source(m))], capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise SoftsegError(f"cython {m} failed: {(proc.stderr or proc.stdout).strip()}")
+        cythons = []
+        for m in modules:   # in parallel: a module's translation reads the .pxd files it cimports, not their C
+            # -I: where the .pxd files of the modules a .pxd cimports are (their C functions called directly)
+            directives = [a for d in DIRECTIVES.get(m, ()) for a in ("-X", d)]
+            cmd = [sys.executable, "-m", "cython", "-3", *directives, "-I", str(_PACKAGE.parent), "--module-name", m,
+                   "-o", str(work / f"{m}.c"), str(_source(m))]
+            cythons.append((m, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
+        outputs = [(m, p, p.communicate()[0]) for m, p in cythons]   # every one waited for
+        for m, p, text in outputs:
+            if p.returncode != 0:
+                raise SoftsegError(f"cython {m} failed: {text.strip()}")
         include = sysconfig.get_paths()["include"]
         procs = []
         for m in modules:   # the C compilations in parallel: they are independent

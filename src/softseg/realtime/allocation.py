@@ -236,13 +236,15 @@ class PressureAllocator:
             raise ValueError(f"PressureAllocator.allocate: u must be finite, got {u!r}")
         pre = self._pre
         need = u - self._u0
+        # tuple.__new__(Allocation, (...)) is what Allocation(...) does (a NamedTuple's __new__), without its
+        # Python frame: the results are the same objects, made in half the time
         if need >= 0.0:
             if u >= self._hi:
-                return Allocation(self._p_hi, u, self._hi, u > self._hi, pre > 0.0)
+                return tuple.__new__(Allocation, (self._p_hi, u, self._hi, u > self._hi, pre > 0.0))
             stages = self._pos
         else:
             if u <= self._lo:
-                return Allocation(self._p_lo, u, self._lo, u < self._lo, pre > 0.0)
+                return tuple.__new__(Allocation, (self._p_lo, u, self._lo, u < self._lo, pre > 0.0))
             stages = self._neg
             need = -need
         p = [pre, pre, pre]
@@ -257,9 +259,9 @@ class PressureAllocator:
                 p[i] = full
             need -= cap
         p0, p1, p2 = p
-        r = self._row
-        return Allocation((p0, p1, p2), u, r[0] * p0 + r[1] * p1 + r[2] * p2, False,
-                          p0 < pre or p1 < pre or p2 < pre)
+        r0, r1, r2 = self._row
+        return tuple.__new__(Allocation, ((p0, p1, p2), u, r0 * p0 + r1 * p1 + r2 * p2, False,
+                                          p0 < pre or p1 < pre or p2 < pre))
 
     def __repr__(self) -> str:
         return f"PressureAllocator(row={self._row!r}, p_pre_psi={self._pre!r}, p_max_psi={self._pmax!r})"

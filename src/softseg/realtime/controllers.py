@@ -60,13 +60,19 @@ def _sat(x: float) -> float:
 
 
 class _SlidingMode:
-    """What the three share: the nominal model, the allocation, the period."""
+    """What the three share: the nominal model, the allocation, the period.
+
+    Compiled on a workstation (:mod:`softseg.accel`), the classes are extension types whose attributes are
+    declared in ``controllers.pxd``: every gain a step reads is copied into an attribute (at construction or
+    :meth:`reset`), so that the compiled step reads a C double, not a field of a gains dataclass.
+    """
 
     name = ""
-    _section: str   # (annotation only) the gains table of the observer-based ones, SMCNDO and SMCWNDOS
+    _section = ""   # the gains table of the observer-based ones, SMCNDO and SMCWNDOS (their class attribute)
 
     def __init__(self, params, gains: Gains | None = None, allocator: PressureAllocator | None = None):
         self.P = params
+        self.alpha0 = params.alpha
         self.gains = gains or Gains()
         self.T = 1.0 / self.gains.controller_rate_hz
         self.allocator = allocator or PressureAllocator(
@@ -97,20 +103,23 @@ class SMC(_SlidingMode):
         if not self.alpha_m < 1.0:
             raise ValueError(f"delta_alpha = {b.delta_alpha} must be below alpha = {params.alpha} "
                              "(relative bound alpha_m < 1), or the plant may reverse")
+        g = self.gains.smc
+        self.lambda_s, self.epsilon = g.lambda_s, g.epsilon
+        self.delta_k, self.delta_d, self.tau_m_nm = b.delta_k, b.delta_d, b.tau_m_nm
 
     def step(self, t, theta, theta_dot, ref) -> Command:
-        g, bnd = self.gains.smc, self.gains.bounds
         th_d, thd_d, thdd_d = ref
         e, e_dot = theta - th_d, theta_dot - thd_d
-        sigma = e_dot + g.lambda_s * e
+        sigma = e_dot + self.lambda_s * e
         f, b = self._model(theta, theta_dot)
-        m = self.P.alpha / b
-        nominal = g.lambda_s * e_dot - thdd_d + f
-        eta = (self.alpha_m * abs(nominal) + (bnd.delta_k * abs(theta) + bnd.delta_d * abs(theta_dot)
-                                              + bnd.tau_m_nm) / m + g.epsilon) / (1.0 - self.alpha_m)
-        u = (thdd_d - g.lambda_s * e_dot - f - eta * _sign(sigma)) / b
-        a = self.allocator.allocate(u)
-        return Command(a.p_psi, u, a.u_applied, a.saturated, NORMAL, 0.0, th_d, sigma)
+        m = self.alpha0 / b
+        nominal = self.lambda_s * e_dot - thdd_d + f
+        eta = (self.alpha_m * abs(nominal) + (self.delta_k * abs(theta) + self.delta_d * abs(theta_dot)
+                                              + self.tau_m_nm) / m + self.epsilon) / (1.0 - self.alpha_m)
+        u = (thdd_d - self.lambda_s * e_dot - f - eta * _sign(sigma)) / b
+        p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
+        # tuple.__new__(Command, (...)) is what Command(...) does (a NamedTuple's __new__), without its Python frame
+        return tuple.__new__(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma))
 
 
 class SMCNDO(_SlidingMode):
@@ -128,40 +137,40 @@ class SMCNDO(_SlidingMode):
 
     def reset(self) -> None:
         """Forget the observer (and modes); re-read the gains."""
-        self.ndo = getattr(self.gains, self._section)
+        self.ndo = g = getattr(self.gains, self._section)
+        self.lambda_s, self.k_sf, self.eta, self.mu, self.k_w = g.lambda_s, g.k_sf, g.eta, g.mu, g.k_w
+        self.commanded = g.observer_input == "commanded"
         self.z = 0.0
         self._started = False
 
     def _start(self, sigma) -> None:
         # bumpless start: Delta_hat = z + k_w sigma begins at 0, not at k_w sigma0
         if not self._started:
-            self.z = -self.ndo.k_w * sigma
+            self.z = -self.k_w * sigma
             self._started = True
 
     def _law(self, theta, theta_dot, target, f, b, compensation):
         """(u, sigma, e_dot-term) for a target (value, rate, acceleration)."""
-        g = self.ndo
         e, e_dot = theta - target[0], theta_dot - target[1]
-        sigma = e_dot + g.lambda_s * e
-        u = -(f + g.lambda_s * e_dot - target[2] + g.k_sf * sigma + g.eta * _sat(sigma / g.mu)
+        sigma = e_dot + self.lambda_s * e
+        u = -(f + self.lambda_s * e_dot - target[2] + self.k_sf * sigma + self.eta * _sat(sigma / self.mu)
               + compensation) / b
-        return u, sigma, g.lambda_s * e_dot - target[2]
+        return u, sigma, self.lambda_s * e_dot - target[2]
 
-    def _observe(self, u, alloc, nominal, f, b, delta_hat):
-        g = self.ndo
-        u_obs = u if g.observer_input == "commanded" else alloc.u_applied
-        self.z += self.T * (-g.k_w * (nominal + f + b * u_obs + delta_hat))
+    def _observe(self, u, u_applied, nominal, f, b, delta_hat):
+        u_obs = u if self.commanded else u_applied
+        self.z += self.T * (-self.k_w * (nominal + f + b * u_obs + delta_hat))
 
     def step(self, t, theta, theta_dot, ref) -> Command:
         f, b = self._model(theta, theta_dot)
-        g = self.ndo
         e, e_dot = theta - ref[0], theta_dot - ref[1]
-        self._start(e_dot + g.lambda_s * e)
-        delta_hat = self.z + g.k_w * (e_dot + g.lambda_s * e)
+        self._start(e_dot + self.lambda_s * e)
+        delta_hat = self.z + self.k_w * (e_dot + self.lambda_s * e)
         u, sigma, nominal = self._law(theta, theta_dot, ref, f, b, delta_hat)
-        a = self.allocator.allocate(u)
-        self._observe(u, a, nominal, f, b, delta_hat)
-        return Command(a.p_psi, u, a.u_applied, a.saturated, NORMAL, delta_hat * self.P.alpha / b, ref[0], sigma)
+        p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
+        self._observe(u, u_applied, nominal, f, b, delta_hat)
+        return tuple.__new__(Command, (p_psi, u, u_applied, saturated, NORMAL, delta_hat * self.alpha0 / b,
+                                       ref[0], sigma))
 
 
 class SMCWNDOS(SMCNDO):
@@ -191,6 +200,8 @@ class SMCWNDOS(SMCNDO):
         self.e_th = math.radians(mg.e_th_deg)
         self.probe = math.radians(mg.probe_deg)
         self.ramp_rate = math.radians(mg.recovery_rate_deg_s)
+        self.dwell_s, self.baseline_tau_s = mg.dwell_s, mg.baseline_tau_s
+        self.delta_th1_nm, self.delta_th2_nm = mg.delta_th1_nm, mg.delta_th2_nm
         self.mode = NORMAL
         self.t_switch = -math.inf
         self.baseline = 0.0
@@ -214,13 +225,12 @@ class SMCWNDOS(SMCNDO):
             self.direction = 1.0 if ref[0] >= theta else -1.0
 
     def step(self, t, theta, theta_dot, ref) -> Command:
-        g, mg = self.ndo, self.gains.modes
         f, b = self._model(theta, theta_dot)
-        m = self.P.alpha / b
+        m = self.alpha0 / b
         target = self._target(t, ref, theta, theta_dot)
-        sigma = theta_dot - target[1] + g.lambda_s * (theta - target[0])
+        sigma = theta_dot - target[1] + self.lambda_s * (theta - target[0])
         self._start(sigma)
-        delta_hat = self.z + g.k_w * sigma
+        delta_hat = self.z + self.k_w * sigma
 
         # -- the mode machine --------------------------------------------------------
         e = theta - ref[0]
@@ -228,38 +238,39 @@ class SMCWNDOS(SMCNDO):
             direction = -1.0 if e > 0 else 1.0
             evidence = -direction * (delta_hat - self.baseline) * m
             if abs(e) < 0.5 * self.e_th:
-                self.baseline += self.T / mg.baseline_tau_s * (delta_hat - self.baseline)
+                self.baseline += self.T / self.baseline_tau_s * (delta_hat - self.baseline)
         else:
             evidence = -self.direction * (delta_hat - self.baseline) * m
-        settled = t - self.t_switch >= mg.dwell_s
+        settled = t - self.t_switch >= self.dwell_s
         new = self.mode
-        if self.mode == NORMAL and settled and abs(e) > self.e_th and evidence > mg.delta_th1_nm:
+        if self.mode == NORMAL and settled and abs(e) > self.e_th and evidence > self.delta_th1_nm:
             new = COMPLIANT
-        elif self.mode == COMPLIANT and ((settled and evidence < mg.delta_th2_nm)
+        elif self.mode == COMPLIANT and ((settled and evidence < self.delta_th2_nm)
                                          or self.direction * (theta - self.anchor) > self.e_th):
             # the evidence is gone, or the arm has moved towards the path by more than e_th: nothing holds
             # it any more (without the second test a light, strongly actuated plant can run away within
             # the dwell time, since Compliant has no position feedback)
             new = RECOVERY
         elif self.mode == RECOVERY:
-            if settled and evidence > mg.delta_th1_nm and abs(theta - target[0]) > self.e_th:
+            if settled and evidence > self.delta_th1_nm and abs(theta - target[0]) > self.e_th:
                 new = COMPLIANT
             elif self.direction * (target[0] - ref[0]) >= 0.0:
                 new = NORMAL
         if new != self.mode:
             self._switch(new, t, theta, ref)
             target = self._target(t, ref, theta, theta_dot)
-            new_sigma = theta_dot - target[1] + g.lambda_s * (theta - target[0])
-            self.z -= g.k_w * (new_sigma - sigma)  # keeps Delta_hat continuous across the switch
+            new_sigma = theta_dot - target[1] + self.lambda_s * (theta - target[0])
+            self.z -= self.k_w * (new_sigma - sigma)  # keeps Delta_hat continuous across the switch
             sigma = new_sigma
 
         compensation = self.baseline if self.mode == COMPLIANT else delta_hat
         u, sigma, nominal = self._law(theta, theta_dot, target, f, b, compensation)
         if self.mode == COMPLIANT:
             nominal = 0.0  # the target moves with theta: e is constant, so sigma' = theta'' (eq 20 holds)
-        a = self.allocator.allocate(u)
-        self._observe(u, a, nominal, f, b, delta_hat)
-        return Command(a.p_psi, u, a.u_applied, a.saturated, self.mode, delta_hat * m, target[0], sigma)
+        p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
+        self._observe(u, u_applied, nominal, f, b, delta_hat)
+        return tuple.__new__(Command, (p_psi, u, u_applied, saturated, self.mode, delta_hat * m, target[0],
+                                       sigma))
 
 
 CONTROLLERS = {"smc": SMC, "smcndo": SMCNDO, "smcwndos": SMCWNDOS}
