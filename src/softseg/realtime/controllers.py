@@ -103,7 +103,10 @@ class SMC(_SlidingMode):
         if not self.alpha_m < 1.0:
             raise ValueError(f"delta_alpha = {b.delta_alpha} must be below alpha = {params.alpha} "
                              "(relative bound alpha_m < 1), or the plant may reverse")
-        g = self.gains.smc
+
+    def reset(self) -> None:
+        """Re-read the gains (SMC has no state)."""
+        g, b = self.gains.smc, self.gains.bounds
         self.lambda_s, self.epsilon = g.lambda_s, g.epsilon
         self.delta_k, self.delta_d, self.tau_m_nm = b.delta_k, b.delta_d, b.tau_m_nm
 
