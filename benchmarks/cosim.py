@@ -7,9 +7,10 @@ The closed loop and the controller step are measured in fresh interpreters,
 one per configuration and round, so that the configurations are alike:
 
 * ``default`` -- what a workstation runs: the co-simulation's C period helper
-  (:class:`softseg.design.fmu_instance.FmuPeriod`) and the compiled segment
-  model (:mod:`softseg.accel`; built now into the temporary folder when the
-  cache has no build and Cython is installed);
+  (:class:`softseg.design.fmu_instance.FmuPeriod`) and the compiled modules
+  (:mod:`softseg.accel`: the model, allocation, sensing, reference and
+  controllers; built now into the temporary folder when the cache has no
+  build and Cython is installed);
 * ``pure``    -- ``SOFTSEG_PURE_PYTHON=1``: every FMU call from Python, the
   ``.py`` model (the Pi's code path);
 * ``baseline`` (with ``--baseline-rev REV``) -- the package as it was at the
@@ -511,6 +512,14 @@ def profile(sim: CoSimulation, gains: Gains, top: int) -> dict:
     own = st[run_key][2]
     stages.append({"stage": "master loop body (run's own time)", "calls": 1, "cumtime_s": own})
     print(f"  {'master loop body (run own time)':<44}{1:>7}{own * 1e3:>8.1f}{100 * own / total:>6.1f}")
+    try:
+        from softseg import accel
+        compiled = sorted(m.rsplit(".", 1)[1] for m, s in accel.status()["modules"].items() if s == "compiled")
+    except ImportError:   # a revision before softseg.accel
+        compiled = []
+    if compiled:
+        print(f"    (compiled: {', '.join(compiled)}; cProfile does not see the methods of their extension types, "
+              "whose time is counted in the master loop's own time)")
 
     rows = sorted(st.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
     print(f"  top {top} functions by own time (tottime)")
