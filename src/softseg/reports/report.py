@@ -337,7 +337,8 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
         ("tracking_free", lambda: figures.tracking_page(5, "free", runs["free"], nominal.p_max_psi, gains)),
         ("tracking_object", lambda: figures.tracking_page(6, "object", runs["object"], nominal.p_max_psi, gains)),
         ("table2", lambda: figures.table2_page(run.table2, run.claims, run.mpo_floor_deg, run.excluded, run.smc_eta,
-                                               design.failures)),
+                                               design.failures, figures.threshold_origin(
+                                                   gains.modes, design.free_motion, spec.threshold_margin))),
         ("chatter", lambda: figures.chatter_page(chatter_rows, run.df_pred, run.relay_pred, run.hold_deg)),
         ("robustness", lambda: figures.robustness_page(run.samples, [r for r in design.verification
                                                                      if r["plant"] == "lab-fabric"],
