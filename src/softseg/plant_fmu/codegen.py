@@ -323,7 +323,9 @@ def _float_ann(val) -> str:
 
 def _python_function(pr, e, name, args, outs, doc, hoist):
     """One generated function.  With ``hoist`` the subexpressions of the parameters alone are computed
-    once per parameter object (a one-entry memo keyed by identity: Parameters is frozen).
+    once per parameter object (a one-entry memo keyed by identity: Parameters is frozen), and the parameters
+    the body reads are read there too, after those subexpressions (as the body read them, before its own
+    arithmetic): the memo holds them, so a call makes no attribute read.
 
     The scalar module (``hoist``) annotates its arguments and parameter locals as ``float``: no-ops for
     the interpreter, C doubles for the compiled build (:mod:`softseg.accel`), which then does the
@@ -340,12 +342,15 @@ def _python_function(pr, e, name, args, outs, doc, hoist):
     used_params = [p for p in _param_symbols(list(outs), e)
                    if any(p in val.free_symbols for _, val in body_reps) or any(p in r.free_symbols for r in reduced)]
     lines = []
+    memo = [str(s) for s in hoisted] + [str(p) for p in used_params] if hoisted else []
     if hoisted:
         const_params = _param_symbols([val for sym, val in reps if sym in hoisted], e)
         lines.append(f"def _constants_{name}(P):")
         lines += [f"    {p}{ann} = P.{p}" for p in const_params]
         lines += [f"    {sym}{_float_ann(val)} = {pr.doprint(val)}" for sym, val in reps if sym in hoisted]
-        lines.append("    return (" + ", ".join(str(s) for s in hoisted) + ",)")
+        # the body's parameters, read where the body read them (after the subexpressions above)
+        lines += [f"    {p}{ann} = P.{p}" for p in used_params if p not in const_params]
+        lines.append("    return (" + ", ".join(memo) + ",)")
         lines += ["", "", f"_memo_{name} = [(None, None)]", "", ""]
     lines.append(f"def {name}({sig}):")
     lines.append(f'    """{doc}"""')
@@ -358,9 +363,10 @@ def _python_function(pr, e, name, args, outs, doc, hoist):
         ]
         value_of = dict(reps)
         lines += [f"    {s}{_float_ann(value_of[s])}" for s in hoisted if _float_ann(value_of[s])]
-        lines.append("    " + ", ".join(str(s) for s in hoisted) + ", = consts")
-    for p in used_params:
-        lines.append(f"    {p}{ann} = P.{p}")
+        lines += [f"    {p}{ann}" for p in used_params]
+        lines.append("    " + ", ".join(memo) + ", = consts")
+    else:
+        lines += [f"    {p}{ann} = P.{p}" for p in used_params]
     for sym, val in body_reps:
         lines.append(f"    {sym}{_float_ann(val) if hoist else ''} = {pr.doprint(val)}")
     printed = [pr.doprint(r) for r in reduced]

@@ -24,6 +24,8 @@ __all__ = ["Allocation", "PressureAllocator"]
 
 _TOL = 1e-12  # relative to the largest |R_i|: equal |R_i| and zero R_i
 _SUM_TOL = 1e-9  # relative to the largest |R_i|: the row must sum to 0
+#: tuple.__new__, looked up once (not at each result: the compiled step makes two a call)
+_tuple_new = tuple.__new__
 
 
 class Allocation(NamedTuple):
@@ -215,15 +217,15 @@ class PressureAllocator:
             raise ValueError(f"PressureAllocator.allocate: u must be finite, got {u!r}")
         pre = self._pre
         need = u - self._u0
-        # tuple.__new__(Allocation, (...)) is what Allocation(...) does (a NamedTuple's __new__), without its
+        # _tuple_new(Allocation, (...)) is what Allocation(...) does (a NamedTuple's __new__), without its
         # Python frame: the results are the same objects, made in half the time
         if need >= 0.0:
             if u >= self._hi:
-                return tuple.__new__(Allocation, (self._p_hi, u, self._hi, u > self._hi, pre > 0.0))
+                return _tuple_new(Allocation, (self._p_hi, u, self._hi, u > self._hi, pre > 0.0))
             stages = self._pos
         else:
             if u <= self._lo:
-                return tuple.__new__(Allocation, (self._p_lo, u, self._lo, u < self._lo, pre > 0.0))
+                return _tuple_new(Allocation, (self._p_lo, u, self._lo, u < self._lo, pre > 0.0))
             stages = self._neg
             need = -need
         p = [pre, pre, pre]
@@ -239,7 +241,7 @@ class PressureAllocator:
             need -= cap
         p0, p1, p2 = p
         r0, r1, r2 = self._row
-        return tuple.__new__(Allocation, ((p0, p1, p2), u, r0 * p0 + r1 * p1 + r2 * p2, False,
+        return _tuple_new(Allocation, ((p0, p1, p2), u, r0 * p0 + r1 * p1 + r2 * p2, False,
                                           p0 < pre or p1 < pre or p2 < pre))
 
     def __repr__(self) -> str:

@@ -30,6 +30,8 @@ __all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controll
            "NORMAL", "COMPLIANT", "RECOVERY"]
 
 NORMAL, COMPLIANT, RECOVERY = "normal", "compliant", "recovery"
+#: tuple.__new__, looked up once (not at each result: the compiled step makes two a call)
+_tuple_new = tuple.__new__
 
 
 class Command(NamedTuple):
@@ -115,8 +117,8 @@ class SMC(_SlidingMode):
                                               + self.tau_m_nm) / m + self.epsilon) / (1.0 - self.alpha_m)
         u = (thdd_d - self.lambda_s * e_dot - f - eta * _sign(sigma)) / b
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
-        # tuple.__new__(Command, (...)) is what Command(...) does (a NamedTuple's __new__), without its Python frame
-        return tuple.__new__(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma))
+        # _tuple_new(Command, (...)) is what Command(...) does (a NamedTuple's __new__), without its Python frame
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma))
 
 
 class SMCNDO(_SlidingMode):
@@ -166,7 +168,7 @@ class SMCNDO(_SlidingMode):
         u, sigma, nominal = self._law(theta, theta_dot, ref, f, b, delta_hat)
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
-        return tuple.__new__(Command, (p_psi, u, u_applied, saturated, NORMAL, delta_hat * self.alpha0 / b,
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, delta_hat * self.alpha0 / b,
                                        ref[0], sigma))
 
 
@@ -266,7 +268,7 @@ class SMCWNDOS(SMCNDO):
             nominal = 0.0  # the target moves with theta: e is constant, so sigma' = theta'' (eq 20 holds)
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
-        return tuple.__new__(Command, (p_psi, u, u_applied, saturated, self.mode, delta_hat * m, target[0],
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, self.mode, delta_hat * m, target[0],
                                        sigma))
 
 
