@@ -14,11 +14,11 @@ the ratio of the best rates, which come from different rounds, is shown beside i
   over the runs themselves (``SweepResult.run_s``: first task submitted to last line written); the cluster
   start-up and the workers' FMU loading are reported separately, as the end-to-end rate.
 
-Targets (issue 8): >= 1000 runs/min with 2 workers on this 2-core machine, and an efficiency
-rate(2) / (2 rate(1)) >= 85 %.  The ratios are against the serial loop measured in the same run.  The sweep's
-own cost per run (scheduling, serialisation, the JSON-lines writing; issue 19: <= 10 % of a run) is measured
-apart as the 1-worker sweep's time less the serial loop's, per run, within each round (median over the rounds).  The
-sweeps' metrics are checked equal to the serial loop's.
+Targets: >= 3000 runs/min with 2 workers on this 2-core machine (issue 19; issue 8 asked for 1000, also
+printed), and an efficiency rate(2) / (2 rate(1)) >= 85 %.  The ratios are against the serial loop measured in
+the same run.  The sweep's own cost per run (scheduling, serialisation, the JSON-lines writing; issue 19: <= 10 %
+of a run) is measured apart as the 1-worker sweep's time less the serial loop's, per run, within each round
+(median over the rounds).  The sweeps' metrics are checked equal to the serial loop's.
 
     python benchmarks/sweep.py [--runs 40] [--rounds 5] [--fmu PATH] [--json PATH]
 """
@@ -50,7 +50,8 @@ from softseg.plant_fmu.build import build_fmu
 CONTROLLER = "smcwndos"
 SCENARIO = "object"
 SEED = 0
-TARGET_RATE = 1000.0      # runs/min with 2 workers: at least
+TARGET_RATE = 3000.0      # runs/min with 2 workers: at least (issue 19)
+TARGET_RATE_FIRST = 1000.0  # the first target (issue 8), printed beside it
 TARGET_EFFICIENCY = 0.85  # rate(2) / (2 rate(1)): at least
 TARGET_OVERHEAD = 0.10    # the sweep's own cost per run (1 worker - serial loop), as a fraction of a run: at most
 KEYS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_detected_s",
@@ -156,7 +157,7 @@ def main(argv=None) -> int:
     print(f"  {'serial loop of CoSimulation.run (baseline)':<44}{serial:>10.0f}{1.0:>10.2f}")
     print(f"  {'sweep, LocalCluster, 1 worker':<44}{r1:>10.0f}{r1 / serial:>10.2f}")
     print(f"  {'sweep, LocalCluster, 2 workers':<44}{r2:>10.0f}{r2 / serial:>10.2f}  >= {TARGET_RATE:g} runs/min  "
-          f"{verdict[ok_rate]}")
+          f"{verdict[ok_rate]} (issue 8's >= {TARGET_RATE_FIRST:g}: {verdict[r2 >= TARGET_RATE_FIRST]})")
     print(f"  {'efficiency 1 -> 2 workers, r2 / (2 r1), median':<44}{100 * efficiency:>9.1f}%{'':>10}  >= "
           f"{100 * TARGET_EFFICIENCY:g} %  {verdict[ok_eff]}")
     spread = f"{100 * per_round[0]:.0f}-{100 * per_round[-1]:.0f}%"
