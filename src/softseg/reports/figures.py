@@ -15,7 +15,7 @@ from matplotlib.patches import Patch
 from softseg.plant_fmu import segment_numpy
 
 __all__ = ["PAGE_SIZE", "COLOURS", "MODE_COLOURS", "LABELS", "title_page", "model_page", "identification_page",
-           "margins_page", "tracking_page", "table2_page", "threshold_origin", "chatter_page", "robustness_page"]
+           "margins_page", "tracking_page", "table2_page", "chatter_page", "robustness_page"]
 
 #: Landscape A4 [inch].
 PAGE_SIZE = (11.69, 8.27)
@@ -242,7 +242,8 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
                 thresholds: dict | None = None) -> Figure:
     """Table 2 on the nominal plant, then the draft's claims as PASS/FAIL on the nominal plant, every feasible
     corner and the lab fabric (``claims``: [{"plant", claim: bool | None}]), with the MPO floor, SMC's eta and
-    what set SMCWNDOS's thresholds (``thresholds``: :func:`threshold_origin`)."""
+    what set SMCWNDOS's thresholds (``thresholds``: e_th_deg, delta_th1_nm, margin, max_error_deg, error_plant,
+    max_evidence_nm, evidence_plant)."""
     fig = _page("7  Table 2: the draft's claims on the nominal plant, the feasible corners and the lab fabric")
     gs = fig.add_gridspec(3, 1, height_ratios=[1.0, 1.25, 0.45])
     ax = fig.add_subplot(gs[0])
@@ -312,17 +313,6 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
     ax3.text(0.0, 1.0, "\n".join(lines[:10]), va="top", ha="left", fontsize=7, family="monospace",
              transform=ax3.transAxes, color="#b00000" if failures else "black")
     return fig
-
-
-def threshold_origin(modes, free_motion: dict, margin: float) -> dict:
-    """What set SMCWNDOS's thresholds: the plant of the largest free-motion error and of the largest evidence
-    (``free_motion``: :attr:`softseg.design.tuning.DesignResult.free_motion`), for the Table 2 page."""
-    per = {k: v for k, v in free_motion.get("per_corner", {}).items() if "max_error_deg" in v}
-    worst_e = max(per, key=lambda k: per[k]["max_error_deg"]) if per else "-"
-    worst_d = max(per, key=lambda k: per[k]["max_evidence_nm"]) if per else "-"
-    return {"e_th_deg": modes.e_th_deg, "delta_th1_nm": modes.delta_th1_nm, "margin": margin,
-            "max_error_deg": free_motion.get("max_error_deg", float("nan")), "error_plant": worst_e,
-            "max_evidence_nm": free_motion.get("max_evidence_nm", float("nan")), "evidence_plant": worst_d}
 
 
 # --------------------------------------------------------------------------- 8 chattering

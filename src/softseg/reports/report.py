@@ -242,6 +242,17 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
 _CHATTER_COLOURS = {"describing function": "0.35", "sampled relay": "0.65"}
 
 
+def _threshold_origin(modes, free_motion: dict, margin: float) -> dict:
+    """What set SMCWNDOS's thresholds: the plant of the largest free-motion error and of the largest evidence
+    (``free_motion``: :attr:`softseg.design.tuning.DesignResult.free_motion`), for the Table 2 page."""
+    per = {k: v for k, v in free_motion.get("per_corner", {}).items() if "max_error_deg" in v}
+    worst_e = max(per, key=lambda k: per[k]["max_error_deg"]) if per else "-"
+    worst_d = max(per, key=lambda k: per[k]["max_evidence_nm"]) if per else "-"
+    return {"e_th_deg": modes.e_th_deg, "delta_th1_nm": modes.delta_th1_nm, "margin": margin,
+            "max_error_deg": free_motion.get("max_error_deg", float("nan")), "error_plant": worst_e,
+            "max_evidence_nm": free_motion.get("max_evidence_nm", float("nan")), "evidence_plant": worst_d}
+
+
 def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_path=None,
                   html: bool = False) -> ReportResult:
     """Draw a computed pipeline (:func:`softseg.design.pipeline.run_pipeline`): the PDF, its PNGs and CSVs,
@@ -337,7 +348,7 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
         ("tracking_free", lambda: figures.tracking_page(5, "free", runs["free"], nominal.p_max_psi, gains)),
         ("tracking_object", lambda: figures.tracking_page(6, "object", runs["object"], nominal.p_max_psi, gains)),
         ("table2", lambda: figures.table2_page(run.table2, run.claims, run.mpo_floor_deg, run.excluded, run.smc_eta,
-                                               design.failures, figures.threshold_origin(
+                                               design.failures, _threshold_origin(
                                                    gains.modes, design.free_motion, spec.threshold_margin))),
         ("chatter", lambda: figures.chatter_page(chatter_rows, run.df_pred, run.relay_pred, run.hold_deg)),
         ("robustness", lambda: figures.robustness_page(run.samples, [r for r in design.verification
