@@ -17,7 +17,7 @@ from softseg.cli import main
 from softseg.design.box import Box, corner_feasibility
 from softseg.design.scenario import PlantOverride, load_scenario
 from softseg.design.tuning import Spec, design_gains
-from softseg.design.verify import Criteria, command_noise, judge_plant
+from softseg.design.verify import Criteria, command_noise, diverged_baselines, judge_plant
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
 
@@ -138,6 +138,25 @@ def test_smc_is_a_baseline_only_where_it_presses_the_plate():
     assert judge_plant("p", runs, Criteria(presses_np=0.81), remove_at_s=22.0) == []   # SMC below: SMCNDO only
 
 
+def test_a_diverged_baseline_is_reported_not_failed_and_the_np_limit_uses_the_baselines_left():
+    # SMCNDO winding up against the plate overshoots past the divergence rule at a light, strongly actuated
+    # corner (the default report's identified box: 60.5 deg): the baseline's behaviour, not the designed gains'
+    runs = {k: dict(v) for k, v in _GOOD.items()}
+    runs[("object", "smcndo")].update(status="diverged", diverged_reason="tracking error 60.03 deg > 60 deg")
+    assert judge_plant("p", runs, Criteria(), remove_at_s=22.0) == []     # SMC (NP 0.9) is the baseline left
+    noted = diverged_baselines("p", runs)
+    assert [(n["controller"], n["status"]) for n in noted] == [("smcndo", "diverged")]
+    assert "60.03" in noted[0]["error"] and "\n" not in noted[0]["error"]
+    runs[("object", "smcwndos")]["np"] = 0.46                             # above 0.5 x NP(SMC) = 0.45
+    assert [f["limit"] for f in judge_plant("p", runs, Criteria(), remove_at_s=22.0)] == [
+        "<= 0.5 x min(NP(SMC)) = 0.45"]
+    # no baseline left to compare with (SMC does not press): the NP ratio cannot be shown, so it fails
+    runs[("object", "smc")]["np"] = 0.5
+    failed = judge_plant("p", runs, Criteria(), remove_at_s=22.0)
+    assert [f["criterion"] for f in failed] == ["NP ratio"] and "no baseline" in failed[0]["error"]
+    assert diverged_baselines("p", _GOOD) == []
+
+
 @pytest.mark.parametrize("where, key, value, criterion", [
     (("object", "smcwndos"), "np", 0.4001, "NP ratio"),
     (("object", "smcwndos"), "mpo_deg", 0.5001, "MPO [deg]"),
@@ -147,7 +166,8 @@ def test_smc_is_a_baseline_only_where_it_presses_the_plate():
     (("object", "smcwndos"), "recovered_s", None, "back within 0.5 deg after removal [s]"),
     (("free", "smcwndos"), "rmse_deg", 0.5001, "free RMSE [deg]"),
     (("free", "smcwndos"), "contact_detected_s", 12.0, "no false contact"),
-    (("object", "smc"), "status", "diverged", "no divergence"),
+    (("object", "smcwndos"), "status", "diverged", "no divergence"),
+    (("free", "smcwndos"), "status", "diverged", "no divergence"),
 ])
 def test_each_criterion_at_its_limit(where, key, value, criterion):
     assert judge_plant("p", _GOOD, Criteria(), remove_at_s=22.0) == []    # every value exactly at its limit

@@ -340,7 +340,10 @@ def _design(args) -> int:
             print(f"excluded {name}: {why}")
         print(f"verification over the {box.kind} box: {v.summary()}; {len(v.excluded)} plants excluded as "
               "infeasible" + "".join(f"\n  FAILED: {r['controller']} at {r['plant']} on {r['scenario']}: "
-                                      f"{r['error']}" for r in bad))
+                                      f"{r['error']}" for r in bad)
+              + "".join(f"\n  baseline diverged (the draft's comparison controller; not a criterion): "
+                        f"{r['controller']} at {r['plant']} on {r['scenario']}: {r['error']}"
+                        for r in v.baseline_divergences))
         if not bad:
             print(f"verified: every criterion at {v.n_plants} plants (nominal, feasible corners, "
                   f"{spec.n_samples} samples{', lab fabric' if v.lab_fabric else ''})")

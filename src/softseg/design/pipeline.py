@@ -262,6 +262,7 @@ class PipelineResult:
             "table2_claims": {"mpo_floor_deg": self.mpo_floor_deg, "plants": self.claims, "excluded": self.excluded,
                               "smc_eta": self.smc_eta},
             "verification": self.design.verification, "verification_failures": self.design.failures,
+            "verification_baseline_divergences": self.design.baseline_divergences,
             "margins": self.corner_rows, "worst_corner": self.worst_corner,
             "chatter": {"theta0_deg": self.hold_deg,
                         "describing_function": {"amplitude_deg": self.df_pred.amplitude_deg,

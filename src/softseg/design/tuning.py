@@ -200,13 +200,19 @@ class DesignResult:
         ``status``, ``error``), in run order; empty without verification."""
         return list(self.verify.failures) if self.verify is not None else []
 
+    @property
+    def baseline_divergences(self) -> list[dict]:
+        """The baseline runs (SMC, SMCNDO) that diverged in the verification: reported, not criteria."""
+        return list(self.verify.baseline_divergences) if self.verify is not None else []
+
     def as_dict(self) -> dict:
         v = self.verify
         return {"spec": dataclasses.asdict(self.spec), "gains": self.gains.as_dict(),
                 "box": None if self.box is None else self.box.as_dict(),
                 "margins": [dataclasses.asdict(c) for c in self.checks], "free_motion": self.free_motion,
                 "eta_check": self.eta_check, "verification": self.verification, "failures": self.failures,
-                "excluded": {} if v is None else v.excluded, "command_noise_psi": self.command_noise_psi,
+                "baseline_divergences": self.baseline_divergences, "excluded": {} if v is None else v.excluded,
+                "command_noise_psi": self.command_noise_psi,
                 "grid_edges": self.grid_edges, "candidates_tried": self.candidates_tried,
                 "candidates_verified": self.candidates_verified, "elapsed_s": self.elapsed_s}
 
@@ -458,6 +464,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     ranked.sort(reverse=True)
     nearest = [math.inf, None, None, ""]  # worst deficit, candidate, check, margin: for the infeasible message
     tried = screened = margins_ok = 0
+    n_verified = None   # candidates co-simulated, when the list below is cut to the one fully verified
     noisy: list[tuple] = []
     noise_fail = None
     tried_verify: list[tuple] = []   # (n failures, order, candidate, gains, free, checks, verification, noise)
@@ -522,6 +529,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
                 full = verify_gains(best[3], box, spec.criteria(), n_samples=spec.n_samples, seed=spec.seed,
                                     sim=sim, fmu=fmu, client=client, lab_fabric=fabric if fabric else False,
                                     progress=say)
+                n_verified = len(tried_verify)
                 tried_verify = [best[:6] + (full,) + best[7:]]
     finally:
         sim.close()
@@ -545,8 +553,9 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
             "data) or relax the spec")
     _, _, cand, gains, free, checks, ver, noise, wc = min(tried_verify, key=lambda x: (x[0], x[1]))
     K, lam, kw = cand
+    n_verified = len(tried_verify) if n_verified is None else n_verified
     say(f"margins: {tried} candidates checked, {screened} passed the margin screen, {len(noisy)} of them too "
-        f"noisy, {margins_ok} met python-control's margins, {len(tried_verify)} co-simulated; chose K = {K:g} 1/s, "
+        f"noisy, {margins_ok} met python-control's margins, {n_verified} co-simulated; chose K = {K:g} 1/s, "
         f"lambda = {lam:g} 1/s, k_w = {kw:g} 1/s (nominal crossover {wc:.2f} Hz)")
 
     free_sc = load_scenario("free")
@@ -560,7 +569,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     result.box = box
     result.command_noise_psi = noise
     result.grid_edges = _grid_edges(K, lam, kw)
-    result.candidates_verified = len(tried_verify)
+    result.candidates_verified = n_verified
     if ver is not None:
         result.verify = ver
         result.verification = ver.runs

@@ -34,7 +34,8 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Gains
 
-__all__ = ["Criteria", "Verification", "verify_gains", "judge_plant", "np_baselines", "command_noise",
+__all__ = ["Criteria", "Verification", "verify_gains", "judge_plant", "np_baselines", "diverged_baselines",
+           "command_noise",
            "lab_fabric_plant", "VERIFY_RUNS", "LAB_FABRIC"]
 
 #: The runs every verified plant gets: (scenario, label, controller, observer input).
@@ -81,6 +82,8 @@ class Verification:
     failures : list of dict
         One per failed criterion: ``plant``, ``scenario``, ``controller``, ``criterion``, ``value``,
         ``limit``, ``status`` ("failed" or "diverged") and ``error`` (one line).
+    baseline_divergences : list of dict
+        The baseline runs (SMC, SMCNDO) that diverged, shaped like ``failures``: reported, not criteria.
     excluded : dict of str to str
         Plants left out because the task is infeasible there, with the reason.
     command_noise_psi : list of float
@@ -93,6 +96,7 @@ class Verification:
 
     runs: list[dict] = field(default_factory=list)
     failures: list[dict] = field(default_factory=list)
+    baseline_divergences: list[dict] = field(default_factory=list)
     excluded: dict[str, str] = field(default_factory=dict)
     command_noise_psi: list[float] = field(default_factory=list)
     n_plants: int = 0
@@ -108,6 +112,10 @@ class Verification:
         if self.excluded:
             parts.append(f"{len(self.excluded)} excluded as infeasible")
         parts.append(f"{len(self.failures)} failed criteria" if self.failures else "every criterion met")
+        if self.baseline_divergences:
+            b = self.baseline_divergences[0]
+            parts.append(f"{len(self.baseline_divergences)} baseline run(s) diverged, not a criterion (e.g. "
+                         f"{b['controller']} at {b['plant']} on {b['scenario']})")
         return ", ".join(parts)
 
 
@@ -124,7 +132,10 @@ def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
     """The failed criteria of one plant's runs ``{(scenario, label): metrics with status}`` (see module)."""
     out = []
     for (sc, label), m in runs.items():
-        if m.get("status") != "ok":
+        # the gains designed are SMCWNDOS's: its runs must not diverge; a baseline's divergence (SMC with the
+        # draft's eq 14 gain, SMCNDO winding up against the plate) is the baseline's, reported by
+        # diverged_baselines, not a criterion (docs/design.md, "The NP baselines")
+        if m.get("status") != "ok" and label == "smcwndos":
             out.append(_fail(plant, sc, label, "no divergence", None, "ok", "diverged",
                              f"{label} on {sc} diverged ({m.get('error') or m.get('diverged_reason')})"))
     c = criteria
@@ -142,7 +153,11 @@ def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
         if delay is None or not delay <= c.detect_s:
             out.append(_fail(plant, "object", "smcwndos", "detection delay [s]", delay, f"<= {c.detect_s:g}"))
         baselines = np_baselines(runs, c.presses_np)
-        if baselines and w.get("np") is not None:
+        if w.get("np") is not None and not baselines:
+            out.append(_fail(plant, "object", "smcwndos", "NP ratio", w["np"], "a baseline that ended ok",
+                             error="NP ratio: no baseline (SMCNDO, or SMC where it presses) ended ok on this plant "
+                                   "to compare NP(SMCWNDOS) with"))
+        elif w.get("np") is not None:
             limit = c.np_ratio * min(baselines.values())
             if not w["np"] <= limit:
                 names = ", ".join(f"NP({k.upper()})" for k in baselines)
@@ -165,16 +180,26 @@ def np_baselines(runs: dict, presses_np: float = 0.8) -> dict[str, float]:
     SMCNDO does everywhere (its observer winds up against the plate); SMC pushes by its switching gain eta,
     which eq 14 takes from the declared box, so over a narrow (identified) box SMC no longer presses
     (NP ~ 0.4) and is not a baseline there: NP(SMC) >= ``presses_np`` decides (docs/design.md, "Verification").
-    Empty when SMCNDO's run did not end ok (then it is judged as a divergence, not by this criterion).
+    Only runs that ended ok count (a diverged baseline is reported by :func:`diverged_baselines`); empty when
+    none does, and then the NP ratio fails for want of a comparison.
     """
     def np_of(name):
         r = runs.get(("object", name))
         return r["np"] if r is not None and r.get("status") == "ok" and r.get("np") is not None else None
 
     ndo, smc = np_of("smcndo"), np_of("smc")
-    if ndo is None:
-        return {}
-    return {"smc": smc, "smcndo": ndo} if smc is not None and smc >= presses_np else {"smcndo": ndo}
+    out = {} if smc is None or smc < presses_np else {"smc": smc}
+    if ndo is not None:
+        out["smcndo"] = ndo
+    return out
+
+
+def diverged_baselines(plant: str, runs: dict) -> list[dict]:
+    """The baseline runs (SMC, SMCNDO) of one plant that diverged, in the shape of a failure, with criterion
+    ``"baseline diverged (reported, not a criterion)"``: what the draft's comparison controllers do there."""
+    return [_fail(plant, sc, label, "baseline diverged (reported, not a criterion)", None, "ok", "diverged",
+                  f"{label} on {sc} diverged ({m.get('error') or m.get('diverged_reason')})")
+            for (sc, label), m in runs.items() if label != "smcwndos" and m.get("status") != "ok"]
 
 
 #: The command noise is measured over the first this many seconds of the scenario: the rise and most of the
@@ -280,6 +305,7 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
                              "alpha": P.alpha, **m})
         failed = judge_plant(name, runs, criteria, remove_at)
         out.failures += failed
+        out.baseline_divergences += diverged_baselines(name, runs)
         return not failed
 
     try:

@@ -239,7 +239,7 @@ def table2_cells(rows: list[dict]) -> list[list[str]]:
 
 def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: float = 0.0,
                 excluded: dict | None = None, smc_eta: dict | None = None, failures: list | None = None,
-                thresholds: dict | None = None) -> Figure:
+                thresholds: dict | None = None, baseline_divergences: list | None = None) -> Figure:
     """Table 2 on the nominal plant, then the draft's claims as PASS/FAIL on the nominal plant, every feasible
     corner and the lab fabric (``claims``: [{"plant", claim: bool | None}]), with the MPO floor, SMC's eta and
     what set SMCWNDOS's thresholds (``thresholds``: e_th_deg, delta_th1_nm, margin, max_error_deg, error_plant,
@@ -310,7 +310,9 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
                      f"{thresholds['evidence_plant']}), each with a floor (docs/design.md)")
     if failures:
         lines.append(f"design verification: {len(failures)} failed criteria, e.g. {failures[0]['error'][:110]}")
-    ax3.text(0.0, 1.0, "\n".join(lines[:10]), va="top", ha="left", fontsize=7, family="monospace",
+    for b in (baseline_divergences or [])[:2]:
+        lines.append(f"baseline diverged (not a criterion): {b['controller']} at {b['plant']}: {b['error'][:110]}")
+    ax3.text(0.0, 1.0, "\n".join(lines[:12]), va="top", ha="left", fontsize=7, family="monospace",
              transform=ax3.transAxes, color="#b00000" if failures else "black")
     return fig
 

@@ -349,7 +349,8 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
         ("tracking_object", lambda: figures.tracking_page(6, "object", runs["object"], nominal.p_max_psi, gains)),
         ("table2", lambda: figures.table2_page(run.table2, run.claims, run.mpo_floor_deg, run.excluded, run.smc_eta,
                                                design.failures, _threshold_origin(
-                                                   gains.modes, design.free_motion, spec.threshold_margin))),
+                                                   gains.modes, design.free_motion, spec.threshold_margin),
+                                               design.baseline_divergences)),
         ("chatter", lambda: figures.chatter_page(chatter_rows, run.df_pred, run.relay_pred, run.hold_deg)),
         ("robustness", lambda: figures.robustness_page(run.samples, [r for r in design.verification
                                                                      if r["plant"] == "lab-fabric"],
