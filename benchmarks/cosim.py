@@ -509,17 +509,19 @@ def profile(sim: CoSimulation, gains: Gains, top: int) -> dict:
         cum = sum(st[f][3] for f in keys)
         stages.append({"stage": label, "calls": calls, "cumtime_s": cum})
         print(f"  {label:<44}{calls:>7}{cum * 1e3:>8.1f}{100 * cum / total:>6.1f}")
-    own = st[run_key][2]
-    stages.append({"stage": "master loop body (run's own time)", "calls": 1, "cumtime_s": own})
-    print(f"  {'master loop body (run own time)':<44}{1:>7}{own * 1e3:>8.1f}{100 * own / total:>6.1f}")
+    # the loop body is softseg.design.closed_loop.run_periods (a revision before it: in run itself)
+    loop_keys = [f for f in st if f[0].endswith("design/closed_loop.py") and f[2] == "run_periods"]
+    own = st[run_key][2] + sum(st[f][2] for f in loop_keys)
+    stages.append({"stage": "master loop body (run's and run_periods' own time)", "calls": 1, "cumtime_s": own})
+    print(f"  {'master loop body (run, run_periods own time)':<44}{1:>7}{own * 1e3:>8.1f}{100 * own / total:>6.1f}")
     try:
         from softseg import accel
         compiled = sorted(m.rsplit(".", 1)[1] for m, s in accel.status()["modules"].items() if s == "compiled")
     except ImportError:   # a revision before softseg.accel
         compiled = []
     if compiled:
-        print(f"    (compiled: {', '.join(compiled)}; cProfile does not see the methods of their extension types, "
-              "whose time is counted in the master loop's own time)")
+        print(f"    (compiled: {', '.join(compiled)}; cProfile does not see the methods of their extension types "
+              "nor the compiled master loop's C calls, whose time is counted in the master loop's own time)")
 
     rows = sorted(st.items(), key=lambda kv: kv[1][2], reverse=True)[:top]
     print(f"  top {top} functions by own time (tottime)")

@@ -97,19 +97,26 @@ def test_every_model_function_gives_the_same_bits_compiled(accel_root):
 
 
 CLOSED_LOOP = r"""
-import json, sys
+import dataclasses, json, sys
 import numpy as np
 from softseg import accel
 from softseg.design.cosim import CoSimulation, TABLE_RUNS, TRACE_COLUMNS
-from softseg.design.scenario import load_scenario
+from softseg.design.scenario import PlantOverride, load_scenario
 sim = CoSimulation(sys.argv[1])
 out = {"status": accel.status()["modules"]}
-for name in ("free", "object"):
-    sc = load_scenario(name)
-    for label, controller, observer in TABLE_RUNS:
-        r = sim.run(controller, sc, observer_input=observer)
-        out[f"{label}/{name}"] = {c: (r.trace[c].tolist() if c == "mode" else r.trace[c].view(np.int64).tolist())
-                                  for c in TRACE_COLUMNS}
+runs = [(f"{label}/{name}", controller, load_scenario(name), observer)
+        for name in ("free", "object") for label, controller, observer in TABLE_RUNS]
+ob = load_scenario("object")
+# the master loop's other paths: the FMU refusing a step (a diverged run cut there), no fractional latency
+runs += [("refused", "smcwndos", dataclasses.replace(ob, plant=PlantOverride(k=0.1191, d=0.2944, alpha=0.03516)),
+          None),
+         ("no latency", "smcwndos", dataclasses.replace(ob, sensor=dataclasses.replace(ob.sensor, latency_s=0.0)),
+          None)]
+for key, controller, sc, observer in runs:
+    r = sim.run(controller, sc, observer_input=observer)
+    out[key] = {c: (r.trace[c].tolist() if c == "mode" else r.trace[c].view(np.int64).tolist())
+                for c in TRACE_COLUMNS}
+    out[key]["metrics"] = repr(sorted((k, v) for k, v in r.metrics.items() if k != "wall_time_s"))
 sim.close()
 json.dump(out, open(sys.argv[2], "w"))
 """
@@ -125,14 +132,16 @@ def _closed_loop(fmu, out: Path, env: dict) -> dict:
 
 
 def test_default_scenarios_same_trace_compiled_and_pure(accel_root, fmu2, tmp_path):
-    """Table 2's eight runs (every controller on free and object): every trace column, to the bit."""
+    """Table 2's eight runs (every controller on free and object), a run the FMU refuses and one without
+    fractional latency: every trace column to the bit, the metrics and the reason of the refusal."""
     env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
     env.pop(accel.PURE_PYTHON_ENV, None)
     compiled = _closed_loop(fmu2, tmp_path / "compiled.json", env)
     pure = _closed_loop(fmu2, tmp_path / "pure.json", {**env, accel.PURE_PYTHON_ENV: "1"})
     assert compiled.pop("status") == COMPILED
     assert pure.pop("status") == PURE
-    assert sorted(compiled) == sorted(pure) and len(pure) == 8
+    assert sorted(compiled) == sorted(pure) and len(pure) == 10
+    assert "the FMU refused the step at t = " in pure["refused"]["metrics"]
     for run in pure:
         for c, values in pure[run].items():
             assert compiled[run][c] == values, (run, c)

@@ -13,7 +13,9 @@
 * one error hierarchy: every exception class softseg defines is a ``softseg.errors.SoftsegError`` (what the
   command line prints as one line, exit status 2, or what its commands turn into exit status 1);
 * the workstation's rig tooling (``softseg.realtime.deploy``: deploy, bundle, rig status) is a room of its own
-  inside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do).
+  inside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do);
+* a module that is one other module's part (:data:`PART_OF`: the co-simulation's compiled master loop) is imported
+  by that module only.
 
 Every check runs on the real tree and on synthetic sources that break it, so each is seen to fail.
 """
@@ -31,6 +33,7 @@ LAYERS = ("plant_fmu", "realtime", "design", "live", "reports")  # each may impo
 SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.accel", "softseg.build_accel")  # stdlib + each other
 SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
 WORKSTATION = ("softseg.realtime.deploy",)               # rooms that only their own modules and the shells import
+PART_OF = {"softseg.design.closed_loop": "softseg.design.cosim"}   # module -> the one module that imports it
 
 Sources = dict[str, tuple[str, bool]]   # module name -> (source text, is a package's __init__)
 
@@ -185,6 +188,12 @@ def room_violations(sources: Sources) -> list[str]:
     return bad
 
 
+def part_violations(sources: Sources) -> list[str]:
+    """``a imports b`` for every import of a module of :data:`PART_OF` by another module than its owner."""
+    return [f"{name} imports {t}" for name, targets in import_graph(sources).items()
+            for t in sorted(targets) if t in PART_OF and PART_OF[t] != name]
+
+
 def non_stdlib_imports(name: str, source: str) -> list[str]:
     """Top-level packages other than the standard library and softseg that ``source`` imports."""
     tops = set()
@@ -298,6 +307,17 @@ def test_layers_point_one_way(tree):
 
 def test_only_the_shell_enters_the_workstation_room(tree):
     assert any(_in_room(m, WORKSTATION[0]) for m in tree) and room_violations(tree) == []
+
+
+def test_the_master_loop_is_imported_by_the_cosimulation_only(tree):
+    assert set(PART_OF) <= set(tree) and part_violations(tree) == []
+
+
+def test_an_import_of_a_modules_part_is_found():
+    sources = {"softseg.design.closed_loop": ("", False), "softseg.design.cosim": (
+        "from softseg.design.closed_loop import run_periods\n", False),
+        "softseg.design.sweep": ("from softseg.design import closed_loop\n", True)}
+    assert part_violations(sources) == ["softseg.design.sweep imports softseg.design.closed_loop"]
 
 
 def test_one_module_drives_the_fmu(tree):

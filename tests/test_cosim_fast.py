@@ -143,6 +143,9 @@ def test_a_period_of_a_closed_instance_refuses(fmu2):
     write, read = inst.port(("p_cmd_1_psi",)), inst.port(("theta",))
     period = inst.period(write, read, read, 0.01, 0.004)
     period.run(0.0)
+    if period.compiled:   # the helper by its address (what the compiled master loop calls): the same call
+        assert fmu_instance.period_code(period.address, period.state, 0.01) == 0
     inst.close()
     with pytest.raises(SoftsegError, match="closed"):
         period.run(0.01)
+    assert period.address == period.state == 0     # the master loop then calls run, which refuses

@@ -1,8 +1,9 @@
 """The Pi's controller source, compiled on the workstation (Cython), used automatically when built.
 
 The controllers, allocation, sensing, reference and scalar segment model stay plain Python (what the Pis
-run); on a workstation :func:`build` compiles the files of :data:`MODULES` with Cython into a cache folder
-(``$SOFTSEG_ACCEL_DIR``, else the user cache), and a finder installed at ``import softseg`` loads them in place
+run), as does the co-simulation's master loop (``softseg.design.closed_loop``); on a workstation :func:`build`
+compiles the files of :data:`MODULES` with Cython into a cache folder (``$SOFTSEG_ACCEL_DIR``, else the user
+cache), and a finder installed at ``import softseg`` loads them in place
 of the ``.py`` when the build matches the sources and the interpreter.  The ``.py`` files are compiled as they
 are; the ``.pxd`` files beside them (which the Pi's interpreter ignores) declare the classes as extension types
 with C double attributes and the helpers as C functions.  ``SOFTSEG_PURE_PYTHON=1`` forces the plain path.
@@ -35,9 +36,13 @@ __all__ = ["MODULES", "CANDIDATES", "PURE_PYTHON_ENV", "ACCEL_DIR_ENV", "accel_r
            "compiled_modules", "install_finder"]
 
 #: The modules compiled, built and loaded together: the controllers and sensing call the model's and the
-#: allocation's C functions directly (their ``.pxd`` files cimport those modules).
+#: allocation's C functions directly (their ``.pxd`` files cimport those modules), the co-simulation's master
+#: loop the estimator's.
 MODULES = ("softseg.plant_fmu.generated.segment_math", "softseg.realtime.allocation", "softseg.realtime.sensing",
-           "softseg.realtime.reference", "softseg.realtime.controllers")
+           "softseg.realtime.reference", "softseg.realtime.controllers", "softseg.design.closed_loop")
+#: Modules not compiled whose ``.pxd`` a compiled one cimports (C declarations only: the master loop calls the
+#: FMU period helper through them); part of the build's key.
+DECLARATIONS = ("softseg.design.fmu_instance",)
 #: Modules that compile (``build(modules=MODULES + CANDIDATES)``) but are not loaded, for measuring one that
 #: would run slower compiled than interpreted (docs/performance.md); none at present.
 CANDIDATES: tuple[str, ...] = ()
@@ -45,7 +50,8 @@ CANDIDATES: tuple[str, ...] = ()
 #: ``float`` annotations (for the reader and mypy) must not make C doubles of arguments that the ``.py`` checks
 #: itself (``PressureAllocator(p_max_psi=None)`` is a ValueError, not Cython's TypeError).  The model's
 #: generated ``float`` annotations are its typing (docs/performance.md).
-DIRECTIVES = {m: ("annotation_typing=False",) for m in MODULES if m.startswith("softseg.realtime.")}
+DIRECTIVES = {m: ("annotation_typing=False",) for m in MODULES
+              if m.startswith(("softseg.realtime.", "softseg.design."))}
 PURE_PYTHON_ENV = "SOFTSEG_PURE_PYTHON"
 ACCEL_DIR_ENV = "SOFTSEG_ACCEL_DIR"
 #: Extra C flags: no fused multiply-add contraction (each float operation rounded on its own, as in CPython),
@@ -93,6 +99,8 @@ def _key(modules=MODULES) -> str:
     h = hashlib.sha256()
     for m in modules:
         h.update(m.encode() + b"\0" + _source(m).read_bytes() + b"\0" + _declarations(m) + b"\0")
+    for m in DECLARATIONS:
+        h.update(m.encode() + b"\0" + _declarations(m) + b"\0")
     h.update(_SUFFIX.encode() + b"\0" + " ".join(CFLAGS).encode() + b"\0" + repr(sorted(DIRECTIVES.items())).encode())
     return h.hexdigest()[:16]
 

@@ -21,6 +21,7 @@ Examples
 
 from __future__ import annotations
 
+import array
 import collections
 import csv
 import dataclasses
@@ -32,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softseg.design.closed_loop import run_periods
 from softseg.design.fmu_instance import FmuInstance
 from softseg.design.metrics import compute_metrics, divergence, metrics_table
 from softseg.design.plotting import plot_trace, to_frame
@@ -217,65 +219,37 @@ class CoSimulation:
         # the noise acts on the tip position, scaled so that theta's noise has the asked standard deviation
         pos_sd = math.radians(scenario.sensor.noise_deg) * nominal.L / 2.0
         noise = rng.standard_normal((n + delay_steps + 2, 3)) * pos_sd
-        nx, ny, nz = (noise[:n, i].tolist() for i in range(3))   # floats made once, not per step
+        nx, ny, nz = (array.array("d", noise[:n, i].tolist()) for i in range(3))   # made once, not per step
         # the reference is known in advance: evaluate it once, vectorised, in radians
         times = np.arange(n) * T
         ref_deg = scenario.reference.at(times)
         refs = list(zip(*(np.radians(r).tolist() for r in ref_deg)))
         remove_at = scenario.obstacle.remove_at_s if scenario.obstacle else -1.0
-        present_col = [1.0 if k * T < remove_at else 0.0 for k in range(n)]
+        present_col = array.array("d", (times < remove_at).astype(float).tobytes())   # 1.0 while t_k < remove_at
 
         self.start(plant, scenario.duration_s)
         period = self.instance.period(self._write, self._tip, self._read, T, frac)
-        run_period = period.run
-        v, wv, tip = self._read.values, self._write.values, self._tip.values
+        v = self._read.values
         self._read.get()
         # the latency buffer: a ring of the last delay_steps + 1 tip samples (sample j in slot j % size),
         # primed with the sample at t = 0, which stands for every sample before it
         size = delay_steps + 1
-        ring_x, ring_y, ring_z = [v[5]] * size, [v[6]] * size, [v[7]] * size
-        # the trace: one preallocated list of W floats per step, made into a (n, W) array at the end
+        ring_x, ring_y, ring_z = (array.array("d", [v[i]]) * size for i in (5, 6, 7))
+        # the trace: one preallocated buffer of W doubles per step, viewed as a (n, W) array at the end
         W = len(_STEP_COLUMNS)
-        flat = [0.0] * (n * W)
+        flat = array.array("d", bytes(8 * n * W))
         modes = [""] * n
-        refused = None
-        step_fn, update = ctrl.step, est.update
-        last = n - 1
-        j = 0
-        for k in range(n):
-            t = k * T
-            if k > 0:   # the newest sample: at t_k (no fractional latency) or t_k - frac (read mid-period)
-                slot = k % size
-                if frac == 0.0:
-                    ring_x[slot], ring_y[slot], ring_z[slot] = v[5], v[6], v[7]
-                else:
-                    ring_x[slot], ring_y[slot], ring_z[slot] = tip[0], tip[1], tip[2]
-            slot = (k - delay_steps) % size if k >= delay_steps else 0
-            theta_m, theta_dot_m = update(ring_x[slot] + nx[k], ring_y[slot] + ny[k], ring_z[slot] + nz[k])
-            p_psi, u, u_applied, saturated, mode, delta_hat, theta_target, _ = step_fn(t, theta_m, theta_dot_m,
-                                                                                         refs[k])
-            wv[0], wv[1], wv[2] = p_psi
-            wv[3] = present_col[k]
-            flat[j:j + W] = (theta_target, v[0], theta_m, delta_hat, u, u_applied, saturated, *p_psi,
-                             v[2], v[3], v[4], v[8], v[9])
-            j += W
-            modes[k] = mode
-            if k == last:
-                self._write.write()
-                break
-            try:
-                run_period(t)
-            except SoftsegError as exc:  # the FMU refused the step: a diverged run, its trace up to here
-                refused = " ".join(str(exc).split())
-                break
+        k, refused = run_periods(ctrl, est, period, self._write.write, v, self._write.values, self._tip.values, n,
+                                 T, frac, delay_steps, nx, ny, nz, refs, present_col, ring_x, ring_y, ring_z, flat,
+                                 modes, W)
 
         rows = k + 1
-        table = np.array(flat[:rows * W], dtype=float).reshape(rows, W)
+        table = np.frombuffer(flat, dtype=float)[:rows * W].reshape(rows, W)
         trace = {"t_s": times[:rows], "theta_ref_deg": np.asarray(ref_deg[0], dtype=float)[:rows].copy()}
         for i, c in enumerate(_STEP_COLUMNS):
             trace[c] = table[:, i].copy()
         trace["mode"] = np.array(modes[:rows], dtype=str)
-        trace["obstacle_present"] = np.array(present_col[:rows], dtype=float)
+        trace["obstacle_present"] = np.frombuffer(present_col, dtype=float)[:rows].copy()
         trace = {c: trace[c] for c in TRACE_COLUMNS}
         for c in ("theta_target_deg", "theta_deg", "theta_meas_deg"):
             trace[c] = np.degrees(trace[c])

@@ -39,7 +39,7 @@ import shutil
 import subprocess
 import tempfile
 import weakref
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 from softseg.errors import SoftsegError
@@ -48,7 +48,7 @@ from softseg.plant_fmu.build import find_compiler, resolve_fmu
 from softseg.plant_fmu.variables import by_name
 
 __all__ = ["FmuInstance", "FmuPort", "FmuPeriod", "CO_SIMULATION", "MODEL_EXCHANGE", "PURE_PYTHON_ENV",
-           "pure_python"]
+           "pure_python", "period_code"]
 
 CO_SIMULATION = "CoSimulation"
 MODEL_EXCHANGE = "ModelExchange"
@@ -264,6 +264,23 @@ def _load_period_lib():
     return fn
 
 
+_BY_ADDRESS: dict[int, Callable[[int, float], int]] = {}   # helper address -> its ctypes function (period_code)
+_PERIOD_PROTOTYPE = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double)
+
+
+def period_code(function: int, state: int, t: float) -> int:
+    """The C period helper at address ``function`` called on the period at address ``state`` from ``t``.
+
+    The call :meth:`FmuPeriod.run` makes, by the addresses :attr:`FmuPeriod.address` and :attr:`FmuPeriod.state`:
+    0, or the failure's code for :meth:`FmuPeriod.fail`.  Compiled (softseg.design.closed_loop cimports
+    ``fmu_instance.pxd``), this is a C call through the pointer; here, a ctypes call.
+    """
+    call = _BY_ADDRESS.get(function)
+    if call is None:
+        call = _BY_ADDRESS[function] = _PERIOD_PROTOTYPE(function)
+    return call(state, t)
+
+
 class FmuPeriod:
     """One controller period's FMU calls in one call (made by :meth:`FmuInstance.period`).
 
@@ -280,12 +297,17 @@ class FmuPeriod:
         True when the C helper makes the calls (one ctypes call per period),
         False when :meth:`python_period` does (five ctypes calls); the calls
         and so the results are the same.
+    address, state : int
+        The C helper's address and that of this period's arguments (for
+        :func:`period_code`: ``run(t)`` is ``period_code(address, state, t)``,
+        then :meth:`fail` of a non-zero code); 0 when not compiled or closed.
     write, mid, read : FmuPort
     """
 
     def __init__(self, owner: FmuInstance, write: FmuPort, mid: FmuPort, read: FmuPort, T: float, frac: float):
         self.write, self.mid, self.read, self.T, self.frac = write, mid, read, float(T), float(frac)
         self._owner = owner
+        self.address = self.state = 0
         fn = _period_function()
         self.compiled = fn is not None
         if fn is None:
@@ -302,27 +324,33 @@ class FmuPeriod:
         st.vr_m, st.m, st.n_m = addr(mid.vr), addr(mid.values), len(mid.names)
         st.vr_r, st.r, st.n_r = addr(read.vr), addr(read.values), len(read.names)
         st.T, st.frac = self.T, self.frac
-        ref, messages = ctypes.byref(st), owner.messages
-        stage_names = {1: ("fmi2SetReal", write.names), 3: ("fmi2GetReal", mid.names),
-                       5: ("fmi2GetReal", read.names)}
-        T_, frac_ = self.T, self.frac
+        ref = ctypes.byref(st)
+        self.address, self.state = ctypes.cast(fn, ctypes.c_void_p).value or 0, ctypes.addressof(st)
+        fail = self.fail
 
         def run(t):
             code = fn(ref, t)
             if code:
-                status, stage = code >> 4, code & 15
-                if stage in (2, 4):
-                    t_step = t if stage == 2 else t + T_ - frac_
-                    why = f": {messages[-1]}" if messages else " (diverged?)"
-                    raise SoftsegError(f"the FMU refused the step at t = {t_step:.4f} s{why}")
-                function, names = stage_names[stage]
-                owner._fail(function, status, names)
+                fail(code, t)
 
         run.__doc__ = FmuPeriod.run.__doc__
         self.run = run
 
+    def fail(self, code: int, t: float) -> None:
+        """Raise the SoftsegError of the C helper's non-zero ``code`` for the period from ``t`` (see :meth:`run`)."""
+        status, stage = code >> 4, code & 15
+        if stage in (2, 4):
+            t_step = t if stage == 2 else t + self.T - self.frac
+            messages = self._owner.messages
+            why = f": {messages[-1]}" if messages else " (diverged?)"
+            raise SoftsegError(f"the FMU refused the step at t = {t_step:.4f} s{why}")
+        function, names = {1: ("fmi2SetReal", self.write.names), 3: ("fmi2GetReal", self.mid.names),
+                           5: ("fmi2GetReal", self.read.names)}[stage]
+        self._owner._fail(function, status, names)
+
     def _disable(self, why: str) -> None:
         self.run = _refuse(why)
+        self.address = self.state = 0
 
     def run(self, t: float) -> None:
         """The period from ``t``: set, step(s), get (see the class).
