@@ -122,24 +122,29 @@ json.dump(out, open(sys.argv[2], "w"))
 """
 
 
-def _closed_loop(fmu, out: Path, env: dict) -> dict:
-    script = out.with_suffix(".py")
-    script.write_text(CLOSED_LOOP)
-    r = subprocess.run([sys.executable, str(script), str(fmu), str(out)], env=env, capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr
-    return json.loads(out.read_text())
+def _compiled_and_pure(code: str, args: list, folder: Path, accel_root) -> tuple[dict, dict]:
+    """``code`` run as a script with ``args`` and its output file, compiled then ``SOFTSEG_PURE_PYTHON=1``,
+    in fresh interpreters: the two JSON outputs, each with its ``status`` checked and removed."""
+    env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
+    env.pop(accel.PURE_PYTHON_ENV, None)
+    script = folder / "script.py"
+    script.write_text(code)
+    got = {}
+    for name, extra in (("compiled", {}), ("pure", {accel.PURE_PYTHON_ENV: "1"})):
+        out = folder / f"{name}.json"
+        r = subprocess.run([sys.executable, str(script), *map(str, args), str(out)], env={**env, **extra},
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        got[name] = json.loads(out.read_text())
+    assert got["compiled"].pop("status") == COMPILED
+    assert got["pure"].pop("status") == PURE
+    return got["compiled"], got["pure"]
 
 
 def test_default_scenarios_same_trace_compiled_and_pure(accel_root, fmu2, tmp_path):
     """Table 2's eight runs (every controller on free and object), a run the FMU refuses and one without
     fractional latency: every trace column to the bit, the metrics and the reason of the refusal."""
-    env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
-    env.pop(accel.PURE_PYTHON_ENV, None)
-    compiled = _closed_loop(fmu2, tmp_path / "compiled.json", env)
-    pure = _closed_loop(fmu2, tmp_path / "pure.json", {**env, accel.PURE_PYTHON_ENV: "1"})
-    assert compiled.pop("status") == COMPILED
-    assert pure.pop("status") == PURE
+    compiled, pure = _compiled_and_pure(CLOSED_LOOP, [fmu2], tmp_path, accel_root)
     assert sorted(compiled) == sorted(pure) and len(pure) == 10
     assert "the FMU refused the step at t = " in pure["refused"]["metrics"]
     for run in pure:
@@ -231,20 +236,7 @@ json.dump(out, open(sys.argv[1], "w"))
 
 def test_realtime_calls_same_bits_compiled_and_pure(accel_root, tmp_path):
     """Allocation, sensing, reference and every controller (every mode) on many inputs: the same bits."""
-    env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
-    env.pop(accel.PURE_PYTHON_ENV, None)
-    script = tmp_path / "calls.py"
-    script.write_text(CALLS)
-    got = {}
-    for name, extra in (("compiled", {}), ("pure", {accel.PURE_PYTHON_ENV: "1"})):
-        out = tmp_path / f"{name}.json"
-        r = subprocess.run([sys.executable, str(script), str(out)], env={**env, **extra}, capture_output=True,
-                           text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        got[name] = json.loads(out.read_text())
-    compiled, pure = got["compiled"], got["pure"]
-    assert compiled.pop("status") == COMPILED
-    assert pure.pop("status") == PURE
+    compiled, pure = _compiled_and_pure(CALLS, [], tmp_path, accel_root)
     assert sorted(compiled) == sorted(pure) and len(pure) == 8
     for key in pure:
         assert len(compiled[key]) == len(pure[key]) > 300
