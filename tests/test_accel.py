@@ -222,13 +222,15 @@ for name in ("smc", "smcndo", "smcwndos"):
             if name == "smcwndos" and k % 100 == 0:   # every mode, from set states (as tests/test_controllers.py)
                 ctrl.mode = (NORMAL, COMPLIANT, RECOVERY)[(k // 100) % 3]
                 ctrl.direction, ctrl.anchor, ctrl.t_anchor = (1.0, -1.0)[(k // 300) % 2], 0.05, t - 0.5
-                ctrl.t_switch, ctrl.baseline = t - 1.0, float(rng.normal(0.0, 2.0))
+                ctrl.t_switch, ctrl.w_one = t - 1.0, float(rng.normal(0.0, 2.0))   # the mismatch model's offset
             th, thd = float(rng.normal(0.1, 0.1)), float(rng.normal(0.0, 0.5))
             ref = tuple(rng.normal(0.1, 0.1, 3).tolist())
             if k % 50 == 7:
                 th = special[(k // 50) % len(special)]
             res.append(attempt(ctrl.step, t, th, thd, ref))
-            res.append(bits([ctrl.z if name != "smc" else 0.0, getattr(ctrl, "mode", "")]))
+            res.append(bits([ctrl.z if name != "smc" else 0.0, getattr(ctrl, "mode", "")]
+                            + [getattr(ctrl, a, 0.0) for a in ("w_theta", "w_rate", "w_one", "c00", "c01", "c12",
+                                                               "anchor")]))
         out[f"{name}/{obs}"] = res
 json.dump(out, open(sys.argv[1], "w"))
 """

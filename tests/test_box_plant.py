@@ -337,12 +337,12 @@ def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2, 
                                text=True, check=True).stdout
         assert "box used" in title and "draft:" in title and "the draft's eq 8" in title
         assert "stiff-light-weak" in title and "estimator confidence" in title
-        # the Table 2 page says why SMCWNDOS detects late: the thresholds of controller.toml and the plant whose
-        # free motion set them (a feasible corner, not one of the excluded ones)
+        # the Table 2 page says when SMCWNDOS detects: the thresholds of controller.toml and the plant whose
+        # free-motion evidence set Delta_th1 (a feasible corner, not one of the excluded ones)
         page7 = subprocess.run([pdftotext, "-layout", "-f", "7", "-l", "7", str(out), "-"], capture_output=True,
                                text=True, check=True).stdout
         e_th = tomllib.loads((out.parent / "controller.toml").read_text())["modes"]["e_th_deg"]
         assert f"declares contact when |e| > e_th = {e_th:.3g} deg" in page7, page7
-        origin = re.search(r"largest error \([0-9.]+ deg, at ([a-z-]+)\)", page7)
+        origin = re.search(r"largest evidence \([0-9.]+ N.m, at ([a-z-]+)\)", page7)
         assert origin and origin.group(1) not in m["infeasible_corners"], page7
         assert origin.group(1) in {r["plant"] for r in m["table2_claims"]["plants"]}

@@ -17,6 +17,7 @@ import dataclasses
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from softseg.plant_fmu import Parameters
@@ -282,7 +283,10 @@ T_NOW = 10.0
 
 def wndos(**modes) -> SMCWNDOS:
     ctrl = SMCWNDOS(P, with_gains(modes=modes) if modes else Gains())
-    ctrl.baseline = 2.0          # rad/s^2: a model-mismatch baseline that the evidence must subtract
+    # rad/s^2: a model-mismatch baseline that the evidence must subtract (the model's constant term, its
+    # filtered regressor settled at 1, so that every step predicts exactly 2.0)
+    ctrl.w_one, ctrl.r_one = 2.0, 1.0
+    ctrl.baseline = 2.0
     ctrl.t_switch = T_NOW - 5.0  # long settled
     return ctrl
 
@@ -437,7 +441,8 @@ def test_recovery_to_compliant_needs_evidence_and_ramp_error(behind, err_factor,
     direction = 1.0
     ctrl.mode, ctrl.direction, ctrl.t_switch = RECOVERY, direction, T_NOW - since
     rate = math.radians(ctrl.gains.modes.recovery_rate_deg_s)
-    theta, theta_dot = 0.1, 0.0
+    # an arm ahead of the ramp moves faster than twice its rate, or the ramp would move up to it
+    theta, theta_dot = 0.1, (3.0 * rate if behind else 0.0)
     ref = (0.3, 0.0, 0.0)
     gap = (-1.0 if behind else 1.0) * err_factor * E_TH   # ramp target - theta
     ctrl.t_anchor = T_NOW - 2.0
@@ -453,6 +458,95 @@ def test_recovery_to_compliant_needs_evidence_and_ramp_error(behind, err_factor,
         check_bumpless(ctrl, cmd, T_NOW, theta, theta_dot, ref, dh, old_target)
     else:
         assert cmd.theta_target == pytest.approx(old_target[0], abs=1e-15)
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+@pytest.mark.parametrize("lead_factor, speed_factor, moves", [
+    (0.5, 0.0, True), (3.0, 1.0, True), (0.5, 2.0 - 1e-6, True),   # braked to twice the ramp's rate or less
+    (0.5, 2.0 + 1e-6, False), (3.0, 5.0, False),                    # faster: a runaway, pulled back
+    (-0.5, 0.0, False),                                              # behind the ramp: nothing to move
+])
+def test_the_recovery_ramp_moves_up_to_a_braked_arm_only(direction, lead_factor, speed_factor, moves):
+    """An arm ahead of the ramp that has braked to twice the ramp's rate or less moves the ramp up to it; a
+    faster arm (a runaway) or one behind the ramp leaves the ramp where it was."""
+    ctrl = wndos()
+    ctrl.mode, ctrl.direction, ctrl.t_switch = RECOVERY, direction, T_NOW - 5.0
+    rate = math.radians(ctrl.gains.modes.recovery_rate_deg_s)
+    ctrl.t_anchor, ctrl.anchor = T_NOW - 1.0, 0.05 * direction
+    ramp = 0.05 * direction + direction * rate * 1.0
+    theta, theta_dot = ramp + direction * lead_factor * E_TH, direction * speed_factor * rate
+    ref = (0.3 * direction, 0.0, 0.0)
+    put_evidence(ctrl, T_NOW, theta, theta_dot, ref, 0.0)
+    cmd = ctrl.step(T_NOW, theta, theta_dot, ref)
+    assert cmd.mode == RECOVERY
+    assert cmd.theta_target == pytest.approx(theta if moves else ramp, abs=1e-15)
+    # and the ramp goes on from there at its rate
+    nxt = ctrl.step(T_NOW + ctrl.T, cmd.theta_target - direction * 1e-3, 0.0, ref)
+    assert nxt.theta_target == pytest.approx(cmd.theta_target + direction * rate * ctrl.T, abs=1e-12)
+
+
+def _lagged(xs, a):
+    """The observer's lag k_w / (s + k_w) in forward Euler (a = k_w T), written out: y += a (x - y)."""
+    y, out = 0.0, []
+    for x in xs:
+        y += a * (x - y)
+        out.append(y)
+    return np.array(out)
+
+
+def test_the_mismatch_model_is_ridge_least_squares_on_the_lagged_regressors():
+    """The recursive least squares of the mismatch model against the batch solution: with (almost) no forgetting
+    its weights are argmin |y - X w|^2 + |w|^2 / P0, X the regressors (theta, theta_dot, 1) through the
+    observer's lag, solved here by numpy; on data the model can explain they are the true weights."""
+    from softseg.realtime.controllers import MISMATCH_P0
+
+    ctrl = wndos(baseline_tau_s=3600.0)
+    ctrl.w_one = ctrl.r_one = 0.0
+    rng = np.random.default_rng(7)
+    n = 2400
+    t = np.arange(n) * ctrl.T
+    theta = 0.2 * np.sin(0.7 * t) + 0.05 * np.sin(2.3 * t)
+    theta_dot = np.gradient(theta, ctrl.T)
+    a = ctrl.T * ctrl.ndo.k_w
+    X = np.stack([_lagged(theta, a), _lagged(theta_dot, a), _lagged(np.ones(n), a)], axis=1)
+    w_true = np.array([-120.0, -30.0, 4.0])                      # rad/s^2 per rad, per rad/s, offset
+    y = X @ w_true + rng.normal(0.0, 0.5, n)
+    for k in range(n):
+        baseline = ctrl._regress(float(theta[k]), float(theta_dot[k]))
+        assert baseline == pytest.approx(float(X[k] @ [ctrl.w_theta, ctrl.w_rate, ctrl.w_one]), rel=1e-12, abs=1e-12)
+        ctrl._learn(float(y[k]) - baseline)
+    w = np.array([ctrl.w_theta, ctrl.w_rate, ctrl.w_one])
+    ridge = np.linalg.solve(X.T @ X + np.eye(3) / MISMATCH_P0, X.T @ y)
+    np.testing.assert_allclose(w, ridge, rtol=2e-3)
+    np.testing.assert_allclose(w, w_true, rtol=0.05)
+
+
+def test_a_long_hold_cannot_wind_the_mismatch_model_up():
+    """At a hold only one direction of (theta, theta_dot, 1) is excited; forgetting the others each period would
+    grow their covariance as (1 - T/tau)^-n (e^30 over a minute at tau = 2 s).  It forgets only while the
+    covariance is below its start, so it stays bounded, and the weights stay finite."""
+    ctrl = wndos()
+    rng = np.random.default_rng(3)
+    for _ in range(round(60.0 / ctrl.T)):
+        ctrl._learn(float(rng.normal(0.0, 0.1)) - ctrl._regress(0.2, 0.0))
+    trace = ctrl.c00 + ctrl.c11 + ctrl.c22
+    assert trace <= ctrl.c_max / ctrl.forget
+    assert all(math.isfinite(w) and abs(w) < 1e3 for w in (ctrl.w_theta, ctrl.w_rate, ctrl.w_one))
+
+
+@pytest.mark.parametrize("evidence_factor, learns", [(0.4, True), (0.6, False), (-3.0, True)])
+def test_normal_learns_the_mismatch_only_while_the_evidence_stays_below_half_th1(evidence_factor, learns):
+    """What opposes the motion by half a contact or more is not learnt as mismatch (it may be the plate);
+    what helps the motion is."""
+    ctrl = wndos()
+    ref = (0.1, 0.0, 0.0)
+    theta = ref[0] - 0.5 * E_TH                          # within e_th: no switch whatever the evidence
+    put_evidence(ctrl, T_NOW, theta, 0.0, ref, evidence_factor * TH1)
+    before = (ctrl.w_theta, ctrl.w_rate, ctrl.w_one)
+    cmd = ctrl.step(T_NOW, theta, 0.0, ref)
+    assert cmd.mode == NORMAL
+    assert cmd.evidence_nm == pytest.approx(evidence_factor * TH1, rel=1e-6)
+    assert ((ctrl.w_theta, ctrl.w_rate, ctrl.w_one) != before) == learns
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])

@@ -243,6 +243,17 @@ def test_a_soft_plant_is_a_diverged_verdict_exit_1(tmp_path, fmu2, capsys):
     assert main(["cosim", "--controller", "smcwndos", "--scenario", str(scenario), "--fmu", str(fmu2),
                  "--out", str(out)]) == 1
     m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "diverged"
+    assert f"DIVERGED: smcwndos on soft: {m['diverged_reason']}" in capsys.readouterr().out
+
+    # a plant the FMU refuses to step whatever the controller does (d/m beyond its RK4 stability limit): the
+    # refusal is a diverged run too, not an error
+    stiff = tmp_path / "overdamped.toml"
+    stiff.write_text(SOFT.replace('name = "soft"', 'name = "overdamped"').replace("d = 0.2016", "d = 20.0"))
+    out = tmp_path / "overdamped-smcwndos"
+    assert main(["cosim", "--controller", "smcwndos", "--scenario", str(stiff), "--fmu", str(fmu2),
+                 "--out", str(out)]) == 1
+    m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "diverged" and "the FMU refused the step" in m["diverged_reason"]
     assert "DIVERGED" in capsys.readouterr().out
 

@@ -60,9 +60,9 @@ def reference_run(inst, controller, scenario, observer_input=None):
         inst.set({"p_cmd_1_psi": cmd.p_psi[0], "p_cmd_2_psi": cmd.p_psi[1], "p_cmd_3_psi": cmd.p_psi[2],
                   "obstacle_present": present})
         rows.append((t, float(ref_deg[0][0]), math.degrees(cmd.theta_target),
-                     math.degrees(now["theta"]), math.degrees(theta_m), cmd.mode, cmd.delta_hat_nm, cmd.u,
-                     cmd.u_applied, float(cmd.saturated), *cmd.p_psi, now["p_1_psi"], now["p_2_psi"],
-                     now["p_3_psi"], now["in_contact"], now["tau_ext"], present))
+                     math.degrees(now["theta"]), math.degrees(theta_m), cmd.mode, cmd.delta_hat_nm,
+                     cmd.evidence_nm, cmd.u, cmd.u_applied, float(cmd.saturated), *cmd.p_psi, now["p_1_psi"],
+                     now["p_2_psi"], now["p_3_psi"], now["in_contact"], now["tau_ext"], present))
         if k == n - 1:
             break
         try:

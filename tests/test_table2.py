@@ -77,10 +77,6 @@ def test_over_the_drafts_box_smc_and_smcndo_push_near_the_limit(draft):
     assert mine["smcndo"]["mpo_deg"] == max(m["mpo_deg"] for m in mine.values())
 
 
-@pytest.mark.xfail(strict=True, reason="over the draft's box the margins admit only lambda = 0.5, k_w = 2: the "
-                   "free-motion errors at the soft corners set e_th = 3.9 deg and delta_th1 = 0.17 N.m, SMCWNDOS "
-                   "detects 4 s after the touch and pushes at NP 0.61; no other threshold pair detects within 1 s "
-                   "without false contact (docs/design.md, 'What it finds')")
 def test_over_the_drafts_box_smcwndos_pushes_least_and_overshoots_least(draft):
     g, rows, mine, floor = draft
     w = mine["smcwndos"]

@@ -55,7 +55,7 @@ def test_controller_toml_round_trip(designed, tmp_path):
 
 def test_thresholds_come_from_free_motion_with_the_margin(designed):
     fm, modes = designed.free_motion, designed.gains.modes
-    assert modes.e_th_deg >= 2.0 * fm["max_error_deg"] - 1e-3
+    assert modes.e_th_deg >= 2.0 * fm["nominal_error_deg"] - 1e-3 and modes.e_th_deg >= 0.24
     assert modes.delta_th1_nm >= 2.0 * fm["max_evidence_nm"] - 1e-3
     assert modes.delta_th2_nm < modes.delta_th1_nm
 

@@ -53,14 +53,14 @@ _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 
 #: Columns of trace.csv, one row per controller step (units in docs/controllers.md).
 TRACE_COLUMNS = ("t_s", "theta_ref_deg", "theta_target_deg", "theta_deg", "theta_meas_deg", "mode", "delta_hat",
-                 "u", "u_applied", "saturated", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi",
+                 "evidence_nm", "u", "u_applied", "saturated", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi",
                  "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present")
 
 
 # the columns the loop writes per step, in radians where TRACE_COLUMNS says degrees (converted once at the end)
 _STEP_COLUMNS = ("theta_target_deg", "theta_deg", "theta_meas_deg", "delta_hat", "u", "u_applied", "saturated",
                  "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
-                 "tau_ext")
+                 "tau_ext", "evidence_nm")
 
 
 def plant_parameters(nominal: Parameters, scenario: Scenario) -> Parameters:

@@ -39,7 +39,7 @@ from softseg.design.verify import Criteria, command_noise, lab_fabric_plant, ver
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256, read_toml, toml_value
 from softseg.plant_fmu import Parameters, segment_math
-from softseg.realtime.gains import Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
+from softseg.realtime.gains import RANGES, Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
 
 __all__ = ["Spec", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains", "write_controller",
            "eta_bound_along"]
@@ -311,50 +311,52 @@ def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, duration_s: 
 
 
 def _free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None) -> tuple[ModeGains, dict]:
-    """SMCWNDOS thresholds from free motion (SMCNDO runs: the same law without modes) at the nominal plant,
-    every feasible corner of the box and the lab fabric; the infeasible corners are left out."""
+    """SMCWNDOS thresholds from free motion at the nominal plant, every feasible corner of the box and the lab
+    fabric (the infeasible corners left out): SMCWNDOS runs with its switch off (Delta_th1 at the top of its
+    range), so that its mismatch model learns all along and the trace has the evidence it would have compared.
+
+    e_th = twice the nominal plant's tracking error (at least 8x the largest mocap noise considered); Delta_th1 =
+    twice the largest evidence seen while the error was above e_th, on any plant (at least 0.02 N.m): where the
+    error is below e_th the machine cannot switch, whatever the evidence.
+    """
 
     free = load_scenario("free")
     nominal = box.nominal
-    worst_e, worst_d, per = 0.0, 0.0, {}
-    ndo_gains = dataclasses.replace(gains, smcndo=gains.smcwndos)
-    T = 1.0 / free.controller_rate_hz
+    off = dataclasses.replace(gains, modes=dataclasses.replace(
+        gains.modes, delta_th1_nm=RANGES[("modes", "delta_th1_nm")][1]))
     plants = {"nominal": PlantOverride(), **{name: PlantOverride(k=P.k, d=P.d, alpha=P.alpha)
                                             for name, P in box.corners().items()}}
     if fabric is not None:
         plants["lab-fabric"] = fabric
+    per: dict = {}
+    runs = {}
     for name, plant in plants.items():
         sc = dataclasses.replace(free, plant=plant)
         why = infeasible_reason(plant_parameters(nominal, sc), free)
         if why:
             per[name] = {"skipped": f"infeasible: {why}"}
             continue
-        res = sim.run("smcndo", sc, ndo_gains, nominal=nominal)
+        res = sim.run("smcwndos", sc, off, nominal=nominal)
         if res.status != "ok":
             per[name] = {"error": f"diverged: {res.diverged_reason}"}
             continue
         tr = res.trace
-        e = np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])
-        dh = tr["delta_hat"]
-        # the baseline the mode machine keeps: a first-order low-pass of delta_hat
-        a = T / gains.modes.baseline_tau_s
-        base = np.empty_like(dh)
-        acc = 0.0
-        for i, x in enumerate(dh):
-            acc += a * (x - acc)
-            base[i] = acc
         settled = tr["t_s"] > 1.0
-        per[name] = {"max_error_deg": float(e[settled].max()),
-                     "max_evidence_nm": float(np.abs(dh - base)[settled].max())}
+        runs[name] = (np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])[settled], tr["evidence_nm"][settled])
+    nominal_e = float(runs["nominal"][0].max()) if "nominal" in runs else 0.0
+    e_th = round(max(spec.threshold_margin * nominal_e, 8 * 0.03), 4)   # 8x the largest mocap noise considered
+    worst_e, worst_d = 0.0, 0.0
+    for name, (e, d) in runs.items():
+        above = e > e_th
+        per[name] = {"max_error_deg": float(e.max()),
+                     "max_evidence_nm": float(d[above].max()) if above.any() else 0.0}
         worst_e = max(worst_e, per[name]["max_error_deg"])
         worst_d = max(worst_d, per[name]["max_evidence_nm"])
-    modes = dataclasses.replace(
-        gains.modes,
-        e_th_deg=round(max(spec.threshold_margin * worst_e, 8 * 0.03), 4),  # 8x the largest mocap noise considered
-        delta_th1_nm=round(max(spec.threshold_margin * worst_d, 0.02), 4),
-    )
+    modes = dataclasses.replace(gains.modes, e_th_deg=e_th,
+                                delta_th1_nm=round(max(spec.threshold_margin * worst_d, 0.02), 4))
     modes = dataclasses.replace(modes, delta_th2_nm=round(0.4 * modes.delta_th1_nm, 4))
-    return modes, {"per_corner": per, "max_error_deg": worst_e, "max_evidence_nm": worst_d}
+    return modes, {"per_corner": {k: per[k] for k in plants}, "max_error_deg": worst_e,
+                   "nominal_error_deg": nominal_e, "max_evidence_nm": worst_d}
 
 
 def _as_box(nominal, bounds, box):

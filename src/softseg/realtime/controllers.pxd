@@ -41,14 +41,22 @@ cdef class SMCNDO(_SlidingMode):
     cpdef step(self, double t, double theta, double theta_dot, ref)
 
 cdef class SMCWNDOS(SMCNDO):
-    cdef public double e_th, probe, ramp_rate, dwell_s, baseline_tau_s, delta_th1_nm, delta_th2_nm
+    cdef public double e_th, probe, ramp_rate, dwell_s, delta_th1_nm, delta_th2_nm
     cdef public double t_switch, baseline, direction, anchor, t_anchor
+    cdef public double lag, forget, r_theta, r_rate, r_one, w_theta, w_rate, w_one
+    cdef public double c00, c01, c02, c11, c12, c22, c_max
     cdef public object mode
+
+    @cython.locals(a=double)
+    cpdef double _regress(self, double theta, double theta_dot)
+    @cython.locals(x0=double, x1=double, x2=double, q0=double, q1=double, q2=double, lam=double, den=double,
+                   k0=double, k1=double, k2=double)
+    cpdef _learn(self, double residual)
 
     @cython.locals(rate=double)
     cpdef point _target(self, double t, ref, double theta, double theta_dot)
     cpdef _switch(self, mode, double t, double theta, ref)
     @cython.locals(f=double, b=double, m=double, sigma=double, delta_hat=double, e=double, direction=double,
                    evidence=double, settled=bint, new_sigma=double, compensation=double, u=double,
-                   nominal=double, target=point)
+                   nominal=double, target=point, lead=double)
     cpdef step(self, double t, double theta, double theta_dot, ref)

@@ -45,6 +45,7 @@ class Command(NamedTuple):
     delta_hat_nm: float                # observer estimate as a torque, Delta_hat * m(theta) [N.m]
     theta_target: float                # the path the law tracked this step [rad]
     sigma: float                       # sliding variable [rad/s]
+    evidence_nm: float                 # SMCWNDOS's contact evidence D [N.m] (0 for SMC and SMCNDO)
 
 
 def _sign(x: float) -> float:
@@ -118,7 +119,7 @@ class SMC(_SlidingMode):
         u = (thdd_d - self.lambda_s * e_dot - f - eta * _sign(sigma)) / b
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         # _tuple_new(Command, (...)) is what Command(...) does (a NamedTuple's __new__), without its Python frame
-        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma))
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma, 0.0))
 
 
 class SMCNDO(_SlidingMode):
@@ -169,22 +170,31 @@ class SMCNDO(_SlidingMode):
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
         return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, delta_hat * self.alpha0 / b,
-                                       ref[0], sigma))
+                                       ref[0], sigma, 0.0))
+
+
+#: the mismatch model's prior covariance (per weight, the regressors in rad, rad/s and 1): weak, the data decide
+MISMATCH_P0 = 1e4
 
 
 class SMCWNDOS(SMCNDO):
     """SMCNDO with the three-mode machine of section 2.5 (docs/controllers.md).
 
-    * Normal: track the original path; learn a slow baseline of Delta_hat (the model mismatch) while
-      the error is small.  Contact evidence ``D = -d (Delta_hat - baseline) m`` [N.m], with ``d`` the
-      direction from the arm to the path.  Normal -> Compliant when ``|e| > e_th`` and ``D > th1``.
+    * Normal: track the original path; learn the model mismatch as a function of the state,
+      ``baseline = w_theta theta_f + w_rate theta_dot_f + w_one one_f`` (the regressors through the observer's
+      own lag ``k_w / (s + k_w)``, the weights by recursive least squares forgetting over ``baseline_tau_s``),
+      while the contact evidence stays below ``th1 / 2``.  Contact evidence ``D = -d (Delta_hat - baseline) m``
+      [N.m], with ``d`` the direction from the arm to the path.  Normal -> Compliant when ``|e| > e_th`` and
+      ``D > th1``.
     * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest: a
       constant gentle push that keeps the plate detectable (and, once it is gone, a creep towards the
       path); only the baseline is compensated, not the contact.  Compliant -> Recovery when ``D < th2``,
       or at once when the arm has moved more than ``e_th`` towards the path from where Compliant began.
     * Recovery: a ramp at ``recovery_rate_deg_s`` from the position at the switch towards the path,
-      full compensation; -> Compliant when ``D > th1`` and the ramp's error exceeds ``e_th``;
-      -> Normal when the ramp meets the path.
+      full compensation; once the arm has braked to twice the ramp's rate or less, a lead over the ramp moves
+      the ramp up to the arm;
+      -> Compliant when ``D > th1`` and the ramp's error exceeds ``e_th``; -> Normal when the ramp meets the
+      path.
     * Every switch but "the ramp meets the path" waits ``dwell_s`` after the previous one.  At a switch
       z is shifted so that Delta_hat stays continuous (bumpless).
     """
@@ -199,7 +209,7 @@ class SMCWNDOS(SMCNDO):
         self.e_th = math.radians(mg.e_th_deg)
         self.probe = math.radians(mg.probe_deg)
         self.ramp_rate = math.radians(mg.recovery_rate_deg_s)
-        self.dwell_s, self.baseline_tau_s = mg.dwell_s, mg.baseline_tau_s
+        self.dwell_s = mg.dwell_s
         self.delta_th1_nm, self.delta_th2_nm = mg.delta_th1_nm, mg.delta_th2_nm
         self.mode = NORMAL
         self.t_switch = -math.inf
@@ -207,6 +217,47 @@ class SMCWNDOS(SMCNDO):
         self.direction = 1.0
         self.anchor = 0.0      # Compliant: contact position; Recovery: ramp start
         self.t_anchor = 0.0
+        # the mismatch model: regressors (theta, theta_dot, 1) through the observer's lag, their weights and
+        # the least-squares covariance (symmetric: six entries); it forgets only while the covariance is
+        # below its start, so that a long hold (one direction excited) cannot wind it up
+        self.lag = self.T * self.k_w
+        self.forget = 1.0 - self.T / mg.baseline_tau_s
+        self.r_theta: float = 0.0
+        self.r_rate: float = 0.0
+        self.r_one: float = 0.0
+        self.w_theta: float = 0.0
+        self.w_rate: float = 0.0
+        self.w_one: float = 0.0
+        self.c00 = self.c11 = self.c22 = MISMATCH_P0
+        self.c01 = self.c02 = self.c12 = 0.0
+        self.c_max = 3.0 * MISMATCH_P0
+
+    def _regress(self, theta: float, theta_dot: float) -> float:
+        """Filter the regressors one period; the mismatch the model predicts now (the baseline)."""
+        a: float = self.lag
+        self.r_theta += a * (theta - self.r_theta)
+        self.r_rate += a * (theta_dot - self.r_rate)
+        self.r_one += a * (1.0 - self.r_one)
+        return self.w_theta * self.r_theta + self.w_rate * self.r_rate + self.w_one * self.r_one
+
+    def _learn(self, residual: float) -> None:
+        """One recursive least-squares step of the mismatch model on ``residual = Delta_hat - baseline``."""
+        x0, x1, x2 = self.r_theta, self.r_rate, self.r_one
+        q0 = self.c00 * x0 + self.c01 * x1 + self.c02 * x2
+        q1 = self.c01 * x0 + self.c11 * x1 + self.c12 * x2
+        q2 = self.c02 * x0 + self.c12 * x1 + self.c22 * x2
+        lam = self.forget if self.c00 + self.c11 + self.c22 < self.c_max else 1.0
+        den = lam + x0 * q0 + x1 * q1 + x2 * q2
+        k0, k1, k2 = q0 / den, q1 / den, q2 / den
+        self.w_theta += k0 * residual
+        self.w_rate += k1 * residual
+        self.w_one += k2 * residual
+        self.c00 = (self.c00 - k0 * q0) / lam
+        self.c01 = (self.c01 - k0 * q1) / lam
+        self.c02 = (self.c02 - k0 * q2) / lam
+        self.c11 = (self.c11 - k1 * q1) / lam
+        self.c12 = (self.c12 - k1 * q2) / lam
+        self.c22 = (self.c22 - k2 * q2) / lam
 
     def _target(self, t, ref, theta, theta_dot):
         if self.mode == COMPLIANT:
@@ -226,18 +277,27 @@ class SMCWNDOS(SMCNDO):
     def step(self, t, theta, theta_dot, ref) -> Command:
         f, b = self._model(theta, theta_dot)
         m = self.alpha0 / b
+        if self.mode == RECOVERY and self.direction * theta_dot <= 2.0 * self.ramp_rate:
+            # once the arm has braked to about the ramp's rate, a lead over the ramp moves the ramp up to the arm:
+            # pulled back by a slow loop, the arm would still lead when the ramp meets the path, and overshoot
+            # it.  A faster arm (a runaway) is pulled back
+            lead = self.direction * (theta - (self.anchor + self.ramp_rate * self.direction * (t - self.t_anchor)))
+            if lead > 0.0:
+                self.anchor += self.direction * lead
         target = self._target(t, ref, theta, theta_dot)
         sigma = theta_dot - target[1] + self.lambda_s * (theta - target[0])
         self._start(sigma)
         delta_hat = self.z + self.k_w * sigma
+        self.baseline = self._regress(theta, theta_dot)
 
         # -- the mode machine --------------------------------------------------------
         e = theta - ref[0]
         if self.mode == NORMAL:
             direction = -1.0 if e > 0 else 1.0
             evidence = -direction * (delta_hat - self.baseline) * m
-            if abs(e) < 0.5 * self.e_th:
-                self.baseline += self.T / self.baseline_tau_s * (delta_hat - self.baseline)
+            if evidence < 0.5 * self.delta_th1_nm:
+                # what opposes the motion less than half a contact is mismatch: learn it
+                self._learn(delta_hat - self.baseline)
         else:
             evidence = -self.direction * (delta_hat - self.baseline) * m
         settled = t - self.t_switch >= self.dwell_s
@@ -269,7 +329,7 @@ class SMCWNDOS(SMCNDO):
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
         return _tuple_new(Command, (p_psi, u, u_applied, saturated, self.mode, delta_hat * m, target[0],
-                                       sigma))
+                                       sigma, evidence))
 
 
 CONTROLLERS = {"smc": SMC, "smcndo": SMCNDO, "smcwndos": SMCWNDOS}

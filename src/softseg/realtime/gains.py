@@ -71,7 +71,7 @@ class ModeGains:
     dwell_s: float = 0.4              # least time in a mode before the next switch
     probe_deg: float = 0.3            # Compliant target: the current position plus this, towards the path
     recovery_rate_deg_s: float = 1.0  # Recovery ramp rate
-    baseline_tau_s: float = 2.0       # low-pass of the observer estimate kept as model-mismatch baseline
+    baseline_tau_s: float = 2.0       # forgetting time of the mismatch model (the contact evidence's baseline)
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,8 @@ from softseg.realtime.watch import WatchPublisher
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher"]
 
 #: Angles in degrees like every file's bend (docs/rig.md, "The angle column"); the loop itself works in radians.
-HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "u", "u_applied",
-                "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
+HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "evidence_nm", "u",
+                "u_applied", "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
 
 
 def reference_from_toml(path) -> tuple:
@@ -124,10 +124,10 @@ class HighLevel:
             return
         deg = math.degrees
         if cmd is None:
-            row = (math.nan, deg(ref), math.nan, self.mode, math.nan, math.nan, math.nan, 0)
+            row = (math.nan, deg(ref), math.nan, self.mode, math.nan, math.nan, math.nan, math.nan, 0)
         else:
-            row = (deg(theta_dot), deg(ref), deg(cmd.theta_target), cmd.mode, cmd.delta_hat_nm, cmd.u, cmd.u_applied,
-                   int(cmd.saturated))
+            row = (deg(theta_dot), deg(ref), deg(cmd.theta_target), cmd.mode, cmd.delta_hat_nm, cmd.evidence_nm, cmd.u,
+                   cmd.u_applied, int(cmd.saturated))
         self.tel.log((self.t, *p, deg(theta), *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us))
 
     def on_frame(self, frame, now: float, t_arrival_ns: int | None = None) -> bool:

@@ -242,7 +242,7 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
                 thresholds: dict | None = None, baseline_divergences: list | None = None) -> Figure:
     """Table 2 on the nominal plant, then the draft's claims as PASS/FAIL on the nominal plant, every feasible
     corner and the lab fabric (``claims``: [{"plant", claim: bool | None}]), with the MPO floor, SMC's eta and
-    what set SMCWNDOS's thresholds (``thresholds``: e_th_deg, delta_th1_nm, margin, max_error_deg, error_plant,
+    what set SMCWNDOS's thresholds (``thresholds``: e_th_deg, delta_th1_nm, margin, nominal_error_deg,
     max_evidence_nm, evidence_plant)."""
     fig = _page("7  Table 2: the draft's claims on the nominal plant, the feasible corners and the lab fabric")
     gs = fig.add_gridspec(3, 1, height_ratios=[1.0, 1.25, 0.45])
@@ -302,11 +302,12 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
     for name, why in (excluded or {}).items():
         lines.append(f"excluded {name}: {why}")
     if thresholds:
-        # why SMCWNDOS detects when it does: contact needs |e| > e_th, and e_th is set by the worst free motion
+        # why SMCWNDOS detects when it does: contact needs |e| > e_th and the evidence above Delta_th1, and
+        # Delta_th1 is set by the largest evidence free motion shows over the box
         lines.append(f"SMCWNDOS declares contact when |e| > e_th = {thresholds['e_th_deg']:.3g} deg and the evidence "
-                     f"> Delta_th1 = {thresholds['delta_th1_nm']:.3g} N.m, set by the free motion over the box:")
-        lines.append(f"  {thresholds['margin']:g} x its largest error ({thresholds['max_error_deg']:.3g} deg, at "
-                     f"{thresholds['error_plant']}) and evidence ({thresholds['max_evidence_nm']:.3g} N.m, at "
+                     f"> Delta_th1 = {thresholds['delta_th1_nm']:.3g} N.m, set by the free motion:")
+        lines.append(f"  {thresholds['margin']:g} x the nominal plant's error ({thresholds['nominal_error_deg']:.3g} "
+                     f"deg) and the box's largest evidence ({thresholds['max_evidence_nm']:.3g} N.m, at "
                      f"{thresholds['evidence_plant']}), each with a floor (docs/design.md)")
     if failures:
         lines.append(f"design verification: {len(failures)} failed criteria, e.g. {failures[0]['error'][:110]}")

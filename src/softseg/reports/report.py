@@ -243,13 +243,13 @@ _CHATTER_COLOURS = {"describing function": "0.35", "sampled relay": "0.65"}
 
 
 def _threshold_origin(modes, free_motion: dict, margin: float) -> dict:
-    """What set SMCWNDOS's thresholds: the plant of the largest free-motion error and of the largest evidence
-    (``free_motion``: :attr:`softseg.design.tuning.DesignResult.free_motion`), for the Table 2 page."""
-    per = {k: v for k, v in free_motion.get("per_corner", {}).items() if "max_error_deg" in v}
-    worst_e = max(per, key=lambda k: per[k]["max_error_deg"]) if per else "-"
+    """What set SMCWNDOS's thresholds: the nominal plant's free-motion error and the plant of the largest
+    evidence above e_th (``free_motion``: :attr:`softseg.design.tuning.DesignResult.free_motion`), for the
+    Table 2 page."""
+    per = {k: v for k, v in free_motion.get("per_corner", {}).items() if "max_evidence_nm" in v}
     worst_d = max(per, key=lambda k: per[k]["max_evidence_nm"]) if per else "-"
     return {"e_th_deg": modes.e_th_deg, "delta_th1_nm": modes.delta_th1_nm, "margin": margin,
-            "max_error_deg": free_motion.get("max_error_deg", float("nan")), "error_plant": worst_e,
+            "nominal_error_deg": free_motion.get("nominal_error_deg", float("nan")),
             "max_evidence_nm": free_motion.get("max_evidence_nm", float("nan")), "evidence_plant": worst_d}
 
 
