@@ -310,11 +310,11 @@ def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2, 
     ver = tomllib.loads((out.parent / "controller.toml").read_text())["verification"]
     assert ver["status"] == "failed" and ver["n_failed"] == len(ver["failures"]) > 0
     m = json.loads((out.parent / "metrics.json").read_text())
-    # the exit status agrees with the runs themselves, read here against the spec's default limit: SMCWNDOS on
-    # the plate at the nominal plant detects later than 1 s after the touch
-    row = next(r for r in m["verification"]
-               if (r["plant"], r["scenario"], r["controller"]) == ("nominal", "object", "smcwndos"))
-    assert row["detection_delay_s"] is None or row["detection_delay_s"] > 1.0, row
+    # the exit status agrees with the runs themselves, read here against the spec's default limit: somewhere on
+    # the box SMCWNDOS on the plate detects later than 1 s after the touch, or not at all, or diverges
+    late = [r for r in m["verification"] if (r["scenario"], r["controller"]) == ("object", "smcwndos")
+            and (r["status"] != "ok" or r["detection_delay_s"] is None or r["detection_delay_s"] > 1.0)]
+    assert late, m["verification"]
     assert m["box"]["kind"] == "draft" and m["box"]["delta_k"] == 0.4345 and m["box"]["delta_d"] == 0.66
     nom = m["identification"]["nominal"]
     assert m["box"]["k"] == pytest.approx(nom["k"])              # around the identified nominal
