@@ -75,7 +75,7 @@ def test_the_datagram_has_a_fixed_little_endian_layout():
     assert PACKET.format.startswith("<")
     assert PACKET.size == sum(_SIZES[code] for _, code in FIELDS)
     data = pack_watch(_values(seq=0x0102030405060708, t_s=1.5))
-    assert data[:4] == MAGIC and data[4:6] == b"\x01\x00"                 # version 1, little-endian
+    assert data[:4] == MAGIC and data[4:6] == b"\x02\x00"                 # version 2, little-endian
     assert data[6:14] == bytes.fromhex("0807060504030201")                # seq, least significant byte first
     assert data[14:22] == struct.pack("<d", 1.5) == bytes.fromhex("000000000000f83f")
 
@@ -105,7 +105,7 @@ def test_every_field_round_trips_exactly():
 
 
 @pytest.mark.parametrize("junk", [b"", b"SSWT", os.urandom(PACKET.size - 1), os.urandom(PACKET.size + 1),
-                                  b"XXXX" + bytes(PACKET.size - 4), MAGIC + b"\x02\x00" + bytes(PACKET.size - 6)])
+                                  b"XXXX" + bytes(PACKET.size - 4), MAGIC + b"\x03\x00" + bytes(PACKET.size - 6)])
 def test_junk_is_refused(junk):
     with pytest.raises(ValueError):
         unpack_watch(junk)
@@ -134,9 +134,9 @@ def test_the_stream_decodes_to_the_loops_values_exactly(short, tmp_path, sim):
                              ("theta_target_rad", "theta_target_deg")):
             a, b = math.degrees(d[name]), float(row[col[column]])
             assert a == b or (math.isnan(a) and math.isnan(b)), (k, name, a, b)
-        for name, column in (("t_s", "t_s"), ("delta_hat_nm", "delta_hat"), ("u", "u"),
-                             ("u_applied", "u_applied"), ("p_cmd_1_psi", "p_1_psi"), ("p_cmd_2_psi", "p_2_psi"),
-                             ("p_cmd_3_psi", "p_3_psi"), ("step_us", "step_us")):
+        for name, column in (("t_s", "t_s"), ("delta_hat_nm", "delta_hat"), ("evidence_nm", "evidence_nm"),
+                             ("u", "u"), ("u_applied", "u_applied"), ("p_cmd_1_psi", "p_1_psi"),
+                             ("p_cmd_2_psi", "p_2_psi"), ("p_cmd_3_psi", "p_3_psi"), ("step_us", "step_us")):
             a, b = d[name], float(row[col[column]])
             assert a == b or (math.isnan(a) and math.isnan(b)), (k, name, a, b)
         assert d["mode"] == row[col["mode"]] and d["state"] == row[col["state"]]

@@ -61,7 +61,8 @@ def _tracking(scenario: str, runs: list, labels: dict, colours: dict, p_max_psi:
     f_th = figure(title=f"tracking, '{scenario}' scenario: θ [deg] (SMCWNDOS modes shaded)", **kw)
     f_p = figure(title="chamber pressures p1 (solid), p2 (dashed), p3 (dotted) [psi]; p_max (red)",
                  x_range=f_th.x_range, y_range=Range1d(0, 1.08 * p_max_psi), **kw)
-    f_d = figure(title="Δ̂ [N·m] and Δ_th1 (dashed), Δ_th2 (dotted)", x_range=f_th.x_range, **kw)
+    f_d = figure(title="Δ̂ [N·m]; SMCWNDOS's contact evidence D (black) against Δ_th1 (dashed), Δ_th2 (dotted)",
+                 x_range=f_th.x_range, **kw)
     first = True
     for label, res in runs:
         tr = res.trace
@@ -73,6 +74,7 @@ def _tracking(scenario: str, runs: list, labels: dict, colours: dict, p_max_psi:
         src = ColumnDataSource({"t": t, "theta": _thin(tr["theta_deg"], MAX_POINTS),
                                 "ref": _thin(tr["theta_ref_deg"], MAX_POINTS),
                                 "dh": _thin(tr["delta_hat"], MAX_POINTS),
+                                "ev": _thin(tr["evidence_nm"], MAX_POINTS),
                                 **{f"p{k}": _thin(tr[f"p_{k}_psi"], MAX_POINTS) for k in (1, 2, 3)}},
                                name=f"trace_{scenario}_{label}")
         if first:
@@ -82,6 +84,8 @@ def _tracking(scenario: str, runs: list, labels: dict, colours: dict, p_max_psi:
         for k, dash in zip((1, 2, 3), ("solid", "dashed", "dotted")):
             f_p.line("t", f"p{k}", source=src, color=colour, line_dash=dash, legend_label=name)
         f_d.line("t", "dh", source=src, color=colour, legend_label=name)
+        if label == "smcwndos":
+            f_d.line("t", "ev", source=src, color="black", line_width=1.5, legend_label="SMCWNDOS: evidence D")
     f_p.add_layout(Span(location=p_max_psi, dimension="width", line_color="red", line_width=2))
     for v, dash in zip(thresholds, ("dashed", "dotted")):
         f_d.add_layout(Span(location=v, dimension="width", line_color="black", line_dash=dash))

@@ -61,7 +61,8 @@ def _columns(rows: list[dict]) -> tuple[dict, dict, dict]:
     for i in (1, 2, 3):
         p[f"cmd{i}"] = [d[f"p_cmd_{i}_psi"] for d in rows]
         p[f"meas{i}"] = [d[f"p_{i}_psi"] for d in rows]
-    dh = {"t": theta["t"], "delta_hat": [d["delta_hat_nm"] for d in rows]}
+    dh = {"t": theta["t"], "delta_hat": [d["delta_hat_nm"] for d in rows],
+          "evidence": [d["evidence_nm"] for d in rows]}
     return theta, p, dh
 
 
@@ -118,8 +119,10 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
     for i, c in zip((1, 2, 3), _PRESSURE_COLORS):
         f_p.line("t", f"cmd{i}", source=p_src, color=c, legend_label=f"p{i}")
         f_p.line("t", f"meas{i}", source=p_src, color=c, line_dash="dashed")
-    f_d = figure(title="Δ̂ [N·m] and the thresholds Δ_th1, Δ_th2", y_axis_label="N·m", **kw)
-    f_d.line("t", "delta_hat", source=d_src, color="#17becf", line_width=2, legend_label="Δ̂")
+    f_d = figure(title="contact evidence D against Δ_th1 (dashed), Δ_th2 (dotted); Δ̂ [N·m]", y_axis_label="N·m",
+                 **kw)
+    f_d.line("t", "delta_hat", source=d_src, color="#17becf", line_width=1, legend_label="Δ̂")
+    f_d.line("t", "evidence", source=d_src, color="black", line_width=2, legend_label="evidence D")
     for f in (f_theta, f_p, f_d):
         f.add_tools(HoverTool(tooltips=[("t", "@t{0.00} s"), ("value", "$y{0.000}")], mode="vline"))
         f.legend.location = "top_left"
@@ -137,9 +140,8 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
             f_p.add_layout(Span(location=p_max, dimension="width", line_color="red", line_dash="dotted",
                                 line_width=2))
         for v, dash in ((th1, "dashed"), (th2, "dotted")):
-            if math.isfinite(v):
-                for s in (v, -v):
-                    f_d.add_layout(Span(location=s, dimension="width", line_color="gray", line_dash=dash))
+            if math.isfinite(v):   # D is signed: positive opposes the motion towards the path (a contact)
+                f_d.add_layout(Span(location=v, dimension="width", line_color="gray", line_dash=dash))
         spans["done"] = True
 
     counters = Div(text=_counters_html(buf, source), width=1280)

@@ -155,6 +155,8 @@ def trace_samples(trace_csv, *, rate_hz: float = 30.0, p_max_psi: float = math.n
              "low_state": None, "saturated": _num(r.get("saturated", "0")) > 0,
              "theta_rad": math.radians(_num(r["theta_deg"])), "theta_ref_rad": math.radians(_num(r["theta_ref_deg"])),
              "theta_target_rad": math.radians(_num(r["theta_target_deg"])), "delta_hat_nm": _num(r["delta_hat"]),
+             # a trace.csv written before softseg had the column: no evidence (NaN), the rest as it is
+             "evidence_nm": _num(r.get("evidence_nm", "nan")),
              "u": _num(r["u"]), "u_applied": _num(r["u_applied"]), "p_max_psi": p_max_psi,
              "delta_th1_nm": delta_th1_nm, "delta_th2_nm": delta_th2_nm, "step_us": math.nan, "link_seq": -1,
              "n_reports": 0, "publish_errors": 0}

@@ -12,7 +12,7 @@ Examples
 >>> values.update(t_s=1.25, theta_rad=0.1, mode="compliant", state="run")
 >>> d = unpack_watch(pack_watch(values))
 >>> d["t_s"], d["theta_rad"], d["mode"], d["state"], PACKET.size
-(1.25, 0.1, 'compliant', 'run', 258)
+(1.25, 0.1, 'compliant', 'run', 266)
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ __all__ = ["FIELDS", "MAGIC", "MODES", "PACKET", "STATES", "LOW_STATES", "VERSIO
            "pack_watch", "unpack_watch"]
 
 MAGIC = b"SSWT"
-VERSION = 1
+VERSION = 2
 #: The controller's modes and the high level's states, as the datagram numbers them (255: unknown).
 MODES = ("normal", "compliant", "recovery")
 STATES = ("wait", "run", "hold", "safe")
@@ -41,6 +41,7 @@ FIELDS: tuple[tuple[str, str], ...] = (
     ("seq", "Q"),                      # the publisher's datagram number (gaps = datagrams lost on the way)
     ("t_s", "d"), ("frame", "q"),      # controller time; NatNet frame number (-1: no frame, a held period)
     ("theta_rad", "d"), ("theta_ref_rad", "d"), ("theta_target_rad", "d"), ("delta_hat_nm", "d"),
+    ("evidence_nm", "d"),              # SMCWNDOS's contact evidence D, what delta_th1/th2 are compared with
     ("p_cmd_1_psi", "d"), ("p_cmd_2_psi", "d"), ("p_cmd_3_psi", "d"),
     ("p_1_psi", "d"), ("p_2_psi", "d"), ("p_3_psi", "d"),      # measured (the low level's report); NaN: none
     ("u", "d"), ("u_applied", "d"),
@@ -57,7 +58,7 @@ _NAMES = tuple(name for name, _ in FIELDS)
 _ENUMS = {"mode": MODES, "state": STATES, "low_state": LOW_STATES}
 _UNKNOWN = 255
 _MODE_CODE, _STATE_CODE, _LOW_CODE = ({v: i for i, v in enumerate(t)} for t in (MODES, STATES, LOW_STATES))
-assert _NAMES[22:31] == tuple(f"n_{c}" for c in COUNTERS)   # WatchPublisher.publish packs them in this order
+assert _NAMES[23:32] == tuple(f"n_{c}" for c in COUNTERS)   # WatchPublisher.publish packs them in this order
 
 
 def _code(table: tuple[str, ...], value) -> int:
@@ -167,13 +168,14 @@ class WatchPublisher:
         c = hl.counts
         nan = math.nan
         if cmd is None:
-            target = dh = u = ua = nan
+            target = dh = ev = u = ua = nan
             sat = 0
         else:
-            target, dh, u, ua, sat = cmd.theta_target, cmd.delta_hat_nm, cmd.u, cmd.u_applied, 1 if cmd.saturated else 0
+            target, dh, ev, u, ua = cmd.theta_target, cmd.delta_hat_nm, cmd.evidence_nm, cmd.u, cmd.u_applied
+            sat = 1 if cmd.saturated else 0
         # the tuple in FIELDS order, packed at once (a dict per period would double the cost)
         data = PACKET.pack(
-            MAGIC, VERSION, self.sent + self.errors, hl.t, frame_no, theta, ref, target, dh, p[0], p[1], p[2],
+            MAGIC, VERSION, self.sent + self.errors, hl.t, frame_no, theta, ref, target, dh, ev, p[0], p[1], p[2],
             p_meas[0], p_meas[1], p_meas[2], u, ua, *self.limits, step_us, link_seq,
             c["frames"], c["invalid"], c["sent"], c["hold"], c["safe"], c["nonfinite"], c["send_errors"],
             c["bad_timestamp"], c["implausible"], n_reports, self.errors,

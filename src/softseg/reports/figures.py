@@ -196,14 +196,20 @@ def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float,
             a1.plot(t, tr[f"p_{k}_psi"], color=colour, lw=0.9, ls=ls, label=f"p{k}")
         a1.axhline(p_max_psi, color="k", lw=0.8, label="limit")
         a1.set_ylim(0, 1.08 * p_max_psi)
-        a2.plot(t, tr["delta_hat"], color=colour, lw=0.9, label="Delta_hat")
-        a2.axhline(gains.modes.delta_th1_nm, color="k", lw=0.7, ls="--", label="delta_th1")
-        a2.axhline(gains.modes.delta_th2_nm, color="k", lw=0.7, ls=":", label="delta_th2")
+        a2.plot(t, tr["delta_hat"], color=colour, lw=0.9, alpha=0.5 if label == "smcwndos" else 1.0,
+                label="Delta_hat")
+        if label == "smcwndos":
+            # the thresholds are compared with the evidence D (Delta_hat less the learnt mismatch, signed
+            # towards the path), not with Delta_hat: draw what the mode machine reads
+            a2.plot(t, tr["evidence_nm"], color="k", lw=0.9, label="evidence D")
+            a2.axhline(gains.modes.delta_th1_nm, color="k", lw=0.7, ls="--", label="delta_th1")
+            a2.axhline(gains.modes.delta_th2_nm, color="k", lw=0.7, ls=":", label="delta_th2")
+            a2.legend(fontsize=7, loc="upper right")
         a2.set_xlabel("t [s]")
         if j == 0:
             a0.set_ylabel("theta [deg]")
             a1.set_ylabel("chamber pressure [psi]")
-            a2.set_ylabel("Delta_hat [N.m]")
+            a2.set_ylabel("[N.m]")
             a1.legend(fontsize=7, loc="upper right", ncol=2)
             a2.legend(fontsize=7, loc="upper right")
         if j == 0:
@@ -212,9 +218,9 @@ def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float,
             a.grid(alpha=0.3)
             a.tick_params(labelsize=8)
     for (label, res), a in zip(runs, axes[2]):
-        dh = res.trace["delta_hat"]
-        hi = max(float(np.max(dh)), 1.5 * gains.modes.delta_th1_nm)
-        lo = min(float(np.min(dh)), -0.5 * gains.modes.delta_th1_nm)
+        shown = [res.trace["delta_hat"]] + ([res.trace["evidence_nm"]] if label == "smcwndos" else [])
+        hi = max(max(float(np.max(x)) for x in shown), 1.5 * gains.modes.delta_th1_nm)
+        lo = min(min(float(np.min(x)) for x in shown), -0.5 * gains.modes.delta_th1_nm)
         a.set_ylim(lo - 0.05 * (hi - lo), hi + 0.15 * (hi - lo))
         if label == "smc":
             a.text(0.5, 0.5, "no observer (Delta_hat = 0)", transform=a.transAxes, ha="center", fontsize=8)
