@@ -66,9 +66,10 @@ def serial_loop(sim: CoSimulation, n: int) -> tuple[float, dict]:
     t0 = time.perf_counter()
     for s in plants:
         try:
-            m = sim.run(CONTROLLER, dataclasses.replace(sc, plant=s.plant())).metrics
-            out[s.id] = {k: m[k] for k in KEYS}
-        except Exception:  # noqa: BLE001 - a diverging plant counts as a run, as in the sweep
+            res = sim.run(CONTROLLER, dataclasses.replace(sc, plant=s.plant()))
+            # a diverged run is a result without metrics, as the sweep records it (status "diverged")
+            out[s.id] = {k: res.metrics[k] for k in KEYS} if res.status == "ok" else None
+        except Exception:  # noqa: BLE001 - a plant the FMU refuses counts as a run, as in the sweep
             out[s.id] = None
     return time.perf_counter() - t0, out
 

@@ -27,7 +27,7 @@ from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Gains, check_gains
 
 __all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controller",
-           "NORMAL", "COMPLIANT", "RECOVERY"]
+           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0"]
 
 NORMAL, COMPLIANT, RECOVERY = "normal", "compliant", "recovery"
 #: tuple.__new__, looked up once (not at each result: the compiled step makes two a call)
