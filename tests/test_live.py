@@ -4,8 +4,9 @@
   paced at twice real time, streams the high level's datagrams to its UDP port on 127.0.0.1.  Read from the
   page (Bokeh's document model, over the DevTools protocol): the θ plot gains points over time, the mode
   shading appears, and only after the plant's contact with the plate (the FMU's ``in_contact`` in the run's
-  trace: an independent witness), and the page logs no console error.  The screenshot goes to
-  ``docs/img/rig-watch.png`` (docs/rig.md shows it).
+  trace: an independent witness), and the page logs no console error.  The screenshot goes to the test's
+  folder, or with ``SOFTSEG_UPDATE_SCREENSHOT=1`` to ``docs/img/rig-watch.png`` (docs/rig.md shows it): a test
+  run leaves the checkout as it found it.
 * The page's data are the stream's: after the run the θ source holds as many points as datagrams were sent.
 
 Every wait is an "eventually within N s" poll; nothing asserts a duration.
@@ -136,7 +137,8 @@ def test_rig_watch_page_follows_the_virtual_rig(watch_rig, tmp_path, fmu2):
         n_end = browser.wait_for(f"{THETA_POINTS} >= {pub.sent} && {THETA_POINTS}", timeout_s=10)
         assert n_end == pub.sent, (n_end, pub.sent)
         assert browser.console_errors() == []
-        shot = ROOT / "docs" / "img" / "rig-watch.png"
+        folder = ROOT / "docs" / "img" if os.environ.get("SOFTSEG_UPDATE_SCREENSHOT") == "1" else tmp_path
+        shot = folder / "rig-watch.png"
         shot.parent.mkdir(exist_ok=True)
         browser.screenshot(shot)
         assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -84,6 +84,30 @@ def test_over_the_drafts_box_smcwndos_pushes_least_and_overshoots_least(draft):
     assert w["mpo_deg"] <= min(m["mpo_deg"] for m in mine.values()) + floor
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_over_the_drafts_box_the_claims_do_not_hang_on_one_noise_seed(draft, sim, seed):
+    """The nominal plant's margins are narrow (NP 0.40 against 0.41, MPO 0.05 deg against a 0.057 deg floor at
+    seed 0): other sensor-noise seeds give the same verdict, read from the raw traces."""
+    g = draft[0]
+    box = load_box("draft")
+    obj = dataclasses.replace(load_scenario("object"), seed=seed)
+    free = dataclasses.replace(load_scenario("free"), seed=seed)
+    mine, free_rows = {}, []
+    for c, obs in RUNS:
+        res = sim.run(c, obj, g, nominal=box.nominal, observer_input=obs)
+        assert res.status == "ok"
+        mine[c] = _np_mpo(res.trace, obj)
+        fr = sim.run(c, free, g, nominal=box.nominal, observer_input=obs)
+        e = fr.trace["theta_deg"] - fr.trace["theta_ref_deg"]
+        hold = (fr.trace["t_s"] >= free.reference.t_peak_s) & (fr.trace["t_s"] <= free.reference.t_hold_end_s)
+        free_rows.append({"mpo_deg": max(float(np.max(e[hold])), 0.0)})
+    floor = mpo_floor(free_rows)
+    w = mine["smcwndos"]
+    assert w["np"] <= 0.5 * min(mine["smc"]["np"], mine["smcndo"]["np"])
+    assert w["mpo_deg"] <= min(m["mpo_deg"] for m in mine.values()) + floor
+    assert mine["smcndo"]["mpo_deg"] == max(m["mpo_deg"] for m in mine.values())
+
+
 def test_over_an_identified_box_smc_follows_the_box_and_smcwndos_still_pushes_least(identified):
     g, rows, mine, floor = identified
     # SMC's push is eta/b beyond u_eq, eta from this narrow box: it does not reach the draft's NP ~ 1
