@@ -33,9 +33,12 @@ def _np_mpo(tr, sc):
     return {"np": float(np.mean(p[during])) / P.p_max_psi, "mpo_deg": max(float(np.max(e[after])), 0.0)}
 
 
-def _table(box, fmu2, sim):
-    g = design_gains(Spec(n_samples=0), box=box, fmu=fmu2, verify=False).gains
+def _runs(g, box, sim, seed=None):
+    """The three controllers on ``object`` and ``free`` (the scenarios' noise seed, or ``seed``): their metrics,
+    this file's NP and MPO of the raw object traces, and the MPO floor of the raw free traces."""
     obj, free = load_scenario("object"), load_scenario("free")
+    if seed is not None:
+        obj, free = dataclasses.replace(obj, seed=seed), dataclasses.replace(free, seed=seed)
     rows, mine, free_rows = {}, {}, []
     for c, obs in RUNS:
         res = sim.run(c, obj, g, nominal=box.nominal, observer_input=obs)
@@ -47,7 +50,12 @@ def _table(box, fmu2, sim):
         after = fr.trace["t_s"] >= free.reference.t_peak_s
         free_rows.append({"mpo_deg": max(float(np.max(e[after & (fr.trace["t_s"] <= free.reference.t_hold_end_s)])),
                                          0.0)})
-    return g, rows, mine, mpo_floor(free_rows)
+    return rows, mine, mpo_floor(free_rows)
+
+
+def _table(box, fmu2, sim):
+    g = design_gains(Spec(n_samples=0), box=box, fmu=fmu2, verify=False).gains
+    return (g, *_runs(g, box, sim))
 
 
 @pytest.fixture(scope="module")
@@ -88,20 +96,7 @@ def test_over_the_drafts_box_smcwndos_pushes_least_and_overshoots_least(draft):
 def test_over_the_drafts_box_the_claims_do_not_hang_on_one_noise_seed(draft, sim, seed):
     """The nominal plant's margins are narrow (NP 0.40 against 0.41, MPO 0.05 deg against a 0.057 deg floor at
     seed 0): other sensor-noise seeds give the same verdict, read from the raw traces."""
-    g = draft[0]
-    box = load_box("draft")
-    obj = dataclasses.replace(load_scenario("object"), seed=seed)
-    free = dataclasses.replace(load_scenario("free"), seed=seed)
-    mine, free_rows = {}, []
-    for c, obs in RUNS:
-        res = sim.run(c, obj, g, nominal=box.nominal, observer_input=obs)
-        assert res.status == "ok"
-        mine[c] = _np_mpo(res.trace, obj)
-        fr = sim.run(c, free, g, nominal=box.nominal, observer_input=obs)
-        e = fr.trace["theta_deg"] - fr.trace["theta_ref_deg"]
-        hold = (fr.trace["t_s"] >= free.reference.t_peak_s) & (fr.trace["t_s"] <= free.reference.t_hold_end_s)
-        free_rows.append({"mpo_deg": max(float(np.max(e[hold])), 0.0)})
-    floor = mpo_floor(free_rows)
+    _, mine, floor = _runs(draft[0], load_box("draft"), sim, seed)
     w = mine["smcwndos"]
     assert w["np"] <= 0.5 * min(mine["smc"]["np"], mine["smcndo"]["np"])
     assert w["mpo_deg"] <= min(m["mpo_deg"] for m in mine.values()) + floor

@@ -277,14 +277,15 @@ class SMCWNDOS(SMCNDO):
     def step(self, t, theta, theta_dot, ref) -> Command:
         f, b = self._model(theta, theta_dot)
         m = self.alpha0 / b
+        target = self._target(t, ref, theta, theta_dot)
         if self.mode == RECOVERY and self.direction * theta_dot <= 2.0 * self.ramp_rate:
             # once the arm has braked to about the ramp's rate, a lead over the ramp moves the ramp up to the arm:
             # pulled back by a slow loop, the arm would still lead when the ramp meets the path, and overshoot
             # it.  A faster arm (a runaway) is pulled back
-            lead = self.direction * (theta - (self.anchor + self.ramp_rate * self.direction * (t - self.t_anchor)))
+            lead = self.direction * (theta - target[0])
             if lead > 0.0:
                 self.anchor += self.direction * lead
-        target = self._target(t, ref, theta, theta_dot)
+                target = self._target(t, ref, theta, theta_dot)
         sigma = theta_dot - target[1] + self.lambda_s * (theta - target[0])
         self._start(sigma)
         delta_hat = self.z + self.k_w * sigma
