@@ -42,7 +42,7 @@ def _runs(g, box, sim, seed=None):
     rows, mine, free_rows = {}, {}, []
     for c, obs in RUNS:
         res = sim.run(c, obj, g, nominal=box.nominal, observer_input=obs)
-        assert res.status == "ok"
+        assert res.status != "diverged"   # a baseline may fail the task (SMCNDO overshoots after the plate)
         rows[c] = res.metrics
         mine[c] = _np_mpo(res.trace, obj)
         fr = sim.run(c, free, g, nominal=box.nominal, observer_input=obs)

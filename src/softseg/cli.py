@@ -189,11 +189,17 @@ def _cosim(args) -> int:
                          scenarios=scenarios)
         print()
         print(metrics_table(rows))
-        diverged = [r for r in rows if r["metrics"]["status"] != "ok"]
-        for r in diverged:
-            print(f"DIVERGED: {r['controller']} on {r['scenario']}: {r['metrics']['diverged_reason']}")
-        if diverged:
-            print(f"softseg: {len(diverged)} of {len(rows)} runs diverged", file=sys.stderr)
+        # the verdict is SMCWNDOS's, the controller this tool designs; the baselines (the draft's SMC and SMCNDO,
+        # and SMCNDO with the applied input) are the comparison, their verdicts shown, not counted
+        # (docs/design.md, "The task verdict")
+        own = [r for r in rows if r["controller"] == "smcwndos" and r["metrics"]["status"] != "ok"]
+        for r in rows:
+            baseline = r["controller"] != "smcwndos"
+            _print_verdict(f"{r['controller']} on {r['scenario']}" + (" (baseline, not counted)" if baseline else ""),
+                           r["metrics"])
+        if own:
+            print(f"softseg: {len(own)} of {sum(r['controller'] == 'smcwndos' for r in rows)} smcwndos runs did "
+                  "not do their task", file=sys.stderr)
             return 1
         return 0
     if not (args.controller and args.scenario):
@@ -203,8 +209,7 @@ def _cosim(args) -> int:
     m = result.metrics
     print(f"{args.controller} on {result.scenario.name}: wrote {folder / 'trace.csv'} and {folder / 'metrics.json'}")
     print(metrics_table([{"controller": args.controller, "scenario": result.scenario.name, "metrics": m}]))
-    if result.status != "ok":
-        print(f"DIVERGED: {args.controller} on {result.scenario.name}: {result.diverged_reason}")
+    _print_verdict(f"{args.controller} on {result.scenario.name}", m)
     if args.watch:
         from softseg.live.watch import watch_replay
         from softseg.plant_fmu import Parameters
@@ -213,6 +218,18 @@ def _cosim(args) -> int:
         watch_replay(folder / "trace.csv", port=args.port, speed=args.speed, gains=args.gains,
                      p_max_psi=Parameters().p_max_psi)
     return 0 if result.status == "ok" else 1
+
+
+def _print_verdict(what: str, metrics: dict) -> bool:
+    """Print why a run is not ok (DIVERGED with the reason, or FAILED with each task rule it broke); True if ok."""
+    status = metrics.get("status", "ok")
+    if status == "diverged":
+        print(f"DIVERGED: {what}: {metrics.get('diverged_reason')}")
+    elif status == "failed":
+        print(f"FAILED: {what}: the task was not done")
+        for line in metrics.get("failures") or []:
+            print(f"  - {line}")
+    return status == "ok"
 
 
 def _watch_options(args) -> None:
@@ -585,10 +602,7 @@ def _rig_virtual(args) -> int:
     print(f"{kind} on {res['scenario']}: wrote {res['trace']} and {res['metrics_json']}; "
           f"rmse {m.get('rmse_deg', float('nan')):.3f} deg")
     _contact_note(args.scenario, m, args.duration_s)
-    if m.get("status", "ok") != "ok":
-        print(f"DIVERGED: {res['scenario']}: {m['diverged_reason']}")
-        return 1
-    return 0
+    return 0 if _print_verdict(f"{args.controller} on {res['scenario']}", m) else 1
 
 
 def _true_plant_scenario(scenario: str, plant_file: str | None):
@@ -640,8 +654,9 @@ def _sweep(args) -> int:
     if args.summary:
         if args.controller or args.scenario:
             raise SoftsegError("--summary reads a finished sweep file: drop --controller/--scenario")
-        print(summarize(args.summary).format())
-        return 0
+        summary = summarize(args.summary)
+        print(summary.format())
+        return _sweep_verdict(summary)
     if not (args.controller and args.scenario):
         raise SoftsegError("sweep needs --controller and --scenario (or --summary FILE)")
     _workspace(args)
@@ -672,8 +687,20 @@ def _sweep(args) -> int:
         return 130
     print(r.format())
     print()
-    print(summarize(r.path).format())
-    return 0
+    summary = summarize(r.path)
+    print(summary.format())
+    return _sweep_verdict(summary)
+
+
+def _sweep_verdict(summary) -> int:
+    """1 (with the count on stderr) when any sample of the sweep did not do its task, else 0."""
+    bad = {s: summary.counts.get(s, 0) for s in ("failed", "diverged", "error") if summary.counts.get(s, 0)}
+    if not bad:
+        return 0
+    judged = summary.n_samples - len(summary.infeasible)
+    print(f"softseg: {sum(bad.values())} of {judged} samples did not do their task ("
+          + ", ".join(f"{v} {k}" for k, v in bad.items()) + ")", file=sys.stderr)
+    return 1
 
 
 def _plot(args) -> int:

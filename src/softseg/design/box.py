@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softseg.design.loop import uncertainty_corners
-from softseg.design.scenario import Scenario
+from softseg.design.scenario import Scenario, Waypoints
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
 from softseg.plant_fmu import Parameters, segment_math, static_theta
@@ -92,11 +92,21 @@ class Box:
         return {"k": round(100 * b.delta_k / P.k, 1), "d": round(100 * b.delta_d / P.d, 1),
                 "alpha": round(100 * b.delta_alpha / P.alpha, 1)}
 
+    def ratios_pct(self) -> dict[str, float] | None:
+        """A ``"ratios"`` box's half-widths of k/alpha and d/alpha in % of their nominal (None: independent)."""
+        b, P = self.bounds, self.nominal
+        if b.shape != "ratios":
+            return None
+        return {"k/alpha": round(100 * b.delta_k_per_alpha * P.alpha / P.k, 1),
+                "d/alpha": round(100 * b.delta_d_per_alpha * P.alpha / P.d, 1)}
+
     def describe(self) -> str:
         """One line: which box, its half-widths with units and percentages, and where it came from."""
-        b, r = self.bounds, self.relative_pct()
+        b, r, q = self.bounds, self.relative_pct(), self.ratios_pct()
+        shape = "" if q is None else (f" (its hull: alpha +- {r['alpha']:g} % with k/alpha +- {q['k/alpha']:g} % "
+                                      f"and d/alpha +- {q['d/alpha']:g} %)")
         return (f"{self.kind} box: delta_k = {b.delta_k:.4g} N.m/rad ({r['k']:g} %), delta_d = {b.delta_d:.4g} "
-                f"N.m.s/rad ({r['d']:g} %), delta_alpha = {b.delta_alpha:.4g} N.m/psi ({r['alpha']:g} %) around "
+                f"N.m.s/rad ({r['d']:g} %), delta_alpha = {b.delta_alpha:.4g} N.m/psi ({r['alpha']:g} %){shape} around "
                 f"k = {self.nominal.k:.4g}, d = {self.nominal.d:.4g}, alpha = {self.nominal.alpha:.4g} "
                 f"(nominal from {self.nominal_source}); {self.provenance}")
 
@@ -106,7 +116,9 @@ class Box:
         return {"kind": self.kind, "source": self.source, "nominal_source": self.nominal_source,
                 "provenance": self.provenance, "k": self.nominal.k, "d": self.nominal.d,
                 "alpha": self.nominal.alpha, "delta_k": b.delta_k, "delta_d": b.delta_d,
-                "delta_alpha": b.delta_alpha, "tau_m_nm": b.tau_m_nm, "relative_pct": self.relative_pct()}
+                "delta_alpha": b.delta_alpha, "tau_m_nm": b.tau_m_nm, "shape": b.shape,
+                "delta_k_per_alpha": b.delta_k_per_alpha, "delta_d_per_alpha": b.delta_d_per_alpha,
+                "relative_pct": self.relative_pct(), "ratios_pct": self.ratios_pct()}
 
 
 def draft_box(nominal: Parameters | None = None, nominal_source: str = "the documented plant") -> Box:
@@ -154,8 +166,9 @@ def load_box(choice: str, params: str | os.PathLike | None = None) -> Box:
         if identified is None:
             raise SoftsegError("--box identified needs a params.toml from `softseg identify` (--params FILE); "
                                "or use --box draft")
+        how = ("of alpha, k/alpha and d/alpha" if identified.get("shape") == "ratios" else "of k, d and alpha")
         return Box(nominal, Bounds(**identified), "identified", str(params), nominal_source,
-                   "the spread of the per-trial estimates (largest |trial - mean|, the draft's method)")
+                   f"the spread of the per-trial estimates (largest |trial - mean| {how}, the draft's method)")
     return _read_box_file(Path(choice), nominal, nominal_source)
 
 
@@ -218,13 +231,40 @@ def _reach_rad(plant: Parameters, p_pre_psi: float, sign: float) -> float:
         return math.pi / 2
 
 
+def _outward_ramps(ref) -> list[tuple[float, float]]:
+    """(end angle [deg], rate [deg/s]) of every stretch of the path that moves away from its start."""
+    if isinstance(ref, Waypoints):
+        start = ref.start_deg
+        out = []
+        for (t0, a0), (t1, a1) in zip(ref.points, ref.points[1:]):
+            if abs(a1 - start) > abs(a0 - start):
+                out.append((a1, abs(a1 - a0) / (t1 - t0)))
+        return out
+    return [(ref.peak_deg, ref.rate_deg_s)] if ref.peak_deg != ref.start_deg else []
+
+
+def _fastest_deg_s(plant: Parameters, theta_deg: float, p_pre_psi: float) -> float:
+    """How fast [deg/s] the chambers at their limit bend the arm on at ``theta_deg`` (outwards, away from 0):
+    the torque they give less the spring's and gravity's, over the damping (the arm's inertia is small)."""
+    sign = 1.0 if theta_deg >= 0 else -1.0
+    alloc = PressureAllocator(segment_math.actuation_row(plant), p_pre_psi=p_pre_psi, p_max_psi=plant.p_max_psi)
+    u = alloc.u_max if sign > 0 else alloc.u_min
+    p1, p2, p3 = alloc.allocate(u).p_psi
+    th = math.radians(theta_deg)
+    net = plant.alpha * u - segment_math.elastic_torque(th, p1, p2, p3, plant) - segment_math.gravity(th, plant)
+    return math.inf if plant.d <= 0 else math.degrees(sign * net / plant.d)
+
+
 def infeasible_reason(plant: Parameters, scenario: Scenario, p_pre_psi: float = 1.0) -> str | None:
     """Why ``plant`` cannot do ``scenario``'s task at all, or None when it can.
 
     The task is infeasible when the chambers at p_max (the antagonists at 0 psi) hold the arm short of the
-    reference's peak, or short of the plate.  The check is static (gravity, stiffening and pressure included
-    through :func:`softseg.plant_fmu.static_theta`; hysteresis relaxed): a plant that passes it may still be
-    hard to control, one that fails it cannot track whatever the gains.
+    reference's peak, or short of the plate; or when, at the end of a stretch of the path that moves away from
+    its start, they cannot bend the arm on as fast as the path moves there (the torque left over the spring
+    and gravity, over the damping: the quasi-static speed limit; the regulators' lag and slew come on top).  The
+    checks are static (gravity, stiffening and pressure included through :func:`softseg.plant_fmu.static_theta`;
+    hysteresis relaxed): a plant that passes them may still be hard to control, one that fails them cannot track
+    whatever the gains.
 
     Examples
     --------
@@ -245,6 +285,11 @@ def infeasible_reason(plant: Parameters, scenario: Scenario, p_pre_psi: float = 
         return f"{where}, short of the plate at {plate.angle_deg:g} deg"
     if reach_deg < abs(peak):
         return f"{where}, short of the reference's peak {peak:g} deg"
+    for end_deg, rate in _outward_ramps(ref):
+        fastest = _fastest_deg_s(plant, end_deg, p_pre_psi)
+        if fastest < rate:
+            return (f"the chambers at p_max = {plant.p_max_psi:g} psi bend it at {fastest:.3g} deg/s at "
+                    f"{end_deg:g} deg, slower than the path's {rate:g} deg/s there")
     return None
 
 

@@ -35,12 +35,13 @@ import numpy as np
 
 from softseg.design.closed_loop import run_periods
 from softseg.design.fmu_instance import FmuInstance
-from softseg.design.metrics import compute_metrics, divergence, metrics_table
+from softseg.design.metrics import compute_metrics, detector_metrics, divergence, metrics_table
 from softseg.design.plotting import plot_trace, to_frame
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
+from softseg.design.verdict import DETECTOR_CONTROLLERS, run_status, task_failures
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
-from softseg.realtime.controllers import CONTROLLERS, make_controller
+from softseg.realtime.controllers import CONTROLLERS, make_controller, mismatch_box
 from softseg.realtime.gains import Gains, gains_hash, load_gains
 from softseg.realtime.params import load_params
 from softseg.realtime.sensing import ThetaEstimator
@@ -54,20 +55,23 @@ _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 #: Columns of trace.csv, one row per controller step (units in docs/controllers.md).
 TRACE_COLUMNS = ("t_s", "theta_ref_deg", "theta_target_deg", "theta_deg", "theta_meas_deg", "mode", "delta_hat",
                  "evidence_nm", "u", "u_applied", "saturated", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi",
-                 "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present")
+                 "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present", "w_theta_nm_rad",
+                 "w_rate_nm_s_rad", "w_one_nm")
 
 
 # the columns the loop writes per step, in radians where TRACE_COLUMNS says degrees (converted once at the end)
 _STEP_COLUMNS = ("theta_target_deg", "theta_deg", "theta_meas_deg", "delta_hat", "u", "u_applied", "saturated",
                  "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
-                 "tau_ext", "evidence_nm")
+                 "tau_ext", "evidence_nm", "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
 
 
 def plant_parameters(nominal: Parameters, scenario: Scenario) -> Parameters:
-    """The true plant of a scenario: the nominal one with its [plant] overrides and the plate angle."""
+    """The true plant of a scenario: the nominal one with its [plant] overrides and the plate (its angle,
+    stiffness and damping)."""
     changes = {k: v for k, v in dataclasses.asdict(scenario.plant).items() if v is not None}
     if scenario.obstacle is not None:
-        changes["obstacle_deg"] = scenario.obstacle.angle_deg
+        ob = scenario.obstacle
+        changes.update(obstacle_deg=ob.angle_deg, contact_stiffness=ob.stiffness_n_m, contact_damping=ob.damping_n_s_m)
     return nominal.replace(**changes)
 
 
@@ -83,13 +87,24 @@ class CosimResult:
 
     @property
     def status(self) -> str:
-        """``"ok"`` or ``"diverged"`` (:func:`softseg.design.metrics.divergence`, or the FMU refused a step)."""
+        """``"ok"`` (the task was done), ``"failed"`` (:attr:`failures` say why: :mod:`softseg.design.verdict`) or
+        ``"diverged"`` (:func:`softseg.design.metrics.divergence`, or the FMU refused a step)."""
         return self.metrics.get("status", "ok")
 
     @property
     def diverged_reason(self) -> str | None:
         """One line: why the run diverged; None when it did not."""
         return self.metrics.get("diverged_reason")
+
+    @property
+    def failures(self) -> list[str]:
+        """The task rules the run broke, one line each (empty when ok or diverged)."""
+        return list(self.metrics.get("failures") or [])
+
+    @property
+    def reason(self) -> str | None:
+        """One line: why the run is not ok (the divergence, else the first broken task rule), or None."""
+        return self.diverged_reason or (self.failures[0] if self.failures else None)
 
     def to_text(self) -> str:
         """The run's row of the Table 2 analogue (:func:`~softseg.design.metrics.metrics_table`); ``str(result)``."""
@@ -254,9 +269,14 @@ class CoSimulation:
         for c in ("theta_target_deg", "theta_deg", "theta_meas_deg"):
             trace[c] = np.degrees(trace[c])
         reason = refused or divergence(trace)
-        metrics = compute_metrics(_finite_prefix(trace), scenario, plant.p_max_psi)
-        metrics["status"] = "ok" if reason is None else "diverged"
+        finite = _finite_prefix(trace)
+        metrics = compute_metrics(finite, scenario, plant.p_max_psi)
+        failures = [] if reason else task_failures(finite, scenario, detector=controller in DETECTOR_CONTROLLERS)
+        metrics["status"] = run_status(reason, failures)
         metrics["diverged_reason"] = reason
+        metrics["failures"] = failures
+        if controller in DETECTOR_CONTROLLERS:
+            metrics.update(detector_metrics(finite, gains.modes.e_th_deg, mismatch_box(nominal, gains.bounds)))
         metrics["wall_time_s"] = time.perf_counter() - wall0
         provenance = {"controller": controller, "observer_input": observer_input or getattr(
             getattr(gains, controller, None), "observer_input", None), "scenario": scenario_to_dict(scenario),
@@ -349,11 +369,11 @@ def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | Non
             result, folder = run_cosim(controller, sc, g, root / f"{label}_{sc.name}", observer_input=observer,
                                        sim=sim, params=nominal)
             rows.append({"controller": label, "scenario": sc.name, "metrics": result.metrics,
-                         "folder": str(folder)})
+                         "folder": str(folder), "status": result.status})
             if progress:
-                verdict = "done" if result.status == "ok" else "DIVERGED"
+                verdict = {"ok": "done", "failed": "FAILED", "diverged": "DIVERGED"}[result.status]
                 progress(f"{label:<11} {sc.name:<8} {verdict} in {result.metrics['wall_time_s']:.2f} s -> {folder}"
-                         + (f" ({result.diverged_reason})" if result.diverged_reason else ""))
+                         + (f" ({result.reason})" if result.reason else ""))
     sim.close()
     (root / "table2.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows

@@ -48,7 +48,6 @@ from softseg.realtime.link import (
     pack_command,
 )
 from softseg.realtime.lowlevel import LOW_COLUMNS, LowLevel
-from softseg.realtime.reference import trapezoid
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import TelemetryWriter
 
@@ -335,8 +334,7 @@ class _Lockstep:
         self.speed: float | None = None      # real-time factor of the pacing (None: as fast as it goes)
 
     def _reference(self):
-        r = self.sc.reference
-        return trapezoid(r.start_deg, r.peak_deg, r.rate_deg_s, r.t_start_s, r.hold_s)
+        return self.sc.reference.realtime()
 
     # ---- the two programs ----------------------------------------------------------------------------
     def _low_periods_until(self, t_end: float) -> None:

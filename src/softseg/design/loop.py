@@ -35,7 +35,7 @@ from softseg.design.linearize import OperatingPoint, linearize_numpy, operating_
 from softseg.design.plotting import to_frame
 from softseg.design.scenario import OPTITRACK, PlantOverride, Sensor
 from softseg.plant_fmu import Parameters, segment_math
-from softseg.realtime.gains import Bounds, Gains, NDOGains
+from softseg.realtime.gains import Bounds, Gains, NDOGains, box_corners
 
 __all__ = ["KINDS", "ControllerCoefficients", "LinearLoop", "LoopMargins", "MarginTable", "controller_coefficients",
            "linear_loop", "loop_margins", "margin_table", "uncertainty_corners", "disk_margins_from_response",
@@ -677,10 +677,10 @@ def linear_loop(theta0: float, plant: Parameters | PlantOverride | None = None, 
 
 # --------------------------------------------------------------------------- the sweep
 def uncertainty_corners(nominal: Parameters | None = None, bounds: Bounds | None = None) -> dict[str, Parameters]:
-    """The nominal plant and the eight corners of the uncertainty box (eq 8).
+    """The nominal plant and the eight corners of the uncertainty box (eq 8; :func:`softseg.realtime.gains.box_corners`).
 
-    Names: k soft/stiff (k0 -+ dk), d light/damped (d0 -+ dd), alpha weak/strong
-    (alpha0 -+ dalpha), e.g. ``"soft-light-strong"``.
+    Names: k soft/stiff (k0 -+ dk, or k/alpha's range in a ``"ratios"`` box), d light/damped (likewise), alpha
+    weak/strong (alpha0 -+ dalpha), e.g. ``"soft-light-strong"``.
 
     Returns
     -------
@@ -690,11 +690,8 @@ def uncertainty_corners(nominal: Parameters | None = None, bounds: Bounds | None
     P = nominal or Parameters()
     B = bounds or Bounds()
     out = {"nominal": P}
-    for kn, ks in (("soft", -1), ("stiff", 1)):
-        for dn, ds in (("light", -1), ("damped", 1)):
-            for an, as_ in (("weak", -1), ("strong", 1)):
-                out[f"{kn}-{dn}-{an}"] = P.replace(k=P.k + ks * B.delta_k, d=P.d + ds * B.delta_d,
-                                                   alpha=P.alpha + as_ * B.delta_alpha)
+    for name, (k, d, alpha) in box_corners(P, B).items():
+        out[name] = P.replace(k=k, d=d, alpha=alpha)
     return out
 
 

@@ -26,7 +26,7 @@ from softseg.errors import SoftsegError
 
 __all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_OVERSHOOT_DEG",
            "TABLE_FOOTNOTE", "compute_metrics", "divergence", "metrics_table",
-           "measure_chatter"]
+           "measure_chatter", "detector_metrics", "WEIGHT_COLUMNS"]
 
 #: The modes of the switching controller.
 MODES = ("normal", "compliant", "recovery")
@@ -289,7 +289,10 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
     else:
         t0 = r.t_peak_s
         direction = _sign(r.peak_deg - r.start_deg) or 1.0
-    window = (t >= t0) & (t <= r.t_hold_end_s)
+    # the trapezoid's hold at the peak; a waypoint path's next hold after t0 (its final one: to the end)
+    t1 = r.mpo_window_end_s(t0)
+    t1 = float(t[-1]) if t1 == math.inf else t1
+    window = (t >= t0) & (t <= t1)
     mpo = float(max(np.max(direction * e[window]), 0.0)) if window.any() else None
 
     recovered = None
@@ -304,7 +307,7 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
     chatter_start = r.t_peak_s
     if ob is not None:
         chatter_start = max(chatter_start, recovered if recovered is not None else ob.remove_at_s)
-    chatter = measure_chatter(t, e, (float(chatter_start), float(r.t_hold_end_s)))
+    chatter = measure_chatter(t, e, (float(chatter_start), float(min(r.t_hold_end_s, t[-1]))))
 
     changes = np.nonzero(mode[1:] != mode[:-1])[0] + 1
     switches = [[float(t[0]), str(mode[0])]] + [[float(t[i]), str(mode[i])] for i in changes]
@@ -312,7 +315,7 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
     return {
         "np": np_value,
         "mpo_deg": mpo,
-        "mpo_window_s": [float(t0), float(r.t_hold_end_s)],
+        "mpo_window_s": [float(t0), float(t1)],
         "rmse_deg": float(np.sqrt(np.mean(e**2))),
         "max_pressure_psi": float(np.max(p)),
         "contact_onset_s": _f(onset),
@@ -323,6 +326,32 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
         "recovered_s": _f(recovered),
         "chatter": chatter,
     }
+
+
+#: The trace columns of SMCWNDOS's mismatch weights, in the order of :func:`softseg.realtime.controllers.mismatch_box`.
+WEIGHT_COLUMNS = ("w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
+
+
+def detector_metrics(trace: Mapping[str, Any], e_th_deg: float, weight_box, settle_s: float = 1.0) -> dict[str, Any]:
+    """What SMCWNDOS's contact detector saw in a run: the evidence, and its mismatch model against the box.
+
+    Returns ``evidence_max_nm`` (the largest evidence D after ``settle_s``), ``evidence_off_path_max_nm`` (the
+    largest while the measured bend was more than ``e_th_deg`` off the path, where a switch can fire: what the
+    thresholds are set from, docs/design.md) and ``mismatch_excess`` (how far the weights of the trace's
+    :data:`WEIGHT_COLUMNS` ever went outside ``weight_box``, ``((lo, hi), ...)`` in their units; 0 inside).
+    """
+    t = np.asarray(trace["t_s"], dtype=float)
+    settled = t > settle_s
+    d = np.asarray(trace["evidence_nm"], dtype=float)
+    off = settled & (np.abs(np.asarray(trace["theta_meas_deg"], dtype=float)
+                            - np.asarray(trace["theta_ref_deg"], dtype=float)) > e_th_deg)
+    excess = 0.0
+    for col, (lo, hi) in zip(WEIGHT_COLUMNS, weight_box):
+        w = np.asarray(trace[col], dtype=float)
+        excess = max(excess, float(np.max(np.maximum(lo - w, w - hi), initial=0.0)))
+    return {"evidence_max_nm": float(d[settled].max()) if settled.any() else 0.0,
+            "evidence_off_path_max_nm": float(d[off].max()) if off.any() else 0.0,
+            "mismatch_excess": max(excess, 0.0)}
 
 
 def _cell(x, fmt: str) -> str:

@@ -18,6 +18,7 @@ Examples
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import tomllib
@@ -30,10 +31,19 @@ import numpy as np
 
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import variables
-from softseg.realtime.reference import trapezoid_deg
+from softseg.realtime.reference import (
+    MAX_PATH_RATE_DEG_S,
+    check_points,
+    read_points_csv,
+    trapezoid,
+    trapezoid_deg,
+    waypoints,
+    waypoints_deg,
+)
 
 __all__ = [
     "Reference",
+    "Waypoints",
     "Obstacle",
     "PlantOverride",
     "Sensor",
@@ -68,7 +78,9 @@ _RULES: dict[str, dict[str, tuple[str, str | None, float | None]]] = {
     "reference": {"start_deg": ("float", None, 180.0), "peak_deg": ("float", None, 180.0),
                   "rate_deg_s": ("float", ">0", 1000.0), "t_start_s": ("float", ">=0", MAX_DURATION_S),
                   "hold_s": ("float", ">=0", MAX_DURATION_S)},
-    "obstacle": {"angle_deg": ("float", None, 180.0), "remove_at_s": ("float", ">=0", MAX_DURATION_S)},
+    "obstacle": {"angle_deg": ("float", None, 180.0), "remove_at_s": ("float", ">=0", MAX_DURATION_S),
+                 # the plate's penalty contact (the FMU's contact_stiffness, contact_damping): foam to wood
+                 "stiffness_n_m": ("float", ">0", 1e6), "damping_n_s_m": ("float", ">=0", 1e4)},
     "plant": {"k": ("float?", ">=0", 100.0), "d": ("float?", ">=0", 100.0), "alpha": ("float?", ">0", 10.0),
               # the unmodelled fabric effects, with the variable table's lower bounds (docs/model.md)
               **{name: ("float?", variables.by_name(name)[1].lower or None, None)
@@ -231,6 +243,139 @@ class Reference:
         dtheta = s * rate * (((t >= t0) & (t < t1)).astype(float) - ((t >= t2) & (t < t3)).astype(float))
         return self.start_deg + s * (up - down), dtheta + 0.0, np.zeros_like(t)
 
+    def realtime(self):
+        """The path as the Pi's controllers take it: ``ref(t) -> (rad, rad/s, rad/s^2)`` in plain floats."""
+        return trapezoid(self.start_deg, self.peak_deg, self.rate_deg_s, self.t_start_s, self.hold_s)
+
+    def mpo_window_end_s(self, t0: float) -> float:
+        """End [s] of the overshoot window that starts at ``t0``: the end of the hold at the peak."""
+        return self.t_hold_end_s
+
+    def as_table(self) -> dict[str, float]:
+        """The ``[reference]`` table of a scenario file that gives this path back."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class Waypoints:
+    """A reference path through ``(t_s, deg)`` points: straight lines between them, held before and after.
+
+    The general reference of a scenario (``[reference] waypoints = [[t_s, deg], ...]`` or ``csv = "path.csv"``):
+    any path a lab runs, such as a plate touched twice or a path that retreats below a plate.  It offers what the
+    trapezoid does, so that the metrics and tools need not know which one they have: :meth:`at`, the start
+    angle, the peak (the angle farthest from the start) and when it is first reached and left.
+
+    Parameters
+    ----------
+    points : sequence of (t_s, deg)
+        At least two points, times strictly increasing and >= 0 [s], angles in -180..180 [deg], no segment
+        faster than :data:`MAX_PATH_RATE_DEG_S`.
+    source : str
+        Where the points came from (the CSV file's name, or ``""`` for a list in the scenario file): provenance.
+
+    Examples
+    --------
+    >>> w = Waypoints(((0.0, 0.0), (2.0, 0.0), (7.0, 15.0), (12.0, 15.0), (17.0, 0.0)))
+    >>> w.at(4.5), w.peak_deg, w.t_peak_s, w.t_hold_end_s, w.rate_deg_s
+    ((7.5, 3.0, 0.0), 15.0, 7.0, 12.0, 3.0)
+    """
+
+    points: tuple[tuple[float, float], ...]
+    source: str = ""
+
+    def __post_init__(self):
+        pts = check_points(self.points, "Waypoints: points")
+        object.__setattr__(self, "points", pts)
+        if not isinstance(self.source, str):
+            raise SoftsegError(f"Waypoints: source = {_show(self.source)} must be a string")
+
+    @property
+    def times_s(self) -> tuple[float, ...]:
+        return tuple(p[0] for p in self.points)
+
+    @property
+    def angles_deg(self) -> tuple[float, ...]:
+        return tuple(p[1] for p in self.points)
+
+    @property
+    def start_deg(self) -> float:
+        """The first angle [deg] (held before the first point)."""
+        return self.points[0][1]
+
+    @property
+    def peak_deg(self) -> float:
+        """The angle farthest from the start [deg] (the first such, if several)."""
+        start = self.start_deg
+        return max(self.angles_deg, key=lambda a: abs(a - start))
+
+    @property
+    def t_start_s(self) -> float:
+        """When the path first moves [s]."""
+        a = self.angles_deg
+        i = next((i for i in range(1, len(a)) if a[i] != a[0]), len(a) - 1)
+        return self.points[i - 1][0]
+
+    @property
+    def t_peak_s(self) -> float:
+        """When the path first reaches its peak [s]."""
+        peak = self.peak_deg
+        return next(t for t, a in self.points if a == peak)
+
+    @property
+    def t_hold_end_s(self) -> float:
+        """When the path leaves its peak after first reaching it [s] (its last point if it never does)."""
+        end = self._hold_end(self.t_peak_s)
+        return self.t_end_s if end == math.inf or end < self.t_peak_s else end
+
+    @property
+    def t_end_s(self) -> float:
+        """The last point's time [s]; the path holds from there."""
+        return self.points[-1][0]
+
+    @property
+    def rate_deg_s(self) -> float:
+        """The fastest segment's rate [deg/s]."""
+        return max(abs(a1 - a0) / (t1 - t0) for (t0, a0), (t1, a1) in zip(self.points, self.points[1:]))
+
+    def _hold_end(self, t0: float) -> float:
+        """End [s] of the first hold that ends after ``t0`` (a run of equal points), or inf: the final hold."""
+        pts = self.points
+        j = 0
+        while j < len(pts) - 1:
+            if pts[j + 1][1] == pts[j][1] and pts[j + 1][0] > t0:
+                while j < len(pts) - 1 and pts[j + 1][1] == pts[j][1]:
+                    j += 1
+                return math.inf if j == len(pts) - 1 else pts[j][0]
+            j += 1
+        return math.inf    # no hold ends after t0: the path's final hold, to the end of the run
+
+    def mpo_window_end_s(self, t0: float) -> float:
+        """End [s] of the overshoot window that starts at ``t0``: the end of the first hold that ends after
+        ``t0`` (inf: the final hold, to the end of the run)."""
+        return self._hold_end(t0)
+
+    def at(self, t):
+        """Angle [deg], rate [deg/s] and acceleration [deg/s^2] at time ``t`` (as :meth:`Reference.at`)."""
+        if isinstance(t, int | float) and not isinstance(t, bool):
+            return waypoints_deg(float(t), self.times_s, self.angles_deg)
+        t = np.asarray(t, dtype=float)
+        times, angles = np.array(self.times_s), np.array(self.angles_deg)
+        value = np.interp(t, times, angles)
+        slopes = np.append(np.diff(angles) / np.diff(times), 0.0)
+        i = np.searchsorted(times, t, side="right") - 1
+        rate = np.where(i < 0, 0.0, slopes[np.clip(i, 0, len(slopes) - 1)])
+        return value, rate + 0.0, np.zeros_like(t)
+
+    def realtime(self):
+        """The path as the Pi's controllers take it: ``ref(t) -> (rad, rad/s, rad/s^2)`` in plain floats."""
+        return waypoints(self.times_s, self.angles_deg)
+
+    def as_table(self) -> dict[str, Any]:
+        """The ``[reference]`` table of a scenario file that gives this path back (the points inline)."""
+        return {"waypoints": [list(p) for p in self.points]}
+
+
+
 
 @dataclass(frozen=True)
 class Obstacle:
@@ -243,11 +388,21 @@ class Obstacle:
         ``obstacle_deg``).
     remove_at_s : float
         Time [s], >= 0, at which the plate is taken away (the plant's
-        ``obstacle_present`` goes to 0).
+        ``obstacle_present`` goes to 0); at or after the run's end, the plate
+        stays.
+    stiffness_n_m : float
+        The plate's contact stiffness [N/m] at the tip (the plant's
+        ``contact_stiffness``), > 0: 10 000 N/m is the wooden plate (250x the
+        segment's own stiffness at the tip), a few hundred N/m foam.
+    damping_n_s_m : float
+        The plate's contact damping [N.s/m] (the plant's ``contact_damping``),
+        >= 0; it pushes only.
     """
 
     angle_deg: float
     remove_at_s: float
+    stiffness_n_m: float = 10000.0
+    damping_n_s_m: float = 5.0
 
     def __post_init__(self):
         _check_fields(self, "obstacle")
@@ -330,8 +485,8 @@ class Scenario:
         Controller sample rate [Hz], > 0.
     seed : int
         Seed of the sensor noise, >= 0.
-    reference : Reference
-        The trapezoid path.
+    reference : Reference or Waypoints
+        The path: the draft's trapezoid, or waypoints.
     obstacle : Obstacle or None
         The plate, None for a free run.
     plant : PlantOverride
@@ -344,7 +499,7 @@ class Scenario:
     duration_s: float
     controller_rate_hz: float = 120.0
     seed: int = 0
-    reference: Reference = field(default_factory=Reference)
+    reference: Reference | Waypoints = field(default_factory=Reference)
     obstacle: Obstacle | None = None
     plant: PlantOverride = field(default_factory=PlantOverride)
     sensor: Sensor = OPTITRACK
@@ -355,9 +510,10 @@ class Scenario:
             raise SoftsegError(f"Scenario {self.name!r}: duration_s * controller_rate_hz = "
                                f"{self.duration_s * self.controller_rate_hz:.4g} controller periods, more than "
                                f"{MAX_PERIODS} (shorten the run or lower the rate)")
-        for key, cls in (("reference", Reference), ("plant", PlantOverride), ("sensor", Sensor)):
+        for key, cls in (("reference", (Reference, Waypoints)), ("plant", PlantOverride), ("sensor", Sensor)):
             if not isinstance(getattr(self, key), cls):
-                raise SoftsegError(f"Scenario: {key} must be a {cls.__name__}")
+                names = " or a ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
+                raise SoftsegError(f"Scenario: {key} must be a {names}")
         if self.obstacle is not None and not isinstance(self.obstacle, Obstacle):
             raise SoftsegError("Scenario: obstacle must be an Obstacle or None")
 
@@ -381,13 +537,17 @@ def _table_defaults(table: str) -> dict[str, Any]:
     return {f.name: getattr(source, f.name) for f in fields(source)}
 
 
-def _from_mapping(data: dict[str, Any], label: str, default_name: str) -> Scenario:
+def _from_mapping(data: dict[str, Any], label: str, default_name: str, base: Path | None = None) -> Scenario:
     top = {"name": default_name, "duration_s": FREE.duration_s, "controller_rate_hz": FREE.controller_rate_hz,
            "seed": FREE.seed}
     tables: dict[str, dict[str, Any] | None] = {"reference": _table_defaults("reference"), "obstacle": None,
                                                 "plant": _table_defaults("plant"),
                                                 "sensor": _table_defaults("sensor")}
+    path_table = None
     for key, value in data.items():
+        if key == "reference" and isinstance(value, dict) and set(value) & set(_PATH_KEYS):
+            path_table = value     # a general path: read below, once the scenario file's folder is known
+            continue
         if key in _TABLES:
             if not isinstance(value, dict):
                 raise SoftsegError(f"{label}: {key} = {_show(value)} must be a table ([{key}])")
@@ -406,9 +566,33 @@ def _from_mapping(data: dict[str, Any], label: str, default_name: str) -> Scenar
             raise SoftsegError(f"{label}: unknown key {key!r} at top level "
                                f"(expected one of {', '.join([*_RULES[''], *_TABLES])})")
     obstacle = tables["obstacle"]
-    return Scenario(**top, reference=Reference(**tables["reference"]),
+    reference = Reference(**tables["reference"]) if path_table is None else _path_from_table(path_table, label, base)
+    return Scenario(**top, reference=reference,
                     obstacle=None if obstacle is None else Obstacle(**obstacle),
                     plant=PlantOverride(**tables["plant"]), sensor=Sensor(**tables["sensor"]))
+
+
+#: The keys of a general ``[reference]`` table (instead of the trapezoid's): exactly one of them.
+_PATH_KEYS = ("waypoints", "csv")
+
+
+def _path_from_table(table: dict[str, Any], label: str, base: Path | None) -> Waypoints:
+    """A ``[reference]`` table with ``waypoints = [[t_s, deg], ...]`` or ``csv = "file"`` (relative to the
+    scenario file), and no trapezoid key."""
+    extra = sorted(set(table) - set(_PATH_KEYS))
+    if extra:
+        raise SoftsegError(f"{label}: [reference] {extra[0]} cannot be combined with "
+                           f"{' or '.join(k for k in _PATH_KEYS if k in table)} (a path is a trapezoid or "
+                           "waypoints, not both)")
+    if len(set(table) & set(_PATH_KEYS)) != 1:
+        raise SoftsegError(f"{label}: [reference] needs one of waypoints and csv, not both")
+    if "waypoints" in table:
+        return Waypoints(check_points(table["waypoints"], f"{label}: [reference] waypoints"))
+    value = table["csv"]
+    if not isinstance(value, str) or not value.strip():
+        raise SoftsegError(f"{label}: [reference] csv = {_show(value)} must be the path of a CSV file")
+    csv_path = Path(value) if Path(value).is_absolute() or base is None else base / value
+    return Waypoints(read_points_csv(csv_path, f"{label}: [reference] csv"), source=Path(value).name)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -448,7 +632,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         msg = " ".join(str(exc).split())
         raise SoftsegError(f"{label}: invalid TOML: {msg}") from None
-    return _from_mapping(data, label, default_name=path.stem or label)
+    return _from_mapping(data, label, default_name=path.stem or label, base=path.parent)
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
@@ -469,7 +653,7 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     """
     out: dict[str, Any] = {"name": scenario.name, "duration_s": scenario.duration_s,
                            "controller_rate_hz": scenario.controller_rate_hz, "seed": scenario.seed}
-    out["reference"] = {f.name: getattr(scenario.reference, f.name) for f in fields(Reference)}
+    out["reference"] = scenario.reference.as_table()
     if scenario.obstacle is not None:
         out["obstacle"] = {f.name: getattr(scenario.obstacle, f.name) for f in fields(Obstacle)}
     out["plant"] = scenario.plant.as_dict()

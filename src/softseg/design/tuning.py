@@ -310,53 +310,67 @@ def eta_bound_along(reference, nominal: Parameters, bounds: Bounds, duration_s: 
     return out
 
 
-def _free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None) -> tuple[ModeGains, dict]:
-    """SMCWNDOS thresholds from free motion at the nominal plant, every feasible corner of the box and the lab
-    fabric (the infeasible corners left out): SMCWNDOS runs with its switch off (Delta_th1 at the top of its
-    range), so that its mismatch model learns all along and the trace has the evidence it would have compared.
+#: The floors of the thresholds: e_th 8x the largest motion-capture noise considered (0.03 deg); Delta_th1 what
+#: the hand-tuned set's probe push (0.03 N.m) leaves room for.
+E_TH_FLOOR_DEG = 8 * 0.03
+TH1_FLOOR_NM = 0.02
 
-    e_th = twice the nominal plant's tracking error (at least 8x the largest mocap noise considered); Delta_th1 =
-    twice the largest evidence seen while the error was above e_th, on any plant (at least 0.02 N.m): where the
-    error is below e_th the machine cannot switch, whatever the evidence.
+
+def free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None, *, envelope=None, client=None,
+                           workers: int | None = 0) -> tuple[ModeGains, dict]:
+    """SMCWNDOS thresholds from free motion, with the machine that runs on the rig and its switch off.
+
+    SMCWNDOS runs with Delta_th1 and Delta_push at the top of their range (it never leaves Normal; its mismatch
+    model learns exactly as deployed, on the path only), so its trace has the evidence it would have compared:
+
+    * e_th = ``threshold_margin`` x the nominal plant's tracking error in the draft's ``free`` (at least
+      :data:`E_TH_FLOOR_DEG`);
+    * Delta_th1 = ``threshold_margin`` x the largest evidence seen while the error was above e_th (where a switch
+      can fire), over the envelope's cases without a plate on the nominal, the lab fabric and
+      the box's corners (at least :data:`TH1_FLOOR_NM`); Delta_th2 = 0.4 Delta_th1;
+    * Delta_push = ``threshold_margin`` x the largest evidence seen anywhere in those runs (at least
+      2 Delta_th1): the evidence that is a contact whatever the error.
+
+    Runs that do not do their task with the switch off (the loop itself fails there) are left out and listed;
+    the envelope's verification judges them.  docs/design.md, "Thresholds".
     """
+    from softseg.design.envelope import DEFAULT
+    from softseg.design.envelope_run import run_envelope
 
-    free = load_scenario("free")
-    nominal = box.nominal
     off = dataclasses.replace(gains, modes=dataclasses.replace(
-        gains.modes, delta_th1_nm=RANGES[("modes", "delta_th1_nm")][1]))
-    plants = {"nominal": PlantOverride(), **{name: PlantOverride(k=P.k, d=P.d, alpha=P.alpha)
-                                            for name, P in box.corners().items()}}
-    if fabric is not None:
-        plants["lab-fabric"] = fabric
-    per: dict = {}
-    runs = {}
-    for name, plant in plants.items():
-        sc = dataclasses.replace(free, plant=plant)
-        why = infeasible_reason(plant_parameters(nominal, sc), free)
-        if why:
-            per[name] = {"skipped": f"infeasible: {why}"}
-            continue
-        res = sim.run("smcwndos", sc, off, nominal=nominal)
-        if res.status != "ok":
-            per[name] = {"error": f"diverged: {res.diverged_reason}"}
-            continue
-        tr = res.trace
-        settled = tr["t_s"] > 1.0
-        runs[name] = (np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])[settled], tr["evidence_nm"][settled])
-    nominal_e = float(runs["nominal"][0].max()) if "nominal" in runs else 0.0
-    e_th = round(max(spec.threshold_margin * nominal_e, 8 * 0.03), 4)   # 8x the largest mocap noise considered
-    worst_e, worst_d = 0.0, 0.0
-    for name, (e, d) in runs.items():
-        above = e > e_th
-        per[name] = {"max_error_deg": float(e.max()),
-                     "max_evidence_nm": float(d[above].max()) if above.any() else 0.0}
-        worst_e = max(worst_e, per[name]["max_error_deg"])
-        worst_d = max(worst_d, per[name]["max_evidence_nm"])
-    modes = dataclasses.replace(gains.modes, e_th_deg=e_th,
-                                delta_th1_nm=round(max(spec.threshold_margin * worst_d, 0.02), 4))
-    modes = dataclasses.replace(modes, delta_th2_nm=round(0.4 * modes.delta_th1_nm, 4))
-    return modes, {"per_corner": {k: per[k] for k in plants}, "max_error_deg": worst_e,
-                   "nominal_error_deg": nominal_e, "max_evidence_nm": worst_d}
+        gains.modes, delta_th1_nm=RANGES[("modes", "delta_th1_nm")][1],
+        delta_push_nm=RANGES[("modes", "delta_push_nm")][1]))
+    nominal = box.nominal
+    res = sim.run("smcwndos", load_scenario("free"), off, nominal=nominal)
+    if res.status != "ok":
+        raise DesignInfeasibleError(f"the nominal plant does not do the draft's free experiment with these gains "
+                                    f"and the switch off ({res.reason}): no thresholds can be set")
+    tr = res.trace
+    settled = tr["t_s"] > 1.0
+    nominal_e = float(np.max(np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])[settled]))
+    e_th = round(max(spec.threshold_margin * nominal_e, E_TH_FLOOR_DEG), 4)
+    off = dataclasses.replace(off, modes=dataclasses.replace(off.modes, e_th_deg=e_th))
+    free_env = envelope or DEFAULT
+    run = run_envelope(off, box, free_env, fabric=fabric if fabric is not None else False, client=client,
+                       workers=workers if client is None else None, sim=sim if client is None else None,
+                       free_only=True)
+    used = [r for r in run.records if r["status"] == "ok"]
+    left_out = [f"{r['case']} at {r['id']}: {r['status']}: {r.get('error')}" for r in run.records
+                if r["status"] not in ("ok", "infeasible")]
+
+    def worst(key):
+        best = max(used, key=lambda r: r["metrics"][key], default=None)
+        return (0.0, None) if best is None else (max(best["metrics"][key], 0.0), f"{best['case']} at {best['id']}")
+
+    off_path, off_where = worst("evidence_off_path_max_nm")
+    anywhere, any_where = worst("evidence_max_nm")
+    th1 = round(max(spec.threshold_margin * off_path, TH1_FLOOR_NM), 4)
+    modes = dataclasses.replace(gains.modes, e_th_deg=e_th, delta_th1_nm=th1, delta_th2_nm=round(0.4 * th1, 4),
+                                delta_push_nm=round(max(spec.threshold_margin * anywhere, 2.0 * th1), 4))
+    return modes, {"nominal_error_deg": nominal_e, "max_evidence_nm": off_path, "evidence_case": off_where,
+                   "max_evidence_anywhere_nm": anywhere, "evidence_anywhere_case": any_where,
+                   "n_runs": len(used), "left_out": left_out,
+                   "cases": sorted({f"{r['klass']}/{r['case']}" for r in run.records})}
 
 
 def _as_box(nominal, bounds, box):
@@ -403,7 +417,7 @@ def _dominated(cand, failed) -> bool:
 
 def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bounds: Bounds | None = None,
                  base: Gains | None = None, fmu=None, verify: bool = True, progress=None, *, box=None,
-                 workers: int | None = 0, lab_fabric=True) -> DesignResult:
+                 workers: int | None = 0, lab_fabric=True, envelope=None) -> DesignResult:
     """Choose lambda, k_sf, eta, mu, k_w and the SMCWNDOS thresholds, verified by co-simulation over the box.
 
     The candidates of the grid (:data:`K_GRID` x :data:`LAMBDA_GRID` x :data:`KW_GRID`) are ranked by their
@@ -434,6 +448,9 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
         Dask worker processes for the verification sweeps: 0 in this process (default), None one per core.
     lab_fabric : PlantOverride, True or False
         The lab-fabric plant to verify on (True: examples/lab_fabric.toml's [plant]).
+    envelope : Envelope, optional
+        The operating envelope the thresholds are set from (its free-motion classes) and the verification runs
+        (:mod:`softseg.design.envelope`; default the built-in one).
 
     Raises
     ------
@@ -472,7 +489,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     tried_verify: list[tuple] = []   # (n failures, order, candidate, gains, free, checks, verification, noise)
     sim = CoSimulation(fmu)
     try:
-        with _dask(workers if verify else 0) as client:
+        with _dask(workers) as client:
             for wc, cand in ranked:
                 if _dominated(cand, noisy):
                     continue
@@ -509,7 +526,8 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
                 say(f"candidate K = {K:g} 1/s, lambda = {lam:g} 1/s, k_w = {kw:g} 1/s (nominal crossover "
                     f"{wc:.2f} Hz): margins met at every feasible corner, command noise "
                     f"{max(noise):.3g} psi RMS")
-                modes, free = _free_motion_thresholds(gains, box, spec, sim, fabric)
+                modes, free = free_motion_thresholds(gains, box, spec, sim, fabric, envelope=envelope, client=client,
+                                                     workers=0)
                 m0 = nominal.alpha / segment_math.input_gain(math.radians(spec.angles_deg[0]), nominal)
                 probe_rad = PROBE_PUSH_NM / (m0 * lam * K)  # the Compliant probe pushes with about PROBE_PUSH_NM
                 modes = dataclasses.replace(modes, probe_deg=round(math.degrees(probe_rad), 4))
@@ -519,7 +537,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
                 if verify:
                     ver = verify_gains(gains, box, spec.criteria(), n_samples=spec.n_samples, seed=spec.seed,
                                        sim=sim, fmu=fmu, client=client, lab_fabric=fabric if fabric else False,
-                                       progress=say, stop_early=True)
+                                       envelope=envelope or True, progress=say, stop_early=True)
                 tried_verify.append((0 if ver is None or ver.ok else 1, len(tried_verify), cand, gains, free,
                                      checks, ver, noise, wc))
                 if ver is None or ver.ok or len(tried_verify) >= spec.max_verified:
@@ -530,7 +548,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
                 say("no candidate met every criterion; the widest one's full verification:")
                 full = verify_gains(best[3], box, spec.criteria(), n_samples=spec.n_samples, seed=spec.seed,
                                     sim=sim, fmu=fmu, client=client, lab_fabric=fabric if fabric else False,
-                                    progress=say)
+                                    envelope=envelope or True, progress=say)
                 n_verified = len(tried_verify)
                 tried_verify = [best[:6] + (full,) + best[7:]]
     finally:

@@ -18,6 +18,7 @@ Examples
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import os
 import tempfile
@@ -27,17 +28,23 @@ from pathlib import Path
 import numpy as np
 
 from softseg.design.box import Box, infeasible_reason
-from softseg.design.cosim import CoSimulation, plant_parameters
+from softseg.design.cosim import CoSimulation
+from softseg.design.envelope import DEFAULT as DEFAULT_ENVELOPE
+from softseg.design.envelope import Envelope
+from softseg.design.envelope_run import EnvelopeResult, run_envelope
 from softseg.design.scenario import LAB_FABRIC_FILE, PlantOverride, Scenario, lab_fabric, load_scenario
-from softseg.design.sweep import read_sweep, run_sweep
+from softseg.design.sweep import named_plants, read_sweep, run_sweep
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Gains
 
 __all__ = ["Criteria", "Verification", "verify_gains", "judge_plant", "np_baselines", "diverged_baselines",
+           "failed_baselines",
            "command_noise",
            "lab_fabric_plant", "VERIFY_RUNS", "LAB_FABRIC"]
 
+#: The statuses of a run that ended with a finite trace, whose metrics the criteria can read.
+_RAN = ("ok", "failed")
 #: The runs every verified plant gets: (scenario, label, controller, observer input).
 VERIFY_RUNS = (("free", "smcwndos", "smcwndos", None), ("object", "smc", "smc", None),
                ("object", "smcndo", "smcndo", "commanded"), ("object", "smcwndos", "smcwndos", None))
@@ -97,25 +104,33 @@ class Verification:
     runs: list[dict] = field(default_factory=list)
     failures: list[dict] = field(default_factory=list)
     baseline_divergences: list[dict] = field(default_factory=list)
+    baseline_failures: list[dict] = field(default_factory=list)
     excluded: dict[str, str] = field(default_factory=dict)
     command_noise_psi: list[float] = field(default_factory=list)
     n_plants: int = 0
     lab_fabric: bool = False
+    envelope: EnvelopeResult | None = None
 
     @property
     def ok(self) -> bool:
         return not self.failures
 
     def summary(self) -> str:
-        """One line: plants, runs, exclusions and failures."""
+        """One line: plants, runs, exclusions, the envelope and failures."""
         parts = [f"{self.n_plants} plants x {len(VERIFY_RUNS)} runs ({len(self.runs)} runs)"]
         if self.excluded:
             parts.append(f"{len(self.excluded)} excluded as infeasible")
+        if self.envelope is not None:
+            n = self.envelope.counts
+            judged = sum(v for k, v in n.items() if k != "infeasible")
+            parts.append(f"the envelope's {judged} runs" + (f" ({n['infeasible']} infeasible apart)"
+                                                              if n.get("infeasible") else ""))
         parts.append(f"{len(self.failures)} failed criteria" if self.failures else "every criterion met")
-        if self.baseline_divergences:
-            b = self.baseline_divergences[0]
-            parts.append(f"{len(self.baseline_divergences)} baseline run(s) diverged, not a criterion (e.g. "
-                         f"{b['controller']} at {b['plant']} on {b['scenario']})")
+        for what, items in (("diverged", self.baseline_divergences), ("failed the task", self.baseline_failures)):
+            if items:
+                b = items[0]
+                parts.append(f"{len(items)} baseline run(s) {what}, not a criterion (e.g. "
+                             f"{b['controller']} at {b['plant']} on {b['scenario']})")
         return ", ".join(parts)
 
 
@@ -132,15 +147,20 @@ def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
     """The failed criteria of one plant's runs ``{(scenario, label): metrics with status}`` (see module)."""
     out = []
     for (sc, label), m in runs.items():
-        # the gains designed are SMCWNDOS's: its runs must not diverge; a baseline's divergence (SMC with the
-        # draft's eq 14 gain, SMCNDO winding up against the plate) is the baseline's, reported by
-        # diverged_baselines, not a criterion (docs/design.md, "The NP baselines")
-        if m.get("status") != "ok" and label == "smcwndos":
+        # the gains designed are SMCWNDOS's: its runs must do their task and not diverge; a baseline's
+        # divergence or failed task (SMC with the draft's eq 14 gain, SMCNDO winding up against the plate) is
+        # the baseline's, reported by diverged_baselines, not a criterion (docs/design.md, "The NP baselines")
+        if label != "smcwndos":
+            continue
+        if m.get("status") == "diverged":
             out.append(_fail(plant, sc, label, "no divergence", None, "ok", "diverged",
                              f"{label} on {sc} diverged ({m.get('error') or m.get('diverged_reason')})"))
+        elif m.get("status") == "failed":
+            out.append(_fail(plant, sc, label, "task done", None, "ok", "failed",
+                             f"{label} on {sc} did not do its task ({m.get('error')})"))
     c = criteria
     f = runs.get(("free", "smcwndos"))
-    if free_ok and f is not None and f.get("status") == "ok":
+    if free_ok and f is not None and f.get("status") in _RAN:
         if not f["rmse_deg"] <= c.free_rmse_deg:
             out.append(_fail(plant, "free", "smcwndos", "free RMSE [deg]", f["rmse_deg"], f"<= {c.free_rmse_deg:g}"))
         if f.get("contact_detected_s") is not None:
@@ -148,7 +168,7 @@ def judge_plant(plant: str, runs: dict, criteria: Criteria, remove_at_s: float,
                              error=f"no false contact: SMCWNDOS left Normal at t = {f['contact_detected_s']:.3g} s "
                                    "in free motion"))
     w = runs.get(("object", "smcwndos"))
-    if object_ok and w is not None and w.get("status") == "ok":
+    if object_ok and w is not None and w.get("status") in _RAN:
         delay = w.get("detection_delay_s")
         if delay is None or not delay <= c.detect_s:
             out.append(_fail(plant, "object", "smcwndos", "detection delay [s]", delay, f"<= {c.detect_s:g}"))
@@ -185,7 +205,7 @@ def np_baselines(runs: dict, presses_np: float = 0.8) -> dict[str, float]:
     """
     def np_of(name):
         r = runs.get(("object", name))
-        return r["np"] if r is not None and r.get("status") == "ok" and r.get("np") is not None else None
+        return r["np"] if r is not None and r.get("status") in _RAN and r.get("np") is not None else None
 
     ndo, smc = np_of("smcndo"), np_of("smc")
     out = {} if smc is None or smc < presses_np else {"smc": smc}
@@ -199,7 +219,15 @@ def diverged_baselines(plant: str, runs: dict) -> list[dict]:
     ``"baseline diverged (reported, not a criterion)"``: what the draft's comparison controllers do there."""
     return [_fail(plant, sc, label, "baseline diverged (reported, not a criterion)", None, "ok", "diverged",
                   f"{label} on {sc} diverged ({m.get('error') or m.get('diverged_reason')})")
-            for (sc, label), m in runs.items() if label != "smcwndos" and m.get("status") != "ok"]
+            for (sc, label), m in runs.items() if label != "smcwndos" and m.get("status") == "diverged"]
+
+
+def failed_baselines(plant: str, runs: dict) -> list[dict]:
+    """The baseline runs (SMC, SMCNDO) of one plant that ran to the end without doing their task (SMCNDO's
+    overshoot after the plate, the draft's own result), shaped like a failure: reported, not a criterion."""
+    return [_fail(plant, sc, label, "baseline task failed (reported, not a criterion)", None, "ok", "failed",
+                  f"{label} on {sc} did not do its task ({m.get('error')})")
+            for (sc, label), m in runs.items() if label != "smcwndos" and m.get("status") == "failed"]
 
 
 #: The command noise is measured over the first this many seconds of the scenario: the rise and most of the
@@ -235,7 +263,8 @@ def _run_here(sim, gains, nominal, scenario, plant: PlantOverride, label, contro
         return {"status": "diverged", "error": " ".join(str(exc).split())}
     m = res.metrics
     onset, det = m["contact_onset_s"], m["contact_detected_s"]
-    return {"status": res.status, "error": res.diverged_reason, "np": m["np"], "mpo_deg": m["mpo_deg"],
+    return {"status": res.status, "error": res.diverged_reason or ("; ".join(res.failures) or None),
+            "np": m["np"], "mpo_deg": m["mpo_deg"],
             "rmse_deg": m["rmse_deg"], "max_pressure_psi": m["max_pressure_psi"],
             "saturation_fraction": m["saturation_fraction"], "contact_onset_s": onset, "contact_detected_s": det,
             "detection_delay_s": None if onset is None or det is None else det - onset,
@@ -243,23 +272,41 @@ def _run_here(sim, gains, nominal, scenario, plant: PlantOverride, label, contro
             "chatter_hz": m["chatter"]["frequency_hz"]}
 
 
-def _plant_set(box: Box, fabric) -> dict[str, PlantOverride]:
-    """The nominal plant, the eight corners and the lab fabric (when given), as scenario [plant] tables."""
-    out = {"nominal": PlantOverride()}
-    out.update({name: PlantOverride(k=P.k, d=P.d, alpha=P.alpha) for name, P in box.corners().items()})
-    if fabric is not None:
-        out["lab-fabric"] = dataclasses.replace(fabric, k=None, d=None, alpha=None)
-    return out
+def _sweeps(gains, box, scenarios, named, n_samples, seed, client, sim, tmp: Path) -> dict[str, dict]:
+    """Every run of :data:`VERIFY_RUNS` on the named plants, the box's corners and ``n_samples`` samples, through
+    the sweep library (several at once on ``client``): ``{plant id: {"k", "d", "alpha", "runs": {(sc, label):
+    metrics with status}}}``, infeasible runs as ``status = "infeasible"`` with the reason in ``error``."""
+    def one(run):
+        sc_name, label, controller, observer = run
+        kw = dict(samples=n_samples, corners=True, seed=seed, gains=gains, box=box, plants=named,
+                  observer_input=observer, progress=False, overwrite=True)
+        kw.update(client=client) if client is not None else kw.update(workers=0, sim=sim)
+        r = run_sweep(controller, scenarios[sc_name], tmp / f"{sc_name}_{label}.jsonl", **kw)
+        return run, read_sweep(r.path).records
+
+    if client is None:
+        results = [one(run) for run in VERIFY_RUNS]
+    else:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=len(VERIFY_RUNS)) as pool:
+            results = list(pool.map(one, VERIFY_RUNS))
+    plants: dict[str, dict] = {}
+    for (sc_name, label, _, _), records in results:
+        for rec in records:
+            p = plants.setdefault(rec["id"], {"k": rec["k"], "d": rec["d"], "alpha": rec["alpha"], "runs": {}})
+            p["runs"][sc_name, label] = {"status": rec["status"], "error": rec["error"], **_flat(rec["metrics"])}
+    return plants
 
 
 def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_samples: int = 32, seed: int = 0,
                  fmu=None, sim=None, client=None, workers: int = 0, lab_fabric: PlantOverride | None | bool = True,
-                 progress=None, stop_early: bool = False) -> Verification:
-    """Co-simulate ``gains`` over ``box`` and judge every run against ``criteria`` (module docstring).
+                 envelope: Envelope | None | bool = True, progress=None, stop_early: bool = False) -> Verification:
+    """Co-simulate ``gains`` over ``box`` and judge every run against ``criteria`` and the task (module docstring).
 
-    Two stages: the nominal plant, the feasible corners and the lab fabric in this process (with
-    ``stop_early``, ending at the first plant that fails a criterion: the search's cheap rejection), then the
-    ``n_samples`` plants drawn from the box through the sweep library.
+    The draft's experiments (:data:`VERIFY_RUNS`) on the nominal plant, the lab fabric, the box's corners and
+    ``n_samples`` plants drawn from it, judged against the :class:`Criteria`; then the operating envelope
+    (:func:`softseg.design.envelope_run.run_envelope`) on the nominal, the lab fabric and the corners, where every
+    SMCWNDOS run must do its task.  With ``stop_early`` (the search's cheap rejection) the nominal plant's runs
+    go first, in this process, and a failure there ends the verification.
 
     Parameters
     ----------
@@ -273,13 +320,15 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
     fmu : path, optional
         The FMU (or ``sim``, a CoSimulation, for the in-process runs).
     client : distributed.Client, optional
-        Run the samples' sweeps on this Dask client; else ``workers`` (0: in this process).
+        Run the sweeps on this Dask client; else ``workers`` (0: in this process).
     lab_fabric : PlantOverride, True or False
         The lab-fabric plant (True: :func:`lab_fabric_plant`; False: skip it).
+    envelope : Envelope, True or False
+        The operating envelope (True: the built-in :data:`softseg.design.envelope.DEFAULT`; False: skip it).
     progress : callable, optional
         One line at the end.
     stop_early : bool
-        Stop at the first failing plant (the result then lists that plant's failures only).
+        Stop at the nominal plant when it fails a criterion.
     """
 
     criteria = criteria or Criteria()
@@ -291,13 +340,15 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
     out = Verification()
     fabric = lab_fabric_plant() if lab_fabric is True else (lab_fabric or None)
     out.lab_fabric = fabric is not None
+    env = DEFAULT_ENVELOPE if envelope is True else (envelope or None)
     if progress and fabric is None and lab_fabric is True:
         progress(f"lab fabric skipped: {LAB_FABRIC} not found")
 
     def judge(name: str, P: Parameters, runs: dict) -> bool:
-        why = {sc: infeasible_reason(P, scenarios[sc]) for sc in scenarios}
-        if why["free"] or why["object"]:
-            out.excluded[name] = why["object"] or why["free"]
+        why = [m.get("error") for m in runs.values() if m.get("status") == "infeasible"]
+        if not runs or why:
+            out.excluded[name] = (why[0] if why else infeasible_reason(P, scenarios["object"])
+                                  or infeasible_reason(P, scenarios["free"]) or "infeasible")
             return True
         out.n_plants += 1
         for (sc_name, label), m in runs.items():
@@ -306,6 +357,7 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
         failed = judge_plant(name, runs, criteria, remove_at)
         out.failures += failed
         out.baseline_divergences += diverged_baselines(name, runs)
+        out.baseline_failures += failed_baselines(name, runs)
         return not failed
 
     try:
@@ -316,38 +368,27 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
                                       f"<= {criteria.command_noise_psi:g} per chamber"))
             if stop_early:
                 return out
-        # stage 1, here: the nominal, the corners (the infeasible ones are not run) and the lab fabric
-        for name, plant in _plant_set(box, fabric).items():
-            P = plant_parameters(nominal, dataclasses.replace(scenarios["free"], plant=plant))
-            if any(infeasible_reason(P, sc) for sc in scenarios.values()):
-                judge(name, P, {})
-                continue
-            runs = {(sc_name, label): _run_here(sim, gains, nominal, scenarios[sc_name], plant, label, controller,
-                                                observer)
+        if stop_early:
+            # the search's cheap rejection: the nominal plant's runs here first
+            runs = {(sc_name, label): _run_here(sim, gains, nominal, scenarios[sc_name], PlantOverride(), label,
+                                                controller, observer)
                     for sc_name, label, controller, observer in VERIFY_RUNS}
-            if not judge(name, P, runs) and stop_early:
+            if judge_plant("nominal", runs, criteria, remove_at):
+                judge("nominal", nominal, runs)
                 return out
-        # stage 2, through the sweep library: the samples drawn from the box
-        if n_samples:
-            per_plant: dict[str, dict] = {}
-            plants: dict[str, Parameters] = {}
-            with tempfile.TemporaryDirectory(prefix="softseg-verify-") as tmp:
-                for sc_name, label, controller, observer in VERIFY_RUNS:
-                    kw = dict(samples=n_samples, seed=seed, gains=gains, nominal=nominal, bounds=box.bounds,
-                              observer_input=observer, progress=False, overwrite=True)
-                    if client is not None:
-                        kw["client"] = client
-                    elif workers:
-                        kw["workers"] = workers
-                    else:
-                        kw.update(workers=0, sim=sim)
-                    r = run_sweep(controller, scenarios[sc_name], Path(tmp) / f"{sc_name}_{label}.jsonl", **kw)
-                    for rec in read_sweep(r.path).records:
-                        plants.setdefault(rec["id"], nominal.replace(k=rec["k"], d=rec["d"], alpha=rec["alpha"]))
-                        per_plant.setdefault(rec["id"], {})[sc_name, label] = {
-                            "status": rec["status"], "error": rec["error"], **_flat(rec["metrics"])}
-            for name, runs in per_plant.items():
-                judge(name, plants[name], runs)
+        named = named_plants(nominal, fabric)
+        with tempfile.TemporaryDirectory(prefix="softseg-verify-") as tmp:
+            plants = _sweeps(gains, box, scenarios, named, n_samples, seed, client, sim, Path(tmp))
+        for name, p in plants.items():
+            judge(name, nominal.replace(k=p["k"], d=p["d"], alpha=p["alpha"]), p["runs"])
+        if env is not None and not (stop_early and out.failures):
+            out.envelope = run_envelope(gains, box, env, fabric=fabric if fabric is not None else False,
+                                        client=client, workers=0 if client is None else None,
+                                        sim=sim if client is None else None)
+            for r in out.envelope.failures:
+                out.failures.append(_fail(r["id"], r["klass"] + "/" + r["case"], "smcwndos", "envelope: task done",
+                                          None, "ok", r["status"],
+                                          f"the envelope's {r['klass']}/{r['case']}: {r['status']}: {r.get('error')}"))
     finally:
         if own:
             sim.close()

@@ -26,7 +26,9 @@ from softseg.design.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant
 from softseg.design.i2c_emulator import RigDevices
 from softseg.design.metrics import compute_metrics, divergence
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
+from softseg.design.verdict import DETECTOR_CONTROLLERS, rig_failures, run_status, task_failures
 from softseg.errors import SoftsegError
+from softseg.files import toml_value
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.link import create_key_file
@@ -260,9 +262,23 @@ class VirtualRig:
 
 
 def _scenario_toml(sc: Scenario, duration_s: float) -> str:
-    r = sc.reference
-    return (f"duration_s = {float(duration_s)!r}\n[reference]\nstart_deg = {r.start_deg!r}\npeak_deg = {r.peak_deg!r}\n"
-            f"rate_deg_s = {r.rate_deg_s!r}\nt_start_s = {r.t_start_s!r}\nhold_s = {r.hold_s!r}\n")
+    """The scenario file the high level reads: the duration and the path (trapezoid or waypoints)."""
+    table = "".join(f"{k} = {toml_value(v)}\n" for k, v in sc.reference.as_table().items())
+    return f"duration_s = {float(duration_s)!r}\n[reference]\n{table}"
+
+
+def _level_states(out: Path) -> tuple[list[str], list[str]]:
+    """The two levels' ``state`` columns over the high level's run (the low level's rows after the high level's
+    last period, when it has sent its safe flag and stopped, are not the run's)."""
+    header, rows, _ = read_telemetry(out / "high.csv")
+    high = _column(rows, header, "state", str)
+    t_end = _column(rows, header, "t_s")[-1] if rows else -math.inf
+    low_path = out / "low.csv"
+    if not low_path.is_file():
+        return high, []
+    lheader, lrows, _ = read_telemetry(low_path)
+    times, states = _column(lrows, lheader, "t_s"), _column(lrows, lheader, "state", str)
+    return high, [s for t, s in zip(times, states) if t <= t_end]
 
 
 def _column(rows, header, name, conv=float):
@@ -304,6 +320,7 @@ def build_trace(plant_rows, high_csv) -> dict:
         "theta_target_deg": np.array(fin(pick("theta_target_deg"))),
         "mode": np.array(pick("mode", str), dtype=str), "delta_hat": np.array(fin(pick("delta_hat"))),
         "evidence_nm": np.array(fin(pick("evidence_nm"))),
+        **{c: np.array(fin(pick(c))) for c in ("w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")},
         "u": np.array(fin(pick("u"))), "u_applied": np.array(fin(pick("u_applied"))),
         "saturated": np.array(pick("saturated")),
         "p_1_psi": p[:, 2], "p_2_psi": p[:, 3], "p_3_psi": p[:, 4], "in_contact": p[:, 5], "tau_ext": p[:, 6],
@@ -433,8 +450,11 @@ def rig_result(sc: Scenario, controller: str, duration_s: float, plant_rows, out
     trace["theta_ref_deg"] = np.asarray(sc.reference.at(trace["t_s"])[0], dtype=float)
     reason = divergence(trace)  # the co-simulation's rule (docs/design.md); non-finite traces fail below
     metrics = compute_metrics(trace, sc, plant.p_max_psi)
-    metrics["status"] = "ok" if reason is None else "diverged"
+    failures = [] if reason else (task_failures(trace, sc, detector=controller in DETECTOR_CONTROLLERS)
+                                  + rig_failures(*_level_states(out)))
+    metrics["status"] = run_status(reason, failures)
     metrics["diverged_reason"] = reason
+    metrics["failures"] = failures
     provenance = {"controller": controller, "scenario": scenario_to_dict(sc), "duration_s": duration_s,
                   "fmu": str(sim.fmu_path), **provenance_extra, "low_level_stats": low_stats,
                   "high_level_stats": high_stats,

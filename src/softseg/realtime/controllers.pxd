@@ -41,7 +41,7 @@ cdef class SMCNDO(_SlidingMode):
     cpdef step(self, double t, double theta, double theta_dot, ref)
 
 cdef class SMCWNDOS(SMCNDO):
-    cdef public double e_th, probe, ramp_rate, dwell_s, delta_th1_nm, delta_th2_nm
+    cdef public double e_th, probe, ramp_rate, dwell_s, delta_th1_nm, delta_th2_nm, delta_push_nm
     cdef public double t_switch, baseline, direction, anchor, t_anchor
     cdef public double lag, forget, r_theta, r_rate, r_one, w_theta, w_rate, w_one
     cdef public double c00, c01, c02, c11, c12, c22, c_max

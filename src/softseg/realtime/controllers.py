@@ -24,10 +24,10 @@ from typing import NamedTuple
 from softseg.errors import SoftsegError
 from softseg.plant_fmu.generated import segment_math
 from softseg.realtime.allocation import PressureAllocator
-from softseg.realtime.gains import Gains, check_gains
+from softseg.realtime.gains import Gains, box_corners, check_gains
 
 __all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controller",
-           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0"]
+           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0", "REGULATOR_DOUBT", "mismatch_box"]
 
 NORMAL, COMPLIANT, RECOVERY = "normal", "compliant", "recovery"
 #: tuple.__new__, looked up once (not at each result: the compiled step makes two a call)
@@ -46,6 +46,9 @@ class Command(NamedTuple):
     theta_target: float                # the path the law tracked this step [rad]
     sigma: float                       # sliding variable [rad/s]
     evidence_nm: float                 # SMCWNDOS's contact evidence D [N.m] (0 for SMC and SMCNDO)
+    w_theta: float                     # SMCWNDOS's mismatch model: the weight of theta [N.m/rad] (0 otherwise)
+    w_rate: float                      # ... of theta_dot [N.m.s/rad]
+    w_one: float                       # ... and its constant [N.m]
 
 
 def _sign(x: float) -> float:
@@ -119,7 +122,7 @@ class SMC(_SlidingMode):
         u = (thdd_d - self.lambda_s * e_dot - f - eta * _sign(sigma)) / b
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         # _tuple_new(Command, (...)) is what Command(...) does (a NamedTuple's __new__), without its Python frame
-        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma, 0.0))
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma, 0.0, 0.0, 0.0, 0.0))
 
 
 class SMCNDO(_SlidingMode):
@@ -170,33 +173,73 @@ class SMCNDO(_SlidingMode):
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
         return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, delta_hat * self.alpha0 / b,
-                                       ref[0], sigma, 0.0))
+                                       ref[0], sigma, 0.0, 0.0, 0.0, 0.0))
 
 
-#: the mismatch model's prior covariance (per weight, the regressors in rad, rad/s and 1): weak, the data decide
-MISMATCH_P0 = 1e4
+#: The mismatch model's prior covariance per weight [(N.m/rad)^2, (N.m.s/rad)^2, (N.m)^2]: weak, the data decide
+#: (the projection onto the box, not the prior, keeps the weights physical).
+MISMATCH_P0 = 1e-2
+#: The slowest the regulators may be, as a multiple of their model's time constant ``tau_reg``: a flow-limited
+#: regulator (the lab fabric's 20 psi/s) lags a fast ramp's pressure step about as a lag five times as long.
+REGULATOR_DOUBT = 5.0
+
+
+def mismatch_box(params, bounds) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+    """The range of each mismatch weight over the declared box: ``((lo, hi) of w_theta [N.m/rad], of w_rate
+    [N.m.s/rad], of w_one [N.m])``.
+
+    In free motion the torque the nominal model misses is ``(k0 - k) theta + (d0 - d) theta_dot + (alpha - alpha0)
+    p``, with the pressure ``p ~ (k theta + d theta_dot + g(theta)) / alpha`` that holds the arm on its path; with
+    ``rho = 1 - alpha0 / alpha`` and the gravity torque as a line ``g0 + g1 theta`` over the task's 5-20 deg, the
+    weights are ``w_theta = k0 - k + rho (k + g1)``, ``w_rate = d0 - d + rho d``, ``w_one = rho g0``.  Their
+    extremes over the nominal and the box's eight corners (:func:`softseg.realtime.gains.box_corners`, either
+    shape), with ``w_one`` widened by the free-motion torque bound ``tau_m_nm`` each way.  Every corner's alpha must
+    be > 0 (else the box holds plants with no actuation, and no weight is bounded).
+    """
+    k0, d0, a0 = params.k, params.d, params.alpha
+    th0, th1 = math.radians(5.0), math.radians(20.0)
+    g_lo, g_hi = segment_math.gravity(th0, params), segment_math.gravity(th1, params)
+    g1 = (g_hi - g_lo) / (th1 - th0)
+    g0 = g_lo - g1 * th0
+    ws: list[tuple[float, float, float]] = []
+    for k, d, a in [(k0, d0, a0), *box_corners(params, bounds).values()]:
+        if not a > 0.0:
+            raise ValueError(f"the box's alpha reaches {a:g} (delta_alpha = {bounds.delta_alpha} against alpha = "
+                             f"{a0}): it would hold plants with no actuation, and the mismatch model no bound")
+        rho = 1.0 - a0 / a
+        ws.append((k0 - k + rho * (k + g1), d0 - d + rho * d, rho * g0))
+    tau = bounds.tau_m_nm
+    return ((min(w[0] for w in ws), max(w[0] for w in ws)), (min(w[1] for w in ws), max(w[1] for w in ws)),
+            (min(w[2] for w in ws) - tau, max(w[2] for w in ws) + tau))
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else (hi if x > hi else x)
 
 
 class SMCWNDOS(SMCNDO):
-    """SMCNDO with the three-mode machine of section 2.5 (docs/controllers.md).
+    """SMCNDO with the three-mode machine of section 2.5 (docs/controllers.md, "SMCWNDOS").
 
-    * Normal: track the original path; learn the model mismatch as a function of the state,
-      ``baseline = w_theta theta_f + w_rate theta_dot_f + w_one one_f`` (the regressors through the observer's
-      own lag ``k_w / (s + k_w)``, the weights by recursive least squares forgetting over ``baseline_tau_s``),
-      while the contact evidence stays below ``th1 / 2``.  Contact evidence ``D = -d (Delta_hat - baseline) m``
-      [N.m], with ``d`` the direction from the arm to the path.  Normal -> Compliant when ``|e| > e_th`` and
-      ``D > th1``.
-    * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest: a
-      constant gentle push that keeps the plate detectable (and, once it is gone, a creep towards the
-      path); only the baseline is compensated, not the contact.  Compliant -> Recovery when ``D < th2``,
-      or at once when the arm has moved more than ``e_th`` towards the path from where Compliant began.
-    * Recovery: a ramp at ``recovery_rate_deg_s`` from the position at the switch towards the path,
-      full compensation; once the arm has braked to twice the ramp's rate or less, a lead over the ramp moves
-      the ramp up to the arm;
-      -> Compliant when ``D > th1`` and the ramp's error exceeds ``e_th``; -> Normal when the ramp meets the
-      path.
-    * Every switch but "the ramp meets the path" waits ``dwell_s`` after the previous one.  At a switch
-      z is shifted so that Delta_hat stays continuous (bumpless).
+    * Contact evidence ``D = -d (Delta_hat m - baseline)`` [N.m], ``d`` the direction from the arm to the path:
+      the part of the observer's estimate that opposes the motion towards the path and that the baseline does not
+      explain.  The baseline is what free motion puts into Delta_hat: the regulators' lag (the net pressure the
+      regulators deliver, ``tau_reg`` behind the allocation's, against the command the observer is fed) and a
+      model of the mismatch ``w_theta theta + w_rate theta_dot + w_one`` [N.m], every term through the observer's
+      own lag ``k_w / (s + k_w)``.
+    * The mismatch model learns by recursive least squares (forgetting over ``baseline_tau_s``) in Normal mode
+      while ``|e| <= e_th`` only (where no switch can fire: what it learns can never be a contact it is about to
+      miss), its weights projected onto their range over the declared box (:func:`mismatch_box`): whatever the
+      data, the baseline is a mismatch some plant of the box has.
+    * Normal -> Compliant when ``|e| > e_th`` and ``D > th1``.
+    * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest (a gentle push that
+      keeps the plate detectable); only the baseline is compensated, not the contact.  -> Recovery when
+      ``D < th2``, at once when the arm has moved more than ``e_th`` towards the path, or when the path has come
+      back to the arm's free side (a plate that stays while the path retreats).
+    * Recovery: the path plus an offset that closes at ``recovery_rate_deg_s`` (from the arm's offset at the
+      switch), full compensation; a braked arm's lead over it moves it up to the arm; -> Compliant when
+      ``D > th1`` and the ramp's error exceeds ``e_th``; -> Normal when the offset has closed.
+    * Every switch but "the ramp meets the path" waits ``dwell_s`` after the previous one; at a switch z is shifted
+      so that Delta_hat stays continuous (bumpless).
     """
 
     name = "smcwndos"
@@ -210,38 +253,48 @@ class SMCWNDOS(SMCNDO):
         self.probe = math.radians(mg.probe_deg)
         self.ramp_rate = math.radians(mg.recovery_rate_deg_s)
         self.dwell_s = mg.dwell_s
-        self.delta_th1_nm, self.delta_th2_nm = mg.delta_th1_nm, mg.delta_th2_nm
+        self.delta_th1_nm, self.delta_th2_nm, self.delta_push_nm = mg.delta_th1_nm, mg.delta_th2_nm, mg.delta_push_nm
         self.mode = NORMAL
         self.t_switch = -math.inf
-        self.baseline = 0.0
+        self.baseline = 0.0    # [N.m]
         self.direction = 1.0
-        self.anchor = 0.0      # Compliant: contact position; Recovery: ramp start
+        self.anchor = 0.0      # Compliant: contact position [rad]; Recovery: the offset from the path [rad]
         self.t_anchor = 0.0
-        # the mismatch model: regressors (theta, theta_dot, 1) through the observer's lag, their weights and
-        # the least-squares covariance (symmetric: six entries); it forgets only while the covariance is
-        # below its start, so that a long hold (one direction excited) cannot wind it up
+        # the regulators as the model has them: the net pressure follows the applied command with tau_reg
+        self.a_reg = 1.0 - math.exp(-self.T / self.P.tau_reg_s)
+        self.p_hat = 0.0       # the pre-inflation: equal chambers, no net actuation [psi]
+        self.r_act = 0.0       # alpha0 (p_hat - u_obs) through the observer's lag [N.m]
+        # the slowest regulators the evidence allows for: what they could hide, alpha0 (p_slow - p_hat) lagged
+        self.a_slow = 1.0 - math.exp(-self.T / (REGULATOR_DOUBT * self.P.tau_reg_s))
+        self.p_slow = 0.0
+        self.r_slow = 0.0
+        # the mismatch model: regressors (theta, theta_dot, 1) through the observer's lag, their weights [N.m per
+        # unit] projected onto the box, the least-squares covariance (symmetric: six entries); it forgets only
+        # while the covariance is below its start, so that a long hold (one direction excited) cannot wind it up
+        (self.w_theta_lo, self.w_theta_hi), (self.w_rate_lo, self.w_rate_hi), (self.w_one_lo, self.w_one_hi) = \
+            mismatch_box(self.P, self.gains.bounds)
         self.lag = self.T * self.k_w
         self.forget = 1.0 - self.T / mg.baseline_tau_s
         self.r_theta: float = 0.0
         self.r_rate: float = 0.0
         self.r_one: float = 0.0
-        self.w_theta: float = 0.0
-        self.w_rate: float = 0.0
-        self.w_one: float = 0.0
+        self.w_theta: float = _clip(0.0, self.w_theta_lo, self.w_theta_hi)
+        self.w_rate: float = _clip(0.0, self.w_rate_lo, self.w_rate_hi)
+        self.w_one: float = _clip(0.0, self.w_one_lo, self.w_one_hi)
         self.c00 = self.c11 = self.c22 = MISMATCH_P0
         self.c01 = self.c02 = self.c12 = 0.0
         self.c_max = 3.0 * MISMATCH_P0
 
     def _regress(self, theta: float, theta_dot: float) -> float:
-        """Filter the regressors one period; the mismatch the model predicts now (the baseline)."""
+        """Filter the regressors one period; the baseline [N.m]: the regulators' lag and the modelled mismatch."""
         a: float = self.lag
         self.r_theta += a * (theta - self.r_theta)
         self.r_rate += a * (theta_dot - self.r_rate)
         self.r_one += a * (1.0 - self.r_one)
-        return self.w_theta * self.r_theta + self.w_rate * self.r_rate + self.w_one * self.r_one
+        return self.r_act + self.w_theta * self.r_theta + self.w_rate * self.r_rate + self.w_one * self.r_one
 
     def _learn(self, residual: float) -> None:
-        """One recursive least-squares step of the mismatch model on ``residual = Delta_hat - baseline``."""
+        """One recursive least-squares step of the mismatch model on ``residual`` [N.m], then the projection."""
         x0, x1, x2 = self.r_theta, self.r_rate, self.r_one
         q0 = self.c00 * x0 + self.c01 * x1 + self.c02 * x2
         q1 = self.c01 * x0 + self.c11 * x1 + self.c12 * x2
@@ -249,9 +302,9 @@ class SMCWNDOS(SMCNDO):
         lam = self.forget if self.c00 + self.c11 + self.c22 < self.c_max else 1.0
         den = lam + x0 * q0 + x1 * q1 + x2 * q2
         k0, k1, k2 = q0 / den, q1 / den, q2 / den
-        self.w_theta += k0 * residual
-        self.w_rate += k1 * residual
-        self.w_one += k2 * residual
+        self.w_theta = _clip(self.w_theta + k0 * residual, self.w_theta_lo, self.w_theta_hi)
+        self.w_rate = _clip(self.w_rate + k1 * residual, self.w_rate_lo, self.w_rate_hi)
+        self.w_one = _clip(self.w_one + k2 * residual, self.w_one_lo, self.w_one_hi)
         self.c00 = (self.c00 - k0 * q0) / lam
         self.c01 = (self.c01 - k0 * q1) / lam
         self.c02 = (self.c02 - k0 * q2) / lam
@@ -259,26 +312,57 @@ class SMCWNDOS(SMCNDO):
         self.c12 = (self.c12 - k1 * q2) / lam
         self.c22 = (self.c22 - k2 * q2) / lam
 
+    def _doubt(self) -> float:
+        """What the mismatch model may still be wrong about at the current regressors [N.m]: the box's largest error
+        of its prediction there, times the share of the prior's uncertainty the data have left in that direction
+        (``sqrt(x' C x / x' C0 x)``); and what the slowest regulators could hide.
+
+        Right after the state takes a direction the data never had (a fast ramp's first second, a speed never
+        seen) the model cannot know the plant's mismatch there, and the evidence is discounted by what the box
+        leaves open; along what it has fitted the share is small and the evidence counts in full.
+        """
+        x0, x1, x2 = self.r_theta, self.r_rate, self.r_one
+        prior = MISMATCH_P0 * (x0 * x0 + x1 * x1 + x2 * x2)
+        slow = self.r_slow if self.r_slow > 0.0 else -self.r_slow
+        if prior <= 0.0:
+            return slow
+        spread = (self.c00 * x0 * x0 + self.c11 * x1 * x1 + self.c22 * x2 * x2
+                  + 2.0 * (self.c01 * x0 * x1 + self.c02 * x0 * x2 + self.c12 * x1 * x2))
+        share = math.sqrt(spread / prior) if spread > 0.0 else 0.0
+        worst = (abs(x0) * max(self.w_theta_hi - self.w_theta, self.w_theta - self.w_theta_lo)
+                 + abs(x1) * max(self.w_rate_hi - self.w_rate, self.w_rate - self.w_rate_lo)
+                 + abs(x2) * max(self.w_one_hi - self.w_one, self.w_one - self.w_one_lo))
+        return (share if share < 1.0 else 1.0) * worst + slow
+
+    def _actuate(self, u_obs: float, u_applied: float) -> None:
+        """The regulators' lag one period on: what the observer will see of it next step, then the pressure."""
+        self.r_act += self.lag * (self.alpha0 * (self.p_hat - u_obs) - self.r_act)
+        self.r_slow += self.lag * (self.alpha0 * (self.p_slow - self.p_hat) - self.r_slow)
+        self.p_hat += self.a_reg * (u_applied - self.p_hat)
+        self.p_slow += self.a_slow * (u_applied - self.p_slow)
+
     def _target(self, t, ref, theta, theta_dot):
         if self.mode == COMPLIANT:
             # the current position, a probe's width further towards the path: a constant gentle push
             return (theta + self.direction * self.probe, 0.0, 0.0)
         if self.mode == RECOVERY:
+            # the path plus an offset closing at the ramp's rate: it meets a moving path too
             rate = self.ramp_rate * self.direction
-            return (self.anchor + rate * (t - self.t_anchor), rate, 0.0)
+            return (ref[0] + self.anchor + rate * (t - self.t_anchor), ref[1] + rate, ref[2])
         return ref
 
     def _switch(self, mode, t, theta, ref):
         self.mode, self.t_switch = mode, t
-        self.anchor, self.t_anchor = theta, t
+        self.t_anchor = t
         if mode != NORMAL:
             self.direction = 1.0 if ref[0] >= theta else -1.0
+        self.anchor = theta - ref[0] if mode == RECOVERY else theta
 
     def step(self, t, theta, theta_dot, ref) -> Command:
         f, b = self._model(theta, theta_dot)
         m = self.alpha0 / b
         target = self._target(t, ref, theta, theta_dot)
-        if self.mode == RECOVERY and self.direction * theta_dot <= 2.0 * self.ramp_rate:
+        if self.mode == RECOVERY and self.direction * (theta_dot - ref[1]) <= 2.0 * self.ramp_rate:
             # once the arm has braked to about the ramp's rate, a lead over the ramp moves the ramp up to the arm:
             # pulled back by a slow loop, the arm would still lead when the ramp meets the path, and overshoot
             # it.  A faster arm (a runaway) is pulled back
@@ -290,29 +374,38 @@ class SMCWNDOS(SMCNDO):
         self._start(sigma)
         delta_hat = self.z + self.k_w * sigma
         self.baseline = self._regress(theta, theta_dot)
+        dh_nm = delta_hat * m
 
         # -- the mode machine --------------------------------------------------------
         e = theta - ref[0]
+        doubt = self._doubt()
         if self.mode == NORMAL:
             direction = -1.0 if e > 0 else 1.0
-            evidence = -direction * (delta_hat - self.baseline) * m
-            if evidence < 0.5 * self.delta_th1_nm:
-                # what opposes the motion less than half a contact is mismatch: learn it
-                self._learn(delta_hat - self.baseline)
+            evidence = -direction * (dh_nm - self.baseline) - doubt
+            if -self.e_th <= e <= self.e_th:
+                # on the path no switch can fire: what the observer sees there is mismatch (or a contact too
+                # light to push the arm off the path, bounded by the box whatever it is)
+                self._learn(dh_nm - self.baseline)
         else:
-            evidence = -self.direction * (delta_hat - self.baseline) * m
+            evidence = -self.direction * (dh_nm - self.baseline) - doubt
         settled = t - self.t_switch >= self.dwell_s
         new = self.mode
-        if self.mode == NORMAL and settled and abs(e) > self.e_th and evidence > self.delta_th1_nm:
+        if self.mode == NORMAL and settled and (abs(e) > self.e_th and evidence > self.delta_th1_nm
+                                                or evidence > self.delta_push_nm):
+            # the draft's contact: the arm off its path and the evidence above th1; or evidence no free motion
+            # shows, while the loop pushes the arm along the path into a yielding plate
             new = COMPLIANT
         elif self.mode == COMPLIANT and ((settled and evidence < self.delta_th2_nm)
-                                         or self.direction * (theta - self.anchor) > self.e_th):
-            # the evidence is gone, or the arm has moved towards the path by more than e_th: nothing holds
-            # it any more (without the second test a light, strongly actuated plant can run away within
-            # the dwell time, since Compliant has no position feedback)
+                                         or self.direction * (theta - self.anchor) > self.e_th
+                                         or self.direction * (ref[0] - theta) < -self.e_th):
+            # the evidence is gone, the arm has moved towards the path by more than e_th (nothing holds it any
+            # more: without this a light, strongly actuated plant can run away within the dwell time, since
+            # Compliant has no position feedback), or the path is back on the arm's free side (the plate no
+            # longer stands between them)
             new = RECOVERY
         elif self.mode == RECOVERY:
-            if settled and evidence > self.delta_th1_nm and abs(theta - target[0]) > self.e_th:
+            if settled and (evidence > self.delta_th1_nm and abs(theta - target[0]) > self.e_th
+                            or evidence > self.delta_push_nm):
                 new = COMPLIANT
             elif self.direction * (target[0] - ref[0]) >= 0.0:
                 new = NORMAL
@@ -323,14 +416,15 @@ class SMCWNDOS(SMCNDO):
             self.z -= self.k_w * (new_sigma - sigma)  # keeps Delta_hat continuous across the switch
             sigma = new_sigma
 
-        compensation = self.baseline if self.mode == COMPLIANT else delta_hat
+        compensation = self.baseline / m if self.mode == COMPLIANT else delta_hat
         u, sigma, nominal = self._law(theta, theta_dot, target, f, b, compensation)
         if self.mode == COMPLIANT:
             nominal = 0.0  # the target moves with theta: e is constant, so sigma' = theta'' (eq 20 holds)
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
-        return _tuple_new(Command, (p_psi, u, u_applied, saturated, self.mode, delta_hat * m, target[0],
-                                       sigma, evidence))
+        self._actuate(u if self.commanded else u_applied, u_applied)
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, self.mode, dh_nm, target[0], sigma, evidence,
+                                       self.w_theta, self.w_rate, self.w_one))
 
 
 CONTROLLERS = {"smc": SMC, "smcndo": SMCNDO, "smcwndos": SMCWNDOS}

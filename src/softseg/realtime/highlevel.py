@@ -24,7 +24,7 @@ from softseg.realtime.controllers import make_controller
 from softseg.realtime.gains import load_gains, load_nominal
 from softseg.realtime.link import FLAG_SAFE, CommandSender, LinkError, ReportReceiver, load_key
 from softseg.realtime.natnet import NatNetClient
-from softseg.realtime.reference import trapezoid
+from softseg.realtime.reference import check_points, read_points_csv, trapezoid, waypoints
 from softseg.realtime.rigconfig import SCHEMA
 from softseg.realtime.scheduler import try_realtime
 from softseg.realtime.sensing import ThetaEstimator
@@ -36,7 +36,8 @@ __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run
 
 #: Angles in degrees like every file's bend (docs/rig.md, "The angle column"); the loop itself works in radians.
 HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "evidence_nm", "u",
-                "u_applied", "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us")
+                "u_applied", "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us",
+                "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
 
 
 def reference_from_toml(path) -> tuple:
@@ -52,6 +53,8 @@ def reference_from_toml(path) -> tuple:
     r = d.get("reference", {})
     if not isinstance(r, dict):
         raise SoftsegError(f"{path}: reference must be a table [reference]")
+    if "waypoints" in r or "csv" in r:     # a waypoint path (docs/controllers.md, "Scenarios and metrics")
+        return _waypoint_reference(path, r), _duration(path, d)
     known = {"start_deg", "peak_deg", "rate_deg_s", "t_start_s", "hold_s"}
     bad = sorted(set(r) - known)
     if bad:
@@ -64,6 +67,29 @@ def reference_from_toml(path) -> tuple:
         if not lo <= v <= hi:
             raise SoftsegError(f"{path}: {where}{k} = {v!r} must be in {lo:g}..{hi:g}")
     return trapezoid(**{k: float(v) for k, v in r.items()}), float(d.get("duration_s", 50.0))
+
+
+def _waypoint_reference(path, table: dict):
+    extra = sorted(set(table) - {"waypoints", "csv"})
+    if extra or len(table) != 1:
+        raise SoftsegError(f"{path}: [reference] holds waypoints or csv alone, not {', '.join(sorted(table))}")
+    if "waypoints" in table:
+        points = check_points(table["waypoints"], f"{path}: [reference] waypoints")
+    else:
+        name = table["csv"]
+        if not isinstance(name, str) or not name.strip():
+            raise SoftsegError(f"{path}: [reference] csv = {name!r} must be the path of a CSV file")
+        csv_path = Path(name) if Path(name).is_absolute() else Path(path).parent / name
+        points = read_points_csv(csv_path, f"{path}: [reference] csv")
+    return waypoints([p[0] for p in points], [p[1] for p in points])
+
+
+def _duration(path, d: dict) -> float:
+    lo, hi = SCHEMA["reference"]["duration_s"][1]
+    v = d.get("duration_s", 50.0)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
+        raise SoftsegError(f"{path}: duration_s = {v!r} must be a finite number in {lo:g}..{hi:g}")
+    return float(v)
 
 
 def _finite(*xs) -> bool:
@@ -123,12 +149,16 @@ class HighLevel:
         if self.tel is None:
             return
         deg = math.degrees
+        nan = math.nan
         if cmd is None:
-            row = (math.nan, deg(ref), math.nan, self.mode, math.nan, math.nan, math.nan, math.nan, 0)
+            row = (nan, deg(ref), nan, self.mode, nan, nan, nan, nan, 0)
+            model: tuple[float, float, float] = (nan, nan, nan)
         else:
             row = (deg(theta_dot), deg(ref), deg(cmd.theta_target), cmd.mode, cmd.delta_hat_nm, cmd.evidence_nm, cmd.u,
                    cmd.u_applied, int(cmd.saturated))
-        self.tel.log((self.t, *p, deg(theta), *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us))
+            model = (cmd.w_theta, cmd.w_rate, cmd.w_one)
+        self.tel.log((self.t, *p, deg(theta), *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us,
+                      *model))
 
     def on_frame(self, frame, now: float, t_arrival_ns: int | None = None) -> bool:
         """Handle one frame; True if it gave a new command."""

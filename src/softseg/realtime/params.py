@@ -31,7 +31,10 @@ _FIT_KEYS = {"model", "method", "n_trials", "nrmse_max", "nrmse_min", "elapsed_s
              "task_deg", "theta_min_deg", "theta_max_deg", "u_min_psi", "u_max_psi", "theta_static_min_deg",
              "theta_static_max_deg", "start", "search_box_k", "search_box_d", "search_box_alpha", "notes"}
 # the two tables that keep the plant box and the estimator confidence apart (older files have neither)
-_PLANT_BOX_KEYS = {"method", "units", "delta_k_pct", "delta_d_pct", "delta_alpha_pct"}
+_PLANT_BOX_KEYS = {"method", "units", "delta_k_pct", "delta_d_pct", "delta_alpha_pct", "shape", "delta_k_per_alpha",
+                   "delta_d_per_alpha"}
+#: The box's shape (``[plant_box] shape``; a file without it holds the draft's independent box).
+_SHAPES = ("independent", "ratios")
 _CONFIDENCE_KEYS = {"method", "units", "conf_k", "conf_d", "conf_alpha", "conf_k_pct", "conf_d_pct", "conf_alpha_pct"}
 _TRIAL_KEYS = {"name", "file", "sha256", "k", "d", "alpha", "theta0_rad", "nrmse", "std_rel_k", "std_rel_d",
                "std_rel_alpha", "theta_min_deg", "theta_max_deg", "n_samples", "duration_s"}
@@ -106,4 +109,19 @@ def load_params(path: str | os.PathLike) -> tuple[Any, dict[str, float]]:
             raise SoftsegError(f"{src}: [model] {key} belongs at the top level (the identified value)")
     # Parameters is a dataclass made at import time (make_dataclass): mypy does not see its methods
     P = Parameters.from_mapping({**model, **{k: vals[k] for k in ESTIMATED}}, f"{src}: [model]")  # type: ignore[attr-defined]
-    return P, {k: vals[k] for k in BOUND_KEYS}
+    return P, {k: vals[k] for k in BOUND_KEYS} | _shape(src, d.get("plant_box", {}))
+
+
+def _shape(src: str, box: dict) -> dict[str, Any]:
+    """The box's shape and, for ``"ratios"``, the half-widths of k/alpha and d/alpha (nothing: the draft's box)."""
+    shape = box.get("shape", "independent")
+    if shape not in _SHAPES:
+        raise SoftsegError(f"{src}: [plant_box] shape = {shape!r} must be one of {', '.join(_SHAPES)}")
+    if shape == "independent":
+        return {}
+    out: dict[str, Any] = {"shape": shape}
+    for key in ("delta_k_per_alpha", "delta_d_per_alpha"):
+        if key not in box:
+            raise SoftsegError(f"{src}: [plant_box] {key} is missing (shape = \"ratios\" needs it)")
+        out[key] = _number(src, f"[plant_box] {key}", box[key], False)
+    return out

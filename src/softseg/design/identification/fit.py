@@ -23,10 +23,11 @@ from softseg.design.plotting import to_frame
 from softseg.design.reduced_model import ReducedModel, uniform_grid
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, static_theta, variables
+from softseg.realtime.gains import ratio_bounds
 from softseg.realtime.params import ESTIMATED, UNITS
 
 __all__ = ["DEFAULT_SEARCH_BOX", "MAX_NRMSE", "PLANT_BOX_METHOD", "CONFIDENCE_METHOD", "PoorFitError",
-           "IdentificationResult", "identify", "fit_problems"]
+           "IdentificationResult", "identify", "fit_problems", "plant_box"]
 
 #: The box the search stays in (lower, upper), in the units of :data:`UNITS`; all > 0.
 DEFAULT_SEARCH_BOX: dict[str, tuple[float, float]] = {"k": (1e-3, 20.0), "d": (1e-3, 50.0), "alpha": (1e-5, 1.0)}
@@ -36,8 +37,10 @@ _COND_MAX = 1e8  # condition number of the column-scaled Jacobian above which a 
 #: the model error the fabric effects leave is well inside it, so no check is relaxed for them.
 MAX_NRMSE = 0.2
 #: How the plant box (``delta_*``) is made: what a design must hold over.
-PLANT_BOX_METHOD = ("largest |trial - mean| of the per-trial estimates (the draft's method): how much the plant "
-                    "the reduced model stands for changes from one excitation to the next")
+PLANT_BOX_METHOD = ("largest |trial - mean| of the per-trial alpha, k/alpha and d/alpha (the draft's method, on the "
+                    "quantities the trials pin down each: their k, d, alpha move together, by a scale only gravity "
+                    "fixes): how much the plant the reduced model stands for changes from one excitation to the "
+                    "next; delta_k and delta_d are the box's largest |k - k0|, |d - d0|")
 #: How the estimator confidence (``conf_*``) is made: what the measurement noise alone allows.
 CONFIDENCE_METHOD = ("2 sigma of one trial's estimate, the largest over the trials, from the Gauss-Newton "
                      "covariance sigma^2 (J^T J)^-1 with sigma^2 the residual variance (an upper bound on the "
@@ -154,7 +157,15 @@ class IdentificationResult:
             pct = self.relative_pct(values, prefix)
             return ", ".join(f"{n} +/- {values[prefix + n]:.3g} {UNITS[n]} ({pct[n]:.1f} %)" for n in ESTIMATED)
 
-        return [f"plant box (largest |trial - mean|: what the design must hold over): {fmt(self.bounds, 'delta_')}",
+        b, a0 = self.bounds, self.nominal["alpha"]
+        ratios = ""
+        if b.get("shape") == "ratios":
+            kr, dr = self.nominal["k"] / a0, self.nominal["d"] / a0
+            ratios = (f"; alpha +/- {100 * b['delta_alpha'] / a0:.1f} % with k/alpha {kr:.4g} +/- "
+                      f"{b['delta_k_per_alpha']:.3g} psi/rad ({100 * b['delta_k_per_alpha'] / kr:.1f} %) and d/alpha "
+                      f"{dr:.4g} +/- {b['delta_d_per_alpha']:.3g} psi.s/rad ({100 * b['delta_d_per_alpha'] / dr:.1f} %)")
+        return [f"plant box (largest |trial - mean| of alpha, k/alpha, d/alpha: what the design must hold over; its "
+                f"hull) {fmt(self.bounds, 'delta_')}{ratios}",
                 f"estimator confidence (2 sigma of one trial's fit: what the noise allows): "
                 f"{fmt(self.confidence, 'conf_')}"]
 
@@ -437,12 +448,11 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
             notes.append(f"{tr.name}: {fallbacks} model solves needed the sample-by-sample fallback")
     E = np.array(est)
     mean = E.mean(axis=0)
-    delta = np.abs(E - mean).max(axis=0)
     if len(trials) == 1:
         notes.append("one trial only: the bounds are zero")
     nominal = {n: float(v) for n, v in zip(ESTIMATED, mean)}
-    bounds = {f"delta_{n}": float(v) for n, v in zip(ESTIMATED, delta)}
     Pn = P.replace(**nominal)
+    bounds = plant_box(E, Pn)
 
     # coverage of the data: measured bend, actuation, and its static bend with the nominal plant
     u_all = [tr.u_psi(P) for tr in trials]
@@ -472,6 +482,22 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
     if problems:
         result = dataclasses.replace(result, notes=result.notes + tuple(f"accepted: {p}" for p in problems))
     return result
+
+
+def plant_box(estimates: np.ndarray, nominal: Parameters) -> dict:
+    """The plant box of per-trial estimates (rows k, d, alpha) around ``nominal`` (their mean): ``Bounds`` keys.
+
+    The box of ``alpha``, ``k/alpha`` and ``d/alpha``, each the largest |trial - mean| (:data:`PLANT_BOX_METHOD`):
+    without gravity the data fix only the ratios, and a trial's k, d and alpha move together (on the lab fabric's
+    nine trials the three correlate at 0.993-0.999, k/alpha spreads 8 %, d/alpha 2 %, alpha 54 %); the draft's box
+    of each alone holds corners no trial is near (k/alpha four times the trials').  docs/design.md, "The box".
+    """
+    k, d, a = estimates[:, 0], estimates[:, 1], estimates[:, 2]
+    k0, d0, a0 = nominal.k, nominal.d, nominal.alpha
+    b = ratio_bounds(nominal, float(np.max(np.abs(a - a0))), float(np.max(np.abs(k / a - k0 / a0))),
+                     float(np.max(np.abs(d / a - d0 / a0))))
+    return {"delta_k": b.delta_k, "delta_d": b.delta_d, "delta_alpha": b.delta_alpha, "shape": b.shape,
+            "delta_k_per_alpha": b.delta_k_per_alpha, "delta_d_per_alpha": b.delta_d_per_alpha}
 
 
 def fit_problems(result: IdentificationResult, max_nrmse: float = MAX_NRMSE) -> list[str]:

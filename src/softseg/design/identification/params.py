@@ -50,13 +50,15 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
     text += f"k = {toml_value(nom['k'])}  # N.m/rad, mean over the trials\n"
     text += f"d = {toml_value(nom['d'])}  # N.m.s/rad\n"
     text += f"alpha = {toml_value(nom['alpha'])}  # N.m/psi\n"
-    text += f"delta_k = {toml_value(b['delta_k'])}  # N.m/rad, the plant box: largest |trial - mean|\n"
+    text += f"delta_k = {toml_value(b['delta_k'])}  # N.m/rad, the plant box's largest |k - k0| (its hull)\n"
     text += f"delta_d = {toml_value(b['delta_d'])}  # N.m.s/rad\n"
     text += f"delta_alpha = {toml_value(b['delta_alpha'])}  # N.m/psi, absolute (not relative to alpha)\n"
     box_pct, conf = r.relative_pct(b, "delta_"), r.confidence
-    text += ("\n[plant_box]  # what a design must hold over: the half-widths delta_* above (softseg design, sweep "
-             "and report --box identified)\n")
-    text += toml_table({"method": PLANT_BOX_METHOD, "units": "delta_k N.m/rad, delta_d N.m.s/rad, delta_alpha N.m/psi",
+    text += ("\n[plant_box]  # what a design must hold over: alpha +- delta_alpha, k/alpha and d/alpha in their ranges "
+             "(softseg design, sweep and report --box identified)\n")
+    shape = {k: b[k] for k in ("shape", "delta_k_per_alpha", "delta_d_per_alpha") if k in b}
+    text += toml_table({"method": PLANT_BOX_METHOD, "units": "delta_k N.m/rad, delta_d N.m.s/rad, delta_alpha N.m/psi, "
+                        "delta_k_per_alpha psi/rad, delta_d_per_alpha psi.s/rad", **shape,
                         **{f"delta_{n}_pct": box_pct[n] for n in ESTIMATED}})
     text += "\n[confidence]  # what the noise alone allows (not a box to design for)\n"
     conf_pct = r.relative_pct(conf, "conf_")

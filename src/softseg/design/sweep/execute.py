@@ -79,7 +79,8 @@ def _reduce(m: Mapping[str, Any]) -> dict[str, Any]:
             "contact_onset_s": onset, "contact_detected_s": detected,
             "detection_delay_s": None if onset is None or detected is None else detected - onset,
             "recovered_s": m.get("recovered_s"), "chatter_deg": chatter.get("amplitude_deg"),
-            "chatter_hz": chatter.get("frequency_hz")}
+            "chatter_hz": chatter.get("frequency_hz"), "evidence_max_nm": m.get("evidence_max_nm"),
+            "evidence_off_path_max_nm": m.get("evidence_off_path_max_nm"), "mismatch_excess": m.get("mismatch_excess")}
 
 
 def _one_line(text: str) -> str:
@@ -120,6 +121,8 @@ def _run_one(job: _Job, sample: Sample, sim, worker: str) -> dict[str, Any]:
         m = sim.run(job.controller, sc, job.gains, nominal=job.nominal, observer_input=job.observer_input).metrics
         if m.get("status", "ok") == "ok":
             status, metrics, error = "ok", _reduce(m), None
+        elif m["status"] == "failed":  # the task verdict (softseg.design.verdict): the metrics stay, as evidence
+            status, metrics, error = "failed", _reduce(m), _one_line("; ".join(m.get("failures") or ["failed"]))
         else:  # the divergence rule (softseg.design.metrics.divergence) or the FMU refused a step
             status, metrics, error = "diverged", None, _one_line(m.get("diverged_reason") or "diverged")
     except SoftsegError as exc:  # the FMU refused to initialise on this plant
@@ -506,7 +509,7 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
               box=None, workers: int | None = None, scheduler: str | None = None, client=None,
               fmu: str | os.PathLike | None = None, batch_size: int | None = None,
               progress: bool | TextIO | None = True, sim=None, overwrite: bool = False,
-              dashboard: Callable[[str], None] | None = None) -> SweepResult:
+              dashboard: Callable[[str], None] | None = None, plants: Sequence[Sample] = ()) -> SweepResult:
     """Run a scenario on plants drawn from the uncertainty box and stream the results to a JSON-lines file.
 
     Samples already in `out` (same sweep) are skipped: run the same call again
@@ -554,6 +557,9 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     dashboard : callable, optional
         Serve Dask's dashboard (the LocalCluster's on 127.0.0.1, a free port; needs Bokeh) and call this
         with its URL once the cluster is up.  Refused with ``workers=0`` (no Dask).
+    plants : sequence of Sample, optional
+        Named plants to run before the box's corners and samples (:func:`softseg.design.sweep.named_plants`:
+        the nominal, the lab fabric), judged for feasibility as the corners are.
 
     Returns
     -------
@@ -577,9 +583,9 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     t_start = time.perf_counter()
     spec = SweepSpec.create(controller, scenario, gains=gains, params=params, nominal=nominal, bounds=bounds,
                             seed=seed, observer_input=observer_input, box=box)
-    todo = spec.samples(samples, corners)
+    todo = spec.samples(samples, corners, plants)
     if not todo:
-        raise SoftsegError("nothing to run: samples = 0 and no corners")
+        raise SoftsegError("nothing to run: samples = 0, no corners and no named plants")
     if scheduler is not None and client is not None:
         raise SoftsegError("give a scheduler address or a client, not both")
     if workers is not None:

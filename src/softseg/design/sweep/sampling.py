@@ -9,6 +9,7 @@ import datetime
 import math
 import os
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,10 +21,10 @@ from softseg.design.scenario import PlantOverride, Scenario, load_scenario, scen
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.controllers import CONTROLLERS
-from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
+from softseg.realtime.gains import CORNER_NAMES, Bounds, Gains, box_corners, box_point, gains_hash, load_gains
 from softseg.realtime.params import load_params
 
-__all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample",
+__all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample", "named_plants",
            "SweepSpec", "box_samples", "default_sweep_path", "check_int"]
 
 #: Version of the file layout (the header's ``softseg_sweep``).
@@ -31,18 +32,20 @@ FORMAT_VERSION = 1
 #: The metrics of an "ok" line, from :func:`softseg.design.metrics.compute_metrics`
 #: (``detection_delay_s`` = contact_detected_s - contact_onset_s, ``chatter_*`` from its ``chatter``).
 METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_onset_s",
-           "contact_detected_s", "detection_delay_s", "recovered_s", "chatter_deg", "chatter_hz")
+           "contact_detected_s", "detection_delay_s", "recovered_s", "chatter_deg", "chatter_hz",
+           "evidence_max_nm", "evidence_off_path_max_nm", "mismatch_excess")
 #: The metrics :func:`summarize` reports, larger being worse for each (``wall_time_s`` from the line itself).
 SUMMARY_METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_detected_s",
                    "detection_delay_s", "recovered_s", "chatter_deg", "wall_time_s")
-#: What a sample's ``status`` can be.
-STATUSES = ("ok", "diverged", "error", "infeasible")
+#: What a sample's ``status`` can be: the run's verdict (:data:`softseg.design.verdict.STATUSES`: ``ok``,
+#: ``failed`` with its reasons in ``error`` and its metrics kept, ``diverged``), ``error`` (the run raised), or
+#: ``infeasible`` (not run: the task cannot be done on that plant).
+STATUSES = ("ok", "failed", "diverged", "error", "infeasible")
 #: Header keys that must match for a file to be resumed.
 IDENTITY_KEYS = ("softseg_sweep", "controller", "observer_input", "scenario", "gains_sha256", "nominal", "box",
                  "seed", "fmu_sha256")
 
-CORNERS = tuple(f"{kn}-{dn}-{an}" for kn in ("soft", "stiff") for dn in ("light", "damped")
-                 for an in ("weak", "strong"))
+CORNERS = CORNER_NAMES
 
 
 # --------------------------------------------------------------------------- samples
@@ -53,11 +56,15 @@ class Sample:
     Attributes
     ----------
     id : str
-        ``"random:<index>"`` or ``"corner:<name>"`` (stable across runs).
+        ``"random:<index>"``, ``"corner:<name>"`` or a named plant's name (``"nominal"``, ``"lab-fabric"``:
+        :func:`named_plants`); stable across runs.
     index : int or None
-        Row of the seeded draw; None for a corner.
+        Row of the seeded draw; None for a corner or a named plant.
     k, d, alpha : float
         The true plant's stiffness [N.m/rad], damping [N.m.s/rad] and actuation gain [N.m/psi].
+    effects : tuple of (str, float)
+        The unmodelled fabric effects of a named plant (``PlantOverride`` keys, docs/model.md); empty: the
+        scenario's own.
     """
 
     id: str
@@ -65,13 +72,28 @@ class Sample:
     k: float
     d: float
     alpha: float
+    effects: tuple[tuple[str, float], ...] = ()
 
     def plant(self) -> PlantOverride:
-        """The scenario's ``[plant]`` table for this sample."""
-        return PlantOverride(k=self.k, d=self.d, alpha=self.alpha)
+        """The scenario's ``[plant]`` table for this sample (its effects, when it has them, replace the table's)."""
+        return PlantOverride(k=self.k, d=self.d, alpha=self.alpha, **dict(self.effects))
 
     def as_dict(self) -> dict[str, Any]:
-        return {"id": self.id, "index": self.index, "k": self.k, "d": self.d, "alpha": self.alpha}
+        out = {"id": self.id, "index": self.index, "k": self.k, "d": self.d, "alpha": self.alpha}
+        if self.effects:
+            out["effects"] = dict(self.effects)
+        return out
+
+
+def named_plants(nominal: Parameters, fabric: PlantOverride | None = None) -> list[Sample]:
+    """The box's nominal plant (``"nominal"``) and, given its ``[plant]`` table, the lab fabric (``"lab-fabric"``:
+    the nominal k, d, alpha with the fabric's unmodelled effects): the plants every verification runs besides the
+    box's corners and samples."""
+    out = [Sample("nominal", None, nominal.k, nominal.d, nominal.alpha)]
+    if fabric is not None:
+        effects = tuple(sorted((k, v) for k, v in fabric.as_dict().items() if k not in ("k", "d", "alpha")))
+        out.append(Sample("lab-fabric", None, nominal.k, nominal.d, nominal.alpha, effects))
+    return out
 
 
 def check_int(value: Any, name: str, minimum: int) -> int:
@@ -117,16 +139,12 @@ def box_samples(n: int, seed: int = 0, nominal: Parameters | None = None, bounds
     n = check_int(n, "samples", 0)
     seed = check_int(seed, "seed", 0)
     P, B = nominal or Parameters(), bounds or Bounds()
-    # one array, drawn row by row: row i is the same whatever n is (and as the report's historical loop)
+    # one array, drawn row by row: row i is the same whatever n is (and as the report's historical loop); each
+    # row a point of the box's unit cube (k, d, alpha; or k/alpha, d/alpha, alpha for a "ratios" box)
     u = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 3))
-    out = [Sample(f"random:{i}", i, P.k + B.delta_k * a, P.d + B.delta_d * b, P.alpha + B.delta_alpha * c)
-           for i, (a, b, c) in enumerate(u.tolist())]
+    out = [Sample(f"random:{i}", i, *box_point(P, B, (a, b, c))) for i, (a, b, c) in enumerate(u.tolist())]
     if corners:
-        for name in CORNERS:
-            kn, dn, an = name.split("-")
-            sk, sd, sa = (-1 if kn == "soft" else 1), (-1 if dn == "light" else 1), (-1 if an == "weak" else 1)
-            out.append(Sample(f"corner:{name}", None, P.k + sk * B.delta_k, P.d + sd * B.delta_d,
-                              P.alpha + sa * B.delta_alpha))
+        out += [Sample(f"corner:{name}", None, *kda) for name, kda in box_corners(P, B).items()]
     return out
 
 
@@ -198,25 +216,32 @@ class SweepSpec:
 
     def _check_box(self) -> None:
         P, B = self.nominal, self.bounds
-        for key, centre, delta, low in (("k", P.k, B.delta_k, 0.0), ("d", P.d, B.delta_d, 0.0),
-                                        ("alpha", P.alpha, B.delta_alpha, None)):
+        for key in ("delta_k", "delta_d", "delta_alpha", "delta_k_per_alpha", "delta_d_per_alpha"):
+            delta = getattr(B, key)
             if not (math.isfinite(delta) and delta >= 0):
-                raise SoftsegError(f"box: delta_{key} = {delta!r} must be a finite number >= 0")
-            lo = centre - delta
-            if (low is not None and lo < low) or (low is None and lo <= 0):
-                rule = "< 0" if low is not None else "<= 0"
-                raise SoftsegError(f"box: {key} - delta_{key} = {centre:.6g} - {delta:.6g} = {lo:.6g} {rule}: the "
-                                   f"box holds non-physical plants (narrow the bounds)")
+                raise SoftsegError(f"box: {key} = {delta!r} must be a finite number >= 0")
+        for name, (k, d, alpha) in box_corners(P, B).items():
+            for key, v, low in (("k", k, 0.0), ("d", d, 0.0), ("alpha", alpha, None)):
+                if (low is not None and v < low) or (low is None and v <= 0):
+                    rule = "< 0" if low is not None else "<= 0"
+                    raise SoftsegError(f"box: {key} = {v:.6g} {rule} at its corner {name} ({B.shape} box): the box "
+                                       "holds non-physical plants (narrow the bounds)")
 
     def box(self) -> dict[str, float]:
         """Centre and half-widths: ``k, d, alpha, delta_k, delta_d, delta_alpha``."""
         P, B = self.nominal, self.bounds
-        return {"k": P.k, "d": P.d, "alpha": P.alpha, "delta_k": B.delta_k, "delta_d": B.delta_d,
-                "delta_alpha": B.delta_alpha}
+        out = {"k": P.k, "d": P.d, "alpha": P.alpha, "delta_k": B.delta_k, "delta_d": B.delta_d,
+               "delta_alpha": B.delta_alpha}
+        if B.shape != "independent":   # the draft's box keeps the header it always had (resume of older files)
+            out.update(shape=B.shape, delta_k_per_alpha=B.delta_k_per_alpha, delta_d_per_alpha=B.delta_d_per_alpha)
+        return out
 
-    def samples(self, n: int, corners: bool = False) -> list[Sample]:
-        """:func:`box_samples` of this box and seed."""
-        return box_samples(n, self.seed, self.nominal, self.bounds, corners)
+    def samples(self, n: int, corners: bool = False, named: Sequence[Sample] = ()) -> list[Sample]:
+        """The ``named`` plants, then :func:`box_samples` of this box and seed."""
+        ids = [s.id for s in named]
+        if len(set(ids)) != len(ids) or any(i.startswith(("random:", "corner:")) for i in ids):
+            raise SoftsegError(f"named plants {ids}: each needs its own name, not random:... or corner:...")
+        return [*named, *box_samples(n, self.seed, self.nominal, self.bounds, corners)]
 
     def header(self, fmu_sha256: str | None) -> dict[str, Any]:
         """The file's first line (the :data:`IDENTITY_KEYS` and provenance)."""

@@ -24,7 +24,7 @@ __all__ = ["MetricSummary", "SweepSummary", "summarize"]
 # --------------------------------------------------------------------------- summary
 @dataclass(frozen=True)
 class MetricSummary:
-    """Percentiles and worst case of one metric over the "ok" samples.
+    """Percentiles and worst case of one metric over the samples that ran to the end (``ok`` and ``failed``).
 
     Attributes
     ----------
@@ -149,7 +149,8 @@ def summarize(source: str | os.PathLike | SweepFile | Sequence[Mapping[str, Any]
     Returns
     -------
     SweepSummary
-        Over the "ok" samples; failed samples are counted and listed.
+        Over the samples that ran to the end (``ok`` and ``failed``, whose metrics are kept); the samples not
+        ok are counted per status and listed.
 
     Examples
     --------
@@ -166,7 +167,9 @@ def summarize(source: str | os.PathLike | SweepFile | Sequence[Mapping[str, Any]
     counts = dict.fromkeys(STATUSES, 0)
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    ok = [r for r in records if r["status"] == "ok"]
+    # the runs that ended with a finite trace: done (ok) or not (failed), both with their metrics; a failed run's
+    # numbers are part of the worst case, not hidden (the statuses are counted apart)
+    ok = [r for r in records if r["status"] in ("ok", "failed")]
     out = {}
     for name in metrics:
         have = [(r, v) for r in ok if (v := _metric(r, name)) is not None]
