@@ -333,9 +333,12 @@ def _design(args) -> int:
         raise SoftsegError(f"--workers {args.workers}: must be >= 0 (0 runs in this process)")
     out = _out_file(args, ".toml", "controller.toml")
     print(f"box: {box.describe()}")
+    from softseg.design.envelope import load_envelope
+
+    envelope = load_envelope(args.envelope)
     try:
         result = design_gains(spec, box=box, fmu=args.fmu, verify=not args.no_verify, progress=print,
-                              workers=args.workers)
+                              workers=args.workers, envelope=envelope)
     except DesignInfeasibleError as exc:  # a failed check, not bad input: exit 1, nothing written
         print(f"softseg: design failed: {exc}", file=sys.stderr)
         return 1
@@ -352,6 +355,8 @@ def _design(args) -> int:
     print("command noise at the nominal plant: " + ", ".join(f"{x:.3g}" for x in result.command_noise_psi)
           + f" psi RMS per chamber (limit {spec.command_noise_psi:g})")
     v, bad = result.verify, result.failures
+    if v is not None and v.envelope is not None:
+        print(v.envelope.table())
     if v is not None:
         for name, why in v.excluded.items():
             print(f"excluded {name}: {why}")
@@ -364,6 +369,9 @@ def _design(args) -> int:
         if not bad:
             print(f"verified: every criterion at {v.n_plants} plants (nominal, feasible corners, "
                   f"{spec.n_samples} samples{', lab fabric' if v.lab_fabric else ''})")
+    if bad:
+        for line in result.binding():
+            print(line)
     if bad and not args.allow_partial:
         first = bad[0]
         print(f"softseg: verification failed: criterion '{first['criterion']}' at corner {first['plant']} "
@@ -692,6 +700,35 @@ def _sweep(args) -> int:
     return _sweep_verdict(summary)
 
 
+def _envelope(args) -> int:
+    from softseg.design.box import load_box
+    from softseg.design.envelope import load_envelope
+    from softseg.design.envelope_run import default_envelope_dir, run_envelope
+    from softseg.design.scenario import load_plant_file
+
+    _workspace(args)
+    _say_used(args, "plant", "gains")
+    if args.workers is not None and args.workers < 0:
+        raise SoftsegError(f"--workers {args.workers}: must be >= 0 (0 runs in this process)")
+    box = load_box(args.box or ("identified" if args.params else "draft"), params=args.params)
+    envelope = load_envelope(args.envelope)
+    fabric = load_plant_file(args.plant) if args.plant else True
+    out = Path(args.out) if args.out else default_envelope_dir()
+    if out.exists() and not out.is_dir():
+        raise SoftsegError(f"--out {out}: exists and is not a folder")
+    print(f"box: {box.describe()}")
+    print(f"envelope: {envelope.source}; {len(envelope.cases())} cases")
+    result = run_envelope(args.gains, box, envelope, fabric=fabric, workers=args.workers, out_dir=out,
+                          progress=print)
+    path = result.write(out / "envelope.json")
+    print(result.table())
+    print(f"wrote {path} and the runs under {out}/")
+    if not result.ok:
+        print(f"softseg: {result.summary()}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _sweep_verdict(summary) -> int:
     """1 (with the count on stderr) when any sample of the sweep did not do its task, else 0."""
     bad = {s: summary.counts.get(s, 0) for s in ("failed", "diverged", "error") if summary.counts.get(s, 0)}
@@ -835,6 +872,8 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--margins-json", metavar="FILE", help="also write the margins and the verification as JSON")
     _fmu_option(de)
     _workspace_option(de)
+    de.add_argument("--envelope", metavar="FILE", help="envelope.toml: the operating envelope the thresholds are "
+                    "set from and the gains verified over (default: the built-in one, docs/design.md)")
     de.add_argument("--no-verify", action="store_true", help="skip the co-simulated verification at the corners")
     de.add_argument("--allow-partial", action="store_true",
                     help="write controller.toml even when the verification fails (with a [verification] table "
@@ -938,6 +977,33 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--repair", metavar="FILE", help="keep FILE's valid records; move every other line to "
                                                      "FILE.rejected (nothing is deleted)")
     sw.set_defaults(func=_sweep)
+
+    en = _cmd(sub, "envelope", "run the operating envelope (every class of scenarios a lab runs) on the box's plants",
+              "Runs SMCWNDOS on every case of the operating envelope (free motion at 0.1-10 deg/s to 5-20 deg, long "
+              "holds, plates at 2-16 deg from foam to wood, approaches at 0.05-3 deg/s, a plate touched twice, a "
+              "plate that stays while the path retreats, early and late removal) on the box's nominal plant, the lab "
+              "fabric and the box's corners, through the sweep library (Dask), and judges every run's task: a table "
+              "per class with its worst case, the runs in DIR/<class>/<case>.jsonl and DIR/envelope.json. A case a "
+              "plant cannot do at all is counted infeasible, apart. Exit 1 when any run did not do its task.",
+              "softseg envelope --gains softseg-out/controller.toml --params softseg-out/params.toml --workers 2")
+    en.add_argument("--gains", metavar="FILE", help="controller.toml (default: ./softseg-out/controller.toml if "
+                                                     "present, else the documented hand-tuned set)")
+    en.add_argument("--params", metavar="FILE", help="params.toml from softseg identify: the controller's model and "
+                    "the box (default: ./softseg-out/params.toml if present, else the documented plant)")
+    en.add_argument("--box", metavar="identified|draft|FILE",
+                    help="the box whose plants run: identified (the default with --params), draft (the default "
+                         "without) or a box TOML")
+    en.add_argument("--envelope", metavar="FILE", help="envelope.toml: the classes and their ranges (default: the "
+                                                        "built-in envelope, docs/design.md)")
+    en.add_argument("--plant", metavar="FILE", help="the unmodelled plant among the true plants: a TOML whose [plant] "
+                                                     "table sets it (default: the lab fabric, examples/lab_fabric.toml)")
+    en.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core; 0 = in this "
+                                                "process without Dask)")
+    en.add_argument("--out", metavar="DIR", help="folder for the runs and envelope.json (default "
+                                                 "./softseg-out/envelope/)")
+    _fmu_option(en)
+    _workspace_option(en)
+    en.set_defaults(func=_envelope)
 
     pl = _cmd(sub, "plot", "draw a trace.csv, metrics.json or sweep .jsonl file to a PNG (or a window)",
               "The report's figures for one run or one sweep, drawn from the file (nothing is re-run): a "

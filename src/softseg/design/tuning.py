@@ -42,7 +42,7 @@ from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import RANGES, Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
 
 __all__ = ["Spec", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains", "write_controller",
-           "eta_bound_along"]
+           "eta_bound_along", "free_motion_thresholds", "RELAX", "E_TH_FLOOR_DEG", "TH1_FLOOR_NM"]
 
 # candidate grid: K = k_sf + eta/mu [1/s], lambda [1/s], k_w [1/s]; eta/mu : k_sf = 2 : 1 as the hand-tuned set
 # wide enough that the answer lies inside (docs/design.md): the command noise bounds K from above, the
@@ -200,6 +200,30 @@ class DesignResult:
         ``status``, ``error``), in run order; empty without verification."""
         return list(self.verify.failures) if self.verify is not None else []
 
+    def binding(self) -> list[str]:
+        """What binds when the verification failed, and what would relax it: one line per criterion (most failures
+        first; the envelope's by class), then the box (empty when nothing failed)."""
+        bad = self.failures
+        if not bad:
+            return []
+        groups: dict[str, list[dict]] = {}
+        for f in bad:
+            key = f["criterion"] + (f" ({f['scenario'].split('/')[0]})" if f["criterion"].startswith("envelope")
+                                    else "")
+            groups.setdefault(key, []).append(f)
+        lines = []
+        for key, items in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+            first = items[0]
+            relax = RELAX.get(first["criterion"], "a narrower box")
+            lines.append(f"binding: {key} failed at {len(items)} run(s), e.g. {first['plant']} on "
+                         f"{first['scenario']}; to relax: {relax}")
+        if self.box is not None:
+            pct = self.box.relative_pct()
+            lines.append(f"the box: {self.box.kind}, k +- {pct['k']:g} %, d +- {pct['d']:g} %, alpha +- "
+                         f"{pct['alpha']:g} % ({self.box.bounds.shape}); a narrower box relaxes every criterion at "
+                         "once: identify the arm on the rig (softseg identify --data; docs/design.md, 'The box')")
+        return lines
+
     @property
     def baseline_divergences(self) -> list[dict]:
         """The baseline runs (SMC, SMCNDO) that diverged in the verification: reported, not criteria."""
@@ -215,6 +239,21 @@ class DesignResult:
                 "command_noise_psi": self.command_noise_psi,
                 "grid_edges": self.grid_edges, "candidates_tried": self.candidates_tried,
                 "candidates_verified": self.candidates_verified, "elapsed_s": self.elapsed_s}
+
+
+#: What relaxes each criterion of the verification (the spec file's key, or what else).
+RELAX = {
+    "free RMSE [deg]": "spec key free_rmse_deg",
+    "no false contact": "a narrower box (the thresholds cover the free motion the box's plants show)",
+    "detection delay [s]": "spec key detect_s",
+    "NP ratio": "spec key np_ratio",
+    "MPO [deg]": "spec key mpo_deg",
+    "back within 0.5 deg after removal [s]": "spec key recover_s",
+    "command noise [psi RMS]": "spec key command_noise_psi",
+    "no divergence": "a narrower box",
+    "task done": "a narrower box",
+    "envelope: task done": "a narrower envelope (envelope.toml: that class's range) or a narrower box",
+}
 
 
 def _ndo(K: float, lam: float, kw: float, base: NDOGains) -> NDOGains:

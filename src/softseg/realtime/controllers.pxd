@@ -40,11 +40,15 @@ cdef class SMCNDO(_SlidingMode):
                    nominal=double)
     cpdef step(self, double t, double theta, double theta_dot, ref)
 
+cdef double _clip(double x, double lo, double hi)
+
 cdef class SMCWNDOS(SMCNDO):
     cdef public double e_th, probe, ramp_rate, dwell_s, delta_th1_nm, delta_th2_nm, delta_push_nm
     cdef public double t_switch, baseline, direction, anchor, t_anchor
+    cdef public double a_reg, p_hat, r_act, a_slow, p_slow, r_slow
+    cdef public double w_theta_lo, w_theta_hi, w_rate_lo, w_rate_hi, w_one_lo, w_one_hi
     cdef public double lag, forget, r_theta, r_rate, r_one, w_theta, w_rate, w_one
-    cdef public double c00, c01, c02, c11, c12, c22, c_max
+    cdef public double c00, c01, c02, c11, c12, c22, c_max, g00, g01, g02, g11, g12, g22
     cdef public object mode
 
     @cython.locals(a=double)
@@ -52,11 +56,15 @@ cdef class SMCWNDOS(SMCNDO):
     @cython.locals(x0=double, x1=double, x2=double, q0=double, q1=double, q2=double, lam=double, den=double,
                    k0=double, k1=double, k2=double)
     cpdef _learn(self, double residual)
+    @cython.locals(x0=double, x1=double, x2=double, prior=double, slow=double, spread=double, share=double,
+                   worst=double)
+    cpdef double _doubt(self)
+    cpdef _actuate(self, double u_obs, double u_applied)
 
     @cython.locals(rate=double)
     cpdef point _target(self, double t, ref, double theta, double theta_dot)
     cpdef _switch(self, mode, double t, double theta, ref)
     @cython.locals(f=double, b=double, m=double, sigma=double, delta_hat=double, e=double, direction=double,
                    evidence=double, settled=bint, new_sigma=double, compensation=double, u=double,
-                   nominal=double, target=point, lead=double)
+                   nominal=double, target=point, lead=double, dh_nm=double, doubt=double)
     cpdef step(self, double t, double theta, double theta_dot, ref)

@@ -27,7 +27,7 @@ from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Gains, box_corners, check_gains
 
 __all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controller",
-           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0", "REGULATOR_DOUBT", "mismatch_box"]
+           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0", "COVERAGE_P0", "REGULATOR_DOUBT", "mismatch_box"]
 
 NORMAL, COMPLIANT, RECOVERY = "normal", "compliant", "recovery"
 #: tuple.__new__, looked up once (not at each result: the compiled step makes two a call)
@@ -179,6 +179,9 @@ class SMCNDO(_SlidingMode):
 #: The mismatch model's prior covariance per weight [(N.m/rad)^2, (N.m.s/rad)^2, (N.m)^2]: weak, the data decide
 #: (the projection onto the box, not the prior, keeps the weights physical).
 MISMATCH_P0 = 1e-2
+#: The prior of what the data have covered (the doubt's share): one sample's worth, so that along what the learning
+#: has seen the share falls as one over the root of the samples, and stays 1 in a direction it has not.
+COVERAGE_P0 = 1.0
 #: The slowest the regulators may be, as a multiple of their model's time constant ``tau_reg``: a flow-limited
 #: regulator (the lab fabric's 20 psi/s) lags a fast ramp's pressure step about as a lag five times as long.
 REGULATOR_DOUBT = 5.0
@@ -284,6 +287,9 @@ class SMCWNDOS(SMCNDO):
         self.c00 = self.c11 = self.c22 = MISMATCH_P0
         self.c01 = self.c02 = self.c12 = 0.0
         self.c_max = 3.0 * MISMATCH_P0
+        # what the data have covered, never forgotten (the plant does not change within a run): the doubt's share
+        self.g00 = self.g11 = self.g22 = COVERAGE_P0
+        self.g01 = self.g02 = self.g12 = 0.0
 
     def _regress(self, theta: float, theta_dot: float) -> float:
         """Filter the regressors one period; the baseline [N.m]: the regulators' lag and the modelled mismatch."""
@@ -311,23 +317,34 @@ class SMCWNDOS(SMCNDO):
         self.c11 = (self.c11 - k1 * q1) / lam
         self.c12 = (self.c12 - k1 * q2) / lam
         self.c22 = (self.c22 - k2 * q2) / lam
+        q0 = self.g00 * x0 + self.g01 * x1 + self.g02 * x2
+        q1 = self.g01 * x0 + self.g11 * x1 + self.g12 * x2
+        q2 = self.g02 * x0 + self.g12 * x1 + self.g22 * x2
+        den = 1.0 + x0 * q0 + x1 * q1 + x2 * q2
+        self.g00 -= q0 * q0 / den
+        self.g01 -= q0 * q1 / den
+        self.g02 -= q0 * q2 / den
+        self.g11 -= q1 * q1 / den
+        self.g12 -= q1 * q2 / den
+        self.g22 -= q2 * q2 / den
 
     def _doubt(self) -> float:
         """What the mismatch model may still be wrong about at the current regressors [N.m]: the box's largest error
-        of its prediction there, times the share of the prior's uncertainty the data have left in that direction
-        (``sqrt(x' C x / x' C0 x)``); and what the slowest regulators could hide.
+        of its prediction there, times the share of the uncertainty the data have left in that direction
+        (``sqrt(x' G x / x' G0 x)``, G what the learning has covered, never forgotten); and what the slowest
+        regulators could hide.
 
         Right after the state takes a direction the data never had (a fast ramp's first second, a speed never
         seen) the model cannot know the plant's mismatch there, and the evidence is discounted by what the box
         leaves open; along what it has fitted the share is small and the evidence counts in full.
         """
         x0, x1, x2 = self.r_theta, self.r_rate, self.r_one
-        prior = MISMATCH_P0 * (x0 * x0 + x1 * x1 + x2 * x2)
+        prior = COVERAGE_P0 * (x0 * x0 + x1 * x1 + x2 * x2)
         slow = self.r_slow if self.r_slow > 0.0 else -self.r_slow
         if prior <= 0.0:
             return slow
-        spread = (self.c00 * x0 * x0 + self.c11 * x1 * x1 + self.c22 * x2 * x2
-                  + 2.0 * (self.c01 * x0 * x1 + self.c02 * x0 * x2 + self.c12 * x1 * x2))
+        spread = (self.g00 * x0 * x0 + self.g11 * x1 * x1 + self.g22 * x2 * x2
+                  + 2.0 * (self.g01 * x0 * x1 + self.g02 * x0 * x2 + self.g12 * x1 * x2))
         share = math.sqrt(spread / prior) if spread > 0.0 else 0.0
         worst = (abs(x0) * max(self.w_theta_hi - self.w_theta, self.w_theta - self.w_theta_lo)
                  + abs(x1) * max(self.w_rate_hi - self.w_rate, self.w_rate - self.w_rate_lo)
