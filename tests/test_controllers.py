@@ -33,7 +33,7 @@ from softseg.realtime.controllers import (
     Command,
     make_controller,
 )
-from softseg.realtime.gains import Gains
+from softseg.realtime.gains import Bounds, Gains
 
 from .blocked import run_blocked
 
@@ -281,14 +281,25 @@ UP, DOWN = 1 + 1e-6, 1 - 1e-6   # just above / just below a threshold
 T_NOW = 10.0
 
 
+#: A model-mismatch baseline the evidence must subtract [N.m]: the mismatch model's constant, within the box.
+BASELINE_NM = 0.01
+
+
 def wndos(**modes) -> SMCWNDOS:
     ctrl = SMCWNDOS(P, with_gains(modes=modes) if modes else Gains())
-    # rad/s^2: a model-mismatch baseline that the evidence must subtract (the model's constant term, its
-    # filtered regressor settled at 1, so that every step predicts exactly 2.0)
-    ctrl.w_one, ctrl.r_one = 2.0, 1.0
-    ctrl.baseline = 2.0
+    ctrl.w_one = BASELINE_NM
     ctrl.t_switch = T_NOW - 5.0  # long settled
     return ctrl
+
+
+def settle(ctrl, theta, theta_dot) -> float:
+    """Put the mismatch model where this step's state leaves it unchanged and fully covered: its regressors at
+    (theta, theta_dot, 1), nothing left to doubt, the regulators' model at rest; returns the baseline this step
+    then computes [N.m], written out by hand."""
+    ctrl.r_theta, ctrl.r_rate, ctrl.r_one = theta, theta_dot, 1.0
+    ctrl.g00 = ctrl.g01 = ctrl.g02 = ctrl.g11 = ctrl.g12 = ctrl.g22 = 0.0
+    ctrl.r_act = ctrl.r_slow = 0.0
+    return ctrl.w_theta * theta + ctrl.w_rate * theta_dot + ctrl.w_one
 
 
 def target_of(ctrl, t, theta, ref):
@@ -296,9 +307,9 @@ def target_of(ctrl, t, theta, ref):
     mg = ctrl.gains.modes
     if ctrl.mode == COMPLIANT:
         return theta + ctrl.direction * math.radians(mg.probe_deg), 0.0, 0.0
-    if ctrl.mode == RECOVERY:
+    if ctrl.mode == RECOVERY:   # the path plus an offset (anchor) closing at the recovery rate
         rate = ctrl.direction * math.radians(mg.recovery_rate_deg_s)
-        return ctrl.anchor + rate * (t - ctrl.t_anchor), rate, 0.0
+        return ref[0] + ctrl.anchor + rate * (t - ctrl.t_anchor), ref[1] + rate, ref[2]
     return ref
 
 
@@ -307,12 +318,14 @@ def sigma_for(ctrl, target, theta, theta_dot):
 
 
 def put_evidence(ctrl, t, theta, theta_dot, ref, evidence_nm) -> float:
-    """Set z so that this step sees D = -d (Delta_hat - baseline) m = evidence_nm; returns that Delta_hat."""
+    """Set z so that this step sees D = -d (Delta_hat m - baseline) = evidence_nm, the model settled and covered
+    (:func:`settle`: no doubt); returns that Delta_hat [rad/s^2]."""
     if ctrl.mode == NORMAL:
         d = -1.0 if theta - ref[0] > 0 else 1.0
     else:
         d = ctrl.direction
-    dh = ctrl.baseline - evidence_nm / (d * mass(theta))
+    baseline = settle(ctrl, theta, theta_dot)
+    dh = (baseline - evidence_nm / d) / mass(theta)
     ctrl.z = dh - ctrl.ndo.k_w * sigma_for(ctrl, target_of(ctrl, t, theta, ref), theta, theta_dot)
     ctrl._started = True  # z is set by hand: no bumpless start
     return dh
@@ -390,8 +403,8 @@ def test_compliant_to_recovery_when_evidence_falls_below_th2(direction, d_factor
     if expect == COMPLIANT:                            # the current position plus probe_deg towards the path
         probe = math.radians(ctrl.gains.modes.probe_deg)
         assert cmd.theta_target == pytest.approx(theta + direction * probe, abs=1e-15)
-    else:                                              # the ramp starts where the arm is
-        assert (ctrl.anchor, ctrl.t_anchor, ctrl.t_switch, ctrl.direction) == (theta, T_NOW, T_NOW, direction)
+    else:                                              # the ramp starts where the arm is, as an offset from the path
+        assert (ctrl.anchor, ctrl.t_anchor, ctrl.t_switch, ctrl.direction) == (theta - ref[0], T_NOW, T_NOW, direction)
         assert cmd.theta_target == pytest.approx(theta, abs=1e-15)
         check_bumpless(ctrl, cmd, T_NOW, theta, theta_dot, ref, dh, old_target)
 
@@ -446,7 +459,7 @@ def test_recovery_to_compliant_needs_evidence_and_ramp_error(behind, err_factor,
     ref = (0.3, 0.0, 0.0)
     gap = (-1.0 if behind else 1.0) * err_factor * E_TH   # ramp target - theta
     ctrl.t_anchor = T_NOW - 2.0
-    ctrl.anchor = theta + gap - direction * rate * 2.0
+    ctrl.anchor = theta + gap - direction * rate * 2.0 - ref[0]
     old_target = target_of(ctrl, T_NOW, theta, ref)
     assert old_target[0] == pytest.approx(theta + gap, abs=1e-15)
     dh = put_evidence(ctrl, T_NOW, theta, theta_dot, ref, d_factor * TH1)
@@ -472,10 +485,10 @@ def test_the_recovery_ramp_moves_up_to_a_braked_arm_only(direction, lead_factor,
     ctrl = wndos()
     ctrl.mode, ctrl.direction, ctrl.t_switch = RECOVERY, direction, T_NOW - 5.0
     rate = math.radians(ctrl.gains.modes.recovery_rate_deg_s)
-    ctrl.t_anchor, ctrl.anchor = T_NOW - 1.0, 0.05 * direction
+    ref = (0.3 * direction, 0.0, 0.0)
+    ctrl.t_anchor, ctrl.anchor = T_NOW - 1.0, 0.05 * direction - ref[0]
     ramp = 0.05 * direction + direction * rate * 1.0
     theta, theta_dot = ramp + direction * lead_factor * E_TH, direction * speed_factor * rate
-    ref = (0.3 * direction, 0.0, 0.0)
     put_evidence(ctrl, T_NOW, theta, theta_dot, ref, 0.0)
     cmd = ctrl.step(T_NOW, theta, theta_dot, ref)
     assert cmd.mode == RECOVERY
@@ -494,58 +507,109 @@ def _lagged(xs, a):
     return np.array(out)
 
 
+def _lagged_regressors(ctrl, theta, theta_dot):
+    a = ctrl.T * ctrl.ndo.k_w
+    return np.stack([_lagged(theta, a), _lagged(theta_dot, a), _lagged(np.ones(len(theta)), a)], axis=1)
+
+
 def test_the_mismatch_model_is_ridge_least_squares_on_the_lagged_regressors():
     """The recursive least squares of the mismatch model against the batch solution: with (almost) no forgetting
-    its weights are argmin |y - X w|^2 + |w|^2 / P0, X the regressors (theta, theta_dot, 1) through the
-    observer's lag, solved here by numpy; on data the model can explain they are the true weights."""
+    and weights inside the box its weights are argmin |y - X w|^2 + |w|^2 / P0, X the regressors (theta,
+    theta_dot, 1) through the observer's lag, solved here by numpy [N.m/rad, N.m.s/rad, N.m].  The prior
+    shrinks the weights towards the nominal model (zero): with data of ten times the task's excitation the slopes
+    come out within 5 % of the true weights, the constant within 15 %."""
     from softseg.realtime.controllers import MISMATCH_P0
 
-    ctrl = wndos(baseline_tau_s=3600.0)
-    ctrl.w_one = ctrl.r_one = 0.0
+    wide = Bounds(delta_k=10.0, delta_d=10.0, delta_alpha=0.5 * P.alpha, tau_m_nm=10.0)   # no projection acts
+    ctrl = SMCWNDOS(P, dataclasses.replace(Gains(), bounds=wide))
+    ctrl.forget = 1.0                                         # no forgetting: the batch solution is the ridge one
     rng = np.random.default_rng(7)
     n = 2400
     t = np.arange(n) * ctrl.T
-    theta = 0.2 * np.sin(0.7 * t) + 0.05 * np.sin(2.3 * t)
+    theta = 2.0 * np.sin(0.7 * t) + 0.5 * np.sin(2.3 * t)
     theta_dot = np.gradient(theta, ctrl.T)
-    a = ctrl.T * ctrl.ndo.k_w
-    X = np.stack([_lagged(theta, a), _lagged(theta_dot, a), _lagged(np.ones(n), a)], axis=1)
-    w_true = np.array([-120.0, -30.0, 4.0])                      # rad/s^2 per rad, per rad/s, offset
-    y = X @ w_true + rng.normal(0.0, 0.5, n)
+    X = _lagged_regressors(ctrl, theta, theta_dot)
+    w_true = np.array([-0.3, -0.4, 0.02])                     # inside the draft's box (the default gains')
+    y = X @ w_true + rng.normal(0.0, 0.002, n)
     for k in range(n):
         baseline = ctrl._regress(float(theta[k]), float(theta_dot[k]))
         assert baseline == pytest.approx(float(X[k] @ [ctrl.w_theta, ctrl.w_rate, ctrl.w_one]), rel=1e-12, abs=1e-12)
         ctrl._learn(float(y[k]) - baseline)
     w = np.array([ctrl.w_theta, ctrl.w_rate, ctrl.w_one])
     ridge = np.linalg.solve(X.T @ X + np.eye(3) / MISMATCH_P0, X.T @ y)
-    np.testing.assert_allclose(w, ridge, rtol=2e-3)
-    np.testing.assert_allclose(w, w_true, rtol=0.05)
+    np.testing.assert_allclose(w, ridge, rtol=1e-6)
+    np.testing.assert_allclose(w[:2], w_true[:2], rtol=0.05)
+    np.testing.assert_allclose(w[2], w_true[2], rtol=0.15)   # the prior's pull is largest on the constant
+
+
+def _mismatch_range_by_hand(P, b):
+    """The weights' ranges over an independent box, from the corners' parameter errors (the module's rule, written
+    out: w_theta = k0 - k + rho (k + g1), w_rate = d0 - d + rho d, w_one = rho g0 +- tau_m, rho = 1 - alpha0/alpha,
+    g = g0 + g1 theta the line through the gravity torque at 5 and 20 deg)."""
+    th0, th1 = math.radians(5.0), math.radians(20.0)
+    g1 = (S.gravity(th1, P) - S.gravity(th0, P)) / (th1 - th0)
+    g0 = S.gravity(th0, P) - g1 * th0
+    rows = []
+    for k in (P.k, P.k - b.delta_k, P.k + b.delta_k):
+        for d in (P.d, P.d - b.delta_d, P.d + b.delta_d):
+            for a in (P.alpha, P.alpha - b.delta_alpha, P.alpha + b.delta_alpha):
+                rho = 1.0 - P.alpha / a
+                rows.append((P.k - k + rho * (k + g1), P.d - d + rho * d, rho * g0))
+    w = np.array(rows)
+    return [(w[:, i].min(), w[:, i].max()) for i in range(3)], b.tau_m_nm
+
+
+def test_the_mismatch_model_never_leaves_the_box():
+    """Data no plant of the box can make (a mismatch 100 times the box's) drive the weights to the box's edge
+    and no further, at every step: the baseline stays a mismatch some plant of the box has."""
+    ctrl = wndos()
+    (lt, ht), (lr, hr), (lo, ho) = (ctrl.w_theta_lo, ctrl.w_theta_hi), (ctrl.w_rate_lo, ctrl.w_rate_hi), \
+        (ctrl.w_one_lo, ctrl.w_one_hi)
+    ranges, tau = _mismatch_range_by_hand(P, Gains().bounds)
+    assert (lt, ht) == pytest.approx(ranges[0], rel=1e-12)
+    assert (lr, hr) == pytest.approx(ranges[1], rel=1e-12)
+    assert (lo, ho) == pytest.approx((ranges[2][0] - tau, ranges[2][1] + tau), rel=1e-12)
+    n = 3000
+    t = np.arange(n) * ctrl.T
+    theta = 0.2 * np.sin(0.9 * t)
+    theta_dot = np.gradient(theta, ctrl.T)
+    X = _lagged_regressors(ctrl, theta, theta_dot)
+    y = X @ np.array([-100.0 * (ht - lt), 100.0 * (hr - lr), 100.0 * (ho - lo)])
+    for k in range(n):
+        ctrl._learn(float(y[k]) - ctrl._regress(float(theta[k]), float(theta_dot[k])))
+        assert lt <= ctrl.w_theta <= ht and lr <= ctrl.w_rate <= hr and lo <= ctrl.w_one <= ho
+    free = np.linalg.lstsq(X, y, rcond=None)[0]              # what the data alone say: far outside the box
+    assert not (lt <= free[0] <= ht and lr <= free[1] <= hr and lo <= free[2] <= ho)
 
 
 def test_a_long_hold_cannot_wind_the_mismatch_model_up():
     """At a hold only one direction of (theta, theta_dot, 1) is excited; forgetting the others each period would
     grow their covariance as (1 - T/tau)^-n (e^30 over a minute at tau = 2 s).  It forgets only while the
-    covariance is below its start, so it stays bounded, and the weights stay finite."""
+    covariance is below its start, so it stays bounded, and the weights stay in the box."""
     ctrl = wndos()
     rng = np.random.default_rng(3)
     for _ in range(round(60.0 / ctrl.T)):
         ctrl._learn(float(rng.normal(0.0, 0.1)) - ctrl._regress(0.2, 0.0))
     trace = ctrl.c00 + ctrl.c11 + ctrl.c22
     assert trace <= ctrl.c_max / ctrl.forget
-    assert all(math.isfinite(w) and abs(w) < 1e3 for w in (ctrl.w_theta, ctrl.w_rate, ctrl.w_one))
+    assert ctrl.w_theta_lo <= ctrl.w_theta <= ctrl.w_theta_hi and ctrl.w_one_lo <= ctrl.w_one <= ctrl.w_one_hi
 
 
-@pytest.mark.parametrize("evidence_factor, learns", [(0.4, True), (0.6, False), (-3.0, True)])
-def test_normal_learns_the_mismatch_only_while_the_evidence_stays_below_half_th1(evidence_factor, learns):
-    """What opposes the motion by half a contact or more is not learnt as mismatch (it may be the plate);
-    what helps the motion is."""
+@pytest.mark.parametrize("e_factor, evidence_factor, learns", [
+    (0.5, 0.4, True), (0.5, 3.0, True), (0.5, -3.0, True),   # on the path (no switch can fire): mismatch, learnt
+    (DOWN, 3.0, True),
+    (UP, 0.4, False), (UP, -3.0, False), (2.0, 0.0, False),  # off the path: a contact is plausible, not learnt
+])
+def test_normal_learns_the_mismatch_only_on_the_path(e_factor, evidence_factor, learns):
+    """The mismatch model learns where no switch can fire (|e| <= e_th), whatever the evidence; off the path a
+    contact is plausible and it learns nothing (what it learnt can never be a contact it is about to miss)."""
     ctrl = wndos()
     ref = (0.1, 0.0, 0.0)
-    theta = ref[0] - 0.5 * E_TH                          # within e_th: no switch whatever the evidence
-    put_evidence(ctrl, T_NOW, theta, 0.0, ref, evidence_factor * TH1)
+    theta = ref[0] - e_factor * E_TH
+    put_evidence(ctrl, T_NOW, theta, 0.0, ref, evidence_factor * min(TH1, Gains().modes.delta_push_nm / 4))
     before = (ctrl.w_theta, ctrl.w_rate, ctrl.w_one)
     cmd = ctrl.step(T_NOW, theta, 0.0, ref)
     assert cmd.mode == NORMAL
-    assert cmd.evidence_nm == pytest.approx(evidence_factor * TH1, rel=1e-6)
     assert ((ctrl.w_theta, ctrl.w_rate, ctrl.w_one) != before) == learns
 
 
@@ -562,7 +626,7 @@ def test_recovery_to_normal_when_the_ramp_meets_the_path(direction, overshoot, s
     ref = (0.2 * direction, 0.01, -0.02)
     theta, theta_dot = ref[0] - direction * 0.5 * E_TH, 0.002
     ctrl.t_anchor = T_NOW - 1.0
-    ctrl.anchor = ref[0] + direction * overshoot - direction * rate * 1.0
+    ctrl.anchor = direction * overshoot - direction * rate * 1.0
     old_target = target_of(ctrl, T_NOW, theta, ref)
     dh = put_evidence(ctrl, T_NOW, theta, theta_dot, ref, 0.0)
     cmd = ctrl.step(T_NOW, theta, theta_dot, ref)
@@ -577,8 +641,9 @@ def test_compliant_compensates_only_the_baseline():
     part of Delta_hat is not fought; in Normal and Recovery the full Delta_hat is."""
     for mode, comp in ((COMPLIANT, "baseline"), (RECOVERY, "delta_hat"), (NORMAL, "delta_hat")):
         ctrl = wndos()
-        ctrl.mode, ctrl.direction, ctrl.anchor, ctrl.t_anchor = mode, 1.0, 0.1, T_NOW
         theta, theta_dot, ref = 0.1, 0.0, ((0.1 + 2 * E_TH, 0.01, 0.7) if mode == NORMAL else (0.4, 0.0, 0.0))
+        anchor = theta if mode == COMPLIANT else theta - ref[0]      # Recovery's anchor: the offset from the path
+        ctrl.mode, ctrl.direction, ctrl.anchor, ctrl.t_anchor = mode, 1.0, anchor, T_NOW
         evidence = 0.5 * (TH1 + TH2) if mode != NORMAL else 0.5 * TH1   # no switch anywhere
         dh = put_evidence(ctrl, T_NOW, theta, theta_dot, ref, evidence)
         target = target_of(ctrl, T_NOW, theta, ref)
@@ -586,7 +651,8 @@ def test_compliant_compensates_only_the_baseline():
         assert cmd.mode == mode
         g = ctrl.ndo
         sigma = sigma_for(ctrl, target, theta, theta_dot)
-        c = ctrl.baseline if comp == "baseline" else dh
+        # the modelled mismatch, a torque [N.m], without the regulators' lag (zero here: settled)
+        c = (ctrl.baseline - ctrl.r_act) / mass(theta) if comp == "baseline" else dh
         u = -(S.drift(theta, theta_dot, P) + g.lambda_s * (theta_dot - target[1]) - target[2] + g.k_sf * sigma
               + g.eta * max(-1.0, min(1.0, sigma / g.mu)) + c) / S.input_gain(theta, P)
         assert cmd.u == pytest.approx(u, rel=1e-12, abs=1e-12)

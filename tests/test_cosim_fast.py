@@ -62,7 +62,8 @@ def reference_run(inst, controller, scenario, observer_input=None):
         rows.append((t, float(ref_deg[0][0]), math.degrees(cmd.theta_target),
                      math.degrees(now["theta"]), math.degrees(theta_m), cmd.mode, cmd.delta_hat_nm,
                      cmd.evidence_nm, cmd.u, cmd.u_applied, float(cmd.saturated), *cmd.p_psi, now["p_1_psi"],
-                     now["p_2_psi"], now["p_3_psi"], now["in_contact"], now["tau_ext"], present))
+                     now["p_2_psi"], now["p_3_psi"], now["in_contact"], now["tau_ext"], present, cmd.w_theta,
+                     cmd.w_rate, cmd.w_one))
         if k == n - 1:
             break
         try:

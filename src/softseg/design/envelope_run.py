@@ -23,6 +23,7 @@ import dataclasses
 import json
 import math
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -230,7 +231,8 @@ def _client(workers: int | None, client):
 def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope | None = None, *,
                  controller: str = "smcwndos", fabric: PlantOverride | None | bool = True,
                  workers: int | None = None, client=None, sim=None, out_dir: str | Path | None = None,
-                 progress: Callable[[str], None] | None = None, free_only: bool = False) -> EnvelopeResult:
+                 progress: Callable[[str], None] | None = None, free_only: bool = False,
+                 stop_early: bool = False) -> EnvelopeResult:
     """Run every case of ``envelope`` on ``box``'s plants with ``gains`` and judge each run's task.
 
     Parameters
@@ -255,6 +257,9 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
         Called with one line per finished case.
     free_only : bool
         Only the cases without a plate (what the thresholds are set from).
+    stop_early : bool
+        Start no further case once a run did not do its task (the design's cheap rejection; the cases with a plate
+        first, where a detector fails first): the result then holds the cases run.
 
     Returns
     -------
@@ -270,6 +275,9 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
     g = gains if isinstance(gains, Gains) else load_gains(gains)
     fab = lab_fabric() if fabric is True else (fabric or None)
     cases = [c for c in env.cases() if not free_only or c.scenario.obstacle is None]
+    if stop_early:
+        cases.sort(key=lambda c: c.scenario.obstacle is None)     # stable: the plates first, in class order
+    failed = threading.Event()
     named = named_plants(box.nominal, fab if env.plants.lab_fabric else None)
     if not env.plants.nominal:
         named = [s for s in named if s.id != "nominal"]
@@ -281,6 +289,8 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
         c = stack.enter_context(_client(workers, client))
 
         def one(case):
+            if failed.is_set():
+                return []
             path = root / case.klass / f"{case.scenario.name}.jsonl"
             path.parent.mkdir(parents=True, exist_ok=True)
             kw: dict[str, Any] = dict(samples=env.plants.samples, corners=env.plants.corners, seed=env.plants.seed,
@@ -291,6 +301,8 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
                 kw.update(workers=0, sim=sim)
             run_sweep(controller, case.scenario, path, **kw)
             recs = [{**r, "klass": case.klass, "case": case.name} for r in read_sweep(path).records]
+            if stop_early and any(r["status"] in NOT_DONE for r in recs):
+                failed.set()
             if progress:
                 bad = sum(r["status"] in NOT_DONE for r in recs)
                 progress(f"{case.id}: {len(recs)} plants, " + (f"{bad} not done" if bad else "all done"))
@@ -302,5 +314,6 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
             with concurrent.futures.ThreadPoolExecutor(max_workers=_CONCURRENT_CASES) as pool:
                 results = list(pool.map(one, cases))
     records = [r for recs in results for r in recs]
+    cases = [c for c, recs in zip(cases, results) if recs]
     return EnvelopeResult(records, _summaries(env, records, cases), env, box, gains_hash(g),
                           time.perf_counter() - t0, None if out_dir is None else Path(out_dir))

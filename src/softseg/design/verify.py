@@ -376,19 +376,22 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
             if judge_plant("nominal", runs, criteria, remove_at):
                 judge("nominal", nominal, runs)
                 return out
+        if env is not None:
+            # the envelope first: it is where a detector fails, and (with stop_early) it stops at its first failure
+            out.envelope = run_envelope(gains, box, env, fabric=fabric if fabric is not None else False,
+                                        client=client, workers=0 if client is None else None,
+                                        sim=sim if client is None else None, stop_early=stop_early)
+            for r in out.envelope.failures:
+                out.failures.append(_fail(r["id"], r["klass"] + "/" + r["case"], "smcwndos", "envelope: task done",
+                                          None, "ok", r["status"],
+                                          f"the envelope's {r['klass']}/{r['case']}: {r['status']}: {r.get('error')}"))
+            if stop_early and out.failures:
+                return out
         named = named_plants(nominal, fabric)
         with tempfile.TemporaryDirectory(prefix="softseg-verify-") as tmp:
             plants = _sweeps(gains, box, scenarios, named, n_samples, seed, client, sim, Path(tmp))
         for name, p in plants.items():
             judge(name, nominal.replace(k=p["k"], d=p["d"], alpha=p["alpha"]), p["runs"])
-        if env is not None and not (stop_early and out.failures):
-            out.envelope = run_envelope(gains, box, env, fabric=fabric if fabric is not None else False,
-                                        client=client, workers=0 if client is None else None,
-                                        sim=sim if client is None else None)
-            for r in out.envelope.failures:
-                out.failures.append(_fail(r["id"], r["klass"] + "/" + r["case"], "smcwndos", "envelope: task done",
-                                          None, "ok", r["status"],
-                                          f"the envelope's {r['klass']}/{r['case']}: {r['status']}: {r.get('error')}"))
     finally:
         if own:
             sim.close()

@@ -395,6 +395,8 @@ class SMCWNDOS(SMCNDO):
 
         # -- the mode machine --------------------------------------------------------
         e = theta - ref[0]
+        # the evidence is known to within the doubt: a contact must stand out by it, and the plate is gone only
+        # when the evidence stays below th2 by it (in Compliant the upper end of the interval is what is compared)
         doubt = self._doubt()
         if self.mode == NORMAL:
             direction = -1.0 if e > 0 else 1.0
@@ -403,6 +405,8 @@ class SMCWNDOS(SMCNDO):
                 # on the path no switch can fire: what the observer sees there is mismatch (or a contact too
                 # light to push the arm off the path, bounded by the box whatever it is)
                 self._learn(dh_nm - self.baseline)
+        elif self.mode == COMPLIANT:
+            evidence = -self.direction * (dh_nm - self.baseline) + doubt
         else:
             evidence = -self.direction * (dh_nm - self.baseline) - doubt
         settled = t - self.t_switch >= self.dwell_s
@@ -433,7 +437,9 @@ class SMCWNDOS(SMCNDO):
             self.z -= self.k_w * (new_sigma - sigma)  # keeps Delta_hat continuous across the switch
             sigma = new_sigma
 
-        compensation = self.baseline / m if self.mode == COMPLIANT else delta_hat
+        # Compliant compensates the modelled mismatch, a torque on the arm, not the regulators' lag in Delta_hat (an
+        # artefact of the observer's input: fed back, it pulled the arm off the plate at every switch)
+        compensation = (self.baseline - self.r_act) / m if self.mode == COMPLIANT else delta_hat
         u, sigma, nominal = self._law(theta, theta_dot, target, f, b, compensation)
         if self.mode == COMPLIANT:
             nominal = 0.0  # the target moves with theta: e is constant, so sigma' = theta'' (eq 20 holds)
