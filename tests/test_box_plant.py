@@ -63,11 +63,16 @@ def lab_ident(fmu2):
 
 
 def test_lab_fabric_trials_spread_like_a_real_arm_and_as_stated(lab_ident):
+    """The per-trial estimates spread as stated (largest |trial - mean| of each, from the estimates themselves);
+    the plant box (alpha, k/alpha, d/alpha) holds every trial, so its hull is at least that wide."""
     _, _, r = lab_ident
-    pct = r.relative_pct(r.bounds, "delta_")
+    spread = np.max(np.abs(r.estimates - r.estimates.mean(axis=0)), axis=0) / r.estimates.mean(axis=0) * 100
+    pct = dict(zip(("k", "d", "alpha"), spread))
+    hull = r.relative_pct(r.bounds, "delta_")
     for name in ("k", "d", "alpha"):
         assert pct[name] >= 5.0, name                                       # the issue's floor
         assert pct[name] == pytest.approx(STATED_PCT[name], abs=0.5), name  # the figures we state
+        assert hull[name] >= pct[name] - 1e-9, name
     assert _stated_docs_figures() == STATED_PCT
 
 

@@ -191,24 +191,25 @@ def test_cli_all_prints_the_table(tmp_path, fmu2):
 
 def test_a_diverging_run_says_why_and_prints_nothing(sim, capfd):
     """An FMU refusal is a result with status diverged (the FMU's own message as the reason, not on stdout:
-    sweep workers share it) and the trace up to the refused step."""
-    sc = dataclasses.replace(load_scenario("object"), plant=PlantOverride(k=0.1191, d=0.2944, alpha=0.03516))
+    sweep workers share it) and the trace up to the refused step: a damper d/m beyond the FMU's RK4 stability
+    limit (d = 20 N.m.s/rad), refused whatever the controller does."""
+    sc = dataclasses.replace(load_scenario("object"), plant=PlantOverride(d=20.0))
     res = sim.run("smcwndos", sc)
     why = res.diverged_reason
     assert res.status == "diverged" and res.metrics["status"] == "diverged"
-    assert "the FMU refused the step at t = " in why and "became" in why
+    assert "the FMU refused the step at t = " in why and "RK4" in why
     assert "[ERROR]" in why and "\n" not in why
     t_refused = float(why.split("t = ")[1].split(" s")[0])
     assert res.trace["t_s"][-1] == pytest.approx(t_refused, abs=1.0 / sc.controller_rate_hz)
     assert res.trace["t_s"][-1] < sc.duration_s - 1.0     # cut at the refusal, not run to the end
     out, err = capfd.readouterr()
-    assert "became" not in out + err
+    assert "RK4" not in out + err
     assert sim.run("smcwndos", load_scenario("free")).metrics["rmse_deg"] < 0.1   # the instance still works
 
 
 # a soft plant: k = 0.05 N.m/rad (a tenth of the nominal) with the light damper and strong actuator of the
-# draft's box, in a scenario's [plant] table: SMCNDO runs away after the plate (no FMU error), SMCWNDOS
-# makes the FMU refuse a step
+# draft's box, in a scenario's [plant] table: SMCNDO runs away after the plate (no FMU error), SMCWNDOS stays in
+# bounds but does not do the task (it swings past the path after the plate)
 SOFT = """name = "soft"
 [obstacle]
 angle_deg = 10.0
@@ -243,8 +244,10 @@ def test_a_soft_plant_is_a_diverged_verdict_exit_1(tmp_path, fmu2, capsys):
     assert main(["cosim", "--controller", "smcwndos", "--scenario", str(scenario), "--fmu", str(fmu2),
                  "--out", str(out)]) == 1
     m = json.loads((out / "metrics.json").read_text())
-    assert m["status"] == "diverged"
-    assert f"DIVERGED: smcwndos on soft: {m['diverged_reason']}" in capsys.readouterr().out
+    assert m["status"] == "failed" and m["diverged_reason"] is None and m["failures"]
+    printed = capsys.readouterr().out
+    assert "FAILED: smcwndos on soft: the task was not done" in printed
+    assert all(f"  - {line}" in printed for line in m["failures"])
 
     # a plant the FMU refuses to step whatever the controller does (d/m beyond its RK4 stability limit): the
     # refusal is a diverged run too, not an error
@@ -277,7 +280,8 @@ def test_bad_input_stays_exit_2(tmp_path, fmu2, capsys):
 
 def test_cosim_all_exits_1_and_names_the_diverged_runs(tmp_path, fmu2, capsys, monkeypatch):
     """cosim --all on the real runs, with one scenario swapped for the soft plant: its diverged rows are
-    named and the exit status is 1 (the table still prints every row)."""
+    named, and the exit status is 1 since SMCWNDOS did not do its task there (the table still prints every
+    row; the baselines' verdicts are shown, not counted)."""
     import softseg.design.cosim as cosim
     from softseg.cli import main
 
@@ -289,8 +293,13 @@ def test_cosim_all_exits_1_and_names_the_diverged_runs(tmp_path, fmu2, capsys, m
     out = capsys.readouterr().out
     rows = json.loads((tmp_path / "all" / "table2.json").read_text())
     diverged = [r for r in rows if r["metrics"]["status"] == "diverged"]
-    assert {r["scenario"] for r in diverged} == {"soft"} and len(diverged) >= 2      # smcndo and smcwndos
+    assert {r["scenario"] for r in diverged} == {"soft"} and "smcndo" in {r["controller"] for r in diverged}
     for r in diverged:
-        assert f"DIVERGED: {r['controller']} on soft: {r['metrics']['diverged_reason']}" in out
-    assert sum(line.split()[-1] == "DIVERGED" for line in out.splitlines() if line.split()) == len(diverged)
+        assert (f"DIVERGED: {r['controller']} on soft (baseline, not counted): {r['metrics']['diverged_reason']}"
+                in out)
+    table = [line for line in out.splitlines() if line.split() and line.split()[0] in ("smc", "smcndo",
+                                                                                          "smcndo-sat", "smcwndos")]
+    assert sum(line.split()[-1] == "DIVERGED" for line in table) == len(diverged)
+    own = [r for r in rows if r["controller"] == "smcwndos" and r["scenario"] == "soft"][0]
+    assert own["metrics"]["status"] == "failed" and "FAILED: smcwndos on soft: the task was not done" in out
     assert "sat [-]" in out and '"-": no value' in out

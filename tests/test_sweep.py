@@ -83,8 +83,10 @@ def reference(sim, short):
             out[sid] = (k, d, alpha, "infeasible", why)
             continue
         res = sim.run(CONTROLLER, _with_plant(sc, run_sc))
-        out[sid] = (k, d, alpha, "ok", res.metrics) if res.status == "ok" else (k, d, alpha, "diverged",
-                                                                                 res.diverged_reason)
+        if res.status == "diverged":
+            out[sid] = (k, d, alpha, "diverged", res.diverged_reason)
+        else:                     # ok or failed (the task verdict: its metrics stay, its reasons the error)
+            out[sid] = (k, d, alpha, res.status, res.metrics)
     return out
 
 
@@ -94,19 +96,27 @@ def _with_plant(sc, plant):
     return dataclasses.replace(sc, plant=plant)
 
 
+def _counts(reference, ids, **changes):
+    """The statuses the plain loop gave these samples, counted (with some replaced: an injected error)."""
+    out = dict.fromkeys(("ok", "failed", "diverged", "error", "infeasible"), 0)
+    for i in ids:
+        out[changes.get(i, reference[i][3])] += 1
+    return out
+
+
 def _assert_matches(records, reference):
     """Every record equals its serial reference run: plant, status and metrics, bit for bit."""
     for rec in records:
         k, d, alpha, status, ref = reference[rec["id"]]
         assert (rec["k"], rec["d"], rec["alpha"]) == (k, d, alpha), rec["id"]
         assert rec["status"] == status, (rec["id"], rec["error"])
-        if status == "ok":
+        if status in ("ok", "failed"):
             m = rec["metrics"]
             for key in DIRECT:
                 assert m[key] == ref[key], (rec["id"], key)
             assert m["chatter_deg"] == ref["chatter"]["amplitude_deg"]
             assert m["chatter_hz"] == ref["chatter"]["frequency_hz"]
-            assert rec["error"] is None
+            assert rec["error"] == (None if status == "ok" else " ".join("; ".join(ref["failures"]).split()))
         else:
             assert rec["metrics"] is None and rec["error"] == ref
 
@@ -147,19 +157,21 @@ def test_local_cluster_gives_the_serial_metrics(cluster_sweep, reference):
     ids = [rec["id"] for rec in f.records]
     assert ids == [f"random:{i}" for i in range(6)] + [f"corner:{n}" for n in _CORNERS]
     _assert_matches(f.records, reference)
-    assert sum(r.counts.values()) == 14 and r.counts["diverged"] >= 1
+    assert r.counts == _counts(reference, ids) and r.counts["failed"] >= 1 and r.counts["infeasible"] == 2
     # every line is one JSON object: the header, then one per sample
     lines = out.read_text().splitlines()
     assert len(lines) == 15 and all(isinstance(json.loads(line), dict) for line in lines)
 
 
-def test_a_diverging_sample_is_recorded_not_fatal(cluster_sweep):
+def test_a_sample_that_fails_its_task_is_recorded_not_fatal(cluster_sweep, reference):
+    """Over the draft's wide box some plants do not do the short task with the hand-tuned gains: each is recorded
+    "failed" with the verdict's reasons and its metrics (the evidence), and the sweep goes on."""
     _, out = cluster_sweep
     recs = {rec["id"]: rec for rec in read_sweep(out).records}
-    bad = recs["corner:soft-light-strong"]
-    assert bad["status"] == "diverged" and "refused the step" in bad["error"] and bad["metrics"] is None
-    assert bad["k"] == pytest.approx(Parameters().k - Bounds().delta_k)
-    assert all(rec["status"] == "ok" for rid, rec in recs.items() if rid.startswith("random:"))
+    bad = [rec for rec in recs.values() if rec["status"] == "failed"]
+    assert bad and all(rec["error"] and rec["metrics"]["rmse_deg"] is not None for rec in bad)
+    for rec in bad:
+        assert rec["error"] == " ".join("; ".join(reference[rec["id"]][4]["failures"]).split())
 
 
 def test_an_exception_is_recorded_and_the_sweep_goes_on(tmp_path, sim, short, reference):
@@ -175,7 +187,7 @@ def test_an_exception_is_recorded_and_the_sweep_goes_on(tmp_path, sim, short, re
 
     out = tmp_path / "flaky.jsonl"
     r = run_sweep(CONTROLLER, short, out, samples=4, seed=SEED, workers=0, sim=Flaky(), progress=False)
-    assert r.counts == {"ok": 3, "diverged": 0, "error": 1, "infeasible": 0}
+    assert r.counts == _counts(reference, [f"random:{i}" for i in range(4)], **{victim.id: "error"})
     recs = {rec["id"]: rec for rec in read_sweep(out).records}
     assert recs[victim.id]["status"] == "error" and recs[victim.id]["error"] == "RuntimeError: boom"
     _assert_matches([rec for rid, rec in recs.items() if rid != victim.id], reference)
@@ -187,7 +199,8 @@ def test_an_existing_scheduler(tmp_path, fmu2, short, reference):
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         r = run_sweep(CONTROLLER, short, tmp_path / "remote.jsonl", samples=3, seed=SEED,
                       scheduler=cluster.scheduler_address, fmu=fmu2, progress=False)
-    assert r.where == cluster.scheduler_address and r.workers == 1 and r.counts["ok"] == 3
+    assert r.where == cluster.scheduler_address and r.workers == 1
+    assert r.counts == _counts(reference, [f"random:{i}" for i in range(3)])
     _assert_matches(read_sweep(r.path).records, reference)
 
 
@@ -222,7 +235,7 @@ def test_a_sample_that_kills_its_worker_is_recorded(tmp_path, fmu2, short, refer
                           preload=[str(preload)]) as cluster, Client(cluster) as client:
             r = run_sweep(CONTROLLER, short, tmp_path / "killed.jsonl", samples=3, seed=SEED, client=client,
                           fmu=fmu2, batch_size=3, progress=False)
-    assert r.counts == {"ok": 2, "diverged": 0, "error": 1, "infeasible": 0}
+    assert r.counts == _counts(reference, [f"random:{i}" for i in range(3)], **{"random:1": "error"})
     recs = {rec["id"]: rec for rec in read_sweep(r.path).records}
     assert recs["random:1"]["status"] == "error" and "KilledWorker" in recs["random:1"]["error"]
     _assert_matches([recs["random:0"], recs["random:2"]], reference)  # the batch's other samples, rerun alone
@@ -274,7 +287,10 @@ def test_resume_after_a_kill_loses_nothing_and_duplicates_nothing(tmp_path, fmu2
     assert read_sweep(out).n_cut == 1
 
     again = subprocess.run(_cli(*args), capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stderr
+    # exit 1 with the count: over the draft's box some samples do not do the task (the reference's count)
+    bad = sum(v[3] in ("failed", "diverged") for v in reference.values())
+    assert again.returncode == (1 if bad else 0), again.stderr
+    assert not bad or f"softseg: {bad} of {len(reference) - 2} samples did not do their task" in again.stderr
     done_before = len(lines) - 2
     assert f"{done_before} already in the file" in again.stdout
     records = [json.loads(line) for line in out.read_text().splitlines()[1:]]  # every line whole again
@@ -296,8 +312,11 @@ def test_summary_percentiles_and_worst_case(cluster_sweep, capsys):
     records = [json.loads(line) for line in out.read_text().splitlines()[1:]]
     s = summarize(out)
     ok = [rec for rec in records if rec["status"] == "ok"]
+    failed = [rec for rec in records if rec["status"] == "failed"]
     assert s.counts["infeasible"] == 2 == len(s.infeasible)  # the draft's stiff-weak corners, counted apart
-    assert s.n_samples == 14 and s.counts["ok"] == len(ok) and s.counts["diverged"] == 14 - len(ok) - 2
+    assert s.n_samples == 14 and s.counts["ok"] == len(ok) and s.counts["failed"] == len(failed)
+    assert s.counts["diverged"] == 14 - len(ok) - len(failed) - 2
+    ok = ok + failed    # the percentiles are over the runs that ran to the end, the failed ones' numbers kept
     for name in SUMMARY_METRICS:
         have = [(rec, rec["wall_time_s"] if name == "wall_time_s" else rec["metrics"][name]) for rec in ok]
         have = [(rec, v) for rec, v in have if v is not None]
@@ -314,9 +333,9 @@ def test_summary_percentiles_and_worst_case(cluster_sweep, capsys):
     assert [f["id"] for f in s.infeasible] == [rec["id"] for rec in _canonical(records)
                                                if rec["status"] == "infeasible"]
 
-    assert main(["sweep", "--summary", str(out)]) == 0
+    assert main(["sweep", "--summary", str(out)]) == (1 if s.failures else 0)   # exit 1: samples failed
     text = capsys.readouterr().out
-    assert "14 samples" in text and "corner:soft-light-strong" in text
+    assert "14 samples" in text and all(f["id"] in text for f in s.failures)
     assert format(s.metrics["mpo_deg"].p95, ".4g") in text
 
 
@@ -370,7 +389,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
         params = tmp_path / "params.toml"
         params.write_text("k = 0.5\nd = 0.8\nalpha = 0.02\ndelta_k = 0.6\ndelta_d = 0.1\ndelta_alpha = 0.001\n")
         argv += ["--params", str(params)]
-        word = "k - delta_k"
+        word = "k = -0.1 < 0 at its corner"
     before = out.read_bytes() if out.exists() else None
     assert main(argv) == 2
     err = capsys.readouterr().err
@@ -462,7 +481,8 @@ def test_repair_refuses_what_is_not_a_sweep_file(tmp_path):
 
 def test_a_sample_breaking_the_divergence_rule_is_diverged_and_counted(tmp_path, sim):
     """SMCNDO on the object scenario at the corners of the draft's box: at soft-light-strong the arm runs
-    away after the plate (no FMU error); the sweep must not count that as "ok"."""
+    away after the plate (no FMU error); the sweep must not count that as "ok", and the corners where it
+    stays in bounds but overshoots (the draft's wind-up) as "failed", apart."""
     out = tmp_path / "smcndo.jsonl"
     r = run_sweep("smcndo", "object", out, samples=0, corners=True, workers=0, sim=sim, progress=False)
     recs = {rec["id"]: rec for rec in read_sweep(out).records}
@@ -482,5 +502,6 @@ def test_a_sample_breaking_the_divergence_rule_is_diverged_and_counted(tmp_path,
     infeasible = {rid for rid, rec in recs.items() if rec["status"] == "infeasible"}
     assert infeasible == {"corner:stiff-light-weak", "corner:stiff-damped-weak"}   # tests/test_box.py's hand rule
     assert s.counts["diverged"] == len(runaway) == r.counts["diverged"]
-    assert s.counts["ok"] == len(recs) - len(runaway) - len(infeasible)
-    assert {f["id"] for f in s.failures} == runaway and "diverged: tracking error" in s.format()
+    assert s.counts["ok"] + s.counts["failed"] == len(recs) - len(runaway) - len(infeasible)
+    failed = {rid for rid, rec in recs.items() if rec["status"] == "failed"}
+    assert {f["id"] for f in s.failures} == runaway | failed and "diverged: tracking error" in s.format()

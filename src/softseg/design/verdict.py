@@ -74,7 +74,8 @@ class TaskBounds:
         passed the point of the touch by ``detect_deg`` [deg]: a plate within detect_deg of the path is not
         an obstacle that pushes.
     saturation_s : float
-        The pressures may saturate for at most this long [s] at a time without contact.
+        The pressures may stay pinned at a limit (the command beyond it, the same way) for at most this long [s] at
+        a time without contact.
     rig_faults : float
         The virtual rig: the largest share of high-level periods held (no valid frame) or in the safe state.
     """
@@ -147,8 +148,8 @@ def task_failures(trace: Mapping[str, Any], scenario: Scenario, *, detector: boo
     ----------
     trace : mapping of str to array_like
         One row per controller step: ``t_s``, ``theta_ref_deg`` (the original path), ``theta_deg`` (plant
-        truth), ``mode``, ``in_contact``, ``saturated``, and ``obstacle_present`` when there is a plate (else
-        the scenario's ``remove_at_s`` says when it went).  Finite (the caller cuts a diverged run's trace).
+        truth), ``mode``, ``in_contact``, ``saturated`` with ``u`` and ``u_applied`` (which way), and
+        ``obstacle_present`` when there is a plate (else the scenario's ``remove_at_s`` says when it went).  Finite (the caller cuts a diverged run's trace).
     scenario : Scenario
         The scenario run (its plate).
     detector : bool
@@ -223,10 +224,15 @@ def task_failures(trace: Mapping[str, Any], scenario: Scenario, *, detector: boo
             out.append(f"left the path around the contact: {float(np.max(past[i0:i1])):.3g} deg beyond the band "
                        f"between the plate and the path for {dur:.3g} s from t = {t0:.4g} s")
 
-    # 3. saturation without contact
-    dur, t0, _, _ = _longest(t, saturated & ~excused, dt)
-    if dur > b.saturation_s:
-        out.append(f"saturated for {dur:.3g} s without contact from t = {t0:.4g} s (bound {b.saturation_s:g} s)")
+    # 3. saturation without contact: pinned at one limit (a command beyond it, the same way, all along); a
+    # switching controller that touches both limits in turn (SMC's chatter) is not pinned
+    ask = _column(trace, "u", n) - _column(trace, "u_applied", n)
+    for pinned in (saturated & (ask > 0) & ~excused, saturated & (ask < 0) & ~excused):
+        dur, t0, _, _ = _longest(t, pinned, dt)
+        if dur > b.saturation_s:
+            out.append(f"saturated for {dur:.3g} s without contact from t = {t0:.4g} s (pinned at a pressure "
+                       f"limit; bound {b.saturation_s:g} s)")
+            break
 
     if not detector:
         return out
