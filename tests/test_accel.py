@@ -101,14 +101,16 @@ import dataclasses, json, sys
 import numpy as np
 from softseg import accel
 from softseg.design.cosim import CoSimulation, TABLE_RUNS, TRACE_COLUMNS
-from softseg.design.scenario import PlantOverride, load_scenario
+from softseg.design.scenario import load_scenario
 sim = CoSimulation(sys.argv[1])
 out = {"status": accel.status()["modules"]}
 runs = [(f"{label}/{name}", controller, load_scenario(name), observer)
         for name in ("free", "object") for label, controller, observer in TABLE_RUNS]
 ob = load_scenario("object")
 # the master loop's other paths: the FMU refusing a step (a diverged run cut there), no fractional latency
-runs += [("refused", "smcwndos", dataclasses.replace(ob, plant=PlantOverride(k=0.1191, d=0.2944, alpha=0.03516)),
+# (a plate of 1e6 N/m, undamped: its contact is beyond the FMU's RK4 substep, which it refuses)
+runs += [("refused", "smcwndos", dataclasses.replace(ob, obstacle=dataclasses.replace(ob.obstacle, stiffness_n_m=1e6,
+                                                                                   damping_n_s_m=0.0)),
           None),
          ("no latency", "smcwndos", dataclasses.replace(ob, sensor=dataclasses.replace(ob.sensor, latency_s=0.0)),
           None)]

@@ -143,7 +143,12 @@ def test_load_params_still_reads_a_file_without_the_new_tables(lab_ident, tmp_pa
     old = old.replace("nrmse_min = ", "# nrmse_min = ")
     assert "[confidence]" not in old and "[plant_box]" not in old
     (tmp_path / "old.toml").write_text(old)
-    assert load_params(tmp_path / "old.toml") == load_params(tmp_path / "new.toml")
+    P_old, box_old = load_params(tmp_path / "old.toml")
+    P_new, box_new = load_params(tmp_path / "new.toml")
+    # without [plant_box] the box is the draft's kind, each half-width alone (docs/design.md, "The box"): the
+    # same half-widths, none of the ratio box's keys
+    assert P_old == P_new and box_new["shape"] == "ratios"
+    assert box_old == {k: box_new[k] for k in ("delta_k", "delta_d", "delta_alpha")}
 
 
 def test_params_toml_refuses_an_unknown_key_in_the_new_tables(lab_ident, tmp_path):
@@ -240,9 +245,13 @@ def test_rig_virtual_plant_reaches_the_fmu(tmp_path, fmu2):
 def test_sweep_box_draft_counts_the_infeasible_corners_apart(tmp_path, fmu2, capsys):
     path = tmp_path / "s.jsonl"
     assert main(["sweep", "--controller", "smc", "--scenario", "object", "--samples", "0", "--corners", "--workers",
-                 "0", "--quiet", "--box", "draft", "--out-file", str(path), "--fmu", str(fmu2)]) == 0
-    out = capsys.readouterr().out
+                 "0", "--quiet", "--box", "draft", "--out-file", str(path), "--fmu", str(fmu2)]) == 1
+    cap = capsys.readouterr()
+    out = cap.out
     assert "draft box" in out and "infeasible corners (2" in out
+    # SMC (no observer) swings past the path where the soft, light, strong corner leaves the plate: a failed
+    # task, exit 1, said on stderr with the count that does not include the infeasible corners
+    assert "softseg: 1 of 6 samples did not do their task (1 failed)" in cap.err
     f = read_sweep(path)
     bad = {r["id"]: r for r in f.records if r["status"] == "infeasible"}
     # tests/test_box.py's hand formula: the two stiff-weak corners of the draft's box reach 5.3 deg < 10 deg
@@ -251,7 +260,7 @@ def test_sweep_box_draft_counts_the_infeasible_corners_apart(tmp_path, fmu2, cap
     s = summarize(path)
     assert s.counts["infeasible"] == 2 and len(s.infeasible) == 2
     assert not any(x["status"] == "infeasible" for x in s.failures)
-    assert s.counts["ok"] + s.counts["diverged"] + s.counts["error"] == 6
+    assert s.counts["ok"] + s.counts["failed"] + s.counts["diverged"] + s.counts["error"] == 6
     assert "draft box" in f.header["box_source"]
     # resuming runs nothing again: the infeasible corners are in the file
     r = run_sweep("smc", "object", path, samples=0, corners=True, workers=0, fmu=fmu2, progress=False)

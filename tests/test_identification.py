@@ -124,13 +124,21 @@ def test_noise_free_trials_recover_the_truth_within_1_percent(clean3):
 def test_default_size_with_noise_the_bounds_contain_the_truth(noisy9_result):
     result, wall = noisy9_result
     assert result.n_trials == 9 and all(tr.duration_s == pytest.approx(60.0) for tr in result.trials)
-    for name in ("k", "d", "alpha"):
-        nominal, delta = result.nominal[name], result.bounds[f"delta_{name}"]
-        assert delta > 0
-        assert abs(nominal - TRUTH[name]) <= delta, name
-        # the draft's definition: the largest deviation of a trial from the mean
-        col = result.estimates[:, ("k", "d", "alpha").index(name)]
-        assert delta == pytest.approx(np.abs(col - col.mean()).max(), rel=1e-12)
+    b, nom = result.bounds, result.nominal
+    k, d, a = result.estimates.T
+    assert b["shape"] == "ratios"
+    # the box of alpha, k/alpha and d/alpha, each the largest deviation of a trial from the mean (docs/design.md)
+    a0 = nom["alpha"]
+    assert b["delta_alpha"] == pytest.approx(np.abs(a - a.mean()).max(), rel=1e-12)
+    assert abs(a0 - TRUTH["alpha"]) <= b["delta_alpha"]
+    for name, col in (("k", k), ("d", d)):
+        r0, dr = nom[name] / a0, b[f"delta_{name}_per_alpha"]
+        assert dr > 0 and dr == pytest.approx(np.abs(col / a - r0).max(), rel=1e-12)
+        assert abs(r0 - TRUTH[name] / TRUTH["alpha"]) <= dr, name
+        # its hull in k (d): the product of the two ends, by hand
+        hull = max((a0 + b["delta_alpha"]) * (r0 + dr) - nom[name], nom[name] - (a0 - b["delta_alpha"]) * (r0 - dr))
+        assert b[f"delta_{name}"] == pytest.approx(hull, rel=1e-12)
+        assert abs(nom[name] - TRUTH[name]) <= b[f"delta_{name}"], name
     # 0.03 deg noise on a bend of some 10 deg: NRMSE well below 5 %
     assert np.all(result.nrmse < 0.05)
     print(f"\nidentify 9 x 60 s: {wall:.2f} s (the target is in benchmarks/identify_design.py)")

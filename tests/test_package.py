@@ -47,9 +47,11 @@ def test_installed_distribution_has_one_top_level_package():
     except importlib.metadata.PackageNotFoundError:
         pytest.skip("softseg is not installed (running from the source tree)")
     tops = {Path(str(f)).parts[0] for f in dist.files or [] if not str(f).startswith("..")}
-    tops = {t for t in tops if not t.endswith(".dist-info")}
-    assert tops == {"softseg"}, tops
-    if (dist.read_text("direct_url.json") or "").find('"editable": true') < 0:
+    tops = {t for t in tops if not t.endswith(".dist-info") and not t.startswith("__editable__")}
+    editable = '"editable": true' in (dist.read_text("direct_url.json") or "")
+    # an editable install lists only its path hook (__editable__...pth), no package files
+    assert tops <= {"softseg"} if editable else tops == {"softseg"}, tops
+    if not editable:
         # a non-editable install must carry the C sources the FMU is built from
         names = {str(f) for f in dist.files}
         assert "softseg/plant_fmu/c/generated/segment_equations.c" in names

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from softseg.design.loop import uncertainty_corners
 from softseg.design.scenario import Scenario, Waypoints
+from softseg.design.verdict import TASK_BOUNDS
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
 from softseg.plant_fmu import Parameters, segment_math, static_theta
@@ -231,16 +232,26 @@ def _reach_rad(plant: Parameters, p_pre_psi: float, sign: float) -> float:
         return math.pi / 2
 
 
-def _outward_ramps(ref) -> list[tuple[float, float]]:
-    """(end angle [deg], rate [deg/s]) of every stretch of the path that moves away from its start."""
+def _outward_ramps(ref) -> list[tuple[float, float, float]]:
+    """(start angle [deg], end angle [deg], rate [deg/s]) of every stretch of the path that moves away from its
+    start."""
     if isinstance(ref, Waypoints):
         start = ref.start_deg
         out = []
         for (t0, a0), (t1, a1) in zip(ref.points, ref.points[1:]):
             if abs(a1 - start) > abs(a0 - start):
-                out.append((a1, abs(a1 - a0) / (t1 - t0)))
+                out.append((a0, a1, abs(a1 - a0) / (t1 - t0)))
         return out
-    return [(ref.peak_deg, ref.rate_deg_s)] if ref.peak_deg != ref.start_deg else []
+    return [(ref.start_deg, ref.peak_deg, ref.rate_deg_s)] if ref.peak_deg != ref.start_deg else []
+
+
+def _last_on_path_deg(start_deg: float, end_deg: float, rate_deg_s: float) -> float:
+    """The angle [deg] up to which the arm must move as fast as the path on a stretch from ``start_deg`` to
+    ``end_deg``: the task's path bound (TASK_BOUNDS.path_deg + path_lag_s of the path's motion) short of its end,
+    never before its start.  Past it the arm may lag within the bound."""
+    allowance = TASK_BOUNDS.path_deg + TASK_BOUNDS.path_lag_s * rate_deg_s
+    sign = 1.0 if end_deg >= start_deg else -1.0
+    return end_deg - sign * min(allowance, abs(end_deg - start_deg))
 
 
 def _fastest_deg_s(plant: Parameters, theta_deg: float, p_pre_psi: float) -> float:
@@ -259,8 +270,8 @@ def infeasible_reason(plant: Parameters, scenario: Scenario, p_pre_psi: float = 
     """Why ``plant`` cannot do ``scenario``'s task at all, or None when it can.
 
     The task is infeasible when the chambers at p_max (the antagonists at 0 psi) hold the arm short of the
-    reference's peak, or short of the plate; or when, at the end of a stretch of the path that moves away from
-    its start, they cannot bend the arm on as fast as the path moves there (the torque left over the spring
+    reference's peak, or short of the plate; or when, on a stretch of the path that moves away from its start,
+    they cannot bend the arm on as fast as the path moves up to the task's path bound short of its end (the torque left over the spring
     and gravity, over the damping: the quasi-static speed limit; the regulators' lag and slew come on top).  The
     checks are static (gravity, stiffening and pressure included through :func:`softseg.plant_fmu.static_theta`;
     hysteresis relaxed): a plant that passes them may still be hard to control, one that fails them cannot track
@@ -285,11 +296,13 @@ def infeasible_reason(plant: Parameters, scenario: Scenario, p_pre_psi: float = 
         return f"{where}, short of the plate at {plate.angle_deg:g} deg"
     if reach_deg < abs(peak):
         return f"{where}, short of the reference's peak {peak:g} deg"
-    for end_deg, rate in _outward_ramps(ref):
-        fastest = _fastest_deg_s(plant, end_deg, p_pre_psi)
+    for start_deg, end_deg, rate in _outward_ramps(ref):
+        at_deg = _last_on_path_deg(start_deg, end_deg, rate)
+        fastest = _fastest_deg_s(plant, at_deg, p_pre_psi)
         if fastest < rate:
             return (f"the chambers at p_max = {plant.p_max_psi:g} psi bend it at {fastest:.3g} deg/s at "
-                    f"{end_deg:g} deg, slower than the path's {rate:g} deg/s there")
+                    f"{at_deg:.3g} deg, slower than the path's {rate:g} deg/s there (the task's bound short of "
+                    f"its {end_deg:g} deg)")
     return None
 
 

@@ -32,6 +32,8 @@ import numpy as np
 
 from softseg.design.box import Box, draft_box, infeasible_reason
 from softseg.design.cosim import CoSimulation, plant_parameters
+from softseg.design.envelope import DEFAULT
+from softseg.design.envelope_run import run_envelope
 from softseg.design.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
 from softseg.design.plotting import plot_margins, to_frame
 from softseg.design.scenario import PlantOverride, load_scenario
@@ -373,9 +375,6 @@ def free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None, *, e
     Runs that do not do their task with the switch off (the loop itself fails there) are left out and listed;
     the envelope's verification judges them.  docs/design.md, "Thresholds".
     """
-    from softseg.design.envelope import DEFAULT
-    from softseg.design.envelope_run import run_envelope
-
     off = dataclasses.replace(gains, modes=dataclasses.replace(
         gains.modes, delta_th1_nm=RANGES[("modes", "delta_th1_nm")][1],
         delta_push_nm=RANGES[("modes", "delta_push_nm")][1]))

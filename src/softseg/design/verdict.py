@@ -20,7 +20,7 @@ Examples
 []
 >>> trace["theta_deg"] = np.zeros_like(t)          # an arm that never moves
 >>> task_failures(trace, FREE, detector=True)[0]   # doctest: +ELLIPSIS
-'left the path in free motion: |theta - theta_ref| up to 15 deg ... for 28.1 s from t = 4.34 s'
+'left the path in free motion: |theta - theta_ref| up to 15 deg ... for 40 s from t = 4.508 s'
 """
 
 from __future__ import annotations
