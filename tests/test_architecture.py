@@ -4,7 +4,7 @@
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
 * one module drives FMUs through fmpy's low-level classes (softseg.design.fmu_instance);
 * the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``live`` <- ``reports``, and the shared
-  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.accel``,
+  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.ranges``, ``softseg.accel``,
   ``softseg.build_accel``) import no layer and only the standard library (``softseg.cli`` and ``softseg.api``,
   the shells, may import every layer);
 * softseg's own imports are at module top, where they show the graph: only the shells (``softseg.cli``,
@@ -30,7 +30,7 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = ("plant_fmu", "realtime", "design", "live", "reports")  # each may import only those before it
-SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.accel", "softseg.build_accel")  # stdlib + each other
+SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel", "softseg.build_accel")  # stdlib + each other
 SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
 WORKSTATION = ("softseg.realtime.deploy",)               # rooms that only their own modules and the shells import
 PART_OF = {"softseg.design.closed_loop": "softseg.design.cosim"}   # module -> the one module that imports it

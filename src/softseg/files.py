@@ -1,9 +1,22 @@
-"""Reading and writing softseg's files: TOML, CSV text, folders written all at once (stdlib only).
+"""Reading and writing softseg's files: TOML, JSON, CSV text, files and folders written all at once (stdlib only).
 
 One home for the file helpers every layer uses, so that errors read the
-same everywhere: a file that cannot be read, is not UTF-8 or is not valid
-TOML is a one-line :class:`~softseg.errors.SoftsegError` naming the file
-(and the line, for bad bytes).  It imports only the standard library and
+same everywhere, and the one bounded reader behind every CSV, JSON and TOML
+file the tools read (docs/rig.md, "Threat model and limits"):
+
+* only a regular file is read (a FIFO, a device or a folder in its place is
+  refused without a read that could block; a symbolic link is followed, and
+  what it points to must be a regular file too), and at most ``max_bytes`` of it;
+* bad bytes are ``path:line: not UTF-8 text``; TOML and JSON nested deeper than
+  :data:`MAX_NESTING` are refused before they are parsed (the parsers recurse);
+* every number a TOML or JSON file holds is finite and an integer fits 64
+  bits (``nan``, ``inf``, ``1e400`` and a 5001-digit integer are refused);
+* a CSV cell over the csv module's 128 KiB field limit is ``path:line``.
+
+Each failure is a one-line :class:`~softseg.errors.SoftsegError` naming the
+file (and the line or the key).  Written files go to a temporary name beside
+the target and are renamed into place (:func:`write_atomic`, :func:`atomic_dir`),
+so a failure leaves nothing behind.  It imports only the standard library and
 :mod:`softseg.errors`, so :mod:`softseg.realtime` (which runs on the Pi) may
 use it; it sits outside the plant_fmu <- realtime <- design <- reports layers.
 
@@ -24,19 +37,38 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import itertools
+import json
 import math
 import numbers
 import os
+import re
+import secrets
 import shutil
+import stat
 import tempfile
 import tomllib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from softseg.errors import SoftsegError
 
-__all__ = ["file_sha256", "read_bytes", "decode_utf8", "read_toml", "toml_value", "toml_table", "csv_text",
+__all__ = ["MAX_FILE_BYTES", "MAX_TOML_BYTES", "MAX_JSON_BYTES", "MAX_NESTING", "file_sha256", "read_bytes",
+           "decode_utf8", "read_text", "read_toml", "parse_toml", "read_json", "parse_json", "csv_rows",
+           "check_output_file", "check_output_dir", "write_atomic", "toml_value", "toml_table", "csv_text",
            "atomic_dir"]
+
+#: The largest file :func:`read_bytes` reads unless told otherwise [bytes] (a trial of the rig is ~2 MB).
+MAX_FILE_BYTES = 64 * 1024 * 1024
+#: The largest TOML file read [bytes]: rig.toml, controller.toml, params.toml, a scenario, box, spec or plan
+#: (each a few kB; params.toml with its trial tables ~10 kB).
+MAX_TOML_BYTES = 4 * 1024 * 1024
+#: The largest JSON file read whole [bytes] (metrics.json, status files; a sweep file has its own bound).
+MAX_JSON_BYTES = 64 * 1024 * 1024
+#: The deepest nesting of arrays and tables a TOML or JSON file may have (softseg's own files need 4).
+MAX_NESTING = 32
+_INT64 = 2**63 - 1
 
 
 # ---------------------------------------------------------------------------------------------------- reading
@@ -49,13 +81,71 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def read_bytes(path: str | os.PathLike, what: str = "file") -> bytes:
-    """The bytes of ``path``; an unreadable file raises SoftsegError naming it and ``what`` it is."""
+def _size(n: int) -> str:
+    """A byte count for a message: bytes, KiB or MiB."""
+    if n >= 1 << 20:
+        return f"{n / (1 << 20):.4g} MiB"
+    return f"{n / 1024:.4g} KiB" if n >= 1024 else f"{n} bytes"
+
+
+def _kind(mode: int) -> str:
+    """What a non-regular file is, for the message."""
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def read_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX_FILE_BYTES,
+               why: str = "") -> bytes:
+    """The bytes of the regular file ``path``, at most ``max_bytes`` of them.
+
+    The file is opened non-blocking and checked with ``fstat`` before anything is read, so that a FIFO
+    (which would block for ever), a device (``/dev/zero`` never ends) or a folder in its place is refused
+    at once; a symbolic link is followed (``rsync -a`` keeps them) and must lead to a regular file.
+
+    Parameters
+    ----------
+    path : path-like
+    what : str
+        What the file is, for the message ("trial file", "plan").
+    max_bytes : int
+        The bound [bytes]; a larger file is refused before it is read.
+    why : str, optional
+        Why the bound is what it is, appended to its message.
+
+    Raises
+    ------
+    SoftsegError
+        One line naming the file: it cannot be opened, is not a regular file, or is larger than the bound.
+    """
     path = Path(path)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
     try:
-        return path.read_bytes()
+        fd = os.open(path, flags)
     except OSError as exc:
         raise SoftsegError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise SoftsegError(f"{path}: cannot read the {what}: {_kind(st.st_mode)}, not a regular file")
+        too_big = (f"{path}: more than the {_size(max_bytes)} a {what} may have" + (f" ({why})" if why else ""))
+        if st.st_size > max_bytes:
+            raise SoftsegError(too_big.replace(": more than", f": {_size(st.st_size)} is more than", 1))
+        chunks, n = [], 0
+        while True:     # bounded even if the file grows while it is read
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - n))
+            if not chunk:
+                return b"".join(chunks)
+            chunks.append(chunk)
+            n += len(chunk)
+            if n > max_bytes:
+                raise SoftsegError(too_big)
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
 
 
 def decode_utf8(path: str | os.PathLike, data: bytes) -> str:
@@ -67,17 +157,268 @@ def decode_utf8(path: str | os.PathLike, data: bytes) -> str:
         raise SoftsegError(f"{path}:{line}: not UTF-8 text (byte {data[exc.start]:#04x})") from None
 
 
-def read_toml(path: str | os.PathLike, what: str) -> dict:
-    """Parse ``path``; unreadable files, bad bytes and invalid TOML raise SoftsegError naming the file and ``what``."""
-    path = Path(path)
-    text = decode_utf8(path, read_bytes(path, what))
+def read_text(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX_FILE_BYTES, why: str = "") -> str:
+    """:func:`read_bytes` decoded as UTF-8 (:func:`decode_utf8`)."""
+    return decode_utf8(path, read_bytes(path, what, max_bytes, why))
+
+
+# strings and comments, whose brackets are text: removed before the nesting of a TOML file is counted
+_TOML_TEXT = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'[^\'\n]*\'|#[^\n]*', re.S)
+_JSON_TEXT = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
+_BRACKETS = re.compile(r"[\[\]{}]")
+
+
+def _bracket_depth(text: str) -> int:
+    """The deepest nesting of ``[ ]`` and ``{ }`` in ``text`` (strings and comments removed first)."""
+    steps = (1 if c in "[{" else -1 for c in _BRACKETS.findall(text))
+    return max(itertools.accumulate(steps, initial=0))
+
+
+def _refuse_deep(where: str, what: str, depth: int) -> None:
+    if depth > MAX_NESTING:
+        raise SoftsegError(f"{where}: the {what} nests arrays or tables {depth} deep, more than the "
+                           f"{MAX_NESTING} softseg reads")
+
+
+def _key_text(parts: list[str | int]) -> str:
+    """A key path as a message names it, TOML-style: ``duration_s``, ``[reference] peak_deg``, ``[i2c.calibration]
+    p_max_psi``, ``[plant] k[2]``, ``[trial[1]] index``."""
+    n = len(parts)
+    while n and isinstance(parts[n - 1], int):     # trailing list indices belong to the key: k[2]
+        n -= 1
+    tail = "".join(f"[{p}]" for p in parts[n:])
+    if not n:
+        return "a value" + tail
+    table = ""
+    for p in parts[:n - 1]:
+        table += f"[{p}]" if isinstance(p, int) else ("." if table else "") + p
+    return (f"[{table}] " if table else "") + f"{parts[n - 1]}{tail}"
+
+
+def _check_values(value: Any, where: str, what: str) -> None:
+    """Every number finite and every integer within 64 bits; nesting (dotted keys too) within MAX_NESTING.
+
+    Iterative, so that a structure deeper than the limit is refused here, not by a RecursionError later.
+    """
+    stack: list[tuple[Any, list[str | int]]] = [(value, [])]
+    while stack:
+        v, parts = stack.pop()
+        if isinstance(v, dict | list):
+            _refuse_deep(where, what, len(parts))
+            items = v.items() if isinstance(v, dict) else enumerate(v)
+            stack.extend((x, [*parts, k]) for k, x in items)
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise SoftsegError(f"{where}: {_key_text(parts)} = {v!r} must be finite")
+        elif isinstance(v, int) and not isinstance(v, bool) and not -_INT64 - 1 <= v <= _INT64:
+            raise SoftsegError(f"{where}: {_key_text(parts)} = an integer of {len(str(abs(v)))} digits is out of "
+                               "the 64-bit range")
+
+
+def parse_toml(text: str, where: str, what: str, *, finite: bool = True) -> dict:
+    """``text`` as TOML, checked as :func:`read_toml` checks a file; ``where`` names it in the messages.
+
+    ``finite=False`` leaves the numbers unchecked (the nesting is always checked): for a reader that picks a
+    few keys and checks those itself (``softseg rig safe`` reaching the DACs through a broken rig.toml).
+    """
+    _refuse_deep(where, what, _bracket_depth(_TOML_TEXT.sub("", text)))
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise SoftsegError(f"{path}: invalid TOML ({what}): {exc}") from None
+        raise SoftsegError(f"{where}: invalid TOML ({what}): {' '.join(str(exc).split())}") from None
+    except (RecursionError, ValueError) as exc:   # what the depth scan missed; an integer of 4300+ digits
+        raise SoftsegError(f"{where}: invalid TOML ({what}): {' '.join(str(exc).split())[:200]}") from None
+    if finite:
+        _check_values(data, where, what)
+    else:
+        _check_values(_containers_only(data), where, what)
+    return data
+
+
+def _containers_only(value: Any) -> Any:
+    """The nesting of ``value`` without its numbers (the depth check of ``finite=False``); iterative."""
+    root: Any = {} if isinstance(value, dict) else []
+    stack = [(value, root)]
+    while stack:
+        src, dst = stack.pop()
+        for k, x in (src.items() if isinstance(src, dict) else enumerate(src)):
+            if isinstance(x, dict | list):
+                child: Any = {} if isinstance(x, dict) else []
+                if isinstance(dst, dict):
+                    dst[k] = child
+                else:
+                    dst.append(child)
+                stack.append((x, child))
+    return root
+
+
+def read_toml(path: str | os.PathLike, what: str, max_bytes: int = MAX_TOML_BYTES, *, finite: bool = True) -> dict:
+    """Parse ``path`` (bounded: :func:`read_bytes`; nesting, numbers: :func:`parse_toml`).
+
+    Unreadable or non-regular files, bad bytes, invalid TOML, nesting deeper than :data:`MAX_NESTING`,
+    ``nan``/``inf`` and integers beyond 64 bits raise SoftsegError naming the file and ``what``.
+    A UTF-8 byte-order mark is accepted.
+    """
+    path = Path(path)
+    return parse_toml(read_text(path, what, max_bytes), str(path), what, finite=finite)
+
+
+def _json_int(text: str) -> int:
+    if len(text.lstrip("-")) > 19:     # before int(): Python refuses 4300+ digits with a ValueError of its own
+        raise _JsonNumber(f"an integer of {len(text.lstrip('-'))} digits is out of the 64-bit range")
+    value = int(text)
+    if not -_INT64 - 1 <= value <= _INT64:
+        raise _JsonNumber(f"the integer {text} is out of the 64-bit range")
+    return value
+
+
+def _json_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise _JsonNumber(f"{text} is not a finite number")
+    return value
+
+
+def _json_constant(text: str) -> float:
+    raise _JsonNumber(f"{text} is not a finite number")
+
+
+class _JsonNumber(SoftsegError):
+    """A number json.loads handed to a hook that refuses it (turned into the caller's SoftsegError)."""
+
+
+def parse_json(data: str | bytes, where: str, what: str = "JSON", *, allow_nan: bool = False) -> Any:
+    """``data`` as JSON: nesting within :data:`MAX_NESTING`, numbers finite, integers within 64 bits.
+
+    ``allow_nan`` accepts ``NaN`` and ``Infinity`` (the status files write NaN for "no data yet").
+
+    Raises
+    ------
+    SoftsegError
+        ``where: not valid JSON (...)`` in one line, whatever the bytes.
+    """
+    try:
+        text = data.decode("utf-8-sig") if isinstance(data, bytes) else data
+    except UnicodeDecodeError as exc:
+        raise SoftsegError(f"{where}: not valid JSON (not UTF-8: byte {data[exc.start]:#04x})") from None
+    depth = _bracket_depth(_JSON_TEXT.sub("", text))
+    if depth > MAX_NESTING:
+        raise SoftsegError(f"{where}: not valid JSON (the {what} nests {depth} deep, more than the {MAX_NESTING} "
+                           "softseg reads)")
+    hooks: dict[str, Callable] = {"parse_int": _json_int}
+    if not allow_nan:
+        hooks.update(parse_float=_json_float, parse_constant=_json_constant)
+    try:
+        return json.loads(text, **hooks)
+    except _JsonNumber as exc:
+        raise SoftsegError(f"{where}: not valid JSON ({exc})") from None
+    except (ValueError, RecursionError) as exc:      # JSONDecodeError is a ValueError
+        raise SoftsegError(f"{where}: not valid JSON ({' '.join(str(exc).split())[:200]})") from None
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file", max_bytes: int = MAX_JSON_BYTES, *,
+              allow_nan: bool = False) -> Any:
+    """A JSON file read with :func:`read_bytes` and parsed with :func:`parse_json`."""
+    path = Path(path)
+    return parse_json(read_bytes(path, what, max_bytes), str(path), what, allow_nan=allow_nan)
+
+
+def csv_rows(path: str | os.PathLike, text: str) -> Iterator[tuple[int, list[str]]]:
+    """``(line number, cells)`` of CSV ``text``; a malformed line (a cell over the csv module's field limit of
+    128 KiB, a NUL, a stray quote) is a SoftsegError ``path:line: ...``."""
+    reader = csv.reader(io.StringIO(text))
+    while True:
+        try:
+            cells = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise SoftsegError(f"{path}:{reader.line_num}: not a CSV line softseg reads ({exc})") from None
+        yield reader.line_num, cells
 
 
 # ---------------------------------------------------------------------------------------------------- writing
+def _nearest_folder(path: Path) -> Path:
+    """The nearest ancestor of ``path`` that exists (the folder a new file or folder would be made in)."""
+    for parent in path.absolute().parents:
+        if parent.exists():
+            return parent
+    return Path(path.absolute().anchor)
+
+
+def _check_parent(path: Path, what: str) -> None:
+    parent = _nearest_folder(path)
+    if not parent.is_dir():
+        raise SoftsegError(f"{path}: cannot write the {what}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise SoftsegError(f"{path}: cannot write the {what}: {parent} is not writable")
+
+
+def check_output_file(path: str | os.PathLike, what: str = "file") -> Path:
+    """Refuse, before any work, a file that could not be written: a folder of that name, or no writable
+    folder to create it in.  Creates nothing (a refused command leaves nothing behind)."""
+    path = Path(path)
+    if path.is_dir():
+        raise SoftsegError(f"{path}: is a folder, not a {what} file (give the file's name)")
+    _check_parent(path, what)
+    return path
+
+
+def check_output_dir(path: str | os.PathLike, what: str = "output") -> Path:
+    """Refuse, before any work, a folder that could not be written: a file of that name, or no writable
+    folder to create it in.  Creates nothing."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise SoftsegError(f"{path}: exists and is not a folder (the {what} folder)")
+    if not path.exists():
+        _check_parent(path, f"{what} folder")
+    return path
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes | Callable[[Path], None], what: str = "file",
+                 mode: int | None = None) -> Path:
+    """Write ``path`` all at once: into a temporary file beside it, then renamed over it.
+
+    ``data`` is the text or bytes, or a function that writes the temporary file it is given (a zip
+    archive, say).  Any failure -- a folder in the way, a parent that cannot be made, a full disk, an
+    exception of ``data`` -- removes the temporary file: nothing is left behind, an existing ``path`` is
+    unchanged.  ``mode``: the file's permission bits (default: those of a new file under the umask).
+    """
+    path = Path(path)
+    check_output_file(path, what)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp, fd = _temporary_beside(path)
+    except OSError as exc:
+        raise SoftsegError(f"{path}: cannot write the {what}: {exc.strerror or exc}") from None
+    try:
+        if callable(data):
+            os.close(fd)
+            data(tmp)
+        else:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data.encode() if isinstance(data, str) else data)
+        if mode is not None:
+            os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise SoftsegError(f"{path}: cannot write the {what}: {exc.strerror or exc}") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _temporary_beside(path: Path) -> tuple[Path, int]:
+    """A new, hidden file beside ``path`` (mode 0666 under the umask, as a plain open would make it)."""
+    while True:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
+        try:
+            return tmp, os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+        except FileExistsError:
+            continue
+
+
 def _toml_char(c: str) -> str:
     """One character inside a TOML basic string: quotes, backslashes and control characters escaped."""
     if c in '"\\':
