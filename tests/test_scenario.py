@@ -239,13 +239,13 @@ def test_unreadable_files(tmp_path):
     with pytest.raises(SoftsegError, match=r"missing\.toml: cannot read scenario file .*built-in scenarios: "
                                             r"free, object"):
         load_scenario(tmp_path / "missing.toml")
-    with pytest.raises(SoftsegError, match="cannot read scenario file"):
+    with pytest.raises(SoftsegError, match="cannot read the scenario file: a folder, not a regular file"):
         load_scenario(tmp_path)  # a directory
     binary = tmp_path / "binary.toml"
     binary.write_bytes(b"name = \"\xff\xfe\"\n")
     with pytest.raises(SoftsegError) as info:
         load_scenario(binary)
-    assert str(info.value).startswith(f"{binary}: ") and "\n" not in str(info.value)
+    assert str(info.value).startswith(f"{binary}:1: not UTF-8 text") and "\n" not in str(info.value)
 
 
 def test_scenario_to_dict_layout():

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import unicodedata
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -29,7 +28,9 @@ from typing import Any
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.files import read_toml
 from softseg.plant_fmu import variables
+from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
 from softseg.realtime.reference import trapezoid_deg
 
 __all__ = [
@@ -69,9 +70,11 @@ _RULES: dict[str, dict[str, tuple[str, str | None, float | None]]] = {
                   "rate_deg_s": ("float", ">0", 1000.0), "t_start_s": ("float", ">=0", MAX_DURATION_S),
                   "hold_s": ("float", ">=0", MAX_DURATION_S)},
     "obstacle": {"angle_deg": ("float", None, 180.0), "remove_at_s": ("float", ">=0", MAX_DURATION_S)},
-    "plant": {"k": ("float?", ">=0", 100.0), "d": ("float?", ">=0", 100.0), "alpha": ("float?", ">0", 10.0),
-              # the unmodelled fabric effects, with the variable table's lower bounds (docs/model.md)
-              **{name: ("float?", variables.by_name(name)[1].lower or None, None)
+    # k, d, alpha and the unmodelled fabric effects: the variable table's sign, the plant's upper bound
+    # (plant_fmu.limits.RANGES; its lower bounds above the sign are checked by _check_plant_range)
+    "plant": {"k": ("float?", ">=0", PLANT_RANGES["k"].hi), "d": ("float?", ">=0", PLANT_RANGES["d"].hi),
+              "alpha": ("float?", ">0", PLANT_RANGES["alpha"].hi),
+              **{name: ("float?", variables.by_name(name)[1].lower or None, PLANT_RANGES[name].hi)
                  for name in variables.EFFECT_PARAMETERS}},
     "sensor": {"latency_s": ("float", ">=0", 1.0), "noise_deg": ("float", ">=0", 10.0)},
 }
@@ -143,6 +146,14 @@ def _check_fields(obj: Any, table: str) -> None:
     for key, (kind, rule, hi) in _RULES[table].items():
         where = f"{type(obj).__name__}: {key}"
         object.__setattr__(obj, key, _check(getattr(obj, key), kind, rule, where, hi))
+        if table == "plant":
+            _check_plant_range(key, getattr(obj, key), where)
+
+
+def _check_plant_range(key: str, value: Any, where: str) -> None:
+    """A ``[plant]`` value within the plant's documented range (a positive alpha of 1e-300 is no actuator)."""
+    if value is not None:
+        PLANT_RANGES[key].check(value, where)
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -398,6 +409,8 @@ def _from_mapping(data: dict[str, Any], label: str, default_name: str) -> Scenar
                                        f"(expected one of {', '.join(_RULES[key])})")
                 kind, rule, hi = _RULES[key][sub]
                 merged[sub] = _check(subvalue, kind.rstrip("?"), rule, f"{label}: [{key}] {sub}", hi)
+                if key == "plant":
+                    _check_plant_range(sub, merged[sub], f"{label}: [{key}] {sub}")
             tables[key] = merged
         elif key in _RULES[""]:
             kind, rule, hi = _RULES[""][key]
@@ -437,17 +450,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         return BUILTIN_SCENARIOS[name_or_path]
     path = Path(name_or_path)
     label = str(name_or_path)
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except OSError as exc:
-        hint = f"; built-in scenarios: {', '.join(BUILTIN_SCENARIOS)}" if not path.exists() else ""
-        raise SoftsegError(f"{label}: cannot read scenario file ({exc.strerror or exc}){hint}") from None
-    except UnicodeDecodeError as exc:
-        raise SoftsegError(f"{label}: cannot read scenario file (not UTF-8: {exc.reason})") from None
-    except tomllib.TOMLDecodeError as exc:
-        msg = " ".join(str(exc).split())
-        raise SoftsegError(f"{label}: invalid TOML: {msg}") from None
+    if not path.exists():
+        raise SoftsegError(f"{label}: cannot read scenario file (No such file or directory); built-in scenarios: "
+                           f"{', '.join(BUILTIN_SCENARIOS)}")
+    data = read_toml(path, "scenario file")   # the one bounded reader (softseg.files)
     return _from_mapping(data, label, default_name=path.stem or label)
 
 
@@ -519,8 +525,7 @@ def load_plant_file(path: str | Path) -> PlantOverride:
     if isinstance(path, str) and path in BUILTIN_SCENARIOS:
         path = Path(path)   # --plant names a file, never a built-in scenario
     sc = load_scenario(Path(path))
-    with open(path, "rb") as f:      # load_scenario read it: valid TOML
-        data = tomllib.load(f)
+    data = read_toml(path, "plant file")      # load_scenario read it: valid TOML
     if "plant" not in data:
         raise SoftsegError(f"{path}: no [plant] table (a plant file is a scenario file with a [plant] table, "
                            "e.g. examples/lab_fabric.toml)")

@@ -22,7 +22,7 @@ from collections.abc import Mapping
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import variables
 from softseg.plant_fmu.generated import segment_math
-from softseg.plant_fmu.limits import check_physical
+from softseg.plant_fmu.limits import check_physical, check_ranges
 
 __all__ = ["Parameters", "STATE_NAMES", "INPUT_NAMES", "N_RIGID_STATES", "rhs", "rk4_step", "static_theta"]
 
@@ -42,6 +42,7 @@ def _check(values: Mapping[str, float], source: str) -> None:
         if not eval(expr, {"__builtins__": {}}, dict(values)):  # our own fixed expressions
             raise SoftsegError(f"{source}: parameters violate {expr}: {why}")
     check_physical(values, source)   # alpha, m, I_tip > 0 (limits.py; the FMU refuses the same)
+    check_ranges(values, source)     # and every parameter within its documented range (limits.RANGES)
 
 
 @dataclasses.dataclass(frozen=True)
