@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import threading
 import time
 from typing import Any
 
 from softseg.errors import SoftsegError
-from softseg.files import read_toml
-from softseg.realtime.i2c import Calibration, I2CFault, LowLevelIO
+from softseg.files import MAX_TOML_BYTES, parse_toml, read_text, read_toml
+from softseg.realtime.i2c import I2CFault, LowLevelIO
 from softseg.realtime.link import CommandReceiver, ReportSender, load_key
 from softseg.realtime.remote_bus import RemoteBus
 from softseg.realtime.rigconfig import rig_config_from_dict
@@ -238,25 +239,56 @@ def _first_safe_output(config, io: LowLevelIO, bus) -> None:
                            "the low level did not start") from None
 
 
+#: The keys the MCP4725 power-down needs: where the DACs are ([i2c] and three of [i2c.calibration]).
+_WHERE_I2C = ("bus", "virtual_bus", "attempts")
+_WHERE_DACS = ("mux_address", "dac_address", "dac_channels")
+# a stand-in calibration: power-down writes code 0 whatever the volts; only the addresses are used
+_STAND_IN = {"p_max_psi": 1.0, "dac_vref_v": 3.3, "opamp_gain": 1.0, "reg_volts_per_psi": 1.0, "reg_offset_v": 0.0,
+             "monitor_psi_per_volt": 1.0, "monitor_offset_v": 0.0}
+_SECTION = re.compile(r"^\s*\[\s*([A-Za-z0-9_.\s\"']+?)\s*\]\s*(?:#.*)?$", re.M)
+
+
+def _i2c_tables(path) -> dict:
+    """rig.toml's ``[i2c]`` and ``[i2c.calibration]`` tables, from whatever the file holds.
+
+    The whole file first (numbers not checked: the keys used are checked one by one); when it does not
+    parse (a 5000-deep array in another table, a stray quote), the text of those two tables alone; when
+    the file cannot be read at all, nothing.
+    """
+    try:
+        return read_toml(path, "rig configuration", finite=False)
+    except SoftsegError:
+        pass
+    try:
+        text = read_text(path, "rig configuration", MAX_TOML_BYTES)
+    except SoftsegError:
+        return {}
+    heads = list(_SECTION.finditer(text))
+    parts = [text[m.start():(heads[i + 1].start() if i + 1 < len(heads) else len(text))]
+             for i, m in enumerate(heads) if m.group(1).replace(" ", "") in ("i2c", "i2c.calibration")]
+    try:
+        return parse_toml("\n".join(parts), str(path), "rig configuration", finite=False)
+    except SoftsegError:
+        return {}
+
+
 def power_down_from_raw(path) -> str:
     """The last resort of ``softseg rig safe`` when rig.toml does not load: MCP4725 power-down on the 3 DACs.
 
     The power-down (mode 01: 1 kohm to ground, 0 V: the regulators vent) needs only where the DACs are:
     ``[i2c] bus`` / ``virtual_bus`` / ``attempts`` and the calibration's ``mux_address``, ``dac_address``
-    and ``dac_channels`` (each checked as in a full load, defaults where absent).  Returns a sentence
-    for the error message: what was written, or why nothing could be.
+    and ``dac_channels``, read from whatever the file holds (:func:`_i2c_tables`: a file that does not parse
+    still gives its ``[i2c]`` tables), each checked as in a full load, defaults where absent.  A bad one
+    means the DACs' place is unknown: nothing is written.  Returns a sentence for the error message: what
+    was written, or why nothing could be.
     """
-
+    raw = _i2c_tables(path)
+    i2c = raw.get("i2c") if isinstance(raw.get("i2c"), dict) else {}
+    cal = i2c.get("calibration") if isinstance(i2c.get("calibration"), dict) else {}
+    where = {k: cal[k] for k in _WHERE_DACS if k in cal}
     try:
-        raw = read_toml(path, "rig configuration")
-        i2c = raw.get("i2c", {}) if isinstance(raw.get("i2c", {}), dict) else {}
-        cal = i2c.get("calibration", {}) if isinstance(i2c.get("calibration", {}), dict) else {}
-        where = {k: cal[k] for k in ("mux_address", "dac_address", "dac_channels") if k in cal}
-        # a stand-in calibration: power-down writes code 0 whatever the volts; only the addresses are used
-        stand_in = {"p_max_psi": 1.0, "dac_vref_v": 3.3, "opamp_gain": 1.0, "reg_volts_per_psi": 1.0,
-                    "reg_offset_v": 0.0, "monitor_psi_per_volt": 1.0, "monitor_offset_v": 0.0, **where}
-        minimal = rig_config_from_dict({"i2c": {**{k: i2c[k] for k in ("bus", "virtual_bus", "attempts")
-                                                   if k in i2c}, "calibration": stand_in},
+        minimal = rig_config_from_dict({"i2c": {**{k: i2c[k] for k in _WHERE_I2C if k in i2c},
+                                                "calibration": {**_STAND_IN, **where}},
                                         "safety": {"p_max_psi": 1.0}}, str(path))
     except SoftsegError:   # the same error the full load named (or the file is unreadable)
         return "the DACs cannot be addressed from it either: nothing was written"
@@ -264,7 +296,7 @@ def power_down_from_raw(path) -> str:
         bus = open_bus(minimal)
     except (OSError, ImportError) as e:
         return f"the bus cannot be opened ({e}): nothing was written"
-    io = LowLevelIO(bus, Calibration.from_dict(stand_in), attempts=minimal.i2c.attempts, register_atexit=False)
+    io = LowLevelIO(bus, minimal.calibration, attempts=minimal.i2c.attempts, register_atexit=False)
     try:
         io.safe(power_down=True)
     except I2CFault as e:
