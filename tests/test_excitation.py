@@ -76,14 +76,14 @@ def test_spectrum_has_ten_peaks_at_the_planned_frequencies_with_the_planned_phas
 
 
 def test_phases_are_seeded_uniform_draws_trial_by_trial():
-    plan = make_plan("draft", n_trials=3, duration_s=10.0, seed=42)
+    plan = make_plan("draft", n_trials=3, duration_s=11.0, seed=42)
     rng = np.random.default_rng(42)
     for tr in plan.trials:
         expected = rng.uniform(0.0, 2.0 * np.pi, 10)
         assert np.array_equal(np.array(tr.phases_rad), expected)
         assert all(0.0 <= p < 2.0 * np.pi for p in tr.phases_rad)
-    again = make_plan("draft", n_trials=3, duration_s=10.0, seed=42)
-    other = make_plan("draft", n_trials=3, duration_s=10.0, seed=43)
+    again = make_plan("draft", n_trials=3, duration_s=11.0, seed=42)
+    other = make_plan("draft", n_trials=3, duration_s=11.0, seed=43)
     assert [t.phases_rad for t in again.trials] == [t.phases_rad for t in plan.trials]
     assert other.trials[0].phases_rad != plan.trials[0].phases_rad
 
@@ -141,14 +141,15 @@ def test_draft_plans_rarely_reach_the_task_in_a_single_trial(draft):
 
 def test_a_coverage_range_beyond_the_pressure_limit_is_refused():
     with pytest.raises(SoftsegError, match=r"p_max|25 psi|beyond") as exc:
-        make_plan("coverage", n_trials=1, duration_s=10.0, theta_range_deg=(0.0, 80.0))
+        make_plan("coverage", n_trials=1, duration_s=11.0, theta_range_deg=(0.0, 80.0))
     assert "\n" not in str(exc.value)
 
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"kind": "chirp"}, "kind"),
     ({"n_trials": 0}, "n_trials"),
-    ({"duration_s": 5.0}, "at least 10 s"),
+    ({"duration_s": 5.0}, "at least 11 s"),
+    ({"duration_s": 10.0}, "at least 11 s .*the frames the rig loses"),
     ({"sample_rate_hz": 0.15}, "twice the top frequency"),
     ({"kind": "coverage", "amp_psi": 2.0}, "chooses amp_psi"),
     ({"kind": "coverage", "theta_range_deg": (10.0, 5.0)}, "increasing"),
@@ -181,19 +182,19 @@ def test_write_and_load_plan_round_trip(tmp_path, draft):
 
 
 def test_write_plan_makes_the_plan_itself_and_refuses_an_existing_folder(tmp_path):
-    out = write_plan(tmp_path / "p", kind="coverage", n_trials=1, duration_s=10.0)
+    out = write_plan(tmp_path / "p", kind="coverage", n_trials=1, duration_s=11.0)
     assert load_plan(out / "plan.toml").theta_range_deg == (0.0, 20.0)
     before = (out / "plan.toml").read_text()
     with pytest.raises(SoftsegError, match="already exists"):
-        write_plan(out, kind="draft", n_trials=1, duration_s=10.0)
+        write_plan(out, kind="draft", n_trials=1, duration_s=11.0)
     assert (out / "plan.toml").read_text() == before
-    write_plan(out, kind="draft", n_trials=1, duration_s=10.0, overwrite=True)
+    write_plan(out, kind="draft", n_trials=1, duration_s=11.0, overwrite=True)
     assert load_plan(out).kind == "draft"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p"]  # no temporary folder left
 
 
 def test_write_plan_leaves_nothing_when_it_fails(tmp_path, monkeypatch):
-    plan = make_plan("draft", n_trials=2, duration_s=10.0)
+    plan = make_plan("draft", n_trials=2, duration_s=11.0)
 
     def fail(src, dst):
         raise OSError(28, "No space left on device")
@@ -206,7 +207,7 @@ def test_write_plan_leaves_nothing_when_it_fails(tmp_path, monkeypatch):
 
 
 def test_load_plan_refuses_edited_files_and_unknown_keys(tmp_path):
-    out = write_plan(tmp_path / "plan", kind="draft", n_trials=2, duration_s=10.0)
+    out = write_plan(tmp_path / "plan", kind="draft", n_trials=2, duration_s=11.0)
     csv_path = out / "trial_02.csv"
     lines = csv_path.read_text().splitlines()
     lines[5] = lines[5].replace(",", ",9", 1)
@@ -230,7 +231,7 @@ def test_read_numeric_csv_limits_and_comments(tmp_path):
 
 
 def test_plot_returns_a_figure(tmp_path):
-    fig = make_plan("draft", n_trials=2, duration_s=10.0).plot()
+    fig = make_plan("draft", n_trials=2, duration_s=11.0).plot()
     fig.savefig(tmp_path / "plan.png")
     assert os.path.getsize(tmp_path / "plan.png") > 0
 

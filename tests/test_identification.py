@@ -263,7 +263,7 @@ def test_bad_data_is_a_one_line_error_naming_file_and_line(tmp_path, case):
 def test_unreadable_and_non_utf8_files(tmp_path):
     folder = tmp_path / "trial.csv"
     folder.mkdir()
-    with pytest.raises(SoftsegError, match=r"trial.csv: cannot read the file") as exc:
+    with pytest.raises(SoftsegError, match=r"trial.csv: cannot read the trial file: a folder") as exc:
         load_trials([folder])
     assert "\n" not in str(exc.value)
     path = tmp_path / "latin.csv"
@@ -448,7 +448,8 @@ def test_oversized_trials_are_refused_with_the_reason(tmp_path, clean3, monkeypa
         load_trials(folder)
     monkeypatch.setattr(identification.trials, "MAX_TRIAL_BYTES", size)
     monkeypatch.setattr(identification.trials, "MAX_TRIAL_ROWS", clean3[0].t_s.size - 1)
-    with pytest.raises(SoftsegError, match=rf"{clean3[0].t_s.size} rows is more than the"):
+    # refused while it is read (the row after the bound), before the rows are kept: the work-size rule
+    with pytest.raises(SoftsegError, match=rf"more than the {clean3[0].t_s.size - 1} data rows .*the fit solves"):
         load_trials(folder)
 
 

@@ -322,9 +322,9 @@ def read_json(path: str | os.PathLike, what: str = "JSON file", max_bytes: int =
     return parse_json(read_bytes(path, what, max_bytes), str(path), what, allow_nan=allow_nan)
 
 
-def csv_rows(path: str | os.PathLike, text: str) -> Iterator[tuple[int, list[str]]]:
-    """``(line number, cells)`` of CSV ``text``; a malformed line (a cell over the csv module's field limit of
-    128 KiB, a NUL, a stray quote) is a SoftsegError ``path:line: ...``."""
+def csv_rows(path: str | os.PathLike, text: str, first_line: int = 1) -> Iterator[tuple[int, list[str]]]:
+    """``(line number, cells)`` of CSV ``text`` (whose first line is line ``first_line`` of ``path``); a line
+    the csv module cannot read (a cell over its field limit of 128 KiB) is a SoftsegError ``path:line: ...``."""
     reader = csv.reader(io.StringIO(text))
     while True:
         try:
@@ -332,8 +332,9 @@ def csv_rows(path: str | os.PathLike, text: str) -> Iterator[tuple[int, list[str
         except StopIteration:
             return
         except csv.Error as exc:
-            raise SoftsegError(f"{path}:{reader.line_num}: not a CSV line softseg reads ({exc})") from None
-        yield reader.line_num, cells
+            raise SoftsegError(f"{path}:{reader.line_num + first_line - 1}: not a CSV line softseg reads "
+                               f"({exc})") from None
+        yield reader.line_num + first_line - 1, cells
 
 
 # ---------------------------------------------------------------------------------------------------- writing

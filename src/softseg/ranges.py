@@ -89,8 +89,8 @@ class Range:
         The unit the value is in (shown in the message and the docs' table).
     integer : bool
         The value must be an integer (not a float, not a bool).
-    lo_open : bool
-        ``lo`` itself is excluded (a duration > 0).
+    lo_open, hi_open : bool
+        ``lo`` (a duration > 0) or ``hi`` itself is excluded.
     off : float or None
         One value outside ``lo .. hi`` that means "off" (a rate limit of 0 is no limit).
     """
@@ -101,22 +101,26 @@ class Range:
     integer: bool = False
     lo_open: bool = False
     off: float | None = None
+    hi_open: bool = False
 
     def contains(self, x: float) -> bool:
         """``x`` in the range (or the "off" value)."""
         if self.off is not None and x == self.off:
             return True
-        return (x > self.lo if self.lo_open else x >= self.lo) and x <= self.hi
+        return (x > self.lo if self.lo_open else x >= self.lo) and (x < self.hi if self.hi_open else x <= self.hi)
 
     def text(self) -> str:
         """The range as a message says it: ``in 1..100 psi``, ``> 0 and <= 3600 s``, ``0 (off) or in ...``."""
         unit = f" {self.unit}" if self.unit else ""
-        body = f"> {self.lo:g} and <= {self.hi:g}{unit}" if self.lo_open else f"in {self.lo:g}..{self.hi:g}{unit}"
+        if self.lo_open or self.hi_open:
+            body = f"{'>' if self.lo_open else '>='} {self.lo:g} and {'<' if self.hi_open else '<='} {self.hi:g}{unit}"
+        else:
+            body = f"in {self.lo:g}..{self.hi:g}{unit}"
         return f"{self.off:g} (off) or {body}" if self.off is not None else body
 
     def doc(self) -> str:
         """The range as docs/rig.md's table writes it: ``[1 .. 100]``, ``(0 .. 3600]``, ``0 (off) or [1 .. 10]``."""
-        body = f"{'(' if self.lo_open else '['}{self.lo:g} .. {self.hi:g}]"
+        body = f"{'(' if self.lo_open else '['}{self.lo:g} .. {self.hi:g}{')' if self.hi_open else ']'}"
         return f"{self.off:g} (off) or {body}" if self.off is not None else body
 
     def check(self, value: Any, where: str) -> Any:

@@ -32,11 +32,14 @@ from softseg.design.scenario import Scenario
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
 from softseg.plant_fmu import Parameters, segment_math, static_theta
+from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
+from softseg.ranges import Range
 from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Bounds
-from softseg.realtime.params import load_params
+from softseg.realtime.params import BOUND_RANGES, load_params
 
-__all__ = ["Box", "load_box", "draft_box", "BOX_KEYS", "BOX_CHOICES", "corner_feasibility", "infeasible_reason"]
+__all__ = ["Box", "load_box", "draft_box", "BOX_KEYS", "BOX_RANGES", "BOX_CHOICES", "corner_feasibility",
+           "infeasible_reason", "check_reach"]
 
 #: What ``--box`` accepts besides a file path.
 BOX_CHOICES = ("identified", "draft")
@@ -51,6 +54,12 @@ BOX_KEYS: dict[str, str] = {
     "tau_m_nm": "N.m", "provenance": "text",
 }
 _ESTIMATED = ("k", "d", "alpha")
+#: The range of every number of ``[box]``: the nominal takes the plant's, a half-width the ones controller.toml's
+#: ``[bounds]`` takes (a design writes them there: ``tau_m_nm = 1e308`` wrote a file ``cosim --gains``
+#: refused), a relative half-width at most 100 % (the box's reach is checked too: :func:`check_reach`).
+BOX_RANGES: dict[str, Range] = {
+    **{n: PLANT_RANGES[n] for n in _ESTIMATED}, **BOUND_RANGES, "tau_m_nm": Range(0.0, 100.0, "N.m"),
+    **{f"delta_{n}_pct": Range(0.0, 100.0, "%") for n in _ESTIMATED}}
 
 
 @dataclass(frozen=True)
@@ -149,11 +158,13 @@ def load_box(choice: str, params: str | os.PathLike | None = None) -> Box:
         nominal, identified = load_params(params)
         nominal_source = str(params)
     if choice == "draft":
+        check_reach(nominal, Bounds(), f"--box draft around {nominal_source}: the draft's")
         return draft_box(nominal, nominal_source)
     if choice == "identified":
         if identified is None:
             raise SoftsegError("--box identified needs a params.toml from `softseg identify` (--params FILE); "
                                "or use --box draft")
+        check_reach(nominal, Bounds(**identified), str(params))
         return Box(nominal, Bounds(**identified), "identified", str(params), nominal_source,
                    "the spread of the per-trial estimates (largest |trial - mean|, the draft's method)")
     return _read_box_file(Path(choice), nominal, nominal_source)
@@ -197,13 +208,42 @@ def _read_box_file(path: Path, nominal: Parameters, nominal_source: str) -> Box:
         if values["tau_m_nm"] < 0:
             raise SoftsegError(f"{path}: [box] tau_m_nm = {values['tau_m_nm']!r} must be >= 0")
         deltas["tau_m_nm"] = values["tau_m_nm"]
-    return Box(nominal, Bounds(**deltas), "file", str(path), nominal_source, provenance)
+    bounds = Bounds(**deltas)
+    check_reach(nominal, bounds, f"{path}: [box]",
+                {n: f"delta_{n}" if f"delta_{n}" in values else f"delta_{n}_pct (as delta_{n})" for n in _ESTIMATED})
+    return Box(nominal, bounds, "file", str(path), nominal_source, provenance)
 
 
 def _number(path: Path, key: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise SoftsegError(f"{path}: [box] {key} = {value!r} is not a finite number ({BOX_KEYS[key]})")
-    return float(value)
+    return float(BOX_RANGES[key].check(value, f"{path}: [box] {key}"))
+
+
+def check_reach(nominal: Parameters, bounds: Bounds, source: str, names: dict[str, str] | None = None) -> None:
+    """Refuse a box whose corners leave the plant's ranges (``k - delta_k < 0``, ``alpha + delta_alpha > 10``).
+
+    Parameters
+    ----------
+    nominal, bounds : Parameters, Bounds
+    source : str
+        Where the box came from, for the message (a box file, a params.toml).
+    names : dict, optional
+        The key that set each half-width (``delta_k_pct``), for the message; default ``delta_<name>``.
+
+    Raises
+    ------
+    SoftsegError
+        ``<source>: [box] delta_k = ... reaches k = ..., outside ...``: one line, before any corner is made.
+    """
+    for n in _ESTIMATED:
+        centre, delta = getattr(nominal, n), getattr(bounds, f"delta_{n}")
+        rng = PLANT_RANGES[n]
+        for sign, corner in (("-", centre - delta), ("+", centre + delta)):
+            if not rng.contains(corner):
+                key = (names or {}).get(n, f"delta_{n}")
+                raise SoftsegError(f"{source}: {key}: {n} {sign} delta_{n} = {centre:.6g} {sign} {delta:.6g} = "
+                                   f"{corner:.6g}, outside the plant's range ({rng.text()}): narrow the box")
 
 
 # ---------------------------------------------------------------------------------------------------- feasibility

@@ -32,6 +32,7 @@ from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_text, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math
+from softseg.ranges import MAX_PLAN_SAMPLES, MAX_PLAN_TRIAL_S, MAX_PLAN_TRIALS, SEED, Range, check_work
 from softseg.realtime.allocation import PressureAllocator
 
 __all__ = [
@@ -52,6 +53,8 @@ __all__ = [
     "read_numeric_csv",
     "MIN_TRIAL_S",
     "MIN_TRIAL_ROWS",
+    "MIN_PLAN_TRIAL_S",
+    "PLAN_RANGES",
 ]
 
 #: Eq 21's ten frequencies, evenly spaced in [0.001, 0.1] Hz.
@@ -61,6 +64,20 @@ FREQUENCIES_HZ: tuple[float, ...] = tuple(float(f) for f in np.linspace(0.001, 0
 PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
 
 _KINDS = ("draft", "coverage")
+#: The shortest trial of a plan [s]: the identification's 10 s and a margin, because the rig records a trial
+#: from its first frame to its last, a frame period or two short of the plan (a 10 s plan gave 9.992 s of
+#: data, which ``identify --data`` refused).
+MIN_PLAN_TRIAL_S = MIN_TRIAL_S + 1.0
+#: The ranges of make_plan's arguments and of plan.toml's keys (docs/rig.md, "Threat model and limits"); the
+#: plan's total samples are bounded too (softseg.ranges.MAX_PLAN_SAMPLES, the work-size rule).
+PLAN_RANGES: dict[str, Range] = {
+    "n_trials": Range(1, MAX_PLAN_TRIALS, "trials", integer=True),
+    "duration_s": Range(MIN_PLAN_TRIAL_S, MAX_PLAN_TRIAL_S, "s"),
+    "sample_rate_hz": Range(5.0, 10_000.0, "Hz"),   # the identification's plausible sample rates
+    "seed": SEED,
+    "p_pre_psi": Range(0.0, 10.0, "psi"),           # controller.toml's [sensing] p_pre_psi
+    "frequencies_hz": Range(0.0, 1000.0, "Hz", lo_open=True),
+}
 _DRAFT_AMP_PSI = 1.25
 _DRAFT_OFFSET_PSI = 1.25
 
@@ -297,19 +314,26 @@ def make_plan(kind: str = "draft", *, n_trials: int = 9, duration_s: float = 60.
     """
     if kind not in _KINDS:
         raise SoftsegError(f"make_plan: kind must be one of {', '.join(_KINDS)}, not {kind!r}")
-    if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
-        raise SoftsegError(f"make_plan: n_trials = {n_trials!r} must be an integer >= 1")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise SoftsegError(f"make_plan: seed = {seed!r} must be an integer >= 0")
+    n_trials = PLAN_RANGES["n_trials"].check(n_trials, "make_plan: n_trials")
+    seed = PLAN_RANGES["seed"].check(seed, "make_plan: seed")
     duration_s = _positive("duration_s", duration_s)
+    if duration_s < MIN_PLAN_TRIAL_S:
+        raise SoftsegError(f"make_plan: duration_s = {duration_s:g}: a trial needs at least {MIN_PLAN_TRIAL_S:g} s "
+                           f"(the {MIN_TRIAL_S:g} s identify needs, and the frames the rig loses at either end)")
+    duration_s = PLAN_RANGES["duration_s"].check(duration_s, "make_plan: duration_s")
     fs = _positive("sample_rate_hz", sample_rate_hz)
-    freqs = tuple(_positive("frequency", float(f)) for f in frequencies_hz)
+    freqs = tuple(PLAN_RANGES["frequencies_hz"].check(_positive("frequency", float(f)), "make_plan: frequency")
+                  for f in frequencies_hz)
     if not freqs:
         raise SoftsegError("make_plan: no frequencies")
     if fs <= 2.0 * max(freqs):
         raise SoftsegError(f"make_plan: sample_rate_hz = {fs:g} must exceed twice the top frequency {max(freqs):g} Hz")
+    fs = PLAN_RANGES["sample_rate_hz"].check(fs, "make_plan: sample_rate_hz")
     n = int(round(duration_s * fs)) + 1
-    if duration_s < MIN_TRIAL_S or n < MIN_TRIAL_ROWS:
+    # the work-size rule: every sample is a row of commands (and a model run in the coverage check)
+    check_work(n_trials * n, MAX_PLAN_SAMPLES, f"make_plan: {n_trials} trials of {duration_s:g} s at {fs:g} Hz",
+               "command samples", "fewer or shorter trials")
+    if n < MIN_TRIAL_ROWS:
         raise SoftsegError(f"make_plan: a trial needs at least {MIN_TRIAL_S:g} s and {MIN_TRIAL_ROWS} samples, "
                            f"got {duration_s:g} s at {fs:g} Hz")
     P = params if params is not None else Parameters()
@@ -484,16 +508,21 @@ def load_plan(path: str | os.PathLike) -> ExcitationPlan:
     kind = _need(d, "kind", src, str)
     if kind not in _KINDS:
         raise SoftsegError(f"{src}: kind = {kind!r} must be one of {', '.join(_KINDS)}")
-    seed = _need(d, "seed", src, int)
-    duration = float(_need(d, "duration_s", src, (int, float)))
-    fs = float(_need(d, "sample_rate_hz", src, (int, float)))
-    freqs = tuple(float(f) for f in _need(d, "frequencies_hz", src, list))
-    pre = float(_need(d, "p_pre_psi", src, (int, float)))
+    seed = PLAN_RANGES["seed"].check(_need(d, "seed", src, int), f"{src}: seed")
+    duration = PLAN_RANGES["duration_s"].check(_need(d, "duration_s", src, (int, float)), f"{src}: duration_s")
+    fs = PLAN_RANGES["sample_rate_hz"].check(_need(d, "sample_rate_hz", src, (int, float)), f"{src}: sample_rate_hz")
+    freqs = tuple(PLAN_RANGES["frequencies_hz"].check(f, f"{src}: frequencies_hz")
+                  for f in _need(d, "frequencies_hz", src, list))
+    pre = PLAN_RANGES["p_pre_psi"].check(_need(d, "p_pre_psi", src, (int, float)), f"{src}: p_pre_psi")
     P = Parameters.from_mapping(_need(d, "parameters", src, dict), f"{src}: [parameters]")
     rng_deg = d.get("theta_range_deg")
     rng_deg = None if rng_deg is None else tuple(float(x) for x in rng_deg)
-    trials = []
-    for i, td in enumerate(_need(d, "trial", src, list), start=1):
+    tables = _need(d, "trial", src, list)
+    PLAN_RANGES["n_trials"].check(len(tables), f"{src}: the number of [[trial]] tables")
+    # commands outside what the regulators take are refused, not clamped (1e6 psi was played as p_max)
+    limits = {c: (0.0, P.p_max_psi, f"the plan's p_max_psi is {P.p_max_psi:g}") for c in PLAN_COLUMNS[1:4]}
+    trials, seen = [], {}
+    for i, td in enumerate(tables, start=1):
         where = f"[[trial]] {i}: "
         if not isinstance(td, dict):
             raise SoftsegError(f"{src}: {where}must be a table")
@@ -503,17 +532,23 @@ def load_plan(path: str | os.PathLike) -> ExcitationPlan:
         file = _need(td, "file", src, str, where)
         if Path(file).name != file:
             raise SoftsegError(f"{src}: {where}file = {file!r} must be a plain file name")
+        index = PLAN_RANGES["n_trials"].check(_need(td, "index", src, int, where), f"{src}: {where}index")
+        for key, value in (("index", index), ("file", file)):
+            if (key, value) in seen:
+                raise SoftsegError(f"{src}: {where}{key} = {value!r} is [[trial]] {seen[key, value]}'s too: each "
+                                   "trial has its own number and file")
+            seen[key, value] = i
         sha = _need(td, "sha256", src, str, where)
         csv_path = folder / file
-        raw = read_bytes(csv_path)
-        cols, digest = read_numeric_csv(csv_path, PLAN_COLUMNS, data=raw)
-        if digest != sha:
+        raw = read_bytes(csv_path, "plan's trial file")
+        if hashlib.sha256(raw).hexdigest() != sha:     # an edited file is named as such, before its cells
             raise SoftsegError(f"{csv_path}: SHA-256 differs from the one {toml_path.name} records (edited?)")
+        cols, _ = read_numeric_csv(csv_path, PLAN_COLUMNS, data=raw, limits=limits)
         phases = tuple(float(x) for x in _need(td, "phases_rad", src, list, where))
         if len(phases) != len(freqs):
             raise SoftsegError(f"{src}: {where}{len(phases)} phases for {len(freqs)} frequencies")
         p = np.column_stack([cols["p_cmd_1_psi"], cols["p_cmd_2_psi"], cols["p_cmd_3_psi"]])
-        trials.append(PlanTrial(int(_need(td, "index", src, int, where)), file,
+        trials.append(PlanTrial(index, file,
                                 float(_need(td, "amp_psi", src, (int, float), where)),
                                 float(_need(td, "offset_psi", src, (int, float), where)), phases,
                                 cols["t_s"], cols["u_psi"], p))

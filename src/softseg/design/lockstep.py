@@ -22,10 +22,10 @@ from pathlib import Path
 
 from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.i2c_emulator import RigDevices, VirtualClock
-from softseg.design.scenario import PlantOverride, Scenario, load_scenario
+from softseg.design.scenario import MAX_DURATION_S, PlantOverride, Scenario, load_scenario
 from softseg.design.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
-from softseg.files import read_toml
+from softseg.files import check_output_dir, read_toml
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.excite import (
@@ -530,22 +530,27 @@ def run_lockstep_excite(plan_dir, out_dir, *, plant: dict | None = None, trials=
     import dataclasses
 
     say = progress or (lambda m: None)
-    head, plan_trials = read_plan_commands(plan_dir)
+    p_max = (safety or {}).get("p_max_psi")
+    head, plan_trials = read_plan_commands(plan_dir, None if p_max is None else float(p_max))
     chosen = select_trials(plan_trials, trials)
     exc = {"rest_s": 2.0, **(excite or {})}
+    # one frame of slack per trial for the frame that sees its end, and the tail of the last
+    dur = schedule_s(chosen, float(exc["rest_s"])) + len(chosen) * 2.0 / 120.0 + 0.1
+    if dur > MAX_DURATION_S:   # before any file is made; the lockstep run is one scenario of this duration
+        raise SoftsegError(f"{plan_dir}: the {len(chosen)} trials chosen take {dur:.6g} s with their rests, more "
+                           f"than the {MAX_DURATION_S:g} s of one lockstep run: choose fewer with --trials")
     out = Path(out_dir).resolve()   # rig.toml names its files absolutely
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(out, "trial")
     clash = [t.file for t in chosen if (out / t.file).exists()] + \
         ([EXCITE_SUMMARY] if (out / EXCITE_SUMMARY).exists() else [])
     if clash:
         raise SoftsegError(f"{out / clash[0]}: already exists; give another --out")
+    out.mkdir(parents=True, exist_ok=True)
     rig_out = out / "rig"
     rig_out.mkdir(exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (rig_out / name).unlink(missing_ok=True)
     create_key_file(rig_out / "link.key")
-    # one frame of slack per trial for the frame that sees its end, and the tail of the last
-    dur = schedule_s(chosen, float(exc["rest_s"])) + len(chosen) * 2.0 / 120.0 + 0.1
     text = rig_toml_text(rig_out, low_port=9, mocap_port=9, data_port=9, controller="smcwndos", gains=None,
                          duration_s=dur, safety=safety)
     text += "[excite]\n" + "".join(f"{k} = {float(v)!r}\n" for k, v in exc.items())

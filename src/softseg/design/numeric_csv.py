@@ -6,9 +6,7 @@ reader and the plan reader share it, with the limits they need.
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -17,18 +15,22 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
-from softseg.files import decode_utf8, read_bytes
+from softseg.files import csv_rows, decode_utf8, read_bytes
+from softseg.ranges import MAX_PLAN_SAMPLES
 
-__all__ = ["MIN_TRIAL_S", "MIN_TRIAL_ROWS", "read_numeric_csv"]
+__all__ = ["MIN_TRIAL_S", "MIN_TRIAL_ROWS", "MAX_CSV_ROWS", "read_numeric_csv"]
 
 MIN_TRIAL_S = 10.0   # the shortest trial load_trials accepts [s]
 MIN_TRIAL_ROWS = 100  # the fewest rows load_trials accepts
+#: The most data rows read unless the caller says fewer (a plan's whole sample budget, softseg.ranges).
+MAX_CSV_ROWS = MAX_PLAN_SAMPLES
 
 
 def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: bytes | None = None,
                      min_rows: int = MIN_TRIAL_ROWS, min_duration_s: float = MIN_TRIAL_S,
                      max_gap_factor: float = 10.0,
-                     limits: Mapping[str, tuple[float, float, str]] | None = None) -> tuple[dict[str, np.ndarray], str]:
+                     limits: Mapping[str, tuple[float, float, str]] | None = None,
+                     max_rows: int = MAX_CSV_ROWS, why_max_rows: str = "") -> tuple[dict[str, np.ndarray], str]:
     """Read the ``required`` columns of a CSV with a header row, strictly.
 
     Blank lines and lines starting with ``#`` are skipped; other columns are
@@ -36,8 +38,10 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
     ``<file>:<line>: <what>``: missing column, wrong number of cells,
     non-numeric, empty, NaN or infinite cell, ``t_s`` not increasing or with a
     gap of more than ``max_gap_factor`` median steps, fewer than ``min_rows``
-    rows or less than ``min_duration_s`` seconds, a value outside
-    ``limits[name] = (lower, upper, hint)``.
+    rows or less than ``min_duration_s`` seconds, more than ``max_rows`` rows
+    (refused as the row after the bound is read: the work-size rule), a
+    value outside ``limits[name] = (lower, upper, hint)``; a line the csv
+    module cannot read (a cell over 128 KiB) is ``<file>:<line>`` too.
 
     Returns
     -------
@@ -45,15 +49,14 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
         Column name -> float array, and the file's SHA-256.
     """
     path = Path(path)
-    raw = read_bytes(path) if data is None else data
+    raw = read_bytes(path, "CSV file") if data is None else data
     text = decode_utf8(path, raw)
-    reader = csv.reader(io.StringIO(text))
     header, idx = None, None
     cols: list[list[float]] = [[] for _ in required]
     lim = [(limits or {}).get(name) for name in required]
     lines: list[int] = []
-    for cells in reader:
-        line = reader.line_num
+    line = 1
+    for line, cells in csv_rows(path, text):
         if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#"):
             continue
         if header is None:
@@ -69,6 +72,9 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
             continue
         if len(cells) != len(header):
             raise SoftsegError(f"{path}:{line}: {len(cells)} cells, the header has {len(header)}")
+        if len(lines) >= max_rows:
+            raise SoftsegError(f"{path}:{line}: more than the {max_rows} data rows softseg reads from one file"
+                               + (f" ({why_max_rows})" if why_max_rows else ""))
         for j, (i, name) in enumerate(zip(idx, required)):
             cell = cells[i].strip()
             if not cell:
@@ -89,7 +95,7 @@ def read_numeric_csv(path: str | os.PathLike, required: Sequence[str], *, data: 
     if header is None:
         raise SoftsegError(f"{path}:1: empty file, expected a header row with {', '.join(required)}")
     out = {name: np.array(c, dtype=float) for name, c in zip(required, cols)}
-    last = lines[-1] if lines else reader.line_num
+    last = lines[-1] if lines else line
     if "t_s" in out and len(lines) >= 2:
         t = out["t_s"]
         dt = np.diff(t)

@@ -39,10 +39,11 @@ from softseg.design.verify import Criteria, command_noise, lab_fabric_plant, ver
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256, read_toml, toml_value
 from softseg.plant_fmu import Parameters, segment_math
+from softseg.ranges import MAX_SPEC_ANGLES, MAX_SPEC_SAMPLES, MAX_SPEC_VERIFIED, SEED, Range, check_work, show
 from softseg.realtime.gains import RANGES, Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
 
-__all__ = ["Spec", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains", "write_controller",
-           "eta_bound_along"]
+__all__ = ["Spec", "SPEC_RANGES", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains",
+           "write_controller", "eta_bound_along"]
 
 # candidate grid: K = k_sf + eta/mu [1/s], lambda [1/s], k_w [1/s]; eta/mu : k_sf = 2 : 1 as the hand-tuned set
 # wide enough that the answer lies inside (docs/design.md): the command noise bounds K from above, the
@@ -83,19 +84,33 @@ class Spec:
         return Criteria(**{f.name: getattr(self, f.name) for f in dataclasses.fields(Criteria)})
 
     def check(self, source: str = "spec") -> None:
-        for name in ("phase_margin_deg", "gain_margin_db", "delay_margin_periods", "threshold_margin",
-                     "free_rmse_deg", "detect_s", "np_ratio", "presses_np", "mpo_deg", "recover_s",
-                     "command_noise_psi"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise SoftsegError(f"{source}: {name} = {v!r} must be a finite number >= 0")
-        for name, low in (("n_samples", 0), ("seed", 0), ("max_verified", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise SoftsegError(f"{source}: {name} = {v!r} must be an integer >= {low}")
-        if not self.angles_deg or any(not (0 < a < 90) for a in self.angles_deg):
-            raise SoftsegError(f"{source}: angles_deg = {list(self.angles_deg)} must be angles in (0, 90) deg "
-                               "(0 sits in the smooth-sign band, docs/design.md)")
+        """Every value within :data:`SPEC_RANGES`, the angles' count too (the work-size rule: each angle is a
+        linearisation at every corner, each sample a co-simulated plant); SoftsegError naming the key."""
+        for name, rng in SPEC_RANGES.items():
+            if name != "angles_deg":
+                rng.check(getattr(self, name), f"{source}: {name}")
+        check_work(len(self.angles_deg), MAX_SPEC_ANGLES, f"{source}: angles_deg", "angles",
+                   "each is a linearisation at every corner of the box")
+        if not self.angles_deg:
+            raise SoftsegError(f"{source}: angles_deg = [] must hold at least one angle")
+        for a in self.angles_deg:
+            SPEC_RANGES["angles_deg"].check(a, f"{source}: angles_deg = {list(self.angles_deg)}: an angle "
+                                               "(0 sits in the smooth-sign band, docs/design.md)")
+
+
+#: The range of every key of a spec file (docs/rig.md, "Threat model and limits"): margins and criteria as a
+#: design can meet them, the counts by the work-size rule (softseg.ranges).
+SPEC_RANGES: dict[str, Range] = {
+    "phase_margin_deg": Range(0.0, 90.0, "deg"), "gain_margin_db": Range(0.0, 200.0, "dB"),
+    "delay_margin_periods": Range(0.0, 100.0, "periods"),
+    "angles_deg": Range(0.0, 90.0, "deg", lo_open=True, hi_open=True),
+    "threshold_margin": Range(0.0, 100.0), "free_rmse_deg": Range(0.0, 90.0, "deg"),
+    "detect_s": Range(0.0, 3600.0, "s"),
+    "np_ratio": Range(0.0, 10.0), "presses_np": Range(0.0, 10.0), "mpo_deg": Range(0.0, 90.0, "deg"),
+    "recover_s": Range(0.0, 3600.0, "s"), "command_noise_psi": Range(0.0, 200.0, "psi"),
+    "n_samples": Range(0, MAX_SPEC_SAMPLES, "plants", integer=True), "seed": SEED,
+    "max_verified": Range(1, MAX_SPEC_VERIFIED, "candidates", integer=True),
+}
 
 
 class DesignInfeasibleError(SoftsegError):
@@ -115,7 +130,7 @@ def load_spec(path: str | os.PathLike | None) -> Spec:
     if "angles_deg" in data:
         if not isinstance(data["angles_deg"], list) or not all(
                 isinstance(a, (int, float)) and not isinstance(a, bool) for a in data["angles_deg"]):
-            raise SoftsegError(f"{path}: angles_deg = {data['angles_deg']!r} must be a list of angles [deg]")
+            raise SoftsegError(f"{path}: angles_deg = {show(data['angles_deg'])} must be a list of angles [deg]")
         data["angles_deg"] = tuple(float(a) for a in data["angles_deg"])
     spec = Spec(**data)
     spec.check(str(path))

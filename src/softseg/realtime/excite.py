@@ -9,20 +9,20 @@ procedure, the safety cuts, the files and the report link: docs/rig.md, "Identif
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import math
 import os
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from softseg.errors import SoftsegError
-from softseg.files import toml_value
+from softseg.files import csv_rows, decode_utf8, read_bytes, read_toml, toml_value
+from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
+from softseg.ranges import MAX_PLAN_SAMPLES, MAX_PLAN_TRIALS
 from softseg.realtime.gains import load_gains, load_nominal
 from softseg.realtime.link import FLAG_SAFE, CommandSender, ReportReceiver, load_key
 from softseg.realtime.natnet import NatNetClient
@@ -64,50 +64,98 @@ class PlanCommands:
         return float(row[0]), float(row[1]), float(row[2])
 
 
-def _read_plan_csv(path: Path, raw: bytes) -> tuple[np.ndarray, np.ndarray]:
-    rows = [r for r in csv.reader(raw.decode("utf-8-sig").splitlines()) if r and not r[0].startswith("#")]
-    if not rows or tuple(c.strip() for c in rows[0]) != _PLAN_COLUMNS:
+def _read_plan_csv(path: Path, raw: bytes, p_max_psi: float) -> tuple[np.ndarray, np.ndarray]:
+    """A plan's trial file: the header, then rows of five finite numbers, ``t_s`` from 0 increasing, every
+    command in [0, ``p_max_psi``] (refused, not clamped: 1e6 psi used to be played as p_max)."""
+    text = decode_utf8(path, raw)
+    rows: list[list[float]] = []
+    header = None
+    for n, cells in csv_rows(path, text):
+        if not cells or cells[0].startswith("#"):
+            continue
+        if header is None:
+            header = tuple(c.strip() for c in cells)
+            if header != _PLAN_COLUMNS:
+                raise SoftsegError(f"{path}:{n}: the header must be {','.join(_PLAN_COLUMNS)}")
+            continue
+        if len(rows) >= MAX_PLAN_SAMPLES:   # the work-size rule: bounded while it is read
+            raise SoftsegError(f"{path}:{n}: more than the {MAX_PLAN_SAMPLES} rows a plan may have")
+        rows.append(_plan_row(path, n, cells, p_max_psi))
+    if header is None:
         raise SoftsegError(f"{path}:1: the header must be {','.join(_PLAN_COLUMNS)}")
-    try:
-        data = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float)
-    except ValueError as e:
-        raise SoftsegError(f"{path}: {e}") from None
-    if data.ndim != 2 or data.shape[0] < 2 or data.shape[1] != 5 or not np.all(np.isfinite(data)):
+    if len(rows) < 2:
         raise SoftsegError(f"{path}: needs at least two rows of five finite numbers")
+    data = np.array(rows, dtype=float)
     if data[0, 0] != 0.0 or not np.all(np.diff(data[:, 0]) > 0):
         raise SoftsegError(f"{path}: t_s must start at 0 and increase")
     return data[:, 0].copy(), data[:, 1:4].copy()
 
 
-def read_plan_commands(folder) -> tuple[dict, list[PlanCommands]]:
-    """(plan.toml's top-level values, the trials' commands) of a plan folder; every file's SHA-256 checked."""
+def _plan_row(path: Path, n: int, cells: list[str], p_max_psi: float) -> list[float]:
+    if len(cells) != len(_PLAN_COLUMNS):
+        raise SoftsegError(f"{path}:{n}: {len(cells)} cells, the header has {len(_PLAN_COLUMNS)}")
+    row = []
+    for name, cell in zip(_PLAN_COLUMNS, cells):
+        try:
+            x = float(cell)
+        except ValueError:
+            raise SoftsegError(f"{path}:{n}: {name} = {cell.strip()[:40]!r} is not a number") from None
+        if not math.isfinite(x):
+            raise SoftsegError(f"{path}:{n}: {name} = {cell.strip()} is not finite")
+        if name.startswith("p_cmd") and not 0.0 <= x <= p_max_psi:
+            raise SoftsegError(f"{path}:{n}: {name} = {cell.strip()} is outside [0, {p_max_psi:g}] psi (the plan's "
+                               "p_max_psi and the rig's safety.p_max_psi): a plan's commands are played as written")
+        row.append(x)
+    return row
+
+
+def _plan_index(toml_path: Path, td: object, seen: dict) -> tuple[int, str, str]:
+    """(index, file, sha256) of a ``[[trial]]`` table; each index and file once."""
+    if not isinstance(td, dict) or not all(k in td for k in ("index", "file", "sha256")):
+        raise SoftsegError(f"{toml_path}: a [[trial]] table needs index, file and sha256")
+    index, file, sha = td["index"], td["file"], td["sha256"]
+    if isinstance(index, bool) or not isinstance(index, int) or not 1 <= index <= MAX_PLAN_TRIALS:
+        raise SoftsegError(f"{toml_path}: [[trial]] index = {index!r} must be an integer in 1..{MAX_PLAN_TRIALS}")
+    if not isinstance(file, str) or not isinstance(sha, str):
+        raise SoftsegError(f"{toml_path}: [[trial]] {index}: file and sha256 must be strings")
+    if Path(file).name != file:
+        raise SoftsegError(f"{toml_path}: trial file {file!r} must be a plain file name")
+    for key, value in (("index", index), ("file", file)):
+        if (key, value) in seen:   # a second index 1 made --trials 1 play another trial's file
+            raise SoftsegError(f"{toml_path}: [[trial]] {key} = {value!r} appears twice")
+        seen[key, value] = True
+    return index, file, sha
+
+
+def read_plan_commands(folder, p_max_psi: float | None = None) -> tuple[dict, list[PlanCommands]]:
+    """(plan.toml's top-level values, the trials' commands) of a plan folder; every file's SHA-256 checked.
+
+    Every file is read bounded (:func:`softseg.files.read_bytes`: a regular file, a FIFO or a link to
+    ``/dev/zero`` refused without a read), every command must lie in [0, p_max] (plan.toml's ``p_max_psi``,
+    and ``p_max_psi`` when given: the rig's), each ``index`` and ``file`` once.
+    """
     folder = Path(folder)
     toml_path = folder / "plan.toml"
-    try:
-        plan = tomllib.loads(toml_path.read_text())
-    except FileNotFoundError:
-        raise SoftsegError(f"{toml_path}: no such plan file (write one with softseg identify --plan DIR)") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise SoftsegError(f"{toml_path}: cannot read the plan: {e}") from None
+    if not toml_path.exists():
+        raise SoftsegError(f"{toml_path}: no such plan file (write one with softseg identify --plan DIR)")
+    plan = read_toml(toml_path, "plan")
     tables = plan.get("trial")
     if not isinstance(tables, list) or not tables:
         raise SoftsegError(f"{toml_path}: no [[trial]] tables")
-    trials = []
+    if len(tables) > MAX_PLAN_TRIALS:
+        raise SoftsegError(f"{toml_path}: {len(tables)} [[trial]] tables, more than the {MAX_PLAN_TRIALS} a plan may "
+                           "have")
+    limit = PLANT_RANGES["p_max_psi"].check(plan.get("p_max_psi", PLANT_RANGES["p_max_psi"].hi),
+                                            f"{toml_path}: p_max_psi")
+    limit = min(limit, p_max_psi) if p_max_psi is not None else limit
+    trials, seen = [], {}
     for td in tables:
-        try:
-            index, file, sha = int(td["index"]), str(td["file"]), str(td["sha256"])
-        except (KeyError, TypeError, ValueError):
-            raise SoftsegError(f"{toml_path}: a [[trial]] table needs index, file and sha256") from None
-        if Path(file).name != file:
-            raise SoftsegError(f"{toml_path}: trial file {file!r} must be a plain file name")
+        index, file, sha = _plan_index(toml_path, td, seen)
         path = folder / file
-        try:
-            raw = path.read_bytes()
-        except OSError as e:
-            raise SoftsegError(f"{path}: cannot read the trial file ({e.strerror})") from None
+        raw = read_bytes(path, "trial file")
         if hashlib.sha256(raw).hexdigest() != sha:
             raise SoftsegError(f"{path}: SHA-256 differs from the one plan.toml records (edited?)")
-        t, p = _read_plan_csv(path, raw)
+        t, p = _read_plan_csv(path, raw, limit)
         trials.append(PlanCommands(index, file, sha, t, p))
     return {k: v for k, v in plan.items() if not isinstance(v, list | dict)}, trials
 
@@ -382,7 +430,7 @@ def run_excite(config, plan_dir, out_dir, *, trials=None, stop: threading.Event 
     """
     import signal
 
-    head, plan_trials = read_plan_commands(plan_dir)
+    head, plan_trials = read_plan_commands(plan_dir, config.safety.p_max_psi)
     chosen = select_trials(plan_trials, trials)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,8 +15,10 @@ from typing import Any
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
 from softseg.plant_fmu import Parameters, variables
+from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
+from softseg.ranges import Range
 
-__all__ = ["ESTIMATED", "UNITS", "BOUND_KEYS", "load_params"]
+__all__ = ["ESTIMATED", "UNITS", "BOUND_KEYS", "BOUND_RANGES", "load_params"]
 
 #: The estimated parameters, in the order of the identification's estimates.
 ESTIMATED = ("k", "d", "alpha")
@@ -24,6 +26,10 @@ ESTIMATED = ("k", "d", "alpha")
 UNITS = {"k": "N.m/rad", "d": "N.m.s/rad", "alpha": "N.m/psi"}
 #: The plant box's half-widths at the top of the file (absolute, in :data:`UNITS`).
 BOUND_KEYS = ("delta_k", "delta_d", "delta_alpha")
+#: Their ranges: those of controller.toml's ``[bounds]`` (softseg.realtime.gains.RANGES), which a design
+#: over this box writes; k, d and alpha themselves take the plant's (plant_fmu.limits.RANGES).
+BOUND_RANGES: dict[str, Range] = {"delta_k": Range(0.0, 100.0, UNITS["k"]), "delta_d": Range(0.0, 100.0, UNITS["d"]),
+                                  "delta_alpha": Range(0.0, 1.0, UNITS["alpha"])}
 
 _TOP_KEYS = ESTIMATED + BOUND_KEYS
 _TOP_OPTIONAL = {"provenance", "fit", "model", "truth", "trial", "plant_box", "confidence"}
@@ -42,7 +48,8 @@ def _number(src: str, key: str, v: object, positive: bool) -> float:
         raise SoftsegError(f"{src}: {key} = {v!r} is not a finite number")
     if positive and not v > 0 or not positive and not v >= 0:
         raise SoftsegError(f"{src}: {key} = {v!r} must be {'> 0' if positive else '>= 0'}")
-    return float(v)
+    # then the documented range (alpha = 1e308 made the allocator's command infinite)
+    return float((PLANT_RANGES.get(key) or BOUND_RANGES[key]).check(v, f"{src}: {key}"))
 
 
 def _check_tables(src: str, d: dict) -> None:

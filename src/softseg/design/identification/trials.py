@@ -7,11 +7,9 @@ with the segment FMU (:func:`synthetic_trials`); what is refused and why is in d
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import datetime
 import hashlib
-import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -25,7 +23,7 @@ from softseg.design.excitation import ExcitationPlan, load_plan
 from softseg.design.fmu_instance import FmuInstance
 from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
 from softseg.errors import SoftsegError
-from softseg.files import atomic_dir, csv_text, read_toml, toml_table
+from softseg.files import atomic_dir, csv_rows, csv_text, decode_utf8, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math
 
 __all__ = ["TELEMETRY_COLUMNS", "LEGACY_THETA", "SYNTHETIC_COLUMNS", "SAMPLE_RATE_RANGE_HZ", "MAX_TRIAL_BYTES",
@@ -50,6 +48,7 @@ SAMPLE_RATE_RANGE_HZ = (5.0, 10_000.0)
 #: (a 108 MB file gave no result in 120 s).  A 60 s trial at 120 Hz is ~7200 rows and ~2 MB of telemetry.
 MAX_TRIAL_BYTES = 64 * 1024 * 1024
 MAX_TRIAL_ROWS = 200_000
+_WHY_ROWS = "the fit solves the model at every sample: split it into trials or decimate it"
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,15 +170,24 @@ def _rig_summary(folder: Path, allow_cut: bool) -> list[Path]:
     return files
 
 
-def _header_of(text: str) -> list[str] | None:
-    for cells in csv.reader(io.StringIO(text)):
+def _header_of(path: Path, text: str) -> list[str] | None:
+    for _, cells in csv_rows(path, text):
         if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#"):
             continue
         return [c.strip() for c in cells]
     return None
 
 
-def read_rig_trial(path: str | os.PathLike) -> Trial:
+_WHY_BYTES = ("the fit solves the model at every sample: split it into trials or keep only the columns t_s, "
+              "p_1..3_psi, theta_deg")
+
+
+def _read_trial_bytes(path: Path) -> bytes:
+    """A trial file, bounded: a regular file of at most :data:`MAX_TRIAL_BYTES` (softseg.files.read_bytes)."""
+    return read_bytes(path, "trial file", MAX_TRIAL_BYTES, _WHY_BYTES)
+
+
+def read_rig_trial(path: str | os.PathLike, data: bytes | None = None) -> Trial:
     """One trial file of the rig (a ``state`` column): rows not in state ``run`` dropped, gaps split.
 
     Rows the rig marked ``hold``, ``invalid``, ``safe`` (or ``wait``) are left out and counted
@@ -190,15 +198,9 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
     an initial bend per piece; pieces shorter than :data:`MIN_PIECE_ROWS` rows are left out.
     """
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise SoftsegError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise SoftsegError(f"{path}: not UTF-8 text") from None
-    header = _header_of(text)
+    raw = _read_trial_bytes(path) if data is None else data
+    text = decode_utf8(path, raw)
+    header = _header_of(path, text)
     if header is None or "state" not in header:
         raise SoftsegError(f"{path}:1: no state column: not a trial file of softseg rig excite")
     j = header.index("state")
@@ -212,7 +214,7 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
     kept_lines = []
     seen_header = False
     for n, line in enumerate(text.splitlines(), start=1):
-        cells = next(csv.reader(io.StringIO(line)), [])
+        cells = next((c for _, c in csv_rows(path, line, first_line=n)), [])
         blank = not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#")
         if blank or not seen_header:
             seen_header = seen_header or not blank
@@ -228,7 +230,8 @@ def read_rig_trial(path: str | os.PathLike) -> Trial:
         kept_lines.append(line)
     required, theta_of = _angle_column(header)
     cols, _ = read_numeric_csv(path, required, data="\n".join(kept_lines).encode(), limits=_THETA_LIMIT,
-                               max_gap_factor=math.inf, min_rows=2, min_duration_s=0.0)
+                               max_gap_factor=math.inf, min_rows=2, min_duration_s=0.0, max_rows=MAX_TRIAL_ROWS,
+                               why_max_rows=_WHY_ROWS)
     t = cols["t_s"]
     dt = np.diff(t)
     cuts = [0] + [int(i) + 1 for i in np.flatnonzero(dt > MAX_GAP_PERIODS * float(np.median(dt)))] + [t.size]
@@ -296,10 +299,10 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
             raise SoftsegError("load_trials: no files given")
     trials = []
     for f in files:
-        _check_file_size(f)
-        header = _header_of(f.read_text(errors="replace")) if f.is_file() else None
+        raw = _read_trial_bytes(f)    # once, bounded: a FIFO or a 200 MB file is refused here, not read
+        header = _header_of(f, decode_utf8(f, raw))
         if header is not None and "state" in header:
-            tr = read_rig_trial(f)                 # the rig's own telemetry: marked rows dropped, gaps split
+            tr = read_rig_trial(f, raw)            # the rig's own telemetry: marked rows dropped, gaps split
             check_trial(tr)
             trials.append(tr)
             continue
@@ -307,7 +310,8 @@ def load_trials(path: str | os.PathLike | Sequence[str | os.PathLike], *, allow_
             raise SoftsegError(f"{f}:1: a co-simulation or virtual-rig result (trace.csv: the plant's true bend), "
                                "not rig data; identify from the trial files of softseg rig excite (docs/rig.md)")
         required, theta_of = _angle_column(header)
-        cols, digest = read_numeric_csv(f, required, limits=_THETA_LIMIT)
+        cols, digest = read_numeric_csv(f, required, data=raw, limits=_THETA_LIMIT, max_rows=MAX_TRIAL_ROWS,
+                                        why_max_rows=_WHY_ROWS)
         th = theta_of(cols)
         p = np.column_stack([cols["p_1_psi"], cols["p_2_psi"], cols["p_3_psi"]])
         tr = Trial(f.name, cols["t_s"], p, th, str(f), digest, None if truth is None else dict(truth), noise,
@@ -323,18 +327,6 @@ def _angle_column(header: Sequence[str] | None):
     if header is not None and LEGACY_THETA in header and "theta_deg" not in header:
         return TELEMETRY_COLUMNS[:-1] + (LEGACY_THETA,), lambda cols: cols[LEGACY_THETA]
     return TELEMETRY_COLUMNS, lambda cols: np.radians(cols["theta_deg"])
-
-
-def _check_file_size(path: Path) -> None:
-    """Refuse a file larger than :data:`MAX_TRIAL_BYTES` before reading it (the reason in the message)."""
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise SoftsegError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
-    if size > MAX_TRIAL_BYTES:
-        raise SoftsegError(f"{path}: {size / 2**20:.0f} MiB is more than the {MAX_TRIAL_BYTES / 2**20:.0f} MiB a trial "
-                           "may have (the fit solves the model at every sample): split it into trials or keep "
-                           "only the columns t_s, p_1..3_psi, theta_deg")
 
 
 def check_trial(tr: Trial) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from softseg import __version__
+from softseg.design.box import check_reach
 from softseg.design.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
@@ -197,16 +198,13 @@ class SweepSpec:
         return spec
 
     def _check_box(self) -> None:
+        """Every plant the sweep can draw is within the plant's ranges: checked before any run (a box reaching
+        alpha > 10 made every sample an error, and the sweep exited 0)."""
         P, B = self.nominal, self.bounds
-        for key, centre, delta, low in (("k", P.k, B.delta_k, 0.0), ("d", P.d, B.delta_d, 0.0),
-                                        ("alpha", P.alpha, B.delta_alpha, None)):
+        for key, delta in (("k", B.delta_k), ("d", B.delta_d), ("alpha", B.delta_alpha)):
             if not (math.isfinite(delta) and delta >= 0):
                 raise SoftsegError(f"box: delta_{key} = {delta!r} must be a finite number >= 0")
-            lo = centre - delta
-            if (low is not None and lo < low) or (low is None and lo <= 0):
-                rule = "< 0" if low is not None else "<= 0"
-                raise SoftsegError(f"box: {key} - delta_{key} = {centre:.6g} - {delta:.6g} = {lo:.6g} {rule}: the "
-                                   f"box holds non-physical plants (narrow the bounds)")
+        check_reach(P, B, "box")
 
     def box(self) -> dict[str, float]:
         """Centre and half-widths: ``k, d, alpha, delta_k, delta_d, delta_alpha``."""
