@@ -29,6 +29,7 @@ import numpy as np
 from softseg import __version__
 from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering, plan_coverage, regulated_pressures
 from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
+from softseg.design.plotting import no_mathtext
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_text, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math
@@ -230,6 +231,7 @@ class ExcitationPlan:
         """:func:`plan_coverage` of this plan."""
         return plan_coverage(self, params, task_deg)
 
+    @no_mathtext
     def plot(self, fig=None):
         """Draw u(t) and the chamber commands of every trial; returns the matplotlib Figure."""
         from matplotlib.figure import Figure

@@ -18,24 +18,50 @@ Examples
 
 from __future__ import annotations
 
-import csv
+import contextlib
+import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from softseg.errors import SoftsegError
-from softseg.files import decode_utf8, read_bytes
+from softseg.files import csv_rows, read_text
 
-__all__ = ["plot_trace", "plot_metrics", "plot_sweep", "plot_margins", "read_trace_csv", "sweep_rows", "to_frame",
-           "MODE_COLOURS"]
+__all__ = ["plot_trace", "plot_metrics", "plot_sweep", "plot_margins", "read_trace_csv", "check_metrics", "sweep_rows",
+           "to_frame", "MODE_COLOURS", "no_mathtext", "plain_figures"]
 
 #: Background of the SMCWNDOS modes (as on the report's tracking pages).
 MODE_COLOURS = {"compliant": "#ffd8b0", "recovery": "#c8e6c9"}
 _METRICS = (("np", "NP [-]"), ("mpo_deg", "MPO [deg]"), ("rmse_deg", "RMSE [deg]"),
             ("detection_delay_s", "detect delay [s]"), ("saturation_fraction", "saturation [-]"))
+
+
+@contextlib.contextmanager
+def plain_figures():
+    """Text made in this block is drawn as written: matplotlib's mathtext off (``text.parse_math``).
+
+    The one way user text reaches a figure: a path, a file or scenario name with a ``$...$`` pair in it
+    (``run $x^y$``, ``k$x^{y$/params.toml``) is printed, not parsed (a bad pair made savefig raise a
+    ValueError after the whole report was computed).  softseg draws no mathtext of its own.  Each Text
+    keeps the setting it was made with, so a figure made here can be drawn and saved anywhere later.
+    """
+    import matplotlib
+
+    with matplotlib.rc_context({"text.parse_math": False}):
+        yield
+
+
+def no_mathtext(draw: Callable) -> Callable:
+    """Decorator: ``draw`` (a function that makes a figure) runs inside :func:`plain_figures`."""
+    @functools.wraps(draw)
+    def wrapper(*args, **kwargs):
+        with plain_figures():
+            return draw(*args, **kwargs)
+
+    return wrapper
 
 
 def _pyplot():
@@ -45,9 +71,8 @@ def _pyplot():
     return Figure
 
 
-def read_text(path) -> str:
-    path = Path(path)
-    return decode_utf8(path, read_bytes(path))
+#: Columns a trace's figure draws: each must be numeric (empty cells read as NaN).
+_DRAWN = ("t_s", "theta_deg", "theta_ref_deg", "p_1_psi", "p_2_psi", "p_3_psi", "delta_hat")
 
 
 def read_trace_csv(path) -> dict[str, np.ndarray]:
@@ -56,10 +81,12 @@ def read_trace_csv(path) -> dict[str, np.ndarray]:
     Raises
     ------
     SoftsegError
-        The file is missing, empty, or lacks ``t_s`` / ``theta_deg`` (one line naming it).
+        The file is missing, empty, not a regular file or larger than 64 MiB, has a line the csv module
+        cannot read, lacks ``t_s`` / ``theta_deg``, or a column the figure draws holds text (one line naming
+        the file, and the line and column).
     """
     path = Path(path)
-    rows = list(csv.reader(read_text(path).splitlines()))
+    rows = [cells for _, cells in csv_rows(path, read_text(path, "trace file"))]
     if len(rows) < 2 or "t_s" not in rows[0] or "theta_deg" not in rows[0]:
         raise SoftsegError(f"{path}: not a softseg trace.csv (needs a header with t_s and theta_deg, and rows)")
     head = rows[0]
@@ -72,7 +99,43 @@ def read_trace_csv(path) -> dict[str, np.ndarray]:
         try:
             out[name] = np.array([float(x) if x != "" else math.nan for x in col])
         except ValueError:
+            if name in _DRAWN:
+                line, cell = next((i + 2, x) for i, x in enumerate(col) if not _is_float(x))
+                raise SoftsegError(f"{path}:{line}: {name} = {cell[:40]!r} is not a number") from None
             out[name] = np.array(col, dtype=str)
+    return out
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text or "nan")
+    except ValueError:
+        return False
+    return True
+
+
+def check_metrics(metrics: Any, where: str) -> Mapping[str, Any]:
+    """``metrics`` (a metrics.json) as the figures read it: a table whose drawn quantities are numbers or null.
+
+    Returns
+    -------
+    dict
+        ``metrics`` with a non-finite drawn value as None ('-').
+
+    Raises
+    ------
+    SoftsegError
+        ``<where>: <key> = <value> is not a number`` (``{"rmse_deg": "x"}`` was a ValueError traceback).
+    """
+    if not isinstance(metrics, Mapping) or "rmse_deg" not in metrics:
+        raise SoftsegError(f"{where}: not a softseg metrics.json (no rmse_deg)")
+    out = dict(metrics)
+    for key in (*(k for k, _ in _METRICS if k != "detection_delay_s"), "contact_onset_s", "contact_detected_s"):
+        v = metrics.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
+            raise SoftsegError(f"{where}: {key} = {str(v)[:40]!r} is not a number")
+        if v is not None and not math.isfinite(v):
+            out[key] = None      # NaN, as json writes a missing value: no value
     return out
 
 
@@ -87,6 +150,7 @@ def _shade_modes(ax, t, mode) -> None:
             ax.axvspan(t[s], t[e], color=colour, alpha=0.5, lw=0)
 
 
+@no_mathtext
 def plot_trace(trace: Mapping[str, Any], *, title: str | None = None, obstacle_deg: float | None = None,
                remove_at_s: float | None = None, p_max_psi: float | None = None, fig=None):
     """theta and its reference, the three chamber pressures and the observer's Delta_hat over time.
@@ -144,6 +208,7 @@ def _delay(m: Mapping[str, Any]):
     return None if onset is None or det is None else det - onset
 
 
+@no_mathtext
 def plot_metrics(metrics: Mapping[str, Any], *, title: str | None = None, fig=None):
     """The Table 2 quantities of one run as bars ('-' when a value is None, as in the cosim table).
 
@@ -151,6 +216,7 @@ def plot_metrics(metrics: Mapping[str, Any], *, title: str | None = None, fig=No
     -------
     matplotlib.figure.Figure
     """
+    metrics = check_metrics(metrics, "metrics")
     if fig is None:
         fig = _pyplot()(figsize=(8.0, 3.5), layout="constrained")
     ax = fig.subplots()
@@ -169,6 +235,7 @@ def plot_metrics(metrics: Mapping[str, Any], *, title: str | None = None, fig=No
     return fig
 
 
+@no_mathtext
 def plot_sweep(records: Sequence[Mapping[str, Any]], *, title: str | None = None, fig=None):
     """Histograms of NP and MPO over a sweep's ok runs, the worst sample marked (the report's robustness page).
 
@@ -194,6 +261,7 @@ def plot_sweep(records: Sequence[Mapping[str, Any]], *, title: str | None = None
     return fig
 
 
+@no_mathtext
 def plot_margins(checks: Sequence[Mapping[str, Any]], pm_spec_deg: float | None = None, *, fig=None):
     """Phase margin against the bend at every corner of the box (from a design's margin checks).
 

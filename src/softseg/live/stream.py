@@ -21,7 +21,6 @@ Examples
 
 from __future__ import annotations
 
-import csv
 import math
 import socket
 import threading
@@ -30,6 +29,7 @@ from collections import deque
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.files import csv_rows, read_text
 from softseg.realtime.watch import COUNTERS, unpack_watch
 
 __all__ = ["UdpWatchReceiver", "WatchBuffer", "replay_trace"]
@@ -141,7 +141,13 @@ def _num(text: str) -> float:
 def trace_samples(trace_csv, *, rate_hz: float = 30.0, p_max_psi: float = math.nan,
                   delta_th1_nm: float = math.nan, delta_th2_nm: float = math.nan) -> list[dict]:
     """A co-simulation's ``trace.csv`` as watch samples, decimated to ``rate_hz`` (the page's fields)."""
-    rows = list(csv.DictReader(open(Path(trace_csv), newline="")))
+    path = Path(trace_csv)
+    cells = [c for _, c in csv_rows(path, read_text(path, "trace file"))]   # bounded, as every file softseg reads
+    need = ("t_s", "theta_deg", "theta_ref_deg", "theta_target_deg", "delta_hat", "u", "u_applied")
+    missing = [c for c in need if not cells or c not in cells[0]]
+    if missing:
+        raise SoftsegError(f"{path}: not a softseg trace.csv (no column {missing[0]})")
+    rows = [dict(zip(cells[0], c + [""] * (len(cells[0]) - len(c)))) for c in cells[1:]]   # short rows: empty
     out: list[dict] = []
     period = 1.0 / rate_hz
     next_t = -math.inf

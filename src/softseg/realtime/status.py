@@ -16,11 +16,16 @@ import threading
 import time
 from pathlib import Path
 
+from softseg.errors import SoftsegError
+from softseg.files import read_json
 from softseg.realtime.gains import gains_hash, load_gains
 from softseg.realtime.scheduler import percentile
 
 __all__ = ["EventRing", "StatusReporter", "window_stats", "write_json_atomic", "read_status",
-           "bundle_of", "controller_sha256"]
+           "bundle_of", "controller_sha256", "MAX_STATUS_BYTES"]
+
+#: The largest status file read [bytes] (one is ~2 kB).
+MAX_STATUS_BYTES = 1024 * 1024
 
 
 def window_stats(jitter_ns, exec_ns, period_ns: int | None = None) -> dict:
@@ -97,11 +102,11 @@ def _jsonable(v):
 
 def read_status(path: str | os.PathLike) -> dict | None:
     """The status file's contents; None if missing or unreadable (a program that never started)."""
-    try:
-        data: dict | None = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
+    try:   # bounded: a status file is a few kB; NaN is how it says "no timing yet"
+        data = read_json(path, "status file", MAX_STATUS_BYTES, allow_nan=True)
+    except SoftsegError:
         return None
-    return data
+    return data if isinstance(data, dict) else None
 
 
 def bundle_of(config_path: str | os.PathLike | None) -> str | None:

@@ -28,8 +28,12 @@ import time
 from collections.abc import Sequence
 
 from softseg.errors import SoftsegError
+from softseg.files import csv_rows, decode_utf8, read_bytes
 
-__all__ = ["COLUMNS", "TelemetryError", "TelemetryWriter", "read_telemetry", "recover"]
+__all__ = ["COLUMNS", "TelemetryError", "TelemetryWriter", "read_telemetry", "recover", "MAX_TELEMETRY_BYTES"]
+
+#: The largest telemetry file read back [bytes] (a day at 120 Hz is ~1 GB of rows; the virtual rig's runs a few MB).
+MAX_TELEMETRY_BYTES = 1024 * 1024 * 1024
 
 #: The columns every telemetry file starts with (softseg.design.identification.TELEMETRY_COLUMNS).
 #: The bend is in degrees in every file (as trace.csv and the draft's tables; docs/rig.md "The angle column").
@@ -208,12 +212,14 @@ class TelemetryWriter:
 def read_telemetry(path: str | os.PathLike) -> tuple[list[str], list[list[str]], bool]:
     """(header, rows as strings, truncated): a last line without its newline is left out, ``truncated=True``."""
     path = os.fspath(path)
-    with open(path, "rb") as f:
-        data = f.read()
+    try:
+        data = read_bytes(path, "telemetry file", MAX_TELEMETRY_BYTES)
+    except SoftsegError as e:
+        raise TelemetryError(str(e)) from None
     truncated = bool(data) and not data.endswith(b"\n")
     if truncated:
         data = data[: data.rfind(b"\n") + 1]
-    rows = list(csv.reader(io.StringIO(data.decode("utf-8"))))
+    rows = [cells for _, cells in csv_rows(path, decode_utf8(path, data))]
     if not rows:
         raise TelemetryError(f"{path}: no header line")
     return rows[0], rows[1:], truncated

@@ -2,6 +2,8 @@
 
 Each function takes what :mod:`softseg.reports.report` computed and returns one
 landscape A4 figure.  One colour per controller everywhere (:data:`COLOURS`).
+Every page is drawn with mathtext off (:func:`softseg.design.plotting.no_mathtext`):
+the paths, file and scenario names on them are printed as written.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from softseg.design.plotting import no_mathtext
 from softseg.plant_fmu import segment_numpy
 
 __all__ = ["PAGE_SIZE", "COLOURS", "MODE_COLOURS", "LABELS", "title_page", "model_page", "identification_page",
@@ -41,6 +44,7 @@ def _fmt(x, spec: str = ".3f") -> str:
 
 
 # --------------------------------------------------------------------------- 1 title
+@no_mathtext
 def title_page(lines: list[tuple[str, str]], heading: str, subtitle: str) -> Figure:
     """``lines``: (key, value) pairs of the provenance, printed as a two-column list."""
     fig = Figure(figsize=PAGE_SIZE)
@@ -63,6 +67,7 @@ def _in_plane(xyz, psi: float):
     return -(x * np.cos(psi) + y * np.sin(psi)), z
 
 
+@no_mathtext
 def model_page(params, data_fit=None) -> Figure:
     """Tip position over the bending range with and without the offset r; with rig data, predicted vs measured.
 
@@ -113,6 +118,7 @@ def model_page(params, data_fit=None) -> Figure:
 
 
 # --------------------------------------------------------------------------- 3 identification
+@no_mathtext
 def identification_page(result) -> Figure:
     fig = _page(None)
     result.plot(fig)
@@ -121,6 +127,7 @@ def identification_page(result) -> Figure:
 
 
 # --------------------------------------------------------------------------- 4 margins
+@no_mathtext
 def margins_page(mt, corner_rows: list[dict], worst: str, theta0_deg: float) -> Figure:
     fig = _page(f"4  Loop margins, SMCWNDOS (Normal mode), loop broken at u: nominal and worst corner\n"
                 f"({worst}) at {theta0_deg:g} deg")
@@ -173,6 +180,7 @@ def _shade_modes(ax, t, mode):
             ax.axvspan(t[s], t[e], color=colour, alpha=0.5, lw=0)
 
 
+@no_mathtext
 def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float, gains) -> Figure:
     """``runs``: [(label, CosimResult)] in Table 2 order; one column per controller."""
     fig = _page(f"{number}  Tracking, '{scenario_name}' scenario: designed gains, one column per controller")
@@ -243,6 +251,7 @@ def table2_cells(rows: list[dict]) -> list[list[str]]:
             for r in rows]
 
 
+@no_mathtext
 def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: float = 0.0,
                 excluded: dict | None = None, smc_eta: dict | None = None, failures: list | None = None,
                 thresholds: dict | None = None, baseline_divergences: list | None = None) -> Figure:
@@ -325,6 +334,7 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
 
 
 # --------------------------------------------------------------------------- 8 chattering
+@no_mathtext
 def chatter_page(rows: list[dict], df_pred, relay_pred, theta0_deg: float) -> Figure:
     """``rows``: [{"source", "amplitude_deg", "frequency_hz", "colour"}]."""
     fig = _page(f"8  SMC chattering at the {theta0_deg:g} deg hold: predictions vs co-simulation")
@@ -381,6 +391,7 @@ def chatter_page(rows: list[dict], df_pred, relay_pred, theta0_deg: float) -> Fi
 
 
 # --------------------------------------------------------------------------- 9 robustness
+@no_mathtext
 def robustness_page(samples: list[dict], lab: list[dict], n: int, seed: int, spec=None,
                     excluded: dict | None = None) -> Figure:
     """Histograms of the box's samples and corners against the spec's limits, on fixed axes (the limit

@@ -39,6 +39,7 @@ from softseg.design.pipeline import (
     run_pipeline,
     table2_claims,
 )
+from softseg.design.plotting import plain_figures
 from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
@@ -363,7 +364,7 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
             "Creator": f"softseg {__version__} report", "CreationDate": None}
     tmp_pdf = out.with_name(f".{out.name}.tmp")
     try:
-        with PdfPages(tmp_pdf, metadata=meta) as pdf:
+        with PdfPages(tmp_pdf, metadata=meta) as pdf, plain_figures():   # user text printed as written
             for i, (name, make) in enumerate(pages, start=1):
                 fig = make()
                 pdf.savefig(fig)

@@ -19,7 +19,7 @@ import numpy as np
 
 from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering
 from softseg.design.identification.trials import Trial, check_trial, load_trials, trial_label
-from softseg.design.plotting import to_frame
+from softseg.design.plotting import no_mathtext, to_frame
 from softseg.design.reduced_model import ReducedModel, uniform_grid
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, static_theta, variables
@@ -213,6 +213,7 @@ class IdentificationResult:
         lines.append(f"{self.n_trials} trials identified in {self.elapsed_s:.2f} s")
         return "\n".join(lines)
 
+    @no_mathtext
     def plot(self, fig=None):
         """Draw the draft's Fig 5 analogue; returns the matplotlib Figure.
 

@@ -15,10 +15,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from softseg.design.sweep.sampling import CORNERS, FORMAT_VERSION, IDENTITY_KEYS, STATUSES
+from softseg.design.sweep.sampling import (
+    CORNER_SIGNS,
+    CORNERS,
+    FORMAT_VERSION,
+    IDENTITY_KEYS,
+    STATUSES,
+    box_draws,
+    plant_at,
+)
 from softseg.errors import SoftsegError
+from softseg.files import parse_json, read_bytes
+from softseg.ranges import MAX_SWEEP_SAMPLES
 
-__all__ = ["SweepFile", "read_sweep", "record_problem", "RepairResult", "repair_sweep", "Sink", "record_order"]
+__all__ = ["SweepFile", "MAX_SWEEP_BYTES", "read_sweep", "record_problem", "RepairResult", "repair_sweep", "Sink",
+           "record_order"]
 
 _FSYNC_EVERY_S = 1.0     # flush every line (a kill loses nothing written); fsync (power loss) at most this often
 
@@ -63,12 +74,121 @@ class SweepFile:
         return {r["id"] for r in self.records}
 
 
-def read_sweep(path: str | os.PathLike) -> SweepFile:
+#: The largest sweep file read [bytes]: ~400 000 lines of ~600 bytes, four times the most samples one sweep draws.
+MAX_SWEEP_BYTES = 256 * 1024 * 1024
+
+
+@dataclass
+class _Line:
+    """One complete line of a sweep file, parsed: its object, or why it is not a record."""
+
+    lineno: int
+    raw: bytes
+    obj: Any = None
+    why: str | None = None
+    parsed: bool = True       # False: not JSON softseg reads (``why`` says what)
+
+    def problem(self) -> str:
+        """``is not valid JSON (...)`` or ``is not a sample record (...)``, for a message after ``line N``."""
+        return f"is {self.why}" if not self.parsed else f"is not a sample record ({self.why})"
+
+
+def _parse(path: Path, lineno: int, raw: bytes) -> _Line:
+    """One line through the bounded JSON parser (nesting, numbers): a bad line is a reason, never an exception."""
+    try:
+        return _Line(lineno, raw, parse_json(raw, f"line {lineno}", "line"))
+    except SoftsegError as exc:
+        return _Line(lineno, raw, why=str(exc).removeprefix(f"line {lineno}: "), parsed=False)
+
+
+def _read_lines(path: Path) -> tuple[bytes, list[_Line], int]:
+    """The file's bytes (bounded), its complete non-blank lines parsed, and the offset after the last one."""
+    if not path.exists():
+        raise SoftsegError(f"{path}: no such sweep file")
+    data = read_bytes(path, "sweep file", MAX_SWEEP_BYTES)
+    end = data.rfind(b"\n") + 1  # only newline-terminated lines count: a kill can cut the last one short
+    lines = [_parse(path, n, raw) for n, raw in enumerate(data[:end].split(b"\n")[:-1], start=1) if raw.strip()]
+    return data, lines, end
+
+
+def _is_header(line: _Line) -> bool:
+    return line.why is None and isinstance(line.obj, dict) and line.obj.get("softseg_sweep") is not None
+
+
+def _judge(header: dict, lines: list[_Line]) -> None:
+    """Set ``why`` on every record line that is not a record the header's sweep wrote.
+
+    Beyond the fields (:func:`record_problem`): the id is ``random:<index>`` with that index, or a corner;
+    k, d, alpha are the ones the header's seed and box give for that id (a forged ``random:7`` is not taken
+    as done; a header without box and seed, written by hand, is not checked so); an id on two lines is on
+    neither (which one is genuine cannot be told: the sample runs again).  A header whose box or seed is
+    not one raises SoftsegError (the caller names the file).
+    """
+    box, seed = header.get("box"), header.get("seed")
+    checkable = "box" in header or "seed" in header      # every header run_sweep writes has both
+    if checkable and not (isinstance(box, dict) and all(_is_number(box.get(k)) for k in _BOX_KEYS)
+                          and isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
+        raise SoftsegError(f"box = {_short(box)}, seed = {_short(seed)}: not the box and seed of a sweep header")
+    for line in lines:
+        if line.why is None:
+            line.why = record_problem(line.obj) or _id_problem(line.obj)
+    indices = [ln.obj["index"] for ln in lines if ln.why is None and ln.obj["id"].startswith("random:")]
+    draws = box_draws(seed, max(indices) + 1) if checkable and indices else []
+    for line in lines:
+        if line.why is None and checkable:
+            line.why = _plant_problem(line.obj, box, draws)
+    first: dict[str, _Line] = {}
+    for line in lines:
+        if line.why is None:
+            other = first.setdefault(line.obj["id"], line)
+            if other is not line:
+                other.why = line.why = f"id {line.obj['id']!r} is on lines {other.lineno} and {line.lineno}"
+
+
+_BOX_KEYS = ("k", "d", "alpha", "delta_k", "delta_d", "delta_alpha")
+
+
+def _judge_or_refuse(path: Path, header: dict, lines: list[_Line]) -> None:
+    try:
+        _judge(header, lines)
+    except SoftsegError as exc:
+        raise SoftsegError(f"{path}: line 1 (the header): {exc}") from None
+
+
+def _id_problem(obj: dict) -> str | None:
+    rid, index = obj["id"], obj.get("index")
+    if rid.startswith("random:"):
+        if not (isinstance(index, int) and 0 <= index < MAX_SWEEP_SAMPLES and rid == f"random:{index}"):
+            return f"id {_short(rid)} with index = {_short(index)} is not a sample of a sweep"
+        return None
+    if rid.startswith("corner:") and rid[7:] in CORNERS and index is None:
+        return None
+    return f"id {_short(rid)} is neither random:<index> nor a corner"
+
+
+def _plant_problem(obj: dict, box: dict, draws: list) -> str | None:
+    rid = obj["id"]
+    u = draws[obj["index"]] if rid.startswith("random:") else CORNER_SIGNS[rid[7:]]
+    want = plant_at(box, u)
+    for key, w in zip(("k", "d", "alpha"), want):
+        if not math.isclose(obj[key], w, rel_tol=1e-12, abs_tol=1e-300):
+            return f"{key} = {obj[key]!r} is not the {w!r} the header's seed and box give {rid}"
+    return None
+
+
+def read_sweep(path: str | os.PathLike, *, finished: bool = False) -> SweepFile:
     """Read a sweep file: the header and one record per finished sample.
+
+    The file is read bounded (:data:`MAX_SWEEP_BYTES`, a regular file: ``/dev/null`` is refused), each line
+    through softseg's bounded JSON parser (200 000 nested brackets or a 5001-digit metric are a bad line,
+    not a traceback), and each record is checked against the header (:func:`_judge`).
 
     Parameters
     ----------
     path : path-like
+    finished : bool
+        The file must have its header (``--summary``, ``plot``): an empty file is refused; resume
+        reads an empty file (a sweep killed before its header) as a sweep not begun.
 
     Returns
     -------
@@ -77,9 +197,9 @@ def read_sweep(path: str | os.PathLike) -> SweepFile:
     Raises
     ------
     SoftsegError
-        The file cannot be read, its first line is not a sweep header, or a
-        complete line other than the last is not a sample record (one line
-        naming the file and the line number).
+        The file cannot be read, is empty with ``finished``, its first line is not a sweep header, or a
+        complete line other than the last is not a sample record of the header's
+        sweep (one line naming the file and the line number, and ``--repair``).
 
     Examples
     --------
@@ -87,41 +207,30 @@ def read_sweep(path: str | os.PathLike) -> SweepFile:
     >>> len(f.records), f.header["controller"]          # doctest: +SKIP
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise SoftsegError(f"{path}: no such sweep file") from None
-    except OSError as exc:
-        raise SoftsegError(f"{path}: cannot read the sweep file ({exc.strerror or exc})") from None
-    end = data.rfind(b"\n") + 1  # only newline-terminated lines count: a kill can cut the last one short
+    data, lines, end = _read_lines(path)
     n_cut = 1 if data[end:].strip() else 0
-    header, records, seen = None, [], set()
-    for lineno, raw in enumerate(data[:end].split(b"\n")[:-1], start=1):
-        if not raw.strip():
-            continue
-        try:
-            obj = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise SoftsegError(f"{path}: line {lineno} is not valid JSON ({exc}); only the last line may be cut "
-                               f"short by a kill (softseg sweep --repair {path} moves such lines to "
-                               f"{_rejected_path(path).name})") from None
-        if header is None:
-            if not isinstance(obj, dict) or obj.get("softseg_sweep") is None:
-                raise SoftsegError(f"{path}: not a softseg sweep file (line {lineno} is not a sweep header)")
-            if obj["softseg_sweep"] != FORMAT_VERSION:
-                raise SoftsegError(f"{path}: sweep file format {obj['softseg_sweep']!r}, this softseg reads "
-                                   f"{FORMAT_VERSION}")
-            header = obj
-            continue
-        problem = record_problem(obj)
-        if problem:
-            raise SoftsegError(f"{path}: line {lineno} is not a sample record ({problem}); "
-                               f"softseg sweep --repair {path} keeps the valid records and moves the rest to "
-                               f"{_rejected_path(path).name}")
-        if obj["id"] not in seen:  # never written twice by run_sweep; keep the first should someone append
-            seen.add(obj["id"])
-            records.append(obj)
-    records.sort(key=record_order)
+    if not lines and finished:
+        raise SoftsegError(f"{path}: no sweep header (an empty file, or one line cut short): not a sweep file")
+    if not lines:
+        return SweepFile(path, None, [], n_cut, end)
+    head, rest = lines[0], lines[1:]
+    if not head.parsed:
+        raise SoftsegError(f"{path}: line {head.lineno} {head.problem()}; not a sweep file softseg reads")
+    if not _is_header(head):
+        raise SoftsegError(f"{path}: not a softseg sweep file (line {head.lineno} is not a sweep header)")
+    header = head.obj
+    if header["softseg_sweep"] != FORMAT_VERSION:
+        raise SoftsegError(f"{path}: sweep file format {_short(header['softseg_sweep'])}, this softseg reads "
+                           f"{FORMAT_VERSION}")
+    _judge_or_refuse(path, header, rest)
+    bad = next((ln for ln in rest if ln.why is not None), None)
+    if bad is not None and not bad.parsed:
+        raise SoftsegError(f"{path}: line {bad.lineno} {bad.problem()}; only the last line may be cut short by a "
+                           f"kill (softseg sweep --repair {path} moves such lines to {_rejected_path(path).name})")
+    if bad is not None:
+        raise SoftsegError(f"{path}: line {bad.lineno} {bad.problem()}; softseg sweep --repair {path} keeps the "
+                           f"valid records and moves the rest to {_rejected_path(path).name}")
+    records = sorted((ln.obj for ln in rest), key=record_order)
     return SweepFile(path, header, records, n_cut, end)
 
 
@@ -195,10 +304,11 @@ class RepairResult:
 def repair_sweep(path: str | os.PathLike) -> RepairResult:
     """Keep the header and the valid records of a sweep file; move every other line to ``FILE.rejected``.
 
-    Nothing is deleted: the bad lines (invalid JSON, records :func:`record_problem` refuses, a last line
-    cut short by a kill) are appended as they were to ``FILE.rejected`` (written and synced first), then
-    the file is replaced, in one rename, by its header and valid lines in their order.  Refused while a
-    sweep is writing the file (its lock), and when the first line is not a sweep header (not a sweep file).
+    Nothing is deleted: the bad lines (invalid JSON, records :func:`record_problem` refuses, records the
+    header's seed and box do not give, both lines of an id written twice, a last line cut short by a kill)
+    are appended as they were to ``FILE.rejected`` (written and synced first), then the file is replaced, in
+    one rename, by its header and valid lines in their order.  Refused while a sweep is writing the file
+    (its lock), and when the first line is not a sweep header (not a sweep file).
     """
     path = Path(path)
     try:
@@ -216,51 +326,38 @@ def repair_sweep(path: str | os.PathLike) -> RepairResult:
             pass
         except OSError:
             raise SoftsegError(f"{path}: a sweep is writing this file; repair it when the sweep has stopped") from None
-        data = fh.read()
-        kept_lines, bad_lines, rejected, header_seen = [], [], [], False
-        lines = data.split(b"\n")
-        for lineno, raw in enumerate(lines, start=1):
-            last = lineno == len(lines)
-            if not raw.strip():
-                continue
-            obj = None
-            if last:   # after the final newline: a line a kill cut short, whatever it parses as
-                why = "cut short (no newline at the end: a kill)"
-            else:
-                try:
-                    obj = json.loads(raw)
-                    why = record_problem(obj) if header_seen else None
-                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                    why = f"not valid JSON ({exc})"
-            if not header_seen:
-                if why is not None or not (isinstance(obj, dict) and obj.get("softseg_sweep") == FORMAT_VERSION):
-                    raise SoftsegError(f"{path}: line {lineno} is not a sweep header of format {FORMAT_VERSION}: "
-                                       "not a sweep file softseg can repair")
-                header_seen = True
-                kept_lines.append(raw)
-                continue
-            if why is None:
-                kept_lines.append(raw)
-            else:
-                bad_lines.append(raw)
-                rejected.append((lineno, why))
+        data, lines, end = _read_lines(path)
+        if not lines or not (_is_header(lines[0]) and lines[0].obj.get("softseg_sweep") == FORMAT_VERSION):
+            n = lines[0].lineno if lines else 1
+            raise SoftsegError(f"{path}: line {n} is not a sweep header of format {FORMAT_VERSION}: "
+                               "not a sweep file softseg can repair")
+        head, rest = lines[0], lines[1:]
+        _judge_or_refuse(path, head.obj, rest)
+        tail = data[end:]
+        if tail.strip():   # after the final newline: a line a kill cut short, whatever it parses as
+            rest.append(_Line(data[:end].count(b"\n") + 1, tail, why="cut short (no newline at the end: a kill)",
+                              parsed=False))
+        kept = [head.raw] + [ln.raw for ln in rest if ln.why is None]
+        bad = [ln for ln in rest if ln.why is not None]
         rej_path = _rejected_path(path)
-        if rejected:
+        if bad:
             try:
                 with open(rej_path, "ab") as rf:
-                    rf.write(b"".join(line + b"\n" for line in bad_lines))
+                    rf.write(b"".join(ln.raw + b"\n" for ln in bad))
                     rf.flush()
                     os.fsync(rf.fileno())
                 tmp = path.with_name(path.name + ".repair-tmp")
                 with open(tmp, "wb") as tf:
-                    tf.write(b"".join(line + b"\n" for line in kept_lines))
+                    tf.write(b"".join(line + b"\n" for line in kept))
                     tf.flush()
                     os.fsync(tf.fileno())
                 os.replace(tmp, path)
             except OSError as exc:
                 raise SoftsegError(f"{path}: cannot write the repaired file or {rej_path.name} "
                                    f"({exc.strerror or exc}); the sweep file is unchanged") from None
-    return RepairResult(path, rej_path, len(kept_lines) - (1 if header_seen else 0), rejected)
+    return RepairResult(path, rej_path, len(kept) - 1,
+                        [(ln.lineno, ln.why if not ln.parsed or ln.why.startswith("cut short") else
+                          f"not a sample record ({ln.why})") for ln in bad])
 
 
 def _first_difference(old: Any, new: Any, key: str) -> tuple[str, Any, Any] | None:
@@ -272,6 +369,17 @@ def _first_difference(old: Any, new: Any, key: str) -> tuple[str, Any, Any] | No
                 return diff
         return None
     return None if old == new else (key, old, new)
+
+
+def _finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float (inside dicts and lists) as None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Mapping):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def _short(value: Any) -> str:
@@ -347,8 +455,9 @@ class Sink:
             self.header_written = True
 
     def _write(self, obj: Mapping[str, Any]) -> None:
-        # one write call per line: a kill leaves whole lines, or a cut-short last one that resume drops
-        self.fh.write((json.dumps(obj) + "\n").encode())
+        # one write call per line: a kill leaves whole lines, or a cut-short last one that resume drops; a
+        # non-finite metric is written as null (no value), the only form the reader takes (numbers are finite)
+        self.fh.write((json.dumps(_finite(obj)) + "\n").encode())
         self.fh.flush()
 
     def write(self, record: Mapping[str, Any]) -> None:

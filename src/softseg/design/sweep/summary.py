@@ -158,7 +158,7 @@ def summarize(source: str | os.PathLike | SweepFile | Sequence[Mapping[str, Any]
     >>> print(s.format())                              # doctest: +SKIP
     """
     if isinstance(source, str | os.PathLike):
-        source = read_sweep(source)
+        source = read_sweep(source, finished=True)
     if isinstance(source, SweepFile):
         path, header, records, n_cut = source.path, source.header, source.records, source.n_cut
     else:

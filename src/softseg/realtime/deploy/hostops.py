@@ -6,11 +6,11 @@ see docs/rig.md, "Deploying".
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from softseg.errors import SoftsegError
+from softseg.files import parse_json
 from softseg.realtime.deploy.bundle import Bundle
 from softseg.realtime.deploy.remote import Remote, last_line, shq
 from softseg.realtime.deploy.units import UNITS
@@ -72,7 +72,7 @@ def preflight(remote: Remote, cfg: RigConfig, wheels: list[str]) -> dict[str, An
     if r.returncode != 0:
         raise SoftsegError(f"{cfg.deploy.python} on the host did not run the probe: "
                            f"{last_line(r.stderr) or last_line(r.stdout)}")
-    probe: dict[str, Any] = json.loads(last_line(r.stdout))
+    probe: dict[str, Any] = parse_json(last_line(r.stdout), f"{remote.host.role}: the host's answer")
     py = tuple(probe["python"])
     problems = []
     if py < (3, 11):
@@ -132,7 +132,7 @@ PY
 touch "$R/.complete"
 """
     r = remote.sh(script, timeout_s=900)
-    got: dict[str, Any] = json.loads(last_line(r.stdout))
+    got: dict[str, Any] = parse_json(last_line(r.stdout), f"{remote.host.role}: the host's answer")
     if got["controller_sha256"] != bundle.controller_sha256:
         raise SoftsegError(f"the host loads controller sha256 {got['controller_sha256'][:12]}, the bundle has "
                            f"{bundle.controller_sha256[:12]}")
@@ -190,8 +190,8 @@ def service(remote: Remote, cfg: RigConfig, action: str, sudo: str) -> None:
         r = remote.sh(f"if [ -x {shq(root)}/current/venv/bin/python ]; then {sup} stop {unit} --state-dir "
                       f"{shq(state)}; else echo '{{\"state\": \"inactive\"}}'; fi", timeout_s=60, check=False)
         try:
-            st = json.loads(last_line(r.stdout))
-        except ValueError:
+            st = parse_json(last_line(r.stdout), f"{remote.host.role}: the host's answer", allow_nan=True)
+        except SoftsegError:
             raise SoftsegError(f"stopping {unit}: {last_line(r.stderr) or f'exit status {r.returncode}'}") from None
         if st.get("state") in ("active", "activating", "deactivating") or st.get("result") == "stop-timeout":
             raise SoftsegError(f"{unit} did not stop: state {st.get('state')} ({st.get('result')})")
@@ -236,8 +236,8 @@ echo "STATUS=$(cat "$R/state/{role}.json" 2>/dev/null || true)"
             out["unit"] = _parse_unit_state(value, cfg.deploy.service_manager)
         elif key == "STATUS" and value:
             try:
-                out["status"] = json.loads(value)
-            except ValueError:
+                out["status"] = parse_json(value, "status", allow_nan=True)
+            except SoftsegError:
                 out["status"] = None
     return out
 
@@ -249,8 +249,8 @@ def _parse_unit_state(text: str, manager: str) -> dict[str, Any]:
         return {"state": kv.get("ActiveState", "unknown"), "sub": kv.get("SubState"),
                 "restarts": int(kv["NRestarts"]) if kv.get("NRestarts", "").isdigit() else None}
     try:
-        st = json.loads(text) if text else {"state": "inactive"}
-    except ValueError:
+        st = parse_json(text, "supervisor state", allow_nan=True) if text else {"state": "inactive"}
+    except SoftsegError:
         return {"state": "unknown"}
     return {"state": st.get("state"), "sub": st.get("result"), "restarts": st.get("restarts")}
 
