@@ -334,7 +334,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
         word = "'pid'"
     elif case == "samples":
         argv[argv.index("--samples") + 1] = "-1"
-        word = "samples = -1"
+        word = "--samples -1: must be in 0..100000"
     elif case == "gains":
         argv += ["--gains", str(tmp_path / "missing.toml")]
         word = "missing.toml"
@@ -365,7 +365,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
     elif case == "negative-workers":
         del argv[argv.index("--workers"):argv.index("--workers") + 2]
         argv += ["--workers", "-1"]
-        word = "workers = -1"
+        word = "--workers -1: must be in 0..256"
     elif case == "box":
         params = tmp_path / "params.toml"
         params.write_text("k = 0.5\nd = 0.8\nalpha = 0.02\ndelta_k = 0.6\ndelta_d = 0.1\ndelta_alpha = 0.001\n")

@@ -15,9 +15,11 @@ import sys
 from pathlib import Path
 
 from softseg import SoftsegError, __version__
-from softseg.files import file_sha256
+from softseg import ranges as R
+from softseg.files import check_output_file, file_sha256, write_atomic
+from softseg.ranges import Range
 
-__all__ = ["main", "build_parser", "WORKSPACE"]
+__all__ = ["main", "build_parser", "WORKSPACE", "FLAG_RANGES"]
 
 #: The CLI's default output folder, and its workspace: design, cosim, sweep and rig virtual pick up
 #: ``params.toml`` and ``controller.toml`` from it when present (``--no-workspace`` turns that off).
@@ -159,8 +161,9 @@ def _fmu_generate(args) -> int:
 
 def _free_response(args) -> int:
     from softseg.plant_fmu.build import build_fmu
-    from softseg.plant_fmu.free_response import free_response
+    from softseg.plant_fmu.free_response import check_free_response, free_response
 
+    check_free_response(args.theta0_deg, args.duration_s, args.step_s)   # before the FMU is built
     if args.fmu:
         fmu = args.fmu
     else:
@@ -216,13 +219,9 @@ def _cosim(args) -> int:
 
 
 def _watch_options(args) -> None:
-    """--port and --speed belong to --watch; checked before anything runs."""
+    """--port and --speed belong to --watch (their ranges: :data:`FLAG_RANGES`, checked before anything runs)."""
     if not args.watch and (args.port is not None or args.speed != 1.0):
         raise SoftsegError("--port and --speed go with --watch")
-    if args.port is not None and not 1 <= args.port <= 65535:
-        raise SoftsegError(f"--port {args.port}: must be in 1..65535")
-    if not (math.isfinite(args.speed) and 0.0 < args.speed <= 1000.0):
-        raise SoftsegError(f"--speed {args.speed!r}: must be a number > 0 and at most 1000")
 
 
 def _add_watch_options(p, what: str) -> None:
@@ -275,7 +274,7 @@ def _identify(args) -> int:
         print(f"wrote the {args.kind} excitation plan ({args.trials} trials of {args.duration_s:g} s) to {out}")
         print(plan.coverage().text)
         return 0
-    out = _out_file(args, ".toml", "params.toml")
+    out = check_output_file(_out_file(args, ".toml", "params.toml"), "parameters")   # before the fit
     if args.data:
         trials = identification.load_trials(args.data, allow_cut=args.allow_cut)
     else:
@@ -314,7 +313,9 @@ def _design(args) -> int:
     box = load_box(args.box or ("identified" if args.params else "draft"), params=args.params)
     if args.workers is not None and args.workers < 0:
         raise SoftsegError(f"--workers {args.workers}: must be >= 0 (0 runs in this process)")
-    out = _out_file(args, ".toml", "controller.toml")
+    out = check_output_file(_out_file(args, ".toml", "controller.toml"), "controller file")   # before the design
+    if args.margins_json:
+        check_output_file(args.margins_json, "margins JSON")
     print(f"box: {box.describe()}")
     try:
         result = design_gains(spec, box=box, fmu=args.fmu, verify=not args.no_verify, progress=print,
@@ -357,7 +358,7 @@ def _design(args) -> int:
     print(f"wrote {out} in {result.elapsed_s:.1f} s" + (" (FAILED verification: see its [verification] table)"
                                                          if bad else ""))
     if args.margins_json:
-        Path(args.margins_json).write_text(json.dumps(result.as_dict(), indent=2, default=str) + "\n")
+        write_atomic(args.margins_json, json.dumps(result.as_dict(), indent=2, default=str) + "\n", "margins JSON")
         print(f"wrote {args.margins_json}")
     if bad:  # --allow-partial keeps the file, not the verdict
         print(f"softseg: verification failed at {len(bad)} criteria; the gains were written as asked "
@@ -392,17 +393,6 @@ def _report(args) -> int:
               "table and the report's Table 2 and verification pages list the failures", file=sys.stderr)
         return 1
     return 0
-
-
-#: The longest run ``--duration-s`` may ask for [s] (a day; rig.toml's [reference] duration_s has the same bound).
-MAX_RUN_S = 86400.0
-
-
-def _run_seconds(value: float | None, flag: str = "--duration-s") -> float | None:
-    """``--duration-s`` checked before anything starts or is written: finite, > 0, at most :data:`MAX_RUN_S`."""
-    if value is not None and not (math.isfinite(value) and 0.0 < value <= MAX_RUN_S):
-        raise SoftsegError(f"{flag} {value!r}: must be a number of seconds > 0 and at most {MAX_RUN_S:g}")
-    return value
 
 
 class _rig_errors:
@@ -443,7 +433,6 @@ def _rig_high(args) -> int:
     from softseg.realtime.highlevel import reference_from_toml, run_high
     from softseg.realtime.rigconfig import load_rig_config
 
-    _run_seconds(args.duration_s)
     cfg = load_rig_config(_need(args.rig, "--rig FILE (rig.toml)", "rig high"))
     print(f"rig: {args.rig} (sha256 {_sha(args.rig)})")
     if args.gains and Path(args.gains).is_file():
@@ -566,7 +555,6 @@ def _rig_virtual(args) -> int:
     else:
         from softseg.design.virtual_rig import run_virtual_rig as run
 
-    _run_seconds(args.duration_s)   # before any file of the run is written
     _workspace(args)
     _say_used(args, "plant", "gains")
     _watch_options(args)
@@ -611,8 +599,6 @@ def _rig_watch(args) -> int:
     from softseg.live.watch import watch_rig
     from softseg.realtime.rigconfig import load_rig_config
 
-    if args.port is not None and not 1 <= args.port <= 65535:
-        raise SoftsegError(f"--port {args.port}: must be in 1..65535")
     return watch_rig(load_rig_config(args.rig), port=args.port if args.port is not None else 5006)
 
 
@@ -689,9 +675,9 @@ def _plot(args) -> int:
         plot_file(path, fig=plt.figure(figsize=(8.0, 7.0), layout="constrained"))
         plt.show()
         return 0
+    check_output_file(out, "image")
     fig = plot_file(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    write_atomic(out, lambda tmp: fig.savefig(tmp, dpi=120, format=out.suffix.lower()[1:]), "image")
     print(f"wrote {out}")
     return 0
 
@@ -712,6 +698,45 @@ def _workspace_option(p) -> None:
 
 
 CONTROLLERS = ("smc", "smcndo", "smcwndos")
+
+#: The range of every numeric flag, checked before a command reads or writes anything (docs/rig.md, "Threat
+#: model and limits", lists them): (command, flag) -> (argparse dest, range).  Counts and durations are the
+#: work-size bounds of softseg.ranges, which the library functions check too.
+FLAG_RANGES: dict[tuple[str, str], tuple[str, Range]] = {
+    ("fmu check", "--duration-s"): ("duration_s", R.CHECK_S),
+    ("free-response", "--theta0-deg"): ("theta0_deg", R.FREE_RESPONSE_THETA0),
+    ("free-response", "--duration-s"): ("duration_s", R.FREE_RESPONSE_S),
+    ("free-response", "--step-s"): ("step_s", R.FREE_RESPONSE_STEP),
+    ("identify", "--trials"): ("trials", R.PLAN_TRIALS),
+    ("identify", "--duration-s"): ("duration_s", R.PLAN_TRIAL_S),
+    ("identify", "--seed"): ("seed", R.SEED),
+    ("identify", "--noise-deg"): ("noise_deg", R.NOISE_DEG),
+    ("design", "--workers"): ("workers", R.WORKERS),
+    ("cosim", "--port"): ("port", R.PORT),
+    ("cosim", "--speed"): ("speed", R.SPEED),
+    ("report", "--seed"): ("seed", R.SEED),
+    ("sweep", "--samples"): ("samples", R.SWEEP_SAMPLES),
+    ("sweep", "--seed"): ("seed", R.SEED),
+    ("sweep", "--workers"): ("workers", R.WORKERS),
+    ("sweep", "--batch-size"): ("batch_size", R.BATCH),
+    ("rig high", "--duration-s"): ("duration_s", R.RUN_S),
+    ("rig high", "--time-origin"): ("time_origin", R.TIME_ORIGIN),
+    ("rig virtual", "--duration-s"): ("duration_s", R.RUN_S),
+    ("rig virtual", "--port"): ("port", R.PORT),
+    ("rig virtual", "--speed"): ("speed", R.SPEED),
+    ("rig watch", "--port"): ("port", R.PORT),
+}
+
+
+def _check_flags(args) -> None:
+    """Every numeric flag of the command within :data:`FLAG_RANGES`: ``--step-s 1e-09: must be in ...``."""
+    sub = getattr(args, "fmu_command", None) or getattr(args, "rig_command", None)
+    command = f"{args.command} {sub}" if sub else args.command
+    for (cmd, flag), (dest, rng) in FLAG_RANGES.items():
+        value = getattr(args, dest, None) if cmd == command else None
+        if value is not None and not (isinstance(value, int | float) and math.isfinite(value)
+                                      and rng.contains(value)):
+            raise SoftsegError(f"{flag} {value!r}: must be {rng.text()}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1057,6 +1082,7 @@ def main(argv=None) -> int:
     if saved is None:
         os.environ["SOFTSEG_FMU_DIR"] = str(Path.cwd() / WORKSPACE)
     try:
+        _check_flags(args)   # before the command reads or writes anything
         return args.func(args)
     except SoftsegError as exc:
         print(f"softseg: error: {exc}", file=sys.stderr)

@@ -359,7 +359,7 @@ def check_output_file(path: str | os.PathLike, what: str = "file") -> Path:
     folder to create it in.  Creates nothing (a refused command leaves nothing behind)."""
     path = Path(path)
     if path.is_dir():
-        raise SoftsegError(f"{path}: is a folder, not a {what} file (give the file's name)")
+        raise SoftsegError(f"{path}: is a folder, not a file (the {what} to write: give its file name)")
     _check_parent(path, what)
     return path
 

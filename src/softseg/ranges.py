@@ -37,8 +37,11 @@ from typing import Any
 from softseg.errors import SoftsegError
 
 __all__ = ["Range", "check_work", "show", "SEED", "SEED_MAX", "MAX_RUN_S", "MAX_SWEEP_SAMPLES", "MAX_WORKERS",
-           "MAX_BATCH", "MAX_PLAN_TRIALS", "MAX_PLAN_TRIAL_S", "MAX_PLAN_SAMPLES", "MAX_FREE_RESPONSE_S",
-           "MAX_FREE_RESPONSE_POINTS", "MAX_CHECK_S", "MAX_SPEC_SAMPLES", "MAX_SPEC_ANGLES", "MAX_SPEC_VERIFIED"]
+           "MAX_BATCH", "MAX_PLAN_TRIALS", "MAX_PLAN_TRIAL_S", "MIN_PLAN_TRIAL_S", "MAX_PLAN_SAMPLES",
+           "MAX_FREE_RESPONSE_S", "MAX_FREE_RESPONSE_POINTS", "MAX_CHECK_S", "MAX_SPEC_SAMPLES", "MAX_SPEC_ANGLES",
+           "MAX_SPEC_VERIFIED", "RUN_S", "CHECK_S", "FREE_RESPONSE_THETA0", "FREE_RESPONSE_S", "FREE_RESPONSE_STEP",
+           "PLAN_TRIALS", "PLAN_TRIAL_S", "NOISE_DEG", "SWEEP_SAMPLES", "WORKERS", "BATCH", "PORT", "SPEED",
+           "TIME_ORIGIN"]
 
 #: A seed of numpy's default_rng as softseg takes it: a 32-bit unsigned integer.
 SEED_MAX = 2**32 - 1
@@ -55,6 +58,10 @@ MAX_BATCH = 1000
 #: whole plan (trials x samples per trial: 2 000 000 rows are ~100 MB of commands, 5.6 h of rig time at 100 Hz).
 MAX_PLAN_TRIALS = 100
 MAX_PLAN_TRIAL_S = 3600.0
+#: The shortest trial of a plan [s]: the identification's 10 s (``design.numeric_csv.MIN_TRIAL_S``) and a
+#: margin, because the rig records a trial from its first frame to its last, a frame period or two short of
+#: the plan (a 10 s plan gave 9.992 s of data, which ``identify --data`` refused).
+MIN_PLAN_TRIAL_S = 11.0
 MAX_PLAN_SAMPLES = 2_000_000
 #: ``free-response``: the longest release [s] and the most recorded points (duration / step).
 MAX_FREE_RESPONSE_S = 600.0
@@ -160,6 +167,21 @@ def _as_number(value: Any, integer: bool) -> float | int | None:
 
 #: The range of a seed.
 SEED = Range(0, SEED_MAX, integer=True)
+#: The ranges the library functions and the command line share (``softseg.cli.FLAG_RANGES`` maps the flags).
+RUN_S = Range(0.0, MAX_RUN_S, "s", lo_open=True)
+CHECK_S = Range(0.0, MAX_CHECK_S, "s")                      # fmu check: 0 skips the free response
+FREE_RESPONSE_THETA0 = Range(-90.0, 90.0, "deg")
+FREE_RESPONSE_S = Range(0.0, MAX_FREE_RESPONSE_S, "s", lo_open=True)
+FREE_RESPONSE_STEP = Range(1e-4, 1.0, "s")
+PLAN_TRIALS = Range(1, MAX_PLAN_TRIALS, "trials", integer=True)
+PLAN_TRIAL_S = Range(MIN_PLAN_TRIAL_S, MAX_PLAN_TRIAL_S, "s")
+NOISE_DEG = Range(0.0, 10.0, "deg")                          # a scenario's [sensor] noise_deg too
+SWEEP_SAMPLES = Range(0, MAX_SWEEP_SAMPLES, "samples", integer=True)
+WORKERS = Range(0, MAX_WORKERS, "workers", integer=True)
+BATCH = Range(1, MAX_BATCH, "runs", integer=True)
+PORT = Range(1, 65535, integer=True)
+SPEED = Range(0.0, 1000.0, "x real time", lo_open=True)
+TIME_ORIGIN = Range(-1e12, 1e12, "s")
 
 
 def check_work(n: float, bound: float, where: str, what: str, why: str = "") -> None:

@@ -39,6 +39,7 @@ from softseg.design.metrics import compute_metrics, divergence, metrics_table
 from softseg.design.plotting import plot_trace, to_frame
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
+from softseg.files import check_output_dir
 from softseg.plant_fmu import Parameters
 from softseg.realtime.controllers import CONTROLLERS, make_controller
 from softseg.realtime.gains import Gains, gains_hash, load_gains
@@ -116,8 +117,11 @@ class CosimResult:
 
     def write(self, out_dir: str | Path) -> tuple[Path, Path]:
         """Write ``trace.csv`` and ``metrics.json`` into ``out_dir``; return both paths."""
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
+        out = check_output_dir(out_dir, "run")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SoftsegError(f"{out}: cannot create the run folder: {exc.strerror or exc}") from None
         trace_path, metrics_path = out / "trace.csv", out / "metrics.json"
         cols = [self.trace[c] for c in TRACE_COLUMNS]
         with open(trace_path, "w", newline="") as fh:
@@ -315,10 +319,11 @@ def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Pat
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     g = gains if isinstance(gains, Gains) else load_gains(gains)
     nominal = _nominal(params)
+    label = controller + ("-sat" if observer_input == "applied" else "")
+    out = check_output_dir(Path(out_dir) if out_dir is not None else default_cosim_dir() / f"{label}_{sc.name}",
+                           "run")   # before the run: a file of that name is a one-line refusal, not a traceback
     sim = sim or CoSimulation(fmu)
     result = sim.run(controller, sc, g, nominal=nominal, observer_input=observer_input)
-    label = controller + ("-sat" if observer_input == "applied" else "")
-    out = Path(out_dir) if out_dir is not None else default_cosim_dir() / f"{label}_{sc.name}"
     result.write(out)
     return result, out
 
@@ -338,7 +343,7 @@ def run_table(out_dir: str | Path | None = None, gains: str | Path | Gains | Non
     ``table2.json``; returns the rows (label, controller, scenario, metrics, folder).
     """
 
-    root = Path(out_dir) if out_dir is not None else default_cosim_dir()
+    root = check_output_dir(Path(out_dir) if out_dir is not None else default_cosim_dir(), "runs")
     g = gains if isinstance(gains, Gains) else load_gains(gains)
     loaded = [s if isinstance(s, Scenario) else load_scenario(s) for s in scenarios]  # bad files: before any run
     nominal = _nominal(params)

@@ -33,7 +33,15 @@ from softseg.design.plotting import no_mathtext
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_text, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math
-from softseg.ranges import MAX_PLAN_SAMPLES, MAX_PLAN_TRIAL_S, MAX_PLAN_TRIALS, SEED, Range, check_work
+from softseg.ranges import (
+    MAX_PLAN_SAMPLES,
+    MIN_PLAN_TRIAL_S,
+    PLAN_TRIAL_S,
+    PLAN_TRIALS,
+    SEED,
+    Range,
+    check_work,
+)
 from softseg.realtime.allocation import PressureAllocator
 
 __all__ = [
@@ -65,15 +73,11 @@ FREQUENCIES_HZ: tuple[float, ...] = tuple(float(f) for f in np.linspace(0.001, 0
 PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
 
 _KINDS = ("draft", "coverage")
-#: The shortest trial of a plan [s]: the identification's 10 s and a margin, because the rig records a trial
-#: from its first frame to its last, a frame period or two short of the plan (a 10 s plan gave 9.992 s of
-#: data, which ``identify --data`` refused).
-MIN_PLAN_TRIAL_S = MIN_TRIAL_S + 1.0
 #: The ranges of make_plan's arguments and of plan.toml's keys (docs/rig.md, "Threat model and limits"); the
 #: plan's total samples are bounded too (softseg.ranges.MAX_PLAN_SAMPLES, the work-size rule).
 PLAN_RANGES: dict[str, Range] = {
-    "n_trials": Range(1, MAX_PLAN_TRIALS, "trials", integer=True),
-    "duration_s": Range(MIN_PLAN_TRIAL_S, MAX_PLAN_TRIAL_S, "s"),
+    "n_trials": PLAN_TRIALS,
+    "duration_s": PLAN_TRIAL_S,
     "sample_rate_hz": Range(5.0, 10_000.0, "Hz"),   # the identification's plausible sample rates
     "seed": SEED,
     "p_pre_psi": Range(0.0, 10.0, "psi"),           # controller.toml's [sensing] p_pre_psi

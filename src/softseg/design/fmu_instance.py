@@ -429,7 +429,11 @@ class FmuInstance:
             raise SoftsegError(f"FmuInstance: kind must be {CO_SIMULATION!r} or {MODEL_EXCHANGE!r}, not {kind!r}")
         self.fmu_path = resolve_fmu(fmu)
         self.kind = kind
-        md = self.model_description = fmpy.read_model_description(str(self.fmu_path))
+        try:
+            md = self.model_description = fmpy.read_model_description(str(self.fmu_path))
+        except Exception as exc:   # fmpy raises several types for broken XML
+            raise SoftsegError(f"{self.fmu_path}: unreadable modelDescription.xml: {' '.join(str(exc).split())}") \
+                from None
         interface = md.coSimulation if kind == CO_SIMULATION else md.modelExchange
         if md.fmiVersion != "2.0" or interface is None:
             raise SoftsegError(f"{self.fmu_path}: needs an FMI 2.0 FMU with {kind} (this one is FMI "

@@ -23,7 +23,6 @@ import hashlib
 import itertools
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +36,7 @@ from softseg.design.plotting import plot_margins, to_frame
 from softseg.design.scenario import PlantOverride, load_scenario
 from softseg.design.verify import Criteria, command_noise, lab_fabric_plant, verify_gains
 from softseg.errors import SoftsegError
-from softseg.files import file_sha256, read_toml, toml_value
+from softseg.files import file_sha256, read_toml, toml_value, write_atomic
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.ranges import MAX_SPEC_ANGLES, MAX_SPEC_SAMPLES, MAX_SPEC_VERIFIED, SEED, Range, check_work, show
 from softseg.realtime.gains import RANGES, Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
@@ -623,9 +622,4 @@ def write_controller(path: str | os.PathLike, result: DesignResult,
         body += ("\n[verification]  # FAILED: these gains did not pass the co-simulated verification\n"
                  f"status = \"failed\"\nn_runs = {len(result.verification)}\nn_failed = {len(failed)}\n"
                  f"failures = {toml_value(failed)}\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(body)
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, body, "controller file")   # a folder or a failed write leaves nothing behind

@@ -21,6 +21,7 @@ import os
 import platform
 import re
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -29,11 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from softseg.errors import SoftsegError
-from softseg.files import file_sha256
+from softseg.files import check_output_file, file_sha256, write_atomic
 from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_description, model_description
 
 __all__ = ["BuildResult", "build_fmu", "default_fmu_path", "fmu_cache_dir", "find_compiler", "binary_platform",
-           "resolve_fmu", "C_DIR"]
+           "resolve_fmu", "fmu_file", "C_DIR"]
 
 C_DIR = Path(__file__).resolve().parent / "c"
 # paths relative to c/ (and to the FMU's sources/, which mirrors it): the generated ones in generated/
@@ -182,7 +183,7 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
     """
     if fmi_version not in (2, 3):
         raise SoftsegError(f"--fmi-version must be 2 or 3, not {fmi_version!r}")
-    out = Path(out) if out is not None else default_fmu_path(fmi_version)
+    out = check_output_file(Path(out) if out is not None else default_fmu_path(fmi_version), "FMU")
     cc = find_compiler()
     plat, ext = binary_platform(fmi_version)
     sources = [*COMMON_SOURCES, VERSION_SOURCES[fmi_version]]
@@ -211,32 +212,55 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
         if proc.returncode != 0:
             first = " | ".join(proc.stderr.strip().splitlines()[:3])
             raise SoftsegError(f"compiling the FMU failed ({' '.join(cmd)}): {first}")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        # a unique partial name: two processes may build the same cached FMU at once
-        fd, partial = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
-        os.close(fd)
-        partial = Path(partial)
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
-            z.comment = _HASH_PREFIX + build_hash.encode()
-            _add(z, "modelDescription.xml", md)
-            _add(z, f"binaries/{plat}/{binary}", (tmp / binary).read_bytes())
-            for name in sorted(files):
-                _add(z, f"sources/{name}", files[name])
-            if fmi_version == 3:
-                _add(z, "sources/buildDescription.xml", build_description(sources).encode())
-            _add(z, "documentation/README.txt", _readme(cmd, plat).encode())
-        os.chmod(partial, 0o644)
-        partial.replace(out)  # never leave a half-written FMU under the final name
+
+        def pack(partial: Path) -> None:
+            with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:
+                z.comment = _HASH_PREFIX + build_hash.encode()
+                _add(z, "modelDescription.xml", md)
+                _add(z, f"binaries/{plat}/{binary}", (tmp / binary).read_bytes())
+                for name in sorted(files):
+                    _add(z, f"sources/{name}", files[name])
+                if fmi_version == 3:
+                    _add(z, "sources/buildDescription.xml", build_description(sources).encode())
+                _add(z, "documentation/README.txt", _readme(cmd, plat).encode())
+
+        # a unique temporary name beside it, renamed into place: never a half-written FMU under the final name
+        # (two processes may build the same cached FMU at once), nothing left behind when the write fails
+        write_atomic(out, pack, "FMU", mode=0o644)
     return BuildResult(out, True, build_hash, file_sha256(out), fmi_version)
 
 
 def resolve_fmu(fmu: str | os.PathLike | None = None) -> Path:
-    """The FMU a tool should load: ``fmu`` if given (it must exist), else the default one, built if needed."""
+    """The FMU a tool should load: ``fmu`` if given (it must be one: :func:`fmu_file`), else the default one,
+    built if needed."""
     if fmu is None:
         return build_fmu().path
+    return fmu_file(fmu)
+
+
+def fmu_file(fmu: str | os.PathLike) -> Path:
+    """``fmu`` if it is an FMU as every tool takes one: a regular file (checked with ``stat``, so that a FIFO
+    is never opened), a zip archive, holding ``modelDescription.xml``.
+
+    Raises
+    ------
+    SoftsegError
+        One line naming the file (a ``garbage.fmu`` was a ``BadZipFile`` traceback in cosim and free-response).
+    """
     path = Path(fmu)
-    if not path.is_file():
-        raise SoftsegError(f"{path}: no such FMU")
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        raise SoftsegError(f"{path}: no such FMU") from None
+    if not stat.S_ISREG(mode):
+        raise SoftsegError(f"{path}: not an FMU (not a regular file)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise SoftsegError(f"{path}: not an FMU (not a zip archive: {exc})") from None
+    if "modelDescription.xml" not in names:
+        raise SoftsegError(f"{path}: not an FMU (no modelDescription.xml in the archive)")
     return path
 
 

@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.plant_fmu.build import fmu_file
 from softseg.plant_fmu.free_response import free_response
+from softseg.ranges import CHECK_S
 
 __all__ = ["CheckReport", "check_fmu", "binary_symbols", "ALLOWED_LIBRARIES"]
 
@@ -116,16 +118,13 @@ def check_fmu(path, run_seconds: float = 2.0) -> CheckReport:
     path : path
         The ``.fmu`` file.
     run_seconds : float
-        Length of the free response [s]; 0 skips it.
+        Length of the free response [s], 0..600 (softseg.ranges.CHECK_S); 0 skips it.
     """
     import fmpy
     from fmpy.validation import validate_fmu
 
-    path = Path(path)
-    if not path.is_file():
-        raise SoftsegError(f"{path}: no such file")
-    if not zipfile.is_zipfile(path):
-        raise SoftsegError(f"{path}: not an FMU (not a zip archive)")
+    CHECK_S.check(run_seconds, "check_fmu: run_seconds")   # -1 and NaN used to be taken as "skip"
+    path = fmu_file(path)
     report = CheckReport(path)
     try:
         md = fmpy.read_model_description(str(path), validate=False)

@@ -21,9 +21,17 @@ from pathlib import Path
 import numpy as np
 
 from softseg.errors import SoftsegError
+from softseg.plant_fmu.build import fmu_file
 from softseg.plant_fmu.model import Parameters, rhs
+from softseg.ranges import (
+    FREE_RESPONSE_S,
+    FREE_RESPONSE_STEP,
+    FREE_RESPONSE_THETA0,
+    MAX_FREE_RESPONSE_POINTS,
+    check_work,
+)
 
-__all__ = ["FreeResponse", "free_response"]
+__all__ = ["FreeResponse", "free_response", "check_free_response"]
 
 
 @dataclass
@@ -93,6 +101,16 @@ class FreeResponse:
         return ax
 
 
+def check_free_response(theta0_deg: float, stop_time_s: float, step_s: float) -> None:
+    """The arguments of :func:`free_response` within their ranges, and the work it would do within its bound
+    (the work-size rule: one recorded point per step, for fmpy and for solve_ivp); one-line SoftsegError."""
+    FREE_RESPONSE_THETA0.check(theta0_deg, "free_response: theta0_deg")
+    FREE_RESPONSE_S.check(stop_time_s, "free_response: stop_time_s")
+    FREE_RESPONSE_STEP.check(step_s, "free_response: step_s")
+    check_work(stop_time_s / step_s, MAX_FREE_RESPONSE_POINTS, f"free response of {stop_time_s:g} s in steps of "
+               f"{step_s:g} s", "points")
+
+
 def free_response(fmu, theta0_deg: float = 10.0, stop_time_s: float = 5.0, step_s: float = 0.01,
                   params: Parameters | None = None) -> FreeResponse:
     """Release the segment from ``theta0_deg`` and record theta.
@@ -111,12 +129,8 @@ def free_response(fmu, theta0_deg: float = 10.0, stop_time_s: float = 5.0, step_
     import fmpy
     from scipy.integrate import solve_ivp
 
-    fmu = Path(fmu)
-    if not fmu.is_file():
-        raise SoftsegError(f"{fmu}: no such FMU")
-    if not (stop_time_s > 0 and step_s > 0 and math.isfinite(theta0_deg)):
-        raise SoftsegError(f"free response needs stop_time_s > 0, step_s > 0 and a finite theta0_deg "
-                           f"(got {stop_time_s}, {step_s}, {theta0_deg})")
+    fmu = fmu_file(fmu)
+    check_free_response(theta0_deg, stop_time_s, step_s)
     P = params or Parameters()
     theta0 = math.radians(theta0_deg)
     start = {**P.as_dict(), "theta": theta0}

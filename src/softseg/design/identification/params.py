@@ -7,15 +7,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from softseg.design.identification.fit import CONFIDENCE_METHOD, PLANT_BOX_METHOD, IdentificationResult
 from softseg.design.identification.trials import provenance
-from softseg.errors import SoftsegError
-from softseg.files import toml_table, toml_value
+from softseg.files import toml_table, toml_value, write_atomic
 from softseg.realtime.params import ESTIMATED
 
 __all__ = ["write_params"]
@@ -85,15 +83,4 @@ def write_params(path: str | os.PathLike, result: IdentificationResult) -> Path:
                             **({"source": r.truth_source} if r.truth_source else {})})
     for row in r.per_trial:
         text += "\n[[trial]]\n" + toml_table(row)
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-        raise SoftsegError(f"{path}: cannot write: {exc.strerror or exc}") from None
-    return path
+    return write_atomic(path, text, "parameters")
