@@ -25,9 +25,11 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, static_theta, variables
 from softseg.realtime.params import ESTIMATED, UNITS
 
-__all__ = ["DEFAULT_SEARCH_BOX", "MAX_NRMSE", "PLANT_BOX_METHOD", "CONFIDENCE_METHOD", "PoorFitError",
+__all__ = ["DEFAULT_SEARCH_BOX", "MAX_NFEV", "MAX_NRMSE", "PLANT_BOX_METHOD", "CONFIDENCE_METHOD", "PoorFitError",
            "IdentificationResult", "identify", "fit_problems"]
 
+#: The most model solves (with the Jacobian) the search of one trial makes; well-excited trials need 10 to 40.
+MAX_NFEV = 300
 #: The box the search stays in (lower, upper), in the units of :data:`UNITS`; all > 0.
 DEFAULT_SEARCH_BOX: dict[str, tuple[float, float]] = {"k": (1e-3, 20.0), "d": (1e-3, 50.0), "alpha": (1e-5, 1.0)}
 _COND_MAX = 1e8  # condition number of the column-scaled Jacobian above which a trial is refused
@@ -84,6 +86,9 @@ class IdentificationResult:
         Wall time of the identification.
     active : tuple of tuple of str
         Per trial, the estimates that ended on the search box's bound (:func:`fit_problems`).
+    converged : tuple of bool
+        Per trial, whether the search converged (False: it stopped at its evaluation limit, :data:`MAX_NFEV`,
+        a failed fit, :func:`fit_problems`).
     notes : tuple of str
         Things to know (estimates on the box, resampled data, one trial only, ...).
     model : str
@@ -108,6 +113,7 @@ class IdentificationResult:
     notes: tuple[str, ...] = ()
     model: str = ""
     active: tuple[tuple[str, ...], ...] = ()   # per trial: the estimates that ended on the search box's bound
+    converged: tuple[bool, ...] = ()           # per trial: False when the search stopped at its evaluation limit
 
     @property
     def n_trials(self) -> int:
@@ -318,7 +324,7 @@ def _fit_trial(tr: Trial, P: Parameters, row: np.ndarray, x0: np.ndarray, lo: np
         raise SoftsegError(f"{trial_label(tr)}: the model leaves |theta| <= pi from the start values; give other start "
                            "values")
     sol = least_squares(lambda x: evaluate(x)[0] - meas, x0, jac=lambda x: evaluate(x)[1], bounds=(lo, hi),
-                        method="trf", x_scale=1.0, ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=300)
+                        method="trf", x_scale=1.0, ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=MAX_NFEV)
     theta_sim = [model.solve(*np.exp(sol.x[:3]), sol.x[3 + i]) for i, (model, _, _) in enumerate(pieces)]
     if any(th is None for th in theta_sim) or not np.all(np.isfinite(sol.x)):
         raise SoftsegError(f"{trial_label(tr)}: the fit diverged")
@@ -414,7 +420,7 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
     hi = np.array([math.log(box[n][1]) for n in ESTIMATED] + [math.pi / 2])
     x0 = np.clip(np.array([math.log(st[n]) for n in ESTIMATED] + [0.0]), lo, hi)
 
-    est, th0, nrmse, std, nfev, fits, notes, on_bound = [], [], [], [], [], [], [], []
+    est, th0, nrmse, std, nfev, fits, notes, on_bound, stopped = [], [], [], [], [], [], [], [], []
     for tr in trials:
         e, t0, q, s, nf, fit, resampled, active, status, fallbacks = _fit_trial(tr, P, row, x0, lo, hi)
         on_bound.append(tuple(active))
@@ -432,8 +438,7 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
             notes.append(f"{tr.name}: split at gaps into {len(tr.pieces)} pieces, fitted together")
         if active:
             notes.append(f"{tr.name}: {', '.join(active)} on the search box boundary")
-        if status == 0:
-            notes.append(f"{tr.name}: least_squares stopped at its evaluation limit")
+        stopped.append(status == 0)
         if fallbacks:
             notes.append(f"{tr.name}: {fallbacks} model solves needed the sample-by-sample fallback")
     E = np.array(est)
@@ -465,7 +470,7 @@ def identify(trials: Sequence[Trial] | str | os.PathLike, params: Parameters | N
     result = IdentificationResult(
         tuple(tr.name for tr in trials), E, np.array(th0), np.array(nrmse), np.array(std), nominal, bounds, Pn, cov,
         tuple(fits), trials, st, box, tuple(nfev), time.perf_counter() - wall0, tuple(notes), model,
-        tuple(on_bound))
+        tuple(on_bound), tuple(not x for x in stopped))
     problems = fit_problems(result, max_nrmse)
     if problems and not allow_poor_fit:
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
@@ -479,10 +484,15 @@ def fit_problems(result: IdentificationResult, max_nrmse: float = MAX_NRMSE) -> 
     """What makes ``result`` a failed identification: estimates on the search box's bound, poor fits.
 
     An estimate on a bound is the box's value, not the data's; a poor fit (NRMSE above ``max_nrmse``)
-    is data the model does not explain (units, a wrong column, a different plant).
+    is data the model does not explain (units, a wrong column, a different plant); a search that stopped at
+    its evaluation limit did not find the estimate at all (data that do not excite the arm).
     """
     out = []
-    for name, active, q in zip(result.names, result.active, result.nrmse):
+    converged = result.converged or (True,) * len(result.names)
+    for name, active, q, done in zip(result.names, result.active, result.nrmse, converged):
+        if not done:   # k = 11.1 against a true 0.49 from a plan that held one chamber still, accepted before
+            out.append(f"{name}: the fit stopped at its evaluation limit ({MAX_NFEV} model solves) without "
+                       "converging: the data do not fix k, d and alpha (does the plan excite the arm?)")
         if active:
             out.append(f"{name}: {', '.join(active)} ended on the search box bound "
                        f"({', '.join(f'{a} in {result.search_box[a]}' for a in active)})")
