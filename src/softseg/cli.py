@@ -430,7 +430,7 @@ def _rig_low(args) -> int:
 def _rig_high(args) -> int:
     import json
 
-    from softseg.realtime.highlevel import reference_from_toml, run_high
+    from softseg.realtime.highlevel import reference_from_toml, run_high, run_outcome
     from softseg.realtime.rigconfig import load_rig_config
 
     cfg = load_rig_config(_need(args.rig, "--rig FILE (rig.toml)", "rig high"))
@@ -448,7 +448,10 @@ def _rig_high(args) -> int:
         stats = run_high(cfg, args.gains, reference=ref, duration_s=dur, telemetry_path=args.telemetry,
                          time_origin=args.time_origin, realtime=not args.no_realtime, status_path=args.status)
     print(json.dumps(stats, indent=2, default=str))
-    return 0
+    code, why = run_outcome(stats)   # 3: ended in the safe state (the unit's SuccessExitStatus: no restart)
+    if code:
+        print(f"softseg: {why} (exit status {code})", file=sys.stderr)
+    return code
 
 
 def _rig_safe(args) -> int:

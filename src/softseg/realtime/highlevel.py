@@ -32,7 +32,8 @@ from softseg.realtime.status import EventRing, StatusReporter, bundle_of, contro
 from softseg.realtime.telemetry import TelemetryWriter
 from softseg.realtime.watch import WatchPublisher
 
-__all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher"]
+__all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher",
+           "EXIT_SAFE", "run_outcome"]
 
 #: Angles in degrees like every file's bend (docs/rig.md, "The angle column"); the loop itself works in radians.
 HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "evidence_nm", "u",
@@ -92,6 +93,7 @@ class HighLevel:
         self.last_p: tuple | None = None
         self.last_cmd = None
         self.state = "wait"
+        self.state_at_end: str | None = None   # set by finish()
         self.mode = "normal"
         self.counts = {"frames": 0, "invalid": 0, "sent": 0, "hold": 0, "safe": 0, "nonfinite": 0, "send_errors": 0,
                        "bad_timestamp": 0, "implausible": 0}
@@ -249,6 +251,7 @@ class HighLevel:
         self._log(now, p, math.nan, math.nan, self.ref(self.t)[0], None, seq, -1, (math.nan,) * 3, 0.0)
 
     def finish(self, n: int = 3) -> None:
+        self.state_at_end = self.state      # what the run ended in, before the closing safe commands
         for _ in range(n):
             self._send(self.p_safe, FLAG_SAFE)
         self.state = "safe"
@@ -362,12 +365,35 @@ def run_high(config, controller_toml=None, stop: threading.Event | None = None, 
     def pct(q):
         return lat[min(len(lat) - 1, int(q / 100 * len(lat)))] / 1e3 if lat else math.nan
 
-    return {"counts": hl.counts, "final_state": hl.state, "t_s": hl.t,
+    return {"counts": hl.counts, "final_state": hl.state, "state_at_end": hl.state_at_end, "t_s": hl.t,
             "stopped_by": stopped_by or ("stop" if stop.is_set() else "duration"),
             "frame_to_send_us_p50": pct(50), "frame_to_send_us_p99": pct(99),
             "natnet": {k: getattr(client, k, None) for k in ("frames", "malformed", "foreign", "unsolicited")},
             "realtime_refused": msgs, "telemetry_path": str(path) if path else None,
             "watch": pub.stats() if pub is not None else None}
+
+
+#: The exit status of ``softseg rig high`` after a run that did not control the arm to its end: it went to the
+#: safe state (motion capture lost, a non-finite command) or never left it (no valid frame).  Neither a
+#: success nor a crash: the high unit lists it in ``SuccessExitStatus=`` so that systemd does not restart the
+#: experiment (the arm would move again unattended); docs/rig.md, "The high level's exit status".
+EXIT_SAFE = 3
+
+
+def run_outcome(stats: dict) -> tuple[int, str]:
+    """(exit status, why) of a run of :func:`run_high` from its statistics.
+
+    0 when the high level controlled the arm to the end: it ended in ``run`` or ``hold`` and sent no safe
+    command before (``counts["safe"]`` and ``counts["nonfinite"]`` 0); :data:`EXIT_SAFE` otherwise, with the
+    counters that say why.
+    """
+    c, end = stats["counts"], stats.get("state_at_end")
+    if end in ("run", "hold") and not c.get("safe") and not c.get("nonfinite"):
+        return 0, ""
+    why = ("no valid motion-capture frame: the arm was never controlled" if end in (None, "wait")
+           and not c.get("frames") else f"{c.get('safe', 0)} safe commands (motion capture lost for more than "
+           f"mocap_timeout_ms), {c.get('nonfinite', 0)} non-finite controller outputs, last state {end}")
+    return EXIT_SAFE, f"the run went to the safe state: {why}"
 
 
 def watch_publisher(config, ctrl, *, reports: bool = True, sock=None):

@@ -44,6 +44,7 @@ class Unit:
     timeout_stop_s: float = 90.0
     kill_signal: int = signal.SIGTERM
     limits: dict[int, int] = field(default_factory=dict)
+    success_exit_status: frozenset[int] = frozenset()   # exit codes that count as success (no restart)
 
 
 def _seconds(text: str, where: str) -> float:
@@ -54,6 +55,13 @@ def _seconds(text: str, where: str) -> float:
         return float(t[:-1] if t.endswith("s") else t)
     except ValueError:
         raise ValueError(f"{where} = {text!r} is not a time span") from None
+
+
+def _exit_codes(text: str, where: str) -> int:
+    """One word of ``SuccessExitStatus=``: an exit code 0..255 (signal names are not supported here)."""
+    if not text.isdigit() or not 0 <= int(text) <= 255:
+        raise ValueError(f"{where} = {text!r}: only exit codes 0..255 are supported")
+    return int(text)
 
 
 def _limit(text: str, where: str) -> int:
@@ -257,6 +265,8 @@ def parse_unit(path: str | os.PathLike) -> Unit:
         u.kill_signal = signal.Signals[sig] if not sig.isdigit() else signal.Signals(int(sig))
     except (KeyError, ValueError):
         raise ValueError(f"{path}: KillSignal = {sig!r} is not a signal") from None
+    u.success_exit_status = frozenset(_exit_codes(v, f"{path}: SuccessExitStatus")
+                                      for line in kv.get("Service.SuccessExitStatus", []) for v in line.split())
     for key, res in (("LimitRTPRIO", resource.RLIMIT_RTPRIO), ("LimitMEMLOCK", resource.RLIMIT_MEMLOCK)):
         if one(key):
             u.limits[res] = _limit(one(key), f"{path}: {key}")
@@ -371,7 +381,8 @@ class _Supervisor:
             self._log(f"main process exited: {exit_info}")
             self._save(state="deactivating", last_exit=exit_info, main_pid=None)
             self._stop_post()
-            failed = rc != 0 and not (self.stopping and rc == -self.u.kill_signal)
+            failed = rc != 0 and rc not in self.u.success_exit_status and not (
+                self.stopping and rc == -self.u.kill_signal)
             if self.stopping:
                 self._save(state="inactive", result="success" if not failed else "exit-code")
                 return 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 import unicodedata
 
 from softseg.errors import SoftsegError
+from softseg.realtime.highlevel import EXIT_SAFE
 from softseg.realtime.rigconfig import RigConfig
 
 __all__ = ["UNITS", "unit_text", "systemd_exec", "systemd_text"]
@@ -92,7 +93,9 @@ def unit_text(role: str, root: str, cfg: RigConfig) -> str:
     else:
         lines += ["ExecStart=" + systemd_exec([exe, "rig", "high", "--rig", f"{cur}/rig.toml",
                                                "--gains", f"{cur}/controller.toml",
-                                               "--status", f"{root}/state/high.json"], where)]
+                                               "--status", f"{root}/state/high.json"], where),
+                  # a run that ended in the safe state is over, not failed: restarting it would move the arm again
+                  f"SuccessExitStatus={EXIT_SAFE}"]
     lines += ["Restart=on-failure", "RestartSec=1", "TimeoutStopSec=5", "KillSignal=SIGTERM",
               # the program asks for SCHED_FIFO at [high|low] rt_priority for its loop thread only (not the
               # telemetry thread) and for mlockall; these limits allow it also when not run as root
