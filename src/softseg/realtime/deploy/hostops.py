@@ -196,7 +196,10 @@ def service(remote: Remote, cfg: RigConfig, action: str, sudo: str) -> None:
         if st.get("state") in ("active", "activating", "deactivating") or st.get("result") == "stop-timeout":
             raise SoftsegError(f"{unit} did not stop: state {st.get('state')} ({st.get('result')})")
     if action in ("start", "restart"):
+        # as with systemd above: a unit that crash-looped into start-limit-hit is reset before it is started
+        # again (the rollback after a release that failed verify), whichever release's supervisor reads it
         remote.sh(f"set -e\nrm -f {shq(status_file)}\n"
+                  f"{sup} reset-failed {unit} --state-dir {shq(state)} >/dev/null 2>&1 || true\n"
                   f"{sup} start {shq(root)}/current/units/{unit}.service --state-dir {shq(state)}", timeout_s=60)
 
 
