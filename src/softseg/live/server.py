@@ -10,22 +10,16 @@ from __future__ import annotations
 
 import html
 import math
-import socket
 
+from softseg.design.localweb import LOCAL_HOSTS, free_tcp_port, local_only
 from softseg.errors import SoftsegError
 from softseg.live import require_bokeh
 
-__all__ = ["MODE_COLORS", "TICK_MS", "free_tcp_port", "make_document", "serve"]
+__all__ = ["MODE_COLORS", "TICK_MS", "LOCAL_HOSTS", "free_tcp_port", "make_document", "serve"]
 
 TICK_MS = 200
 MODE_COLORS = {"compliant": "#ff7f0e", "recovery": "#2ca02c"}
 _PRESSURE_COLORS = ("#1f77b4", "#d62728", "#9467bd")
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _deg(x: float) -> float:
@@ -176,21 +170,35 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
 
 
 def serve(buf, *, port: int = 5006, window_s: float = 30.0, rate_hz: float = 30.0, source: str = "",
-          title: str = "softseg rig watch"):
-    """A started (not yet running) Bokeh server of the page on 127.0.0.1:``port``; run ``server.io_loop.start()``."""
+          title: str = "softseg rig watch", hosts: tuple[str, ...] = ()):
+    """A started (not yet running) Bokeh server of the page on 127.0.0.1:``port``; run ``server.io_loop.start()``.
+
+    Only requests whose Host is 127.0.0.1, localhost or one of ``hosts`` (a name configured to reach this
+    machine, e.g. through an ssh tunnel) are answered; any other gets 403 before Bokeh sees it
+    (:func:`softseg.design.localweb.local_only`).
+    """
     require_bokeh("softseg rig watch")
     from bokeh.application import Application
     from bokeh.application.handlers.function import FunctionHandler
-    from bokeh.server.server import Server
+    from bokeh.server.server import BaseServer
+    from bokeh.server.tornado import BokehTornado
+    from bokeh.server.util import bind_sockets
+    from tornado.httpserver import HTTPServer
+    from tornado.ioloop import IOLoop
 
     def app(doc):
         make_document(doc, buf, window_s=window_s, rate_hz=rate_hz, source=source, title=title)
 
     try:
-        server = Server({"/": Application(FunctionHandler(app))}, port=int(port), address="127.0.0.1",
-                        allow_websocket_origin=[f"127.0.0.1:{port}", f"localhost:{port}"])
+        sockets, port = bind_sockets("127.0.0.1", int(port))
     except OSError as e:
         raise SoftsegError(f"rig watch: cannot serve on 127.0.0.1:{port} ({e.strerror})") from None
+    names = (*LOCAL_HOSTS, *hosts)
+    tornado_app = BokehTornado({"/": Application(FunctionHandler(app))},
+                               extra_websocket_origins=[f"{h}:{port}" for h in names])
+    http = HTTPServer(local_only(tornado_app, names))
+    http.add_sockets(sockets)
+    server = BaseServer(IOLoop.current(), tornado_app, http)
     server.start()
     return server
 

@@ -29,6 +29,7 @@ from typing import Any, TextIO
 from softseg import __version__
 from softseg.design.box import infeasible_reason
 from softseg.design.cosim import CoSimulation, plant_parameters
+from softseg.design.localweb import LOCAL_HOSTS, free_tcp_port, guard_application
 from softseg.design.plotting import plot_sweep, sweep_rows, to_frame
 from softseg.design.scenario import Scenario
 from softseg.design.sweep.sampling import IDENTITY_KEYS, STATUSES, Sample, SweepSpec, check_int, default_sweep_path
@@ -403,10 +404,18 @@ def _dask_client(workers: int | None, scheduler: str | None, client, dashboard: 
     # samples every worker thread's stack each 10 ms, which costs these Python-bound runs 10-15 %: off.
     # Ctrl-C reaches the whole process group: the workers ignore it and this process closes the cluster
     # (otherwise every worker prints its own KeyboardInterrupt traceback).
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address="127.0.0.1:0" if dashboard is not None else None,
+    settings: dict[str, Any] = {"distributed.worker.profile.enabled": False}
+    address = None
+    if dashboard is not None:   # its websocket takes these origins only (Dask's default is any: "*")
+        port = free_tcp_port()
+        address = f"127.0.0.1:{port}"
+        settings["distributed.scheduler.dashboard.bokeh-application.allow_websocket_origin"] = [
+            f"{h}:{port}" for h in LOCAL_HOSTS]
+    with dask.config.set(settings):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=address,
                                preload=["import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)"])
+    if dashboard is not None:   # and its pages answer to local names only (DNS rebinding: softseg.design.localweb)
+        guard_application(cluster.scheduler.http_application, LOCAL_HOSTS)
     with cluster, Client(cluster) as c:
         if dashboard is not None:
             dashboard(c.dashboard_link)
