@@ -32,10 +32,25 @@ from softseg.errors import SoftsegError
 from softseg.files import csv_rows, read_text
 from softseg.realtime.watch import COUNTERS, unpack_watch
 
-__all__ = ["UdpWatchReceiver", "WatchBuffer", "replay_trace"]
+__all__ = ["UdpWatchReceiver", "WatchBuffer", "replay_trace", "MAX_SEQ_GAP", "MAX_T_JUMP_S", "RESYNC"]
 
 #: Counters whose increase is an event on the page (the others grow every period).
 _EVENT_COUNTERS = tuple(c for c in COUNTERS if c not in ("frames", "sent", "hold", "safe"))
+
+
+#: The most datagrams that may be missing between two samples of one stream, and the most stream time [s]
+#: that may pass between them: a sample beyond either (``t_s = 1e6``, ``seq = 2**64 - 1``, a non-finite
+#: ``t_s``) is dropped, not shown, so one forged datagram neither moves the page's time axis nor sets
+#: "lost" for good.  :data:`RESYNC` such samples in a row that follow each other within the bounds are a
+#: new stream (a restarted high level numbers from 0 again) and are taken.
+MAX_SEQ_GAP = 1000
+MAX_T_JUMP_S = 60.0
+RESYNC = 3
+
+
+def _follows(a: dict, b: dict) -> bool:
+    """``b`` is a plausible next sample after ``a`` of the same stream."""
+    return 0 < b["seq"] - a["seq"] <= MAX_SEQ_GAP + 1 and a["t_s"] <= b["t_s"] <= a["t_s"] + MAX_T_JUMP_S
 
 
 class WatchBuffer:
@@ -46,21 +61,49 @@ class WatchBuffer:
         self._events: deque = deque(maxlen=int(max_events))
         self._lock = threading.Lock()
         self.n = 0              # samples added since the start
-        self.junk = 0           # datagrams that did not decode
+        self.junk = 0           # datagrams that did not decode, or did not follow the stream (dropped)
         self.lost = 0           # datagrams missing between two sequence numbers
         self.last: dict | None = None
+        self._stray: list[dict] = []   # samples that did not follow the stream, in a row
 
     def add(self, d: dict) -> None:
+        """Take one decoded sample: appended if it follows the stream (:func:`_follows`), else held aside;
+        :data:`RESYNC` held samples that follow each other start the stream anew."""
         with self._lock:
+            if not (isinstance(d.get("t_s"), float | int) and math.isfinite(d["t_s"])
+                    and isinstance(d.get("seq"), int)):
+                self.junk += 1
+                return
             prev = self.last
-            if prev is not None:
-                gap = d["seq"] - prev["seq"] - 1
-                if gap > 0:
-                    self.lost += gap
-                self._derive_events(prev, d)
-            self._rows.append(d)
-            self.last = d
-            self.n += 1
+            if prev is not None and not _follows(prev, d):
+                self._hold(d)
+                return
+            self.junk += len(self._stray)     # the genuine stream went on: they were strays
+            self._stray.clear()
+            self._append(prev, d)
+
+    def _hold(self, d: dict) -> None:
+        if self._stray and not _follows(self._stray[-1], d):
+            self.junk += len(self._stray)
+            self._stray.clear()
+        self._stray.append(d)
+        if len(self._stray) == RESYNC:      # a stream of its own: a restarted publisher
+            run, self._stray = self._stray, []
+            self._events.append((run[0]["t_s"], f"stream restarted at seq {run[0]['seq']}"))
+            prev = None
+            for x in run:
+                self._append(prev, x)
+                prev = x
+
+    def _append(self, prev: dict | None, d: dict) -> None:
+        if prev is not None:
+            gap = d["seq"] - prev["seq"] - 1
+            if gap > 0:
+                self.lost += gap
+            self._derive_events(prev, d)
+        self._rows.append(d)
+        self.last = d
+        self.n += 1
 
     def _derive_events(self, a: dict, b: dict) -> None:
         t = b["t_s"]
