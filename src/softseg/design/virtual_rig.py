@@ -64,7 +64,9 @@ def rig_toml_text(out: Path, *, low_port: int, mocap_port: int, data_port: int, 
 enabled = true
 host = "127.0.0.1"
 port = {int(watch_port)}
-[high]
+"""
+    # always said: the default report_port (9871) made the low level send its reports to a port nobody opened
+    watch += f"""[high]
 bind = "127.0.0.1"
 report_port = {int(report_port)}
 """

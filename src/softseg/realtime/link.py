@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from softseg.errors import SoftsegError
 
 __all__ = [
+    "sender_socket",
     "MAGIC",
     "VERSION",
     "FLAG_SAFE",
@@ -232,6 +233,23 @@ def create_key_file(path: str | os.PathLike, nbytes: int = KEY_MIN_BYTES) -> str
     return path
 
 
+def sender_socket(address: tuple[str, int]) -> socket.socket:
+    """A UDP socket for sending to ``address``: bound to 127.0.0.1 when ``address`` is on this machine.
+
+    A socket that only sends is bound by its first ``sendto`` to 0.0.0.0 and an ephemeral port, where any
+    host of the network can reach it; towards a loopback address nothing needs more than loopback (the
+    virtual rig's senders were reachable from the LAN).  Towards another host the system's choice stands.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        loopback = socket.inet_aton(socket.gethostbyname(address[0]))[0] == 127
+    except OSError:   # a name that does not resolve now: the send will say so
+        loopback = False
+    if loopback:
+        sock.bind(("127.0.0.1", 0))
+    return sock
+
+
 def _check_key(key: bytes) -> bytes:
     if not isinstance(key, bytes | bytearray) or len(key) < KEY_MIN_BYTES:
         raise LinkError(f"link key must be at least {KEY_MIN_BYTES} bytes (use load_key on the key file)")
@@ -260,7 +278,7 @@ class CommandSender:
         self._seq = int(clock() * 1e6) if start_seq is None else int(start_seq)
         if not 0 <= self._seq < _UINT64_MAX:
             raise LinkError(f"start_seq {start_seq} is outside the uint64 range")
-        self._sock = sock if sock is not None else socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock = sock if sock is not None else sender_socket(self.address)
 
     @property
     def seq(self) -> int:

@@ -21,6 +21,8 @@ import math
 import socket
 import struct
 
+from softseg.realtime.link import sender_socket
+
 __all__ = ["FIELDS", "MAGIC", "MODES", "PACKET", "STATES", "LOW_STATES", "VERSION", "WatchPublisher",
            "pack_watch", "unpack_watch"]
 
@@ -122,7 +124,7 @@ class WatchPublisher:
         self._next = -math.inf
         self._own = sock is None
         if sock is None:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock = sender_socket(self.address)      # 127.0.0.1 towards a watcher on this machine
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)   # never read: keep nothing
             sock.setblocking(False)
         self._sock = sock
