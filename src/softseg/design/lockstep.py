@@ -492,8 +492,8 @@ def read_plant_file(path) -> dict:
         raise SoftsegError(f"{path}: unknown key plant.{unknown[0]} (known: k, d, alpha)")
     try:
         return PlantOverride(**table).as_dict()
-    except (TypeError, ValueError) as e:
-        raise SoftsegError(f"{path}: [plant]: {e}") from None
+    except (TypeError, ValueError, SoftsegError) as e:   # PlantOverride names itself: the file is named here
+        raise SoftsegError(f"{path}: [plant]: {str(e).removeprefix('PlantOverride: ')}") from None
 
 
 def run_lockstep_excite(plan_dir, out_dir, *, plant: dict | None = None, trials=None, fmu=None,
