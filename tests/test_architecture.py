@@ -30,7 +30,8 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = ("plant_fmu", "realtime", "design", "live", "reports")  # each may import only those before it
-SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel", "softseg.build_accel")  # stdlib + each other
+SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel",  # stdlib + each other
+          "softseg.build_accel")
 SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
 WORKSTATION = ("softseg.realtime.deploy",)               # rooms that only their own modules and the shells import
 PART_OF = {"softseg.design.closed_loop": "softseg.design.cosim"}   # module -> the one module that imports it

@@ -119,16 +119,17 @@ class Range:
     def text(self) -> str:
         """The range as a message says it: ``in 1..100 psi``, ``> 0 and <= 3600 s``, ``0 (off) or in ...``."""
         unit = f" {self.unit}" if self.unit else ""
+        lo, hi = _num(self.lo), _num(self.hi)
         if self.lo_open or self.hi_open:
-            body = f"{'>' if self.lo_open else '>='} {self.lo:g} and {'<' if self.hi_open else '<='} {self.hi:g}{unit}"
+            body = f"{'>' if self.lo_open else '>='} {lo} and {'<' if self.hi_open else '<='} {hi}{unit}"
         else:
-            body = f"in {self.lo:g}..{self.hi:g}{unit}"
-        return f"{self.off:g} (off) or {body}" if self.off is not None else body
+            body = f"in {lo}..{hi}{unit}"
+        return f"{_num(self.off)} (off) or {body}" if self.off is not None else body
 
     def doc(self) -> str:
         """The range as docs/rig.md's table writes it: ``[1 .. 100]``, ``(0 .. 3600]``, ``0 (off) or [1 .. 10]``."""
-        body = f"{'(' if self.lo_open else '['}{self.lo:g} .. {self.hi:g}{')' if self.hi_open else ']'}"
-        return f"{self.off:g} (off) or {body}" if self.off is not None else body
+        body = f"{'(' if self.lo_open else '['}{_num(self.lo)} .. {_num(self.hi)}{')' if self.hi_open else ']'}"
+        return f"{_num(self.off)} (off) or {body}" if self.off is not None else body
 
     def check(self, value: Any, where: str) -> Any:
         """``value`` if it is a number in the range (an int for ``integer``, else a float).
@@ -148,6 +149,11 @@ class Range:
         if not self.contains(number):
             raise SoftsegError(f"{where} = {show(value)} must be {self.text()}")
         return number
+
+
+def _num(x: float) -> str:
+    """A bound as the messages and the docs write it: an integer in full (4294967295), else the shortest form."""
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e16 else f"{x:g}"
 
 
 def _as_number(value: Any, integer: bool) -> float | int | None:

@@ -23,7 +23,7 @@ from pathlib import Path
 from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.i2c_emulator import RigDevices, VirtualClock
 from softseg.design.scenario import MAX_DURATION_S, PlantOverride, Scenario, load_scenario
-from softseg.design.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, rig_result, rig_toml_text
+from softseg.design.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, check_run_inputs, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
 from softseg.files import check_output_dir, read_toml
 from softseg.plant_fmu import Parameters
@@ -255,7 +255,8 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
         raise SoftsegError(f"duration {dur:g} s must be > 0 and at most scenario {sc.name!r}'s {sc.duration_s:g} s")
     faults = dict(faults or {})
     link_faults = _link_faults(faults)
-    out = Path(out_dir).resolve() if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
+    out = check_run_inputs(Path(out_dir).resolve() if out_dir is not None else
+                           Path.cwd() / "softseg-out" / "rig" / sc.name, gains, params)
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)

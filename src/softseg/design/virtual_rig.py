@@ -27,14 +27,17 @@ from softseg.design.i2c_emulator import RigDevices
 from softseg.design.metrics import compute_metrics, divergence
 from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
+from softseg.files import check_output_dir
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
+from softseg.realtime.gains import load_gains
 from softseg.realtime.link import create_key_file
+from softseg.realtime.params import load_params
 from softseg.realtime.remote_bus import serve_request
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import read_telemetry
 
-__all__ = ["VirtualRig", "run_virtual_rig", "rig_result", "rig_toml_text"]
+__all__ = ["VirtualRig", "run_virtual_rig", "rig_result", "rig_toml_text", "check_run_inputs"]
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
@@ -315,6 +318,17 @@ def build_trace(plant_rows, high_csv) -> dict:
     return trace
 
 
+def check_run_inputs(out: Path, gains, params) -> Path:
+    """A virtual rig's inputs read (and checked) before its folder is made: the gains and the params.toml the
+    two programs will read, and the output folder (an alpha of 1e308 in params.toml left a folder with a key,
+    a rig.toml and an empty telemetry file behind)."""
+    if gains is not None:
+        load_gains(gains)
+    if params is not None:
+        load_params(params)
+    return check_output_dir(out, "virtual rig's")
+
+
 def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
                     gains=None, fmu=None, sim: CoSimulation | None = None, progress=None, faults=None,
                     safety: dict | None = None, params=None, watch_port: int | None = None) -> dict:
@@ -340,7 +354,8 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     dur = float(duration_s if duration_s is not None else sc.duration_s)
     if dur > sc.duration_s:
         raise SoftsegError(f"--duration-s {dur:g} is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
-    out = Path(out_dir).resolve() if out_dir is not None else Path.cwd() / "softseg-out" / "rig" / sc.name
+    out = check_run_inputs(Path(out_dir).resolve() if out_dir is not None else
+                           Path.cwd() / "softseg-out" / "rig" / sc.name, gains, params)
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)
