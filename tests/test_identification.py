@@ -473,3 +473,33 @@ def test_cli_identify_exit_status_of_a_failed_fit(tmp_path, clean3):
     assert out.exists() and "warning: accepted: " in so.getvalue()
     with contextlib.redirect_stderr(io.StringIO()):
         assert cli.main(["identify", "--data", str(_ms_copy(tmp_path, clean3)), "--out-file", str(out)]) == 2
+
+
+def test_a_search_stopped_at_its_evaluation_limit_is_a_failed_identification(tmp_path, capsys, monkeypatch):
+    """Issue 27, broken item 9: a plan that holds chamber 1 at 20 psi (nothing to tell k from alpha) recorded on
+    the lockstep virtual rig; least_squares stops at its evaluation limit far from the truth (the documented
+    plant, k = 0.4897): accepted before with a note, exit 0; now exit 1, nothing written, unless
+    --allow-poor-fit (which keeps the estimate and says why)."""
+    import hashlib
+
+    from softseg import cli
+    from softseg.plant_fmu import Parameters
+
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["identify", "--plan", "plan", "--trials", "1", "--duration-s", "20"]) == 0
+    trial, toml = tmp_path / "plan" / "trial_01.csv", tmp_path / "plan" / "plan.toml"
+    lines = trial.read_text().splitlines()
+    text = "\n".join([lines[0]] + [f"{row.split(',')[0]},20,0,0,0" for row in lines[1:]]) + "\n"
+    old = hashlib.sha256(trial.read_bytes()).hexdigest()
+    trial.write_text(text)
+    toml.write_text(toml.read_text().replace(old, hashlib.sha256(text.encode()).hexdigest()))
+    assert cli.main(["rig", "virtual", "--excite", "plan", "--out", "data"]) == 0
+    capsys.readouterr()
+    assert cli.main(["identify", "--data", "data", "--out-file", "params.toml"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "stopped at its evaluation limit (300 model solves)" in err, err
+    assert not (tmp_path / "params.toml").exists()
+    result = identification.identify(identification.load_trials(tmp_path / "data"), allow_poor_fit=True)
+    assert result.converged == (False,) and result.nfev[0] >= 300
+    assert not 0.5 < result.nominal["k"] / Parameters().k < 2.0     # the estimate it would have written
+    assert any("evaluation limit" in n for n in result.notes if n.startswith("accepted: "))

@@ -31,6 +31,7 @@ from softseg.files import check_output_dir
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.gains import load_gains
+from softseg.realtime.highlevel import EXIT_SAFE
 from softseg.realtime.link import create_key_file
 from softseg.realtime.params import load_params
 from softseg.realtime.remote_bus import serve_request
@@ -416,9 +417,10 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         rig.finished.wait(dur + 10.0)
         if rig.error is not None:
             raise SoftsegError(f"virtual rig: {rig.error}")
-        if proc.returncode != 0 and "kill_high_at_s" not in faults:
+        # EXIT_SAFE is a run that ended in the safe state: finished, its trace says what happened
+        if proc.returncode not in (0, EXIT_SAFE) and "kill_high_at_s" not in faults:
             raise SoftsegError(f"the high level exited with {proc.returncode}: {stderr.strip()[-500:]}")
-        high_stats = _json_tail(stdout, stderr)
+        high_stats = {**_json_tail(stdout, stderr), "returncode": proc.returncode}
         low = procs["low"]
         low.send_signal(signal.SIGTERM)        # as on the Pi: SIGTERM -> safe output -> exit (if still running)
         try:
