@@ -148,7 +148,8 @@ def read_plan_commands(folder, p_max_psi: float | None = None) -> tuple[dict, li
     limit = PLANT_RANGES["p_max_psi"].check(plan.get("p_max_psi", PLANT_RANGES["p_max_psi"].hi),
                                             f"{toml_path}: p_max_psi")
     limit = min(limit, p_max_psi) if p_max_psi is not None else limit
-    trials, seen = [], {}
+    trials: list[PlanCommands] = []
+    seen: dict[tuple[str, object], bool] = {}
     for td in tables:
         index, file, sha = _plan_index(toml_path, td, seen)
         path = folder / file

@@ -283,8 +283,8 @@ def power_down_from_raw(path) -> str:
     was written, or why nothing could be.
     """
     raw = _i2c_tables(path)
-    i2c = raw.get("i2c") if isinstance(raw.get("i2c"), dict) else {}
-    cal = i2c.get("calibration") if isinstance(i2c.get("calibration"), dict) else {}
+    i2c: dict = raw["i2c"] if isinstance(raw.get("i2c"), dict) else {}
+    cal: dict = i2c["calibration"] if isinstance(i2c.get("calibration"), dict) else {}
     where = {k: cal[k] for k in _WHERE_DACS if k in cal}
     try:
         minimal = rig_config_from_dict({"i2c": {**{k: i2c[k] for k in _WHERE_I2C if k in i2c},
