@@ -299,6 +299,7 @@ def test_weak_8_a_relative_half_width_out_of_range_names_the_file_and_key(here, 
     (("identify", "--plan", "p", "--trials", "100", "--duration-s", "3600"),
      "36000100 command samples is more than the 2000000 softseg runs at once"),
     (("design", "--spec", "spec.toml", "--no-workspace"), "spec.toml: angles_deg: 20000 angles is more than the 16"),
+    (("identify", "--synthetic", "--truth", "k=1e308"), "--truth k = 1e+308 must be in 0..100 N.m/rad"),
 ])
 def test_weak_10_unbounded_work_is_refused_with_the_bound(here, capsys, argv, word):
     (here / "spec.toml").write_text("angles_deg = [" + ", ".join(["5.0"] * 20000) + "]\n")

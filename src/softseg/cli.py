@@ -242,6 +242,9 @@ def _parse_truth(text: str | None) -> dict[str, float]:
             truth[key] = float(value)
         except ValueError:
             raise SoftsegError(f"--truth: {key} = {value!r} is not a number") from None
+        from softseg.plant_fmu.limits import RANGES
+
+        RANGES[key].check(truth[key], f"--truth {key}")   # the plant's range, named by the flag
     return truth
 
 
