@@ -314,3 +314,23 @@ def test_the_refusals_are_the_same_from_a_subprocess(tmp_path):
                        capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2 and r.stderr == "softseg: error: --step-s 1e-09: must be in 0.0001..1 s\n", r.stderr
     assert "Traceback" not in r.stdout and list(tmp_path.iterdir()) == []
+
+
+def test_params_half_widths_are_the_ranges_controller_toml_takes():
+    """A design over a params.toml's box writes its half-widths into controller.toml's [bounds]: same ranges."""
+    from softseg.realtime.gains import RANGES
+    from softseg.realtime.params import BOUND_RANGES
+
+    assert {k: (r.lo, r.hi) for k, r in BOUND_RANGES.items()} == {k: RANGES["bounds", k] for k in BOUND_RANGES}
+
+
+def test_weak_8_a_sweep_from_python_refuses_a_sample_outside_the_plant_range_before_any_run(tmp_path):
+    from softseg.design.sweep import run_sweep
+    from softseg.errors import SoftsegError
+    from softseg.plant_fmu import Parameters
+    from softseg.realtime.gains import Bounds
+
+    with pytest.raises(SoftsegError, match=r"box: sample random:\d+: alpha = 10\.\d+ must be in 1e-05\.\.10 N\.m/psi"):
+        run_sweep("smc", "free", tmp_path / "s.jsonl", samples=4, nominal=Parameters(alpha=9.9),
+                  bounds=Bounds(delta_alpha=0.5), workers=0, progress=False)
+    assert list(tmp_path.iterdir()) == []

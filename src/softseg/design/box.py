@@ -89,6 +89,10 @@ class Box:
     nominal_source: str
     provenance: str
 
+    def __post_init__(self):
+        # every box, however made, holds only plants within the plant's ranges (docs/rig.md, "Threat model")
+        check_reach(self.nominal, self.bounds, f"{self.source} (the {self.kind} box)")
+
     def corners(self) -> dict[str, Parameters]:
         """The eight corners (:func:`softseg.design.loop.uncertainty_corners`, without the nominal)."""
         out = uncertainty_corners(self.nominal, self.bounds)
@@ -158,13 +162,11 @@ def load_box(choice: str, params: str | os.PathLike | None = None) -> Box:
         nominal, identified = load_params(params)
         nominal_source = str(params)
     if choice == "draft":
-        check_reach(nominal, Bounds(), f"--box draft around {nominal_source}: the draft's")
         return draft_box(nominal, nominal_source)
     if choice == "identified":
         if identified is None:
             raise SoftsegError("--box identified needs a params.toml from `softseg identify` (--params FILE); "
                                "or use --box draft")
-        check_reach(nominal, Bounds(**identified), str(params))
         return Box(nominal, Bounds(**identified), "identified", str(params), nominal_source,
                    "the spread of the per-trial estimates (largest |trial - mean|, the draft's method)")
     return _read_box_file(Path(choice), nominal, nominal_source)

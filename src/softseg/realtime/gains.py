@@ -25,7 +25,7 @@ from pathlib import Path
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
 from softseg.plant_fmu import Parameters
-from softseg.realtime.params import BOUND_RANGES, load_params
+from softseg.realtime.params import load_params
 
 __all__ = ["Bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
            "check_gains", "load_nominal", "designed_params_sha256", "RANGES"]
@@ -102,8 +102,8 @@ class Gains:
 #: Wide enough for any tuning of this segment, narrow enough that no product in the control law overflows
 #: (k_sf = 1e308 made u infinite) and that the pre-inflation stays a small floor under p_max_psi.
 RANGES: dict[tuple[str, str], tuple[float, float]] = {
-    # the box's half-widths: params.toml's (softseg.realtime.params.BOUND_RANGES), which a design writes here
-    **{("bounds", k): (r.lo, r.hi) for k, r in BOUND_RANGES.items()}, ("bounds", "tau_m_nm"): (0.0, 100.0),
+    ("bounds", "delta_k"): (0.0, 100.0), ("bounds", "delta_d"): (0.0, 100.0),
+    ("bounds", "delta_alpha"): (0.0, 1.0), ("bounds", "tau_m_nm"): (0.0, 100.0),
     ("smc", "lambda_s"): (1e-3, 1000.0), ("smc", "epsilon"): (0.0, 1e5),
     **{(t, k): r for t in ("smcndo", "smcwndos") for k, r in (
         ("lambda_s", (1e-3, 1000.0)), ("k_sf", (0.0, 1e5)), ("eta", (0.0, 1e5)), ("mu", (1e-6, 100.0)),

@@ -26,8 +26,9 @@ ESTIMATED = ("k", "d", "alpha")
 UNITS = {"k": "N.m/rad", "d": "N.m.s/rad", "alpha": "N.m/psi"}
 #: The plant box's half-widths at the top of the file (absolute, in :data:`UNITS`).
 BOUND_KEYS = ("delta_k", "delta_d", "delta_alpha")
-#: Their ranges: those of controller.toml's ``[bounds]`` (softseg.realtime.gains.RANGES), which a design
-#: over this box writes; k, d and alpha themselves take the plant's (plant_fmu.limits.RANGES).
+#: Their ranges: those of controller.toml's ``[bounds]`` (softseg.realtime.gains.RANGES, which a design over this
+#: box writes; tests/test_limits.py checks they are the same); k, d and alpha take the plant's
+#: (plant_fmu.limits.RANGES).
 BOUND_RANGES: dict[str, Range] = {"delta_k": Range(0.0, 100.0, UNITS["k"]), "delta_d": Range(0.0, 100.0, UNITS["d"]),
                                   "delta_alpha": Range(0.0, 1.0, UNITS["alpha"])}
 
@@ -48,8 +49,9 @@ def _number(src: str, key: str, v: object, positive: bool) -> float:
         raise SoftsegError(f"{src}: {key} = {v!r} is not a finite number")
     if positive and not v > 0 or not positive and not v >= 0:
         raise SoftsegError(f"{src}: {key} = {v!r} must be {'> 0' if positive else '>= 0'}")
-    # then the documented range (alpha = 1e308 made the allocator's command infinite)
-    return float((PLANT_RANGES.get(key) or BOUND_RANGES[key]).check(v, f"{src}: {key}"))
+    # then the documented range of the key, when it has one (alpha = 1e308 made the allocator's command infinite)
+    rng = PLANT_RANGES.get(key) or BOUND_RANGES.get(key)
+    return float(v) if rng is None else float(rng.check(v, f"{src}: {key}"))
 
 
 def _check_tables(src: str, d: dict) -> None:

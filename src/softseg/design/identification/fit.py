@@ -25,11 +25,12 @@ from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, static_theta, variables
 from softseg.realtime.params import ESTIMATED, UNITS
 
-__all__ = ["DEFAULT_SEARCH_BOX", "MAX_NFEV", "MAX_NRMSE", "PLANT_BOX_METHOD", "CONFIDENCE_METHOD", "PoorFitError",
+__all__ = ["DEFAULT_SEARCH_BOX", "MAX_NRMSE", "PLANT_BOX_METHOD", "CONFIDENCE_METHOD", "PoorFitError",
            "IdentificationResult", "identify", "fit_problems"]
 
 #: The most model solves (with the Jacobian) the search of one trial makes; well-excited trials need 10 to 40.
 MAX_NFEV = 300
+__all__ += ["MAX_NFEV"]
 #: The box the search stays in (lower, upper), in the units of :data:`UNITS`; all > 0.
 DEFAULT_SEARCH_BOX: dict[str, tuple[float, float]] = {"k": (1e-3, 20.0), "d": (1e-3, 50.0), "alpha": (1e-5, 1.0)}
 _COND_MAX = 1e8  # condition number of the column-scaled Jacobian above which a trial is refused

@@ -38,6 +38,7 @@ from softseg.errors import SoftsegError
 from softseg.files import file_sha256
 from softseg.plant_fmu import Parameters
 from softseg.plant_fmu.build import resolve_fmu
+from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
 from softseg.realtime.gains import Bounds, Gains
 
 __all__ = ["SweepResult", "run_sweep", "sample_scenario", "infeasible_corners"]
@@ -591,6 +592,9 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
         raise SoftsegError("nothing to run: samples = 0 and no corners")
     if scheduler is not None and client is not None:
         raise SoftsegError("give a scheduler address or a client, not both")
+    for s in todo:   # before any run: a box that reached alpha > 10 made every sample an error, and exit 0
+        for key in ("k", "d", "alpha"):
+            PLANT_RANGES[key].check(getattr(s, key), f"box: sample {s.id}: {key}")
     if workers is not None:
         workers = check_int(workers, "workers", 0)
         if scheduler is not None or client is not None:

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 
 from softseg import __version__
-from softseg.design.box import check_reach
 from softseg.design.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
@@ -25,8 +24,8 @@ from softseg.realtime.controllers import CONTROLLERS
 from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
 from softseg.realtime.params import load_params
 
-__all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "CORNER_SIGNS",
-           "Sample", "SweepSpec", "box_samples", "box_draws", "plant_at", "default_sweep_path", "check_int"]
+__all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample",
+           "SweepSpec", "box_samples", "default_sweep_path", "check_int"]
 
 #: Version of the file layout (the header's ``softseg_sweep``).
 FORMAT_VERSION = 1
@@ -117,33 +116,20 @@ def box_samples(n: int, seed: int = 0, nominal: Parameters | None = None, bounds
     True
     """
     n = check_int(n, "samples", 0)
-    check_work(n, MAX_SWEEP_SAMPLES, "samples", "samples", "a sweep file holds one line per sample")
+    check_work(n, MAX_SWEEP_SAMPLES, "samples", "samples", "one line of the sweep file each: bounded before the draw")
     seed = check_int(seed, "seed", 0)
     P, B = nominal or Parameters(), bounds or Bounds()
-    box = {"k": P.k, "d": P.d, "alpha": P.alpha, "delta_k": B.delta_k, "delta_d": B.delta_d,
-           "delta_alpha": B.delta_alpha}
-    out = [Sample(f"random:{i}", i, *plant_at(box, row)) for i, row in enumerate(box_draws(seed, n))]
+    # one array, drawn row by row: row i is the same whatever n is (and as the report's historical loop)
+    u = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 3))
+    out = [Sample(f"random:{i}", i, P.k + B.delta_k * a, P.d + B.delta_d * b, P.alpha + B.delta_alpha * c)
+           for i, (a, b, c) in enumerate(u.tolist())]
     if corners:
-        out += [Sample(f"corner:{name}", None, *plant_at(box, CORNER_SIGNS[name])) for name in CORNERS]
+        for name in CORNERS:
+            kn, dn, an = name.split("-")
+            sk, sd, sa = (-1 if kn == "soft" else 1), (-1 if dn == "light" else 1), (-1 if an == "weak" else 1)
+            out.append(Sample(f"corner:{name}", None, P.k + sk * B.delta_k, P.d + sd * B.delta_d,
+                              P.alpha + sa * B.delta_alpha))
     return out
-
-
-#: The sign of each half-width at each corner: (k, d, alpha), -1 soft / light / weak, +1 stiff / damped / strong.
-CORNER_SIGNS: dict[str, tuple[int, int, int]] = {
-    name: tuple(-1 if part in ("soft", "light", "weak") else 1 for part in name.split("-"))  # type: ignore[misc]
-    for name in CORNERS}
-
-
-def box_draws(seed: int, n: int) -> list[list[float]]:
-    """The first ``n`` rows of a sweep's draw: one array, drawn row by row, so row i is the same whatever n is
-    (and as the report's historical loop); plain floats, as the sweep file records them."""
-    return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 3)).tolist()
-
-
-def plant_at(box: dict[str, float], u) -> tuple[float, float, float]:
-    """k, d, alpha of the plant at ``u`` in [-1, 1]^3 of ``box`` (the header's ``box``: centre and half-widths)."""
-    return (box["k"] + box["delta_k"] * u[0], box["d"] + box["delta_d"] * u[1],
-            box["alpha"] + box["delta_alpha"] * u[2])
 
 
 # --------------------------------------------------------------------------- what defines a sweep
@@ -213,13 +199,16 @@ class SweepSpec:
         return spec
 
     def _check_box(self) -> None:
-        """Every plant the sweep can draw is within the plant's ranges: checked before any run (a box reaching
-        alpha > 10 made every sample an error, and the sweep exited 0)."""
         P, B = self.nominal, self.bounds
-        for key, delta in (("k", B.delta_k), ("d", B.delta_d), ("alpha", B.delta_alpha)):
+        for key, centre, delta, low in (("k", P.k, B.delta_k, 0.0), ("d", P.d, B.delta_d, 0.0),
+                                        ("alpha", P.alpha, B.delta_alpha, None)):
             if not (math.isfinite(delta) and delta >= 0):
                 raise SoftsegError(f"box: delta_{key} = {delta!r} must be a finite number >= 0")
-        check_reach(P, B, "box")
+            lo = centre - delta
+            if (low is not None and lo < low) or (low is None and lo <= 0):
+                rule = "< 0" if low is not None else "<= 0"
+                raise SoftsegError(f"box: {key} - delta_{key} = {centre:.6g} - {delta:.6g} = {lo:.6g} {rule}: the "
+                                   f"box holds non-physical plants (narrow the bounds)")
 
     def box(self) -> dict[str, float]:
         """Centre and half-widths: ``k, d, alpha, delta_k, delta_d, delta_alpha``."""

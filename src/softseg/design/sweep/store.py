@@ -6,6 +6,7 @@ Part of :mod:`softseg.design.sweep` (docs/sweeps.md has the file layout).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -15,18 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from softseg.design.sweep.sampling import (
-    CORNER_SIGNS,
-    CORNERS,
-    FORMAT_VERSION,
-    IDENTITY_KEYS,
-    STATUSES,
-    box_draws,
-    plant_at,
-)
+from softseg.design.sweep.sampling import CORNERS, FORMAT_VERSION, IDENTITY_KEYS, STATUSES, box_samples
 from softseg.errors import SoftsegError
 from softseg.files import parse_json, read_bytes
+from softseg.plant_fmu import Parameters
 from softseg.ranges import MAX_SWEEP_SAMPLES
+from softseg.realtime.gains import Bounds
 
 __all__ = ["SweepFile", "MAX_SWEEP_BYTES", "read_sweep", "record_problem", "RepairResult", "repair_sweep", "Sink",
            "record_order"]
@@ -118,25 +113,24 @@ def _is_header(line: _Line) -> bool:
 def _judge(header: dict, lines: list[_Line]) -> None:
     """Set ``why`` on every record line that is not a record the header's sweep wrote.
 
-    Beyond the fields (:func:`record_problem`): the id is ``random:<index>`` with that index, or a corner;
-    k, d, alpha are the ones the header's seed and box give for that id (a forged ``random:7`` is not taken
-    as done; a header without box and seed, written by hand, is not checked so); an id on two lines is on
-    neither (which one is genuine cannot be told: the sample runs again).  A header whose box or seed is
-    not one raises SoftsegError (the caller names the file).
+    Beyond the fields (:func:`record_problem`): a ``random:<index>`` id has that index, a ``corner:`` id names a
+    corner, and the k, d, alpha of either are the ones the header's seed and box give for it (drawn again
+    with :func:`~softseg.design.sweep.sampling.box_samples`: a forged ``random:7`` is not taken as done); other
+    ids (the named plants of a verification) are not drawn, so not checked so; a header without box and seed,
+    written by hand, is not checked so either.  An id on two lines is on neither (which one is genuine cannot
+    be told: the sample runs again).  A header whose box or seed is not one raises SoftsegError (the caller
+    names the file).
     """
-    box, seed = header.get("box"), header.get("seed")
-    checkable = "box" in header or "seed" in header      # every header run_sweep writes has both
-    if checkable and not (isinstance(box, dict) and all(_is_number(box.get(k)) for k in _BOX_KEYS)
-                          and isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
-        raise SoftsegError(f"box = {_short(box)}, seed = {_short(seed)}: not the box and seed of a sweep header")
     for line in lines:
         if line.why is None:
             line.why = record_problem(line.obj) or _id_problem(line.obj)
-    indices = [ln.obj["index"] for ln in lines if ln.why is None and ln.obj["id"].startswith("random:")]
-    draws = box_draws(seed, max(indices) + 1) if checkable and indices else []
-    for line in lines:
-        if line.why is None and checkable:
-            line.why = _plant_problem(line.obj, box, draws)
+    if "box" in header or "seed" in header:     # every header run_sweep writes has both
+        indices = [ln.obj["index"] for ln in lines if ln.why is None and ln.obj["id"].startswith("random:")]
+        drawn = _header_samples(header, max(indices, default=-1) + 1)
+        for line in lines:
+            want = drawn.get(line.obj["id"]) if line.why is None else None
+            if want is not None:
+                line.why = _plant_problem(line.obj, want)
     first: dict[str, _Line] = {}
     for line in lines:
         if line.why is None:
@@ -145,7 +139,23 @@ def _judge(header: dict, lines: list[_Line]) -> None:
                 other.why = line.why = f"id {line.obj['id']!r} is on lines {other.lineno} and {line.lineno}"
 
 
-_BOX_KEYS = ("k", "d", "alpha", "delta_k", "delta_d", "delta_alpha")
+def _header_samples(header: dict, n: int) -> dict[str, tuple[float, float, float]]:
+    """k, d, alpha by id of the first ``n`` random samples and the corners of the header's seed and box."""
+    box, seed = header.get("box"), header.get("seed")
+    try:
+        if not isinstance(box, dict) or isinstance(seed, bool) or not isinstance(seed, int):
+            raise TypeError("not a table and an integer")
+        nominal = Parameters.from_mapping({**(header.get("nominal") or {}), **{k: box[k] for k in _ESTIMATED}},
+                                          "the header's nominal")
+        bounds = Bounds(**{f.name: box[f.name] for f in dataclasses.fields(Bounds) if f.name in box})
+        samples = box_samples(n, seed, nominal, bounds, corners=True)
+    except (TypeError, KeyError, ValueError, SoftsegError) as exc:
+        raise SoftsegError(f"box = {_short(box)}, seed = {_short(seed)}: not the box and seed of a sweep header "
+                           f"({exc})") from None
+    return {s.id: (s.k, s.d, s.alpha) for s in samples}
+
+
+_ESTIMATED = ("k", "d", "alpha")
 
 
 def _judge_or_refuse(path: Path, header: dict, lines: list[_Line]) -> None:
@@ -156,23 +166,20 @@ def _judge_or_refuse(path: Path, header: dict, lines: list[_Line]) -> None:
 
 
 def _id_problem(obj: dict) -> str | None:
+    """A ``random:`` id must carry its index (bounded), a ``corner:`` id a corner's name; other ids are other plants."""
     rid, index = obj["id"], obj.get("index")
-    if rid.startswith("random:"):
-        if not (isinstance(index, int) and 0 <= index < MAX_SWEEP_SAMPLES and rid == f"random:{index}"):
-            return f"id {_short(rid)} with index = {_short(index)} is not a sample of a sweep"
-        return None
-    if rid.startswith("corner:") and rid[7:] in CORNERS and index is None:
-        return None
-    return f"id {_short(rid)} is neither random:<index> nor a corner"
+    if rid.startswith("random:") and not (isinstance(index, int) and 0 <= index < MAX_SWEEP_SAMPLES
+                                           and rid == f"random:{index}"):
+        return f"id {_short(rid)} with index = {_short(index)} is not a sample of a sweep"
+    if rid.startswith("corner:") and (rid[7:] not in CORNERS or index is not None):
+        return f"id {_short(rid)} is not a corner of a sweep"
+    return None
 
 
-def _plant_problem(obj: dict, box: dict, draws: list) -> str | None:
-    rid = obj["id"]
-    u = draws[obj["index"]] if rid.startswith("random:") else CORNER_SIGNS[rid[7:]]
-    want = plant_at(box, u)
-    for key, w in zip(("k", "d", "alpha"), want):
+def _plant_problem(obj: dict, want: tuple[float, float, float]) -> str | None:
+    for key, w in zip(_ESTIMATED, want):
         if not math.isclose(obj[key], w, rel_tol=1e-12, abs_tol=1e-300):
-            return f"{key} = {obj[key]!r} is not the {w!r} the header's seed and box give {rid}"
+            return f"{key} = {obj[key]!r} is not the {w!r} the header's seed and box give {obj['id']}"
     return None
 
 
