@@ -255,10 +255,10 @@ def test_weak_7_the_shortest_plan_records_trials_identify_accepts(here, capsys):
 
 @pytest.mark.parametrize("line, word", [
     ("[plant]\nalpha = 1e-300", "[plant] alpha = 1e-300 must be in 1e-05..10 N.m/psi"),
-    ("[plant]\nreg_deadband_psi = 1e308", "[plant] reg_deadband_psi = 1e+308 must be <= 5"),
+    ("[plant]\nreg_deadband_psi = 1e308", "[plant] reg_deadband_psi = 1e+308 must be in 0..5 psi"),
     ("[plant]\nreg_rate_psi_s = 1e-300", "[plant] reg_rate_psi_s = 1e-300 must be 0 (off) or in 1..100000 psi/s"),
-    ("[plant]\nfabric_hyst_torque = 1e3", "[plant] fabric_hyst_torque = 1000.0 must be <= 1"),
-    ("[plant]\nk_press_per_psi = 5.0", "[plant] k_press_per_psi = 5.0 must be <= 4"),
+    ("[plant]\nfabric_hyst_torque = 1e3", "[plant] fabric_hyst_torque = 1000.0 must be in 0..1 N.m"),
+    ("[plant]\nk_press_per_psi = 5.0", "[plant] k_press_per_psi = 5.0 must be in 0..4 N.m/rad/psi"),
 ])
 def test_weak_8_non_physical_plants_are_refused_as_input(here, capsys, line, word):
     (here / "sc.toml").write_text(f"duration_s = 2.0\n{line}\n")

@@ -70,11 +70,9 @@ _RULES: dict[str, dict[str, tuple[str, str | None, float | None]]] = {
                   "rate_deg_s": ("float", ">0", 1000.0), "t_start_s": ("float", ">=0", MAX_DURATION_S),
                   "hold_s": ("float", ">=0", MAX_DURATION_S)},
     "obstacle": {"angle_deg": ("float", None, 180.0), "remove_at_s": ("float", ">=0", MAX_DURATION_S)},
-    # k, d, alpha and the unmodelled fabric effects: the variable table's sign, the plant's upper bound
-    # (plant_fmu.limits.RANGES; its lower bounds above the sign are checked by _check_plant_range)
-    "plant": {"k": ("float?", ">=0", PLANT_RANGES["k"].hi), "d": ("float?", ">=0", PLANT_RANGES["d"].hi),
-              "alpha": ("float?", ">0", PLANT_RANGES["alpha"].hi),
-              **{name: ("float?", variables.by_name(name)[1].lower or None, PLANT_RANGES[name].hi)
+    "plant": {"k": ("float?", ">=0", 100.0), "d": ("float?", ">=0", 100.0), "alpha": ("float?", ">0", 10.0),
+              # the unmodelled fabric effects, with the variable table's lower bounds (docs/model.md)
+              **{name: ("float?", variables.by_name(name)[1].lower or None, None)
                  for name in variables.EFFECT_PARAMETERS}},
     "sensor": {"latency_s": ("float", ">=0", 1.0), "noise_deg": ("float", ">=0", 10.0)},
 }
@@ -151,7 +149,8 @@ def _check_fields(obj: Any, table: str) -> None:
 
 
 def _check_plant_range(key: str, value: Any, where: str) -> None:
-    """A ``[plant]`` value within the plant's documented range (a positive alpha of 1e-300 is no actuator)."""
+    """A ``[plant]`` value within the plant's documented range, both ends (plant_fmu.limits.RANGES: a positive
+    alpha of 1e-300 is no actuator, a dead band of 1e308 a regulator that never opens); after the sign above."""
     if value is not None:
         PLANT_RANGES[key].check(value, where)
 
