@@ -41,8 +41,8 @@ from softseg.plant_fmu import Parameters, segment_math
 from softseg.ranges import MAX_SPEC_ANGLES, MAX_SPEC_SAMPLES, MAX_SPEC_VERIFIED, SEED, Range, check_work, show
 from softseg.realtime.gains import RANGES, Bounds, Gains, ModeGains, NDOGains, check_gains, gains_hash
 
-__all__ = ["Spec", "SPEC_RANGES", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains",
-           "write_controller", "eta_bound_along"]
+__all__ = ["Spec", "load_spec", "DesignInfeasibleError", "DesignResult", "design_gains", "write_controller",
+           "eta_bound_along"]
 
 # candidate grid: K = k_sf + eta/mu [1/s], lambda [1/s], k_w [1/s]; eta/mu : k_sf = 2 : 1 as the hand-tuned set
 # wide enough that the answer lies inside (docs/design.md): the command noise bounds K from above, the
@@ -110,6 +110,7 @@ SPEC_RANGES: dict[str, Range] = {
     "n_samples": Range(0, MAX_SPEC_SAMPLES, "plants", integer=True), "seed": SEED,
     "max_verified": Range(1, MAX_SPEC_VERIFIED, "candidates", integer=True),
 }
+__all__ += ["SPEC_RANGES"]
 
 
 class DesignInfeasibleError(SoftsegError):
