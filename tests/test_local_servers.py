@@ -178,3 +178,31 @@ def test_weak_4_the_virtual_rig_gives_no_report_port_unless_something_listens(tm
     watched = rig_toml_text(tmp_path, low_port=9, mocap_port=9, data_port=9, controller="smc", gains=None,
                             duration_s=1.0, watch_port=5, report_port=7)
     assert rig_config_from_dict(parse_toml(watched, "rig.toml", "rig"), "rig.toml", tmp_path).high.report_port == 7
+
+
+def test_the_virtual_bus_takes_junk_and_bombs_as_junk():
+    """The virtual rig's I2C-over-UDP: a request or a reply nested 30 000 deep is ignored, never a RecursionError
+    in the bus server's thread or in the low level's loop."""
+    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.realtime.remote_bus import RemoteBus, serve_request
+
+    bus = EmulatedBus(dac_vref_v=3.3)
+    bomb = ("[" * 30_000 + "]" * 30_000).encode()          # one datagram (under 64 KiB)
+    assert serve_request(bus, bomb) is None and serve_request(bus, b"\xff") is None and serve_request(bus, b"1") is None
+    server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    server.bind(("127.0.0.1", 0))
+
+    def answer():   # a bomb first, then the genuine reply
+        data, addr = server.recvfrom(65536)
+        server.sendto(bomb, addr)
+        server.sendto(serve_request(bus, data), addr)
+
+    t = threading.Thread(target=answer, daemon=True)
+    t.start()
+    remote = RemoteBus(f"127.0.0.1:{server.getsockname()[1]}")
+    try:
+        remote.write_byte(0x70, 1)        # the mux: the reply after the bomb is taken
+    finally:
+        remote.close()
+        t.join(10)
+        server.close()

@@ -14,6 +14,9 @@ import errno
 import json
 import socket
 
+from softseg.errors import SoftsegError
+from softseg.files import parse_json
+
 __all__ = ["METHODS", "RemoteBus", "serve_request"]
 
 METHODS = ("write_byte", "read_byte", "write_byte_data", "read_byte_data", "write_i2c_block_data",
@@ -53,8 +56,11 @@ class RemoteBus:
                 raise OSError(errno.ETIMEDOUT, f"{where}: no reply") from None
             except ConnectionRefusedError:
                 raise OSError(errno.ECONNREFUSED, f"{where}: nothing listens there") from None
-            rep = json.loads(data)
-            if rep.get("id") != self._id:
+            try:   # the bounded parser: a reply nested 10 000 deep is junk, not a RecursionError in the loop
+                rep = parse_json(data, where)
+            except SoftsegError:
+                continue
+            if not isinstance(rep, dict) or rep.get("id") != self._id:
                 continue
             if "errno" in rep:
                 raise OSError(int(rep["errno"]), str(rep.get("msg", "")))
@@ -94,9 +100,9 @@ class RemoteBus:
 def serve_request(bus, data: bytes) -> bytes | None:
     """The server side of one request: call ``bus`` (e.g. an EmulatedBus); the reply datagram (None: ignore)."""
     try:
-        req = json.loads(data)
+        req = parse_json(data, "virtual bus request")
         rid, method, args = req["id"], req["m"], req["a"]
-    except (ValueError, KeyError, TypeError):
+    except (SoftsegError, KeyError, TypeError):
         return None
     if method not in METHODS or not isinstance(args, list):
         return json.dumps({"id": rid, "errno": errno.EINVAL, "msg": f"unknown method {method!r}"}).encode()
