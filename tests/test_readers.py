@@ -77,9 +77,9 @@ def test_the_size_bound_is_checked_before_reading_and_named(tmp_path):
 
 
 @pytest.mark.parametrize("text, word", [
-    ("k = " + _nested(5000), "5000 deep"),
-    ("k = " + "{a = " * 40 + "1" + "}" * 40, "40 deep"),
-    ("[" + ".".join(["a"] * 40) + "]\nx = 1", "deep"),          # dotted tables nest without a bracket
+    ("k = " + _nested(5000), "more than the 32 deep"),
+    ("k = " + "{a = " * 40 + "1" + "}" * 40, "more than the 32 deep"),
+    ("[" + ".".join(["a"] * 40) + "]\nx = 1", "more than the 32 deep"),   # dotted tables nest without a bracket
     ("x = nan", "x = nan must be finite"), ("[t]\ny = -inf", "[t] y = -inf must be finite"),
     ("z = 99999999999999999999", "out of the 64-bit range"), ("w = " + "1" * 5001, "invalid TOML"),
     ("a = [1, 2\n", "invalid TOML"),
@@ -97,7 +97,8 @@ def test_brackets_in_strings_and_comments_are_not_nesting():
 
 
 @pytest.mark.parametrize("data, word", [
-    (_nested(200_000), "200000 deep"), ('{"m": ' + "1" * 5001 + "}", "5001 digits"), ("[1e400]", "1e400"),
+    (_nested(200_000), "more than the 32 deep"), ("[" * 33 + "]" * 33, "more than the 32 deep"),
+    ('{"m": ' + "1" * 5001 + "}", "5001 digits"), ("[1e400]", "1e400"),
     ("[NaN]", "NaN"), (b"\xff\xfe{", "not UTF-8"), ('{"a": ', "not valid JSON"),
 ])
 def test_json_nesting_numbers_and_bytes_are_one_line(data, word):
@@ -105,6 +106,7 @@ def test_json_nesting_numbers_and_bytes_are_one_line(data, word):
         parse_json(data, "m.json")
     assert str(e.value).startswith("m.json: not valid JSON (") and "\n" not in str(e.value) and word in str(e.value)
     assert parse_json('{"t": "[[[[{{{{"}', "m.json") == {"t": "[[[[{{{{"}
+    assert parse_json("[" * 32 + "]" * 32, "m.json") is not None          # 32 deep is read
 
 
 # ---------------------------------------------------------------------------------------------------- the probes
@@ -157,7 +159,7 @@ def _sweep_header() -> str:
 
 
 @pytest.mark.parametrize("line, word", [
-    ("[" * 200_000 + "]" * 200_000, "200000 deep"),
+    ("[" * 200_000 + "]" * 200_000, "more than the 32 deep"),
     ('{"id": "random:0", "index": 0, "status": "ok", "k": 0.5, "d": 0.8, "alpha": 0.02, "metrics": {"np": '
      + "1" * 5001 + '}, "error": null, "wall_time_s": 1.0}', "5001 digits"),
 ], ids=["nested", "5001-digits"])
@@ -187,7 +189,7 @@ def test_broken_4_toml_nested_5000_deep_is_one_line(tmp_path, what):
             "rig safe": ("rig", "safe", "--rig", bomb),
             "deploy": ("deploy", "--gains", bomb, "--rig", bomb, "--dry-run", "--offline")}[what]
     before = listing(tmp_path)
-    err = refused(cli(*argv, cwd=tmp_path), "bomb.toml", "5000 deep, more than the 32")
+    err = refused(cli(*argv, cwd=tmp_path), "bomb.toml", "nests arrays or tables more than the 32 deep")
     if what == "rig safe":   # the stop action still tries the power-down (no [i2c] tables: the default bus)
         assert "the bus cannot be opened" in err or "power-down" in err
     assert listing(tmp_path) == before
@@ -201,7 +203,8 @@ def test_rig_safe_powers_down_through_a_rig_toml_that_does_not_parse(tmp_path):
     try:
         rig = _rig_file(tmp_path, i2c={"virtual_bus": bus.address})
         rig.write_text(rig.read_text() + "\n[reference]\nbomb = " + _nested(5000) + "\n")
-        err = refused(cli("rig", "safe", "--rig", rig, cwd=tmp_path), "5000 deep", "wrote the MCP4725 power-down")
+        err = refused(cli("rig", "safe", "--rig", rig, cwd=tmp_path), "more than the 32 deep",
+                      "wrote the MCP4725 power-down")
         assert "nothing was written" not in err
         assert all(d.power_down == 0b01 and d.code == 0 for d in bus.bus.dacs.values())
     finally:

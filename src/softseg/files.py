@@ -8,7 +8,8 @@ file the tools read (docs/rig.md, "Threat model and limits"):
   refused without a read that could block; a symbolic link is followed, and
   what it points to must be a regular file too), and at most ``max_bytes`` of it;
 * bad bytes are ``path:line: not UTF-8 text``; TOML and JSON nested deeper than
-  :data:`MAX_NESTING` are refused before they are parsed (the parsers recurse);
+  :data:`MAX_NESTING` are refused (TOML by a linear scan before tomllib's recursive
+  parser sees it, JSON by json's recursion check and on the parsed value);
 * every number a TOML or JSON file holds is finite and an integer fits 64
   bits (``nan``, ``inf``, ``1e400`` and a 5001-digit integer are refused);
 * a CSV cell over the csv module's 128 KiB field limit is ``path:line``.
@@ -37,7 +38,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import itertools
 import json
 import math
 import numbers
@@ -97,6 +97,11 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
+def _too_big(path: Path, what: str, max_bytes: int, why: str, size: int | None = None) -> SoftsegError:
+    amount = "more than" if size is None else f"{_size(size)} is more than"
+    return SoftsegError(f"{path}: {amount} the {_size(max_bytes)} a {what} may have" + (f" ({why})" if why else ""))
+
+
 def read_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX_FILE_BYTES,
                why: str = "") -> bytes:
     """The bytes of the regular file ``path``, at most ``max_bytes`` of them.
@@ -130,9 +135,8 @@ def read_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise SoftsegError(f"{path}: cannot read the {what}: {_kind(st.st_mode)}, not a regular file")
-        too_big = (f"{path}: more than the {_size(max_bytes)} a {what} may have" + (f" ({why})" if why else ""))
         if st.st_size > max_bytes:
-            raise SoftsegError(too_big.replace(": more than", f": {_size(st.st_size)} is more than", 1))
+            raise _too_big(path, what, max_bytes, why, st.st_size)
         chunks, n = [], 0
         while True:     # bounded even if the file grows while it is read
             chunk = os.read(fd, min(1 << 20, max_bytes + 1 - n))
@@ -141,7 +145,7 @@ def read_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX
             chunks.append(chunk)
             n += len(chunk)
             if n > max_bytes:
-                raise SoftsegError(too_big)
+                raise _too_big(path, what, max_bytes, why)
     except OSError as exc:
         raise SoftsegError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
     finally:
@@ -162,22 +166,54 @@ def read_text(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX_
     return decode_utf8(path, read_bytes(path, what, max_bytes, why))
 
 
-# strings and comments, whose brackets are text: removed before the nesting of a TOML file is counted
-_TOML_TEXT = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'[^\'\n]*\'|#[^\n]*', re.S)
-_JSON_TEXT = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
-_BRACKETS = re.compile(r"[\[\]{}]")
+# TOML's nesting scan, before tomllib's recursive parser sees the text: brackets outside strings and comments, each
+# string skipped whole; every search starts where the last one ended, so the scan is linear whatever the quotes
+_TOML_OUTSIDE = re.compile(r'"""|\'\'\'|["\'#\[\]{}]')
+_BASIC_END = {'"""': re.compile(r'\\.|"""', re.S), '"': re.compile(r'\\.|["\n]', re.S)}
+_LITERAL_END = re.compile(r"['\n]")
 
 
-def _bracket_depth(text: str) -> int:
-    """The deepest nesting of ``[ ]`` and ``{ }`` in ``text`` (strings and comments removed first)."""
-    steps = (1 if c in "[{" else -1 for c in _BRACKETS.findall(text))
-    return max(itertools.accumulate(steps, initial=0))
+def _skip_basic(text: str, pos: int, end: re.Pattern) -> int:
+    """The position after a basic string that starts at ``pos`` (its escapes skipped), or the text's end."""
+    while (m := end.search(text, pos)) is not None:
+        pos = m.end()
+        if not m.group().startswith("\\"):
+            return pos
+    return len(text)
+
+
+def _toml_depth(text: str) -> int:
+    """The deepest nesting of ``[ ]`` and ``{ }`` outside TOML's strings and comments, in one linear pass
+    (it stops at the first bracket beyond :data:`MAX_NESTING`: 5000 brackets cost 33)."""
+    depth = deepest = pos = 0
+    n = len(text)
+    while (m := _TOML_OUTSIDE.search(text, pos)) is not None:
+        tok, pos = m.group(), m.end()
+        if tok in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+            if deepest > MAX_NESTING:
+                return deepest
+        elif tok in "]}":
+            depth = max(0, depth - 1)
+        elif tok == "#":
+            nl = text.find("\n", pos)
+            pos = n if nl < 0 else nl + 1
+        elif tok == "'''":
+            close = text.find("'''", pos)
+            pos = n if close < 0 else close + 3
+        elif tok == "'":
+            close_m = _LITERAL_END.search(text, pos)
+            pos = n if close_m is None else close_m.end()
+        else:
+            pos = _skip_basic(text, pos, _BASIC_END[tok])
+    return deepest
 
 
 def _refuse_deep(where: str, what: str, depth: int) -> None:
     if depth > MAX_NESTING:
-        raise SoftsegError(f"{where}: the {what} nests arrays or tables {depth} deep, more than the "
-                           f"{MAX_NESTING} softseg reads")
+        raise SoftsegError(f"{where}: the {what} nests arrays or tables more than the {MAX_NESTING} deep softseg "
+                           "reads")
 
 
 def _key_text(parts: list[str | int]) -> str:
@@ -220,7 +256,7 @@ def parse_toml(text: str, where: str, what: str, *, finite: bool = True) -> dict
     ``finite=False`` leaves the numbers unchecked (the nesting is always checked): for a reader that picks a
     few keys and checks those itself (``softseg rig safe`` reaching the DACs through a broken rig.toml).
     """
-    _refuse_deep(where, what, _bracket_depth(_TOML_TEXT.sub("", text)))
+    _refuse_deep(where, what, _toml_depth(text))
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -289,7 +325,9 @@ class _JsonNumber(SoftsegError):
 def parse_json(data: str | bytes, where: str, what: str = "JSON", *, allow_nan: bool = False) -> Any:
     """``data`` as JSON: nesting within :data:`MAX_NESTING`, numbers finite, integers within 64 bits.
 
-    ``allow_nan`` accepts ``NaN`` and ``Infinity`` (the status files write NaN for "no data yet").
+    ``allow_nan`` accepts ``NaN`` and ``Infinity`` (the status files write NaN for "no data yet").  The nesting
+    is checked on the parsed value (json's C scanner refuses deeper than Python's recursion limit itself, as a
+    RecursionError caught here): a sweep file's 100 000 lines are parsed at json's speed.
 
     Raises
     ------
@@ -300,19 +338,34 @@ def parse_json(data: str | bytes, where: str, what: str = "JSON", *, allow_nan: 
         text = data.decode("utf-8-sig") if isinstance(data, bytes) else data
     except UnicodeDecodeError as exc:
         raise SoftsegError(f"{where}: not valid JSON (not UTF-8: byte {data[exc.start]:#04x})") from None
-    depth = _bracket_depth(_JSON_TEXT.sub("", text))
-    if depth > MAX_NESTING:
-        raise SoftsegError(f"{where}: not valid JSON (the {what} nests {depth} deep, more than the {MAX_NESTING} "
-                           "softseg reads)")
     hooks: dict[str, Callable] = {"parse_int": _json_int}
     if not allow_nan:
         hooks.update(parse_float=_json_float, parse_constant=_json_constant)
+    too_deep = (f"{where}: not valid JSON (the {what} nests arrays or objects more than the {MAX_NESTING} deep "
+                "softseg reads)")
     try:
-        return json.loads(text, **hooks)
+        value = json.loads(text, **hooks)
     except _JsonNumber as exc:
         raise SoftsegError(f"{where}: not valid JSON ({exc})") from None
-    except (ValueError, RecursionError) as exc:      # JSONDecodeError is a ValueError
+    except RecursionError:      # json's scanner checks its recursion: 200 000 brackets end here, cleanly
+        raise SoftsegError(too_deep) from None
+    except ValueError as exc:   # JSONDecodeError is a ValueError
         raise SoftsegError(f"{where}: not valid JSON ({' '.join(str(exc).split())[:200]})") from None
+    if _deepest(value) > MAX_NESTING:
+        raise SoftsegError(too_deep)
+    return value
+
+
+def _deepest(value: Any) -> int:
+    """The nesting depth of a parsed value's containers (0 for a scalar); iterative, containers only."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, dict | list):
+            deepest = max(deepest, depth)
+            stack.extend((x, depth + 1) for x in (v.values() if isinstance(v, dict) else v)
+                         if isinstance(x, dict | list))
+    return deepest
 
 
 def read_json(path: str | os.PathLike, what: str = "JSON file", max_bytes: int = MAX_JSON_BYTES, *,
