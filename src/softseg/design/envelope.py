@@ -41,6 +41,7 @@ from softseg.design.scenario import (
 )
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
+from softseg.ranges import check_work
 
 __all__ = ["EnvelopeCase", "EnvelopePlants", "Envelope", "DEFAULT", "DRAFT_EXPERIMENTS", "CLASSES",
            "load_envelope"]
@@ -230,6 +231,8 @@ def _approach(plate_deg: float, speed: float) -> tuple[Waypoints, float]:
     return ref, t1 + 2.5
 
 
+#: The most cases an envelope file may hold (each runs on every plant: 100 cases x 18 plants is some 40 min).
+MAX_CASES = 100
 #: The built-in envelope.
 DEFAULT = Envelope()
 #: The draft's two experiments alone (``free`` and ``object``, as custom cases): the setting the draft tuned for.
@@ -324,9 +327,17 @@ def load_envelope(path: str | os.PathLike | None) -> Envelope:
             raise SoftsegError(f"{path}: [sensor] holds latency_s and noise_deg only")
         changes["sensor"] = dataclasses.replace(OPTITRACK, **{k: _numbers(path, f"[sensor] {k}", [v], 0.0, 1.0)[0]
                                                               for k, v in s.items()})
+    for attr, value in changes.items():
+        if isinstance(value, tuple):
+            check_work(len(value), MAX_CASES, f"{path}: [{_table_of(attr)}]", "cases")
     env = dataclasses.replace(DEFAULT, **changes)
-    env.cases()          # a custom scenario that does not load, or a duplicate name: now, before any run
+    # a custom scenario that does not load, or a duplicate name: now, before any run
+    check_work(len(env.cases()), MAX_CASES, str(path), "cases")
     return env
+
+
+def _table_of(attr: str) -> str:
+    return next((t for t, keys in _KEYS.items() if attr in keys.values()), attr)
 
 
 def _plants(path: Path, table: Any) -> EnvelopePlants:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from softseg.errors import SoftsegError
+from softseg.files import read_text
 
 __all__ = ["trapezoid_deg", "trapezoid", "waypoints_deg", "waypoints", "check_points", "read_points_csv",
            "MAX_WAYPOINTS", "MAX_PATH_RATE_DEG_S", "MAX_PATH_TIME_S", "MAX_PATH_ANGLE_DEG"]
@@ -142,17 +143,8 @@ def read_points_csv(path: str | Path, where: str) -> tuple[tuple[float, float], 
     """The ``t_s, theta_deg`` columns of a reference CSV (a header row, then numbers; ``#`` lines skipped),
     checked as :func:`check_points`; one-line :class:`SoftsegError` naming ``where`` and the file."""
     path = Path(path)
-    limit = 64 * MAX_WAYPOINTS
-    try:
-        if not path.is_file():
-            raise SoftsegError(f"{where} = {str(path)!r}: no such file")
-        if path.stat().st_size > limit:
-            raise SoftsegError(f"{where} = {str(path)!r}: larger than {limit} bytes")
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SoftsegError(f"{where} = {str(path)!r}: cannot read ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise SoftsegError(f"{where} = {str(path)!r}: not UTF-8 text ({exc.reason})") from None
+    # the one bounded reader (regular files only, a size limit, UTF-8): a FIFO or /dev/zero is refused at once
+    text = read_text(path, where, max_bytes=64 * MAX_WAYPOINTS)
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise SoftsegError(f"{where} = {str(path)!r}: empty (needs a header t_s,theta_deg and rows)")

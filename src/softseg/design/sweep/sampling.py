@@ -20,6 +20,7 @@ from softseg import __version__
 from softseg.design.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
+from softseg.ranges import MAX_SWEEP_SAMPLES, check_work
 from softseg.realtime.controllers import CONTROLLERS
 from softseg.realtime.gains import CORNER_NAMES, Bounds, Gains, box_corners, box_point, gains_hash, load_gains
 from softseg.realtime.params import load_params
@@ -137,6 +138,7 @@ def box_samples(n: int, seed: int = 0, nominal: Parameters | None = None, bounds
     True
     """
     n = check_int(n, "samples", 0)
+    check_work(n, MAX_SWEEP_SAMPLES, "samples", "samples", "one line of the sweep file each: bounded before the draw")
     seed = check_int(seed, "seed", 0)
     P, B = nominal or Parameters(), bounds or Bounds()
     # one array, drawn row by row: row i is the same whatever n is (and as the report's historical loop); each
