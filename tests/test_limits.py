@@ -58,6 +58,7 @@ def _code_ranges() -> dict[tuple[str, str], Range]:
     """Every range of the code, by (file or command, key or flag): the tables the readers check against."""
     from softseg.design import scenario
     from softseg.design.box import BOX_RANGES
+    from softseg.design.envelope import ENVELOPE_RANGES
     from softseg.design.excitation import PLAN_RANGES
     from softseg.design.tuning import SPEC_RANGES
     from softseg.plant_fmu.limits import RANGES as PLANT
@@ -80,6 +81,7 @@ def _code_ranges() -> dict[tuple[str, str], Range]:
     rows.update({("spec", k): r for k, r in SPEC_RANGES.items()})
     rows.update({("plan.toml", k): r for k, r in PLAN_RANGES.items()})
     rows.update({(f"softseg {c}", f): r for (c, f), (_, r) in cli.FLAG_RANGES.items()})
+    rows.update({("envelope.toml", k): r for k, r in ENVELOPE_RANGES.items()})
     return rows
 
 

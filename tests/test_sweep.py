@@ -389,7 +389,7 @@ def test_bad_input_is_a_one_line_error(case, tmp_path, capsys, fmu2, short, clus
         params = tmp_path / "params.toml"
         params.write_text("k = 0.5\nd = 0.8\nalpha = 0.02\ndelta_k = 0.6\ndelta_d = 0.1\ndelta_alpha = 0.001\n")
         argv += ["--params", str(params)]
-        word = "k = -0.1 < 0 at its corner"
+        word = "k - delta_k = 0.5 - 0.6 = -0.1, outside the plant's range"
     before = out.read_bytes() if out.exists() else None
     assert main(argv) == 2
     err = capsys.readouterr().err

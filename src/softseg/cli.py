@@ -782,6 +782,7 @@ FLAG_RANGES: dict[tuple[str, str], tuple[str, Range]] = {
     ("identify", "--seed"): ("seed", R.SEED),
     ("identify", "--noise-deg"): ("noise_deg", R.NOISE_DEG),
     ("design", "--workers"): ("workers", R.WORKERS),
+    ("envelope", "--workers"): ("workers", R.WORKERS),
     ("cosim", "--port"): ("port", R.PORT),
     ("cosim", "--speed"): ("speed", R.SPEED),
     ("report", "--seed"): ("seed", R.SEED),

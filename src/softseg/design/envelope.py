@@ -41,10 +41,10 @@ from softseg.design.scenario import (
 )
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
-from softseg.ranges import check_work
+from softseg.ranges import Range, check_work
 
 __all__ = ["EnvelopeCase", "EnvelopePlants", "Envelope", "DEFAULT", "DRAFT_EXPERIMENTS", "CLASSES",
-           "load_envelope"]
+           "ENVELOPE_RANGES", "MAX_CASES", "load_envelope"]
 
 #: Where every path starts moving [s] (the draft's trapezoid starts at 2 s).
 T_START_S = 2.0
@@ -253,22 +253,23 @@ _KEYS: dict[str, dict[str, str]] = {
     "retreat": {"enabled": "retreat"}, "removal": {"early_s": "early_removal_s", "late_s": "late_removal_s"},
     "custom": {"scenarios": "custom"},
 }
-#: The ranges a value must lie in: the documented envelope's outer limits (wider than the defaults).
-_RANGES = {"free_rate": ((0.01, 100.0), (-90.0, 90.0)), "soft_approach": ((1.0, 1e6), (0.01, 100.0)),
-           "hold_s": (0.0, 600.0), "plate_angle_deg": (-90.0, 90.0),
-           "plate_stiffness_n_m": (1.0, 1e6), "approach_deg_s": (0.01, 100.0), "early_removal_s": (0.0, 60.0),
-           "late_removal_s": (0.0, 14.0)}
+#: The ranges a value of envelope.toml must lie in (docs/rig.md's table of every number): the documented
+#: envelope's outer limits, wider than the defaults.
+ENVELOPE_RANGES: dict[str, Range] = {
+    "[free_rate] cases rate_deg_s": Range(0.01, 100.0, "deg/s"), "[free_rate] cases peak_deg": Range(-90.0, 90.0, "deg"),
+    "[hold] hold_s": Range(0.0, 600.0, "s"), "[plate_angle] angle_deg": Range(-90.0, 90.0, "deg"),
+    "[plate_stiffness] stiffness_n_m": Range(1.0, 1e6, "N/m"), "[approach] rate_deg_s": Range(0.01, 100.0, "deg/s"),
+    "[approach] soft stiffness_n_m": Range(1.0, 1e6, "N/m"), "[approach] soft speed_deg_s": Range(0.01, 100.0, "deg/s"),
+    "[removal] early_s": Range(0.0, 60.0, "s"), "[removal] late_s": Range(0.0, 14.0, "s"),
+    "[sensor] latency_s": Range(0.0, 1.0, "s"), "[sensor] noise_deg": Range(0.0, 1.0, "deg"),
+    "[plants] samples": Range(0, 1000, integer=True), "[plants] seed": Range(0, 2**32 - 1, integer=True),
+}
 
 
-def _numbers(path: Path, where: str, value: Any, lo: float, hi: float) -> tuple[float, ...]:
+def _numbers(path: Path, where: str, value: Any, rng: Range) -> tuple[float, ...]:
     if not isinstance(value, list) or not value:
         raise SoftsegError(f"{path}: {where} = {value!r:.60} must be a non-empty list of numbers")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
-            raise SoftsegError(f"{path}: {where} holds {v!r:.40}: each must be a number in {lo:g}..{hi:g}")
-        out.append(float(v))
-    return tuple(out)
+    return tuple(float(rng.check(v, f"{path}: {where}")) for v in value)
 
 
 def load_envelope(path: str | os.PathLike | None) -> Envelope:
@@ -311,22 +312,20 @@ def load_envelope(path: str | os.PathLike | None) -> Envelope:
                 if not isinstance(value, list) or not value or not all(isinstance(v, list) and len(v) == 2
                                                                        for v in value):
                     raise SoftsegError(f"{path}: {where} must be a list of {what} pairs")
-                (alo, ahi), (blo, bhi) = _RANGES[attr]
-                changes[attr] = tuple(zip(_numbers(path, f"{where} {what[1:].split(',')[0]}", [v[0] for v in value],
-                                                   alo, ahi),
-                                          _numbers(path, f"{where} {what[:-1].split(', ')[1]}", [v[1] for v in value],
-                                                   blo, bhi)))
+                first, second = what[1:-1].split(", ")
+                changes[attr] = tuple(zip(
+                    _numbers(path, f"{where} {first}", [v[0] for v in value], ENVELOPE_RANGES[f"{where} {first}"]),
+                    _numbers(path, f"{where} {second}", [v[1] for v in value], ENVELOPE_RANGES[f"{where} {second}"])))
             else:
-                lo, hi = _RANGES[attr]
-                changes[attr] = _numbers(path, where, value, lo, hi)
+                changes[attr] = _numbers(path, where, value, ENVELOPE_RANGES[where])
     if "plants" in data:
         changes["plants"] = _plants(path, data["plants"])
     if "sensor" in data:
         s = data["sensor"]
         if not isinstance(s, dict) or set(s) - {"latency_s", "noise_deg"}:
             raise SoftsegError(f"{path}: [sensor] holds latency_s and noise_deg only")
-        changes["sensor"] = dataclasses.replace(OPTITRACK, **{k: _numbers(path, f"[sensor] {k}", [v], 0.0, 1.0)[0]
-                                                              for k, v in s.items()})
+        changes["sensor"] = dataclasses.replace(OPTITRACK, **{
+            k: _numbers(path, f"[sensor] {k}", [v], ENVELOPE_RANGES[f"[sensor] {k}"])[0] for k, v in s.items()})
     for attr, value in changes.items():
         if isinstance(value, tuple):
             check_work(len(value), MAX_CASES, f"{path}: [{_table_of(attr)}]", "cases")
@@ -349,10 +348,7 @@ def _plants(path: Path, table: Any) -> EnvelopePlants:
         if key not in known:
             raise SoftsegError(f"{path}: unknown key {key!r} in [plants] (known: {', '.join(sorted(known))})")
         if key in ("samples", "seed"):
-            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= (1000 if key == "samples"
-                                                                                           else 2**32 - 1):
-                raise SoftsegError(f"{path}: [plants] {key} = {value!r} must be an integer in 0.."
-                                   f"{1000 if key == 'samples' else 2**32 - 1}")
+            value = ENVELOPE_RANGES[f"[plants] {key}"].check(value, f"{path}: [plants] {key}")
         elif not isinstance(value, bool):
             raise SoftsegError(f"{path}: [plants] {key} = {value!r} must be true or false")
         out[key] = value
