@@ -347,8 +347,9 @@ def test_run_high_is_not_ended_by_a_spoofed_timestamp():
         def receive(self, timeout_s=0.1):
             self.k += 1
             time.sleep(max(0.0, self.t0 + self.k / 120 - time.monotonic()))
-            # paced frames never run ahead of the local clock (a stall only delays them); the third is spoofed
-            return _frame(self.k, 1e9 if self.k == 3 else self.k / 120)
+            # paced frames never run ahead of the local clock (a stall only delays them); the third is spoofed.
+            # The arm sits on the path (0 deg): a command far from the pre-pressure is the spoofed frame's doing
+            return _frame(self.k, 1e9 if self.k == 3 else self.k / 120, theta=0.0)
 
     cfg = _cfg(safety={"mocap_timeout_ms": 100.0})
     tx = FakeSender(time.monotonic)

@@ -32,7 +32,10 @@ SPEC = Spec(n_samples=2, max_verified=2)
 
 @pytest.fixture(scope="module")
 def designed(fmu2):
-    return design_gains(SPEC, box=NARROW, fmu=fmu2, verify=True, workers=0)
+    # the box's plants only: the lab fabric lies outside a box this narrow around the documented plant (its
+    # regulators' slew and its stiffening are mismatch the box cannot hold), which the next fixture's design
+    # refuses for; the lab's own box comes from identifying its fabric (tests/test_design_envelope.py)
+    return design_gains(SPEC, box=NARROW, fmu=fmu2, verify=True, workers=0, lab_fabric=False)
 
 
 def _own_reduction(tr, scenario, p_max):
@@ -93,8 +96,11 @@ def test_design_meets_every_criterion_by_an_independent_loop_at_every_feasible_c
 def test_design_reports_its_search_and_the_box(designed):
     d = designed.as_dict()
     assert d["box"]["delta_k"] == NARROW.bounds.delta_k and d["failures"] == []
-    assert designed.verify.n_plants == 9 + SPEC.n_samples + 1     # nominal, 8 corners, samples, lab fabric
-    assert designed.verify.lab_fabric
+    assert designed.verify.n_plants == 9 + SPEC.n_samples           # nominal, 8 corners, samples
+    assert not designed.verify.lab_fabric
+    # and the operating envelope on the nominal and the corners (docs/design.md, "The operating envelope")
+    env = designed.verify.envelope
+    assert env is not None and env.ok and len({r["id"] for r in env.records}) == 9
     # margins hold at every corner and angle (python-control's, the reported table)
     T = 1.0 / designed.gains.controller_rate_hz
     for c in designed.checks:

@@ -202,6 +202,7 @@ def test_a_dead_or_absent_watcher_changes_nothing(short, tmp_path, sim, baseline
     else:
         pub = WatchPublisher(("127.0.0.1", 9), 120.0, sock=Recorder(fail_after=0, exc=OSError))
     try:
+        going.wait(timeout=120)   # the junk first: the run meets it from its start
         res = _run(short, tmp_path, sim, pub)
     finally:
         pub.close()
@@ -220,13 +221,16 @@ def test_a_flood_of_junk_on_the_watch_port_changes_nothing(short, tmp_path, sim,
     buf = WatchBuffer(maxlen=10_000)
     rx = UdpWatchReceiver(buf, ("127.0.0.1", 0)).start()
     pub = WatchPublisher(rx.address, 30.0)
-    stop = threading.Event()
+    stop, going = threading.Event(), threading.Event()
     flooded = {"n": 0}
 
     def flood():
         rng = random.Random(7)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            while not stop.is_set() and flooded["n"] < 20_000:
+            # at least 1000 datagrams whatever the scheduling (the run waits for them), then until it ends
+            while (not stop.is_set() or flooded["n"] < 1000) and flooded["n"] < 20_000:
+                if flooded["n"] >= 1000:
+                    going.set()
                 junk = rng.randbytes(rng.choice([0, 1, 64, PACKET.size, PACKET.size, 1400]))
                 if rng.random() < 0.3:
                     junk = MAGIC + junk[4:]
@@ -244,6 +248,7 @@ def test_a_flood_of_junk_on_the_watch_port_changes_nothing(short, tmp_path, sim,
     for t in threads:
         t.start()
     try:
+        going.wait(timeout=120)   # the junk first: the run meets it from its start
         res = _run(short, tmp_path, sim, pub)
     finally:
         stop.set()

@@ -36,7 +36,7 @@ def run_periods(ctrl, est: ThetaEstimator, period: FmuPeriod, write: Callable[[]
 
     ``v``, ``wv`` and ``tip`` are the FMU ports' value arrays (read, write, the mid-period tip); the rings
     hold ``delay_steps + 1`` samples, primed; ``flat`` (an ``array("d")`` of ``n * W``) takes the period's
-    ``W == 19`` trace values (the order of cosim's step columns) per period and ``modes`` its mode.  The
+    ``W == 20`` trace values (the order of cosim's step columns) per period and ``modes`` its mode.  The
     last period writes the commands (``write``) and makes no step; a refused step ends the run at its period.
     """
     size = delay_steps + 1
@@ -56,7 +56,7 @@ def run_periods(ctrl, est: ThetaEstimator, period: FmuPeriod, write: Callable[[]
                 ring_x[slot], ring_y[slot], ring_z[slot] = tip[0], tip[1], tip[2]
         slot = (k - delay_steps) % size if k >= delay_steps else 0
         theta_m, theta_dot_m = est.update(ring_x[slot] + nx[k], ring_y[slot] + ny[k], ring_z[slot] + nz[k])
-        p_psi, u, u_applied, saturated, mode, delta_hat, theta_target, _, evidence, w0, w1, w2 = step(
+        p_psi, u, u_applied, saturated, mode, delta_hat, theta_target, _, evidence, w0, w1, w2, speed = step(
             t, theta_m, theta_dot_m, refs[k])
         p1, p2, p3 = p_psi
         wv[0], wv[1], wv[2] = p1, p2, p3
@@ -80,6 +80,7 @@ def run_periods(ctrl, est: ThetaEstimator, period: FmuPeriod, write: Callable[[]
         flat[j + 16] = w0
         flat[j + 17] = w1
         flat[j + 18] = w2
+        flat[j + 19] = speed
         j += W
         modes[k] = mode
         if k == last:

@@ -57,13 +57,13 @@ _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
 TRACE_COLUMNS = ("t_s", "theta_ref_deg", "theta_target_deg", "theta_deg", "theta_meas_deg", "mode", "delta_hat",
                  "evidence_nm", "u", "u_applied", "saturated", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi",
                  "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present", "w_theta_nm_rad",
-                 "w_rate_nm_s_rad", "w_one_nm")
+                 "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")
 
 
 # the columns the loop writes per step, in radians where TRACE_COLUMNS says degrees (converted once at the end)
 _STEP_COLUMNS = ("theta_target_deg", "theta_deg", "theta_meas_deg", "delta_hat", "u", "u_applied", "saturated",
                  "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
-                 "tau_ext", "evidence_nm", "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
+                 "tau_ext", "evidence_nm", "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")
 
 
 def plant_parameters(nominal: Parameters, scenario: Scenario) -> Parameters:
@@ -270,7 +270,7 @@ class CoSimulation:
         trace["mode"] = np.array(modes[:rows], dtype=str)
         trace["obstacle_present"] = np.frombuffer(present_col, dtype=float)[:rows].copy()
         trace = {c: trace[c] for c in TRACE_COLUMNS}
-        for c in ("theta_target_deg", "theta_deg", "theta_meas_deg"):
+        for c in ("theta_target_deg", "theta_deg", "theta_meas_deg", "path_speed_deg_s"):
             trace[c] = np.degrees(trace[c])
         reason = refused or divergence(trace)
         finite = _finite_prefix(trace)

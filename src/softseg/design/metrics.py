@@ -26,7 +26,8 @@ from softseg.errors import SoftsegError
 
 __all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_OVERSHOOT_DEG",
            "TABLE_FOOTNOTE", "compute_metrics", "divergence", "metrics_table",
-           "measure_chatter", "detector_metrics", "WEIGHT_COLUMNS"]
+           "measure_chatter", "detector_metrics", "WEIGHT_COLUMNS", "SPEED_EDGES_DEG_S",
+           "speed_bin_key", "speed_bin_metrics"]
 
 #: The modes of the switching controller.
 MODES = ("normal", "compliant", "recovery")
@@ -332,12 +333,20 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
 WEIGHT_COLUMNS = ("w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
 
 
+#: The slow ends [deg/s] of the path-speed bins in which :func:`detector_metrics` reports the largest evidence
+#: (the path's remembered speed, trace column ``path_speed_deg_s``; the last bin has no upper end).
+SPEED_EDGES_DEG_S = (0.0, 0.3, 1.0, 2.0, 3.0, 5.0, 7.0, 9.5, 15.0)
+
+
 def detector_metrics(trace: Mapping[str, Any], e_th_deg: float, weight_box, settle_s: float = 1.0) -> dict[str, Any]:
     """What SMCWNDOS's contact detector saw in a run: the evidence, and its mismatch model against the box.
 
     Returns ``evidence_max_nm`` (the largest evidence D after ``settle_s``), ``evidence_off_path_max_nm`` (the
     largest while the measured bend was more than ``e_th_deg`` off the path, where a switch can fire: what the
-    thresholds are set from, docs/design.md) and ``mismatch_excess`` (how far the weights of the trace's
+    thresholds are set from, docs/design.md), ``evidence_by_speed`` (both, among the samples whose remembered path
+    speed lay in each bin from one of :data:`SPEED_EDGES_DEG_S` to the next: ``{"speed_deg_s", "max_nm",
+    "off_path_max_nm"}``, the bins' slow ends and their maxima) and
+    ``mismatch_excess`` (how far the weights of the trace's
     :data:`WEIGHT_COLUMNS` ever went outside ``weight_box``, ``((lo, hi), ...)`` in their units; 0 inside).
     """
     t = np.asarray(trace["t_s"], dtype=float)
@@ -349,9 +358,37 @@ def detector_metrics(trace: Mapping[str, Any], e_th_deg: float, weight_box, sett
     for col, (lo, hi) in zip(WEIGHT_COLUMNS, weight_box):
         w = np.asarray(trace[col], dtype=float)
         excess = max(excess, float(np.max(np.maximum(lo - w, w - hi), initial=0.0)))
+    speed = np.asarray(trace["path_speed_deg_s"], dtype=float)
+
+    def by_speed(sel):
+        # the largest evidence among the samples whose remembered path speed lies in each bin [edge, next edge):
+        # at the bin's slow end a threshold growing with the speed must stay above it (docs/design.md, "Thresholds")
+        edges = (*SPEED_EDGES_DEG_S, math.inf)
+        out = []
+        for lo, hi in zip(edges, edges[1:]):
+            b = sel & (speed >= lo) & (speed < hi)
+            out.append(float(d[b].max()) if b.any() else 0.0)
+        return out
+
     return {"evidence_max_nm": float(d[settled].max()) if settled.any() else 0.0,
             "evidence_off_path_max_nm": float(d[off].max()) if off.any() else 0.0,
+            "evidence_by_speed": {"speed_deg_s": list(SPEED_EDGES_DEG_S), "max_nm": by_speed(settled),
+                                  "off_path_max_nm": by_speed(off)},
             "mismatch_excess": max(excess, 0.0)}
+
+
+def speed_bin_key(kind: str, i: int) -> str:
+    """The scalar metric of a sweep line for bin ``i`` of :data:`SPEED_EDGES_DEG_S` (``kind``: "max" or
+    "off_path_max"): ``evidence_<kind>_nm_bin<i>``."""
+    return f"evidence_{kind}_nm_bin{i}"
+
+
+def speed_bin_metrics(by_speed: Mapping[str, Any] | None) -> dict[str, float]:
+    """:func:`detector_metrics`'s ``evidence_by_speed`` as scalar metrics (:func:`speed_bin_key`); {} for None."""
+    if not by_speed:
+        return {}
+    return {speed_bin_key(kind, i): float(x) for kind in ("max", "off_path_max")
+            for i, x in enumerate(by_speed[f"{kind}_nm"])}
 
 
 def _cell(x, fmt: str) -> str:

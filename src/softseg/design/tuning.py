@@ -33,6 +33,7 @@ from softseg.design.box import Box, draft_box, infeasible_reason
 from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.envelope import DEFAULT
 from softseg.design.envelope_run import run_envelope
+from softseg.design.metrics import SPEED_EDGES_DEG_S, speed_bin_key
 from softseg.design.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
 from softseg.design.plotting import plot_margins, to_frame
 from softseg.design.scenario import PlantOverride, load_scenario
@@ -381,11 +382,17 @@ def free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None, *, e
 
     * e_th = ``threshold_margin`` x the nominal plant's tracking error in the draft's ``free`` (at least
       :data:`E_TH_FLOOR_DEG`);
-    * Delta_th1 = ``threshold_margin`` x the largest evidence seen while the error was above e_th (where a switch
-      can fire), over the envelope's cases without a plate on the nominal, the lab fabric and
-      the box's corners (at least :data:`TH1_FLOOR_NM`); Delta_th2 = 0.4 Delta_th1;
-    * Delta_push = ``threshold_margin`` x the largest evidence seen anywhere in those runs (at least
-      2 Delta_th1): the evidence that is a contact whatever the error.
+    * th1(s) = Delta_th1 + delta_th1_nm_s_deg x s, a line in the path's remembered speed s, ``threshold_margin``
+      x above the largest evidence seen while the error was above e_th (where a switch can fire) in every speed
+      bin of :data:`softseg.design.metrics.SPEED_EDGES_DEG_S` at the bin's slow end, over the envelope's cases
+      without a plate on the nominal, the lab fabric and the box's corners; Delta_th1 at least
+      :data:`TH1_FLOOR_NM`, the slope the least that does it; th2 = 0.4 th1;
+    * Delta_push(s) likewise from the largest evidence seen anywhere in those runs (at least 2 th1 at every
+      speed): the evidence that is a contact whatever the error.
+
+    Fast motion shows evidence slow motion does not (the regulators' slew and lag, the arm's inertia): one
+    constant threshold is set by the fastest ramp and misses a slow push into foam; the line keeps the slow
+    thresholds as low as slow motion allows.
 
     Runs that do not do their task with the switch off (the loop itself fails there) are left out and listed;
     the envelope's verification judges them.  docs/design.md, "Thresholds".
@@ -417,13 +424,30 @@ def free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None, *, e
 
     off_path, off_where = worst("evidence_off_path_max_nm")
     anywhere, any_where = worst("evidence_max_nm")
-    th1 = round(max(spec.threshold_margin * off_path, TH1_FLOOR_NM), 4)
+    margin = spec.threshold_margin
+    speeds = SPEED_EDGES_DEG_S
+    # each speed bin's largest evidence over every run; the thresholds are lines in the path's speed that stay
+    # margin x above every bin's largest at its slow end (docs/design.md, "Thresholds")
+    off_bins = [max([r["metrics"][speed_bin_key("off_path_max", i)] for r in used], default=0.0)
+                for i in range(len(speeds))]
+    any_bins = [max([r["metrics"][speed_bin_key("max", i)] for r in used], default=0.0) for i in range(len(speeds))]
+    th1 = round(max(margin * off_bins[0], TH1_FLOOR_NM), 4)
+    th1_slope = round(_slope(th1, [margin * x for x in off_bins], speeds), 5)
+    push = round(max(margin * any_bins[0], 2.0 * th1), 4)
+    push_slope = round(max(_slope(push, [margin * x for x in any_bins], speeds), 2.0 * th1_slope), 5)
     modes = dataclasses.replace(gains.modes, e_th_deg=e_th, delta_th1_nm=th1, delta_th2_nm=round(0.4 * th1, 4),
-                                delta_push_nm=round(max(spec.threshold_margin * anywhere, 2.0 * th1), 4))
+                                delta_push_nm=push, delta_th1_nm_s_deg=th1_slope, delta_push_nm_s_deg=push_slope)
     return modes, {"nominal_error_deg": nominal_e, "max_evidence_nm": off_path, "evidence_case": off_where,
                    "max_evidence_anywhere_nm": anywhere, "evidence_anywhere_case": any_where,
+                   "by_speed": {"speed_deg_s": list(speeds), "off_path_max_nm": off_bins, "max_nm": any_bins},
                    "n_runs": len(used), "left_out": left_out,
                    "cases": sorted({f"{r['klass']}/{r['case']}" for r in run.records})}
+
+
+def _slope(at_rest: float, needed: list[float], speeds) -> float:
+    """The least slope [N.m per deg/s] of a line from ``at_rest`` that reaches each ``needed`` value at its
+    speed (0 when none is above ``at_rest``)."""
+    return max([(n - at_rest) / v for n, v in zip(needed, speeds) if v > 0.0 and n > at_rest], default=0.0)
 
 
 def _as_box(nominal, bounds, box):

@@ -49,6 +49,7 @@ cdef class SMCWNDOS(SMCNDO):
     cdef public double w_theta_lo, w_theta_hi, w_rate_lo, w_rate_hi, w_one_lo, w_one_hi
     cdef public double lag, forget, r_theta, r_rate, r_one, w_theta, w_rate, w_one
     cdef public double c00, c01, c02, c11, c12, c22, c_max, g00, g01, g02, g11, g12, g22
+    cdef public double th1_per_speed, push_per_speed, th2_share, path_speed, speed_decay
     cdef public object mode
 
     @cython.locals(a=double)
@@ -66,5 +67,6 @@ cdef class SMCWNDOS(SMCNDO):
     cpdef _switch(self, mode, double t, double theta, ref)
     @cython.locals(f=double, b=double, m=double, sigma=double, delta_hat=double, e=double, direction=double,
                    evidence=double, settled=bint, new_sigma=double, compensation=double, u=double,
-                   nominal=double, target=point, lead=double, dh_nm=double, doubt=double)
+                   nominal=double, target=point, lead=double, dh_nm=double, doubt=double, speed=double,
+                   held=double, th1=double, push=double, th2=double)
     cpdef step(self, double t, double theta, double theta_dot, ref)

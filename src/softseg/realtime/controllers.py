@@ -27,9 +27,14 @@ from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Gains, box_corners, check_gains
 
 __all__ = ["Command", "SMC", "SMCNDO", "SMCWNDOS", "CONTROLLERS", "make_controller",
-           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0", "COVERAGE_P0", "REGULATOR_DOUBT", "mismatch_box"]
+           "NORMAL", "COMPLIANT", "RECOVERY", "MISMATCH_P0", "COVERAGE_P0", "REGULATOR_DOUBT", "SPEED_MEMORY_S",
+           "mismatch_box"]
 
 NORMAL, COMPLIANT, RECOVERY = "normal", "compliant", "recovery"
+#: How long SMCWNDOS remembers the path's speed [s]: the speed is held at its peak and decays with this time
+#: constant, so that the evidence a fast stretch leaves behind (the regulators catching up) still meets the
+#: thresholds of that speed.
+SPEED_MEMORY_S = 1.0
 #: tuple.__new__, looked up once (not at each result: the compiled step makes two a call)
 _tuple_new = tuple.__new__
 
@@ -49,6 +54,8 @@ class Command(NamedTuple):
     w_theta: float                     # SMCWNDOS's mismatch model: the weight of theta [N.m/rad] (0 otherwise)
     w_rate: float                      # ... of theta_dot [N.m.s/rad]
     w_one: float                       # ... and its constant [N.m]
+    path_speed: float                  # SMCWNDOS's memory of the path's speed [rad/s], its thresholds' scale (0
+                                       # otherwise)
 
 
 def _sign(x: float) -> float:
@@ -122,7 +129,8 @@ class SMC(_SlidingMode):
         u = (thdd_d - self.lambda_s * e_dot - f - eta * _sign(sigma)) / b
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         # _tuple_new(Command, (...)) is what Command(...) does (a NamedTuple's __new__), without its Python frame
-        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma, 0.0, 0.0, 0.0, 0.0))
+        return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, 0.0, th_d, sigma, 0.0, 0.0, 0.0, 0.0,
+                                    0.0))
 
 
 class SMCNDO(_SlidingMode):
@@ -173,7 +181,7 @@ class SMCNDO(_SlidingMode):
         p_psi, _, u_applied, saturated, _ = self.allocator.allocate(u)
         self._observe(u, u_applied, nominal, f, b, delta_hat)
         return _tuple_new(Command, (p_psi, u, u_applied, saturated, NORMAL, delta_hat * self.alpha0 / b,
-                                       ref[0], sigma, 0.0, 0.0, 0.0, 0.0))
+                                       ref[0], sigma, 0.0, 0.0, 0.0, 0.0, 0.0))
 
 
 #: The mismatch model's prior covariance per weight [(N.m/rad)^2, (N.m.s/rad)^2, (N.m)^2]: weak, the data decide
@@ -233,7 +241,9 @@ class SMCWNDOS(SMCNDO):
       while ``|e| <= e_th`` only (where no switch can fire: what it learns can never be a contact it is about to
       miss), its weights projected onto their range over the declared box (:func:`mismatch_box`): whatever the
       data, the baseline is a mismatch some plant of the box has.
-    * Normal -> Compliant when ``|e| > e_th`` and ``D > th1``.
+    * Normal -> Compliant when ``|e| > e_th`` and ``D > th1``, or when ``D > Delta_push`` (a push along the path).
+      Each threshold grows with the path's recent speed ``s`` (its peak, decaying over :data:`SPEED_MEMORY_S`):
+      ``th1 = delta_th1_nm + delta_th1_nm_s_deg s``, ``Delta_push`` likewise, ``th2 = th1 delta_th2/delta_th1``.
     * Compliant: target = the current position plus ``probe_deg`` towards the path, at rest (a gentle push that
       keeps the plate detectable); only the baseline is compensated, not the contact.  -> Recovery when
       ``D < th2``, at once when the arm has moved more than ``e_th`` towards the path, or when the path has come
@@ -257,6 +267,13 @@ class SMCWNDOS(SMCNDO):
         self.ramp_rate = math.radians(mg.recovery_rate_deg_s)
         self.dwell_s = mg.dwell_s
         self.delta_th1_nm, self.delta_th2_nm, self.delta_push_nm = mg.delta_th1_nm, mg.delta_th2_nm, mg.delta_push_nm
+        # the thresholds grow with the path's recent speed [N.m per rad/s]: fast motion shows evidence (the
+        # regulators' slew and lag, inertia) that slow motion does not, and a slow push must not wait for it
+        self.th1_per_speed = math.degrees(mg.delta_th1_nm_s_deg)
+        self.push_per_speed = math.degrees(mg.delta_push_nm_s_deg)
+        self.th2_share = mg.delta_th2_nm / mg.delta_th1_nm
+        self.path_speed = 0.0  # the path's speed, held at its peak and decaying over SPEED_MEMORY_S [rad/s]
+        self.speed_decay = math.exp(-self.T / SPEED_MEMORY_S)
         self.mode = NORMAL
         self.t_switch = -math.inf
         self.baseline = 0.0    # [N.m]
@@ -395,6 +412,12 @@ class SMCWNDOS(SMCNDO):
 
         # -- the mode machine --------------------------------------------------------
         e = theta - ref[0]
+        speed = ref[1] if ref[1] > 0.0 else -ref[1]
+        held = self.path_speed * self.speed_decay
+        self.path_speed = speed if speed > held else held
+        th1 = self.delta_th1_nm + self.th1_per_speed * self.path_speed
+        push = self.delta_push_nm + self.push_per_speed * self.path_speed
+        th2 = self.th2_share * th1
         # the evidence is known to within the doubt: a contact must stand out by it, and the plate is gone only
         # when the evidence stays below th2 by it (in Compliant the upper end of the interval is what is compared)
         doubt = self._doubt()
@@ -411,12 +434,11 @@ class SMCWNDOS(SMCNDO):
             evidence = -self.direction * (dh_nm - self.baseline) - doubt
         settled = t - self.t_switch >= self.dwell_s
         new = self.mode
-        if self.mode == NORMAL and settled and (abs(e) > self.e_th and evidence > self.delta_th1_nm
-                                                or evidence > self.delta_push_nm):
+        if self.mode == NORMAL and settled and (abs(e) > self.e_th and evidence > th1 or evidence > push):
             # the draft's contact: the arm off its path and the evidence above th1; or evidence no free motion
             # shows, while the loop pushes the arm along the path into a yielding plate
             new = COMPLIANT
-        elif self.mode == COMPLIANT and ((settled and evidence < self.delta_th2_nm)
+        elif self.mode == COMPLIANT and ((settled and evidence < th2)
                                          or self.direction * (theta - self.anchor) > self.e_th
                                          or self.direction * (ref[0] - theta) < -self.e_th):
             # the evidence is gone, the arm has moved towards the path by more than e_th (nothing holds it any
@@ -425,8 +447,7 @@ class SMCWNDOS(SMCNDO):
             # longer stands between them)
             new = RECOVERY
         elif self.mode == RECOVERY:
-            if settled and (evidence > self.delta_th1_nm and abs(theta - target[0]) > self.e_th
-                            or evidence > self.delta_push_nm):
+            if settled and (evidence > th1 and abs(theta - target[0]) > self.e_th or evidence > push):
                 new = COMPLIANT
             elif self.direction * (target[0] - ref[0]) >= 0.0:
                 new = NORMAL
@@ -447,7 +468,7 @@ class SMCWNDOS(SMCNDO):
         self._observe(u, u_applied, nominal, f, b, delta_hat)
         self._actuate(u if self.commanded else u_applied, u_applied)
         return _tuple_new(Command, (p_psi, u, u_applied, saturated, self.mode, dh_nm, target[0], sigma, evidence,
-                                       self.w_theta, self.w_rate, self.w_one))
+                                       self.w_theta, self.w_rate, self.w_one, self.path_speed))
 
 
 CONTROLLERS = {"smc": SMC, "smcndo": SMCNDO, "smcwndos": SMCWNDOS}

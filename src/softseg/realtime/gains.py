@@ -133,6 +133,10 @@ class ModeGains:
     delta_th1_nm: float = 0.04        # contact evidence to enter Compliant [N.m]
     delta_th2_nm: float = 0.015       # contact evidence below which the plate is gone [N.m]
     delta_push_nm: float = 0.08       # contact evidence that is a contact whatever the tracking error [N.m]
+    # how the thresholds grow with the path's recent speed [N.m per deg/s]: th1 = delta_th1_nm + this x speed
+    # (th2 in proportion), Delta_push likewise with its own; 0 keeps them constant (the draft)
+    delta_th1_nm_s_deg: float = 0.0
+    delta_push_nm_s_deg: float = 0.0
     dwell_s: float = 0.4              # least time in a mode before the next switch
     probe_deg: float = 0.3            # Compliant target: the current position plus this, towards the path
     recovery_rate_deg_s: float = 1.0  # Recovery ramp rate
@@ -176,6 +180,7 @@ RANGES: dict[tuple[str, str], tuple[float, float]] = {
         ("k_w", (1e-3, 1e4)))},
     ("modes", "e_th_deg"): (1e-3, 90.0), ("modes", "delta_th1_nm"): (1e-6, 100.0),
     ("modes", "delta_th2_nm"): (0.0, 100.0), ("modes", "delta_push_nm"): (1e-6, 100.0),
+    ("modes", "delta_th1_nm_s_deg"): (0.0, 10.0), ("modes", "delta_push_nm_s_deg"): (0.0, 10.0),
     ("modes", "dwell_s"): (0.0, 3600.0),
     ("modes", "probe_deg"): (0.0, 90.0), ("modes", "recovery_rate_deg_s"): (1e-3, 1000.0),
     ("modes", "baseline_tau_s"): (1e-3, 3600.0),
@@ -234,6 +239,10 @@ def _check_relations(g: Gains, source: str) -> None:
     if g.modes.delta_push_nm < g.modes.delta_th1_nm:
         raise SoftsegError(f"{source}: [modes] delta_push_nm = {g.modes.delta_push_nm} must be at least "
                            f"delta_th1_nm = {g.modes.delta_th1_nm} (it switches without the tracking error)")
+    if g.modes.delta_push_nm_s_deg < g.modes.delta_th1_nm_s_deg:
+        raise SoftsegError(f"{source}: [modes] delta_push_nm_s_deg = {g.modes.delta_push_nm_s_deg} must be at least "
+                           f"delta_th1_nm_s_deg = {g.modes.delta_th1_nm_s_deg} (Delta_push stays above th1 at "
+                           f"every speed)")
     for name in ("smcndo", "smcwndos"):
         ndo = getattr(g, name)
         if ndo.k_w / g.controller_rate_hz >= 2.0:

@@ -38,7 +38,7 @@ __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run
 #: Angles in degrees like every file's bend (docs/rig.md, "The angle column"); the loop itself works in radians.
 HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "evidence_nm", "u",
                 "u_applied", "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us",
-                "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
+                "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")
 
 
 def reference_from_toml(path) -> tuple:
@@ -154,11 +154,11 @@ class HighLevel:
         nan = math.nan
         if cmd is None:
             row = (nan, deg(ref), nan, self.mode, nan, nan, nan, nan, 0)
-            model: tuple[float, float, float] = (nan, nan, nan)
+            model: tuple[float, float, float, float] = (nan, nan, nan, nan)
         else:
             row = (deg(theta_dot), deg(ref), deg(cmd.theta_target), cmd.mode, cmd.delta_hat_nm, cmd.evidence_nm, cmd.u,
                    cmd.u_applied, int(cmd.saturated))
-            model = (cmd.w_theta, cmd.w_rate, cmd.w_one)
+            model = (cmd.w_theta, cmd.w_rate, cmd.w_one, deg(cmd.path_speed))
         self.tel.log((self.t, *p, deg(theta), *row, self.state, seq, frame_no, now - self.t0_local, *tip, step_us,
                       *model))
 

@@ -29,6 +29,7 @@ from typing import Any, TextIO
 from softseg import __version__
 from softseg.design.box import infeasible_reason
 from softseg.design.cosim import CoSimulation, plant_parameters
+from softseg.design.metrics import speed_bin_metrics
 from softseg.design.localweb import LOCAL_HOSTS, free_tcp_port, guard_application
 from softseg.design.plotting import plot_sweep, sweep_rows, to_frame
 from softseg.design.scenario import Scenario
@@ -82,7 +83,8 @@ def _reduce(m: Mapping[str, Any]) -> dict[str, Any]:
             "detection_delay_s": None if onset is None or detected is None else detected - onset,
             "recovered_s": m.get("recovered_s"), "chatter_deg": chatter.get("amplitude_deg"),
             "chatter_hz": chatter.get("frequency_hz"), "evidence_max_nm": m.get("evidence_max_nm"),
-            "evidence_off_path_max_nm": m.get("evidence_off_path_max_nm"), "mismatch_excess": m.get("mismatch_excess")}
+            "evidence_off_path_max_nm": m.get("evidence_off_path_max_nm"), "mismatch_excess": m.get("mismatch_excess"),
+            **speed_bin_metrics(m.get("evidence_by_speed"))}
 
 
 def _one_line(text: str) -> str:
