@@ -647,12 +647,13 @@ def test_compliant_compensates_only_the_baseline():
         evidence = 0.5 * (TH1 + TH2) if mode != NORMAL else 0.5 * TH1   # no switch anywhere
         dh = put_evidence(ctrl, T_NOW, theta, theta_dot, ref, evidence)
         target = target_of(ctrl, T_NOW, theta, ref)
+        r_act = ctrl.r_act              # the regulators' lag as the step sees it (the step moves it on after the law)
         cmd = ctrl.step(T_NOW, theta, theta_dot, ref)
         assert cmd.mode == mode
         g = ctrl.ndo
         sigma = sigma_for(ctrl, target, theta, theta_dot)
-        # the modelled mismatch, a torque [N.m], without the regulators' lag (zero here: settled)
-        c = (ctrl.baseline - ctrl.r_act) / mass(theta) if comp == "baseline" else dh
+        # the modelled mismatch, a torque [N.m], without the regulators' lag
+        c = (ctrl.baseline - r_act) / mass(theta) if comp == "baseline" else dh
         u = -(S.drift(theta, theta_dot, P) + g.lambda_s * (theta_dot - target[1]) - target[2] + g.k_sf * sigma
               + g.eta * max(-1.0, min(1.0, sigma / g.mu)) + c) / S.input_gain(theta, P)
         assert cmd.u == pytest.approx(u, rel=1e-12, abs=1e-12)

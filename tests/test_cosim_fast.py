@@ -17,7 +17,7 @@ import pytest
 
 from softseg.design import fmu_instance
 from softseg.design.cosim import TRACE_COLUMNS, plant_parameters
-from softseg.design.scenario import PlantOverride, Sensor, load_scenario
+from softseg.design.scenario import Obstacle, Sensor, load_scenario
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.controllers import make_controller
@@ -63,7 +63,7 @@ def reference_run(inst, controller, scenario, observer_input=None):
                      math.degrees(now["theta"]), math.degrees(theta_m), cmd.mode, cmd.delta_hat_nm,
                      cmd.evidence_nm, cmd.u, cmd.u_applied, float(cmd.saturated), *cmd.p_psi, now["p_1_psi"],
                      now["p_2_psi"], now["p_3_psi"], now["in_contact"], now["tau_ext"], present, cmd.w_theta,
-                     cmd.w_rate, cmd.w_one))
+                     cmd.w_rate, cmd.w_one, math.degrees(cmd.path_speed)))
         if k == n - 1:
             break
         try:
@@ -103,8 +103,10 @@ CASES = {
     "latency-0-noise": ("object", "smcwndos", None, {"sensor": Sensor(latency_s=0.0, noise_deg=0.05), "seed": 3}),
     "latency-1-period": ("object", "smcndo", None, {"sensor": Sensor(latency_s=1 / 120, noise_deg=0.05)}),
     "latency-2.5-periods": ("free", "smcwndos", None, {"sensor": Sensor(latency_s=0.0208, noise_deg=0.02)}),
-    # the FMU refuses a step (test_cosim's diverging plant): the trace ends there, with the same reason
-    "refused": ("object", "smcwndos", None, {"plant": PlantOverride(k=0.1191, d=0.2944, alpha=0.03516)}),
+    # the FMU refuses a step (a plate of 1e6 N/m, undamped: beyond its RK4 substep): the trace ends there, with
+    # the same reason
+    "refused": ("object", "smcwndos", None, {"obstacle": Obstacle(angle_deg=10.0, remove_at_s=22.0,
+                                                                  stiffness_n_m=1e6, damping_n_s_m=0.0)}),
 }
 
 
@@ -124,7 +126,10 @@ def test_optimised_loop_gives_the_reference_trace_to_the_bit(case, pure, sim, re
         monkeypatch.setenv(fmu_instance.PURE_PYTHON_ENV, "1")
     result = sim.run(controller, sc, observer_input=observer)
     reference = reference_run(reference_inst, controller, sc, observer)
-    assert len(result.trace["t_s"]) == len(reference[0]["t_s"]) > 100
+    # (the refused run ends at its first step: the FMU fixes its substep's stability limit at initialization)
+    assert len(result.trace["t_s"]) == len(reference[0]["t_s"]) > (0 if case == "refused" else 100)
+    if case == "refused":
+        assert reference[1].startswith("the FMU refused the step at t = ")
     assert_same_trace(result, reference)
 
 

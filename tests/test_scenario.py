@@ -253,7 +253,7 @@ def test_scenario_to_dict_layout():
     assert d == {
         "name": "object", "duration_s": 50.0, "controller_rate_hz": 120.0, "seed": 0,
         "reference": {"start_deg": 0.0, "peak_deg": 15.0, "rate_deg_s": 1.0, "t_start_s": 2.0, "hold_s": 15.0},
-        "obstacle": {"angle_deg": 10.0, "remove_at_s": 22.0},
+        "obstacle": {"angle_deg": 10.0, "remove_at_s": 22.0, "stiffness_n_m": 10000.0, "damping_n_s_m": 5.0},
         "plant": {},
         "sensor": {"latency_s": 0.005, "noise_deg": 0.01},
     }

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import tomllib
 
+import numpy as np
 import pytest
 
 from softseg import SoftsegError
@@ -53,11 +54,63 @@ def test_controller_toml_round_trip(designed, tmp_path):
     assert meta["spec_phase_margin_deg"] == 45.0 and len(meta["content_sha256"]) == 64
 
 
-def test_thresholds_come_from_free_motion_with_the_margin(designed):
-    fm, modes = designed.free_motion, designed.gains.modes
-    assert modes.e_th_deg >= 2.0 * fm["nominal_error_deg"] - 1e-3 and modes.e_th_deg >= 0.24
-    assert modes.delta_th1_nm >= 2.0 * fm["max_evidence_nm"] - 1e-3
-    assert modes.delta_th2_nm < modes.delta_th1_nm
+def _path_speed_deg_s(scenario, t):
+    """The path's remembered speed as docs/controllers.md defines it, written out here: |the reference's rate|
+    held at its peak and decaying with SPEED_MEMORY_S."""
+    from softseg.realtime.controllers import SPEED_MEMORY_S
+
+    rate = np.abs(scenario.reference.at(t)[1])
+    out, held, decay = np.empty_like(rate), 0.0, math.exp(-(t[1] - t[0]) / SPEED_MEMORY_S)
+    for i, r in enumerate(rate):
+        held = max(r, held * decay)
+        out[i] = held
+    return out
+
+
+@pytest.mark.parametrize("plant", ["nominal", "lab-fabric", "soft-light-strong"])
+def test_thresholds_stay_twice_above_the_free_motion_evidence_at_its_speed(designed, sim, plant):
+    """Every free-motion sample of the envelope's fastest and slowest ramps, the switch off, re-run here: its
+    evidence is below half th1 at the path's speed where the error exceeds e_th, below half Delta_push
+    everywhere (the margin 2 of the spec); Delta_push >= 2 th1 at every speed; the floors hold."""
+    import dataclasses
+
+    from softseg.design.envelope import DEFAULT
+    from softseg.design.scenario import PlantOverride, lab_fabric
+
+    fm, m = designed.free_motion, designed.gains.modes
+    assert m.e_th_deg >= 2.0 * fm["nominal_error_deg"] - 1e-3 and m.e_th_deg >= 0.24
+    assert m.delta_th1_nm >= 0.02 and m.delta_push_nm >= 2 * m.delta_th1_nm - 1e-4
+    assert m.delta_push_nm_s_deg >= 2 * m.delta_th1_nm_s_deg - 1e-5
+    assert m.delta_th2_nm == pytest.approx(0.4 * m.delta_th1_nm, abs=1e-4)
+    off = dataclasses.replace(designed.gains, modes=dataclasses.replace(m, delta_th1_nm=100.0, delta_push_nm=100.0))
+    corner = uncertainty_corners(P, NARROW).get(plant)
+    over = lab_fabric() if plant == "lab-fabric" else (
+        PlantOverride(k=corner.k, d=corner.d, alpha=corner.alpha) if corner is not None else None)
+    for case in ("10 deg/s to 20 deg", "10 deg/s to 5 deg", "0.1 deg/s to 5 deg"):
+        sc = DEFAULT.case("free_rate", case).scenario
+        tr = sim.run("smcwndos", dataclasses.replace(sc, plant=over) if over else sc, off, nominal=P).trace
+        t = tr["t_s"]
+        speed = _path_speed_deg_s(sc, t)
+        np.testing.assert_allclose(tr["path_speed_deg_s"], speed, rtol=1e-9, atol=1e-9)   # the controller's own
+        d, e = tr["evidence_nm"], np.abs(tr["theta_meas_deg"] - tr["theta_ref_deg"])
+        late = t > 1.0
+        th1 = m.delta_th1_nm + m.delta_th1_nm_s_deg * speed
+        push = m.delta_push_nm + m.delta_push_nm_s_deg * speed
+        assert np.all(d[late] <= push[late] / 2 + 1e-3), (plant, case)
+        off_path = late & (e > m.e_th_deg)
+        assert np.all(d[off_path] <= th1[off_path] / 2 + 1e-3), (plant, case)
+
+
+def test_the_speed_lines_are_the_least_that_cover_the_bins(designed):
+    """th1's slope is the least from Delta_th1 that reaches 2x every speed bin's largest off-path evidence at the
+    bin's slow end: some bin binds it (or it is 0 and none is above), and no bin lies above it."""
+    fm, m = designed.free_motion, designed.gains.modes
+    speeds, off = fm["by_speed"]["speed_deg_s"], fm["by_speed"]["off_path_max_nm"]
+    need = [2 * x for x in off]
+    line = [m.delta_th1_nm + m.delta_th1_nm_s_deg * v for v in speeds]
+    assert all(lv >= n - 1e-4 for lv, n in zip(line, need))
+    if m.delta_th1_nm_s_deg > 0:
+        assert min(lv - n for lv, n, v in zip(line, need, speeds) if v > 0) == pytest.approx(0.0, abs=1e-4)
 
 
 def test_an_infeasible_spec_names_the_binding_corner_and_writes_nothing(fmu2, tmp_path):

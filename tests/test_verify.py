@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -191,13 +192,20 @@ def test_an_infeasible_spec_exits_1_names_corner_and_criterion_and_writes_nothin
     # one operating angle: the failing criterion (the detection delay) does not depend on it, and the margin
     # search over 3 angles was most of this test's time
     spec.write_text("detect_s = 0.001\nnp_ratio = 1.0\nn_samples = 0\nmax_verified = 1\nangles_deg = [10.0]\n")
+    # an envelope of one free ramp (its other classes empty): the criterion fails on the draft's object run, and
+    # the envelope's 200 runs were most of the time left
+    env = tmp_path / "envelope.toml"
+    env.write_text("[free_rate]\ncases = [[3.0, 15.0]]\n[hold]\nhold_s = []\n[plate_angle]\nangle_deg = []\n"
+                   "[plate_stiffness]\nstiffness_n_m = []\n[approach]\nrate_deg_s = []\nsoft = []\n"
+                   "[touched_twice]\nenabled = false\n[retreat]\nenabled = false\n[removal]\nearly_s = []\n"
+                   "late_s = []\n")
     out = tmp_path / "controller.toml"
     args = ["design", "--box", str(box), "--spec", str(spec), "--out-file", str(out), "--fmu", str(fmu2),
-            "--workers", "0"]
+            "--workers", "0", "--envelope", str(env)]
     assert main(args) == 1
     cap = capsys.readouterr()
     assert not out.exists()
-    assert "criterion 'detection delay [s]' at corner nominal" in cap.err
+    assert re.search(r"criterion 'detection delay \[s\]' at corner \S+ \(smcwndos on object", cap.err), cap.err
     assert "verified:" not in cap.out and "wrote" not in cap.out
     assert main(args + ["--allow-partial"]) == 1
     assert out.exists()

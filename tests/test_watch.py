@@ -202,7 +202,6 @@ def test_a_dead_or_absent_watcher_changes_nothing(short, tmp_path, sim, baseline
     else:
         pub = WatchPublisher(("127.0.0.1", 9), 120.0, sock=Recorder(fail_after=0, exc=OSError))
     try:
-        going.wait(timeout=120)   # the junk first: the run meets it from its start
         res = _run(short, tmp_path, sim, pub)
     finally:
         pub.close()

@@ -349,8 +349,8 @@ def _design(args) -> int:
     print(result.table())
     g = result.gains
     print(f"chosen: lambda = {g.smcwndos.lambda_s:g} 1/s, k_sf = {g.smcwndos.k_sf:g} 1/s, eta = {g.smcwndos.eta:g} "
-          f"rad/s2, mu = {g.smcwndos.mu:g} rad/s, k_w = {g.smcwndos.k_w:g} 1/s; e_th = {g.modes.e_th_deg:g} deg, "
-          f"delta_th1 = {g.modes.delta_th1_nm:g} N.m, delta_th2 = {g.modes.delta_th2_nm:g} N.m")
+          f"rad/s2, mu = {g.smcwndos.mu:g} rad/s, k_w = {g.smcwndos.k_w:g} 1/s")
+    print(f"thresholds: {result.thresholds_line()}")
     for note in result.grid_edges:
         print(f"note: {note} (the answer may lie beyond it)")
     e = result.eta_check

@@ -267,8 +267,8 @@ ENVELOPE_RANGES: dict[str, Range] = {
 
 
 def _numbers(path: Path, where: str, value: Any, rng: Range) -> tuple[float, ...]:
-    if not isinstance(value, list) or not value:
-        raise SoftsegError(f"{path}: {where} = {value!r:.60} must be a non-empty list of numbers")
+    if not isinstance(value, list):
+        raise SoftsegError(f"{path}: {where} = {value!r:.60} must be a list of numbers (an empty one: none)")
     return tuple(float(rng.check(v, f"{path}: {where}")) for v in value)
 
 
@@ -309,8 +309,7 @@ def load_envelope(path: str | os.PathLike | None) -> Envelope:
                                                                            else path.parent / v) for v in value)
             elif attr in ("free_rate", "soft_approach"):
                 what = "[rate_deg_s, peak_deg]" if attr == "free_rate" else "[stiffness_n_m, speed_deg_s]"
-                if not isinstance(value, list) or not value or not all(isinstance(v, list) and len(v) == 2
-                                                                       for v in value):
+                if not isinstance(value, list) or not all(isinstance(v, list) and len(v) == 2 for v in value):
                     raise SoftsegError(f"{path}: {where} must be a list of {what} pairs")
                 first, second = what[1:-1].split(", ")
                 changes[attr] = tuple(zip(

@@ -51,10 +51,10 @@ ROBUSTNESS_WORKERS = None  # Dask worker processes for the robustness sweeps (No
 #: The synthetic identification's motion-capture noise on theta [deg]: the one sensor model, the built-in
 #: scenarios' (softseg.design.scenario.OPTITRACK, docs/design.md "Sensor model").
 NOISE_DEG = OPTITRACK.noise_deg
-#: The report's design: the spec's defaults, with the co-simulated verification at the nominal plant, the
-#: feasible corners and the lab fabric; the samples drawn from the box are the robustness page's (200 of them,
-#: on Dask) rather than the design's 32, which would double the report's time (docs/design.md).
-REPORT_SPEC = Spec(n_samples=0, max_verified=1)
+#: The report's design: ``softseg design``'s, the spec's defaults (its samples from the box, every candidate it
+#: verifies, the operating envelope), so that the report's verdict is the design's on the same plants: a report
+#: never says "met" where ``softseg design`` refuses (docs/design.md).
+REPORT_SPEC = Spec()
 #: Below this [deg] a chatter spectrum's peak is the analysis floor's slow wander, not a limit cycle.
 CHATTER_NONE_BELOW_HZ = 1.0
 #: The status of a corner that cannot do the task (softseg.design.box.infeasible_reason): left out of the worst corner.
@@ -129,7 +129,8 @@ def mpo_floor(free_rows: list[dict]) -> float:
 def table2_claims(runs: dict[str, dict], floor_deg: float, np_ratio: float = 0.5) -> dict:
     """The draft's Table 2 claims on one plant's object runs ``{"smc": m, "smcndo": m, "smcwndos": m}``.
 
-    Returns ``{claim: True | False | None}`` (None: not decidable, a run diverged or has no value):
+    Returns ``{claim: True | False | None}`` (None: not decidable, a run diverged or has no value; a run that
+    failed its task still measured its NP and MPO: a baseline that overshoots is what the claims compare with):
     ``NP(SMC) >= 0.8`` and ``NP(SMCNDO) >= 0.8`` (both push near the limit), ``NP(SMCWNDOS) <= np_ratio x
     both`` (the significant reduction), ``MPO(SMCNDO) largest`` (its wind-up) and ``MPO(SMCWNDOS)
     smallest`` (within ``floor_deg``: a tie).
@@ -141,7 +142,7 @@ def table2_claims(runs: dict[str, dict], floor_deg: float, np_ratio: float = 0.5
     >>> sorted(k for k, v in table2_claims(m, 0.05).items() if v)[:2]
     ['MPO(SMCNDO) largest', 'MPO(SMCWNDOS) smallest (ties within the floor)']
     """
-    ok = {k: v for k, v in runs.items() if v is not None and v.get("status", "ok") == "ok"}
+    ok = {k: v for k, v in runs.items() if v is not None and v.get("status", "ok") in ("ok", "failed")}
 
     def val(c, key):
         return (ok.get(c) or {}).get(key)
@@ -359,7 +360,8 @@ def run_pipeline(folder: str | Path, *, trials: list[Trial] | None = None, data_
 
     t0 = time.perf_counter()
     spec = REPORT_SPEC
-    design = design_gains(spec, box=box, fmu=fmu_path, verify=True, workers=0)
+    # the same verification as softseg design's: the same spec, envelope, lab fabric and workers (one per core)
+    design = design_gains(spec, box=box, fmu=fmu_path, verify=True, workers=ROBUSTNESS_WORKERS)
     gains = design.gains
     controller_toml = write_controller(folder / "controller.toml", design, params_toml)
     g = gains.smcwndos

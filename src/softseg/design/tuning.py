@@ -235,12 +235,25 @@ class DesignResult:
             relax = RELAX.get(first["criterion"], "a narrower box")
             lines.append(f"binding: {key} failed at {len(items)} run(s), e.g. {first['plant']} on "
                          f"{first['scenario']}; to relax: {relax}")
+        if any("detected" in f.get("error", "") or "false contact" in f.get("error", "") for f in bad):
+            lines.append(f"the detector's thresholds: {self.thresholds_line()}")
         if self.box is not None:
             pct = self.box.relative_pct()
             lines.append(f"the box: {self.box.kind}, k +- {pct['k']:g} %, d +- {pct['d']:g} %, alpha +- "
                          f"{pct['alpha']:g} % ({self.box.bounds.shape}); a narrower box relaxes every criterion at "
                          "once: identify the arm on the rig (softseg identify --data; docs/design.md, 'The box')")
         return lines
+
+    def thresholds_line(self) -> str:
+        """SMCWNDOS's thresholds and what set them, one line: e_th, th1 and Delta_push as lines in the path's
+        speed, and the free-motion run of the largest evidence (docs/design.md, "Thresholds")."""
+        m, fm = self.gains.modes, self.free_motion or {}
+        where = fm.get("evidence_case") or fm.get("evidence_anywhere_case")
+        origin = (f"; the largest free-motion evidence {fm.get('max_evidence_anywhere_nm', 0.0):.3g} N.m in {where}"
+                  if where else "")
+        return (f"e_th = {m.e_th_deg:g} deg, th1 = {m.delta_th1_nm:g} + {m.delta_th1_nm_s_deg:g} x speed, Delta_push = "
+                f"{m.delta_push_nm:g} + {m.delta_push_nm_s_deg:g} x speed [N.m; speed in deg/s], th2 = "
+                f"{m.delta_th2_nm / m.delta_th1_nm:.2g} th1{origin}")
 
     @property
     def baseline_divergences(self) -> list[dict]:

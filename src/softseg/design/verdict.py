@@ -19,8 +19,8 @@ Examples
 >>> task_failures(trace, FREE, detector=True)
 []
 >>> trace["theta_deg"] = np.zeros_like(t)          # an arm that never moves
->>> task_failures(trace, FREE, detector=True)[0]   # doctest: +ELLIPSIS
-'left the path in free motion: |theta - theta_ref| up to 15 deg ... for 40 s from t = 4.508 s'
+>>> print(task_failures(trace, FREE, detector=True)[0])   # doctest: +ELLIPSIS
+left the path in free motion: |theta - theta_ref| up to 15 deg (bound 2 deg ...) for 40 s from t = 4.508 s
 """
 
 from __future__ import annotations

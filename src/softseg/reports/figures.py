@@ -245,7 +245,8 @@ TABLE2_HEAD = ["controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "d
 
 def table2_cells(rows: list[dict]) -> list[list[str]]:
     """The strings of the Table 2 page (also the CSV's formatting)."""
-    return [[LABELS[r["controller"]] + (" DIVERGED" if r.get("status") == "diverged" else ""), r["scenario"],
+    return [[LABELS[r["controller"]] + (f" {r['status'].upper()}" if r.get("status", "ok") != "ok" else ""),
+             r["scenario"],
              _fmt(r["np"]), _fmt(r["mpo_deg"]), _fmt(r["rmse_deg"]),
              _fmt(r["detection_delay_s"]), _fmt(r["max_pressure_psi"], ".2f"), _fmt(r["chatter_deg"])]
             for r in rows]
@@ -257,8 +258,8 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
                 thresholds: dict | None = None, baseline_divergences: list | None = None) -> Figure:
     """Table 2 on the nominal plant, then the draft's claims as PASS/FAIL on the nominal plant, every feasible
     corner and the lab fabric (``claims``: [{"plant", claim: bool | None}]), with the MPO floor, SMC's eta and
-    what set SMCWNDOS's thresholds (``thresholds``: e_th_deg, delta_th1_nm, margin, nominal_error_deg,
-    max_evidence_nm, evidence_plant)."""
+    what set SMCWNDOS's thresholds (``thresholds``: e_th_deg, delta_th1_nm, delta_th1_nm_s_deg, delta_push_nm,
+    delta_push_nm_s_deg, margin, nominal_error_deg, max_evidence_nm, evidence_case)."""
     fig = _page("7  Table 2: the draft's claims on the nominal plant, the feasible corners and the lab fabric")
     gs = fig.add_gridspec(3, 1, height_ratios=[1.0, 1.25, 0.45])
     ax = fig.add_subplot(gs[0])
@@ -271,7 +272,8 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
         delay = None if onset is None or det is None else det - onset
         cells.append([LABELS[r["controller"]], r["scenario"], _fmt(r["np"]), _fmt(r["mpo_deg"]),
                       _fmt(r["rmse_deg"]), _fmt(delay), _fmt(r.get("saturation_fraction")),
-                      _fmt(r.get("steady_error_deg")), "DIVERGED" if r.get("status") == "diverged" else "ok"])
+                      _fmt(r.get("steady_error_deg")),
+                      r.get("status", "ok") if r.get("status", "ok") == "ok" else r["status"].upper()])
     tab = ax.table(cellText=cells, colLabels=head, loc="center", cellLoc="center")
     tab.auto_set_font_size(False)
     tab.set_fontsize(8)
@@ -317,13 +319,16 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
     for name, why in (excluded or {}).items():
         lines.append(f"excluded {name}: {why}")
     if thresholds:
-        # why SMCWNDOS detects when it does: contact needs |e| > e_th and the evidence above Delta_th1, and
-        # Delta_th1 is set by the largest evidence free motion shows over the box
+        # why SMCWNDOS detects when it does: contact needs |e| > e_th and the evidence above th1 (or above
+        # Delta_push whatever the error), both lines in the path's speed set by the envelope's free motion
         lines.append(f"SMCWNDOS declares contact when |e| > e_th = {thresholds['e_th_deg']:.3g} deg and the evidence "
-                     f"> Delta_th1 = {thresholds['delta_th1_nm']:.3g} N.m, set by the free motion:")
-        lines.append(f"  {thresholds['margin']:g} x the nominal plant's error ({thresholds['nominal_error_deg']:.3g} "
-                     f"deg) and the box's largest evidence ({thresholds['max_evidence_nm']:.3g} N.m, at "
-                     f"{thresholds['evidence_plant']}), each with a floor (docs/design.md)")
+                     f"> th1 = {thresholds['delta_th1_nm']:.3g} + {thresholds['delta_th1_nm_s_deg']:.3g} x speed, or "
+                     f"> Delta_push = {thresholds['delta_push_nm']:.3g} + {thresholds['delta_push_nm_s_deg']:.3g} x "
+                     "speed [N.m; the path's speed in deg/s]")
+        lines.append(f"  set by the free motion: {thresholds['margin']:g} x the nominal plant's error "
+                     f"({thresholds['nominal_error_deg']:.3g} deg) and the largest evidence "
+                     f"({thresholds['max_evidence_nm']:.3g} N.m, in {thresholds['evidence_case']}), floors "
+                     "(docs/design.md)")
     if failures:
         lines.append(f"design verification: {len(failures)} failed criteria, e.g. {failures[0]['error'][:110]}")
     for b in (baseline_divergences or [])[:2]:

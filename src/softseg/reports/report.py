@@ -244,14 +244,15 @@ _CHATTER_COLOURS = {"describing function": "0.35", "sampled relay": "0.65"}
 
 
 def _threshold_origin(modes, free_motion: dict, margin: float) -> dict:
-    """What set SMCWNDOS's thresholds: the nominal plant's free-motion error and the plant of the largest
-    evidence above e_th (``free_motion``: :attr:`softseg.design.tuning.DesignResult.free_motion`), for the
-    Table 2 page."""
-    per = {k: v for k, v in free_motion.get("per_corner", {}).items() if "max_evidence_nm" in v}
-    worst_d = max(per, key=lambda k: per[k]["max_evidence_nm"]) if per else "-"
+    """What set SMCWNDOS's thresholds, for the Table 2 page: the nominal plant's free-motion error, the largest
+    evidence of the envelope's free motion and the run it came from (``free_motion``:
+    :attr:`softseg.design.tuning.DesignResult.free_motion`), the thresholds as lines in the path's speed."""
     return {"e_th_deg": modes.e_th_deg, "delta_th1_nm": modes.delta_th1_nm, "margin": margin,
+            "delta_th1_nm_s_deg": modes.delta_th1_nm_s_deg, "delta_push_nm": modes.delta_push_nm,
+            "delta_push_nm_s_deg": modes.delta_push_nm_s_deg,
             "nominal_error_deg": free_motion.get("nominal_error_deg", float("nan")),
-            "max_evidence_nm": free_motion.get("max_evidence_nm", float("nan")), "evidence_plant": worst_d}
+            "max_evidence_nm": free_motion.get("max_evidence_anywhere_nm", float("nan")),
+            "evidence_case": free_motion.get("evidence_anywhere_case") or "-"}
 
 
 def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_path=None,
@@ -274,7 +275,7 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
     result = ReportResult(out, params_toml=run.params_toml, controller_toml=run.controller_toml,
                           robustness_jsonl=run.robustness_jsonl, verified=bool(run.design.verify.ok),
                           verification=run.design.verify.summary())
-    ident, box, gains, nominal, spec = run.ident, run.box, run.gains, run.nominal, run.spec
+    ident, box, gains, nominal, spec, design = run.ident, run.box, run.gains, run.nominal, run.spec, run.design
     nom, bd, conf = ident.nominal, ident.bounds, ident.confidence
     chatter_rows = [{**r, "colour": _CHATTER_COLOURS.get(r["source"], figures.COLOURS["smc"])}
                     for r in run.chatter_rows]
@@ -301,7 +302,17 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
     params_desc = (f"{params_path} (sha256 {file_sha256(params_path)[:16]})" if params_path else
                    "documented plant, softseg.plant_fmu.Parameters() (docs/model.md)")
     infeasible = run.infeasible
+    v = design.verify
+    verdict = ("VERIFIED: every criterion met on every plant and over the operating envelope" if v.ok else
+               f"NOT VERIFIED: {len(design.failures)} failed criteria; "
+               + "; ".join(design.binding()[:2]))
+    g = gains.smcwndos
     lines = [("softseg version", __version__), ("date (UTC)", date),
+             ("verdict", verdict),
+             ("verification", v.summary()),
+             ("SMCWNDOS gains", f"lambda = {g.lambda_s:g} 1/s, k_sf = {g.k_sf:g} 1/s, eta = {g.eta:g} rad/s2, "
+                                f"mu = {g.mu:g} rad/s, k_w = {g.k_w:g} 1/s"),
+             ("SMCWNDOS thresholds", design.thresholds_line()),
              ("mode", "quick" if run.quick else "full"),
              ("known plant", params_desc),
              ("identified from", run.source),
@@ -337,7 +348,7 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
             xm, _, zm = segment_numpy.tip_position(meas[::step], nominal)
             xp, _, zp = segment_numpy.tip_position(sim_th[::step], nominal)
             data_fit.append((name, t[::step], (xm / nominal.L, zm / nominal.L), (xp / nominal.L, zp / nominal.L)))
-    runs, design = run.runs, run.design
+    runs = run.runs
     pages = [
         ("title", lambda: figures.title_page(lines, "softseg design report",
                                              "pneumatic fabric soft-arm segment: model, identification, "
