@@ -19,6 +19,7 @@ import pytest
 
 from softseg.cli import main
 from softseg.design.excitation import make_plan
+from softseg.design.envelope import DEFAULT as DEFAULT_ENVELOPE
 from softseg.design.identification import MAX_NRMSE, identify, load_params, synthetic_trials, write_params
 from softseg.design.scenario import (
     FREE,
@@ -32,6 +33,7 @@ from softseg.design.scenario import (
 from softseg.design.sweep import read_sweep, run_sweep, summarize
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, variables
+from softseg.realtime.gains import CORNER_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "lab_fabric.toml"
@@ -357,6 +359,10 @@ def test_report_box_draft_reaches_the_design_and_the_title_page(tmp_path, fmu2, 
                                text=True, check=True).stdout
         e_th = tomllib.loads((out.parent / "controller.toml").read_text())["modes"]["e_th_deg"]
         assert f"declares contact when |e| > e_th = {e_th:.3g} deg" in page7, page7
-        origin = re.search(r"largest evidence \([0-9.]+ N.m, at ([a-z-]+)\)", page7)
-        assert origin and origin.group(1) not in m["infeasible_corners"], page7
-        assert origin.group(1) in {r["plant"] for r in m["table2_claims"]["plants"]}
+        origin = re.search(r"largest evidence \(([0-9.]+) N.m, in (.+?) at ((corner:)?[a-z-]+)\)", page7)
+        assert origin, page7
+        # the run it names: a free-motion case of the envelope on a plant of the box
+        assert origin.group(2) in {c.name for c in DEFAULT_ENVELOPE.cases() if c.scenario.obstacle is None}
+        assert origin.group(3) in {"nominal", "lab-fabric", *(f"corner:{n}" for n in CORNER_NAMES)}
+        # and the title page says the verdict the exit status says
+        assert "NOT VERIFIED" in title

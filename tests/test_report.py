@@ -49,7 +49,7 @@ def test_quick_report_pages_and_files(report):
     assert r.pdf.is_file()
     assert r.n_pages == N_PAGES
     # over the identified box the designed gains pass (what lets `softseg report` exit 0)
-    assert r.verified and r.verification.endswith("every criterion met"), r.verification
+    assert r.verified and "every criterion met" in r.verification, r.verification
     assert _count_pages(r.pdf.read_bytes()) == N_PAGES
     assert len(r.pngs) == N_PAGES and all(p.is_file() and p.stat().st_size > 10_000 for p in r.pngs)
     assert all(p.parent == r.pdf.parent for p in r.pngs + r.csvs)
@@ -61,6 +61,28 @@ def test_quick_report_pages_and_files(report):
     assert any("wrote 9 pages" in line for line in lines)
     table2 = (r.pdf.parent / "report_table2.csv").read_text().splitlines()
     assert len(table2) == 1 + 8  # four controllers on two scenarios
+
+
+@pytest.mark.slow
+def test_the_report_verifies_what_design_verifies(report):
+    """The report's design is softseg design's: the same spec (its samples from the box), the lab fabric and the
+    operating envelope; its title page says the verdict."""
+    from softseg.design.pipeline import REPORT_SPEC
+    from softseg.design.tuning import Spec
+
+    r, _, _ = report
+    assert REPORT_SPEC == Spec()
+    m = json.loads(r.metrics_json.read_text())
+    plants = {row["plant"] for row in m["verification"]}
+    assert {"nominal", "lab-fabric"} <= plants
+    assert len({p for p in plants if p.startswith("random:")}) == Spec().n_samples
+    assert "the envelope's 200 runs" in r.verification
+    pdftotext = shutil.which("pdftotext")
+    if pdftotext:
+        title = subprocess.run([pdftotext, "-layout", "-f", "1", "-l", "1", str(r.pdf), "-"], capture_output=True,
+                               text=True, check=True).stdout
+        assert "VERIFIED: every criterion met" in title and "NOT VERIFIED" not in title
+        assert "SMCWNDOS thresholds" in title and "x speed" in title
 
 
 @pytest.mark.slow

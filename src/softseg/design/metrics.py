@@ -397,7 +397,8 @@ def _cell(x, fmt: str) -> str:
 
 #: The footnote under :func:`metrics_table`: what "-" and DIVERGED mean.
 TABLE_FOOTNOTE = ('"-": no value (NP: no plate or no touch; detect delay: no contact or no compliant mode; '
-                  'MPO: no sample after the plate/peak). DIVERGED means the run left the bounds of docs/design.md; '
+                  'MPO: no sample after the plate/peak). FAILED: the run did not do its task (the reasons are listed; '
+                  'docs/design.md, "The task verdict"). DIVERGED means the run left the bounds of docs/design.md; '
                   'its numbers are of the trace up to there and mean nothing as performance.')
 
 

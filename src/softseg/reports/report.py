@@ -320,7 +320,10 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
              ("fit per trial", f"NRMSE {', '.join(f'{q:.3f}' for q in ident.nrmse)}"),
              ("plant box (identified)", _half_widths(bd, "delta_", ident) + "; largest |trial - mean|"),
              ("estimator confidence", _half_widths(conf, "conf_", ident) + "; 2 sigma of one trial's fit (noise)"),
-             ("box used", f"{box.kind}: {_half_widths(box.as_dict(), 'delta_', None, box)}"),
+             ("box used", f"{box.kind}: {_half_widths(box.as_dict(), 'delta_', None, box)}"
+                          + ("" if box.ratios_pct() is None else
+                             " (the hull of the ratio box: alpha with k/alpha +- {k/alpha:g} % and d/alpha +- "
+                             "{d/alpha:g} %)".format_map(box.ratios_pct()))),
              ("box from", f"{box.source}; nominal from {box.nominal_source}"),
              ("box provenance", box.provenance),
              ("infeasible corners", ("; ".join(f"{n}: {why}" for n, why in infeasible.items()) or "none")
