@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from softseg.cli import main
-from softseg.design.excitation import make_plan
 from softseg.design.envelope import DEFAULT as DEFAULT_ENVELOPE
+from softseg.design.excitation import make_plan
 from softseg.design.identification import MAX_NRMSE, identify, load_params, synthetic_trials, write_params
 from softseg.design.scenario import (
     FREE,

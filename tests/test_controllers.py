@@ -25,11 +25,14 @@ from softseg.plant_fmu.generated import segment_math as S
 from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.controllers import (
     COMPLIANT,
+    COVERAGE_P0,
     NORMAL,
     RECOVERY,
+    REGULATOR_DOUBT,
     SMC,
     SMCNDO,
     SMCWNDOS,
+    SPEED_MEMORY_S,
     Command,
     make_controller,
 )
@@ -657,6 +660,162 @@ def test_compliant_compensates_only_the_baseline():
         u = -(S.drift(theta, theta_dot, P) + g.lambda_s * (theta_dot - target[1]) - target[2] + g.k_sf * sigma
               + g.eta * max(-1.0, min(1.0, sigma / g.mu)) + c) / S.input_gain(theta, P)
         assert cmd.u == pytest.approx(u, rel=1e-12, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- thresholds in the path's speed
+TH1_SLOPE, PUSH_SLOPE = 0.01, 0.02      # N.m per deg/s
+
+
+@pytest.mark.parametrize("speed_deg_s", [0.0, 2.0, 10.0])
+@pytest.mark.parametrize("factor, expect", [(DOWN, NORMAL), (UP, COMPLIANT)])
+def test_th1_grows_with_the_paths_speed(speed_deg_s, factor, expect):
+    """Off the path by 3 e_th on a path moving at s: Compliant exactly when D > delta_th1 + slope x s (docs)."""
+    ctrl = wndos(delta_th1_nm_s_deg=TH1_SLOPE, delta_push_nm=10.0, delta_push_nm_s_deg=PUSH_SLOPE)
+    ref = (0.1, math.radians(speed_deg_s), 0.0)
+    theta = ref[0] - 3 * E_TH
+    th1 = TH1 + TH1_SLOPE * speed_deg_s
+    put_evidence(ctrl, T_NOW, theta, 0.0, ref, factor * th1)
+    cmd = ctrl.step(T_NOW, theta, 0.0, ref)
+    assert cmd.mode == expect
+    assert math.degrees(cmd.path_speed) == pytest.approx(speed_deg_s, abs=1e-12)
+
+
+@pytest.mark.parametrize("speed_deg_s", [0.0, 5.0])
+@pytest.mark.parametrize("factor, expect", [(DOWN, NORMAL), (UP, COMPLIANT)])
+def test_push_switches_on_the_path_above_its_speed_line(speed_deg_s, factor, expect):
+    """On the path (|e| < e_th, where the draft's rule cannot fire): Compliant exactly when D > Delta_push(s)."""
+    push = 0.08
+    ctrl = wndos(delta_push_nm=push, delta_th1_nm_s_deg=TH1_SLOPE, delta_push_nm_s_deg=PUSH_SLOPE)
+    ref = (0.1, math.radians(speed_deg_s), 0.0)
+    theta = ref[0] - 0.5 * E_TH
+    put_evidence(ctrl, T_NOW, theta, 0.0, ref, factor * (push + PUSH_SLOPE * speed_deg_s))
+    assert ctrl.step(T_NOW, theta, 0.0, ref).mode == expect
+
+
+def test_the_paths_speed_is_held_at_its_peak_and_decays():
+    """s_k = max(|rate_k|, s_(k-1) exp(-T / SPEED_MEMORY_S)), written out here over a ramp, a stop and a slower
+    ramp: the Command's path_speed is that recursion."""
+    ctrl = wndos()
+    T = ctrl.T
+    rates = [0.0] * 5 + [math.radians(10.0)] * 30 + [0.0] * 200 + [math.radians(-0.5)] * 100
+    held, decay = 0.0, math.exp(-T / SPEED_MEMORY_S)
+    for k, r in enumerate(rates):
+        held = max(abs(r), held * decay)
+        cmd = ctrl.step(k * T, 0.0, 0.0, (0.0, r, 0.0))
+        assert cmd.path_speed == pytest.approx(held, rel=1e-12, abs=1e-15), k
+    # 200 periods (1.67 s) after the 10 deg/s stretch the memory is 10 exp(-1.67) deg/s, then the 0.5 deg/s floor
+    assert math.degrees(ctrl.path_speed) == pytest.approx(max(0.5, 10.0 * math.exp(-300 * T / SPEED_MEMORY_S)))
+
+
+def test_a_push_slope_below_th1s_is_refused():
+    from softseg.errors import SoftsegError
+    from softseg.realtime.gains import check_gains
+
+    with pytest.raises(SoftsegError, match="delta_push_nm_s_deg"):
+        check_gains(with_gains(modes={"delta_th1_nm_s_deg": 0.02, "delta_push_nm_s_deg": 0.01}))
+
+
+# --------------------------------------------------------------------------- the regulators' model and the doubt
+def test_the_regulators_model_is_a_first_order_lag_of_the_applied_command():
+    """After a step of the applied command the model's pressure is u0 + du (1 - exp(-n T / tau_reg)), the closed
+    form; the lag term alpha0 (p_hat - u) it puts into the baseline then settles to zero."""
+    ctrl = wndos()
+    a = 1.0 - math.exp(-ctrl.T / P.tau_reg_s)
+    ctrl.p_hat, ctrl.p_slow = 2.0, 2.0
+    for n in range(1, 40):
+        ctrl._actuate(5.0, 5.0)
+        assert ctrl.p_hat == pytest.approx(5.0 - 3.0 * (1.0 - a) ** n, rel=1e-12)
+        assert ctrl.p_hat == pytest.approx(5.0 - 3.0 * math.exp(-n * ctrl.T / P.tau_reg_s), rel=1e-9)
+    for _ in range(3000):
+        ctrl._actuate(5.0, 5.0)
+    assert abs(ctrl.r_act) < 1e-9 and abs(ctrl.r_slow) < 1e-9
+    # the slow regulators' model (REGULATOR_DOUBT x tau_reg) lags behind the model's: that gap is the doubt
+    ctrl.p_hat = ctrl.p_slow = 0.0
+    ctrl._actuate(10.0, 10.0)
+    assert ctrl.p_slow == pytest.approx(10.0 * (1.0 - math.exp(-ctrl.T / (REGULATOR_DOUBT * P.tau_reg_s))))
+    assert ctrl.p_slow < ctrl.p_hat
+
+
+@pytest.mark.parametrize("mode", [NORMAL, COMPLIANT])
+def test_the_evidence_is_an_interval_read_at_its_right_end(mode):
+    """With nothing covered (G = G0) the doubt is the box's largest error of the prediction at the regressors,
+    sum |x_i| max(hi - w, w - lo), written out here; Normal compares D - doubt, Compliant D + doubt."""
+    ctrl = wndos()
+    ctrl.mode, ctrl.direction, ctrl.t_switch = mode, 1.0, T_NOW - 0.1     # within the dwell: no switch
+    theta, theta_dot = 0.12, 0.02
+    ref = (theta + 3 * E_TH, 0.0, 0.0)
+    ctrl.anchor = theta
+    raw = 0.5 * TH1
+    put_evidence(ctrl, T_NOW, theta, theta_dot, ref, raw)
+    ctrl.g00 = ctrl.g11 = ctrl.g22 = COVERAGE_P0                           # what the data left: everything
+    x = (theta, theta_dot, 1.0)
+    w = (ctrl.w_theta, ctrl.w_rate, ctrl.w_one)
+    box = ((ctrl.w_theta_lo, ctrl.w_theta_hi), (ctrl.w_rate_lo, ctrl.w_rate_hi), (ctrl.w_one_lo, ctrl.w_one_hi))
+    worst = sum(abs(xi) * max(hi - wi, wi - lo) for xi, wi, (lo, hi) in zip(x, w, box))
+    assert worst > 0
+    cmd = ctrl.step(T_NOW, theta, theta_dot, ref)
+    assert cmd.mode == mode
+    assert cmd.evidence_nm == pytest.approx(raw - worst if mode == NORMAL else raw + worst, rel=1e-9)
+
+
+def test_what_the_data_have_covered_is_not_doubted():
+    """After the model has learnt along one direction the doubt's share there falls as 1/sqrt(samples)."""
+    ctrl = wndos()
+    theta = 0.1
+    settle(ctrl, theta, 0.0)
+    ctrl.g00 = ctrl.g11 = ctrl.g22 = COVERAGE_P0
+    ctrl.g01 = ctrl.g02 = ctrl.g12 = 0.0
+    x = np.array([theta, 0.0, 1.0])
+    shares = []
+    for n in (0, 99):
+        for _ in range(n):
+            ctrl._learn(0.0)
+        G = np.array([[ctrl.g00, ctrl.g01, ctrl.g02], [ctrl.g01, ctrl.g11, ctrl.g12], [ctrl.g02, ctrl.g12, ctrl.g22]])
+        shares.append(math.sqrt(x @ G @ x / (COVERAGE_P0 * x @ x)))
+    # one sample's prior and 99 samples along x: G = (I + 99 x x')^-1 along x is 1 / (1 + 99 |x|^2) of the prior
+    assert shares[0] == pytest.approx(1.0)
+    assert shares[1] == pytest.approx(1.0 / math.sqrt(1.0 + 99 * (x @ x)), rel=1e-9)
+
+
+# --------------------------------------------------------------------------- leaving Compliant, Recovery on a path
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+@pytest.mark.parametrize("back, expect", [(0.999, COMPLIANT), (1.001, RECOVERY)])
+def test_compliant_lets_go_when_the_path_retreats_past_the_arm(direction, back, expect):
+    """A plate that stays while the path comes back: Recovery once the path is on the arm's free side by more
+    than e_th, whatever the evidence and the dwell."""
+    ctrl = wndos(dwell_s=0.4)
+    ctrl.mode, ctrl.direction, ctrl.t_switch, ctrl.anchor = COMPLIANT, direction, T_NOW - 0.01, 0.15
+    theta = 0.15
+    ref = (theta - direction * back * E_TH, -direction * 0.01, 0.0)
+    put_evidence(ctrl, T_NOW, theta, 0.0, ref, 3 * TH1)
+    assert ctrl.step(T_NOW, theta, 0.0, ref).mode == expect
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_recovery_ramps_relative_to_a_moving_path_and_meets_it(direction):
+    """On a path moving at 0.5 deg/s the Recovery target is the path plus the arm's offset at the switch, closing
+    at the recovery rate (by hand); Normal on the step the offset has closed."""
+    ctrl = wndos()
+    ctrl.mode, ctrl.direction, ctrl.t_switch = RECOVERY, direction, T_NOW
+    rate = math.radians(ctrl.gains.modes.recovery_rate_deg_s)
+    path_rate = direction * math.radians(0.5)
+    offset0 = -direction * math.radians(0.3)          # the arm 0.3 deg on the plate's side of the path
+    ctrl.anchor, ctrl.t_anchor = offset0, T_NOW
+    meets = T_NOW + abs(offset0) / rate
+    k = 0
+    while True:
+        t = T_NOW + k * ctrl.T
+        ref = (0.2 + path_rate * (t - T_NOW), path_rate, 0.0)
+        target = ref[0] + offset0 + direction * rate * (t - T_NOW)
+        theta = target - direction * 0.1 * E_TH          # a little behind the target: no lead to move it
+        put_evidence(ctrl, t, theta, path_rate, ref, 0.0)
+        cmd = ctrl.step(t, theta, path_rate, ref)
+        if t < meets - 1e-9:
+            assert cmd.mode == RECOVERY and cmd.theta_target == pytest.approx(target, abs=1e-12), k
+        else:
+            assert cmd.mode == NORMAL and t - meets < ctrl.T + 1e-9
+            break
+        k += 1
 
 
 # =========================================================================== 5. allocation

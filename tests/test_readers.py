@@ -388,6 +388,7 @@ def _in_folder(name: str, call):
 
 def _readers():
     from softseg.design.box import load_box
+    from softseg.design.envelope import load_envelope
     from softseg.design.excitation import load_plan
     from softseg.design.identification import load_trials, read_rig_trial
     from softseg.design.lockstep import read_plant_file
@@ -397,7 +398,6 @@ def _readers():
     from softseg.design.tuning import load_spec
     from softseg.realtime.gains import load_gains
     from softseg.realtime.highlevel import reference_from_toml
-    from softseg.design.envelope import load_envelope
     from softseg.realtime.params import load_params
     from softseg.realtime.reference import read_points_csv
     from softseg.realtime.rigconfig import load_rig_config

@@ -17,6 +17,8 @@ from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains
 from softseg.reports.report import chatter_frequency_label, mpo_floor, table2_claims
 
+from .judge import free_motion_done
+
 P = Parameters()
 NARROW = Box(P, Bounds(delta_k=0.04345, delta_d=0.066, delta_alpha=0.1 * Bounds().delta_alpha), "identified",
              "tests", "the documented plant", "a tenth of the draft's box, like identification on good data")
@@ -137,3 +139,19 @@ def test_chatter_frequency_at_the_floor_is_none():
     assert chatter_frequency_label(None) == "none"
     assert chatter_frequency_label(0.53) == "none"          # the metric's 0.5 Hz floor: slow wander
     assert chatter_frequency_label(14.7) == "14.7 Hz"
+
+
+def test_the_drafts_box_soft_damped_weak_corner_free_run(draft, sim):
+    """The issue's case: at this corner the design's own gains declared a false contact at 2.83 s and held the arm
+    at 0.17 deg against a 15 deg path.  Judged here from the trace: never out of Normal, on the path."""
+    from softseg.design.scenario import PlantOverride
+    from softseg.realtime.gains import box_corners
+
+    box = load_box("draft")
+    k, d, a = box_corners(box.nominal, box.bounds)["soft-damped-weak"]
+    free = load_scenario("free")
+    tr = sim.run("smcwndos", dataclasses.replace(free, plant=PlantOverride(k=k, d=d, alpha=a)), draft[0],
+                 nominal=box.nominal).trace
+    # the draft box's loop is the grid's slowest (lambda = 0.5 1/s): it settles over seconds, within the
+    # documented 2 deg rather than the 0.5 deg the identified box's loop holds
+    free_motion_done(tr, free, still_deg=2.0)

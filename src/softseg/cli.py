@@ -711,7 +711,7 @@ def _envelope(args) -> int:
     print(f"box: {box.describe()}")
     print(f"envelope: {envelope.source}; {len(envelope.cases())} cases")
     result = run_envelope(args.gains, box, envelope, fabric=fabric, workers=args.workers, out_dir=out,
-                          progress=print)
+                          progress=print, fmu=args.fmu)
     path = result.write(out / "envelope.json")
     print(result.table())
     print(f"wrote {path} and the runs under {out}/")
@@ -1027,8 +1027,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "without) or a box TOML")
     en.add_argument("--envelope", metavar="FILE", help="envelope.toml: the classes and their ranges (default: the "
                                                         "built-in envelope, docs/design.md)")
-    en.add_argument("--plant", metavar="FILE", help="the unmodelled plant among the true plants: a TOML whose [plant] "
-                                                     "table sets it (default: the lab fabric, examples/lab_fabric.toml)")
+    en.add_argument("--plant", metavar="FILE", help="the unmodelled plant among the true plants: a TOML whose "
+                                                     "[plant] table sets it (default: the lab fabric, "
+                                                     "examples/lab_fabric.toml)")
     en.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core; 0 = in this "
                                                 "process without Dask)")
     en.add_argument("--out", metavar="DIR", help="folder for the runs and envelope.json (default "

@@ -313,8 +313,9 @@ def infeasible_reason(plant: Parameters, scenario: Scenario, p_pre_psi: float = 
 
     The task is infeasible when the chambers at p_max (the antagonists at 0 psi) hold the arm short of the
     reference's peak, or short of the plate; or when, on a stretch of the path that moves away from its start,
-    they cannot bend the arm on as fast as the path moves up to the task's path bound short of its end (the torque left over the spring
-    and gravity, over the damping: the quasi-static speed limit; the regulators' lag and slew come on top).  The
+    they cannot bend the arm on as fast as the path moves up to the task's path bound short of its end (the
+    torque left over the spring and gravity, over the damping: the quasi-static speed limit; the regulators' lag
+    and slew come on top).  The
     checks are static (gravity, stiffening and pressure included through :func:`softseg.plant_fmu.static_theta`;
     hysteresis relaxed): a plant that passes them may still be hard to control, one that fails them cannot track
     whatever the gains.

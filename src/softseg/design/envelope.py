@@ -22,7 +22,6 @@ Examples
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -249,14 +248,16 @@ _CLASS_OF = {"free_rate": "free_rate", "hold_s": "hold", "plate_angle_deg": "pla
 _KEYS: dict[str, dict[str, str]] = {
     "free_rate": {"cases": "free_rate"}, "hold": {"hold_s": "hold_s"},
     "plate_angle": {"angle_deg": "plate_angle_deg"}, "plate_stiffness": {"stiffness_n_m": "plate_stiffness_n_m"},
-    "approach": {"rate_deg_s": "approach_deg_s", "soft": "soft_approach"}, "touched_twice": {"enabled": "touched_twice"},
+    "approach": {"rate_deg_s": "approach_deg_s", "soft": "soft_approach"},
+    "touched_twice": {"enabled": "touched_twice"},
     "retreat": {"enabled": "retreat"}, "removal": {"early_s": "early_removal_s", "late_s": "late_removal_s"},
     "custom": {"scenarios": "custom"},
 }
 #: The ranges a value of envelope.toml must lie in (docs/rig.md's table of every number): the documented
 #: envelope's outer limits, wider than the defaults.
 ENVELOPE_RANGES: dict[str, Range] = {
-    "[free_rate] cases rate_deg_s": Range(0.01, 100.0, "deg/s"), "[free_rate] cases peak_deg": Range(-90.0, 90.0, "deg"),
+    "[free_rate] cases rate_deg_s": Range(0.01, 100.0, "deg/s"),
+    "[free_rate] cases peak_deg": Range(-90.0, 90.0, "deg"),
     "[hold] hold_s": Range(0.0, 600.0, "s"), "[plate_angle] angle_deg": Range(-90.0, 90.0, "deg"),
     "[plate_stiffness] stiffness_n_m": Range(1.0, 1e6, "N/m"), "[approach] rate_deg_s": Range(0.01, 100.0, "deg/s"),
     "[approach] soft stiffness_n_m": Range(1.0, 1e6, "N/m"), "[approach] soft speed_deg_s": Range(0.01, 100.0, "deg/s"),

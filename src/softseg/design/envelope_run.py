@@ -232,7 +232,7 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
                  controller: str = "smcwndos", fabric: PlantOverride | None | bool = True,
                  workers: int | None = None, client=None, sim=None, out_dir: str | Path | None = None,
                  progress: Callable[[str], None] | None = None, free_only: bool = False,
-                 stop_early: bool = False) -> EnvelopeResult:
+                 stop_early: bool = False, fmu: str | Path | None = None) -> EnvelopeResult:
     """Run every case of ``envelope`` on ``box``'s plants with ``gains`` and judge each run's task.
 
     Parameters
@@ -260,6 +260,8 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
     stop_early : bool
         Start no further case once a run did not do its task (the design's cheap rejection; the cases with a plate
         first, where a detector fails first): the result then holds the cases run.
+    fmu : path, optional
+        The segment FMU (default: built and cached as ``softseg cosim`` does); with ``sim`` the simulation's own.
 
     Returns
     -------
@@ -294,7 +296,7 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
             path = root / case.klass / f"{case.scenario.name}.jsonl"
             path.parent.mkdir(parents=True, exist_ok=True)
             kw: dict[str, Any] = dict(samples=env.plants.samples, corners=env.plants.corners, seed=env.plants.seed,
-                                      gains=g, box=box, plants=named, progress=False, overwrite=True)
+                                      gains=g, box=box, plants=named, progress=False, overwrite=True, fmu=fmu)
             if c is not None:
                 kw["client"] = c
             else:

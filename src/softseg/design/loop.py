@@ -677,7 +677,8 @@ def linear_loop(theta0: float, plant: Parameters | PlantOverride | None = None, 
 
 # --------------------------------------------------------------------------- the sweep
 def uncertainty_corners(nominal: Parameters | None = None, bounds: Bounds | None = None) -> dict[str, Parameters]:
-    """The nominal plant and the eight corners of the uncertainty box (eq 8; :func:`softseg.realtime.gains.box_corners`).
+    """The nominal plant and the eight corners of the uncertainty box (eq 8;
+    :func:`softseg.realtime.gains.box_corners`).
 
     Names: k soft/stiff (k0 -+ dk, or k/alpha's range in a ``"ratios"`` box), d light/damped (likewise), alpha
     weak/strong (alpha0 -+ dalpha), e.g. ``"soft-light-strong"``.

@@ -18,7 +18,6 @@ Examples
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import math
 import unicodedata
@@ -33,7 +32,6 @@ from softseg.files import read_toml
 from softseg.plant_fmu import variables
 from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
 from softseg.realtime.reference import (
-    MAX_PATH_RATE_DEG_S,
     check_points,
     read_points_csv,
     trapezoid,

@@ -29,14 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.box import Box, draft_box, infeasible_reason
-from softseg.design.cosim import CoSimulation, plant_parameters
+from softseg.design.box import Box, draft_box
+from softseg.design.cosim import CoSimulation
 from softseg.design.envelope import DEFAULT
 from softseg.design.envelope_run import run_envelope
-from softseg.design.metrics import SPEED_EDGES_DEG_S, speed_bin_key
 from softseg.design.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
+from softseg.design.metrics import SPEED_EDGES_DEG_S, speed_bin_key
 from softseg.design.plotting import plot_margins, to_frame
-from softseg.design.scenario import PlantOverride, load_scenario
+from softseg.design.scenario import load_scenario
 from softseg.design.verify import Criteria, command_noise, lab_fabric_plant, verify_gains
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256, read_toml, toml_value, write_atomic
@@ -426,7 +426,7 @@ def free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None, *, e
     free_env = envelope or DEFAULT
     run = run_envelope(off, box, free_env, fabric=fabric if fabric is not None else False, client=client,
                        workers=workers if client is None else None, sim=sim if client is None else None,
-                       free_only=True)
+                       free_only=True, fmu=sim.fmu_path)
     used = [r for r in run.records if r["status"] == "ok"]
     left_out = [f"{r['case']} at {r['id']}: {r['status']}: {r.get('error')}" for r in run.records
                 if r["status"] not in ("ok", "infeasible")]

@@ -149,7 +149,8 @@ def task_failures(trace: Mapping[str, Any], scenario: Scenario, *, detector: boo
     trace : mapping of str to array_like
         One row per controller step: ``t_s``, ``theta_ref_deg`` (the original path), ``theta_deg`` (plant
         truth), ``mode``, ``in_contact``, ``saturated`` with ``u`` and ``u_applied`` (which way), and
-        ``obstacle_present`` when there is a plate (else the scenario's ``remove_at_s`` says when it went).  Finite (the caller cuts a diverged run's trace).
+        ``obstacle_present`` when there is a plate (else the scenario's ``remove_at_s`` says when it went).
+        Finite (the caller cuts a diverged run's trace).
     scenario : Scenario
         The scenario run (its plate).
     detector : bool
@@ -250,7 +251,7 @@ def task_failures(trace: Mapping[str, Any], scenario: Scenario, *, detector: boo
     compliant = mode == "compliant"
     for i0, i1 in episodes:
         touch = float(theta[i0])
-        ahead = np.nonzero((side * (ref[i0:i1] - touch) >= b.detect_deg))[0] if ob is not None else []
+        ahead = np.nonzero(side * (ref[i0:i1] - touch) >= b.detect_deg)[0] if ob is not None else []
         if len(ahead) == 0:
             continue        # the path never went detect_deg beyond the touch: nothing pushed
         t_due = float(t[i0 + ahead[0]]) + b.detect_s

@@ -380,7 +380,8 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
             # the envelope first: it is where a detector fails, and (with stop_early) it stops at its first failure
             out.envelope = run_envelope(gains, box, env, fabric=fabric if fabric is not None else False,
                                         client=client, workers=0 if client is None else None,
-                                        sim=sim if client is None else None, stop_early=stop_early)
+                                        sim=sim if client is None else None, stop_early=stop_early,
+                                        fmu=sim.fmu_path if sim is not None else fmu)
             for r in out.envelope.failures:
                 out.failures.append(_fail(r["id"], r["klass"] + "/" + r["case"], "smcwndos", "envelope: task done",
                                           None, "ok", r["status"],

@@ -27,7 +27,8 @@ from softseg.files import read_toml
 from softseg.plant_fmu import Parameters
 from softseg.realtime.params import load_params
 
-__all__ = ["Bounds", "BOX_SHAPES", "CORNER_NAMES", "box_corners", "box_point", "ratio_bounds", "SMCGains", "NDOGains", "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
+__all__ = ["Bounds", "BOX_SHAPES", "CORNER_NAMES", "box_corners", "box_point", "ratio_bounds", "SMCGains", "NDOGains",
+           "ModeGains", "SensingGains", "Gains", "load_gains", "gains_hash",
            "check_gains", "load_nominal", "designed_params_sha256", "RANGES"]
 
 
@@ -80,7 +81,8 @@ def box_corners(params, bounds: Bounds) -> dict[str, tuple[float, float, float]]
         sk, sd, sa = (-1.0 if kn == "soft" else 1.0), (-1.0 if dn == "light" else 1.0), (-1.0 if an == "weak" else 1.0)
         a = a0 + sa * bounds.delta_alpha
         if bounds.shape == "ratios":
-            out[name] = (a * (k0 / a0 + sk * bounds.delta_k_per_alpha), a * (d0 / a0 + sd * bounds.delta_d_per_alpha), a)
+            out[name] = (a * (k0 / a0 + sk * bounds.delta_k_per_alpha), a * (d0 / a0 + sd * bounds.delta_d_per_alpha),
+                         a)
         else:
             out[name] = (k0 + sk * bounds.delta_k, d0 + sd * bounds.delta_d, a)
     return out

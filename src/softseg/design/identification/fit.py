@@ -170,7 +170,8 @@ class IdentificationResult:
             kr, dr = self.nominal["k"] / a0, self.nominal["d"] / a0
             ratios = (f"; alpha +/- {100 * b['delta_alpha'] / a0:.1f} % with k/alpha {kr:.4g} +/- "
                       f"{b['delta_k_per_alpha']:.3g} psi/rad ({100 * b['delta_k_per_alpha'] / kr:.1f} %) and d/alpha "
-                      f"{dr:.4g} +/- {b['delta_d_per_alpha']:.3g} psi.s/rad ({100 * b['delta_d_per_alpha'] / dr:.1f} %)")
+                      f"{dr:.4g} +/- {b['delta_d_per_alpha']:.3g} psi.s/rad "
+                      f"({100 * b['delta_d_per_alpha'] / dr:.1f} %)")
         return [f"plant box (largest |trial - mean| of alpha, k/alpha, d/alpha: what the design must hold over; its "
                 f"hull) {fmt(self.bounds, 'delta_')}{ratios}",
                 f"estimator confidence (2 sigma of one trial's fit: what the noise allows): "

@@ -31,5 +31,6 @@ from softseg.design.sweep.store import RepairResult, SweepFile, read_sweep, reco
 from softseg.design.sweep.summary import MetricSummary, SweepSummary, summarize
 
 __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "Sample", "SweepSpec",
-           "SweepResult", "SweepFile", "MetricSummary", "SweepSummary", "box_samples", "named_plants", "run_sweep", "read_sweep",
+           "SweepResult", "SweepFile", "MetricSummary", "SweepSummary", "box_samples", "named_plants", "run_sweep",
+           "read_sweep",
            "summarize", "default_sweep_path", "record_problem", "repair_sweep", "RepairResult", "infeasible_corners"]

@@ -29,8 +29,8 @@ from typing import Any, TextIO
 from softseg import __version__
 from softseg.design.box import infeasible_reason
 from softseg.design.cosim import CoSimulation, plant_parameters
-from softseg.design.metrics import speed_bin_metrics
 from softseg.design.localweb import LOCAL_HOSTS, free_tcp_port, guard_application
+from softseg.design.metrics import speed_bin_metrics
 from softseg.design.plotting import plot_sweep, sweep_rows, to_frame
 from softseg.design.scenario import Scenario
 from softseg.design.sweep.sampling import IDENTITY_KEYS, STATUSES, Sample, SweepSpec, check_int, default_sweep_path

@@ -25,8 +25,8 @@ from softseg.realtime.controllers import CONTROLLERS
 from softseg.realtime.gains import CORNER_NAMES, Bounds, Gains, box_corners, box_point, gains_hash, load_gains
 from softseg.realtime.params import load_params
 
-__all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample", "named_plants",
-           "SweepSpec", "box_samples", "default_sweep_path", "check_int"]
+__all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY_KEYS", "CORNERS", "Sample",
+           "named_plants", "SweepSpec", "box_samples", "default_sweep_path", "check_int"]
 
 #: Version of the file layout (the header's ``softseg_sweep``).
 FORMAT_VERSION = 1
