@@ -140,7 +140,17 @@ def test_bounds_refuse_negative_or_non_finite(field, value):
     """Every bound: a negative, infinite, NaN, bool or string value is a SoftsegError naming the field."""
     with pytest.raises(SoftsegError, match=rf"TaskBounds: {field} = .* must be a finite number >= 0"):
         TaskBounds(**{field: value})
-    assert getattr(TaskBounds(**{field: 0.0}), field) == 0.0      # zero is allowed (>= 0)
+    if field == "return_deg_s":   # a zero rate would make the return window endless: the rule off
+        with pytest.raises(SoftsegError, match=r"TaskBounds: return_deg_s = 0.0 must be > 0"):
+            TaskBounds(return_deg_s=0.0)
+    else:
+        assert getattr(TaskBounds(**{field: 0.0}), field) == 0.0      # zero is allowed (>= 0)
+
+
+def test_a_share_of_rig_faults_above_one_is_refused():
+    with pytest.raises(SoftsegError, match=r"rig_faults = 1.5 is a share: at most 1"):
+        TaskBounds(rig_faults=1.5)
+    assert TaskBounds(rig_faults=1.0).rig_faults == 1.0
 
 
 # --------------------------------------------------------------------------- ideal arms
@@ -590,3 +600,14 @@ def test_cli_cosim_exit_status_follows_the_verdict(tmp_path, fmu2, capsys):
     assert "FAILED: smcwndos" not in printed and "DIVERGED: smcwndos" not in printed
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "ok" and m["failures"] == []
+
+
+def test_saturation_without_the_command_columns_counts_every_saturated_sample():
+    """A trace without u and u_applied cannot say which way a saturation pushed: every saturated sample counts
+    (stricter, never silent); 50 s saturated on a free path fails the 2 s bound."""
+    t = np.arange(0.0, 50.0, 1 / 120)
+    ref = FREE.reference.at(t)[0]
+    tr = {"t_s": t, "theta_ref_deg": ref, "theta_deg": ref, "mode": np.full(t.shape, "normal"),
+          "in_contact": np.zeros_like(t), "saturated": np.ones_like(t), "obstacle_present": np.zeros_like(t)}
+    out = task_failures(tr, FREE, detector=False)
+    assert len(out) == 1 and out[0].startswith("saturated for 50 s without contact from t = 0 s")

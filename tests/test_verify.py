@@ -35,7 +35,7 @@ SPEC = Spec(n_samples=2, max_verified=2)
 def designed(fmu2):
     # the box's plants only: the lab fabric lies outside a box this narrow around the documented plant (its
     # regulators' slew and its stiffening are mismatch the box cannot hold), which the next fixture's design
-    # refuses for; the lab's own box comes from identifying its fabric (tests/test_design_envelope.py)
+    # refuses for; the lab's own box comes from identifying its fabric (tests/test_envelope_cases.py)
     return design_gains(SPEC, box=NARROW, fmu=fmu2, verify=True, workers=0, lab_fabric=False)
 
 

@@ -1015,7 +1015,7 @@ def build_parser() -> argparse.ArgumentParser:
               "holds, plates at 2-16 deg from foam to wood, approaches at 0.05-3 deg/s, a plate touched twice, a "
               "plate that stays while the path retreats, early and late removal) on the box's nominal plant, the lab "
               "fabric and the box's corners, through the sweep library (Dask), and judges every run's task: a table "
-              "per class with its worst case, the runs in DIR/<class>/<case>.jsonl and DIR/envelope.json. A case a "
+              "per class with its worst case, the runs in DIR/<class>/<scenario>.jsonl and DIR/envelope.json. A case a "
               "plant cannot do at all is counted infeasible, apart. Exit 1 when any run did not do its task.",
               "softseg envelope --gains softseg-out/controller.toml --params softseg-out/params.toml --workers 2")
     en.add_argument("--gains", metavar="FILE", help="controller.toml (default: ./softseg-out/controller.toml if "

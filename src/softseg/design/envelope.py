@@ -119,7 +119,8 @@ class Envelope:
         Scenario files (paths relative to the envelope file).
     plants : EnvelopePlants
     sensor : Sensor
-        The motion capture of every case (default: the built-ins' OptiTrack, 5 ms, 0.01 deg).
+        The motion capture of every built-in case (default: the built-ins' OptiTrack, 5 ms, 0.01 deg); a custom
+        scenario keeps its own file's ``[sensor]``.
     source : str
         Where it came from (provenance).
     """
@@ -331,6 +332,11 @@ def load_envelope(path: str | os.PathLike | None) -> Envelope:
             check_work(len(value), MAX_CASES, f"{path}: [{_table_of(attr)}]", "cases")
     env = dataclasses.replace(DEFAULT, **changes)
     # a custom scenario that does not load, or a duplicate name: now, before any run
+    for custom in env.custom:      # a scenario that does not load: named with the file and the key
+        try:
+            load_scenario(custom if custom in BUILTIN_SCENARIOS else Path(custom))
+        except SoftsegError as exc:
+            raise SoftsegError(f"{path}: [custom] scenarios: {exc}") from None
     check_work(len(env.cases()), MAX_CASES, str(path), "cases")
     return env
 

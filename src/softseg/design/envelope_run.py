@@ -252,7 +252,8 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
         Dask: a client, or a LocalCluster of ``workers`` processes (None: one per core); ``workers = 0`` runs in
         this process (on ``sim``, a CoSimulation, when given).
     out_dir : path, optional
-        Where the per-case sweep files go (``<class>/<case>.jsonl``); default a temporary folder.
+        Where the per-case sweep files go (``<class>/<scenario name>.jsonl``, the case's scenario name); default
+        a temporary folder.
     progress : callable, optional
         Called with one line per finished case.
     free_only : bool

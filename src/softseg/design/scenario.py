@@ -331,9 +331,13 @@ class Waypoints:
 
     @property
     def t_hold_end_s(self) -> float:
-        """When the path leaves its peak after first reaching it [s] (its last point if it never does)."""
-        end = self._hold_end(self.t_peak_s)
-        return self.t_end_s if end == math.inf or end < self.t_peak_s else end
+        """When the path leaves its peak after first reaching it [s] (its last point if it never does): the end of
+        the run of points at the peak angle (the peak's time itself when the path turns there)."""
+        pts, peak = self.points, self.peak_deg
+        j = next(i for i, (_, a) in enumerate(pts) if a == peak)
+        while j < len(pts) - 1 and pts[j + 1][1] == peak:
+            j += 1
+        return pts[j][0]
 
     @property
     def t_end_s(self) -> float:

@@ -97,6 +97,11 @@ class TaskBounds:
             v = getattr(self, f.name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
                 raise SoftsegError(f"TaskBounds: {f.name} = {v!r} must be a finite number >= 0")
+        # a zero rate would make the return window endless (the rule off); a share is at most 1
+        if not self.return_deg_s > 0:
+            raise SoftsegError(f"TaskBounds: return_deg_s = {self.return_deg_s!r} must be > 0")
+        if self.rig_faults > 1:
+            raise SoftsegError(f"TaskBounds: rig_faults = {self.rig_faults!r} is a share: at most 1")
 
 
 #: The bounds every tool judges with.
@@ -227,8 +232,12 @@ def task_failures(trace: Mapping[str, Any], scenario: Scenario, *, detector: boo
 
     # 3. saturation without contact: pinned at one limit (a command beyond it, the same way, all along); a
     # switching controller that touches both limits in turn (SMC's chatter) is not pinned
-    ask = _column(trace, "u", n) - _column(trace, "u_applied", n)
-    for pinned in (saturated & (ask > 0) & ~excused, saturated & (ask < 0) & ~excused):
+    if "u" in trace and "u_applied" in trace:
+        ask = _column(trace, "u", n) - _column(trace, "u_applied", n)
+        sides = (saturated & (ask > 0) & ~excused, saturated & (ask < 0) & ~excused)
+    else:   # which way is not known: every saturated sample counts (stricter, never silent)
+        sides = (saturated & ~excused,)
+    for pinned in sides:
         dur, t0, _, _ = _longest(t, pinned, dt)
         if dur > b.saturation_s:
             out.append(f"saturated for {dur:.3g} s without contact from t = {t0:.4g} s (pinned at a pressure "

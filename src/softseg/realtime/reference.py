@@ -144,7 +144,10 @@ def read_points_csv(path: str | Path, where: str) -> tuple[tuple[float, float], 
     checked as :func:`check_points`; one-line :class:`SoftsegError` naming ``where`` and the file."""
     path = Path(path)
     # the one bounded reader (regular files only, a size limit, UTF-8): a FIFO or /dev/zero is refused at once
-    text = read_text(path, where, max_bytes=64 * MAX_WAYPOINTS)
+    try:
+        text = read_text(path, "reference CSV", max_bytes=64 * MAX_WAYPOINTS)
+    except SoftsegError as exc:     # "<file>: [reference] csv: <csv>: cannot read the reference CSV: <why>"
+        raise SoftsegError(f"{where}: {exc}") from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise SoftsegError(f"{where} = {str(path)!r}: empty (needs a header t_s,theta_deg and rows)")
