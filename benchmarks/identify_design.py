@@ -2,8 +2,9 @@
 
     python benchmarks/identify_design.py [--fmu PATH] [--json PATH]
 
-Targets on this machine (the issue): identification of 9 x 60 s synthetic trials <= 5 s, ``design`` at the
-default spec <= 10 s.  Synthetic trials are generated first (timed separately); identification is timed on them.
+Targets on this machine: identification of 9 x 60 s synthetic trials <= 5 s, ``design`` at the default spec
+<= 120 s with the operating envelope in its verification (issue 26; it was <= 10 s before the envelope).
+Synthetic trials are generated first (timed separately); identification is timed on them.
 ``design`` runs with the documented plant and the draft's bounds (the default spec), with its co-simulated
 verification, as the command does.
 """
@@ -57,7 +58,9 @@ def main(argv=None) -> int:
         ("one co-simulation (smcwndos, object, 50 s)", cosim_s, None),
         ("synthetic trials, 9 x 60 s through the FMU", trials_s, None),
         ("identification of those 9 trials", identify_s, 5.0),
-        ("design at the default spec (draft bounds), with verification", design_s, 10.0),
+        # over the draft's bounds no gains pass the envelope (docs/design.md, "What it finds"): the time to that
+        # refusal, every candidate verified; the design over an identified box is benchmarks/envelope.py's
+        ("design at the default spec (draft bounds), with verification", design_s, 120.0),
     ]
     print("identification and design; wall time [s], ratio to one co-simulation")
     for name, s, target in rows:

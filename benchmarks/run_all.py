@@ -38,7 +38,7 @@ SRC = HERE.parent / "src"
 #: Lighter arguments for --quick (figures for a smoke test, not the official ones).
 QUICK_ARGS = {"fmu_step.py": ["--repeats", "2"], "cosim.py": ["--repeats", "2"], "report.py": ["--quick"],
               "accel_calls.py": ["--repeats", "1"],
-              "rig.py": ["--seconds", "10"], "sweep.py": ["--runs", "20", "--rounds", "1"]}
+              "rig.py": ["--seconds", "10"], "sweep.py": ["--runs", "20", "--rounds", "1"], "envelope.py": ["--quick"]}
 TIMEOUT_S = 1800
 
 
