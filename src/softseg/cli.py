@@ -888,7 +888,7 @@ def build_parser() -> argparse.ArgumentParser:
               "Chooses the gains on python-control loop margins (phase, gain, delay) at every corner of the "
               "uncertainty box and verifies them by co-simulation over it. Uses ./softseg-out/params.toml when "
               "present (and says so). Exit 1 and nothing written when the spec cannot be met or a verification "
-              "run diverges.",
+              "run does not do its task (the binding criteria are named).",
               "softseg design --params softseg-out/params.toml --out softseg-out/")
     de.add_argument("--params", metavar="FILE", help="params.toml from softseg identify (default: "
                     "./softseg-out/params.toml if present, else the documented plant)")

@@ -37,7 +37,7 @@ from softseg.design.sweep import named_plants, read_sweep, run_sweep
 from softseg.errors import SoftsegError
 from softseg.realtime.gains import Gains, gains_hash, load_gains
 
-__all__ = ["EnvelopeResult", "ClassSummary", "run_envelope", "default_envelope_dir", "NOT_DONE"]
+__all__ = ["EnvelopeResult", "ClassSummary", "run_envelope", "default_envelope_dir", "local_client", "NOT_DONE"]
 
 #: The statuses of a run that did not do its task (the envelope fails on any of them).
 NOT_DONE = ("failed", "diverged", "error")
@@ -210,9 +210,9 @@ def _summaries(envelope: Envelope, records: list[dict], cases) -> list[ClassSumm
 
 
 @contextlib.contextmanager
-def _client(workers: int | None, client):
-    """The Dask client to run on: the caller's, a LocalCluster's of ``workers`` processes (None: one per core), or
-    none (``workers = 0``: in this process)."""
+def local_client(workers: int | None, client=None):
+    """The Dask client to run on: the caller's, a LocalCluster's of ``workers`` single-threaded processes (None:
+    one per core), or none (``workers = 0``: the runs go in this process).  The envelope's and the design's."""
     if client is not None or workers == 0:
         yield client
         return
@@ -289,7 +289,7 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
     with contextlib.ExitStack() as stack:
         root = Path(out_dir) if out_dir is not None else Path(stack.enter_context(
             tempfile.TemporaryDirectory(prefix="softseg-envelope-")))
-        c = stack.enter_context(_client(workers, client))
+        c = stack.enter_context(local_client(workers, client))
 
         def one(case):
             if failed.is_set():

@@ -17,7 +17,6 @@ Examples
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import itertools
@@ -32,7 +31,7 @@ import numpy as np
 from softseg.design.box import Box, draft_box
 from softseg.design.cosim import CoSimulation
 from softseg.design.envelope import DEFAULT
-from softseg.design.envelope_run import run_envelope
+from softseg.design.envelope_run import local_client, run_envelope
 from softseg.design.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
 from softseg.design.metrics import SPEED_EDGES_DEG_S, speed_bin_key
 from softseg.design.plotting import plot_margins, to_frame
@@ -474,23 +473,6 @@ def _as_box(nominal, bounds, box):
                "bounds given by the caller")
 
 
-@contextlib.contextmanager
-def _dask(workers: int | None):
-    """A LocalCluster of ``workers`` single-threaded processes for the verification sweeps (None: one per
-    core; 0: none, the runs go in this process)."""
-    if workers == 0:
-        yield None
-        return
-    import dask
-    from distributed import Client, LocalCluster
-
-    n = workers or len(os.sched_getaffinity(0))
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
-    with cluster, Client(cluster) as c:
-        yield c
-
-
 def _grid_edges(K: float, lam: float, kw: float) -> list[str]:
     out = []
     for name, v, grid in (("K", K, K_GRID), ("lambda", lam, LAMBDA_GRID), ("k_w", kw, KW_GRID)):
@@ -579,7 +561,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     tried_verify: list[tuple] = []   # (n failures, order, candidate, gains, free, checks, verification, noise)
     sim = CoSimulation(fmu)
     try:
-        with _dask(workers) as client:
+        with local_client(workers) as client:   # the verification sweeps' cluster
             for wc, cand in ranked:
                 if _dominated(cand, noisy):
                     continue
