@@ -137,7 +137,8 @@ def read_bytes(path: str | os.PathLike, what: str = "file", max_bytes: int = MAX
             raise SoftsegError(f"{path}: cannot read the {what}: {_kind(st.st_mode)}, not a regular file")
         if st.st_size > max_bytes:
             raise _too_big(path, what, max_bytes, why, st.st_size)
-        chunks, n = [], 0
+        chunks: list[bytes] = []
+        n = 0
         while True:     # bounded even if the file grows while it is read
             chunk = os.read(fd, min(1 << 20, max_bytes + 1 - n))
             if not chunk:
@@ -338,7 +339,7 @@ def parse_json(data: str | bytes, where: str, what: str = "JSON", *, allow_nan: 
         text = data.decode("utf-8-sig") if isinstance(data, bytes) else data
     except UnicodeDecodeError as exc:
         raise SoftsegError(f"{where}: not valid JSON (not UTF-8: byte {data[exc.start]:#04x})") from None
-    hooks: dict[str, Callable] = {"parse_int": _json_int}
+    hooks: dict[str, Any] = {"parse_int": _json_int}
     if not allow_nan:
         hooks.update(parse_float=_json_float, parse_constant=_json_constant)
     too_deep = (f"{where}: not valid JSON (the {what} nests arrays or objects more than the {MAX_NESTING} deep "
