@@ -25,13 +25,10 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from sweep import figure  # noqa: E402  (the figures' layout of benchmarks/run_all.py, one definition)
+
 DESIGN_TARGET_S = 120.0
-
-
-def figure(name, value, unit, target=None, baseline=None, baseline_name=None, passed=None):
-    return {"name": name, "value": value, "unit": unit, "target": target, "baseline": baseline,
-            "baseline_name": baseline_name, "ratio": None if baseline in (None, 0) else value / baseline,
-            "pass": passed}
 
 
 def main(argv=None) -> int:

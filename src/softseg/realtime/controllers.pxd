@@ -43,7 +43,7 @@ cdef class SMCNDO(_SlidingMode):
 cdef double _clip(double x, double lo, double hi)
 
 cdef class SMCWNDOS(SMCNDO):
-    cdef public double e_th, probe, ramp_rate, dwell_s, delta_th1_nm, delta_th2_nm, delta_push_nm
+    cdef public double e_th, probe, ramp_rate, dwell_s, delta_th1_nm, delta_push_nm
     cdef public double t_switch, baseline, direction, anchor, t_anchor
     cdef public double a_reg, p_hat, r_act, a_slow, p_slow, r_slow
     cdef public double w_theta_lo, w_theta_hi, w_rate_lo, w_rate_hi, w_one_lo, w_one_hi

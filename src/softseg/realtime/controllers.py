@@ -266,7 +266,7 @@ class SMCWNDOS(SMCNDO):
         self.probe = math.radians(mg.probe_deg)
         self.ramp_rate = math.radians(mg.recovery_rate_deg_s)
         self.dwell_s = mg.dwell_s
-        self.delta_th1_nm, self.delta_th2_nm, self.delta_push_nm = mg.delta_th1_nm, mg.delta_th2_nm, mg.delta_push_nm
+        self.delta_th1_nm, self.delta_push_nm = mg.delta_th1_nm, mg.delta_push_nm
         # the thresholds grow with the path's recent speed [N.m per rad/s]: fast motion shows evidence (the
         # regulators' slew and lag, inertia) that slow motion does not, and a slow push must not wait for it
         self.th1_per_speed = math.degrees(mg.delta_th1_nm_s_deg)
