@@ -7,7 +7,7 @@ The closed loop and the controller step are measured in fresh interpreters,
 one per configuration and round, so that the configurations are alike:
 
 * ``default`` -- what a workstation runs: the co-simulation's C period helper
-  (:class:`softseg.design.fmu_instance.FmuPeriod`) and the compiled modules
+  (:class:`softseg.design.simulation.fmu_instance.FmuPeriod`) and the compiled modules
   (:mod:`softseg.accel`: the model, allocation, sensing, reference and
   controllers; built now into the temporary folder when the cache has no
   build and Cython is installed);
@@ -66,8 +66,8 @@ try:
 except ImportError:  # a source checkout without an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from softseg.design.cosim import CoSimulation, plant_parameters
-from softseg.design.scenario import load_scenario
+from softseg.design.simulation.cosim import CoSimulation, plant_parameters
+from softseg.design.simulation.scenario import load_scenario
 from softseg.plant_fmu import Parameters
 from softseg.plant_fmu.build import C_DIR, build_fmu, find_compiler
 from softseg.plant_fmu.variables import by_name
@@ -463,15 +463,15 @@ def measure(fmu: Path, workdir: Path, repeats: int, baseline_rev: str | None):
 
 # --------------------------------------------------------------------------- profile
 STAGES = (  # (label, file suffix, function): cumulative time of each
-    ("FMU, one period's calls (FmuPeriod.run)", "design/fmu_instance.py", "run"),
-    ("FMU fmi2DoStep (FmuInstance.do_step)", "design/fmu_instance.py", "do_step"),
-    ("FMU fmi2GetReal (FmuPort.get)", "design/fmu_instance.py", "get"),
-    ("FMU fmi2SetReal (FmuPort.write)", "design/fmu_instance.py", "write"),
+    ("FMU, one period's calls (FmuPeriod.run)", "design/simulation/fmu_instance.py", "run"),
+    ("FMU fmi2DoStep (FmuInstance.do_step)", "design/simulation/fmu_instance.py", "do_step"),
+    ("FMU fmi2GetReal (FmuPort.get)", "design/simulation/fmu_instance.py", "get"),
+    ("FMU fmi2SetReal (FmuPort.write)", "design/simulation/fmu_instance.py", "write"),
     ("sensing: ThetaEstimator.update", "realtime/sensing.py", "update"),
     ("controller: SMCWNDOS.step (+ allocation)", "realtime/controllers.py", "step"),
     ("  of which PressureAllocator.allocate", "realtime/allocation.py", "allocate"),
-    ("reference: Reference.at", "design/scenario.py", "at"),
-    ("metrics: compute_metrics", "design/metrics.py", "compute_metrics"),
+    ("reference: Reference.at", "design/simulation/scenario.py", "at"),
+    ("metrics: compute_metrics", "design/simulation/metrics.py", "compute_metrics"),
 )
 
 
@@ -497,7 +497,7 @@ def profile(sim: CoSimulation, gains: Gains, top: int) -> dict:
     wall = time.perf_counter() - t0
     st = pstats.Stats(prof).stats  # func -> (primitive calls, calls, tottime, cumtime, callers)
     total = sum(v[2] for v in st.values())
-    run_key = next(f for f in st if f[0].endswith("design/cosim.py") and f[2] == "run")
+    run_key = next(f for f in st if f[0].endswith("design/simulation/cosim.py") and f[2] == "run")
 
     print(f"profile of one closed-loop run (cProfile, {wall * 1e3:.0f} ms profiled: the tracing inflates "
           "Python calls more than the FMU)")
@@ -509,8 +509,8 @@ def profile(sim: CoSimulation, gains: Gains, top: int) -> dict:
         cum = sum(st[f][3] for f in keys)
         stages.append({"stage": label, "calls": calls, "cumtime_s": cum})
         print(f"  {label:<44}{calls:>7}{cum * 1e3:>8.1f}{100 * cum / total:>6.1f}")
-    # the loop body is softseg.design.closed_loop.run_periods (a revision before it: in run itself)
-    loop_keys = [f for f in st if f[0].endswith("design/closed_loop.py") and f[2] == "run_periods"]
+    # the loop body is softseg.design.simulation.closed_loop.run_periods (a revision before it: in run itself)
+    loop_keys = [f for f in st if f[0].endswith("design/simulation/closed_loop.py") and f[2] == "run_periods"]
     own = st[run_key][2] + sum(st[f][2] for f in loop_keys)
     stages.append({"stage": "master loop body (run's and run_periods' own time)", "calls": 1, "cumtime_s": own})
     print(f"  {'master loop body (run, run_periods own time)':<44}{1:>7}{own * 1e3:>8.1f}{100 * own / total:>6.1f}")

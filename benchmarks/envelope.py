@@ -39,13 +39,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args(argv)
 
-    from softseg.design.box import load_box
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.envelope_run import run_envelope
-    from softseg.design.excitation import make_plan
     from softseg.design.identification import identify, synthetic_trials, write_params
-    from softseg.design.scenario import lab_fabric, load_scenario
-    from softseg.design.tuning import Spec, design_gains
+    from softseg.design.identification.excitation import make_plan
+    from softseg.design.simulation.cosim import CoSimulation
+    from softseg.design.simulation.scenario import lab_fabric, load_scenario
+    from softseg.design.sweep.envelope_run import run_envelope
+    from softseg.design.tuning.box import load_box
+    from softseg.design.tuning.gains import Spec, design_gains
     from softseg.plant_fmu.build import build_fmu
     from softseg.realtime.gains import Gains
 

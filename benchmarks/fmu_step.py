@@ -7,7 +7,7 @@ default h_max_s = 1 ms that is one RK4 substep.  Measured in one run:
 * fmpy   -- through fmpy's FMU2Slave, calling the raw ctypes functions of the
   loaded library (``FMU2Slave.dll``, argtypes set by fmpy) with reused ctypes
   arrays; the same through softseg's own driver,
-  :class:`~softseg.design.fmu_instance.FmuInstance` (``port.set``, ``do_step``,
+  :class:`~softseg.design.simulation.fmu_instance.FmuInstance` (``port.set``, ``do_step``,
   ``port.get``: what the co-simulation's loop calls); for context also through
   FMU2Slave's ``fmi2*`` methods (fmpy's call wrapper with its status check) and
   its list API (setReal / doStep / getReal);
@@ -239,7 +239,7 @@ def fmu_instance_loop(fmu: Path):
     Like the raw path, one preset command array per command set (a port each) and one read port:
     the difference to the raw path is the driver's own cost.
     """
-    from softseg.design.fmu_instance import FmuInstance
+    from softseg.design.simulation.fmu_instance import FmuInstance
 
     inst = FmuInstance(fmu, name="bench")
     inst.initialize()
@@ -349,7 +349,7 @@ def measure(fmu: Path, workdir: Path, args) -> tuple[dict[str, list[float]], str
 
 def lab_fabric() -> dict[str, float]:
     """Every unmodelled effect on: the [plant] table of examples/lab_fabric.toml."""
-    from softseg.design.scenario import load_scenario
+    from softseg.design.simulation.scenario import load_scenario
 
     return load_scenario(Path(__file__).resolve().parents[1] / "examples" / "lab_fabric.toml").plant.as_dict()
 

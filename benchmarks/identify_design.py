@@ -26,11 +26,11 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the figures as JSON")
     args = ap.parse_args(argv)
 
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.excitation import make_plan
     from softseg.design.identification import identify, synthetic_trials
-    from softseg.design.scenario import load_scenario
-    from softseg.design.tuning import Spec, design_gains
+    from softseg.design.identification.excitation import make_plan
+    from softseg.design.simulation.cosim import CoSimulation
+    from softseg.design.simulation.scenario import load_scenario
+    from softseg.design.tuning.gains import Spec, design_gains
     from softseg.plant_fmu.build import build_fmu
 
     with tempfile.TemporaryDirectory() as tmp:

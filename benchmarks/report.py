@@ -24,8 +24,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the figures as JSON")
     args = ap.parse_args(argv)
 
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.scenario import load_scenario
+    from softseg.design.simulation.cosim import CoSimulation
+    from softseg.design.simulation.scenario import load_scenario
     from softseg.plant_fmu.build import build_fmu
     from softseg.reports.report import build_report
 

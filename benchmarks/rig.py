@@ -46,7 +46,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from softseg.design.i2c_emulator import EmulatedBus  # noqa: E402
+from softseg.design.virtual.i2c_emulator import EmulatedBus  # noqa: E402
 from softseg.plant_fmu import Parameters, segment_math  # noqa: E402
 from softseg.realtime import natnet  # noqa: E402
 from softseg.realtime.controllers import make_controller  # noqa: E402
@@ -228,9 +228,9 @@ def bench_virtual_rig_processes(seconds):
     <= 50 ms: the 25 ms watchdog plus the safe slew and one period), the low level's watchdog periods and
     deadline misses, and the share of the 120 Hz frames the high level handled (target >= 98 %).
     """
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.scenario import load_scenario
-    from softseg.design.virtual_rig import run_virtual_rig
+    from softseg.design.simulation.cosim import CoSimulation
+    from softseg.design.simulation.scenario import load_scenario
+    from softseg.design.virtual.virtual_rig import run_virtual_rig
     from softseg.realtime.telemetry import read_telemetry
 
     sc = load_scenario("object")

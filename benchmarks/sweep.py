@@ -42,8 +42,8 @@ try:
 except ImportError:  # a source checkout without an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from softseg.design.cosim import CoSimulation
-from softseg.design.scenario import load_scenario
+from softseg.design.simulation.cosim import CoSimulation
+from softseg.design.simulation.scenario import load_scenario
 from softseg.design.sweep import box_samples, read_sweep, run_sweep
 from softseg.plant_fmu.build import build_fmu
 

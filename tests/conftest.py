@@ -18,7 +18,7 @@ def fmu2(tmp_path_factory):
 @pytest.fixture(scope="session")
 def sim(fmu2):
     """One co-simulation master on the session's FMU (loaded once, reset between runs)."""
-    from softseg.design.cosim import CoSimulation
+    from softseg.design.simulation.cosim import CoSimulation
 
     s = CoSimulation(fmu2)
     yield s

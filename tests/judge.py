@@ -1,4 +1,4 @@
-"""A run's task judged from its trace by the tests themselves (not by softseg.design.verdict): the bounds of
+"""A run's task judged from its trace by the tests themselves (not by softseg.design.simulation.verdict): the bounds of
 docs/design.md, "The task verdict", written out on the reference path, the plate, the contact flag and the mode."""
 
 from __future__ import annotations

@@ -100,8 +100,8 @@ CLOSED_LOOP = r"""
 import dataclasses, json, sys
 import numpy as np
 from softseg import accel
-from softseg.design.cosim import CoSimulation, TABLE_RUNS, TRACE_COLUMNS
-from softseg.design.scenario import load_scenario
+from softseg.design.simulation.cosim import CoSimulation, TABLE_RUNS, TRACE_COLUMNS
+from softseg.design.simulation.scenario import load_scenario
 sim = CoSimulation(sys.argv[1])
 out = {"status": accel.status()["modules"]}
 runs = [(f"{label}/{name}", controller, load_scenario(name), observer)
@@ -283,5 +283,5 @@ def test_build_refuses_a_module_outside_the_hot_path(tmp_path):
         import Cython  # noqa: F401
     except ImportError:
         pytest.skip("Cython is not installed: build() stops at that first")
-    with pytest.raises(SoftsegError, match="cannot compile softseg.design.cosim"):
-        accel.build(tmp_path, modules=("softseg.design.cosim",))
+    with pytest.raises(SoftsegError, match="cannot compile softseg.design.simulation.cosim"):
+        accel.build(tmp_path, modules=("softseg.design.simulation.cosim",))

@@ -2,8 +2,9 @@
 
 * no import cycle among softseg's modules;
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
-* one module drives FMUs through fmpy's low-level classes (softseg.design.fmu_instance);
-* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``design`` <- ``live`` <- ``reports``, and the shared
+* one module drives FMUs through fmpy's low-level classes (softseg.design.simulation.fmu_instance);
+* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``deploy`` <- ``design`` <- ``live`` <- ``reports``, and
+  the shared
   modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.ranges``, ``softseg.accel``,
   ``softseg.build_accel``) import no layer and only the standard library (``softseg.cli`` and ``softseg.api``,
   the shells, may import every layer);
@@ -12,8 +13,8 @@
   need sympy or matplotlib at import (:data:`LAZY_TARGETS`) may be imported late by anyone;
 * one error hierarchy: every exception class softseg defines is a ``softseg.errors.SoftsegError`` (what the
   command line prints as one line, exit status 2, or what its commands turn into exit status 1);
-* the workstation's rig tooling (``softseg.realtime.deploy``: deploy, bundle, rig status) is a room of its own
-  inside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do);
+* the workstation's rig tooling (``softseg.deploy``: deploy, bundle, rig status) is a room of its own
+  beside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do);
 * a module that is one other module's part (:data:`PART_OF`: the co-simulation's compiled master loop) is imported
   by that module only.
 
@@ -29,12 +30,14 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-LAYERS = ("plant_fmu", "realtime", "design", "live", "reports")  # each may import only those before it
+LAYERS = ("plant_fmu", "realtime", "deploy", "design", "live", "reports")  # each may import only those before it
 SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel",  # stdlib + each other
           "softseg.build_accel")
 SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
-WORKSTATION = ("softseg.realtime.deploy",)               # rooms that only their own modules and the shells import
-PART_OF = {"softseg.design.closed_loop": "softseg.design.cosim"}   # module -> the one module that imports it
+PI_ALLOWED = ("numpy", "smbus2")                         # all softseg.realtime may import beyond the stdlib
+WORKSTATION = ("softseg.deploy",)               # rooms that only their own modules and the shells import
+#: module -> the one module that imports it
+PART_OF = {"softseg.design.simulation.closed_loop": "softseg.design.simulation.cosim"}
 
 Sources = dict[str, tuple[str, bool]]   # module name -> (source text, is a package's __init__)
 
@@ -206,7 +209,7 @@ def non_stdlib_imports(name: str, source: str) -> list[str]:
     return sorted(t for t in tops if t not in sys.stdlib_module_names and t not in ("softseg", "__future__"))
 
 
-FMU_DRIVER = "softseg.design.fmu_instance"
+FMU_DRIVER = "softseg.design.simulation.fmu_instance"
 _FMPY_LOW_LEVEL = {"FMU2Slave", "FMU2Model", "FMU3Slave", "FMU3Model", "extract", "instantiate_fmu"}
 
 
@@ -289,7 +292,7 @@ def foreign_exceptions(sources: Sources) -> list[str]:
 @pytest.fixture(scope="module")
 def tree() -> Sources:
     sources = tree_sources()
-    assert {"softseg", "softseg.cli", "softseg.files", "softseg.design.fmu_instance"} <= set(sources)
+    assert {"softseg", "softseg.cli", "softseg.files", "softseg.design.simulation.fmu_instance"} <= set(sources)
     return sources
 
 
@@ -315,10 +318,10 @@ def test_the_master_loop_is_imported_by_the_cosimulation_only(tree):
 
 
 def test_an_import_of_a_modules_part_is_found():
-    sources = {"softseg.design.closed_loop": ("", False), "softseg.design.cosim": (
-        "from softseg.design.closed_loop import run_periods\n", False),
-        "softseg.design.sweep": ("from softseg.design import closed_loop\n", True)}
-    assert part_violations(sources) == ["softseg.design.sweep imports softseg.design.closed_loop"]
+    sources = {"softseg.design.simulation.closed_loop": ("", False), "softseg.design.simulation.cosim": (
+        "from softseg.design.simulation.closed_loop import run_periods\n", False),
+        "softseg.design.sweep": ("from softseg.design.simulation import closed_loop\n", True)}
+    assert part_violations(sources) == ["softseg.design.sweep imports softseg.design.simulation.closed_loop"]
 
 
 def test_one_module_drives_the_fmu(tree):
@@ -336,6 +339,17 @@ def test_every_error_is_a_softseg_error(tree):
 @pytest.mark.parametrize("module", SHARED)
 def test_shared_modules_need_only_the_standard_library(tree, module):
     assert non_stdlib_imports(module, tree[module][0]) == []
+
+
+def pi_violations(sources: Sources) -> list[str]:
+    """``module: package`` for every import in softseg.realtime of a package outside :data:`PI_ALLOWED`."""
+    return [f"{name}: {top}" for name, (src, _) in sorted(sources.items()) if _in_room(name, "softseg.realtime")
+            for top in non_stdlib_imports(name, src) if top not in PI_ALLOWED]
+
+
+def test_the_pis_modules_import_only_the_allowlist(tree):
+    # the source's side of the Pi guard (tests/test_rig.py loads every module and checks the same allowlist)
+    assert pi_violations(tree) == []
 
 
 # --------------------------------------------------------------------------- each check can fail
@@ -402,14 +416,20 @@ def test_the_shell_and_downward_arrows_are_allowed():
 
 @pytest.mark.parametrize("importer", ["softseg.realtime.lowlevel", "softseg.realtime", "softseg.design.sweep"])
 def test_an_import_of_the_workstation_room_is_found(importer):
-    room = {"softseg.realtime.deploy": ("from softseg.realtime.deploy.steps import deploy\n", True),
-            "softseg.realtime.deploy.steps": ("from softseg.realtime.gains import load_gains\n", False),
-            "softseg.realtime.gains": ("", False), "softseg.cli": ("import softseg.realtime.deploy.steps\n", False)}
-    lazy = "def f():\n    from softseg.realtime.deploy import steps\n"
+    room = {"softseg.deploy": ("from softseg.deploy.steps import deploy\n", True),
+            "softseg.deploy.steps": ("from softseg.realtime.gains import load_gains\n", False),
+            "softseg.realtime.gains": ("", False), "softseg.cli": ("import softseg.deploy.steps\n", False)}
+    lazy = "def f():\n    from softseg.deploy import steps\n"
     sources = {**room, importer: (lazy, importer == "softseg.realtime")}
-    assert room_violations(sources) == [f"{importer} imports softseg.realtime.deploy.steps"]
+    assert room_violations(sources) == [f"{importer} imports softseg.deploy.steps"]
     sources[importer] = ("import softseg.realtime.gains\n", False)
     assert room_violations(sources) == []
+
+
+def test_an_import_outside_the_pis_allowlist_is_found():
+    sources = _snippets(softseg__realtime__telemetry="import numpy\ndef f():\n    import dask.distributed, pandas\n",
+                        softseg__design__x="import pandas\n")
+    assert pi_violations(sources) == ["softseg.realtime.telemetry: dask", "softseg.realtime.telemetry: pandas"]
 
 
 def test_a_third_party_import_in_a_shared_module_is_found():
@@ -419,7 +439,7 @@ def test_a_third_party_import_in_a_shared_module_is_found():
 @pytest.mark.parametrize("source", ["from fmpy.fmi2 import FMU2Slave\n", "import fmpy\nd = fmpy.extract('x.fmu')\n",
                                     "def f():\n    import fmpy.fmi2\n    fmpy.fmi2.FMU2Model\n"])
 def test_a_second_fmu_driver_is_found(source):
-    sources = _snippets(softseg__design__other=source, softseg__design__fmu_instance=source)
+    sources = _snippets(softseg__design__other=source, softseg__design__simulation__fmu_instance=source)
     assert fmu_drivers(sources) == ["softseg.design.other"]
     assert fmu_drivers(_snippets(softseg__design__other="import fmpy\nfmpy.simulate_fmu('x.fmu')\n")) == []
 

@@ -1,11 +1,11 @@
-"""The declared uncertainty box (softseg.design.box): the draft's numbers, box files, corner feasibility."""
+"""The declared uncertainty box (softseg.design.tuning.box): the draft's numbers, box files, corner feasibility."""
 
 import math
 
 import pytest
 
-from softseg.design.box import corner_feasibility, infeasible_reason, load_box
-from softseg.design.scenario import FREE, OBJECT
+from softseg.design.simulation.scenario import FREE, OBJECT
+from softseg.design.tuning.box import corner_feasibility, infeasible_reason, load_box
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 

@@ -18,10 +18,9 @@ import numpy as np
 import pytest
 
 from softseg.cli import main
-from softseg.design.envelope import DEFAULT as DEFAULT_ENVELOPE
-from softseg.design.excitation import make_plan
 from softseg.design.identification import MAX_NRMSE, identify, load_params, synthetic_trials, write_params
-from softseg.design.scenario import (
+from softseg.design.identification.excitation import make_plan
+from softseg.design.simulation.scenario import (
     FREE,
     LAB_FABRIC_FILE,
     PlantOverride,
@@ -31,6 +30,7 @@ from softseg.design.scenario import (
     with_plant,
 )
 from softseg.design.sweep import read_sweep, run_sweep, summarize
+from softseg.design.sweep.envelope import DEFAULT as DEFAULT_ENVELOPE
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, variables
 from softseg.realtime.gains import CORNER_NAMES

@@ -76,7 +76,7 @@ def test_identify_synthetic_then_cosim_with_the_identified_params(tmp_path):
     params = tomllib.loads(out.read_text())
     assert params["k"] == pytest.approx(0.6, rel=0.01) and params["d"] == pytest.approx(1.0, rel=0.01)
     # one sensor model: without --noise-deg the synthetic trials carry the scenarios' sensor noise
-    from softseg.design.scenario import OPTITRACK
+    from softseg.design.simulation.scenario import OPTITRACK
     from softseg.reports.report import NOISE_DEG
 
     assert params["truth"]["noise_deg"] == OPTITRACK.noise_deg == NOISE_DEG == 0.01

@@ -1,4 +1,4 @@
-"""Closed-loop co-simulation (softseg.design.cosim) against the draft's experimental claims (Table 2)."""
+"""Closed-loop co-simulation (softseg.design.simulation.cosim) against the draft's experimental claims (Table 2)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from softseg.design.cosim import TRACE_COLUMNS, run_cosim
-from softseg.design.scenario import PlantOverride, Sensor, load_scenario
+from softseg.design.simulation.cosim import TRACE_COLUMNS, run_cosim
+from softseg.design.simulation.scenario import PlantOverride, Sensor, load_scenario
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds
 
@@ -282,7 +282,7 @@ def test_cosim_all_exits_1_and_names_the_diverged_runs(tmp_path, fmu2, capsys, m
     """cosim --all on the real runs, with one scenario swapped for the soft plant: its diverged rows are
     named, and the exit status is 1 since SMCWNDOS did not do its task there (the table still prints every
     row; the baselines' verdicts are shown, not counted)."""
-    import softseg.design.cosim as cosim
+    import softseg.design.simulation.cosim as cosim
     from softseg.cli import main
 
     scenario = tmp_path / "soft.toml"

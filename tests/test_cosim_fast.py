@@ -15,9 +15,9 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design import fmu_instance
-from softseg.design.cosim import TRACE_COLUMNS, plant_parameters
-from softseg.design.scenario import Obstacle, Sensor, load_scenario
+from softseg.design.simulation import fmu_instance
+from softseg.design.simulation.cosim import TRACE_COLUMNS, plant_parameters
+from softseg.design.simulation.scenario import Obstacle, Sensor, load_scenario
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.controllers import make_controller

@@ -26,11 +26,11 @@ from pathlib import Path
 import pytest
 
 from softseg import SoftsegError
+from softseg.deploy.bundle import build_bundle
+from softseg.deploy.health import judge_status
+from softseg.deploy.units import unit_text
+from softseg.deploy.wheels import repack_installed, wheel_content_hash, wheel_fits, wheel_tag
 from softseg.realtime import supervise
-from softseg.realtime.deploy.bundle import build_bundle
-from softseg.realtime.deploy.health import judge_status
-from softseg.realtime.deploy.units import unit_text
-from softseg.realtime.deploy.wheels import repack_installed, wheel_content_hash, wheel_fits, wheel_tag
 from softseg.realtime.gains import gains_hash, load_gains
 from softseg.realtime.rigconfig import SCHEMA, load_rig_config, rig_config_toml
 from tests import sshd
@@ -117,7 +117,7 @@ def test_wheel_from_source_is_the_build_backends_of_the_checkout_and_leaves_it_a
     """Reference: the checkout's own files byte for byte, pyproject.toml's metadata, and pip installing the wheel."""
     import tomllib
 
-    from softseg.realtime.deploy.wheels import wheel_from_source
+    from softseg.deploy.wheels import wheel_from_source
 
     def listing():
         return sorted(p.name for p in ROOT.iterdir()), sorted(p.name for p in (ROOT / "src").iterdir())
@@ -160,7 +160,7 @@ def meta_version() -> str:
 
 
 def test_wheel_from_source_names_a_missing_build_backend(tmp_path):
-    from softseg.realtime.deploy.wheels import wheel_from_source
+    from softseg.deploy.wheels import wheel_from_source
 
     (tmp_path / "src" / "softseg").mkdir(parents=True)
     (tmp_path / "src" / "softseg" / "__init__.py").write_text("")
@@ -350,8 +350,8 @@ def _designed_for(ctrl: Path, params: Path | None) -> Path:
 
 
 def test_deploy_refuses_a_nominal_plant_other_than_the_designed_one(tmp_path):
-    from softseg.realtime.deploy import DeployError
-    from softseg.realtime.deploy.steps import check_params as _check_params
+    from softseg.deploy import DeployError
+    from softseg.deploy.steps import check_params as _check_params
 
     params = _params(tmp_path / "params.toml")
     other = _params(tmp_path / "other.toml", k=0.6)
@@ -393,7 +393,7 @@ def test_rig_safe_writes_the_safe_output_to_every_dac(power_down):
     """Reference: the calibration's code of p_safe_psi (or MCP4725 power-down), read back from the emulated DACs."""
     import dataclasses
 
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
     from softseg.realtime.lowlevel import write_safe_output
 
     cfg = load_rig_config(EXAMPLE_RIG)
@@ -507,9 +507,9 @@ def _require_sshd():
 def loopback(tmp_path_factory, fmu2):
     """sshd on 127.0.0.1, the virtual plant serving a bus and NatNet, and a rig.toml for two 'Pis'."""
     _require_sshd()
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.scenario import load_scenario
-    from softseg.design.virtual_rig import CALIBRATION, VirtualRig, _free_udp_port
+    from softseg.design.simulation.cosim import CoSimulation
+    from softseg.design.simulation.scenario import load_scenario
+    from softseg.design.virtual.virtual_rig import CALIBRATION, VirtualRig, _free_udp_port
 
     base = tmp_path_factory.mktemp("loopback")
     ssh = sshd.start_sshd(base / "ssh")

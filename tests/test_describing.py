@@ -1,4 +1,4 @@
-"""SMC chattering (softseg.design.describing): describing function and sampled relay against co-simulation.
+"""SMC chattering (softseg.design.tuning.describing): describing function and sampled relay against co-simulation.
 
 The co-simulated reference is the conventional SMC on the built-in "free" scenario (the 15 deg hold),
 ``metrics["chatter"]``: about 0.18 deg at 11 Hz on the default plant (docs/controllers.md).
@@ -12,15 +12,15 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design.cosim import CoSimulation
-from softseg.design.describing import (
+from softseg.design.simulation.cosim import CoSimulation
+from softseg.design.simulation.scenario import OPTITRACK, Sensor, load_scenario
+from softseg.design.tuning.describing import (
     BiasedRelay,
     describing_function_chatter,
     first_harmonic,
     sampled_relay_chatter,
     smc_relay,
 )
-from softseg.design.scenario import OPTITRACK, Sensor, load_scenario
 from softseg.realtime.gains import Bounds, Gains
 
 THETA0 = math.radians(15.0)  # the hold of the built-in scenarios

@@ -20,8 +20,8 @@ from fmpy.fmi1 import FMICallException
 from scipy.optimize import brentq
 
 from softseg import SoftsegError
-from softseg.design.cosim import plant_parameters
-from softseg.design.scenario import FREE, PlantOverride, load_scenario
+from softseg.design.simulation.cosim import plant_parameters
+from softseg.design.simulation.scenario import FREE, PlantOverride, load_scenario
 from softseg.plant_fmu import Parameters, rhs, rk4_step, segment_math, segment_numpy, static_theta, variables
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""The operating envelope (softseg.design.envelope, envelope_run, ``softseg envelope``) and the scenario features it
+"""The operating envelope (design.sweep.envelope, envelope_run, ``softseg envelope``) and the scenario features it
 uses: waypoint and CSV paths, the plate's contact stiffness and damping.
 
 Every expected value is independent of the code under test: the table of docs/design.md ("The operating
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from softseg import cli
-from softseg.design.box import load_box
-from softseg.design.cosim import plant_parameters
-from softseg.design.envelope import (
+from softseg.design.simulation.cosim import plant_parameters
+from softseg.design.simulation.scenario import OBJECT, Obstacle, Scenario, Sensor, Waypoints, load_scenario
+from softseg.design.sweep.envelope import (
     CLASSES,
     DEFAULT,
     DRAFT_EXPERIMENTS,
@@ -30,8 +30,8 @@ from softseg.design.envelope import (
     EnvelopePlants,
     load_envelope,
 )
-from softseg.design.envelope_run import EnvelopeResult, run_envelope
-from softseg.design.scenario import OBJECT, Obstacle, Scenario, Sensor, Waypoints, load_scenario
+from softseg.design.sweep.envelope_run import EnvelopeResult, run_envelope
+from softseg.design.tuning.box import load_box
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.reference import waypoints, waypoints_deg
@@ -727,7 +727,7 @@ def test_a_softer_plate_lets_the_tip_in_deeper_by_the_penalty_law(sim):
 def test_a_waypoint_path_leaves_its_peak_where_its_points_say():
     """t_hold_end_s: the end of the run of points at the peak angle, read off the points by hand (a path that
     turns at its peak leaves it at once; a later hold at another angle is not the peak's)."""
-    from softseg.design.scenario import Waypoints
+    from softseg.design.simulation.scenario import Waypoints
 
     assert Waypoints(((0, 0), (5, 10), (10, 0), (12, 0), (15, 5))).t_hold_end_s == 5.0
     assert Waypoints(((0, 0), (5, 10), (8, 10), (9, 10), (15, 0))).t_hold_end_s == 9.0

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from softseg.cli import main
-from softseg.design.box import load_box
-from softseg.design.envelope import DEFAULT
-from softseg.design.scenario import PlantOverride, Reference, Scenario, lab_fabric, load_scenario
-from softseg.design.tuning import Spec, design_gains
+from softseg.design.simulation.scenario import PlantOverride, Reference, Scenario, lab_fabric, load_scenario
+from softseg.design.sweep.envelope import DEFAULT
+from softseg.design.tuning.box import load_box
+from softseg.design.tuning.gains import Spec, design_gains
 from softseg.plant_fmu import segment_math
 from softseg.realtime.gains import box_corners
 

@@ -1,4 +1,4 @@
-"""Identification plans (softseg.design.excitation): eq 21's spectrum from the commands (FFT), seeded phases,
+"""Identification plans (design.identification.excitation): eq 21's spectrum from the commands (FFT), seeded phases,
 the allocator's reachable range, the coverage plan's static bend, the files and their one-line errors."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from softseg.design import excitation
-from softseg.design.excitation import (
+from softseg.design.identification import excitation
+from softseg.design.identification.excitation import (
     FREQUENCIES_HZ,
     load_plan,
     make_plan,

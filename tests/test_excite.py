@@ -98,7 +98,7 @@ def test_report_replay_order_and_staleness():
 
 
 def test_rig_toml_excite_defaults_and_a_bad_value_in_one_line(tmp_path):
-    from softseg.design.virtual_rig import CALIBRATION
+    from softseg.design.virtual.virtual_rig import CALIBRATION
     from softseg.realtime.rigconfig import load_rig_config
 
     base = tmp_path / "rig.toml"
@@ -201,8 +201,8 @@ def test_low_level_telemetry_is_refused_with_what_to_use(tmp_path):
 
 
 def test_trace_csv_is_refused_as_a_result_not_data(tmp_path):
-    from softseg.design.cosim import TRACE_COLUMNS
     from softseg.design.identification import load_trials
+    from softseg.design.simulation.cosim import TRACE_COLUMNS
 
     f = tmp_path / "trace.csv"
     f.write_text(",".join(TRACE_COLUMNS) + "\n")
@@ -212,7 +212,7 @@ def test_trace_csv_is_refused_as_a_result_not_data(tmp_path):
 
 def test_cli_excite_errors_are_one_line(tmp_path, capsys):
     from softseg.cli import main
-    from softseg.design.virtual_rig import CALIBRATION
+    from softseg.design.virtual.virtual_rig import CALIBRATION
 
     rig = tmp_path / "rig.toml"
     cal = "".join(f"{k} = {v!r}\n" for k, v in CALIBRATION.items())
@@ -229,14 +229,14 @@ def test_cli_excite_errors_are_one_line(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def plan_dir(tmp_path_factory):
-    from softseg.design.excitation import write_plan
+    from softseg.design.identification.excitation import write_plan
 
     return write_plan(tmp_path_factory.mktemp("plan") / "plan", kind="draft", n_trials=2, duration_s=12.0, seed=4)
 
 
 @pytest.fixture(scope="module")
 def clean_run(plan_dir, sim, tmp_path_factory):
-    from softseg.design.lockstep import run_lockstep_excite
+    from softseg.design.virtual.lockstep import run_lockstep_excite
 
     return run_lockstep_excite(plan_dir, tmp_path_factory.mktemp("excite") / "out", sim=sim)
 
@@ -251,8 +251,8 @@ def _read(path):
 
 def test_played_plan_reproduces_the_commanded_pressures(clean_run, plan_dir):
     """Trial file = the plan's sample-and-hold commands; the low level applies them; the DACs to one code."""
-    from softseg.design.excitation import load_plan
-    from softseg.design.virtual_rig import CALIBRATION
+    from softseg.design.identification.excitation import load_plan
+    from softseg.design.virtual.virtual_rig import CALIBRATION
 
     plan = load_plan(plan_dir)
     out = clean_run["out"]
@@ -296,7 +296,7 @@ def test_rest_between_trials_at_the_safe_pressure(clean_run):
 
 def test_bend_limit_ends_the_trial_at_the_safe_pressure_flagged_and_refused(plan_dir, sim, tmp_path):
     from softseg.design.identification import load_trials
-    from softseg.design.lockstep import LOW_PHASE_S, run_lockstep_excite
+    from softseg.design.virtual.lockstep import LOW_PHASE_S, run_lockstep_excite
 
     limit = 3.0
     res = run_lockstep_excite(plan_dir, tmp_path / "out", sim=sim, trials="2", excite={"bend_limit_deg": limit})
@@ -326,7 +326,7 @@ def test_bend_limit_ends_the_trial_at_the_safe_pressure_flagged_and_refused(plan
 
 def test_mocap_loss_holds_then_cuts_and_a_short_dropout_is_split(plan_dir, sim, tmp_path):
     from softseg.design.identification import identify, load_trials
-    from softseg.design.lockstep import run_lockstep_excite
+    from softseg.design.virtual.lockstep import run_lockstep_excite
     from softseg.plant_fmu import Parameters
 
     # no body for 50 ms (< the 95 ms timeout): 6 hold rows, the trial goes on and is split at the gap
@@ -351,7 +351,7 @@ def test_mocap_loss_holds_then_cuts_and_a_short_dropout_is_split(plan_dir, sim, 
 
 def test_run_excite_with_injected_client_sender_and_reports(plan_dir, tmp_path):
     """run_excite's loop (the Pi's entry point) on a simulated clock with stand-ins for the network."""
-    from softseg.design.virtual_rig import CALIBRATION
+    from softseg.design.virtual.virtual_rig import CALIBRATION
     from softseg.realtime import natnet
     from softseg.realtime.excite import run_excite
     from softseg.realtime.link import Report
@@ -398,8 +398,8 @@ def test_run_excite_with_injected_client_sender_and_reports(plan_dir, tmp_path):
 
 def test_run_low_reports_every_period_over_loopback(tmp_path):
     """The low level's real path: one authenticated report per period to [high] host:report_port."""
-    from softseg.design.i2c_emulator import RigDevices
-    from softseg.design.virtual_rig import CALIBRATION
+    from softseg.design.virtual.i2c_emulator import RigDevices
+    from softseg.design.virtual.virtual_rig import CALIBRATION
     from softseg.realtime.lowlevel import run_low
     from softseg.realtime.rigconfig import rig_config_from_dict
 

@@ -50,7 +50,7 @@ def test_rig_high_exits_3_with_one_line_when_the_run_ended_safe(tmp_path, capsys
 
 
 def test_the_high_unit_does_not_restart_a_run_that_ended_safe():
-    from softseg.realtime.deploy.units import unit_text
+    from softseg.deploy.units import unit_text
     from softseg.realtime.rigconfig import load_rig_config
 
     cfg = load_rig_config(ROOT / "examples" / "rig.toml")
@@ -110,8 +110,8 @@ class _Remote:
 
 @pytest.mark.parametrize("manager", ["systemd", "supervisor"])
 def test_deploy_resets_a_failed_unit_before_starting_it(manager):
+    from softseg.deploy.hostops import service
     from softseg.files import read_toml
-    from softseg.realtime.deploy.hostops import service
     from softseg.realtime.rigconfig import rig_config_from_dict
 
     raw = read_toml(ROOT / "examples" / "rig.toml", "rig")

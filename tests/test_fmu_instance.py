@@ -1,4 +1,4 @@
-"""FmuInstance (softseg.design.fmu_instance), the one FMU driver, against fmpy's own simulate_fmu, the generated
+"""FmuInstance (design.simulation.fmu_instance), the one FMU driver, against fmpy's own simulate_fmu, the generated
 Python model and closed forms: trajectories, resets, clean-up, refused steps, by-name access and the ports."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import fmpy
 import numpy as np
 import pytest
 
-from softseg.design import fmu_instance
-from softseg.design.fmu_instance import MODEL_EXCHANGE, FmuInstance
+from softseg.design.simulation import fmu_instance
+from softseg.design.simulation.fmu_instance import MODEL_EXCHANGE, FmuInstance
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, rhs
 from softseg.plant_fmu.variables import STATES, by_name

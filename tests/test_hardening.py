@@ -22,9 +22,9 @@ from pathlib import Path
 
 import pytest
 
+from softseg.deploy.units import systemd_exec, unit_text
 from softseg.errors import SoftsegError
 from softseg.realtime import supervise
-from softseg.realtime.deploy.units import systemd_exec, unit_text
 from softseg.realtime.link import KEY_MIN_ENTROPY_BITS, Command, LinkError, create_key_file, key_entropy_bits, load_key
 from softseg.realtime.rigconfig import load_rig_config, rig_config_from_dict, rig_config_toml
 
@@ -85,7 +85,7 @@ class BusServer:
     """The emulated I2C bus (the virtual rig's) served on loopback, as ``[i2c] virtual_bus`` reaches it."""
 
     def __init__(self):
-        from softseg.design.i2c_emulator import EmulatedBus
+        from softseg.design.virtual.i2c_emulator import EmulatedBus
 
         self.bus = EmulatedBus(dac_vref_v=CAL["dac_vref_v"], analog=lambda ain: 0.5)
         for d in self.bus.dacs.values():
@@ -448,7 +448,7 @@ def test_ssh_options_as_host_or_user_are_refused(key, value):
 
 
 def test_a_host_address_starting_with_dash_is_refused_and_ssh_gets_double_dash(monkeypatch):
-    from softseg.realtime.deploy import remote
+    from softseg.deploy import remote
 
     with pytest.raises(SoftsegError, match="must not start with '-'"):
         remote.Host("high", "-oProxyCommand=x", "/opt/softseg")
@@ -486,7 +486,7 @@ def test_rewritten_rig_toml_is_valid_toml_for_every_accepted_name():
     ("duration_s = 3600.0\ncontroller_rate_hz = 2000.0", "controller periods"),
 ])
 def test_scenario_sizes_and_names_are_bounded(tmp_path, text, word):
-    from softseg.design.scenario import load_scenario
+    from softseg.design.simulation.scenario import load_scenario
 
     p = tmp_path / "sc.toml"
     p.write_text(text + "\n")
@@ -557,7 +557,7 @@ def test_fixed_telemetry_name_rotates_to_the_next_free_number(tmp_path):
 
 
 def test_a_restarted_low_level_writes_a_new_file_beside_the_old_one(tmp_path):
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
     from softseg.realtime.lowlevel import run_low
     from softseg.realtime.telemetry import read_telemetry
 

@@ -1,4 +1,4 @@
-"""I2C drivers (softseg.realtime.i2c) on the register-level emulator (softseg.design.i2c_emulator).
+"""I2C drivers (softseg.realtime.i2c) on the register-level emulator (softseg.design.virtual.i2c_emulator).
 
 Hand numbers, with CAL below: V_reg = 0.1 V + 0.2 V/psi * p, the op-amp gain is 2 and V_ref 5 V, so
 p = 10 psi -> V_reg 2.1 V -> V_dac 1.05 V -> code round(1.05 / 5 * 4096) = round(860.16) = 860 -> 1.04980 V;
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from softseg.design.i2c_emulator import EmulatedBus, VirtualClock
+from softseg.design.virtual.i2c_emulator import EmulatedBus, VirtualClock
 from softseg.realtime import i2c
 from softseg.realtime.i2c import (
     Calibration,
@@ -276,7 +276,7 @@ def test_sigterm_writes_the_safe_output():
     code = """
 import atexit, os, signal
 from softseg.realtime.i2c import LowLevelIO, install_sigterm_exit
-from softseg.design.i2c_emulator import EmulatedBus
+from softseg.design.virtual.i2c_emulator import EmulatedBus
 emu = EmulatedBus()
 atexit.register(lambda: print([d.code for d in emu.dacs.values()]))   # runs after LowLevelIO's hook
 io = LowLevelIO(emu, dict(p_max_psi=30, dac_vref_v=5, opamp_gain=2, reg_volts_per_psi=0.2, reg_offset_v=0.1,
@@ -358,7 +358,7 @@ def test_budget():
 def test_realtime_i2c_imports_with_the_design_stack_and_numpy_blocked():
     code = """
 from softseg.realtime.i2c import LowLevelIO, cycle_budget
-from softseg.design.i2c_emulator import EmulatedBus, VirtualClock
+from softseg.design.virtual.i2c_emulator import EmulatedBus, VirtualClock
 clock = VirtualClock()
 io = LowLevelIO(EmulatedBus(clock=clock, ain=[1.0, 1.0, 1.0, 0]), dict(
     p_max_psi=30, dac_vref_v=5, opamp_gain=2, reg_volts_per_psi=0.2, reg_offset_v=0.1,

@@ -15,18 +15,19 @@ import tomllib
 import numpy as np
 import pytest
 
-from softseg.design import identification, reduced_model
-from softseg.design.excitation import make_plan
+from softseg.design import identification
 from softseg.design.identification import (
     Trial,
     identify,
     load_params,
     load_trials,
+    reduced_model,
     simulate_reduced,
     synthetic_trials,
     write_params,
     write_trials,
 )
+from softseg.design.identification.excitation import make_plan
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import load_nominal

@@ -34,8 +34,8 @@ def _cli(*args, cwd):
 @pytest.mark.slow
 def test_plan_excite_identify_design_deploy_track(loopback, fmu2, sim, tmp_path, monkeypatch):  # noqa: F811
     from softseg.design.identification import load_params
-    from softseg.design.lockstep import run_lockstep_rig
-    from softseg.design.scenario import load_scenario
+    from softseg.design.simulation.scenario import load_scenario
+    from softseg.design.virtual.lockstep import run_lockstep_rig
     from softseg.realtime.gains import load_gains
 
     monkeypatch.chdir(tmp_path)

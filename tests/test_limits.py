@@ -56,11 +56,11 @@ def here(tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------------------------------- the table
 def _code_ranges() -> dict[tuple[str, str], Range]:
     """Every range of the code, by (file or command, key or flag): the tables the readers check against."""
-    from softseg.design import scenario
-    from softseg.design.box import BOX_RANGES
-    from softseg.design.envelope import ENVELOPE_RANGES
-    from softseg.design.excitation import PLAN_RANGES
-    from softseg.design.tuning import SPEC_RANGES
+    from softseg.design.identification.excitation import PLAN_RANGES
+    from softseg.design.simulation import scenario
+    from softseg.design.sweep.envelope import ENVELOPE_RANGES
+    from softseg.design.tuning.box import BOX_RANGES
+    from softseg.design.tuning.gains import SPEC_RANGES
     from softseg.plant_fmu.limits import RANGES as PLANT
     from softseg.realtime.gains import RANGES as GAINS
     from softseg.realtime.params import BOUND_RANGES
@@ -203,7 +203,7 @@ def test_broken_7_cli_mistakes_are_one_line_and_leave_nothing(here, capsys, garb
 
 
 def _plan(folder: Path, n_trials=1, duration_s=11.0) -> Path:
-    from softseg.design.excitation import write_plan
+    from softseg.design.identification.excitation import write_plan
 
     return write_plan(folder / "plan", kind="draft", n_trials=n_trials, duration_s=duration_s, seed=2)
 

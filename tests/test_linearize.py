@@ -1,4 +1,4 @@
-"""Linearisation of the plant (softseg.design.linearize): FMU against numpy, hand formulas, small signals."""
+"""Linearisation of the plant (softseg.design.tuning.linearize): FMU against numpy, hand formulas, small signals."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design.linearize import (
+from softseg.design.tuning.linearize import (
     FMULinearizer,
     allocation_gain,
     linearize_numpy,

@@ -74,7 +74,7 @@ def _wait_http(url: str, proc, timeout_s: float = 20.0) -> None:
 @pytest.fixture
 def watch_rig(tmp_path):
     """``softseg rig watch --rig rig.toml --port P`` running; yields (url, udp_port)."""
-    from softseg.design.virtual_rig import rig_toml_text
+    from softseg.design.virtual.virtual_rig import rig_toml_text
 
     udp, http = _free_port(socket.SOCK_DGRAM), _free_port()
     rig = tmp_path / "rig.toml"
@@ -99,7 +99,7 @@ def watch_rig(tmp_path):
 
 
 def test_rig_watch_page_follows_the_virtual_rig(watch_rig, tmp_path, fmu2):
-    from softseg.design.lockstep import run_lockstep_rig
+    from softseg.design.virtual.lockstep import run_lockstep_rig
     from softseg.realtime.watch import WatchPublisher
 
     url, udp = watch_rig
@@ -182,7 +182,7 @@ def test_report_html_opens_without_errors_and_shows_its_table(tmp_path, sim):
     """write_report_html on two runs: self-contained, no console error, the table's values are the rows'."""
     import json
 
-    from softseg.design.scenario import load_scenario
+    from softseg.design.simulation.scenario import load_scenario
     from softseg.live.html import write_report_html
     from softseg.realtime.gains import Gains
     from tests.browser import SHOW_TAB, TABLE2_PROBE

@@ -167,7 +167,7 @@ def test_weak_4_senders_to_this_machine_are_bound_to_loopback():
 
 
 def test_weak_4_the_virtual_rig_gives_no_report_port_unless_something_listens(tmp_path):
-    from softseg.design.virtual_rig import rig_toml_text
+    from softseg.design.virtual.virtual_rig import rig_toml_text
     from softseg.files import parse_toml
     from softseg.realtime.rigconfig import rig_config_from_dict
 
@@ -183,7 +183,7 @@ def test_weak_4_the_virtual_rig_gives_no_report_port_unless_something_listens(tm
 def test_the_virtual_bus_takes_junk_and_bombs_as_junk():
     """The virtual rig's I2C-over-UDP: a request or a reply nested 30 000 deep is ignored, never a RecursionError
     in the bus server's thread or in the low level's loop."""
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
     from softseg.realtime.remote_bus import RemoteBus, serve_request
 
     bus = EmulatedBus(dac_vref_v=3.3)

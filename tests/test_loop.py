@@ -1,4 +1,4 @@
-"""The equivalent linear loop of SMCNDO (softseg.design.loop): against the realtime code and the co-simulation."""
+"""The equivalent linear loop of SMCNDO (design.tuning.loop): against the realtime code and the co-simulation."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design.loop import (
+from softseg.design.simulation.scenario import PlantOverride, Reference, Scenario, Sensor
+from softseg.design.tuning.loop import (
     KINDS,
     controller_coefficients,
     disk_margins_from_response,
@@ -17,7 +18,6 @@ from softseg.design.loop import (
     sampled_plant,
     uncertainty_corners,
 )
-from softseg.design.scenario import PlantOverride, Reference, Scenario, Sensor
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.controllers import make_controller

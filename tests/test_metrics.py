@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from softseg import SoftsegError
-from softseg.design.metrics import compute_metrics, metrics_table
-from softseg.design.scenario import FREE, OBJECT, Obstacle, Reference, Scenario
+from softseg.design.simulation.metrics import compute_metrics, metrics_table
+from softseg.design.simulation.scenario import FREE, OBJECT, Obstacle, Reference, Scenario
 
 RATE_HZ = 120.0
 DT = 1.0 / RATE_HZ
@@ -246,7 +246,7 @@ def _hand_trace(theta_deg, ref_deg, dt=0.01):
 
 @pytest.mark.parametrize("peak", [15.0, 0.0, 30.0])
 def test_divergence_tracking_error_bound_at_plus_minus_epsilon(peak):
-    from softseg.design.metrics import divergence
+    from softseg.design.simulation.metrics import divergence
 
     # the bound is max|theta_ref| + 45 deg: 60 deg for the draft's 15 deg references
     bound, eps = peak + 45.0, 1e-6
@@ -262,7 +262,7 @@ def test_divergence_tracking_error_bound_at_plus_minus_epsilon(peak):
 
 
 def test_divergence_theta_bound_at_plus_minus_epsilon():
-    from softseg.design.metrics import divergence
+    from softseg.design.simulation.metrics import divergence
 
     # a reference at 50 deg puts the error bound at 95 deg, so |theta| = 90 deg binds first
     ref = np.full(100, 50.0)
@@ -277,7 +277,7 @@ def test_divergence_theta_bound_at_plus_minus_epsilon():
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_divergence_non_finite_values_and_the_earliest_reason(bad):
-    from softseg.design.metrics import divergence
+    from softseg.design.simulation.metrics import divergence
 
     ref = np.full(100, 15.0)
     tr = _hand_trace(ref.copy(), ref)

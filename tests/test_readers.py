@@ -141,7 +141,7 @@ def test_broken_1_a_csv_cell_over_128_kib_is_one_line(tmp_path, command):
 
 
 def _plan(tmp_path: Path, n_trials: int = 1) -> Path:
-    from softseg.design.excitation import write_plan
+    from softseg.design.identification.excitation import write_plan
 
     return write_plan(tmp_path / "plan", kind="draft", n_trials=n_trials, duration_s=11.0, seed=3)
 
@@ -264,7 +264,7 @@ def test_weak_5_data_and_plan_folders_are_bounded(tmp_path, case, monkeypatch):
             excite.read_plan_commands(plan)
         return
     # 2 trials of 3600 s and their rests are more than the 3600 s of one lockstep run: the plan is named
-    from softseg.design.excitation import write_plan
+    from softseg.design.identification.excitation import write_plan
 
     write_plan(tmp_path / "long", kind="draft", n_trials=2, duration_s=1800.0, seed=1, sample_rate_hz=5.0)
     before = listing(tmp_path)
@@ -354,7 +354,7 @@ def _sweep_file() -> bytes:
 
 
 def _plan_dir(tmp: Path) -> Path:
-    from softseg.design.excitation import write_plan
+    from softseg.design.identification.excitation import write_plan
 
     return write_plan(tmp / "plan", kind="draft", n_trials=1, duration_s=11.0, seed=1)
 
@@ -387,15 +387,15 @@ def _in_folder(name: str, call):
 
 
 def _readers():
-    from softseg.design.box import load_box
-    from softseg.design.envelope import load_envelope
-    from softseg.design.excitation import load_plan
     from softseg.design.identification import load_trials, read_rig_trial
-    from softseg.design.lockstep import read_plant_file
+    from softseg.design.identification.excitation import load_plan
     from softseg.design.plotting import read_trace_csv
-    from softseg.design.scenario import load_plant_file, load_scenario
+    from softseg.design.simulation.scenario import load_plant_file, load_scenario
     from softseg.design.sweep import read_sweep, repair_sweep, summarize
-    from softseg.design.tuning import load_spec
+    from softseg.design.sweep.envelope import load_envelope
+    from softseg.design.tuning.box import load_box
+    from softseg.design.tuning.gains import load_spec
+    from softseg.design.virtual.lockstep import read_plant_file
     from softseg.realtime.gains import load_gains
     from softseg.realtime.highlevel import reference_from_toml
     from softseg.realtime.params import load_params

@@ -68,7 +68,7 @@ def test_the_report_verifies_what_design_verifies(report):
     """The report's design is softseg design's: the same spec (its samples from the box), the lab fabric and the
     operating envelope; its title page says the verdict."""
     from softseg.design.pipeline import REPORT_SPEC
-    from softseg.design.tuning import Spec
+    from softseg.design.tuning.gains import Spec
 
     r, _, _ = report
     assert REPORT_SPEC == Spec()

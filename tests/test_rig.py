@@ -24,7 +24,7 @@ from softseg.realtime.natnet import Frame, RigidBody
 from softseg.realtime.rigconfig import load_rig_config, rig_config_from_dict
 from softseg.realtime.telemetry import read_telemetry
 
-from .blocked import run_blocked
+from .blocked import PI_ALLOWED, loaded_packages, run_blocked
 
 ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / "src"
@@ -84,14 +84,34 @@ def test_rig_toml_file_errors_name_the_file(tmp_path):
         load_rig_config(p)
 
 
-def test_programs_import_on_a_pi():
-    # every module of softseg.realtime, the workstation's deploy package too (stdlib only as well)
+def realtime_modules() -> list[str]:
     root = SRC / "softseg" / "realtime"
-    modules = sorted(".".join(["softseg", "realtime", *p.relative_to(root).with_suffix("").parts]).removesuffix(
+    return sorted(".".join(["softseg", "realtime", *p.relative_to(root).with_suffix("").parts]).removesuffix(
         ".__init__") for p in root.rglob("*.py"))
-    assert {"softseg.realtime.deploy.steps", "softseg.realtime.supervise", "softseg.realtime.lowlevel"} <= set(modules)
+
+
+def test_programs_import_on_a_pi():
+    # every module of softseg.realtime imports with the workstation's packages blocked ...
+    modules = realtime_modules()
+    assert {"softseg.realtime.supervise", "softseg.realtime.lowlevel", "softseg.realtime.install_check"} <= set(
+        modules)
+    assert not any(m.startswith("softseg.deploy") for m in modules)   # the workstation's tooling lives apart
     r = run_blocked("".join(f"import {m}\n" for m in modules))
     assert r.returncode == 0, r.stderr
+
+
+def test_programs_load_only_the_allowlist():
+    # ... and, nothing blocked, loads nothing beyond the standard library, numpy and smbus2 (an allowlist: a
+    # new dependency fails here whatever its name)
+    r, loaded = loaded_packages("".join(f"import {m}\n" for m in realtime_modules()))
+    assert r.returncode == 0, r.stderr
+    assert "numpy" in loaded and set(loaded) <= PI_ALLOWED, loaded
+
+
+def test_the_allowlist_check_sees_a_new_dependency():
+    r, loaded = loaded_packages("import softseg.realtime.telemetry\nimport pytest\n")
+    assert r.returncode == 0, r.stderr
+    assert "pytest" in loaded and not set(loaded) <= PI_ALLOWED
 
 
 # ---------------------------------------------------------------------------------------------------- low level
@@ -240,7 +260,7 @@ def _run_low_thread(cfg, bus, **kw):
 
 
 def test_i2c_fault_burst_goes_safe_and_stops():
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
 
     cfg = _cfg(safety={"watchdog_ms": 1000.0})   # the sender's thread may be late: no watchdog in this test
     bus = EmulatedBus(dac_vref_v=cfg.calibration.dac_vref_v)
@@ -267,7 +287,7 @@ def test_i2c_fault_burst_goes_safe_and_stops():
 
 _CHILD = """
 import json, sys
-from softseg.design.i2c_emulator import EmulatedBus
+from softseg.design.virtual.i2c_emulator import EmulatedBus
 from softseg.realtime.lowlevel import run_low
 from softseg.realtime.rigconfig import load_rig_config
 cfg = load_rig_config(sys.argv[1])
@@ -435,7 +455,7 @@ def test_run_high_goes_safe_without_frames_and_ends():
 
 def test_high_and_low_on_loopback(tmp_path):
     """The two programs together: real link, emulated bus, fake mocap; commands reach the DACs."""
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
     from softseg.realtime.link import load_key
 
     port = _free_port()
@@ -489,7 +509,7 @@ def test_cli_keygen(tmp_path):
 
 # ---------------------------------------------------------------------------------------------------- remote bus
 def test_remote_bus_runs_the_i2c_driver_against_the_emulator():
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
     from softseg.realtime.i2c import I2CFault, LowLevelIO
     from softseg.realtime.remote_bus import RemoteBus, serve_request
 
@@ -571,7 +591,7 @@ def test_high_status_file_first_second_matches_the_frames_sent(tmp_path):
 
 def test_low_status_file_counts_overruns_as_the_loop_does(tmp_path):
     """window_stats' overrun rule (jitter + exec >= period) against FixedRateLoop's own counter."""
-    from softseg.design.i2c_emulator import EmulatedBus
+    from softseg.design.virtual.i2c_emulator import EmulatedBus
     from softseg.realtime.scheduler import FixedRateLoop
     from softseg.realtime.status import read_status, window_stats
 

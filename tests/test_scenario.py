@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from softseg import SoftsegError
-from softseg.design.scenario import (
+from softseg.design.simulation.scenario import (
     FREE,
     OBJECT,
     OPTITRACK,

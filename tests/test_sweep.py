@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 from softseg.cli import main
-from softseg.design.loop import uncertainty_corners
-from softseg.design.scenario import PlantOverride, load_scenario
+from softseg.design.simulation.scenario import PlantOverride, load_scenario
 from softseg.design.sweep import (
     FORMAT_VERSION,
     METRICS,
@@ -27,6 +26,7 @@ from softseg.design.sweep import (
 )
 from softseg.design.sweep.execute import _FmuBlob, _local_fmu
 from softseg.design.sweep.sampling import CORNERS as _CORNERS
+from softseg.design.tuning.loop import uncertainty_corners
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds
@@ -62,11 +62,11 @@ def short(tmp_path_factory) -> Path:
 def reference(sim, short):
     """id -> (k, d, alpha, status, raw metrics or error): a plain loop of CoSimulation.run, no sweep code.
 
-    A corner the static reach rule (softseg.design.box, checked by hand in tests/test_box.py) says cannot do
+    A corner the static reach rule (softseg.design.tuning.box, checked by hand in tests/test_box.py) says cannot do
     the task is "infeasible" with that reason, not run (the draft's stiff-weak corners: 5.3 deg < the 8 deg
     peak)."""
-    from softseg.design.box import infeasible_reason
-    from softseg.design.cosim import plant_parameters
+    from softseg.design.simulation.cosim import plant_parameters
+    from softseg.design.tuning.box import infeasible_reason
 
     sc = load_scenario(short)
     P, B = Parameters(), Bounds()

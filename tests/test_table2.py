@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design.box import Box, load_box
-from softseg.design.describing import sampled_relay_chatter
-from softseg.design.scenario import Sensor, load_scenario
-from softseg.design.tuning import Spec, design_gains
+from softseg.design.simulation.scenario import Sensor, load_scenario
+from softseg.design.tuning.box import Box, load_box
+from softseg.design.tuning.describing import sampled_relay_chatter
+from softseg.design.tuning.gains import Spec, design_gains
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains
 from softseg.reports.report import chatter_frequency_label, mpo_floor, table2_claims
@@ -144,7 +144,7 @@ def test_chatter_frequency_at_the_floor_is_none():
 def test_the_drafts_box_soft_damped_weak_corner_free_run(draft, sim):
     """The issue's case: at this corner the design's own gains declared a false contact at 2.83 s and held the arm
     at 0.17 deg against a 15 deg path.  Judged here from the trace: never out of Normal, on the path."""
-    from softseg.design.scenario import PlantOverride
+    from softseg.design.simulation.scenario import PlantOverride
     from softseg.realtime.gains import box_corners
 
     box = load_box("draft")

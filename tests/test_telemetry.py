@@ -31,8 +31,8 @@ def test_rows_written_and_readable(tmp_path):
     assert len(rows) == n + 1
     assert float(rows[-1][0]) == (n - 1) * 0.01 and float(rows[1][4]) == 0.0 and rows[5][6] == "free"
     # the strict reader behind softseg identify --data takes it as it is
-    from softseg.design.excitation import read_numeric_csv
     from softseg.design.identification import TELEMETRY_COLUMNS
+    from softseg.design.identification.excitation import read_numeric_csv
 
     cols, _ = read_numeric_csv(p, TELEMETRY_COLUMNS, min_rows=1, min_duration_s=0.0)
     assert len(cols["t_s"]) == n and cols["p_1_psi"][3] == 4.0

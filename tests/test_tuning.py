@@ -1,4 +1,4 @@
-"""Gain selection (softseg.design.tuning, softseg design) against an independent margin computation."""
+"""Gain selection (softseg.design.tuning.gains, softseg design) against an independent margin computation."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from softseg import SoftsegError
-from softseg.design.loop import margin_table, uncertainty_corners
-from softseg.design.tuning import Spec, design_gains, write_controller
+from softseg.design.tuning.gains import Spec, design_gains, write_controller
+from softseg.design.tuning.loop import margin_table, uncertainty_corners
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, gains_hash, load_gains
 
@@ -38,7 +38,7 @@ def test_every_corner_meets_the_spec(designed):
 
 
 def test_margins_agree_with_an_independent_margin_table(designed):
-    # rebuilt from scratch by softseg.design.loop (its own loops, a finer frequency grid)
+    # rebuilt from scratch by softseg.design.tuning.loop (its own loops, a finer frequency grid)
     plants = {k: v for k, v in uncertainty_corners(P, NARROW).items() if k in ("nominal", "soft-light-strong")}
     table = margin_table((10.0,), plants, nominal=P, gains=designed.gains, controller="smcwndos")
     for row in table.rows:
@@ -74,8 +74,8 @@ def test_thresholds_stay_twice_above_the_free_motion_evidence_at_its_speed(desig
     everywhere (the margin 2 of the spec); Delta_push >= 2 th1 at every speed; the floors hold."""
     import dataclasses
 
-    from softseg.design.envelope import DEFAULT
-    from softseg.design.scenario import PlantOverride, lab_fabric
+    from softseg.design.simulation.scenario import PlantOverride, lab_fabric
+    from softseg.design.sweep.envelope import DEFAULT
 
     fm, m = designed.free_motion, designed.gains.modes
     assert m.e_th_deg >= 2.0 * fm["nominal_error_deg"] - 1e-3 and m.e_th_deg >= 0.24
@@ -149,8 +149,8 @@ def test_bad_spec_file_is_a_one_line_error(tmp_path):
 
 def test_eta_bound_is_the_corrected_eq_14(designed):
     # at rest at the start of the reference the bound reduces to (alpha_m |f| + tau_m / m + eps) / (1 - alpha_m)
-    from softseg.design.scenario import load_scenario
-    from softseg.design.tuning import eta_bound_along
+    from softseg.design.simulation.scenario import load_scenario
+    from softseg.design.tuning.gains import eta_bound_along
 
     ref = load_scenario("free").reference
     b = eta_bound_along(ref, P, NARROW, 1.0, NARROW.tau_m_nm, n=3)

@@ -1,4 +1,4 @@
-"""The task verdict (softseg.design.verdict) against the bounds documented in docs/design.md, "The task verdict".
+"""The task verdict (design.simulation.verdict) against the bounds documented in docs/design.md, "The task verdict".
 
 Every trace here is built by hand with numpy: the scenario's own reference path (``Scenario.reference.at``), an
 arm placed explicitly (on the path, resting on the plate, or off by a set amount for a set time), and the mode,
@@ -19,8 +19,8 @@ import re
 import numpy as np
 import pytest
 
-from softseg.design.scenario import FREE, OBJECT, Obstacle, Reference, Scenario, load_scenario
-from softseg.design.verdict import (
+from softseg.design.simulation.scenario import FREE, OBJECT, Obstacle, Reference, Scenario, load_scenario
+from softseg.design.simulation.verdict import (
     STATUSES,
     TASK_BOUNDS,
     TaskBounds,

@@ -1,7 +1,7 @@
-"""The co-simulated verification of `softseg design` (softseg.design.verify) and its honest verdicts.
+"""The co-simulated verification of `softseg design` (softseg.design.tuning.verify) and its honest verdicts.
 
 The designed gains are checked here by a loop of this file's own: the co-simulation's raw traces, reduced by
-hand-written formulas (not softseg.design.metrics, not the design's verdict), at every feasible corner.
+hand-written formulas (not softseg.design.simulation.metrics, not the design's verdict), at every feasible corner.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from softseg.cli import main
-from softseg.design.box import Box, corner_feasibility
-from softseg.design.scenario import PlantOverride, load_scenario
-from softseg.design.tuning import Spec, design_gains
-from softseg.design.verify import Criteria, command_noise, diverged_baselines, judge_plant
+from softseg.design.simulation.scenario import PlantOverride, load_scenario
+from softseg.design.tuning.box import Box, corner_feasibility
+from softseg.design.tuning.gains import Spec, design_gains
+from softseg.design.tuning.verify import Criteria, command_noise, diverged_baselines, judge_plant
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Bounds, Gains, gains_hash, load_gains
 

@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from softseg.design.lockstep import LOW_PHASE_S, run_lockstep_rig
-from softseg.design.scenario import load_scenario
-from softseg.design.virtual_rig import run_virtual_rig
+from softseg.design.simulation.scenario import load_scenario
+from softseg.design.virtual.lockstep import LOW_PHASE_S, run_lockstep_rig
+from softseg.design.virtual.virtual_rig import run_virtual_rig
 from softseg.realtime.link import COUNTERS
 from softseg.realtime.telemetry import read_telemetry
 

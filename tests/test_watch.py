@@ -114,7 +114,7 @@ def test_junk_is_refused(junk):
 # ---- the stream of a run --------------------------------------------------------------------------------
 
 def _run(short, out, sim, watch=None):
-    from softseg.design.lockstep import run_lockstep_rig
+    from softseg.design.virtual.lockstep import run_lockstep_rig
 
     return run_lockstep_rig(short, out_dir=out, sim=sim, watch=watch)
 
@@ -162,7 +162,7 @@ def test_the_rate_limit_counts_by_hand(short, tmp_path, sim, rate_hz):
 
 
 def test_a_rate_above_the_loop_rate_is_refused(tmp_path):
-    from softseg.design.virtual_rig import rig_toml_text
+    from softseg.design.virtual.virtual_rig import rig_toml_text
     from softseg.realtime.rigconfig import load_rig_config
 
     text = rig_toml_text(tmp_path, low_port=9, mocap_port=9, data_port=9, controller="smcwndos", gains=None,
@@ -268,7 +268,7 @@ def test_a_flood_of_junk_on_the_watch_port_changes_nothing(short, tmp_path, sim,
 
 
 def test_watch_publisher_of_rig_toml(tmp_path):
-    from softseg.design.virtual_rig import rig_toml_text
+    from softseg.design.virtual.virtual_rig import rig_toml_text
     from softseg.realtime.highlevel import make_controller_from, watch_publisher
     from softseg.realtime.link import create_key_file
     from softseg.realtime.rigconfig import load_rig_config
@@ -398,7 +398,7 @@ def test_bad_watch_options_are_one_line_errors(argv, message, capsys, tmp_path, 
 
 def test_rig_watch_on_a_taken_udp_port_is_a_one_line_error(tmp_path, capsys):
     from softseg.cli import main
-    from softseg.design.virtual_rig import rig_toml_text
+    from softseg.design.virtual.virtual_rig import rig_toml_text
 
     pytest.importorskip("bokeh")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:

@@ -1,7 +1,7 @@
 """The Pi's controller source, compiled on the workstation (Cython), used automatically when built.
 
 The controllers, allocation, sensing, reference and scalar segment model stay plain Python (what the Pis
-run), as does the co-simulation's master loop (``softseg.design.closed_loop``); on a workstation :func:`build`
+run), as does the co-simulation's master loop (``design.simulation.closed_loop``); on a workstation :func:`build`
 compiles the files of :data:`MODULES` with Cython into a cache folder (``$SOFTSEG_ACCEL_DIR``, else the user
 cache), and a finder installed at ``import softseg`` loads them in place
 of the ``.py`` when the build matches the sources and the interpreter.  The ``.py`` files are compiled as they
@@ -39,10 +39,10 @@ __all__ = ["MODULES", "CANDIDATES", "PURE_PYTHON_ENV", "ACCEL_DIR_ENV", "accel_r
 #: allocation's C functions directly (their ``.pxd`` files cimport those modules), the co-simulation's master
 #: loop the estimator's.
 MODULES = ("softseg.plant_fmu.generated.segment_math", "softseg.realtime.allocation", "softseg.realtime.sensing",
-           "softseg.realtime.reference", "softseg.realtime.controllers", "softseg.design.closed_loop")
+           "softseg.realtime.reference", "softseg.realtime.controllers", "softseg.design.simulation.closed_loop")
 #: Modules not compiled whose ``.pxd`` a compiled one cimports (C declarations only: the master loop calls the
 #: FMU period helper through them); part of the build's key.
-DECLARATIONS = ("softseg.design.fmu_instance",)
+DECLARATIONS = ("softseg.design.simulation.fmu_instance",)
 #: Modules that compile (``build(modules=MODULES + CANDIDATES)``) but are not loaded, for measuring one that
 #: would run slower compiled than interpreted (docs/performance.md); none at present.
 CANDIDATES: tuple[str, ...] = ()

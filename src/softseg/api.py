@@ -90,7 +90,8 @@ def identify(data: str | os.PathLike | None = None, *, synthetic: bool = False, 
     >>> round(r.nominal["k"], 2)
     0.6
     """
-    from softseg.design import excitation, identification
+    from softseg.design import identification
+    from softseg.design.identification import excitation
 
     if (data is None) == (not synthetic):
         raise SoftsegError("identify: give data=FOLDER or synthetic=True")
@@ -138,7 +139,7 @@ def design(params: str | os.PathLike | None = None, *, spec=None, fmu=None, veri
     >>> min(c.phase_margin_deg for c in r.checks) >= r.spec.phase_margin_deg   # doctest: +SKIP
     True
     """
-    from softseg.design.tuning import Spec, design_gains, load_spec, write_controller
+    from softseg.design.tuning.gains import Spec, design_gains, load_spec, write_controller
     from softseg.realtime.gains import Bounds
 
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
@@ -178,8 +179,8 @@ def cosimulate(controller: str, scenario, *, gains=None, params=None, fmu=None, 
     >>> r.status, round(r.metrics["rmse_deg"], 1) < 3.0
     ('ok', True)
     """
-    from softseg.design.cosim import CoSimulation
-    from softseg.design.scenario import Scenario, load_scenario
+    from softseg.design.simulation.cosim import CoSimulation
+    from softseg.design.simulation.scenario import Scenario, load_scenario
     from softseg.plant_fmu.model import Parameters
     from softseg.realtime.gains import Gains, load_gains
 
@@ -232,9 +233,9 @@ def virtual_rig(scenario, *, out: str | os.PathLike | None = None, controller: s
         The dict ``softseg rig virtual`` prints from, with ``to_text()``, ``to_pandas()``, ``plot()``.
     """
     if lockstep:
-        from softseg.design.lockstep import run_lockstep_rig as run
+        from softseg.design.virtual.lockstep import run_lockstep_rig as run
     else:
-        from softseg.design.virtual_rig import run_virtual_rig as run
+        from softseg.design.virtual.virtual_rig import run_virtual_rig as run
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="softseg-rig-"))
     return run(scenario, duration_s=duration_s, out_dir=folder, controller=controller, gains=gains, fmu=fmu,
                params=params)

@@ -176,8 +176,8 @@ def _free_response(args) -> int:
 
 
 def _cosim(args) -> int:
-    from softseg.design.cosim import run_cosim, run_table
-    from softseg.design.metrics import metrics_table
+    from softseg.design.simulation.cosim import run_cosim, run_table
+    from softseg.design.simulation.metrics import metrics_table
 
     _workspace(args)
     _say_used(args, "plant", "gains")
@@ -267,7 +267,7 @@ def _parse_truth(text: str | None) -> dict[str, float]:
 
 def _synthetic_truth(plant_file: str | None, truth_text: str | None) -> tuple[dict[str, float], str]:
     """The true plant of synthetic trials: the lab fabric (or ``--plant FILE``), ``--truth`` k, d, alpha on top."""
-    from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
+    from softseg.design.simulation.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
 
     plant = load_plant_file(plant_file) if plant_file else lab_fabric()
     extra = _parse_truth(truth_text)
@@ -278,7 +278,8 @@ def _synthetic_truth(plant_file: str | None, truth_text: str | None) -> tuple[di
 
 
 def _identify(args) -> int:
-    from softseg.design import excitation, identification
+    from softseg.design import identification
+    from softseg.design.identification import excitation
 
     modes = [bool(args.plan), bool(args.data), bool(args.synthetic)]
     if sum(modes) != 1:
@@ -302,7 +303,7 @@ def _identify(args) -> int:
         plan = excitation.make_plan(args.kind, n_trials=args.trials, duration_s=args.duration_s, seed=args.seed,
                                     params=params)
         print(f"synthetic trials on {source}")
-        from softseg.design.scenario import OPTITRACK
+        from softseg.design.simulation.scenario import OPTITRACK
 
         noise = OPTITRACK.noise_deg if args.noise_deg is None else args.noise_deg  # one sensor model
         trials = identification.synthetic_trials(plan, truth, noise_deg=noise, seed=args.seed, fmu=args.fmu,
@@ -324,8 +325,8 @@ def _identify(args) -> int:
 def _design(args) -> int:
     import json
 
-    from softseg.design.box import load_box
-    from softseg.design.tuning import DesignInfeasibleError, design_gains, load_spec, write_controller
+    from softseg.design.tuning.box import load_box
+    from softseg.design.tuning.gains import DesignInfeasibleError, design_gains, load_spec, write_controller
 
     _workspace(args)
     _say_used(args, "plant", "box")
@@ -337,7 +338,7 @@ def _design(args) -> int:
     if args.margins_json:
         check_output_file(args.margins_json, "margins JSON")
     print(f"box: {box.describe()}")
-    from softseg.design.envelope import load_envelope
+    from softseg.design.sweep.envelope import load_envelope
 
     envelope = load_envelope(args.envelope)
     try:
@@ -505,7 +506,7 @@ def _rig_safe(args) -> int:
 def _rig_status(args) -> int:
     import json
 
-    from softseg.realtime.deploy.rigstatus import rig_status
+    from softseg.deploy.rigstatus import rig_status
 
     st = rig_status(_need(args.rig, "--rig FILE (rig.toml)", "rig status"))
     print(json.dumps(st.as_dict(), indent=2, default=str) if args.json else st.format())
@@ -513,8 +514,8 @@ def _rig_status(args) -> int:
 
 
 def _deploy(args) -> int:
-    from softseg.realtime.deploy.remote import DeployError
-    from softseg.realtime.deploy.steps import deploy
+    from softseg.deploy.remote import DeployError
+    from softseg.deploy.steps import deploy
 
     _need(args.rig, "--rig FILE (rig.toml)", "deploy")
     _need(args.gains, "--gains FILE (controller.toml from softseg design)", "deploy")
@@ -566,7 +567,7 @@ def _excite_verdict(records, out) -> int:
 
 
 def _rig_virtual_excite(args) -> int:
-    from softseg.design.lockstep import run_lockstep_excite
+    from softseg.design.virtual.lockstep import run_lockstep_excite
 
     # the hidden truth: the scenario's [plant] and/or the --plant file's (its keys win), as everywhere else
     plant = _true_plant_scenario(args.scenario or "free", args.plant).plant.as_dict()
@@ -582,9 +583,9 @@ def _rig_virtual(args) -> int:
     if not args.scenario:
         raise SoftsegError("rig virtual needs --scenario (or --excite PLAN_DIR)")
     if args.lockstep:
-        from softseg.design.lockstep import run_lockstep_rig as run
+        from softseg.design.virtual.lockstep import run_lockstep_rig as run
     else:
-        from softseg.design.virtual_rig import run_virtual_rig as run
+        from softseg.design.virtual.virtual_rig import run_virtual_rig as run
 
     _workspace(args)
     _say_used(args, "plant", "gains")
@@ -610,7 +611,7 @@ def _rig_virtual(args) -> int:
 def _true_plant_scenario(scenario: str, plant_file: str | None):
     """The scenario, on the plant of ``--plant FILE`` when given: the file's [plant] keys win, the scenario's
     other [plant] keys stay (docs/design.md, "The true plant"); says which of its keys the file replaced."""
-    from softseg.design.scenario import load_plant_file, load_scenario, plant_overridden, with_plant
+    from softseg.design.simulation.scenario import load_plant_file, load_scenario, plant_overridden, with_plant
 
     sc = load_scenario(scenario)
     if not plant_file:
@@ -632,7 +633,7 @@ def _rig_watch(args) -> int:
 
 def _contact_note(scenario, metrics: dict, duration_s: float | None) -> None:
     """Say why the contact metrics are "-" when a plate was there but the run never touched it."""
-    from softseg.design.scenario import load_scenario
+    from softseg.design.simulation.scenario import load_scenario
 
     sc = load_scenario(scenario)
     if sc.obstacle is None or metrics.get("contact_onset_s") is not None:
@@ -661,7 +662,7 @@ def _sweep(args) -> int:
         raise SoftsegError("sweep needs --controller and --scenario (or --summary FILE)")
     _workspace(args)
     _say_used(args, "plant", "gains")
-    from softseg.design.box import load_box
+    from softseg.design.tuning.box import load_box
 
     box = load_box(args.box or ("identified" if args.params else "draft"), params=args.params)
     print(f"box: {box.describe()}")
@@ -693,10 +694,10 @@ def _sweep(args) -> int:
 
 
 def _envelope(args) -> int:
-    from softseg.design.box import load_box
-    from softseg.design.envelope import load_envelope
-    from softseg.design.envelope_run import default_envelope_dir, run_envelope
-    from softseg.design.scenario import load_plant_file
+    from softseg.design.simulation.scenario import load_plant_file
+    from softseg.design.sweep.envelope import load_envelope
+    from softseg.design.sweep.envelope_run import default_envelope_dir, run_envelope
+    from softseg.design.tuning.box import load_box
 
     _workspace(args)
     _say_used(args, "plant", "gains")

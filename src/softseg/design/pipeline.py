@@ -18,10 +18,6 @@ from typing import Any
 import numpy as np
 
 from softseg import __version__
-from softseg.design.box import Box, corner_feasibility, load_box
-from softseg.design.cosim import TABLE_RUNS, CoSimulation
-from softseg.design.describing import describing_function_chatter, sampled_relay_chatter
-from softseg.design.excitation import make_plan
 from softseg.design.identification import (
     CONFIDENCE_METHOD,
     PLANT_BOX_METHOD,
@@ -31,10 +27,14 @@ from softseg.design.identification import (
     synthetic_trials,
     write_params,
 )
-from softseg.design.loop import MarginTable, margin_table, uncertainty_corners
-from softseg.design.scenario import LAB_FABRIC_NAME, OPTITRACK, Scenario, Sensor, lab_fabric, load_scenario
+from softseg.design.identification.excitation import make_plan
+from softseg.design.simulation.cosim import TABLE_RUNS, CoSimulation
+from softseg.design.simulation.scenario import LAB_FABRIC_NAME, OPTITRACK, Scenario, Sensor, lab_fabric, load_scenario
 from softseg.design.sweep import read_sweep, run_sweep
-from softseg.design.tuning import DesignResult, Spec, design_gains, eta_bound_along, write_controller
+from softseg.design.tuning.box import Box, corner_feasibility, load_box
+from softseg.design.tuning.describing import describing_function_chatter, sampled_relay_chatter
+from softseg.design.tuning.gains import DesignResult, Spec, design_gains, eta_bound_along, write_controller
+from softseg.design.tuning.loop import MarginTable, margin_table, uncertainty_corners
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
 from softseg.plant_fmu import Parameters, segment_math
@@ -49,7 +49,7 @@ N_ROBUSTNESS = 200       # plants of the robustness sample (and the box's corner
 N_ROBUSTNESS_QUICK = 16
 ROBUSTNESS_WORKERS = None  # Dask worker processes for the robustness sweeps (None: one per core)
 #: The synthetic identification's motion-capture noise on theta [deg]: the one sensor model, the built-in
-#: scenarios' (softseg.design.scenario.OPTITRACK, docs/design.md "Sensor model").
+#: scenarios' (softseg.design.simulation.scenario.OPTITRACK, docs/design.md "Sensor model").
 NOISE_DEG = OPTITRACK.noise_deg
 #: The report's design: ``softseg design``'s, the spec's defaults (its samples from the box, every candidate it
 #: verifies, the operating envelope), so that the report's verdict is the design's on the same plants: a report
@@ -57,7 +57,7 @@ NOISE_DEG = OPTITRACK.noise_deg
 REPORT_SPEC = Spec()
 #: Below this [deg] a chatter spectrum's peak is the analysis floor's slow wander, not a limit cycle.
 CHATTER_NONE_BELOW_HZ = 1.0
-#: The status of a corner that cannot do the task (softseg.design.box.infeasible_reason): left out of the worst corner.
+#: The status of a corner that cannot do the task (tuning.box.infeasible_reason): left out of the worst corner.
 TASK_INFEASIBLE = "task infeasible"
 PLAN_FULL = (9, 60.0)   # synthetic trials: number, length [s] (the draft's)
 PLAN_QUICK = (3, 30.0)
@@ -310,11 +310,11 @@ def run_pipeline(folder: str | Path, *, trials: list[Trial] | None = None, data_
     known : Parameters, optional
         The known plant (geometry, masses); default the documented one.
     truth_plant : PlantOverride, optional
-        The fabric effects of the synthetic trials (:func:`softseg.design.scenario.lab_fabric` by default).
+        The fabric effects of the synthetic trials (:func:`softseg.design.simulation.scenario.lab_fabric` by default).
     quick : bool
         3 synthetic trials of 30 s and :data:`N_ROBUSTNESS_QUICK` robustness plants, in this process.
     box : {"identified", "draft"}, path or Box
-        :func:`softseg.design.box.load_box` around the identified nominal.
+        :func:`softseg.design.tuning.box.load_box` around the identified nominal.
     progress : callable or None
         Called with one line per step ("[2/7] identified from ...").
 

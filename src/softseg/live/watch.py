@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 import threading
 
-from softseg.design.lockstep import run_lockstep_rig
-from softseg.design.virtual_rig import run_virtual_rig
+from softseg.design.virtual.lockstep import run_lockstep_rig
+from softseg.design.virtual.virtual_rig import run_virtual_rig
 from softseg.errors import SoftsegError
 from softseg.live.server import free_tcp_port, run_until_interrupted, serve
 from softseg.live.stream import UdpWatchReceiver, WatchBuffer, replay_trace, trace_samples
@@ -63,7 +63,7 @@ def watch_virtual(scenario, *, port: int | None = 5006, lockstep: bool = True, s
                   rate_hz: float = 30.0, window_s: float = 30.0, say=print, ready=None, run_kwargs=None) -> int:
     """Run the virtual rig streaming on loopback and serve its live view; 0 after Ctrl-C if the run was ok.
 
-    ``run_kwargs`` go to :func:`~softseg.design.lockstep.run_lockstep_rig` (or ``run_virtual_rig``).
+    ``run_kwargs`` go to :func:`~softseg.design.virtual.lockstep.run_lockstep_rig` (or ``run_virtual_rig``).
     """
 
     port = _check_port(port)

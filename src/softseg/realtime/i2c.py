@@ -263,7 +263,7 @@ def _atexit_safe(ref):
 class LowLevelIO:
     """Three regulator commands out, three pressure monitors in.
 
-    ``bus`` is an ``smbus2.SMBus`` (or :class:`softseg.design.i2c_emulator.EmulatedBus`).
+    ``bus`` is an ``smbus2.SMBus`` (or :class:`softseg.design.virtual.i2c_emulator.EmulatedBus`).
     ``sleep`` and ``clock`` may be replaced (the emulator's virtual clock in tests).
     """
 

@@ -5,7 +5,7 @@ Two shapes.  The draft's **trapezoid**: hold ``start`` until ``t_start``, ramp a
 the first angle held before the first point and the last after the last one (any path a lab writes down:
 faster ramps, a plate touched twice, a path that retreats below a plate).  The rate is taken from the right at
 the corners; the acceleration is returned as 0 everywhere (at the corners it is an impulse a feed-forward
-term should not see).  :class:`softseg.design.scenario.Reference` and :class:`softseg.design.scenario.Waypoints`
+term should not see).  :class:`Reference` and :class:`Waypoints` of ``softseg.design.simulation.scenario``
 are the same paths with their checks and a vectorised form.
 
 Examples

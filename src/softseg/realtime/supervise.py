@@ -221,7 +221,7 @@ def parse_unit(path: str | os.PathLike) -> Unit:
     """Read a systemd unit file (the subset this module honours); ValueError names the file and key.
 
     Lines, quoting, escapes and ``%%`` are read as systemd reads them (:func:`split_exec`), so a value
-    written by :mod:`softseg.realtime.deploy.units` means the same here as under systemd.
+    written by :mod:`softseg.deploy.units` means the same here as under systemd.
     """
     path = Path(path)
     name = path.name.removesuffix(".service")

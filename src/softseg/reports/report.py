@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from softseg import __version__
-from softseg.design.box import BOX_CHOICES, Box, load_box
 from softseg.design.identification import load_trials
 from softseg.design.pipeline import (
     CHATTER_NONE_BELOW_HZ,
@@ -40,7 +39,8 @@ from softseg.design.pipeline import (
     table2_claims,
 )
 from softseg.design.plotting import plain_figures
-from softseg.design.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
+from softseg.design.simulation.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
+from softseg.design.tuning.box import BOX_CHOICES, Box, load_box
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
 from softseg.live import require_bokeh
@@ -198,12 +198,12 @@ def build_report(out_pdf=None, params=None, data=None, quick: bool = False, prog
         Excitation phases, synthetic noise and the robustness sample.
     box : {"identified", "draft"}, path or Box
         The box the design, the margins and the robustness sample hold over
-        (:func:`softseg.design.box.load_box`, around the identified nominal): the
+        (:func:`softseg.design.tuning.box.load_box`, around the identified nominal): the
         plant box of this report's identification (default), the draft's eq 8, or a
         box file.  The title page says which and where it came from.
     plant : path, optional
         The true plant of the synthetic trials: a TOML whose ``[plant]`` table
-        sets it (default: the lab fabric, :data:`softseg.design.scenario.LAB_FABRIC_FILE`).
+        sets it (default: the lab fabric, :data:`softseg.design.simulation.scenario.LAB_FABRIC_FILE`).
     html : bool
         Also ``<stem>.html`` beside the PDF: the tracking, Table 2 and robustness pages, interactive and
         self-contained (:func:`softseg.live.html.write_report_html`; needs Bokeh).
@@ -246,7 +246,7 @@ _CHATTER_COLOURS = {"describing function": "0.35", "sampled relay": "0.65"}
 def _threshold_origin(modes, free_motion: dict, margin: float) -> dict:
     """What set SMCWNDOS's thresholds, for the Table 2 page: the nominal plant's free-motion error, the largest
     evidence of the envelope's free motion and the run it came from (``free_motion``:
-    :attr:`softseg.design.tuning.DesignResult.free_motion`), the thresholds as lines in the path's speed."""
+    :attr:`softseg.design.tuning.gains.DesignResult.free_motion`), the thresholds as lines in the path's speed."""
     return {"e_th_deg": modes.e_th_deg, "delta_th1_nm": modes.delta_th1_nm, "margin": margin,
             "delta_th1_nm_s_deg": modes.delta_th1_nm_s_deg, "delta_push_nm": modes.delta_push_nm,
             "delta_push_nm_s_deg": modes.delta_push_nm_s_deg,

@@ -7,7 +7,7 @@ what data is refused and the box are in docs/design.md, "Identification".
 
 Examples
 --------
->>> from softseg.design.excitation import make_plan
+>>> from softseg.design.identification.excitation import make_plan
 >>> from softseg.design.identification import identify, synthetic_trials
 >>> plan = make_plan("draft")                                          # doctest: +SKIP
 >>> trials = synthetic_trials(plan, truth={"k": 0.6}, noise_deg=0.03)  # doctest: +SKIP
@@ -27,6 +27,7 @@ from softseg.design.identification.fit import (
     identify,
 )
 from softseg.design.identification.params import write_params
+from softseg.design.identification.reduced_model import simulate_reduced
 from softseg.design.identification.trials import (
     MAX_GAP_PERIODS,
     RIG_DROPPED_STATES,
@@ -38,7 +39,6 @@ from softseg.design.identification.trials import (
     synthetic_trials,
     write_trials,
 )
-from softseg.design.reduced_model import simulate_reduced
 from softseg.realtime.params import ESTIMATED, UNITS, load_params
 
 __all__ = [

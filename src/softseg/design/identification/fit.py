@@ -1,7 +1,7 @@
 """The grey-box fit of k, d and alpha, one trial at a time, and its result (draft section 3, Fig 5).
 
 Each trial is fitted by :func:`scipy.optimize.least_squares` on the reduced first-order model
-(:mod:`softseg.design.reduced_model`) driven by the measured pressures, with the exact sensitivity Jacobian;
+(:mod:`.reduced_model`) driven by the measured pressures, with the exact sensitivity Jacobian;
 the nominal values are the means over the trials, the plant box the largest deviation from the mean, the
 estimator confidence the Gauss-Newton 2 sigma (docs/design.md, "Identification" and "The box").
 """
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering
+from softseg.design.identification.coverage import TASK_RANGE_DEG, Coverage, count_covering
+from softseg.design.identification.reduced_model import ReducedModel, uniform_grid
 from softseg.design.identification.trials import Trial, check_trial, load_trials, trial_label
 from softseg.design.plotting import no_mathtext, to_frame
-from softseg.design.reduced_model import ReducedModel, uniform_grid
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, static_theta, variables
 from softseg.realtime.gains import ratio_bounds

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from softseg import __version__
-from softseg.design.excitation import ExcitationPlan, load_plan
-from softseg.design.fmu_instance import FmuInstance
-from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
+from softseg.design.identification.excitation import ExcitationPlan, load_plan
+from softseg.design.identification.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
+from softseg.design.simulation.fmu_instance import FmuInstance
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_rows, csv_text, decode_utf8, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math
@@ -391,7 +391,8 @@ def provenance(what: str) -> str:
 
 
 class FmuPlayer:
-    """Plays pressure commands into the Co-Simulation FMU (an :class:`~softseg.design.fmu_instance.FmuInstance`)."""
+    """Plays pressure commands into the Co-Simulation FMU (a
+    :class:`~softseg.design.simulation.fmu_instance.FmuInstance`)."""
 
     _READ = ("theta", "p_1_psi", "p_2_psi", "p_3_psi")
     _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
@@ -438,7 +439,7 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
     Parameters
     ----------
     plan : ExcitationPlan or path
-        The plan, or its folder (:func:`~softseg.design.excitation.load_plan`).
+        The plan, or its folder (:func:`~softseg.design.identification.excitation.load_plan`).
     truth : dict, optional
         Parameters overriding ``Parameters()`` in the FMU, e.g.
         ``{"k": 0.6, "d": 1.0, "alpha": 0.0243}`` (units: docs/model.md).
@@ -455,7 +456,7 @@ def synthetic_trials(plan: ExcitationPlan | str | os.PathLike, truth: Mapping[st
         Replace an existing ``out_dir``.
     truth_source : str, optional
         Where ``truth`` came from, for the provenance (``softseg identify --synthetic`` and the report
-        draw from the lab fabric, :func:`softseg.design.scenario.lab_fabric`, unless told otherwise).
+        draw from the lab fabric, :func:`softseg.design.simulation.scenario.lab_fabric`, unless told otherwise).
 
     Returns
     -------

@@ -27,14 +27,14 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from softseg import __version__
-from softseg.design.box import infeasible_reason
-from softseg.design.cosim import CoSimulation, plant_parameters
 from softseg.design.localweb import LOCAL_HOSTS, free_tcp_port, guard_application
-from softseg.design.metrics import speed_bin_metrics
 from softseg.design.plotting import plot_sweep, sweep_rows, to_frame
-from softseg.design.scenario import Scenario
+from softseg.design.simulation.cosim import CoSimulation, plant_parameters
+from softseg.design.simulation.metrics import speed_bin_metrics
+from softseg.design.simulation.scenario import Scenario
 from softseg.design.sweep.sampling import IDENTITY_KEYS, STATUSES, Sample, SweepSpec, check_int, default_sweep_path
 from softseg.design.sweep.store import Sink, read_sweep
+from softseg.design.tuning.box import infeasible_reason
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
 from softseg.plant_fmu import Parameters
@@ -107,7 +107,7 @@ def infeasible_corners(spec: SweepSpec, samples: Sequence[Sample]) -> dict[str, 
     """The corner samples whose true plant cannot do the scenario's task, with the reason (id -> reason).
 
     The true plant is the nominal with the scenario's ``[plant]`` table and the sample's k, d, alpha (as the
-    run would have it); the rule is :func:`softseg.design.box.infeasible_reason` (static reach at p_max)."""
+    run would have it); the rule is :func:`softseg.design.tuning.box.infeasible_reason` (static reach at p_max)."""
     out = {}
     for s in samples:
         if s.index is None:
@@ -125,9 +125,9 @@ def _run_one(job: _Job, sample: Sample, sim, worker: str) -> dict[str, Any]:
         m = sim.run(job.controller, sc, job.gains, nominal=job.nominal, observer_input=job.observer_input).metrics
         if m.get("status", "ok") == "ok":
             status, metrics, error = "ok", _reduce(m), None
-        elif m["status"] == "failed":  # the task verdict (softseg.design.verdict): the metrics stay, as evidence
+        elif m["status"] == "failed":  # the task verdict (simulation.verdict): the metrics stay, as evidence
             status, metrics, error = "failed", _reduce(m), _one_line("; ".join(m.get("failures") or ["failed"]))
-        else:  # the divergence rule (softseg.design.metrics.divergence) or the FMU refused a step
+        else:  # the divergence rule (softseg.design.simulation.metrics.divergence) or the FMU refused a step
             status, metrics, error = "diverged", None, _one_line(m.get("diverged_reason") or "diverged")
     except SoftsegError as exc:  # the FMU refused to initialise on this plant
         status, metrics, error = "diverged", None, _one_line(exc)
@@ -546,8 +546,8 @@ def run_sweep(controller: str, scenario: str | os.PathLike | Scenario, out: str 
     nominal, bounds : Parameters, Bounds, optional
         Override the box's centre and half-widths.
     observer_input : {"commanded", "applied"}, optional
-    box : softseg.design.box.Box, optional
-        The declared box (:func:`softseg.design.box.load_box`): its centre and half-widths.
+    box : softseg.design.tuning.box.Box, optional
+        The declared box (:func:`softseg.design.tuning.box.load_box`): its centre and half-widths.
     workers : int, optional
         0: in this process, no Dask.  N >= 1: a LocalCluster of N
         single-threaded worker processes.  Default: one per core (or, with

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from softseg import __version__
-from softseg.design.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
+from softseg.design.simulation.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.ranges import MAX_SWEEP_SAMPLES, check_work
@@ -30,7 +30,7 @@ __all__ = ["FORMAT_VERSION", "METRICS", "SUMMARY_METRICS", "STATUSES", "IDENTITY
 
 #: Version of the file layout (the header's ``softseg_sweep``).
 FORMAT_VERSION = 1
-#: The metrics of an "ok" line, from :func:`softseg.design.metrics.compute_metrics`
+#: The metrics of an "ok" line, from :func:`softseg.design.simulation.metrics.compute_metrics`
 #: (``detection_delay_s`` = contact_detected_s - contact_onset_s, ``chatter_*`` from its ``chatter``).
 METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_onset_s",
            "contact_detected_s", "detection_delay_s", "recovered_s", "chatter_deg", "chatter_hz",
@@ -38,7 +38,7 @@ METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction
 #: The metrics :func:`summarize` reports, larger being worse for each (``wall_time_s`` from the line itself).
 SUMMARY_METRICS = ("np", "mpo_deg", "rmse_deg", "max_pressure_psi", "saturation_fraction", "contact_detected_s",
                    "detection_delay_s", "recovered_s", "chatter_deg", "wall_time_s")
-#: What a sample's ``status`` can be: the run's verdict (:data:`softseg.design.verdict.STATUSES`: ``ok``,
+#: What a sample's ``status`` can be: the run's verdict (:data:`softseg.design.simulation.verdict.STATUSES`: ``ok``,
 #: ``failed`` with its reasons in ``error`` and its metrics kept, ``diverged``), ``error`` (the run raised), or
 #: ``infeasible`` (not run: the task cannot be done on that plant).
 STATUSES = ("ok", "failed", "diverged", "error", "infeasible")
@@ -126,7 +126,7 @@ def box_samples(n: int, seed: int = 0, nominal: Parameters | None = None, bounds
     -------
     list of Sample
         Random samples by index, then the corners in the order of
-        :func:`softseg.design.loop.uncertainty_corners`.
+        :func:`softseg.design.tuning.loop.uncertainty_corners`.
 
     Examples
     --------
@@ -187,7 +187,7 @@ class SweepSpec:
             the documented plant and the draft's bounds, as ``softseg design``).
         seed : int
         observer_input : {"commanded", "applied"}, optional
-        box : softseg.design.box.Box, optional
+        box : softseg.design.tuning.box.Box, optional
             The declared box (``--box``): its nominal and half-widths unless
             `nominal` / `bounds` are given; its description goes into the header.
 
@@ -254,7 +254,7 @@ class SweepSpec:
                 "sampling": "random:i = row i of numpy default_rng(seed).uniform(-1, 1, (n, 3)) scaled into the box",
                 "box_source": self.box_source or "the draft's bounds around the documented plant, or params.toml's",
                 "feasibility": "corners at which the task cannot be done are recorded as infeasible, not run "
-                               "(softseg.design.box.infeasible_reason)",
+                               "(softseg.design.tuning.box.infeasible_reason)",
                 "softseg_version": __version__,
                 "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
 

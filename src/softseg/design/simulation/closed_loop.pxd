@@ -4,7 +4,7 @@
 # helper called through its address (fmu_instance.pxd).  Every float operation stays the .py's, in its order.
 cimport cython
 
-from softseg.design cimport fmu_instance
+from softseg.design.simulation cimport fmu_instance
 from softseg.realtime.sensing cimport ThetaEstimator
 
 @cython.locals(size=Py_ssize_t, last=Py_ssize_t, j=Py_ssize_t, k=Py_ssize_t, slot=Py_ssize_t, t=double,

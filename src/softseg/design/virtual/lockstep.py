@@ -9,7 +9,7 @@ replayed packets) to the low level's :class:`~softseg.realtime.link.CommandRecei
 at its own rate, half an FMU step out of phase, on the emulated I2C bus (:class:`RigDevices`).  Nothing
 depends on how promptly the machine runs a process: the same seed gives the same trace, to the bit, and
 faults can be counted exactly.  The real-time rig with the programs as processes is
-:func:`softseg.design.virtual_rig.run_virtual_rig`; ``docs/rig.md`` compares the two.
+:func:`softseg.design.virtual.virtual_rig.run_virtual_rig`; ``docs/rig.md`` compares the two.
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ import random
 from dataclasses import dataclass
 from pathlib import Path
 
-from softseg.design.cosim import CoSimulation, plant_parameters
-from softseg.design.i2c_emulator import RigDevices, VirtualClock
-from softseg.design.scenario import MAX_DURATION_S, PlantOverride, Scenario, load_scenario
-from softseg.design.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, check_run_inputs, rig_result, rig_toml_text
+from softseg.design.simulation.cosim import CoSimulation, plant_parameters
+from softseg.design.simulation.scenario import MAX_DURATION_S, PlantOverride, Scenario, load_scenario
+from softseg.design.virtual.i2c_emulator import RigDevices, VirtualClock
+from softseg.design.virtual.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, check_run_inputs, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
 from softseg.files import check_output_dir, read_toml
 from softseg.plant_fmu import Parameters

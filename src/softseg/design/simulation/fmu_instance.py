@@ -12,7 +12,7 @@ docs/performance.md, "One ctypes call per controller period", say how and why.
 Examples
 --------
 >>> import tempfile, pathlib
->>> from softseg.design.fmu_instance import FmuInstance
+>>> from softseg.design.simulation.fmu_instance import FmuInstance
 >>> from softseg.plant_fmu import Parameters
 >>> from softseg.plant_fmu.build import build_fmu
 >>> tmp = tempfile.TemporaryDirectory()
@@ -272,7 +272,7 @@ def period_code(function: int, state: int, t: float) -> int:
     """The C period helper at address ``function`` called on the period at address ``state`` from ``t``.
 
     The call :meth:`FmuPeriod.run` makes, by the addresses :attr:`FmuPeriod.address` and :attr:`FmuPeriod.state`:
-    0, or the failure's code for :meth:`FmuPeriod.fail`.  Compiled (softseg.design.closed_loop cimports
+    0, or the failure's code for :meth:`FmuPeriod.fail`.  Compiled (softseg.design.simulation.closed_loop cimports
     ``fmu_instance.pxd``), this is a C call through the pointer; here, a ctypes call.
     """
     call = _BY_ADDRESS.get(function)

@@ -7,12 +7,12 @@ The Pi-side programs are the rest of :mod:`softseg.realtime`, which never import
 "Deploying".
 """
 
-from softseg.realtime.deploy.bundle import Bundle, build_bundle
-from softseg.realtime.deploy.health import judge_status
-from softseg.realtime.deploy.remote import DeployError, Host, hosts_of
-from softseg.realtime.deploy.rigstatus import RigStatus, rig_status
-from softseg.realtime.deploy.steps import STEPS, DeployResult, deploy
-from softseg.realtime.deploy.units import UNITS, unit_text
+from softseg.deploy.bundle import Bundle, build_bundle
+from softseg.deploy.health import judge_status
+from softseg.deploy.remote import DeployError, Host, hosts_of
+from softseg.deploy.rigstatus import RigStatus, rig_status
+from softseg.deploy.steps import STEPS, DeployResult, deploy
+from softseg.deploy.units import UNITS, unit_text
 
 __all__ = ["Bundle", "build_bundle", "judge_status", "DeployError", "Host", "hosts_of", "RigStatus", "rig_status",
            "STEPS", "DeployResult", "deploy", "UNITS", "unit_text"]

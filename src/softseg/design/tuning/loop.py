@@ -13,7 +13,7 @@ feedback of the model term) and what each representation keeps are in docs/desig
 Examples
 --------
 >>> import math
->>> from softseg.design.loop import linear_loop
+>>> from softseg.design.tuning.loop import linear_loop
 >>> loop = linear_loop(math.radians(10.0))
 >>> m = loop.margins()
 >>> m.status
@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from softseg.design.linearize import OperatingPoint, linearize_numpy, operating_point, reduce_to_net
 from softseg.design.plotting import to_frame
-from softseg.design.scenario import OPTITRACK, PlantOverride, Sensor
+from softseg.design.simulation.scenario import OPTITRACK, PlantOverride, Sensor
+from softseg.design.tuning.linearize import OperatingPoint, linearize_numpy, operating_point, reduce_to_net
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Bounds, Gains, NDOGains, box_corners
 
@@ -218,7 +218,7 @@ def sampled_plant(plant, rate_hz: float, latency_s: float = 0.0):
     Parameters
     ----------
     plant : control.StateSpace
-        Continuous SISO plant u -> theta (e.g. :func:`softseg.design.linearize.reduce_to_net`).
+        Continuous SISO plant u -> theta (e.g. :func:`softseg.design.tuning.linearize.reduce_to_net`).
     rate_hz : float
         Sample (controller) rate.
     latency_s : float
@@ -232,7 +232,7 @@ def sampled_plant(plant, rate_hz: float, latency_s: float = 0.0):
 
     Examples
     --------
-    >>> from softseg.design.linearize import net_plant
+    >>> from softseg.design.tuning.linearize import net_plant
     >>> P, _ = net_plant(0.2)
     >>> Pd = sampled_plant(P, 120.0, 0.005)
     >>> Pd.noutputs, Pd.dt

@@ -10,8 +10,8 @@ tools that iterate corners can exclude them with a count and a reason rather tha
 
 Examples
 --------
->>> from softseg.design.box import load_box, corner_feasibility
->>> from softseg.design.scenario import OBJECT
+>>> from softseg.design.tuning.box import load_box, corner_feasibility
+>>> from softseg.design.simulation.scenario import OBJECT
 >>> box = load_box("draft")
 >>> sorted(box.relative_pct().items())
 [('alpha', 80.6), ('d', 76.6), ('k', 88.7)]
@@ -27,9 +27,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from softseg.design.loop import uncertainty_corners
-from softseg.design.scenario import Scenario, Waypoints
-from softseg.design.verdict import TASK_BOUNDS
+from softseg.design.simulation.scenario import Scenario, Waypoints
+from softseg.design.simulation.verdict import TASK_BOUNDS
+from softseg.design.tuning.loop import uncertainty_corners
 from softseg.errors import SoftsegError
 from softseg.files import read_toml
 from softseg.plant_fmu import Parameters, segment_math, static_theta
@@ -95,7 +95,7 @@ class Box:
         check_reach(self.nominal, self.bounds, f"{self.source} (the {self.kind} box)")
 
     def corners(self) -> dict[str, Parameters]:
-        """The eight corners (:func:`softseg.design.loop.uncertainty_corners`, without the nominal)."""
+        """The eight corners (:func:`softseg.design.tuning.loop.uncertainty_corners`, without the nominal)."""
         out = uncertainty_corners(self.nominal, self.bounds)
         del out["nominal"]
         return out
@@ -322,7 +322,7 @@ def infeasible_reason(plant: Parameters, scenario: Scenario, p_pre_psi: float = 
 
     Examples
     --------
-    >>> from softseg.design.scenario import OBJECT
+    >>> from softseg.design.simulation.scenario import OBJECT
     >>> infeasible_reason(Parameters(), OBJECT) is None
     True
     >>> print(infeasible_reason(Parameters(alpha=0.004), OBJECT))

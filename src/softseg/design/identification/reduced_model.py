@@ -4,7 +4,7 @@ The full model (eq 7) is stiff while the identification's excitation is slow,
 so the fit uses the first-order model above (the reasoning and its error
 against the FMU: docs/design.md, "Model fitted").  It lives in its own
 module because the excitation plan's coverage
-(:func:`softseg.design.coverage.plan_coverage`) simulates it too: both
+(:func:`softseg.design.identification.coverage.plan_coverage`) simulates it too: both
 import it from here, and neither imports the other back.
 """
 

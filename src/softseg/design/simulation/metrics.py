@@ -8,7 +8,7 @@ read"; the divergence rule: docs/design.md, "Divergence".
 
 Examples
 --------
->>> from softseg.design.metrics import compute_metrics, metrics_table
+>>> from softseg.design.simulation.metrics import compute_metrics, metrics_table
 >>> m = compute_metrics(trace, scenario, p_max_psi=25.0)        # doctest: +SKIP
 >>> print(metrics_table([{"controller": "smc", "scenario": "object", **m}]))  # doctest: +SKIP
 """
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from softseg.design.scenario import Scenario
+from softseg.design.simulation.scenario import Scenario
 from softseg.errors import SoftsegError
 
 __all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_OVERSHOOT_DEG",
@@ -111,7 +111,7 @@ def divergence(trace: Mapping[str, Any]) -> str | None:
     str or None
         One line naming the criterion, the value and the time [s] of the first violation; None if
         the run stayed inside every bound.  (An FMU that refuses a step is the fourth way to
-        diverge; :class:`~softseg.design.cosim.CoSimulation` reports that itself.)
+        diverge; :class:`~softseg.design.simulation.cosim.CoSimulation` reports that itself.)
     """
     missing = [k for k in ("t_s", "theta_deg", "theta_ref_deg") if k not in trace]
     if missing:
@@ -153,7 +153,7 @@ def measure_chatter(t: np.ndarray, e: np.ndarray, window: tuple[float, float]) -
     Returns ``{"amplitude_deg", "frequency_hz", "window_s"}``: half the 1-99 percentile spread of ``e``
     about its mean in the window, and the frequency of its largest spectral peak (None when there are
     too few samples, or the amplitude is too small to have a frequency).  Shared with
-    :mod:`softseg.design.describing`, whose predictions are measured the same way.
+    :mod:`softseg.design.tuning.describing`, whose predictions are measured the same way.
     """
     sel = (t >= window[0]) & (t <= window[1])
     out: dict[str, Any] = {"amplitude_deg": None, "frequency_hz": None, "window_s": [window[0], window[1]]}

@@ -9,12 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from softseg.deploy.bundle import Bundle
+from softseg.deploy.remote import Remote, last_line, shq
+from softseg.deploy.units import UNITS
+from softseg.deploy.wheels import wheel_fits
 from softseg.errors import SoftsegError
 from softseg.files import parse_json
-from softseg.realtime.deploy.bundle import Bundle
-from softseg.realtime.deploy.remote import Remote, last_line, shq
-from softseg.realtime.deploy.units import UNITS
-from softseg.realtime.deploy.wheels import wheel_fits
 from softseg.realtime.rigconfig import RigConfig
 
 __all__ = ["sudo_prefix", "preflight", "upload", "install", "activate", "service", "restart_all",
@@ -36,25 +36,6 @@ print(json.dumps({
     "uid": os.getuid(), "free_bytes": shutil.disk_usage(p).free,
     "current": os.path.basename(os.readlink(cur)) if os.path.islink(cur) else None}))
 '''
-
-_CHECK = r'''
-import json, sys
-from softseg.realtime.rigconfig import load_rig_config
-from softseg.realtime.link import load_key
-from softseg.files import file_sha256
-from softseg.realtime.status import controller_sha256
-from softseg.realtime.gains import load_nominal
-import softseg, numpy, smbus2
-import softseg.realtime.highlevel, softseg.realtime.lowlevel
-cfg = load_rig_config(sys.argv[1])
-load_key(cfg.link.key_file)
-load_nominal(cfg.controller.params or None)
-p = cfg.controller.params
-print(json.dumps({"softseg": softseg.__version__, "numpy": numpy.__version__,
-                  "controller_sha256": controller_sha256(cfg.controller.file),
-                  "params_sha256": file_sha256(p) if p else "defaults"}))
-'''
-
 
 def sudo_prefix(cfg: RigConfig, probe: dict[str, Any] | None) -> str:
     """``sudo -n `` when the units need root and the deploy user is not root, else ""."""
@@ -126,9 +107,7 @@ if [ ! -f "$V/.complete" ]; then
   echo NEW_VENV
 fi
 ln -sfn ../../venvs/{shq(bundle.wheelset)} "$R/venv"
-"$R/venv/bin/python" - "$R/rig.toml" <<'PY'
-{_CHECK}
-PY
+"$R/venv/bin/python" -m softseg.realtime.install_check "$R/rig.toml"
 touch "$R/.complete"
 """
     r = remote.sh(script, timeout_s=900)

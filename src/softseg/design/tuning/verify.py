@@ -7,7 +7,7 @@ the runs and every criterion with its default: docs/design.md, "Verification: th
 
 Examples
 --------
->>> from softseg.design.verify import Criteria, judge_plant
+>>> from softseg.design.tuning.verify import Criteria, judge_plant
 >>> runs = {("object", "smc"): {"status": "ok", "np": 0.99}, ("object", "smcndo"): {"status": "ok", "np": 0.97},
 ...         ("object", "smcwndos"): {"status": "ok", "np": 0.30, "mpo_deg": 0.04, "detection_delay_s": 0.4,
 ...                                  "recovered_s": 24.0}, ("free", "smcwndos"): {"status": "ok", "rmse_deg": 0.1,
@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.box import Box, infeasible_reason
-from softseg.design.cosim import CoSimulation
-from softseg.design.envelope import DEFAULT as DEFAULT_ENVELOPE
-from softseg.design.envelope import Envelope
-from softseg.design.envelope_run import EnvelopeResult, run_envelope
-from softseg.design.scenario import LAB_FABRIC_FILE, PlantOverride, Scenario, lab_fabric, load_scenario
+from softseg.design.simulation.cosim import CoSimulation
+from softseg.design.simulation.scenario import LAB_FABRIC_FILE, PlantOverride, Scenario, lab_fabric, load_scenario
 from softseg.design.sweep import named_plants, read_sweep, run_sweep
+from softseg.design.sweep.envelope import DEFAULT as DEFAULT_ENVELOPE
+from softseg.design.sweep.envelope import Envelope
+from softseg.design.sweep.envelope_run import EnvelopeResult, run_envelope
+from softseg.design.tuning.box import Box, infeasible_reason
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
 from softseg.realtime.gains import Gains
@@ -304,7 +304,7 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
 
     The draft's experiments (:data:`VERIFY_RUNS`) on the nominal plant, the lab fabric, the box's corners and
     ``n_samples`` plants drawn from it, judged against the :class:`Criteria`; then the operating envelope
-    (:func:`softseg.design.envelope_run.run_envelope`) on the nominal, the lab fabric and the corners, where every
+    (:func:`softseg.design.sweep.envelope_run.run_envelope`) on the nominal, the lab fabric and the corners, where every
     SMCWNDOS run must do its task.  With ``stop_early`` (the search's cheap rejection) the nominal plant's runs
     go first, in this process, and a failure there ends the verification.
 
@@ -324,7 +324,7 @@ def verify_gains(gains: Gains, box: Box, criteria: Criteria | None = None, *, n_
     lab_fabric : PlantOverride, True or False
         The lab-fabric plant (True: :func:`lab_fabric_plant`; False: skip it).
     envelope : Envelope, True or False
-        The operating envelope (True: the built-in :data:`softseg.design.envelope.DEFAULT`; False: skip it).
+        The operating envelope (True: the built-in :data:`softseg.design.sweep.envelope.DEFAULT`; False: skip it).
     progress : callable, optional
         One line at the end.
     stop_early : bool

@@ -18,11 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
-from softseg.errors import SoftsegError
-from softseg.files import file_sha256, read_toml
-from softseg.realtime.deploy.bundle import Bundle, build_bundle
-from softseg.realtime.deploy.health import verify
-from softseg.realtime.deploy.hostops import (
+from softseg.deploy.bundle import Bundle, build_bundle
+from softseg.deploy.health import verify
+from softseg.deploy.hostops import (
     activate,
     install,
     preflight,
@@ -32,7 +30,7 @@ from softseg.realtime.deploy.hostops import (
     sudo_prefix,
     upload,
 )
-from softseg.realtime.deploy.remote import (
+from softseg.deploy.remote import (
     CONNECT_TIMEOUT_S,
     ROLES,
     DeployError,
@@ -44,7 +42,9 @@ from softseg.realtime.deploy.remote import (
     parallel,
     shq,
 )
-from softseg.realtime.deploy.units import UNITS
+from softseg.deploy.units import UNITS
+from softseg.errors import SoftsegError
+from softseg.files import file_sha256, read_toml
 from softseg.realtime.gains import check_gains, designed_params_sha256, gains_hash, load_gains, load_nominal
 from softseg.realtime.link import create_key_file, load_key
 from softseg.realtime.rigconfig import load_rig_config

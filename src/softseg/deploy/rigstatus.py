@@ -10,9 +10,9 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from softseg.realtime.deploy.health import judge_status
-from softseg.realtime.deploy.hostops import read_remote_status, sudo_prefix
-from softseg.realtime.deploy.remote import DeployLog, Host, Remote, hosts_of, parallel_each
+from softseg.deploy.health import judge_status
+from softseg.deploy.hostops import read_remote_status, sudo_prefix
+from softseg.deploy.remote import DeployLog, Host, Remote, hosts_of, parallel_each
 from softseg.realtime.rigconfig import load_rig_config
 
 __all__ = ["RigStatus", "rig_status"]

@@ -7,7 +7,7 @@ here.  Eq 21, the two kinds and the plan's files: docs/design.md, "Identificatio
 
 Examples
 --------
->>> from softseg.design.excitation import make_plan
+>>> from softseg.design.identification.excitation import make_plan
 >>> plan = make_plan("draft", n_trials=2, duration_s=20.0, seed=1)
 >>> plan.n_trials, plan.trials[0].p_cmd_psi.shape
 (2, (2001, 3))
@@ -27,8 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from softseg import __version__
-from softseg.design.coverage import TASK_RANGE_DEG, Coverage, count_covering, plan_coverage, regulated_pressures
-from softseg.design.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
+from softseg.design.identification.coverage import (
+    TASK_RANGE_DEG,
+    Coverage,
+    count_covering,
+    plan_coverage,
+    regulated_pressures,
+)
+from softseg.design.identification.numeric_csv import MIN_TRIAL_ROWS, MIN_TRIAL_S, read_numeric_csv
 from softseg.design.plotting import no_mathtext
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_text, read_bytes, read_toml, toml_table
@@ -457,7 +463,7 @@ def write_plan(out_dir: str | os.PathLike, plan: ExcitationPlan | None = None, *
     if plan.theta_range_deg is not None:
         head["theta_range_deg"] = list(plan.theta_range_deg)
     head["provenance"] = plan.provenance
-    text = "# softseg identification plan (softseg.design.excitation); the rig plays trial_NN.csv\n"
+    text = "# softseg identification plan (softseg.design.identification.excitation); the rig plays trial_NN.csv\n"
     text += toml_table(head)
     text += "\n[parameters]  # the plant the plan was made for (units: docs/model.md)\n"
     text += toml_table(plan.params.as_dict())

@@ -1,4 +1,4 @@
-"""Running the operating envelope: every case of :mod:`softseg.design.envelope` on a box's plants, judged by the task
+"""Running the operating envelope: every case of :mod:`.envelope` on a box's plants, judged by the task
 verdict, through the sweep library (Dask).
 
 :func:`run_envelope` runs each case as one sweep (:func:`softseg.design.sweep.run_sweep`: its plants are the box's
@@ -9,8 +9,8 @@ verdict (every run ``ok``, the infeasible counted apart).  docs/design.md, "The 
 
 Examples
 --------
->>> from softseg.design.envelope_run import run_envelope
->>> from softseg.design.box import load_box
+>>> from softseg.design.sweep.envelope_run import run_envelope
+>>> from softseg.design.tuning.box import load_box
 >>> result = run_envelope(None, load_box("draft"), workers=2)      # doctest: +SKIP
 >>> print(result.table())                                          # doctest: +SKIP
 """
@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from softseg.design.box import Box
-from softseg.design.envelope import CLASSES, DEFAULT, Envelope
-from softseg.design.scenario import PlantOverride, lab_fabric
+from softseg.design.simulation.scenario import PlantOverride, lab_fabric
 from softseg.design.sweep import named_plants, read_sweep, run_sweep
+from softseg.design.sweep.envelope import CLASSES, DEFAULT, Envelope
+from softseg.design.tuning.box import Box
 from softseg.errors import SoftsegError
 from softseg.realtime.gains import Gains, gains_hash, load_gains
 
@@ -90,7 +90,7 @@ class EnvelopeResult:
         One per (case, plant): the sweep's record (``id`` the plant, ``status``, ``error``, ``metrics``, ``k``,
         ``d``, ``alpha``) with ``klass`` and ``case``.
     classes : list of ClassSummary
-        In the order of :data:`softseg.design.envelope.CLASSES`.
+        In the order of :data:`softseg.design.sweep.envelope.CLASSES`.
     envelope : Envelope
     box : Box
     gains_sha256 : str
@@ -243,7 +243,7 @@ def run_envelope(gains: Gains | str | Path | None, box: Box, envelope: Envelope 
         Its nominal is the controller's model and a true plant; its corners (and ``envelope.plants.samples``
         random plants) the others.
     envelope : Envelope, optional
-        Default :data:`softseg.design.envelope.DEFAULT`.
+        Default :data:`softseg.design.sweep.envelope.DEFAULT`.
     controller : str
         The controller judged (the envelope is SMCWNDOS's; the others run without the mode rules).
     fabric : PlantOverride, True or False

@@ -5,12 +5,12 @@ higher peaks, long holds, plates at other angles, softer plates, slower approach
 plate that stays while the path retreats below it, early and late removal, and the arm as it really is (the lab
 fabric, every plant of the identified box).  :class:`Envelope` holds the classes and their ranges (the built-in
 :data:`DEFAULT` or an ``envelope.toml``: :func:`load_envelope`) and expands them into scenarios
-(:meth:`Envelope.cases`); :mod:`softseg.design.envelope_run` runs them over a box's plants.  Every class, its
+(:meth:`Envelope.cases`); :mod:`softseg.design.sweep.envelope_run` runs them over a box's plants.  Every class, its
 range and why: docs/design.md, "The operating envelope".
 
 Examples
 --------
->>> from softseg.design.envelope import load_envelope
+>>> from softseg.design.sweep.envelope import load_envelope
 >>> env = load_envelope(None)
 >>> sorted({c.klass for c in env.cases()})  # doctest: +NORMALIZE_WHITESPACE
 ['approach', 'free_rate', 'hold', 'plate_angle', 'plate_stiffness', 'removal', 'retreat', 'touched_twice']
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from softseg.design.scenario import (
+from softseg.design.simulation.scenario import (
     BUILTIN_SCENARIOS,
     OBJECT,
     OPTITRACK,

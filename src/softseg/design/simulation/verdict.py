@@ -5,13 +5,13 @@ against the plate, and be back on the path within :attr:`TaskBounds.return_s` on
 controller with a contact detector (SMCWNDOS) also: switch to Compliant only in contact, detect every contact
 that pushes, and come back to Normal.  :func:`task_failures` judges a trace against these rules, from the plant
 truth (the bend, the plate contact, the original reference) and the mode column only, whatever the controller
-believed; :func:`run_status` combines them with the divergence rule (:func:`softseg.design.metrics.divergence`).
+believed; :func:`run_status` combines them with the divergence rule (:func:`.metrics.divergence`).
 :func:`rig_failures` adds the virtual rig's own rule (the share of periods held or in the safe state).
 
 Examples
 --------
 >>> import numpy as np
->>> from softseg.design.scenario import FREE
+>>> from softseg.design.simulation.scenario import FREE
 >>> t = np.arange(0.0, 50.0, 1 / 120)
 >>> ref = FREE.reference.at(t)[0]
 >>> trace = {"t_s": t, "theta_ref_deg": ref, "theta_deg": ref + 0.1, "mode": np.full(t.shape, "normal"),
@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from softseg.design.scenario import Scenario
+from softseg.design.simulation.scenario import Scenario
 from softseg.errors import SoftsegError
 
 __all__ = ["TaskBounds", "TASK_BOUNDS", "STATUSES", "task_failures", "rig_failures", "run_status",

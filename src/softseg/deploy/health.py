@@ -8,8 +8,8 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from softseg.realtime.deploy.hostops import read_remote_status
-from softseg.realtime.deploy.remote import DeployError, Remote
+from softseg.deploy.hostops import read_remote_status
+from softseg.deploy.remote import DeployError, Remote
 from softseg.realtime.rigconfig import RigConfig
 
 __all__ = ["judge_status", "verify"]

@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from softseg import __version__
+from softseg.deploy.units import UNITS, unit_text
+from softseg.deploy.wheels import softseg_wheel, wheel_content_hash
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
-from softseg.realtime.deploy.units import UNITS, unit_text
-from softseg.realtime.deploy.wheels import softseg_wheel, wheel_content_hash
 from softseg.realtime.gains import check_gains, gains_hash, load_gains
 from softseg.realtime.rigconfig import RigConfig, rig_config_toml
 

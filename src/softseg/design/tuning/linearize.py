@@ -9,7 +9,7 @@ docs/design.md, "The linearisation".
 
 Examples
 --------
->>> from softseg.design.linearize import operating_point, linearize_numpy, reduce_to_net
+>>> from softseg.design.tuning.linearize import operating_point, linearize_numpy, reduce_to_net
 >>> op = operating_point(0.2)
 >>> sys5 = linearize_numpy(op)
 >>> sys5.nstates, sys5.ninputs, sys5.noutputs
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.fmu_instance import MODEL_EXCHANGE, FmuInstance
+from softseg.design.simulation.fmu_instance import MODEL_EXCHANGE, FmuInstance
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters, segment_math, segment_numpy, variables
 from softseg.realtime.allocation import PressureAllocator

@@ -8,7 +8,7 @@ called from C), with the same arithmetic in the same order (docs/performance.md,
 
 Examples
 --------
->>> from softseg.design import closed_loop
+>>> from softseg.design.simulation import closed_loop
 >>> closed_loop.run_periods.__name__
 'run_periods'
 """
@@ -17,8 +17,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, MutableSequence, Sequence
 
-from softseg.design import fmu_instance
-from softseg.design.fmu_instance import FmuPeriod
+from softseg.design.simulation import fmu_instance
+from softseg.design.simulation.fmu_instance import FmuPeriod
 from softseg.errors import SoftsegError
 from softseg.realtime.sensing import ThetaEstimator
 

@@ -1,7 +1,7 @@
 """Gain selection for SMCNDO / SMCWNDOS with margins over the uncertainty box (`softseg design`).
 
 Why one module of this size: the tuning rule (the candidate search, its corner checks and the SMCWNDOS
-thresholds) and the one result object it returns; the loop itself is :mod:`softseg.design.loop`.
+thresholds) and the one result object it returns; the loop itself is :mod:`softseg.design.tuning.loop`.
 
 :func:`design_gains` searches the candidates (lambda, K = k_sf + eta/mu, k_w) whose sampled loop meets the
 :class:`Spec` at every corner of the box and operating point, keeps, widest nominal crossover first, the first
@@ -10,7 +10,7 @@ corners.  The spec, the rule, the thresholds and the exit status: docs/design.md
 
 Examples
 --------
->>> from softseg.design.tuning import design_gains, Spec
+>>> from softseg.design.tuning.gains import design_gains, Spec
 >>> result = design_gains(Spec())            # doctest: +SKIP
 >>> print(result.table())                    # doctest: +SKIP
 """
@@ -28,15 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.box import Box, draft_box
-from softseg.design.cosim import CoSimulation
-from softseg.design.envelope import DEFAULT
-from softseg.design.envelope_run import local_client, run_envelope
-from softseg.design.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
-from softseg.design.metrics import SPEED_EDGES_DEG_S, speed_bin_key
 from softseg.design.plotting import plot_margins, to_frame
-from softseg.design.scenario import load_scenario
-from softseg.design.verify import Criteria, command_noise, lab_fabric_plant, verify_gains
+from softseg.design.simulation.cosim import CoSimulation
+from softseg.design.simulation.metrics import SPEED_EDGES_DEG_S, speed_bin_key
+from softseg.design.simulation.scenario import load_scenario
+from softseg.design.sweep.envelope import DEFAULT
+from softseg.design.sweep.envelope_run import local_client, run_envelope
+from softseg.design.tuning.box import Box, draft_box
+from softseg.design.tuning.loop import controller_coefficients, linear_loop, loop_margins, uncertainty_corners
+from softseg.design.tuning.verify import Criteria, command_noise, lab_fabric_plant, verify_gains
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256, read_toml, toml_value, write_atomic
 from softseg.plant_fmu import Parameters, segment_math
@@ -68,7 +68,7 @@ class Spec:
     delay_margin_periods: float = 2.0
     angles_deg: tuple[float, ...] = (5.0, 10.0, 15.0)
     threshold_margin: float = 2.0  # SMCWNDOS thresholds = this x what free motion shows
-    # the co-simulated acceptance criteria (softseg.design.verify.Criteria)
+    # the co-simulated acceptance criteria (softseg.design.tuning.verify.Criteria)
     free_rmse_deg: float = 0.5
     detect_s: float = 1.0
     np_ratio: float = 0.5
@@ -178,11 +178,11 @@ class DesignResult:
     eta_check: dict = field(default_factory=dict)
     candidates_tried: int = 0
     elapsed_s: float = 0.0
-    box: object = None                  # the declared box (softseg.design.box.Box)
+    box: object = None                  # the declared box (softseg.design.tuning.box.Box)
     command_noise_psi: list = field(default_factory=list)
     grid_edges: list = field(default_factory=list)
     candidates_verified: int = 0
-    verify: object = None               # softseg.design.verify.Verification, None without verification
+    verify: object = None               # softseg.design.tuning.verify.Verification, None without verification
 
     def to_text(self) -> str:
         """The plain-text rendering, also ``str(result)`` (``table()`` is the old name)."""
@@ -396,7 +396,8 @@ def free_motion_thresholds(gains: Gains, box, spec: Spec, sim, fabric=None, *, e
       :data:`E_TH_FLOOR_DEG`);
     * th1(s) = Delta_th1 + delta_th1_nm_s_deg x s, a line in the path's remembered speed s, ``threshold_margin``
       x above the largest evidence seen while the error was above e_th (where a switch can fire) in every speed
-      bin of :data:`softseg.design.metrics.SPEED_EDGES_DEG_S` at the bin's slow end, over the envelope's cases
+      bin of :data:`~softseg.design.simulation.metrics.SPEED_EDGES_DEG_S`
+      at the bin's slow end, over the envelope's cases
       without a plate on the nominal, the lab fabric and the box's corners; Delta_th1 at least
       :data:`TH1_FLOOR_NM`, the slope the least that does it; th2 = 0.4 th1;
     * Delta_push(s) likewise from the largest evidence seen anywhere in those runs (at least 2 th1 at every
@@ -495,7 +496,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     The candidates of the grid (:data:`K_GRID` x :data:`LAMBDA_GRID` x :data:`KW_GRID`) are ranked by their
     nominal crossover, widest first; the linear margins at every corner and angle filter them; the pressure
     command's noise at the scenario's sensor noise (nominal plant) filters them again; then up to
-    ``spec.max_verified`` of them are co-simulated over the box (:func:`softseg.design.verify.verify_gains`)
+    ``spec.max_verified`` of them are co-simulated over the box (:func:`softseg.design.tuning.verify.verify_gains`)
     and the first that meets every criterion wins.  When none does, the one with the fewest failures is
     returned with its failures (``result.failures``: ``softseg design`` exits 1 and writes nothing unless
     ``--allow-partial``).
@@ -506,8 +507,8 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
         Margins and acceptance criteria (defaults: docs/design.md).
     nominal, bounds : Parameters, Bounds, optional
         The box as a centre and half-widths (default: the draft's box around the documented plant); or
-    box : softseg.design.box.Box, optional
-        The declared box (:func:`softseg.design.box.load_box`).
+    box : softseg.design.tuning.box.Box, optional
+        The declared box (:func:`softseg.design.tuning.box.load_box`).
     base : Gains, optional
         Gains not chosen here (SMC's epsilon, sensing, rate) are taken from it; its bounds are replaced by
         the box's, so SMC's eta (eq 14) is the draft's over the declared box.
@@ -522,7 +523,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
         The lab-fabric plant to verify on (True: examples/lab_fabric.toml's [plant]).
     envelope : Envelope, optional
         The operating envelope the thresholds are set from (its free-motion classes) and the verification runs
-        (:mod:`softseg.design.envelope`; default the built-in one).
+        (:mod:`softseg.design.sweep.envelope`; default the built-in one).
 
     Raises
     ------

@@ -7,13 +7,13 @@ seeded noise), inverse kinematics and the filtered rate
 (:mod:`softseg.realtime.sensing`), the controller and the pressure
 allocation (:mod:`softseg.realtime.controllers`).  The FMU is loaded and
 instantiated once per :class:`CoSimulation` (a
-:class:`~softseg.design.fmu_instance.FmuInstance`) and reset between runs;
+:class:`~softseg.design.simulation.fmu_instance.FmuInstance`) and reset between runs;
 the loop reads and writes through its preallocated ports.
 
 Examples
 --------
->>> from softseg.design.cosim import CoSimulation
->>> from softseg.design.scenario import load_scenario
+>>> from softseg.design.simulation.cosim import CoSimulation
+>>> from softseg.design.simulation.scenario import load_scenario
 >>> sim = CoSimulation()                                   # doctest: +SKIP
 >>> result = sim.run("smcwndos", load_scenario("object"))  # doctest: +SKIP
 >>> result.metrics["np"]                                    # doctest: +SKIP
@@ -33,12 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.closed_loop import run_periods
-from softseg.design.fmu_instance import FmuInstance
-from softseg.design.metrics import compute_metrics, detector_metrics, divergence, metrics_table
 from softseg.design.plotting import plot_trace, to_frame
-from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
-from softseg.design.verdict import DETECTOR_CONTROLLERS, run_status, task_failures
+from softseg.design.simulation.closed_loop import run_periods
+from softseg.design.simulation.fmu_instance import FmuInstance
+from softseg.design.simulation.metrics import compute_metrics, detector_metrics, divergence, metrics_table
+from softseg.design.simulation.scenario import Scenario, load_scenario, scenario_to_dict
+from softseg.design.simulation.verdict import DETECTOR_CONTROLLERS, run_status, task_failures
 from softseg.errors import SoftsegError
 from softseg.files import check_output_dir
 from softseg.plant_fmu import Parameters
@@ -88,8 +88,8 @@ class CosimResult:
 
     @property
     def status(self) -> str:
-        """``"ok"`` (the task was done), ``"failed"`` (:attr:`failures` say why: :mod:`softseg.design.verdict`) or
-        ``"diverged"`` (:func:`softseg.design.metrics.divergence`, or the FMU refused a step)."""
+        """``"ok"`` (the task was done), ``"failed"`` (:attr:`failures` say why: :mod:`.verdict`) or
+        ``"diverged"`` (:func:`softseg.design.simulation.metrics.divergence`, or the FMU refused a step)."""
         return self.metrics.get("status", "ok")
 
     @property
@@ -108,7 +108,7 @@ class CosimResult:
         return self.diverged_reason or (self.failures[0] if self.failures else None)
 
     def to_text(self) -> str:
-        """The run's row of the Table 2 analogue (:func:`~softseg.design.metrics.metrics_table`); ``str(result)``."""
+        """The run's row of the Table 2 analogue (:func:`.metrics.metrics_table`); ``str(result)``."""
 
         return metrics_table([{"controller": self.controller, "scenario": self.scenario.name,
                                "metrics": self.metrics}])
@@ -196,7 +196,7 @@ class CoSimulation:
         ----------
         controller : {"smc", "smcndo", "smcwndos"}
         scenario : Scenario
-            Reference, plate, true plant and sensor (:mod:`softseg.design.scenario`).
+            Reference, plate, true plant and sensor (:mod:`softseg.design.simulation.scenario`).
         gains : Gains, optional
             Controller file contents; the documented defaults when omitted.
         nominal : Parameters, optional
@@ -209,7 +209,7 @@ class CoSimulation:
         CosimResult
             Always a result, also for a run that diverged: then ``metrics["status"]`` is
             ``"diverged"`` and ``metrics["diverged_reason"]`` says why (the rule of
-            :func:`softseg.design.metrics.divergence`, or the FMU's refusal of a step, whose trace
+            :func:`softseg.design.simulation.metrics.divergence`, or the FMU's refusal of a step, whose trace
             ends at that step); the other metrics are of the trace up to its first non-finite row.
 
         Raises

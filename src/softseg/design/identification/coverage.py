@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softseg.design.reduced_model import simulate_reduced
+from softseg.design.identification.reduced_model import simulate_reduced
 from softseg.plant_fmu import Parameters, static_theta
 from softseg.plant_fmu import variables as _variables
 
@@ -105,7 +105,7 @@ def plan_coverage(plan, params: Parameters | None = None,
     Parameters
     ----------
     plan : ExcitationPlan
-        The plan (:func:`softseg.design.excitation.make_plan`).
+        The plan (:func:`softseg.design.identification.excitation.make_plan`).
     params : Parameters, optional
         The plant to assess it on (default: the plan's).
     task_deg : (float, float), optional

@@ -1,7 +1,7 @@
 """Chattering of the conventional SMC: describing function and the sampled relay.
 
 The SMC of eq 14 is a relay on sigma (clipped by the pressure limits or not: :func:`smc_relay`) around the
-sampled loop of :mod:`softseg.design.loop`.  :func:`describing_function_chatter` predicts its first harmonic by
+sampled loop of :mod:`softseg.design.tuning.loop`.  :func:`describing_function_chatter` predicts its first harmonic by
 harmonic balance with a biased relay's describing function; :func:`sampled_relay_chatter` runs the same relay on
 the exactly discretised loop in time and measures the chatter as the co-simulation does.  Why both, and the
 regimes: docs/design.md, "Chattering of the conventional SMC".
@@ -9,7 +9,7 @@ regimes: docs/design.md, "Chattering of the conventional SMC".
 Examples
 --------
 >>> import math
->>> from softseg.design.describing import describing_function_chatter
+>>> from softseg.design.tuning.describing import describing_function_chatter
 >>> p = describing_function_chatter(math.radians(15.0))
 >>> p.relay.regime
 'clipped'
@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from softseg.design.linearize import OperatingPoint, linearize_numpy, operating_point, reduce_to_net
-from softseg.design.loop import sampled_plant
-from softseg.design.metrics import measure_chatter
-from softseg.design.scenario import OPTITRACK, PlantOverride, Sensor
+from softseg.design.simulation.metrics import measure_chatter
+from softseg.design.simulation.scenario import OPTITRACK, PlantOverride, Sensor
+from softseg.design.tuning.linearize import OperatingPoint, linearize_numpy, operating_point, reduce_to_net
+from softseg.design.tuning.loop import sampled_plant
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.gains import Gains
 
@@ -460,10 +460,10 @@ def sampled_relay_chatter(theta0: float, plant=None, *, nominal: Parameters | No
 
     The relay is the SMC's, ``clip(u_lin - (eta/b) sign(sigma), u_min, u_max)``, with u_lin
     linearised and eta at the operating point; the loop is the zero-order-hold
-    discretisation with the fractional latency (:func:`softseg.design.loop.sampled_plant`)
+    discretisation with the fractional latency (:func:`softseg.design.tuning.loop.sampled_plant`)
     and the rig's rate estimator.  Started at the equilibrium, run ``settle_s``,
     then measured over ``window_s`` with the metric of
-    :func:`softseg.design.metrics.compute_metrics`.
+    :func:`softseg.design.simulation.metrics.compute_metrics`.
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """The virtual rig: the segment FMU in real time behind the rig's I2C devices and a NatNet server.
 
-This process steps the FMU at 240 Hz behind the emulated bus (:class:`~softseg.design.i2c_emulator.EmulatedBus`)
+This process steps the FMU at 240 Hz behind the emulated bus (:class:`~softseg.design.virtual.i2c_emulator.EmulatedBus`)
 and streams the tip from a NatNet 4.1 server on loopback; the unchanged low- and high-level programs run as
 separate processes with the Pis' entry points.  It writes ``trace.csv`` and ``metrics.json`` as ``softseg
 cosim`` does.  What runs where, the files and the measured figures: docs/rig.md, "The virtual rig"; the
@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant_parameters
-from softseg.design.i2c_emulator import RigDevices
-from softseg.design.metrics import compute_metrics, divergence
-from softseg.design.scenario import Scenario, load_scenario, scenario_to_dict
-from softseg.design.verdict import DETECTOR_CONTROLLERS, rig_failures, run_status, task_failures
+from softseg.design.simulation.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant_parameters
+from softseg.design.simulation.metrics import compute_metrics, divergence
+from softseg.design.simulation.scenario import Scenario, load_scenario, scenario_to_dict
+from softseg.design.simulation.verdict import DETECTOR_CONTROLLERS, rig_failures, run_status, task_failures
+from softseg.design.virtual.i2c_emulator import RigDevices
 from softseg.errors import SoftsegError
 from softseg.files import check_output_dir, toml_value
 from softseg.plant_fmu import Parameters
@@ -356,7 +356,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
 
     ``faults``: {"kill_high_at_s": t, "kill_high_signal": "SIGKILL" (default) or "SIGTERM"} signals the high
     level at FMU time ``t`` and measures (wall clock) how long the DACs take to reach p_safe.  Every other
-    fault, counted exactly, is the lockstep rig's (:func:`softseg.design.lockstep.run_lockstep_rig`).
+    fault, counted exactly, is the lockstep rig's (:func:`softseg.design.virtual.lockstep.run_lockstep_rig`).
     Returns a dict with the metrics, the paths written, the two programs' statistics and the fault
     measurements.
     """
@@ -402,7 +402,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
         scen_path = out / "scenario.toml"
         scen_path.write_text(_scenario_toml(sc, dur))
         rig.start()
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[2]),
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[3]),
                                                             os.environ.get("PYTHONPATH", "")])}
         cmd = [sys.executable, "-m", "softseg.cli", "rig", "low", "--rig", str(low_path), "--no-realtime"]
         say("starting: softseg " + " ".join(cmd[3:]))
