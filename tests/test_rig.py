@@ -608,9 +608,13 @@ def test_low_status_file_counts_overruns_as_the_loop_does(tmp_path):
                       analog=lambda ain: 0.54)
     path = tmp_path / "low.json"
     th, out, tx, stop = _run_low_thread(cfg, bus, status_path=path)
-    for _ in range(150):
+    # until the loop has run its first second (however late this busy machine starts the thread), then a little
+    t_end, sent_after = time.monotonic() + 30.0, 0
+    while time.monotonic() < t_end and sent_after < 30:
         tx.send((2.0, 2.0, 2.0))
         time.sleep(1 / 120)
+        st = read_status(path) if path.exists() else None
+        sent_after += bool(st and st.get("first_second"))
     stop.set()
     th.join(10)
     st = read_status(path)
