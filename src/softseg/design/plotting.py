@@ -29,6 +29,7 @@ import numpy as np
 
 from softseg.errors import SoftsegError
 from softseg.files import csv_rows, read_text
+from softseg.realtime.columns import DRAWN_COLUMNS
 
 __all__ = ["plot_trace", "plot_metrics", "plot_sweep", "plot_margins", "read_trace_csv", "check_metrics", "sweep_rows",
            "to_frame", "MODE_COLOURS", "no_mathtext", "plain_figures"]
@@ -72,7 +73,7 @@ def _pyplot():
 
 
 #: Columns a trace's figure draws: each must be numeric (empty cells read as NaN).
-_DRAWN = ("t_s", "theta_deg", "theta_ref_deg", "p_1_psi", "p_2_psi", "p_3_psi", "delta_hat")
+_DRAWN = DRAWN_COLUMNS
 
 
 def read_trace_csv(path) -> dict[str, np.ndarray]:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from softseg.errors import SoftsegError
 from softseg.files import csv_rows, read_text
+from softseg.realtime.columns import WATCH_TRACE_COLUMNS
 from softseg.realtime.watch import COUNTERS, unpack_watch
 
 __all__ = ["UdpWatchReceiver", "WatchBuffer", "replay_trace", "MAX_SEQ_GAP", "MAX_T_JUMP_S", "RESYNC"]
@@ -186,7 +187,7 @@ def trace_samples(trace_csv, *, rate_hz: float = 30.0, p_max_psi: float = math.n
     """A co-simulation's ``trace.csv`` as watch samples, decimated to ``rate_hz`` (the page's fields)."""
     path = Path(trace_csv)
     cells = [c for _, c in csv_rows(path, read_text(path, "trace file"))]   # bounded, as every file softseg reads
-    need = ("t_s", "theta_deg", "theta_ref_deg", "theta_target_deg", "delta_hat", "u", "u_applied")
+    need = WATCH_TRACE_COLUMNS
     missing = [c for c in need if not cells or c not in cells[0]]
     if missing:
         raise SoftsegError(f"{path}: not a softseg trace.csv (no column {missing[0]})")

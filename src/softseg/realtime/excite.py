@@ -23,6 +23,7 @@ from softseg.errors import SoftsegError
 from softseg.files import csv_rows, decode_utf8, read_bytes, read_toml, toml_value
 from softseg.plant_fmu.limits import RANGES as PLANT_RANGES
 from softseg.ranges import MAX_PLAN_SAMPLES, MAX_PLAN_TRIALS
+from softseg.realtime.columns import EXCITE_COLUMNS, PLAN_COLUMNS
 from softseg.realtime.gains import load_gains, load_nominal
 from softseg.realtime.link import FLAG_SAFE, CommandSender, ReportReceiver, load_key
 from softseg.realtime.natnet import NatNetClient
@@ -33,14 +34,13 @@ from softseg.realtime.telemetry import TelemetryWriter
 __all__ = ["EXCITE_COLUMNS", "EXCITE_SUMMARY", "ROW_STATES", "PlanCommands", "TrialRecord", "Exciter",
            "read_plan_commands", "select_trials", "write_summary", "schedule_s", "estimator_from", "run_excite"]
 
-#: Columns of a trial file after t_s, p_1..3_psi (measured by the low level), theta_deg (motion capture).
-EXCITE_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "state", "seq", "applied_seq", "low_state",
-                  "report_age_ms", "frame", "t_local_s", "tip_x", "tip_y", "tip_z")
+# EXCITE_COLUMNS (softseg.realtime.columns.EXCITE): the columns of a trial file after t_s, p_1..3_psi (measured by
+# the low level), theta_deg (motion capture).
 #: The states of a row; identification keeps ``run`` only.
 ROW_STATES = ("run", "invalid", "hold", "safe")
 #: The summary file of an excite run (beside the trial files).
 EXCITE_SUMMARY = "excite.toml"
-_PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
+_PLAN_COLUMNS = PLAN_COLUMNS
 
 
 @dataclass(frozen=True, eq=False)

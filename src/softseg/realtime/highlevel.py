@@ -20,6 +20,7 @@ from typing import Any
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256, read_toml
 from softseg.plant_fmu.generated import segment_math
+from softseg.realtime.columns import HIGH_COLUMNS
 from softseg.realtime.controllers import make_controller
 from softseg.realtime.gains import load_gains, load_nominal
 from softseg.realtime.link import FLAG_SAFE, CommandSender, LinkError, ReportReceiver, load_key
@@ -35,10 +36,8 @@ from softseg.realtime.watch import WatchPublisher
 __all__ = ["HIGH_COLUMNS", "HighLevel", "trapezoid", "reference_from_toml", "run_high", "watch_publisher",
            "EXIT_SAFE", "run_outcome"]
 
-#: Angles in degrees like every file's bend (docs/rig.md, "The angle column"); the loop itself works in radians.
-HIGH_COLUMNS = ("theta_dot_deg_s", "theta_ref_deg", "theta_target_deg", "mode", "delta_hat", "evidence_nm", "u",
-                "u_applied", "saturated", "state", "seq", "frame", "t_local_s", "tip_x", "tip_y", "tip_z", "step_us",
-                "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")
+# HIGH_COLUMNS (softseg.realtime.columns.HIGH): angles in degrees like every file's bend (docs/rig.md, "The angle
+# column"); the loop itself works in radians.
 
 
 def reference_from_toml(path) -> tuple:

@@ -19,6 +19,7 @@ from typing import Any
 
 from softseg.errors import SoftsegError
 from softseg.files import MAX_TOML_BYTES, parse_toml, read_text, read_toml
+from softseg.realtime.columns import LOW_COLUMNS
 from softseg.realtime.i2c import I2CFault, LowLevelIO
 from softseg.realtime.link import CommandReceiver, ReportSender, load_key
 from softseg.realtime.remote_bus import RemoteBus
@@ -30,9 +31,8 @@ from softseg.realtime.telemetry import TelemetryWriter
 __all__ = ["LOW_COLUMNS", "LowLevel", "run_low", "STATES", "open_bus", "power_down_from_raw", "write_safe_output"]
 
 STATES = ("wait", "run", "watchdog", "safe_request", "flood", "fault_nonfinite", "fault_i2c")
-#: Telemetry columns after t_s, p_1..3_psi (measured), theta_deg (not known here: NaN).
-LOW_COLUMNS = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_target_1_psi", "p_target_2_psi", "p_target_3_psi",
-               "state", "seq", "cmd_age_ms", "exec_us")
+# LOW_COLUMNS (softseg.realtime.columns.LOW): the telemetry columns after t_s, p_1..3_psi (measured), theta_deg
+# (not known here: NaN).
 
 
 #: Consecutive polls that hit the link's bounds before the low level calls it a flood (state ``flood``).

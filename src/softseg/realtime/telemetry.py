@@ -29,15 +29,16 @@ from collections.abc import Sequence
 
 from softseg.errors import SoftsegError
 from softseg.files import csv_rows, decode_utf8, read_bytes
+from softseg.realtime.columns import TELEMETRY_COLUMNS
 
 __all__ = ["COLUMNS", "TelemetryError", "TelemetryWriter", "read_telemetry", "recover", "MAX_TELEMETRY_BYTES"]
 
 #: The largest telemetry file read back [bytes] (a day at 120 Hz is ~1 GB of rows; the virtual rig's runs a few MB).
 MAX_TELEMETRY_BYTES = 1024 * 1024 * 1024
 
-#: The columns every telemetry file starts with (softseg.design.identification.TELEMETRY_COLUMNS).
+#: The columns every telemetry file starts with (softseg.realtime.columns.TELEMETRY).
 #: The bend is in degrees in every file (as trace.csv and the draft's tables; docs/rig.md "The angle column").
-COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg")
+COLUMNS = TELEMETRY_COLUMNS
 
 _STOP = object()
 

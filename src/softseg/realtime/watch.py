@@ -21,6 +21,7 @@ import math
 import socket
 import struct
 
+from softseg.realtime.columns import WATCH_COUNTERS, WATCH_FIELDS
 from softseg.realtime.link import sender_socket
 
 __all__ = ["FIELDS", "MAGIC", "MODES", "PACKET", "STATES", "LOW_STATES", "VERSION", "WatchPublisher",
@@ -34,27 +35,11 @@ STATES = ("wait", "run", "hold", "safe")
 #: The low level's state from its last report (softseg.realtime.link.REPORT_STATES, same order); 255: none.
 LOW_STATES = ("wait", "run", "watchdog", "safe_request", "fault_nonfinite", "fault_i2c")
 #: The high level's counters the datagram carries (uint64 each).
-COUNTERS = ("frames", "invalid", "sent", "hold", "safe", "nonfinite", "send_errors", "bad_timestamp",
-            "implausible")
+COUNTERS = WATCH_COUNTERS
 
-#: (name, struct code) in datagram order.  Angles [rad], torques [N.m], pressures [psi], times [s], [µs].
-FIELDS: tuple[tuple[str, str], ...] = (
-    ("magic", "4s"), ("version", "H"),
-    ("seq", "Q"),                      # the publisher's datagram number (gaps = datagrams lost on the way)
-    ("t_s", "d"), ("frame", "q"),      # controller time; NatNet frame number (-1: no frame, a held period)
-    ("theta_rad", "d"), ("theta_ref_rad", "d"), ("theta_target_rad", "d"), ("delta_hat_nm", "d"),
-    ("evidence_nm", "d"),              # SMCWNDOS's contact evidence D, what delta_th1/th2 are compared with
-    ("p_cmd_1_psi", "d"), ("p_cmd_2_psi", "d"), ("p_cmd_3_psi", "d"),
-    ("p_1_psi", "d"), ("p_2_psi", "d"), ("p_3_psi", "d"),      # measured (the low level's report); NaN: none
-    ("u", "d"), ("u_applied", "d"),
-    ("p_max_psi", "d"), ("delta_th1_nm", "d"), ("delta_th2_nm", "d"),
-    ("step_us", "d"),                  # the controller's step in this period
-    ("link_seq", "q"),                 # the command's link sequence number (-1: the send failed)
-    *((f"n_{c}", "Q") for c in COUNTERS),
-    ("n_reports", "Q"),                # reports accepted from the low level
-    ("publish_errors", "Q"),           # earlier datagrams this publisher could not hand to the kernel
-    ("mode", "B"), ("state", "B"), ("low_state", "B"), ("saturated", "B"),
-)
+#: (name, struct code) in datagram order (softseg.realtime.columns.WATCH: units and what each field is).  Angles
+#: [rad], torques [N.m], pressures [psi], times [s], [µs].
+FIELDS: tuple[tuple[str, str], ...] = WATCH_FIELDS
 PACKET = struct.Struct("<" + "".join(code for _, code in FIELDS))
 _NAMES = tuple(name for name, _ in FIELDS)
 _ENUMS = {"mode": MODES, "state": STATES, "low_state": LOW_STATES}

@@ -49,6 +49,7 @@ from softseg.ranges import (
     check_work,
 )
 from softseg.realtime.allocation import PressureAllocator
+from softseg.realtime.columns import PLAN_COLUMNS
 
 __all__ = [
     "FREQUENCIES_HZ",
@@ -76,7 +77,6 @@ __all__ = [
 FREQUENCIES_HZ: tuple[float, ...] = tuple(float(f) for f in np.linspace(0.001, 0.1, 10))
 
 #: Columns of a plan's trial CSV.
-PLAN_COLUMNS = ("t_s", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "u_psi")
 
 _KINDS = ("draft", "coverage")
 #: The ranges of make_plan's arguments and of plan.toml's keys (docs/rig.md, "Threat model and limits"); the

@@ -25,19 +25,18 @@ from softseg.design.simulation.fmu_instance import FmuInstance
 from softseg.errors import SoftsegError
 from softseg.files import atomic_dir, csv_rows, csv_text, decode_utf8, read_bytes, read_toml, toml_table
 from softseg.plant_fmu import Parameters, segment_math
+from softseg.realtime.columns import SYNTHETIC_COLUMNS, TELEMETRY_COLUMNS
 
 __all__ = ["TELEMETRY_COLUMNS", "LEGACY_THETA", "SYNTHETIC_COLUMNS", "SAMPLE_RATE_RANGE_HZ", "MAX_TRIAL_BYTES",
            "MAX_TRIAL_ROWS", "RIG_DROPPED_STATES", "MAX_GAP_PERIODS", "MIN_PIECE_ROWS", "Trial", "trial_label",
            "read_rig_trial", "load_trials", "check_trial", "write_trials", "provenance", "FmuPlayer",
            "synthetic_trials"]
 
-#: Columns every telemetry file must have (others are ignored).  The bend is in degrees, as in trace.csv and
-#: the draft's tables (docs/rig.md, "The angle column"); :data:`LEGACY_THETA` files are read in radians.
-TELEMETRY_COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg")
+# TELEMETRY_COLUMNS: the columns every telemetry file must have (others are ignored; softseg.realtime.columns).
+# The bend is in degrees, as in trace.csv and the draft's tables (docs/rig.md, "The angle column");
+# :data:`LEGACY_THETA` files are read in radians.  SYNTHETIC_COLUMNS: the synthetic files' (then the commands).
 #: The angle column of the files softseg 0.x wrote before one angle column was chosen (radians).
 LEGACY_THETA = "theta_rad"
-#: Columns of the synthetic telemetry files (the required ones, then the commands).
-SYNTHETIC_COLUMNS = TELEMETRY_COLUMNS + ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi")
 _SYNTHETIC_TOML = "synthetic.toml"
 _THETA_LIMIT = {"theta_deg": (-180.0, 180.0, "not a bend in degrees"),
                 LEGACY_THETA: (-math.pi, math.pi, "degrees instead of radians?")}

@@ -42,6 +42,7 @@ from softseg.design.simulation.verdict import DETECTOR_CONTROLLERS, run_status, 
 from softseg.errors import SoftsegError
 from softseg.files import check_output_dir
 from softseg.plant_fmu import Parameters
+from softseg.realtime.columns import STEP_COLUMNS, TRACE_COLUMNS, TRACE_DEGREE_COLUMNS
 from softseg.realtime.controllers import CONTROLLERS, make_controller, mismatch_box
 from softseg.realtime.gains import Gains, gains_hash, load_gains
 from softseg.realtime.params import load_params
@@ -52,19 +53,6 @@ __all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "TABLE_RUNS", "plant_
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
-
-#: Columns of trace.csv, one row per controller step (units in docs/controllers.md).
-TRACE_COLUMNS = ("t_s", "theta_ref_deg", "theta_target_deg", "theta_deg", "theta_meas_deg", "mode", "delta_hat",
-                 "evidence_nm", "u", "u_applied", "saturated", "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi",
-                 "p_1_psi", "p_2_psi", "p_3_psi", "in_contact", "tau_ext", "obstacle_present", "w_theta_nm_rad",
-                 "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")
-
-
-# the columns the loop writes per step, in radians where TRACE_COLUMNS says degrees (converted once at the end)
-_STEP_COLUMNS = ("theta_target_deg", "theta_deg", "theta_meas_deg", "delta_hat", "u", "u_applied", "saturated",
-                 "p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
-                 "tau_ext", "evidence_nm", "w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")
-
 
 def plant_parameters(nominal: Parameters, scenario: Scenario) -> Parameters:
     """The true plant of a scenario: the nominal one with its [plant] overrides and the plate (its angle,
@@ -255,7 +243,7 @@ class CoSimulation:
         size = delay_steps + 1
         ring_x, ring_y, ring_z = (array.array("d", [v[i]]) * size for i in (5, 6, 7))
         # the trace: one preallocated buffer of W doubles per step, viewed as a (n, W) array at the end
-        W = len(_STEP_COLUMNS)
+        W = len(STEP_COLUMNS)
         flat = array.array("d", bytes(8 * n * W))
         modes = [""] * n
         k, refused = run_periods(ctrl, est, period, self._write.write, v, self._write.values, self._tip.values, n,
@@ -265,12 +253,12 @@ class CoSimulation:
         rows = k + 1
         table = np.frombuffer(flat, dtype=float)[:rows * W].reshape(rows, W)
         trace = {"t_s": times[:rows], "theta_ref_deg": np.asarray(ref_deg[0], dtype=float)[:rows].copy()}
-        for i, c in enumerate(_STEP_COLUMNS):
+        for i, c in enumerate(STEP_COLUMNS):
             trace[c] = table[:, i].copy()
         trace["mode"] = np.array(modes[:rows], dtype=str)
         trace["obstacle_present"] = np.frombuffer(present_col, dtype=float)[:rows].copy()
         trace = {c: trace[c] for c in TRACE_COLUMNS}
-        for c in ("theta_target_deg", "theta_deg", "theta_meas_deg", "path_speed_deg_s"):
+        for c in TRACE_DEGREE_COLUMNS:
             trace[c] = np.degrees(trace[c])
         reason = refused or divergence(trace)
         finite = _finite_prefix(trace)

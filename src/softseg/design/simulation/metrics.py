@@ -23,6 +23,8 @@ import numpy as np
 
 from softseg.design.simulation.scenario import Scenario
 from softseg.errors import SoftsegError
+from softseg.realtime.columns import DIVERGENCE_COLUMNS, METRICS_COLUMNS
+from softseg.realtime.columns import WEIGHT_COLUMNS as _WEIGHT_COLUMNS
 
 __all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_OVERSHOOT_DEG",
            "TABLE_FOOTNOTE", "compute_metrics", "divergence", "metrics_table",
@@ -32,8 +34,7 @@ __all__ = ["MODES", "TRACE_KEYS", "DIVERGED_THETA_DEG", "DIVERGED_OVERSHOOT_DEG"
 #: The modes of the switching controller.
 MODES = ("normal", "compliant", "recovery")
 #: The keys :func:`compute_metrics` needs in a trace.
-TRACE_KEYS = ("t_s", "theta_ref_deg", "theta_deg", "mode", "p_1_psi", "p_2_psi", "p_3_psi", "in_contact",
-              "saturated")
+TRACE_KEYS = METRICS_COLUMNS
 
 #: |theta| beyond this [deg] is a diverged run: a quarter turn, six times the draft's 15 deg references.
 DIVERGED_THETA_DEG = 90.0
@@ -113,7 +114,7 @@ def divergence(trace: Mapping[str, Any]) -> str | None:
         the run stayed inside every bound.  (An FMU that refuses a step is the fourth way to
         diverge; :class:`~softseg.design.simulation.cosim.CoSimulation` reports that itself.)
     """
-    missing = [k for k in ("t_s", "theta_deg", "theta_ref_deg") if k not in trace]
+    missing = [k for k in DIVERGENCE_COLUMNS if k not in trace]
     if missing:
         raise SoftsegError(f"trace: missing key {missing[0]!r} (divergence needs t_s, theta_deg, theta_ref_deg)")
     t = np.asarray(trace["t_s"], dtype=float)
@@ -330,7 +331,7 @@ def compute_metrics(trace: Mapping[str, Any], scenario: Scenario, p_max_psi: flo
 
 
 #: The trace columns of SMCWNDOS's mismatch weights, in the order of :func:`softseg.realtime.controllers.mismatch_box`.
-WEIGHT_COLUMNS = ("w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm")
+WEIGHT_COLUMNS = _WEIGHT_COLUMNS
 
 
 #: The slow ends [deg/s] of the path-speed bins in which :func:`detector_metrics` reports the largest evidence

@@ -31,6 +31,7 @@ from softseg.errors import SoftsegError
 from softseg.files import check_output_dir, toml_value
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
+from softseg.realtime.columns import MISMATCH_COLUMNS
 from softseg.realtime.gains import load_gains
 from softseg.realtime.highlevel import EXIT_SAFE
 from softseg.realtime.link import create_key_file
@@ -325,7 +326,7 @@ def build_trace(plant_rows, high_csv) -> dict:
         "theta_target_deg": np.array(fin(pick("theta_target_deg"))),
         "mode": np.array(pick("mode", str), dtype=str), "delta_hat": np.array(fin(pick("delta_hat"))),
         "evidence_nm": np.array(fin(pick("evidence_nm"))),
-        **{c: np.array(fin(pick(c))) for c in ("w_theta_nm_rad", "w_rate_nm_s_rad", "w_one_nm", "path_speed_deg_s")},
+        **{c: np.array(fin(pick(c))) for c in MISMATCH_COLUMNS},
         "u": np.array(fin(pick("u"))), "u_applied": np.array(fin(pick("u_applied"))),
         "saturated": np.array(pick("saturated")),
         "p_1_psi": p[:, 2], "p_2_psi": p[:, 3], "p_3_psi": p[:, 4], "in_contact": p[:, 5], "tau_ext": p[:, 6],
