@@ -17,6 +17,9 @@
   beside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do);
 * a module that is one other module's part (:data:`PART_OF`: the co-simulation's compiled master loop) is imported
   by that module only.
+* one column schema: outside ``softseg.realtime.columns`` (and the FMU's own package, whose variables are another
+  table) no module spells a tuple, list or set of 3 or more column names of the schema (:func:`column_literals`:
+  a literal of FMU variable names only, the co-simulation's read and write lists, is the FMU's schema, not a file's).
 
 Every check runs on the real tree and on synthetic sources that break it, so each is seen to fail.
 """
@@ -288,6 +291,35 @@ def foreign_exceptions(sources: Sources) -> list[str]:
     return sorted(found)
 
 
+#: The one module that spells the files' column names (stdlib only: the Pi's modules read it too).
+SCHEMA = "softseg.realtime.columns"
+
+
+def _schema_names() -> tuple[frozenset[str], frozenset[str]]:
+    """(every column name of the schema's tables, every FMU variable name)."""
+    from softseg.plant_fmu.variables import VARIABLES
+    from softseg.realtime.columns import TABLES
+
+    return (frozenset(c.name for table in TABLES.values() for c in table), frozenset(v.name for v in VARIABLES))
+
+
+def column_literals(sources: Sources, columns: frozenset[str], fmu: frozenset[str]) -> list[str]:
+    """``module:line`` of every tuple/list/set literal of 3 or more schema column names outside :data:`SCHEMA` and
+    softseg.plant_fmu (a literal of FMU variable names only is the FMU's, not a file's)."""
+    found = []
+    for name, (src, _) in sources.items():
+        if name == SCHEMA or _in_room(name, "softseg.plant_fmu"):
+            continue
+        for node in ast.walk(ast.parse(src)):
+            if not isinstance(node, ast.Tuple | ast.List | ast.Set):
+                continue
+            strings = [e.value for e in node.elts if isinstance(e, ast.Constant) and isinstance(e.value, str)]
+            named = [x for x in strings if x in columns]
+            if len(named) >= 3 and not all(x in fmu for x in named):
+                found.append(f"{name}:{node.lineno}")
+    return found
+
+
 # --------------------------------------------------------------------------- the real tree
 @pytest.fixture(scope="module")
 def tree() -> Sources:
@@ -350,6 +382,10 @@ def pi_violations(sources: Sources) -> list[str]:
 def test_the_pis_modules_import_only_the_allowlist(tree):
     # the source's side of the Pi guard (tests/test_rig.py loads every module and checks the same allowlist)
     assert pi_violations(tree) == []
+
+
+def test_column_names_are_spelled_in_the_schema_only(tree):
+    assert column_literals(tree, *_schema_names()) == []
 
 
 # --------------------------------------------------------------------------- each check can fail
@@ -458,3 +494,16 @@ def test_a_late_import_is_found():
                         softseg__design__b="def g():\n    from softseg.reports import figures\n",
                         softseg__cli="def main():\n    from softseg.design import a\n")
     assert late_imports(sources) == ["softseg.design.a:2 imports softseg.design inside f()"]
+
+
+@pytest.mark.parametrize("source, line", [
+    ('COLUMNS = ("t_s", "p_1_psi", "p_2_psi", "p_3_psi", "theta_deg")\n', 1),
+    ('def f(row):\n    return [row[c] for c in ["theta_deg", "mode", "delta_hat"]]\n', 2),
+    ('NEED = {"t_s", "u", "u_applied", "other"}\n', 1),
+    ('_READ = ("theta", "p_1_psi", "p_2_psi", "p_3_psi")\n', None),     # FMU variables only: the FMU's schema
+    ('PAIR = ("t_s", "theta_deg")\nWORDS = ("alpha", "beta", "gamma")\n', None),
+])
+def test_a_column_tuple_outside_the_schema_is_found(source, line):
+    columns, fmu = _schema_names()
+    sources = _snippets(softseg__design__a=source, softseg__realtime__columns=source, softseg__plant_fmu__b=source)
+    assert column_literals(sources, columns, fmu) == ([] if line is None else [f"softseg.design.a:{line}"])
