@@ -326,7 +326,7 @@ def test_mode_intervals_by_hand():
     rows = [{"t_s": t, "mode": m} for t, m in [(0, "normal"), (1, "compliant"), (2, "compliant"), (3, "recovery"),
                                                (4, "normal"), (5, "compliant")]]
     assert mode_intervals(rows) == {"x0": [1, 3, 5], "x1": [3, 4, 5], "mode": ["compliant", "recovery", "compliant"],
-                                    "color": ["#ff7f0e", "#2ca02c", "#ff7f0e"]}
+                                    "color": ["#f6c85f", "#9dd9d2", "#f6c85f"]}
 
 
 def test_replay_goes_at_the_asked_speed_on_a_simulated_clock():

@@ -27,15 +27,22 @@ from typing import Any
 
 import numpy as np
 
+from softseg.design.style import (
+    DELTA_HAT_LABEL,
+    PRESSURE_COLOURS,
+    PRESSURE_LABEL,
+    PRESSURE_STYLES,
+    THETA_LABEL,
+    TIME_LABEL,
+    shade_modes,
+)
 from softseg.errors import SoftsegError
 from softseg.files import csv_rows, read_text
 from softseg.realtime.columns import DRAWN_COLUMNS
 
 __all__ = ["plot_trace", "plot_metrics", "plot_sweep", "plot_margins", "read_trace_csv", "check_metrics", "sweep_rows",
-           "to_frame", "MODE_COLOURS", "no_mathtext", "plain_figures"]
+           "to_frame", "no_mathtext", "plain_figures"]
 
-#: Background of the SMCWNDOS modes (as on the report's tracking pages).
-MODE_COLOURS = {"compliant": "#ffd8b0", "recovery": "#c8e6c9"}
 _METRICS = (("np", "NP [-]"), ("mpo_deg", "MPO [deg]"), ("rmse_deg", "RMSE [deg]"),
             ("detection_delay_s", "detect delay [s]"), ("saturation_fraction", "saturation [-]"))
 
@@ -140,17 +147,6 @@ def check_metrics(metrics: Any, where: str) -> Mapping[str, Any]:
     return out
 
 
-def _shade_modes(ax, t, mode) -> None:
-    mode = np.asarray(mode)
-    if mode.size < 2:
-        return
-    changes = np.nonzero(mode[1:] != mode[:-1])[0] + 1
-    for s, e in zip(np.concatenate([[0], changes]), np.concatenate([changes, [len(mode) - 1]])):
-        colour = MODE_COLOURS.get(str(mode[s]))
-        if colour:
-            ax.axvspan(t[s], t[e], color=colour, alpha=0.5, lw=0)
-
-
 @no_mathtext
 def plot_trace(trace: Mapping[str, Any], *, title: str | None = None, obstacle_deg: float | None = None,
                remove_at_s: float | None = None, p_max_psi: float | None = None, fig=None):
@@ -178,24 +174,24 @@ def plot_trace(trace: Mapping[str, Any], *, title: str | None = None, obstacle_d
     t = np.asarray(trace["t_s"], dtype=float)
     a0, a1, a2 = fig.subplots(3, 1, sharex=True)
     if "mode" in trace:
-        _shade_modes(a0, t, trace["mode"])
+        shade_modes(a0, t, trace["mode"])
     a0.plot(t, trace["theta_ref_deg"], color="k", lw=0.8, ls="--", label="reference")
     a0.plot(t, trace["theta_deg"], color="C0", lw=1.0, label="theta")
     if obstacle_deg is not None:
         a0.axhline(obstacle_deg, color="0.4", lw=0.6, ls=":", label="plate")
     if remove_at_s is not None:
         a0.axvline(remove_at_s, color="0.4", lw=0.6, ls=":")
-    for k, ls in zip((1, 2, 3), ("-", "--", ":")):
+    for k, colour, ls in zip((1, 2, 3), PRESSURE_COLOURS, PRESSURE_STYLES):
         if f"p_{k}_psi" in trace:
-            a1.plot(t, trace[f"p_{k}_psi"], color="C0", lw=0.9, ls=ls, label=f"p{k}")
+            a1.plot(t, trace[f"p_{k}_psi"], color=colour, lw=0.9, ls=ls, label=f"p{k}")
     if p_max_psi is not None:
         a1.axhline(p_max_psi, color="k", lw=0.8, label="limit")
     if "delta_hat" in trace:
         a2.plot(t, trace["delta_hat"], color="C0", lw=0.9, label="Delta_hat")
-    a0.set_ylabel("theta [deg]")
-    a1.set_ylabel("chamber pressure [psi]")
-    a2.set_ylabel("Delta_hat [N.m]")
-    a2.set_xlabel("t [s]")
+    a0.set_ylabel(THETA_LABEL)
+    a1.set_ylabel(PRESSURE_LABEL)
+    a2.set_ylabel(DELTA_HAT_LABEL)
+    a2.set_xlabel(TIME_LABEL)
     for a in (a0, a1, a2):
         a.grid(alpha=0.3)
         a.legend(fontsize=7, loc="upper right")

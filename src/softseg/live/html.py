@@ -12,6 +12,7 @@ import math
 import numbers
 from pathlib import Path
 
+from softseg.design.style import MODE_COLOURS, mode_spans
 from softseg.live import require_bokeh
 
 __all__ = ["MAX_POINTS", "TABLE2_COLUMNS", "write_report_html"]
@@ -22,7 +23,6 @@ TABLE2_COLUMNS = (("controller", "controller"), ("scenario", "scenario"), ("np",
                   ("contact_detected_s", "detected [s]"), ("detection_delay_s", "delay [s]"),
                   ("max_pressure_psi", "max p [psi]"), ("saturation_fraction", "saturated"),
                   ("chatter_deg", "chatter [deg]"), ("recovered_s", "recovered [s]"), ("status", "status"))
-_MODE_FILL = {"compliant": "#f6c85f", "recovery": "#9dd9d2"}
 
 
 def _thin(a, n: int):
@@ -39,17 +39,9 @@ def _finite_or_none(v):
 
 
 def _mode_strips(t, mode) -> dict:
-    out: dict = {"x0": [], "x1": [], "mode": [], "color": []}
-    cur, start = None, None
-    for ti, m in zip(list(t) + [None], list(mode) + [None]):
-        if m != cur:
-            if cur in _MODE_FILL:
-                out["x0"].append(float(start))
-                out["x1"].append(float(ti if ti is not None else t[-1]))
-                out["mode"].append(str(cur))
-                out["color"].append(_MODE_FILL[cur])
-            cur, start = m, ti
-    return out
+    spans = mode_spans(t, mode)
+    return {"x0": [float(a) for a, _, _ in spans], "x1": [float(b) for _, b, _ in spans],
+            "mode": [m for _, _, m in spans], "color": [MODE_COLOURS[m] for _, _, m in spans]}
 
 
 def _tracking(scenario: str, runs: list, labels: dict, colours: dict, p_max_psi: float, thresholds):

@@ -12,14 +12,13 @@ import html
 import math
 
 from softseg.design.localweb import LOCAL_HOSTS, free_tcp_port, local_only
+from softseg.design.style import MODE_COLOURS, PRESSURE_COLOURS, mode_spans
 from softseg.errors import SoftsegError
 from softseg.live import require_bokeh
 
-__all__ = ["MODE_COLORS", "TICK_MS", "LOCAL_HOSTS", "free_tcp_port", "make_document", "serve"]
+__all__ = ["TICK_MS", "LOCAL_HOSTS", "free_tcp_port", "make_document", "serve"]
 
 TICK_MS = 200
-MODE_COLORS = {"compliant": "#ff7f0e", "recovery": "#2ca02c"}
-_PRESSURE_COLORS = ("#1f77b4", "#d62728", "#9467bd")
 
 
 def _deg(x: float) -> float:
@@ -28,24 +27,9 @@ def _deg(x: float) -> float:
 
 def mode_intervals(rows: list[dict]) -> dict:
     """The intervals of the rows' non-normal modes: {"x0", "x1", "mode", "color"} (columns)."""
-    out: dict = {"x0": [], "x1": [], "mode": [], "color": []}
-    cur, start, last_t = None, None, None
-    for d in rows:
-        m, t = d.get("mode"), d["t_s"]
-        if m != cur:
-            if cur in MODE_COLORS:
-                out["x0"].append(start)
-                out["x1"].append(t)
-                out["mode"].append(cur)
-                out["color"].append(MODE_COLORS[cur])
-            cur, start = m, t
-        last_t = t
-    if cur in MODE_COLORS:
-        out["x0"].append(start)
-        out["x1"].append(last_t)
-        out["mode"].append(cur)
-        out["color"].append(MODE_COLORS[cur])
-    return out
+    spans = mode_spans([d["t_s"] for d in rows], [d.get("mode") for d in rows])
+    return {"x0": [a for a, _, _ in spans], "x1": [b for _, b, _ in spans], "mode": [m for _, _, m in spans],
+            "color": [MODE_COLOURS[m] for _, _, m in spans]}
 
 
 def _columns(rows: list[dict]) -> tuple[dict, dict, dict]:
@@ -110,7 +94,7 @@ def make_document(doc, buf, *, window_s: float = 30.0, rate_hz: float = 30.0, so
         f_theta.line("t", "ref", source=theta_src, line_dash="dashed", color="black", legend_label="reference"),
         f_theta.line("t", "target", source=theta_src, color="#8c564b", legend_label="target")])
     f_p = figure(title="pressures [psi]: commanded (solid), measured (dashed), p_max (red)", y_axis_label="psi", **kw)
-    for i, c in zip((1, 2, 3), _PRESSURE_COLORS):
+    for i, c in zip((1, 2, 3), PRESSURE_COLOURS):
         f_p.line("t", f"cmd{i}", source=p_src, color=c, legend_label=f"p{i}")
         f_p.line("t", f"meas{i}", source=p_src, color=c, line_dash="dashed")
     f_d = figure(title="contact evidence D against Δ_th1 (dashed), Δ_th2 (dotted); Δ̂ [N·m]", y_axis_label="N·m",

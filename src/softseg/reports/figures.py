@@ -1,7 +1,7 @@
 """The report's pages as matplotlib Figures (no pyplot state: every figure is a ``Figure``).
 
 Each function takes what :mod:`softseg.reports.report` computed and returns one
-landscape A4 figure.  One colour per controller everywhere (:data:`COLOURS`).
+landscape A4 figure.  One colour per controller everywhere (:data:`softseg.design.style.CONTROLLER_COLOURS`).
 Every page is drawn with mathtext off (:func:`softseg.design.plotting.no_mathtext`):
 the paths, file and scenario names on them are printed as written.
 """
@@ -15,17 +15,26 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from softseg.design.plotting import no_mathtext
+from softseg.design.style import (
+    CONTROLLER_COLOURS,
+    CONTROLLER_LABELS,
+    MODE_ALPHA,
+    MODE_COLOURS,
+    PRESSURE_LABEL,
+    PRESSURE_STYLES,
+    THETA_LABEL,
+    TIME_LABEL,
+    TORQUE_LABEL,
+    shade_modes,
+)
 from softseg.plant_fmu import segment_numpy
 
-__all__ = ["PAGE_SIZE", "COLOURS", "MODE_COLOURS", "LABELS", "title_page", "model_page", "identification_page",
+__all__ = ["PAGE_SIZE", "title_page", "model_page", "identification_page",
            "margins_page", "tracking_page", "table2_page", "chatter_page", "robustness_page"]
 
 #: Landscape A4 [inch].
 PAGE_SIZE = (11.69, 8.27)
 #: One colour per Table 2 row label.
-COLOURS = {"smc": "#1f77b4", "smcndo": "#ff7f0e", "smcndo-sat": "#2ca02c", "smcwndos": "#d62728"}
-LABELS = {"smc": "SMC", "smcndo": "SMCNDO", "smcndo-sat": "SMCNDO (sat.-aware)", "smcwndos": "SMCWNDOS"}
-MODE_COLOURS = {"normal": None, "compliant": "#f6c85f", "recovery": "#9dd9d2"}
 
 
 def _page(title: str | None = None) -> Figure:
@@ -169,17 +178,6 @@ def margins_page(mt, corner_rows: list[dict], worst: str, theta0_deg: float) -> 
 
 
 # --------------------------------------------------------------------------- 5-6 tracking
-def _shade_modes(ax, t, mode):
-    mode = np.asarray(mode)
-    changes = np.nonzero(mode[1:] != mode[:-1])[0] + 1
-    starts = np.concatenate([[0], changes])
-    ends = np.concatenate([changes, [len(mode) - 1]])
-    for s, e in zip(starts, ends):
-        colour = MODE_COLOURS.get(str(mode[s]))
-        if colour:
-            ax.axvspan(t[s], t[e], color=colour, alpha=0.5, lw=0)
-
-
 @no_mathtext
 def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float, gains) -> Figure:
     """``runs``: [(label, CosimResult)] in Table 2 order; one column per controller."""
@@ -188,19 +186,19 @@ def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float,
     for j, (label, res) in enumerate(runs):
         tr = res.trace
         t = tr["t_s"]
-        colour = COLOURS[label]
+        colour = CONTROLLER_COLOURS[label]
         a0, a1, a2 = axes[:, j]
         if label == "smcwndos":
-            _shade_modes(a0, t, tr["mode"])
+            shade_modes(a0, t, tr["mode"])
         a0.plot(t, tr["theta_ref_deg"], color="k", lw=0.8, ls="--", label="reference")
         a0.plot(t, tr["theta_deg"], color=colour, lw=1.0, label="theta")
         ob = res.scenario.obstacle
         if ob is not None:
             a0.axhline(ob.angle_deg, color="0.4", lw=0.6, ls=":", label="plate")
             a0.axvline(ob.remove_at_s, color="0.4", lw=0.6, ls=":")
-        a0.set_title(LABELS[label] + ("  DIVERGED" if res.status != "ok" else ""), color=colour, fontsize=11,
+        a0.set_title(CONTROLLER_LABELS[label] + ("  DIVERGED" if res.status != "ok" else ""), color=colour, fontsize=11,
                      fontweight="bold")
-        for k, ls in zip((1, 2, 3), ("-", "--", ":")):
+        for k, ls in zip((1, 2, 3), PRESSURE_STYLES):
             a1.plot(t, tr[f"p_{k}_psi"], color=colour, lw=0.9, ls=ls, label=f"p{k}")
         a1.axhline(p_max_psi, color="k", lw=0.8, label="limit")
         a1.set_ylim(0, 1.08 * p_max_psi)
@@ -213,11 +211,11 @@ def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float,
             a2.axhline(gains.modes.delta_th1_nm, color="k", lw=0.7, ls="--", label="delta_th1")
             a2.axhline(gains.modes.delta_th2_nm, color="k", lw=0.7, ls=":", label="delta_th2")
             a2.legend(fontsize=7, loc="upper right")
-        a2.set_xlabel("t [s]")
+        a2.set_xlabel(TIME_LABEL)
         if j == 0:
-            a0.set_ylabel("theta [deg]")
-            a1.set_ylabel("chamber pressure [psi]")
-            a2.set_ylabel("[N.m]")
+            a0.set_ylabel(THETA_LABEL)
+            a1.set_ylabel(PRESSURE_LABEL)
+            a2.set_ylabel(TORQUE_LABEL)
             a1.legend(fontsize=7, loc="upper right", ncol=2)
             a2.legend(fontsize=7, loc="upper right")
         if j == 0:
@@ -232,8 +230,7 @@ def tracking_page(number: int, scenario_name: str, runs: list, p_max_psi: float,
         a.set_ylim(lo - 0.05 * (hi - lo), hi + 0.15 * (hi - lo))
         if label == "smc":
             a.text(0.5, 0.5, "no observer (Delta_hat = 0)", transform=a.transAxes, ha="center", fontsize=8)
-    handles = [Patch(color=MODE_COLOURS["compliant"], alpha=0.5, label="SMCWNDOS compliant"),
-               Patch(color=MODE_COLOURS["recovery"], alpha=0.5, label="SMCWNDOS recovery")]
+    handles = [Patch(color=MODE_COLOURS[m], alpha=MODE_ALPHA, label=f"SMCWNDOS {m}") for m in ("compliant", "recovery")]
     fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8)
     return fig
 
@@ -245,7 +242,7 @@ TABLE2_HEAD = ["controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "d
 
 def table2_cells(rows: list[dict]) -> list[list[str]]:
     """The strings of the Table 2 page (also the CSV's formatting)."""
-    return [[LABELS[r["controller"]] + (f" {r['status'].upper()}" if r.get("status", "ok") != "ok" else ""),
+    return [[CONTROLLER_LABELS[r["controller"]] + (f" {r['status'].upper()}" if r.get("status", "ok") != "ok" else ""),
              r["scenario"],
              _fmt(r["np"]), _fmt(r["mpo_deg"]), _fmt(r["rmse_deg"]),
              _fmt(r["detection_delay_s"]), _fmt(r["max_pressure_psi"], ".2f"), _fmt(r["chatter_deg"])]
@@ -270,7 +267,7 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
     for r in rows:
         onset, det = r.get("contact_onset_s"), r.get("contact_detected_s")
         delay = None if onset is None or det is None else det - onset
-        cells.append([LABELS[r["controller"]], r["scenario"], _fmt(r["np"]), _fmt(r["mpo_deg"]),
+        cells.append([CONTROLLER_LABELS[r["controller"]], r["scenario"], _fmt(r["np"]), _fmt(r["mpo_deg"]),
                       _fmt(r["rmse_deg"]), _fmt(delay), _fmt(r.get("saturation_fraction")),
                       _fmt(r.get("steady_error_deg")),
                       r.get("status", "ok") if r.get("status", "ok") == "ok" else r["status"].upper()])
@@ -282,7 +279,7 @@ def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: f
         if i == 0:
             cell.set_facecolor("#dddddd")
         elif j == 0:
-            cell.get_text().set_color(COLOURS[rows[i - 1]["controller"]])
+            cell.get_text().set_color(CONTROLLER_COLOURS[rows[i - 1]["controller"]])
     ax.set_title("nominal plant; NP: mean max chamber pressure / limit from the first touch to the removal; MPO: "
                  "overshoot after the removal; steady err: mean |e| over the hold's last 5 s", fontsize=8)
     ax2 = fig.add_subplot(gs[1])
@@ -419,8 +416,8 @@ def robustness_page(samples: list[dict], lab: list[dict], n: int, seed: int, spe
         vals = np.array([s[key] for s in ok if s.get(key) is not None], dtype=float)
         missing = sum(1 for s in ok if s.get(key) is None)
         if vals.size:
-            a.hist(np.clip(vals, lo, hi), bins=np.linspace(lo, hi, 21), color=COLOURS["smcwndos"], alpha=0.75,
-                   edgecolor="white", label=f"{vals.size} plants")
+            a.hist(np.clip(vals, lo, hi), bins=np.linspace(lo, hi, 21), color=CONTROLLER_COLOURS["smcwndos"],
+                   alpha=0.75, edgecolor="white", label=f"{vals.size} plants")
         if limit is not None:
             a.axvline(limit, color="#b00000", lw=1.5, label=f"spec limit {limit:g}")
         if lab_obj is not None and lab_obj.get(key.replace("back_s", "recovered_s")) is not None:

@@ -40,6 +40,7 @@ from softseg.design.pipeline import (
 )
 from softseg.design.plotting import plain_figures
 from softseg.design.simulation.scenario import LAB_FABRIC_NAME, lab_fabric, load_plant_file
+from softseg.design.style import CONTROLLER_COLOURS, CONTROLLER_LABELS
 from softseg.design.tuning.box import BOX_CHOICES, Box, load_box
 from softseg.errors import SoftsegError
 from softseg.files import file_sha256
@@ -277,7 +278,7 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
                           verification=run.design.verify.summary())
     ident, box, gains, nominal, spec, design = run.ident, run.box, run.gains, run.nominal, run.spec, run.design
     nom, bd, conf = ident.nominal, ident.bounds, ident.confidence
-    chatter_rows = [{**r, "colour": _CHATTER_COLOURS.get(r["source"], figures.COLOURS["smc"])}
+    chatter_rows = [{**r, "colour": _CHATTER_COLOURS.get(r["source"], CONTROLLER_COLOURS["smc"])}
                     for r in run.chatter_rows]
 
     # ---- metrics.json (no wall times, no paths, no dates: reproducible)
@@ -394,6 +395,6 @@ def render_report(run: PipelineResult, out_pdf: str | os.PathLike, *, params_pat
         result.html = write_report_html(folder / f"{stem}.html", runs=runs, table2=run.table2, samples=run.samples,
                                         p_max_psi=nominal.p_max_psi,
                                         thresholds=(gains.modes.delta_th1_nm, gains.modes.delta_th2_nm),
-                                        labels=figures.LABELS, colours=figures.COLOURS,
+                                        labels=CONTROLLER_LABELS, colours=CONTROLLER_COLOURS,
                                         title=f"softseg {__version__} design report")
     return result
