@@ -512,3 +512,18 @@ def test_every_file_reader_gives_a_result_or_one_line_for_any_bytes(reader, tmp_
                 (plan / "plan.toml").write_bytes(_FIXED["plan.toml"])
 
     check()
+
+
+def test_default_out_is_under_the_working_directory(tmp_path, monkeypatch):
+    from softseg.files import OUT_ROOT, default_out
+
+    monkeypatch.chdir(tmp_path)
+    assert default_out("rig", "object") == tmp_path / "softseg-out" / "rig" / "object" and OUT_ROOT == "softseg-out"
+    assert default_out() == tmp_path / "softseg-out"
+
+
+def test_the_output_root_is_spelled_once():
+    # softseg.files.OUT_ROOT; the shells (cli, api) are switched to default_out by their own change
+    src = Path(__file__).resolve().parents[1] / "src" / "softseg"
+    spelled = sorted(str(p.relative_to(src)) for p in src.rglob("*.py") if '"softseg-out"' in p.read_text())
+    assert set(spelled) <= {"files.py", "cli.py", "api.py"}, spelled

@@ -57,7 +57,7 @@ from softseg.errors import SoftsegError
 __all__ = ["MAX_FILE_BYTES", "MAX_TOML_BYTES", "MAX_JSON_BYTES", "MAX_NESTING", "file_sha256", "read_bytes",
            "decode_utf8", "read_text", "read_toml", "parse_toml", "read_json", "parse_json", "csv_rows",
            "check_output_file", "check_output_dir", "write_atomic", "toml_value", "toml_table", "csv_text",
-           "atomic_dir"]
+           "atomic_dir", "OUT_ROOT", "default_out"]
 
 #: The largest file :func:`read_bytes` reads unless told otherwise [bytes] (a trial of the rig is ~2 MB).
 MAX_FILE_BYTES = 64 * 1024 * 1024
@@ -69,6 +69,13 @@ MAX_JSON_BYTES = 64 * 1024 * 1024
 #: The deepest nesting of arrays and tables a TOML or JSON file may have (softseg's own files need 4).
 MAX_NESTING = 32
 _INT64 = 2**63 - 1
+#: The folder (under the working directory) every command writes into unless told otherwise.
+OUT_ROOT = "softseg-out"
+
+
+def default_out(*parts: str) -> Path:
+    """The default output path ``./softseg-out/<parts>`` (under the current working directory, when called)."""
+    return Path.cwd() / OUT_ROOT / Path(*parts)
 
 
 # ---------------------------------------------------------------------------------------------------- reading

@@ -44,7 +44,7 @@ from softseg.deploy.remote import (
 )
 from softseg.deploy.units import UNITS
 from softseg.errors import SoftsegError
-from softseg.files import file_sha256, read_toml
+from softseg.files import default_out, file_sha256, read_toml
 from softseg.realtime.gains import check_gains, designed_params_sha256, gains_hash, load_gains, load_nominal
 from softseg.realtime.link import create_key_file, load_key
 from softseg.realtime.rigconfig import load_rig_config
@@ -369,7 +369,7 @@ def _fail(ctx: DeployContext, step: Step, msg: str, host: str | None) -> NoRetur
 
 
 def _work(ctx: DeployContext) -> Path:
-    return ctx.work_dir if ctx.work_dir is not None else Path.cwd() / "softseg-out" / "deploy"
+    return ctx.work_dir if ctx.work_dir is not None else default_out("deploy")
 
 
 def check_params(controller_path: Path, params_path: str | os.PathLike[str] | None) -> tuple[str, str]:

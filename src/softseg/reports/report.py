@@ -43,7 +43,7 @@ from softseg.design.simulation.scenario import LAB_FABRIC_NAME, lab_fabric, load
 from softseg.design.style import CONTROLLER_COLOURS, CONTROLLER_LABELS
 from softseg.design.tuning.box import BOX_CHOICES, Box, load_box
 from softseg.errors import SoftsegError
-from softseg.files import file_sha256
+from softseg.files import default_out, file_sha256
 from softseg.live import require_bokeh
 from softseg.live.html import write_report_html
 from softseg.plant_fmu import segment_numpy
@@ -114,7 +114,7 @@ class ReportResult:
 
 def _check_inputs(out_pdf, params, data, box="identified") -> tuple[Path, Path | None, Path | None]:
     """Every check that can fail on the user's input, before any work or any file is written."""
-    out = Path(out_pdf) if out_pdf is not None else Path.cwd() / "softseg-out" / "report.pdf"
+    out = Path(out_pdf) if out_pdf is not None else default_out("report.pdf")
     if out.suffix.lower() != ".pdf":
         raise SoftsegError(f"{out}: the report must be a .pdf file")
     if out.is_dir():

@@ -40,7 +40,7 @@ from softseg.design.simulation.metrics import compute_metrics, detector_metrics,
 from softseg.design.simulation.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.design.simulation.verdict import DETECTOR_CONTROLLERS, run_status, task_failures
 from softseg.errors import SoftsegError
-from softseg.files import check_output_dir
+from softseg.files import check_output_dir, default_out
 from softseg.plant_fmu import Parameters
 from softseg.realtime.columns import STEP_COLUMNS, TRACE_COLUMNS, TRACE_DEGREE_COLUMNS
 from softseg.realtime.controllers import CONTROLLERS, make_controller, mismatch_box
@@ -291,7 +291,7 @@ TABLE_RUNS = (("smc", "smc", None), ("smcndo", "smcndo", "commanded"),
 
 def default_cosim_dir() -> Path:
     """``./softseg-out/cosim``."""
-    return Path.cwd() / "softseg-out" / "cosim"
+    return default_out("cosim")
 
 
 def run_cosim(controller: str, scenario: str | Path | Scenario, gains: str | Path | Gains | None = None,

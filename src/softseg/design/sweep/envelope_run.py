@@ -35,6 +35,7 @@ from softseg.design.sweep import named_plants, read_sweep, run_sweep
 from softseg.design.sweep.envelope import CLASSES, DEFAULT, Envelope
 from softseg.design.tuning.box import Box
 from softseg.errors import SoftsegError
+from softseg.files import default_out
 from softseg.realtime.gains import Gains, gains_hash, load_gains
 
 __all__ = ["EnvelopeResult", "ClassSummary", "run_envelope", "default_envelope_dir", "local_client", "NOT_DONE"]
@@ -47,7 +48,7 @@ _CONCURRENT_CASES = 4
 
 def default_envelope_dir() -> Path:
     """``./softseg-out/envelope``."""
-    return Path.cwd() / "softseg-out" / "envelope"
+    return default_out("envelope")
 
 
 @dataclass

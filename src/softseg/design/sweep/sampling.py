@@ -19,6 +19,7 @@ import numpy as np
 from softseg import __version__
 from softseg.design.simulation.scenario import PlantOverride, Scenario, load_scenario, scenario_to_dict
 from softseg.errors import SoftsegError
+from softseg.files import default_out
 from softseg.plant_fmu import Parameters
 from softseg.ranges import MAX_SWEEP_SAMPLES, check_work
 from softseg.realtime.controllers import CONTROLLERS
@@ -262,4 +263,4 @@ class SweepSpec:
 def default_sweep_path(spec: SweepSpec) -> Path:
     """``./softseg-out/sweep/<controller>_<scenario>.jsonl``."""
     name = re.sub(r"[^A-Za-z0-9._-]+", "-", spec.scenario.name).strip("-") or "scenario"
-    return Path.cwd() / "softseg-out" / "sweep" / f"{spec.controller}_{name}.jsonl"
+    return default_out("sweep", f"{spec.controller}_{name}.jsonl")

@@ -25,7 +25,7 @@ from softseg.design.simulation.scenario import MAX_DURATION_S, PlantOverride, Sc
 from softseg.design.virtual.i2c_emulator import RigDevices, VirtualClock
 from softseg.design.virtual.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, check_run_inputs, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
-from softseg.files import check_output_dir, read_toml
+from softseg.files import check_output_dir, default_out, read_toml
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.excite import (
@@ -255,7 +255,7 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
     faults = dict(faults or {})
     link_faults = _link_faults(faults)
     out = check_run_inputs(Path(out_dir).resolve() if out_dir is not None else
-                           Path.cwd() / "softseg-out" / "rig" / sc.name, gains, params)
+                           default_out("rig", sc.name), gains, params)
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)

@@ -28,7 +28,7 @@ from softseg.design.simulation.scenario import Scenario, load_scenario, scenario
 from softseg.design.simulation.verdict import DETECTOR_CONTROLLERS, rig_failures, run_status, task_failures
 from softseg.design.virtual.i2c_emulator import RigDevices
 from softseg.errors import SoftsegError
-from softseg.files import check_output_dir, toml_value
+from softseg.files import check_output_dir, default_out, toml_value
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.columns import MISMATCH_COLUMNS
@@ -373,7 +373,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     if dur > sc.duration_s:
         raise SoftsegError(f"--duration-s {dur:g} is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
     out = check_run_inputs(Path(out_dir).resolve() if out_dir is not None else
-                           Path.cwd() / "softseg-out" / "rig" / sc.name, gains, params)
+                           default_out("rig", sc.name), gains, params)
     out.mkdir(parents=True, exist_ok=True)
     for name in ("link.key", "low.csv", "high.csv"):
         (out / name).unlink(missing_ok=True)
