@@ -395,7 +395,6 @@ def _readers():
     from softseg.design.sweep.envelope import load_envelope
     from softseg.design.tuning.box import load_box
     from softseg.design.tuning.gains import load_spec
-    from softseg.design.virtual.lockstep import read_plant_file
     from softseg.realtime.gains import load_gains
     from softseg.realtime.highlevel import reference_from_toml
     from softseg.realtime.params import load_params
@@ -426,7 +425,6 @@ def _readers():
     return {
         "scenario": ("s.toml", SCENARIO, load_scenario),
         "plant file": ("p.toml", LAB_FABRIC, load_plant_file),
-        "lockstep plant file": ("p.toml", b"[plant]\nk = 0.6\nalpha = 0.02\n", read_plant_file),
         "high-level scenario": ("s.toml", SCENARIO, reference_from_toml),
         "controller.toml": ("controller.toml", GAINS, load_gains),
         "params.toml": ("params.toml", PARAMS, load_params),

@@ -22,15 +22,7 @@ import math
 
 from softseg.plant_fmu.generated import segment_math
 
-__all__ = ["ThetaEstimator", "psi_from_tip"]
-
-
-def psi_from_tip(x: float, y: float) -> float:
-    """Bending-plane estimate [rad] from the tip's azimuth, for a positive bend.
-
-    A positive bend moves the tip towards azimuth psi + pi (docs/model.md).
-    """
-    return math.atan2(-y, -x) % (2.0 * math.pi)
+__all__ = ["ThetaEstimator"]
 
 
 class ThetaEstimator:

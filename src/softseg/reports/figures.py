@@ -240,15 +240,6 @@ TABLE2_HEAD = ["controller", "scenario", "NP [-]", "MPO [deg]", "RMSE [deg]", "d
                "max pressure [psi]", "chatter [deg]"]
 
 
-def table2_cells(rows: list[dict]) -> list[list[str]]:
-    """The strings of the Table 2 page (also the CSV's formatting)."""
-    return [[CONTROLLER_LABELS[r["controller"]] + (f" {r['status'].upper()}" if r.get("status", "ok") != "ok" else ""),
-             r["scenario"],
-             _fmt(r["np"]), _fmt(r["mpo_deg"]), _fmt(r["rmse_deg"]),
-             _fmt(r["detection_delay_s"]), _fmt(r["max_pressure_psi"], ".2f"), _fmt(r["chatter_deg"])]
-            for r in rows]
-
-
 @no_mathtext
 def table2_page(rows: list[dict], claims: list[dict] | None = None, floor_deg: float = 0.0,
                 excluded: dict | None = None, smc_eta: dict | None = None, failures: list | None = None,

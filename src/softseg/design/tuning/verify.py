@@ -28,7 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from softseg.design.simulation.cosim import CoSimulation
-from softseg.design.simulation.scenario import LAB_FABRIC_FILE, PlantOverride, Scenario, lab_fabric, load_scenario
+from softseg.design.simulation.scenario import (
+    LAB_FABRIC_FILE,
+    PlantOverride,
+    Scenario,
+    lab_fabric,
+    load_plant_file,
+    load_scenario,
+)
 from softseg.design.sweep import named_plants, read_sweep, run_sweep
 from softseg.design.sweep.envelope import DEFAULT as DEFAULT_ENVELOPE
 from softseg.design.sweep.envelope import Envelope
@@ -69,12 +76,7 @@ class Criteria:
 def lab_fabric_plant(path: str | os.PathLike | None = None) -> PlantOverride | None:
     """The lab-fabric plant: the ``[plant]`` table of the package's lab fabric (:data:`LAB_FABRIC`) or of
     the plant file ``path``."""
-    if path is None:
-        return lab_fabric()
-    p = Path(path)
-    if not p.is_file():
-        raise SoftsegError(f"{p}: no such plant file")
-    return load_scenario(p).plant
+    return lab_fabric() if path is None else load_plant_file(path)
 
 
 @dataclass

@@ -25,7 +25,7 @@ from softseg.design.simulation.scenario import MAX_DURATION_S, PlantOverride, Sc
 from softseg.design.virtual.i2c_emulator import RigDevices, VirtualClock
 from softseg.design.virtual.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, check_run_inputs, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
-from softseg.files import check_output_dir, default_out, read_toml
+from softseg.files import check_output_dir, default_out
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.excite import (
@@ -51,7 +51,7 @@ from softseg.realtime.lowlevel import LOW_COLUMNS, LowLevel
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import TelemetryWriter
 
-__all__ = ["LinkFaults", "MemoryNetwork", "SimClock", "read_plant_file", "run_lockstep_excite", "run_lockstep_rig"]
+__all__ = ["LinkFaults", "MemoryNetwork", "SimClock", "run_lockstep_excite", "run_lockstep_rig"]
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
@@ -477,22 +477,6 @@ class _Pacer:
 
 
 # ---------------------------------------------------------------------------------------------------- excite
-
-
-def read_plant_file(path) -> dict:
-    """The hidden truth of a virtual excite run: the ``[plant]`` table (k, d, alpha) of a TOML file."""
-
-    d = read_toml(path, "plant file")
-    table = d.get("plant")
-    if not isinstance(table, dict) or not table:
-        raise SoftsegError(f"{path}: needs a [plant] table with k, d and/or alpha")
-    unknown = sorted(set(table) - {"k", "d", "alpha"})
-    if unknown:
-        raise SoftsegError(f"{path}: unknown key plant.{unknown[0]} (known: k, d, alpha)")
-    try:
-        return PlantOverride(**table).as_dict()
-    except (TypeError, ValueError, SoftsegError) as e:   # PlantOverride names itself: the file is named here
-        raise SoftsegError(f"{path}: [plant]: {str(e).removeprefix('PlantOverride: ')}") from None
 
 
 def run_lockstep_excite(plan_dir, out_dir, *, plant: dict | None = None, trials=None, fmu=None,
