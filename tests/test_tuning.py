@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from softseg import SoftsegError
+from softseg.design.tuning.box import given_box
 from softseg.design.tuning.gains import Spec, design_gains, write_controller
 from softseg.design.tuning.loop import margin_table, uncertainty_corners
 from softseg.plant_fmu import Parameters
@@ -25,7 +26,7 @@ NARROW = Bounds(delta_k=0.04345, delta_d=0.066, delta_alpha=0.1 * Bounds().delta
 @pytest.fixture(scope="module")
 def designed(fmu2):
     # margins, command noise and the free-motion thresholds; the co-simulated verification: tests/test_verify.py
-    return design_gains(Spec(n_samples=0), P, NARROW, fmu=fmu2, verify=False)
+    return design_gains(Spec(n_samples=0), given_box(P, NARROW), fmu=fmu2, verify=False)
 
 
 def test_every_corner_meets_the_spec(designed):
@@ -115,7 +116,7 @@ def test_the_speed_lines_are_the_least_that_cover_the_bins(designed):
 
 def test_an_infeasible_spec_names_the_binding_corner_and_writes_nothing(fmu2, tmp_path):
     with pytest.raises(SoftsegError) as err:
-        design_gains(Spec(gain_margin_db=80.0), P, NARROW, fmu=fmu2, verify=False)
+        design_gains(Spec(gain_margin_db=80.0), given_box(P, NARROW), fmu=fmu2, verify=False)
     msg = str(err.value)
     assert "\n" not in msg and "corner" in msg and "deg" in msg and "margin" in msg
     spec = tmp_path / "spec.toml"
@@ -132,7 +133,7 @@ def test_a_command_noise_no_candidate_meets_names_the_quietest(fmu2):
     # the noise gate runs before python-control's margins: when every screened candidate is too noisy the
     # message names the quietest one and its noise, which must be above the limit
     with pytest.raises(SoftsegError) as err:
-        design_gains(Spec(command_noise_psi=0.001), P, NARROW, fmu=fmu2, verify=False)
+        design_gains(Spec(command_noise_psi=0.001), given_box(P, NARROW), fmu=fmu2, verify=False)
     msg = str(err.value)
     assert "\n" not in msg and "criterion 'command noise' at the nominal plant" in msg and "quietest" in msg
     m = re.search(r"\(([0-9.e+-]+) psi RMS against 0.001\)", msg)

@@ -139,6 +139,7 @@ def design(params: str | os.PathLike | None = None, *, spec=None, fmu=None, veri
     >>> min(c.phase_margin_deg for c in r.checks) >= r.spec.phase_margin_deg   # doctest: +SKIP
     True
     """
+    from softseg.design.tuning.box import given_box
     from softseg.design.tuning.gains import Spec, design_gains, load_spec, write_controller
     from softseg.realtime.gains import Bounds
 
@@ -147,7 +148,7 @@ def design(params: str | os.PathLike | None = None, *, spec=None, fmu=None, veri
     if params is not None:
         nominal, b = load_params(params)
         bounds = Bounds(**b)
-    result = design_gains(spec, nominal, bounds, fmu=fmu, verify=verify, progress=progress)
+    result = design_gains(spec, given_box(nominal, bounds), fmu=fmu, verify=verify, progress=progress)
     if out_file is not None:
         write_controller(out_file, result, params)
     return result

@@ -39,7 +39,7 @@ from softseg.realtime.allocation import PressureAllocator
 from softseg.realtime.gains import Bounds
 from softseg.realtime.params import BOUND_RANGES, load_params
 
-__all__ = ["Box", "load_box", "draft_box", "BOX_KEYS", "BOX_RANGES", "BOX_CHOICES", "corner_feasibility",
+__all__ = ["Box", "load_box", "draft_box", "given_box", "BOX_KEYS", "BOX_RANGES", "BOX_CHOICES", "corner_feasibility",
            "infeasible_reason", "check_reach"]
 
 #: What ``--box`` accepts besides a file path.
@@ -139,6 +139,15 @@ def draft_box(nominal: Parameters | None = None, nominal_source: str = "the docu
     """The draft's box (eq 8, docs/model.md) around ``nominal`` (default: the documented plant)."""
     return Box(nominal or Parameters(), Bounds(), "draft", "the draft's eq 8", nominal_source,
                "the draft's bounds from its fabric arm (docs/model.md reads delta_alpha = 1.0183 deg as rad)")
+
+
+def given_box(nominal: Parameters | None = None, bounds: Bounds | None = None) -> Box:
+    """The box of a caller's centre and half-widths: the draft's half-widths without ``bounds``, the documented
+    plant without ``nominal``."""
+    if bounds is None:
+        return draft_box(nominal, "the caller's nominal" if nominal is not None else "the documented plant")
+    return Box(nominal or Parameters(), bounds, "file", "given by the caller", "given by the caller",
+               "bounds given by the caller")
 
 
 def load_box(choice: str, params: str | os.PathLike | None = None) -> Box:

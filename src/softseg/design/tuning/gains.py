@@ -463,17 +463,6 @@ def _slope(at_rest: float, needed: list[float], speeds) -> float:
     return max([(n - at_rest) / v for n, v in zip(needed, speeds) if v > 0.0 and n > at_rest], default=0.0)
 
 
-def _as_box(nominal, bounds, box):
-    if box is not None:
-        if nominal is not None or bounds is not None:
-            raise SoftsegError("design_gains: give a box, or nominal and bounds, not both")
-        return box
-    if bounds is None:
-        return draft_box(nominal, "the caller's nominal" if nominal is not None else "the documented plant")
-    return Box(nominal or Parameters(), bounds, "file", "given by the caller", "given by the caller",
-               "bounds given by the caller")
-
-
 def _grid_edges(K: float, lam: float, kw: float) -> list[str]:
     out = []
     for name, v, grid in (("K", K, K_GRID), ("lambda", lam, LAMBDA_GRID), ("k_w", kw, KW_GRID)):
@@ -488,8 +477,8 @@ def _dominated(cand, failed) -> bool:
     return any(all(c >= f for c, f in zip(cand, bad)) for bad in failed)
 
 
-def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bounds: Bounds | None = None,
-                 base: Gains | None = None, fmu=None, verify: bool = True, progress=None, *, box=None,
+def design_gains(spec: Spec | None = None, box: Box | None = None, base: Gains | None = None, fmu=None,
+                 verify: bool = True, progress=None, *,
                  workers: int | None = 0, lab_fabric=True, envelope=None) -> DesignResult:
     """Choose lambda, k_sf, eta, mu, k_w and the SMCWNDOS thresholds, verified by co-simulation over the box.
 
@@ -505,10 +494,9 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     ----------
     spec : Spec, optional
         Margins and acceptance criteria (defaults: docs/design.md).
-    nominal, bounds : Parameters, Bounds, optional
-        The box as a centre and half-widths (default: the draft's box around the documented plant); or
     box : softseg.design.tuning.box.Box, optional
-        The declared box (:func:`softseg.design.tuning.box.load_box`).
+        The declared box (:func:`softseg.design.tuning.box.load_box`; a centre and half-widths of the caller's:
+        :func:`softseg.design.tuning.box.given_box`); default the draft's box around the documented plant.
     base : Gains, optional
         Gains not chosen here (SMC's epsilon, sensing, rate) are taken from it; its bounds are replaced by
         the box's, so SMC's eta (eq 14) is the draft's over the declared box.
@@ -537,7 +525,7 @@ def design_gains(spec: Spec | None = None, nominal: Parameters | None = None, bo
     t0 = time.perf_counter()
     spec = spec or Spec()
     spec.check()
-    box = _as_box(nominal, bounds, box)
+    box = box if box is not None else draft_box()
     nominal, bounds = box.nominal, box.bounds
     base = dataclasses.replace(base or Gains(), bounds=bounds)
     T = 1.0 / base.controller_rate_hz
