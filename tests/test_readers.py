@@ -395,7 +395,6 @@ def _readers():
     from softseg.design.sweep.envelope import load_envelope
     from softseg.design.tuning.box import load_box
     from softseg.design.tuning.gains import load_spec
-    from softseg.design.virtual.lockstep import read_plant_file
     from softseg.realtime.gains import load_gains
     from softseg.realtime.highlevel import reference_from_toml
     from softseg.realtime.params import load_params
@@ -426,7 +425,6 @@ def _readers():
     return {
         "scenario": ("s.toml", SCENARIO, load_scenario),
         "plant file": ("p.toml", LAB_FABRIC, load_plant_file),
-        "lockstep plant file": ("p.toml", b"[plant]\nk = 0.6\nalpha = 0.02\n", read_plant_file),
         "high-level scenario": ("s.toml", SCENARIO, reference_from_toml),
         "controller.toml": ("controller.toml", GAINS, load_gains),
         "params.toml": ("params.toml", PARAMS, load_params),
@@ -512,3 +510,18 @@ def test_every_file_reader_gives_a_result_or_one_line_for_any_bytes(reader, tmp_
                 (plan / "plan.toml").write_bytes(_FIXED["plan.toml"])
 
     check()
+
+
+def test_default_out_is_under_the_working_directory(tmp_path, monkeypatch):
+    from softseg.files import OUT_ROOT, default_out
+
+    monkeypatch.chdir(tmp_path)
+    assert default_out("rig", "object") == tmp_path / "softseg-out" / "rig" / "object" and OUT_ROOT == "softseg-out"
+    assert default_out() == tmp_path / "softseg-out"
+
+
+def test_the_output_root_is_spelled_once():
+    # softseg.files.OUT_ROOT; the shells (cli, api) are switched to default_out by their own change
+    src = Path(__file__).resolve().parents[1] / "src" / "softseg"
+    spelled = sorted(str(p.relative_to(src)) for p in src.rglob("*.py") if '"softseg-out"' in p.read_text())
+    assert set(spelled) <= {"files.py", "cli.py", "api.py"}, spelled
