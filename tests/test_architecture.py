@@ -4,10 +4,9 @@
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
 * one module drives FMUs through fmpy's low-level classes (softseg.design.simulation.fmu_instance);
 * the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``deploy`` <- ``design`` <- ``live`` <- ``reports``, and
-  the shared
-  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.ranges``, ``softseg.accel``,
-  ``softseg.build_accel``) import no layer and only the standard library (``softseg.cli`` and ``softseg.api``,
-  the shells, may import every layer);
+  the shared modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.ranges``,
+  ``softseg.accel``, ``softseg.build_accel``, ``softseg.native``) import no layer and only the standard library
+  (``softseg.cli`` and ``softseg.api``, the shells, may import every layer);
 * softseg's own imports are at module top, where they show the graph: only the shells (``softseg.cli``,
   ``softseg.api``, which stay quick to start) import softseg modules inside functions, and the modules that
   need sympy or matplotlib at import (:data:`LAZY_TARGETS`) may be imported late by anyone;
@@ -32,7 +31,7 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS = ("plant_fmu", "realtime", "deploy", "design", "live", "reports")  # each may import only those before it
 SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel",  # stdlib + each other
-          "softseg.build_accel")
+          "softseg.build_accel", "softseg.native")
 SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
 PI_ALLOWED = ("numpy", "smbus2")                         # all softseg.realtime may import beyond the stdlib
 WORKSTATION = ("softseg.deploy",)               # rooms that only their own modules and the shells import

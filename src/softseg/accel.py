@@ -3,10 +3,13 @@
 The controllers, allocation, sensing, reference and scalar segment model stay plain Python (what the Pis
 run), as does the co-simulation's master loop (``design.simulation.closed_loop``); on a workstation :func:`build`
 compiles the files of :data:`MODULES` with Cython into a cache folder (``$SOFTSEG_ACCEL_DIR``, else the user
-cache), and a finder installed at ``import softseg`` loads them in place
-of the ``.py`` when the build matches the sources and the interpreter.  The ``.py`` files are compiled as they
-are; the ``.pxd`` files beside them (which the Pi's interpreter ignores) declare the classes as extension types
-with C double attributes and the helpers as C functions.  ``SOFTSEG_PURE_PYTHON=1`` forces the plain path.
+cache: :func:`softseg.native.cache_root`, whose compiler and shared-object build it uses), and a finder
+installed at ``import softseg`` loads them in place of the ``.py`` when the build matches the sources and the
+interpreter.  The ``.py`` files are compiled as they are; the ``.pxd`` files beside them (which the Pi's
+interpreter ignores) declare the classes as extension types with C double attributes and the helpers as C
+functions.  ``SOFTSEG_PURE_PYTHON=1`` forces the plain path (:func:`softseg.native.pure_python`).
+:func:`running_compiled` (and :func:`describe`, its text) says which path this process runs, for a command to
+print.
 Why Cython, what is compiled and how both paths stay bit-identical: docs/performance.md, "The controllers' hot
 path compiled on the workstation".
 
@@ -16,6 +19,8 @@ Examples
 >>> accel.MODULES[0]
 'softseg.plant_fmu.generated.segment_math'
 >>> accel.status()["modules"]["softseg.realtime.controllers"] in ("compiled", "pure")
+True
+>>> accel.describe().startswith(("compiled", "pure Python"))
 True
 """
 
@@ -30,10 +35,11 @@ import sys
 import sysconfig
 from pathlib import Path
 
+from softseg import native
 from softseg.errors import SoftsegError
 
 __all__ = ["MODULES", "CANDIDATES", "PURE_PYTHON_ENV", "ACCEL_DIR_ENV", "accel_root", "build_dir", "build", "status",
-           "compiled_modules", "install_finder"]
+           "compiled_modules", "install_finder", "running_compiled", "describe"]
 
 #: The modules compiled, built and loaded together: the controllers and sensing call the model's and the
 #: allocation's C functions directly (their ``.pxd`` files cimport those modules), the co-simulation's master
@@ -52,29 +58,19 @@ CANDIDATES: tuple[str, ...] = ()
 #: generated ``float`` annotations are its typing (docs/performance.md).
 DIRECTIVES = {m: ("annotation_typing=False",) for m in MODULES
               if m.startswith(("softseg.realtime.", "softseg.design."))}
-PURE_PYTHON_ENV = "SOFTSEG_PURE_PYTHON"
-ACCEL_DIR_ENV = "SOFTSEG_ACCEL_DIR"
-#: Extra C flags: no fused multiply-add contraction (each float operation rounded on its own, as in CPython),
-#: and pow() called, not folded into x * x (CPython calls the C library's pow for x ** 2).
+PURE_PYTHON_ENV = native.PURE_PYTHON_ENV
+ACCEL_DIR_ENV = native.CACHE_DIR_ENV
+#: Extra C flags (:func:`softseg.native.compile_shared` adds ``-fPIC -shared`` and links libm): no fused
+#: multiply-add contraction (each float operation rounded on its own, as in CPython), and pow() called, not
+#: folded into x * x (CPython calls the C library's pow for x ** 2).
 CFLAGS = ("-O2", "-ffp-contract=off", "-fno-builtin-pow", "-fno-strict-aliasing")
 
 _PACKAGE = Path(__file__).resolve().parent
 _SUFFIX = importlib.machinery.EXTENSION_SUFFIXES[0]
 
 
-def _compiler() -> str:
-    """``$CC``, else cc, gcc or clang on PATH (what the FMU build uses; this module imports no layer)."""
-    import shutil
-
-    for c in [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]:
-        found = shutil.which(c)
-        if found:
-            return found
-    raise SoftsegError("building the compiled controllers needs a C compiler (apt-get install gcc) or $CC")
-
-
 def _pure() -> bool:
-    return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
+    return native.pure_python()
 
 
 def _source(module: str) -> Path:
@@ -82,11 +78,13 @@ def _source(module: str) -> Path:
 
 
 def accel_root() -> Path:
-    """The cache folder of the builds (``$SOFTSEG_ACCEL_DIR``, else the user's cache folder)."""
-    if os.environ.get(ACCEL_DIR_ENV):
-        return Path(os.environ[ACCEL_DIR_ENV])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "softseg" / "accel"
+    """The cache folder of the builds (``$SOFTSEG_ACCEL_DIR``, else the user's cache folder):
+    :func:`softseg.native.cache_root`."""
+    return native.cache_root()
+
+
+def _tag() -> str:
+    return sysconfig.get_config_var("SOABI") or "py"
 
 
 def _declarations(module: str) -> bytes:
@@ -101,15 +99,15 @@ def _key(modules=MODULES) -> str:
         h.update(m.encode() + b"\0" + _source(m).read_bytes() + b"\0" + _declarations(m) + b"\0")
     for m in DECLARATIONS:
         h.update(m.encode() + b"\0" + _declarations(m) + b"\0")
-    h.update(_SUFFIX.encode() + b"\0" + " ".join(CFLAGS).encode() + b"\0" + repr(sorted(DIRECTIVES.items())).encode())
+    flags = " ".join([*CFLAGS, *native.SHARED_FLAGS, *native.LIBM])
+    h.update(_SUFFIX.encode() + b"\0" + flags.encode() + b"\0" + repr(sorted(DIRECTIVES.items())).encode())
     return h.hexdigest()[:16]
 
 
 def build_dir(root: str | os.PathLike | None = None, modules=MODULES) -> Path:
     """The folder, under ``root`` (default :func:`accel_root`), of the build of ``modules`` that matches the
     current sources and interpreter (it may not exist)."""
-    tag = sysconfig.get_config_var("SOABI") or "py"
-    return (Path(root) if root is not None else accel_root()) / f"{tag}-{_key(modules)}"
+    return (Path(root) if root is not None else accel_root()) / f"{_tag()}-{_key(modules)}"
 
 
 def _extension(folder: Path, module: str) -> Path:
@@ -152,6 +150,12 @@ def install_finder() -> bool:
     root = accel_root()
     if not root.is_dir():    # the Pi, and every machine without a build: no hashing, nothing to do
         return False
+    prefix = _tag() + "-"
+    try:                     # the folder holds only the C helpers (softseg.native), or another Python's builds
+        if not any(p.name.startswith(prefix) for p in root.iterdir()):
+            return False
+    except OSError:
+        return False
     found = compiled_modules()
     if not found:
         return False
@@ -191,10 +195,11 @@ def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool
     import shutil
     import subprocess
     import tempfile
+    from concurrent.futures import ThreadPoolExecutor
 
     if importlib.util.find_spec("Cython") is None:   # run as `python -m cython` below: not imported here
         raise SoftsegError("building the compiled controllers needs Cython: pip install cython")
-    cc = _compiler()
+    cc = native.find_compiler()
     modules = tuple(modules)
     unknown = [m for m in modules if m not in MODULES + CANDIDATES]
     if unknown:
@@ -216,15 +221,14 @@ def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool
             if p.returncode != 0:
                 raise SoftsegError(f"cython {m} failed: {text.strip()}")
         include = sysconfig.get_paths()["include"]
-        procs = []
-        for m in modules:   # the C compilations in parallel: they are independent
-            cmd = [cc, *CFLAGS, "-fPIC", "-shared", f"-I{include}", str(work / f"{m}.c"), "-o",
-                   str(work / (m + _SUFFIX))]
-            procs.append((m, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
-        for m, p in procs:
-            text, _ = p.communicate()
-            if p.returncode != 0:
-                raise SoftsegError(f"compiling {m} failed: {text.strip()}")
+
+        def compile_one(m: str) -> None:
+            native.compile_shared([work / f"{m}.c"], work / (m + _SUFFIX), what=m, cflags=CFLAGS,
+                                  include_dirs=(include,), cc=cc, output_lines=None)
+
+        with ThreadPoolExecutor(max_workers=len(modules) or 1) as pool:   # the C compilations are independent
+            for f in [pool.submit(compile_one, m) for m in modules]:
+                f.result()
         final = work / "final"
         final.mkdir()
         for m in modules:
@@ -237,3 +241,40 @@ def build(root: str | os.PathLike | None = None, *, modules=MODULES, quiet: bool
     if not quiet:
         print(f"built {', '.join(modules)} into {out}")
     return out
+
+
+def running_compiled() -> tuple[bool, str]:
+    """Whether this process runs the compiled controllers, and one line saying so, for a command to print.
+
+    ``(True, "compiled (6 modules)")`` when every module of :data:`MODULES` is (or, not yet imported, will be)
+    the build's; else False with why: ``"pure Python (SOFTSEG_PURE_PYTHON=1)"`` (forced),
+    ``"pure Python (not built: softseg accel build)"`` (no build of the current sources and interpreter),
+    ``"pure Python (built after import softseg: the next run uses it)"`` (the finder was not installed), or
+    ``"compiled (3 of 6 modules)"`` when some were imported before the finder (a mix, still False).  The FMU
+    period helper (softseg.native) is not counted: it is used whenever a compiler is there.
+
+    Examples
+    --------
+    >>> from softseg import accel
+    >>> compiled, text = accel.running_compiled()
+    >>> compiled == text.startswith("compiled (6 modules)")
+    True
+    """
+    st = status()
+    n = sum(v == "compiled" for v in st["modules"].values())
+    total = len(MODULES)
+    if n == total:
+        return True, f"compiled ({total} modules)"
+    if n:
+        return False, f"compiled ({n} of {total} modules)"
+    if st["pure_python_forced"]:
+        return False, f"pure Python ({PURE_PYTHON_ENV}=1)"
+    if not st["built"]:
+        return False, "pure Python (not built: softseg accel build)"
+    return False, "pure Python (built after import softseg: the next run uses it)"
+
+
+def describe() -> str:
+    """The text of :func:`running_compiled`: ``"compiled (6 modules)"``, ``"pure Python (SOFTSEG_PURE_PYTHON=1)"``,
+    ``"pure Python (not built: softseg accel build)"``, ..."""
+    return running_compiled()[1]

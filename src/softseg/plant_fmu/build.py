@@ -20,15 +20,14 @@ import hashlib
 import os
 import platform
 import re
-import shutil
 import stat
-import subprocess
 import sys
 import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from softseg import native
 from softseg.errors import SoftsegError
 from softseg.files import check_output_file, file_sha256, write_atomic
 from softseg.plant_fmu.model_description import MODEL_IDENTIFIER, build_description, model_description
@@ -48,7 +47,7 @@ FMI_HEADERS = {
 # -fno-math-errno lets the compiler share repeated sin/cos calls; visibility keeps
 # everything but the FMI API out of the dynamic symbol table.
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-fno-math-errno")
-LIBS = ("-lm",)  # fmpy's CMake template forgets libm: a C host then fails on 'sin'
+LIBS = native.LIBM  # fmpy's CMake template forgets libm: a C host then fails on 'sin'
 _HASH_PREFIX = b"softseg-build-sha256="
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: same inputs, same bytes
 
@@ -102,17 +101,8 @@ def default_fmu_path(fmi_version: int = 2) -> Path:
     return fmu_cache_dir() / f"{MODEL_IDENTIFIER}{suffix}.fmu"
 
 
-def find_compiler() -> str:
-    """The C compiler: ``$CC``, else cc, gcc or clang on PATH."""
-    candidates = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
-    for c in candidates:
-        found = shutil.which(c)
-        if found:
-            return found
-    raise SoftsegError(
-        f"no C compiler found (looked for {', '.join(candidates)}): install one "
-        "(Debian / Raspberry Pi OS: apt-get install gcc) or set CC"
-    )
+#: The C compiler the FMU is built with: :func:`softseg.native.find_compiler` (``$CC``, else cc, gcc or clang).
+find_compiler = native.find_compiler
 
 
 def binary_platform(fmi_version: int) -> tuple[str, str]:
@@ -140,14 +130,6 @@ def _token() -> str:
     if not match:
         raise SoftsegError(f"{C_DIR / 'generated' / 'model_config.h'}: no INSTANTIATION_TOKEN (regenerate the code)")
     return match.group(1)
-
-
-def _compiler_identity(cc: str) -> str:
-    try:
-        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
-    except OSError as exc:
-        raise SoftsegError(f"C compiler {cc!r} does not run: {exc}") from None
-    return out.stdout.splitlines()[0] if out.stdout else cc
 
 
 def _read_build_hash(path: Path) -> str | None:
@@ -194,7 +176,7 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
     h = hashlib.sha256()
     for name in sorted(files):
         h.update(name.encode() + b"\0" + files[name])
-    h.update(md + " ".join([*CFLAGS, *LIBS, plat, _compiler_identity(cc)]).encode())
+    h.update(md + " ".join([*CFLAGS, *LIBS, plat, native.compiler_identity(cc)]).encode())
     build_hash = h.hexdigest()
 
     if not force and out.exists() and _read_build_hash(out) == build_hash:
@@ -207,11 +189,8 @@ def build_fmu(out: str | os.PathLike | None = None, fmi_version: int = 2, force:
             (tmp / name).write_bytes(data)
         binary = f"{MODEL_IDENTIFIER}{ext}"
         # relative names: the binary then does not depend on the temporary path
-        cmd = [cc, *CFLAGS, "-I.", *sources, "-o", binary, *LIBS]
-        proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
-        if proc.returncode != 0:
-            first = " | ".join(proc.stderr.strip().splitlines()[:3])
-            raise SoftsegError(f"compiling the FMU failed ({' '.join(cmd)}): {first}")
+        cmd = native.compile_shared(sources, binary, what="the FMU", cflags=CFLAGS, include_dirs=(".",), libs=LIBS,
+                                    cc=cc, cwd=tmp)
 
         def pack(partial: Path) -> None:
             with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as z:

@@ -32,19 +32,17 @@ from __future__ import annotations
 
 import collections
 import ctypes
-import hashlib
 import itertools
 import os
 import shutil
-import subprocess
-import tempfile
 import weakref
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
+from softseg import native
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
-from softseg.plant_fmu.build import find_compiler, resolve_fmu
+from softseg.plant_fmu.build import resolve_fmu
 from softseg.plant_fmu.variables import by_name
 
 __all__ = ["FmuInstance", "FmuPort", "FmuPeriod", "CO_SIMULATION", "MODEL_EXCHANGE", "PURE_PYTHON_ENV",
@@ -58,13 +56,10 @@ _CALLBACKS = None                       # one set for the process: fmpy's logger
 _MESSAGES: dict[bytes, collections.deque] = {}   # instance name -> that instance's recent FMU messages
 _INSTANCES = itertools.count()
 
-#: Set to 1 (or any value but "" and "0") to use no compiled helper: the plain-Python paths throughout.
-PURE_PYTHON_ENV = "SOFTSEG_PURE_PYTHON"
-
-
-def pure_python() -> bool:
-    """True when ``$SOFTSEG_PURE_PYTHON`` asks for the plain-Python paths (no compiled helpers)."""
-    return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
+#: Set to 1 (or any value but "" and "0") to use no compiled helper: the plain-Python paths throughout
+#: (read by :func:`softseg.native.pure_python`, re-exported here).
+PURE_PYTHON_ENV = native.PURE_PYTHON_ENV
+pure_python = native.pure_python
 
 
 def _collecting_callbacks():
@@ -184,36 +179,11 @@ class FmuPort:
         self.write()
 
 
-# One controller period's FMU calls, in the order of FmuPeriod.python_period.  The times are computed
-# as Python computes them (t + T - frac is (t + T) - frac); -ffp-contract=off keeps every operation
-# a separately rounded IEEE double one.  The return value is 0, or (status << 4) | stage.
-_PERIOD_C = r"""
-#include <stddef.h>
-typedef int (*set_fn)(void *, const unsigned int *, size_t, const double *);
-typedef int (*get_fn)(void *, const unsigned int *, size_t, double *);
-typedef int (*step_fn)(void *, double, double, int);
-typedef struct {
-    void *c; set_fn set; get_fn get; step_fn step;
-    const unsigned int *vr_w; const double *w; size_t n_w;
-    const unsigned int *vr_m; double *m; size_t n_m;
-    const unsigned int *vr_r; double *r; size_t n_r;
-    double T, frac;
-} period_t;
-
-int softseg_period(const period_t *p, double t) {
-    int s;
-    if ((s = p->set(p->c, p->vr_w, p->n_w, p->w))) return (s << 4) | 1;
-    if (p->frac > 0.0) {
-        if ((s = p->step(p->c, t, p->T - p->frac, 1))) return (s << 4) | 2;
-        if ((s = p->get(p->c, p->vr_m, p->n_m, p->m))) return (s << 4) | 3;
-        if ((s = p->step(p->c, t + p->T - p->frac, p->frac, 1))) return (s << 4) | 4;
-    } else if ((s = p->step(p->c, t, p->T, 1))) {
-        return (s << 4) | 2;
-    }
-    if ((s = p->get(p->c, p->vr_r, p->n_r, p->r))) return (s << 4) | 5;
-    return 0;
-}
-"""
+#: The period helper's C source (package data): one controller period's FMU calls, in the order of
+#: FmuPeriod.python_period, in one ctypes call; built by softseg.native into its cache folder on first use.
+PERIOD_SOURCE = Path(__file__).resolve().with_name("fmu_period.c")
+#: -ffp-contract=off: every float operation a separately rounded IEEE double one, as in Python.
+PERIOD_CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 
 
 class _PeriodStruct(ctypes.Structure):
@@ -239,23 +209,9 @@ def _period_function():
 
 def _load_period_lib():
     try:
-        cc = find_compiler()
-    except SoftsegError:
+        lib = native.build_shared("softseg_period", [PERIOD_SOURCE], cflags=PERIOD_CFLAGS)
+    except SoftsegError:     # no compiler, no source (an unusual install), a failed build: the Python calls
         return None
-    flags = ["-O2", "-fPIC", "-shared", "-ffp-contract=off"]
-    key = hashlib.sha256("\0".join([_PERIOD_C, cc, *flags]).encode()).hexdigest()[:16]
-    lib = Path(tempfile.gettempdir()) / f"softseg-period-{os.getuid()}-{key}.so"
-    if not lib.exists():
-        with tempfile.TemporaryDirectory(prefix="softseg-period-") as tmp:
-            src, out = Path(tmp) / "period.c", Path(tmp) / "period.so"
-            src.write_text(_PERIOD_C)
-            try:
-                proc = subprocess.run([cc, *flags, str(src), "-o", str(out)], capture_output=True, timeout=120)
-            except (OSError, subprocess.SubprocessError):
-                return None
-            if proc.returncode != 0:
-                return None
-            os.replace(out, lib)   # atomic: concurrent workers each build and one file wins
     try:
         fn = ctypes.CDLL(str(lib)).softseg_period
     except OSError:
