@@ -250,8 +250,9 @@ def test_realtime_calls_same_bits_compiled_and_pure(accel_root, tmp_path):
 
 
 def _status(env: dict) -> dict:
+    """accel.status() in a fresh interpreter, with ``running`` (accel.running_compiled()) added."""
     code = ("import json, softseg.realtime.controllers, softseg.realtime.sensing, softseg.realtime.reference, "
-            "softseg.accel as a; print(json.dumps(a.status()))")
+            "softseg.accel as a; print(json.dumps({**a.status(), 'running': a.running_compiled()}))")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
@@ -260,9 +261,11 @@ def _status(env: dict) -> dict:
 def test_pure_python_is_forced_by_the_environment(accel_root):
     env = {**os.environ, "PYTHONPATH": str(SRC), accel.ACCEL_DIR_ENV: str(accel_root)}
     env.pop(accel.PURE_PYTHON_ENV, None)
-    assert _status(env)["modules"] == COMPILED
+    compiled = _status(env)
+    assert compiled["modules"] == COMPILED and compiled["running"] == [True, f"compiled ({len(accel.MODULES)} modules)"]
     forced = _status({**env, accel.PURE_PYTHON_ENV: "1"})
     assert forced["modules"] == PURE and forced["pure_python_forced"] and forced["built"]
+    assert forced["running"] == [False, "pure Python (SOFTSEG_PURE_PYTHON=1)"]
 
 
 def test_without_a_build_the_source_is_imported(tmp_path):
@@ -274,6 +277,18 @@ def test_without_a_build_the_source_is_imported(tmp_path):
     env.pop(accel.PURE_PYTHON_ENV, None)
     st = _status(env)
     assert st["modules"] == PURE and not st["built"]
+    assert st["running"] == [False, "pure Python (not built: softseg accel build)"]
+
+
+def test_a_build_made_after_import_is_reported_for_the_next_run(monkeypatch):
+    """The finder is installed at ``import softseg``: a build that appears later is used from the next run."""
+    if any(accel.status()["modules"][m] == "compiled" for m in accel.MODULES if m in sys.modules):
+        pytest.skip("this process runs compiled modules")
+    monkeypatch.delenv(accel.PURE_PYTHON_ENV, raising=False)
+    monkeypatch.setattr(accel, "compiled_modules", lambda root=None: {m: Path("x") for m in accel.MODULES})
+    monkeypatch.setattr(sys, "meta_path", [f for f in sys.meta_path if type(f).__name__ != "_Finder"])
+    assert accel.running_compiled() == (False, "pure Python (built after import softseg: the next run uses it)")
+    assert accel.describe() == accel.running_compiled()[1]
 
 
 def test_build_refuses_a_module_outside_the_hot_path(tmp_path):

@@ -56,3 +56,30 @@ def test_installed_distribution_has_one_top_level_package():
         names = {str(f) for f in dist.files}
         assert "softseg/plant_fmu/c/generated/segment_equations.c" in names
         assert "softseg/plant_fmu/c/include/fmi2Functions.h" in names
+        assert "softseg/design/simulation/fmu_period.c" in names     # the period helper, built at first use
+
+
+def test_every_file_read_at_run_time_is_package_data():
+    """The C sources (the FMU's, the period helper), the Cython declarations and the data files are shipped: each
+    matches a ``[tool.setuptools.package-data]`` pattern of its package (a fresh ``pip install .`` has them)."""
+    import fnmatch
+    import tomllib
+
+    data = tomllib.loads((SRC.parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    missing = []
+    for path in sorted(SRC.rglob("*")):
+        if not path.is_file() or path.suffix not in (".c", ".h", ".pxd", ".toml") or "__pycache__" in path.parts:
+            continue
+        rel = path.relative_to(SRC.parent)
+        # the nearest package's patterns, relative to it (setuptools' rule)
+        shipped = False
+        for depth in range(len(rel.parts) - 1, 0, -1):
+            package = ".".join(rel.parts[:depth])
+            inside = "/".join(rel.parts[depth:])
+            if any(fnmatch.fnmatch(inside, pat) for pat in data.get(package, ())):
+                shipped = True
+                break
+        if not shipped:
+            missing.append(str(rel))
+    assert missing == [], f"not in pyproject.toml's package-data: {missing}"
+    assert (SRC / "design" / "simulation" / "fmu_period.c").is_file()
