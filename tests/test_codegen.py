@@ -79,3 +79,28 @@ def test_a_hand_edit_to_a_generated_file_is_caught(source_tree, fresh_texts, tmp
     monkeypatch.setattr(codegen, "PACKAGE_DIR", copy)
     assert codegen.stale_files(fresh=_fresh_at(copy, fresh_texts)) == [
         "segment_equations.c: content differs from a fresh generation"]
+
+
+def test_a_hand_edit_to_the_pxd_is_caught(source_tree, fresh_texts, tmp_path, monkeypatch):
+    """segment_math.pxd (the Cython declarations of segment_math.py) is generated and checked like the rest."""
+    assert "generated/segment_math.pxd" in codegen.OUTPUTS
+    copy = tmp_path / "plant_fmu"
+    shutil.copytree(source_tree, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    target = copy / "generated" / "segment_math.pxd"
+    target.write_text(target.read_text().replace("double theta_dot, object P", "double theta_dot, double P", 1))
+    monkeypatch.setattr(codegen, "PACKAGE_DIR", copy)
+    assert codegen.stale_files(fresh=_fresh_at(copy, fresh_texts)) == [
+        "segment_math.pxd: content differs from a fresh generation"]
+
+
+def test_the_pxd_declares_the_generated_signatures(fresh_texts):
+    """Each C function the .pxd declares has the .py function's arguments, in order (P an object)."""
+    import ast
+    import re
+
+    py = {f.name: [a.arg for a in f.args.args] for f in ast.parse(fresh_texts["generated/segment_math.py"]).body
+          if isinstance(f, ast.FunctionDef)}
+    declared = re.findall(r"^cpdef .*?(\w+)\(([^)]*)\)$", fresh_texts["generated/segment_math.pxd"], re.M)
+    assert [n for n, _ in declared] == ["sinc_d0", "sinc_d1", "sinc_d2", "sinc_d3", *codegen.PXD_FUNCTIONS]
+    for name, args in declared:
+        assert [a.split()[-1] for a in args.split(", ")] == py[name], name

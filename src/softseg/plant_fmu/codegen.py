@@ -4,7 +4,8 @@ Why one module of this size: one generator, run from a checkout; the printers an
 files share the same expressions, and the freshness check hashes this file as one input.
 
 Run from a source checkout (sympy needed): ``PYTHONPATH=src python -m softseg.plant_fmu.codegen`` rewrites the
-committed files in ``generated/`` and ``c/generated/``, ``--check`` lists the stale ones.  The files, their
+committed files in ``generated/`` (``segment_math.py``, its Cython declarations ``segment_math.pxd``,
+``segment_numpy.py``) and ``c/generated/``, ``--check`` lists the stale ones.  The files, their
 headers and the freshness check: docs/model.md, "The generated code".
 """
 
@@ -597,9 +598,36 @@ def _segment_equations_h() -> str:
     ])
 
 
+#: The functions of segment_math.py declared in segment_math.pxd as C functions (their return's C type, "" for
+#: a Python object): the series helpers and the two the controllers' step and the sensing call from C.
+PXD_FUNCTIONS = {"drift_and_gain": "(double, double)", "theta_from_tip": ""}
+
+
+def _segment_math_pxd(e) -> str:
+    """Cython declarations for segment_math.py (softseg.accel's build; Python ignores the file): the series
+    helpers and :data:`PXD_FUNCTIONS`, their arguments C doubles and ``P`` an object."""
+    lines = [
+        *[f"# {h}" for h in header_lines()],
+        "#",
+        "# Cython declarations for segment_math.py when softseg.accel compiles it (the Pi ignores this file): the",
+        "# series helpers and the two functions of the controllers' step as C functions of C doubles, so that a model",
+        "# function and the compiled controllers and sensing (which cimport these) call them without a Python call.",
+        "# The .py's code and its order of operations are unchanged; Python callers get the same floats and tuples.",
+        "# A declaration that does not match the .py fails the build (softseg.accel.build) with Cython's message;",
+        "# tests/test_accel.py compares every function.",
+    ]
+    lines += [f"cpdef double sinc_d{n}(double x)" for n in range(4)]
+    functions = {f[0]: f for f in _functions(e)}
+    for name, returns in PXD_FUNCTIONS.items():
+        args = ", ".join([f"double {a}" for a in functions[name][1]] + ["object P"])
+        lines.append(f"cpdef {returns + ' ' if returns else ''}{name}({args})")
+    return "\n".join(lines) + "\n"
+
+
 #: Generated files, relative to the package directory.
 OUTPUTS = (
     "generated/segment_math.py",
+    "generated/segment_math.pxd",
     "generated/segment_numpy.py",
     "c/generated/segment_equations.c",
     "c/generated/segment_equations.h",
@@ -611,8 +639,8 @@ OUTPUTS = (
 def generate() -> dict[Path, str]:
     """Return ``{path: text}`` of every generated file (nothing is written)."""
     e = symbolic.build()
-    texts = (_python_module(e, numpy=False), _python_module(e, numpy=True), _segment_equations_c(e),
-             _segment_equations_h(), _model_config_h(e), _model_config_c())
+    texts = (_python_module(e, numpy=False), _segment_math_pxd(e), _python_module(e, numpy=True),
+             _segment_equations_c(e), _segment_equations_h(), _model_config_h(e), _model_config_c())
     return {PACKAGE_DIR / rel: text for rel, text in zip(OUTPUTS, texts)}
 
 
