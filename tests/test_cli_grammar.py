@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from softseg import cli
+from softseg.workflows import rig, workspace
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -127,18 +128,18 @@ def test_out_file_and_the_old_out_file(tmp_path):
     class A:
         out, out_file = None, str(tmp_path / "x.toml")
 
-    assert cli._out_file(A, ".toml", "params.toml") == tmp_path / "x.toml"   # noqa: SLF001
+    assert workspace.out_file(A.out, A.out_file, ".toml", "params.toml") == tmp_path / "x.toml"
     A.out, A.out_file = str(tmp_path / "dir"), None
-    assert cli._out_file(A, ".toml", "params.toml") == tmp_path / "dir" / "params.toml"   # noqa: SLF001
+    assert workspace.out_file(A.out, A.out_file, ".toml", "params.toml") == tmp_path / "dir" / "params.toml"
     err = io.StringIO()
     cli._warned.clear()   # noqa: SLF001
     A.out = str(tmp_path / "old.toml")
     with contextlib.redirect_stderr(err):
-        assert cli._out_file(A, ".toml", "params.toml") == tmp_path / "old.toml"   # noqa: SLF001
+        assert workspace.out_file(A.out, A.out_file, ".toml", "params.toml") == tmp_path / "old.toml"
     assert "--out-file old.toml" in err.getvalue() and "deprecated" in err.getvalue()
     A.out_file = str(tmp_path / "y.toml")
     with pytest.raises(cli.SoftsegError, match="not both"):
-        cli._out_file(A, ".toml", "params.toml")   # noqa: SLF001
+        workspace.out_file(A.out, A.out_file, ".toml", "params.toml")
 
 
 def test_exit_codes_0_1_2(tmp_path, fmu2, monkeypatch):
@@ -228,11 +229,11 @@ def test_report_goes_to_its_own_folder_and_never_over_a_designed_controller(tmp_
 
 
 def test_a_run_that_ends_before_the_plate_says_why_the_contact_metrics_are_missing(capsys):
-    cli._contact_note("object", {"contact_onset_s": None}, 5.0)   # noqa: SLF001
+    rig.contact_note("object", {"contact_onset_s": None}, 5.0)
     out = capsys.readouterr().out
     assert "never touched" in out and "5 s run" in out and "'-'" in out
-    cli._contact_note("object", {"contact_onset_s": 12.0}, None)   # noqa: SLF001
-    cli._contact_note("free", {"contact_onset_s": None}, 5.0)   # noqa: SLF001 (no plate: nothing to say)
+    rig.contact_note("object", {"contact_onset_s": 12.0}, None)
+    rig.contact_note("free", {"contact_onset_s": None}, 5.0)   # no plate: nothing to say
     assert capsys.readouterr().out == ""
 
 
