@@ -3,18 +3,21 @@
 * no import cycle among softseg's modules;
 * no module reaches into another one's private names (``from softseg.x import _y``, ``x._y``);
 * one module drives FMUs through fmpy's low-level classes (softseg.design.simulation.fmu_instance);
-* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``deploy`` <- ``design`` <- ``live`` <- ``reports``, and
-  the shared
-  modules outside them (``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.ranges``, ``softseg.accel``,
-  ``softseg.build_accel``) import no layer and only the standard library (``softseg.cli`` and ``softseg.api``,
-  the shells, may import every layer);
+* the layers point one way, ``plant_fmu`` <- ``realtime`` <- ``deploy`` <- ``design`` <- ``live`` <- ``reports``
+  <- ``workflows`` (one library call per command), and the shared modules outside them (``softseg``,
+  ``softseg.errors``, ``softseg.files``, ``softseg.ranges``, ``softseg.accel``) import no layer and only the
+  standard library; ``softseg.cli`` and ``softseg.api``, the shells, stand on the workflows;
+* the command line is argument parsing only: ``softseg.cli`` imports no layer but ``softseg.workflows`` (and the
+  shared modules ``softseg``, ``softseg.errors``, ``softseg.files``, ``softseg.ranges``: :data:`CLI_MAY_IMPORT`);
 * softseg's own imports are at module top, where they show the graph: only the shells (``softseg.cli``,
-  ``softseg.api``, which stay quick to start) import softseg modules inside functions, and the modules that
-  need sympy or matplotlib at import (:data:`LAZY_TARGETS`) may be imported late by anyone;
+  ``softseg.api``) and the workflows they call (``softseg.workflows``, the commands' bodies, which keep
+  ``softseg --help`` quick) import softseg modules inside functions, and the modules that need sympy or
+  matplotlib at import (:data:`LAZY_TARGETS`) may be imported late by anyone;
 * one error hierarchy: every exception class softseg defines is a ``softseg.errors.SoftsegError`` (what the
   command line prints as one line, exit status 2, or what its commands turn into exit status 1);
 * the workstation's rig tooling (``softseg.deploy``: deploy, bundle, rig status) is a room of its own
-  beside ``realtime``: it may import the Pi's modules, but only the shells import it (the Pi's programs never do);
+  beside ``realtime``: it may import the Pi's modules, but only the shells and the workflows import it (the Pi's
+  programs never do);
 * a module that is one other module's part (:data:`PART_OF`: the co-simulation's compiled master loop) is imported
   by that module only.
 
@@ -30,12 +33,15 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-LAYERS = ("plant_fmu", "realtime", "deploy", "design", "live", "reports")  # each may import only those before it
-SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel",  # stdlib + each other
-          "softseg.build_accel")
+LAYERS = ("plant_fmu", "realtime", "deploy", "design", "live", "reports",   # each may import only those before it
+          "workflows")
+SHARED = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.accel")  # stdlib + each other
 SHELL = ("softseg.cli", "softseg.api")                  # outside the layers: may import everything
+#: all softseg.cli may import: the workflows (a package and its modules) and these shared modules
+CLI_MAY_IMPORT = ("softseg", "softseg.errors", "softseg.files", "softseg.ranges", "softseg.workflows")
+WORKFLOWS = "softseg.workflows"                          # the layer that may import late, and the workstation room
 PI_ALLOWED = ("numpy", "smbus2")                         # all softseg.realtime may import beyond the stdlib
-WORKSTATION = ("softseg.deploy",)               # rooms that only their own modules and the shells import
+WORKSTATION = ("softseg.deploy",)     # rooms that only their own modules, the workflows and the shells import
 #: module -> the one module that imports it
 PART_OF = {"softseg.design.simulation.closed_loop": "softseg.design.simulation.cosim"}
 
@@ -182,14 +188,21 @@ def _in_room(name: str, room: str) -> bool:
 
 
 def room_violations(sources: Sources) -> list[str]:
-    """``a imports b`` for every import of a workstation room from outside it (the shell excepted)."""
+    """``a imports b`` for every import of a workstation room from outside it (the shells and workflows excepted)."""
     bad = []
     for name, targets in import_graph(sources).items():
         for room in WORKSTATION:
-            if name in SHELL or _in_room(name, room):
+            if name in SHELL or _in_room(name, WORKFLOWS) or _in_room(name, room):
                 continue
             bad += [f"{name} imports {t}" for t in sorted(targets) if _in_room(t, room)]
     return bad
+
+
+def cli_violations(sources: Sources) -> list[str]:
+    """``softseg.cli imports b`` for every softseg module it imports outside :data:`CLI_MAY_IMPORT`."""
+    allowed = CLI_MAY_IMPORT[:-1]
+    return [f"softseg.cli imports {t}" for t in sorted(import_graph(sources).get("softseg.cli", ()))
+            if t not in allowed and not _in_room(t, WORKFLOWS)]
 
 
 def part_violations(sources: Sources) -> list[str]:
@@ -238,7 +251,7 @@ def late_imports(sources: Sources) -> list[str]:
     """softseg imports inside functions, outside the shells and of modules not in :data:`LAZY_TARGETS`."""
     found = []
     for name, (src, package) in sources.items():
-        if name in SHELL:
+        if name in SHELL or _in_room(name, WORKFLOWS):
             continue
         for fn in ast.walk(ast.parse(src)):
             if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
@@ -311,6 +324,44 @@ def test_layers_point_one_way(tree):
 
 def test_only_the_shell_enters_the_workstation_room(tree):
     assert any(_in_room(m, WORKSTATION[0]) for m in tree) and room_violations(tree) == []
+
+
+def test_the_command_line_imports_only_the_workflows(tree):
+    assert "softseg.cli" in tree and cli_violations(tree) == []
+    assert any(_in_room(t, WORKFLOWS) for t in import_graph(tree)["softseg.cli"])
+
+
+def test_the_shells_stand_on_the_workflows(tree):
+    graph = import_graph(tree)
+    assert all(any(_in_room(t, WORKFLOWS) for t in graph[shell]) for shell in SHELL)
+
+
+def test_a_layer_imported_by_the_command_line_is_found():
+    sources = {"softseg.cli": ("from softseg.workflows import cosim\nfrom softseg.files import write_atomic\n"
+                               "def f():\n    from softseg.design.sweep import run_sweep\n", False),
+               "softseg.workflows": ("", True), "softseg.workflows.cosim": ("import softseg.design.sweep\n", False),
+               "softseg.design.sweep": ("", True), "softseg.files": ("", False)}
+    assert cli_violations(sources) == ["softseg.cli imports softseg.design.sweep"]
+    assert layer_violations(sources) == []        # the shell may import every layer; the cli rule is narrower
+    sources["softseg.cli"] = ("from softseg.workflows import cosim\nimport softseg.accel\n", False)
+    sources["softseg.accel"] = ("", False)
+    assert cli_violations(sources) == ["softseg.cli imports softseg.accel"]
+    sources["softseg.cli"] = ("from softseg.workflows import cosim\n", False)
+    assert cli_violations(sources) == []
+
+
+def test_the_workflows_sit_above_the_reports():
+    sources = {"softseg.workflows.report": ("import softseg.deploy.steps\ndef f():\n    import softseg.reports.r\n",
+                                            False),
+               "softseg.reports.r": ("import softseg.workflows.workspace\n", False),
+               "softseg.workflows.workspace": ("", False), "softseg.deploy.steps": ("", False)}
+    assert layer_violations(sources) == ["softseg.reports.r imports softseg.workflows.workspace"]
+    assert room_violations(sources) == []        # the workflows may enter the workstation room
+    assert late_imports(sources) == []           # and import late, as the shells do
+    sources["softseg.reports.r"] = ("def f():\n    import softseg.deploy.steps\n", False)
+    assert layer_violations(sources) == []
+    assert room_violations(sources) == ["softseg.reports.r imports softseg.deploy.steps"]
+    assert late_imports(sources) == ["softseg.reports.r:2 imports softseg.deploy.steps inside f()"]
 
 
 def test_the_master_loop_is_imported_by_the_cosimulation_only(tree):

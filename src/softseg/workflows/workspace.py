@@ -9,6 +9,7 @@ every numeric option, the old spellings and their one deprecation line, and the 
 from __future__ import annotations
 
 import math
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -214,6 +215,8 @@ def say_used(say: Say, *what: str, params: str | None = None, gains: str | None 
         if not path:
             say(f"{key}: {_DEFAULTS[key]}")
             continue
+        if not isinstance(path, str | os.PathLike):   # a library call's object (Parameters, Gains): no file
+            continue
         if not Path(path).is_file():
             return  # the command's own check names the missing file (exit 2)
         how = " (from the workspace ./softseg-out/; --no-workspace ignores it)" if (
@@ -231,17 +234,19 @@ def choose_box(box: str | None, params: str | None):
 def true_plant_scenario(scenario, plant_file: str | None, say: Say = print):
     """The scenario, on the plant of ``plant_file`` when given: the file's [plant] keys win, the scenario's
     other [plant] keys stay (docs/design.md, "The true plant"); says which of its keys the file replaced."""
-    from softseg.design.simulation.scenario import load_plant_file, load_scenario, plant_overridden, with_plant
+    from softseg.design.simulation import scenario as scenarios
 
-    sc = load_scenario(scenario)
+    Scenario, load_scenario = scenarios.Scenario, scenarios.load_scenario
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if not plant_file:
         return sc
-    plant = load_plant_file(plant_file)
-    replaced = plant_overridden(sc, plant)
+    plant = scenarios.load_plant_file(plant_file)
+    replaced = scenarios.plant_overridden(sc, plant)
     if replaced:
         say(f"note: --plant {plant_file} replaces the scenario's [plant] {', '.join(replaced)}")
     say(f"true plant: {sc.name} with the [plant] table of {plant_file}")
-    return with_plant(sc, plant)
+    return scenarios.with_plant(sc, plant)
 
 
 def print_verdict(say: Say, what: str, metrics: dict) -> bool:
