@@ -4,7 +4,7 @@ Each configuration runs in a fresh interpreter, round robin over ``--repeats`` r
 a figure is the best of its rounds, each the best of 7 x 20 000 calls timed with ``time.thread_time`` (the
 CPU time of the calling thread: a preemption by another process is not counted).
 
-* ``default`` -- the build of the current sources in the cache (``python -m softseg.build_accel``);
+* ``default`` -- the build of the current sources in the cache (``softseg accel build``);
 * ``pure``    -- ``SOFTSEG_PURE_PYTHON=1``: the ``.py`` files (the Pi's code);
 * ``baseline`` (with ``--baseline-rev REV``) -- the package at git revision REV (``git archive``), with whatever
   build of its sources the same cache holds.

@@ -257,3 +257,20 @@ def test_identify_plan_names_the_flag_that_replaces_a_folder(tmp_path, monkeypat
     code, out, err = _run(argv)
     assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
     assert _run([*argv, "--overwrite"])[0] == 0
+
+
+def test_the_old_spellings_are_one_table_with_their_removal_version():
+    from softseg import __version__
+
+    def version(text):
+        return tuple(int(x) for x in text.split("."))
+
+    assert all(version(removed) > version(__version__) for _, removed in workspace.DEPRECATED.values())
+    assert {old for _, old in workspace.DEPRECATED} - {"--out FILE"} == {f for _, _, fl in OLD_NEW for f in fl}
+
+
+def test_accel_status_prints_what_is_in_use():
+    import json
+
+    code, out, err = _run(["accel", "status"])
+    assert code == 0 and not err and set(json.loads(out)["modules"])

@@ -1,11 +1,7 @@
-"""The ``softseg`` command: argument parsing, then one :mod:`softseg.workflows` call per command.
-
-Each subcommand's options are the keyword arguments of its workflow function (the same names, dashes as
-underscores, the same defaults: tests/test_cli_api_parity.py), which does the work, says its lines and returns
-the exit status; notebooks call the same functions (:mod:`softseg.api`).  The options several commands share are
-defined once (:data:`OPTIONS`), the old spellings in one table (``softseg.workflows.workspace.DEPRECATED``).
-The grammar, the exit status and the old spellings: README, "The command line"; the shells among the layers:
-docs/architecture.md, "Layers".
+"""The ``softseg`` command: argument parsing, then one :mod:`softseg.workflows` call per command, whose keywords
+are the options (same names, dashes as underscores, same defaults: tests/test_cli_api_parity.py); shared options
+are defined once (:data:`OPTIONS`), the old spellings in one table (``softseg.workflows.workspace.DEPRECATED``).
+The grammar, exit status and old spellings: README, "The command line"; the layers: docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -72,12 +68,13 @@ def _old_spellings(p, command: str) -> None:
         p.add_argument(old, action=_Deprecated, new=new, dest=action.dest, fixed=fixed, **kw)
 
 
-def _opt(p, name: str, help: str | None = None, **kw) -> None:
-    """Add ``--name`` (dashes for underscores) with :data:`OPTIONS`'s settings, ``help`` and ``kw`` over them."""
-    settings = {**OPTIONS.get(name, {}), **kw}
-    if help is not None:
-        settings["help"] = help
-    p.add_argument("--" + name.replace("_", "-"), **settings)
+def _opt(p, *names: str, **kw) -> None:
+    """Add ``--name`` (dashes for underscores) for each name with :data:`OPTIONS`'s settings, ``kw`` over them; a
+    last argument with a space is the help text (``_opt(p, "out", "output folder")``)."""
+    if " " in names[-1]:
+        names, kw["help"] = names[:-1], names[-1]
+    for name in names:
+        p.add_argument("--" + name.replace("_", "-"), **{**OPTIONS.get(name, {}), **kw})
 
 
 def _cmd(sub, name: str, summary: str, description: str, example: str, run=None) -> argparse.ArgumentParser:
@@ -174,8 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     _opt(p, "out", "folder for controller.toml (default ./softseg-out/)")
     _opt(p, "out_file", "the controller.toml to write instead")
     p.add_argument("--margins-json", metavar="FILE", help="also write the margins and the verification as JSON")
-    _opt(p, "fmu")
-    _opt(p, "no_workspace")
+    _opt(p, "fmu", "no_workspace")
     _opt(p, "envelope", "envelope.toml: the operating envelope the thresholds are set from and the gains verified "
                         "over (default: the built-in one, docs/design.md)")
     p.add_argument("--no-verify", action="store_true", help="skip the co-simulated verification at the corners")
@@ -196,8 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--observer-input", choices=("commanded", "applied"),
                    help="SMCNDO/SMCWNDOS observer input: commanded (the draft) or applied (saturation-aware)")
     _opt(p, "out", "output folder (default ./softseg-out/cosim/...)")
-    _opt(p, "fmu")
-    _opt(p, "no_workspace")
+    _opt(p, "fmu", "no_workspace")
     p.add_argument("--all", action="store_true", help="every controller on both scenarios: the Table 2 analogue")
     _opt(p, "plant")
     _watch(p, "then replay the run")
@@ -256,8 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="runs per Dask task (default: guided, up to 16)")
     _opt(p, "out", "folder for <controller>_<scenario>.jsonl, resumed if it exists (default ./softseg-out/sweep/)")
     _opt(p, "out_file", "the JSON-lines file instead")
-    _opt(p, "fmu")
-    _opt(p, "no_workspace")
+    _opt(p, "fmu", "no_workspace")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--dashboard", action="store_true", help="serve Dask's dashboard on 127.0.0.1 and print its URL")
     p.add_argument("--summary", metavar="FILE", help="print percentiles and the worst case per metric of FILE")
@@ -284,8 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "lab fabric, examples/lab_fabric.toml)")
     _opt(p, "workers", "LocalCluster worker processes (default: one per core; 0 = in this process without Dask)")
     _opt(p, "out", "folder for the runs and envelope.json (default ./softseg-out/envelope/)")
-    _opt(p, "fmu")
-    _opt(p, "no_workspace")
+    _opt(p, "fmu", "no_workspace")
 
     p = _cmd(sub, "plot", "draw a trace.csv, metrics.json or sweep .jsonl file to a PNG (or a window)",
              "The report's figures for one run or one sweep, drawn from the file (nothing is re-run): a "
@@ -351,8 +344,7 @@ def _rig_commands(sub, controllers) -> None:
              "timeout. Exit 1 after an I2C fault.", "softseg rig low --rig rig.toml", rig.rig_low)
     _opt(p, "rig")
     _opt(p, "telemetry", "telemetry CSV (default: rig.toml's [telemetry] low; '' for none)")
-    _opt(p, "no_realtime")
-    _opt(p, "status")
+    _opt(p, "no_realtime", "status")
     p = _cmd(rsub, "high", "the high-level Pi: NatNet -> controller -> commands",
              "The high-level Pi's program: motion capture frames in (NatNet), the controller of rig.toml (or "
              "--gains), pressure commands out to the low level, for rig.toml's reference or a scenario's.",
@@ -364,8 +356,7 @@ def _rig_commands(sub, controllers) -> None:
     _opt(p, "telemetry", "telemetry CSV (default: rig.toml's [telemetry] high; '' for none)")
     p.add_argument("--time-origin", type=float, help="controller time = frame timestamp - this (default: the first "
                                                       "frame's timestamp)")
-    _opt(p, "no_realtime")
-    _opt(p, "status")
+    _opt(p, "no_realtime", "status")
     p = _cmd(rsub, "safe", "write the safe output to the three DACs once (the low unit's stop action)",
              "Writes rig.toml's safe output (power-down or the p_safe_psi code) to the three DACs once; the "
              "low-level unit runs it after every end of the program. With a broken rig.toml it still tries "
@@ -410,8 +401,7 @@ def _rig_commands(sub, controllers) -> None:
     _opt(p, "gains", "controller.toml (default: ./softseg-out/controller.toml if present, else the documented gains)")
     _opt(p, "params", "params.toml the gains were designed for: the high level's model of the plant (default: "
                       "./softseg-out/params.toml if present, else the documented plant)")
-    _opt(p, "fmu")
-    _opt(p, "no_workspace")
+    _opt(p, "fmu", "no_workspace")
     p.add_argument("--lockstep", action="store_true", help="both programs and the FMU on one simulated clock in this "
                    "process: faster than real time and the same trace for the same seed (docs/rig.md)")
     _watch(p, "stream the run")
@@ -436,10 +426,8 @@ def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    kw = {k: v for k, v in vars(args).items() if k not in ("func", "command", "fmu_command", "rig_command",
-                                                              "accel_command")}
-    command = " ".join(filter(None, (args.command, getattr(args, "fmu_command", None),
-                                     getattr(args, "rig_command", None), getattr(args, "accel_command", None))))
+    kw = {k: v for k, v in vars(args).items() if k not in ("func", "command") and not k.endswith("_command")}
+    command = " ".join(v for k, v in vars(args).items() if k == "command" or k.endswith("_command"))
     # the CLI's FMU cache is the workspace (the library's is the user cache folder); restored for in-process calls
     saved = os.environ.get("SOFTSEG_FMU_DIR")
     if saved is None:
