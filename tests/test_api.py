@@ -84,3 +84,61 @@ def test_the_example_notebook_runs():
     assert not [o for o in outputs if o.output_type == "error"]
     assert any("image/png" in o.get("data", {}) for o in outputs), "run.plot() showed no figure"
     assert sys.executable
+
+
+def _failed_design():
+    from types import SimpleNamespace
+
+    class Failed:   # a design whose verification failed at one criterion (what design_gains returns then)
+        failures = [{"criterion": "np", "plant": "corner 1", "controller": "smcwndos", "scenario": "object",
+                     "error": "overshoot"}]
+        gains = SimpleNamespace(smcwndos=SimpleNamespace(lambda_s=1.0, k_sf=1.0, eta=1.0, mu=1.0, k_w=1.0))
+        grid_edges, verify, elapsed_s, command_noise_psi = [], None, 1.0, (0.1, 0.1, 0.1)
+        eta_check = {"eta": 1.0, "eq14_bound_max": 1.0, "covers_bound": True}
+
+        def table(self):
+            return "margins"
+
+        def thresholds_line(self):
+            return "thresholds"
+
+        def binding(self):
+            return ["binding: np at corner 1"]
+
+    return Failed()
+
+
+def test_design_writes_nothing_after_a_failed_verification_unless_allow_partial(tmp_path, monkeypatch):
+    # the command's policy (softseg design --allow-partial), the library's too
+    from softseg import api
+    from softseg.design.tuning import gains
+
+    written = []
+    monkeypatch.setattr(gains, "design_gains", lambda *a, **kw: _failed_design())
+    monkeypatch.setattr(gains, "write_controller", lambda path, result, params: written.append(path))
+    r = api.design(out_file=tmp_path / "controller.toml")
+    assert r.failures and written == []
+    r = api.design(out_file=tmp_path / "controller.toml", allow_partial=True)
+    assert [Path(p) for p in written] == [tmp_path / "controller.toml"]
+    from softseg.workflows.design import design
+
+    lines = []
+    out = design(out_file=str(tmp_path / "c2.toml"), no_workspace=True, say=lines.append)
+    assert out.exit_code == 1 and out.status == "failed" and out.failures and len(written) == 1
+    assert lines[:2] == ["plant: the documented plant (docs/model.md)",
+                         "box: the draft's bounds around the plant (docs/model.md)"]
+
+
+def test_the_commands_are_calls_with_the_same_lines_and_exit_status(tmp_path, fmu2, monkeypatch):
+    from softseg import api
+
+    monkeypatch.chdir(tmp_path)
+    lines = []
+    out = api.cosim(controller="smc", scenario="free", fmu=str(fmu2), out=str(tmp_path / "run"), say=lines.append)
+    assert out.exit_code == 0 and out.ok and out.metrics["status"] == "ok"
+    assert lines[0] == "plant: the documented plant (docs/model.md)" and lines[1].startswith("gains: the documented")
+    assert (tmp_path / "run" / "trace.csv").is_file() and out.paths["trace"] == tmp_path / "run" / "trace.csv"
+    from softseg import SoftsegError
+
+    with pytest.raises(SoftsegError, match="--controller"):
+        api.cosim(say=None)
