@@ -7,7 +7,9 @@ Subpackages, with dependencies pointing one way only
   and the portable plant FMU built from it;
 * :mod:`softseg.realtime` -- what runs on the rig's Raspberry Pis;
 * :mod:`softseg.design` -- identification, gain design, co-simulation;
-* :mod:`softseg.reports` -- the PDF report.
+* :mod:`softseg.reports` -- the PDF report;
+* :mod:`softseg.workflows` -- one library call per command, which the command line (:mod:`softseg.cli`) and
+  :mod:`softseg.api` stand on.
 """
 
 from softseg import accel as _accel
