@@ -274,3 +274,8 @@ def test_accel_status_prints_what_is_in_use():
 
     code, out, err = _run(["accel", "status"])
     assert code == 0 and not err and set(json.loads(out)["modules"])
+
+
+def test_the_command_line_is_parsing_and_one_call_per_command():
+    source = Path(cli.__file__).read_text()
+    assert len(source.splitlines()) < 450 and "print(" not in source.replace('print(f"softseg: error:', "")
