@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from softseg.files import default_out
 from softseg.workflows import workspace as ws
 from softseg.workflows.workspace import Outcome, Say, say_to
 
@@ -24,7 +25,7 @@ def report_pdf(out: str | None, out_file: str | None) -> Path:
     if out and Path(out).suffix.lower() in (".pdf", ".png"):   # the old spelling: --out FILE.pdf
         return ws.out_file(out, out_file, Path(out).suffix.lower(), "report.pdf")
     # its own run folder: never beside a designed ./softseg-out/controller.toml
-    return Path(out) / "report.pdf" if out else ws.default_out("report", "report.pdf")
+    return Path(out) / "report.pdf" if out else default_out("report", "report.pdf")
 
 
 def report(*, params: str | None = None, data: str | None = None, out: str | None = None,

@@ -11,6 +11,7 @@ import json as jsonlib
 from pathlib import Path
 
 from softseg.errors import SoftsegError
+from softseg.files import default_out
 from softseg.workflows import workspace as ws
 from softseg.workflows.cosim import check_watch_options
 from softseg.workflows.workspace import Outcome, Say, say_to
@@ -273,7 +274,7 @@ def rig_excite(*, plan: str, rig: str | None = None, trials: str | None = None, 
 
     say = say_to(say)
     cfg = load_rig_config(ws.need(rig, _RIG, "rig excite"))
-    folder = Path(out) if out else ws.default_out("excite")
+    folder = Path(out) if out else default_out("excite")
     with rig_errors():
         res = run_excite(cfg, plan, folder, trials=trials, realtime=not no_realtime)
     say(jsonlib.dumps(res, indent=2, default=str))

@@ -18,16 +18,16 @@ from typing import Any
 
 from softseg import ranges as R
 from softseg.errors import SoftsegError
-from softseg.files import file_sha256
+from softseg.files import OUT_ROOT, default_out, file_sha256
 from softseg.ranges import Range
 
 __all__ = ["WORKSPACE", "DEPRECATED", "FLAG_RANGES", "WARNED", "Outcome", "Say", "quiet", "say_to", "flushed",
-           "stderr", "deprecation", "out_file", "default_out", "need", "sha", "pick_up", "say_used", "choose_box",
+           "stderr", "deprecation", "out_file", "need", "sha", "pick_up", "say_used", "choose_box",
            "true_plant_scenario", "print_verdict", "check_workers", "check_flags", "controller_names"]
 
 #: The default output folder, and the workspace: design, cosim, sweep, envelope and rig virtual pick up
 #: ``params.toml`` and ``controller.toml`` from it when present (``no_workspace=True`` turns that off).
-WORKSPACE = "softseg-out"
+WORKSPACE = OUT_ROOT   # ./softseg-out/: where every command writes unless told (softseg.files)
 
 #: A "say" callable: one line of the command's output (stdout's ``print`` for the command line).
 Say = Callable[[str], None]
@@ -168,11 +168,6 @@ def out_file(out: str | None, out_file: str | None, suffix: str, name: str) -> P
             return Path(out)
         return Path(out) / name
     return default_out(name)
-
-
-def default_out(*parts: str) -> Path:
-    """``./softseg-out/<parts>``: the documented default place of a command's outputs."""
-    return Path.cwd().joinpath(WORKSPACE, *parts)
 
 
 def need(value, flag: str, command: str):
