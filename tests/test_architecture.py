@@ -432,7 +432,7 @@ def pi_violations(sources: Sources) -> list[str]:
 
 
 def test_the_pis_modules_import_only_the_allowlist(tree):
-    # the source's side of the Pi guard (tests/test_rig.py loads every module and checks the same allowlist)
+    # the source's side of the Pi guard (tests/realtime/test_rig.py loads every module and checks the same allowlist)
     assert pi_violations(tree) == []
 
 

@@ -2,8 +2,7 @@
 
 The reference is docs/rig.md's table ("Threat model and limits", "Every other number softseg reads"): its rows
 are compared with the code's tables both ways, and every numeric flag of the parser must have a row.  Each
-probe of issue 27 with an out-of-range number (broken items 5, 6, 7 and 9 of the identification aside, weak
-items 6, 7, 8, 10) is reproduced through ``softseg.cli.main`` in this process (or a subprocess where a
+probe with an out-of-range number is reproduced through ``softseg.cli.main`` in this process (or a subprocess where a
 regression would run for minutes): exit status 2 (1 for a failed check), one line naming the file, key or
 flag and the bound, no traceback (an exception would fail the test), and nothing written.
 """

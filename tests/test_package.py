@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from .blocked import run_blocked
+from tests.support.blocked import run_blocked
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "softseg"
 

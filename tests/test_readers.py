@@ -1,7 +1,7 @@
 """The one bounded reader (softseg.files) and every file reader built on it: hostile bytes are one line, never a
 traceback or a hang.
 
-Each probe of issue 27 that fed a reader a hostile file is reproduced through the command line (loopback only,
+Each probe that fed a reader a hostile file is reproduced through the command line (loopback only,
 subprocesses where a regression could hang: a FIFO, ``/dev/zero``) and checked for the exit status, the one
 line on stderr naming the file and the bound, no traceback and no file left behind.  The fuzz test at the
 end feeds every file reader byte strings (mutations of a valid file of its kind and plain noise): each gives a
@@ -197,7 +197,8 @@ def test_broken_4_toml_nested_5000_deep_is_one_line(tmp_path, what):
 
 def test_rig_safe_powers_down_through_a_rig_toml_that_does_not_parse(tmp_path):
     """The [i2c] tables of a file that does not parse are read alone: the emulated DACs end in power-down."""
-    from tests.test_hardening import BusServer, _rig_file
+    from tests.support.hostile_rig import BusServer
+    from tests.support.hostile_rig import rig_file as _rig_file
 
     bus = BusServer()
     try:

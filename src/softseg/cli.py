@@ -1,5 +1,5 @@
 """The ``softseg`` command: argument parsing, then one :mod:`softseg.workflows` call per command, whose keywords
-are the options (same names, dashes as underscores, same defaults: tests/test_cli_api_parity.py); shared options
+are the options (same names, dashes as underscores, same defaults: tests/cli/test_cli_api_parity.py); shared options
 are defined once (:data:`OPTIONS`), the old spellings in one table (``softseg.workflows.workspace.DEPRECATED``).
 The grammar, exit status and old spellings: README, "The command line"; the layers: docs/architecture.md.
 """

@@ -614,7 +614,7 @@ def _segment_math_pxd(e) -> str:
         "# function and the compiled controllers and sensing (which cimport these) call them without a Python call.",
         "# The .py's code and its order of operations are unchanged; Python callers get the same floats and tuples.",
         "# A declaration that does not match the .py fails the build (softseg.accel.build) with Cython's message;",
-        "# tests/test_accel.py compares every function.",
+        "# tests/native/test_accel.py compares every function.",
     ]
     lines += [f"cpdef double sinc_d{n}(double x)" for n in range(4)]
     functions = {f[0]: f for f in _functions(e)}

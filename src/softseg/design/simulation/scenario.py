@@ -670,7 +670,7 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- --plant FILE
 #: The lab fabric shipped with the package (a copy of ``examples/lab_fabric.toml``, kept identical by
-#: tests/test_box_plant.py): the true plant of synthetic identification unless ``--plant FILE`` names another.
+#: tests/tuning/test_plant_box.py): the true plant of synthetic identification unless ``--plant FILE`` names another.
 LAB_FABRIC_FILE = Path(__file__).resolve().parents[1] / "data" / "lab_fabric.toml"
 #: How the tools name it in their provenance (no absolute path: the same on every machine).
 LAB_FABRIC_NAME = "the lab fabric (softseg/design/data/lab_fabric.toml = examples/lab_fabric.toml)"
