@@ -103,3 +103,18 @@ def test_identify_bad_input_is_a_one_line_error(tmp_path, args, word):
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and word in lines[0], r.stderr
     assert not (tmp_path / "softseg-out" / "params.toml").exists()
+
+
+def test_a_command_that_runs_the_controllers_says_whether_they_are_compiled(tmp_path):
+    # forced pure Python by the environment (the reference: what this test set), and the line says so; the
+    # compiled case is tests/native/test_accel.py's (its build)
+    import os
+
+    script = Path(sys.executable).with_name("softseg")
+    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "softseg.cli"]
+    env = {**os.environ, "SOFTSEG_PURE_PYTHON": "1"}
+    r = subprocess.run([*cmd, "cosim", "--controller", "smc", "--scenario", "free", "--no-workspace",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=tmp_path, env=env,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "controllers: pure Python (SOFTSEG_PURE_PYTHON=1)" in r.stdout.splitlines()

@@ -58,7 +58,7 @@ def cosim(*, controller: str | None = None, scenario: str | None = None, gains: 
 
     say = say_to(say)
     params, gains, used_from = ws.pick_up(params, gains, no_workspace=no_workspace)
-    ws.say_used(say, "plant", "gains", params=params, gains=gains, used_from=used_from)
+    ws.say_used(say, "plant", "gains", "controllers", params=params, gains=gains, used_from=used_from)
     check_watch_options(watch, port, speed)
     if all:
         if watch:

@@ -63,7 +63,7 @@ def design(*, params: str | None = None, box: str | None = None, spec=None, work
 
     say = say_to(say)
     params, _, used_from = ws.pick_up(params, None, no_workspace=no_workspace, kinds=("params",))
-    ws.say_used(say, "plant", "box", params=params, used_from=used_from)
+    ws.say_used(say, "plant", "box", "controllers", params=params, used_from=used_from)
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
     chosen = ws.choose_box(box, params)
     ws.check_workers(workers)

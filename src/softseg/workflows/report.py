@@ -66,7 +66,7 @@ def report(*, params: str | None = None, data: str | None = None, out: str | Non
     from softseg.reports.report import build_report
 
     say = say_to(say)
-    ws.say_used(say, "plant", params=params)
+    ws.say_used(say, "plant", "controllers", params=params)
     pdf = report_pdf(out, out_file)
     kw = {"html": True} if html else {}
     r = build_report(pdf, params=params, data=data, quick=quick, progress=say if progress is None else progress,

@@ -351,7 +351,7 @@ def rig_virtual(*, scenario: str | None = None, excite: str | None = None, plant
         from softseg.design.virtual.virtual_rig import run_virtual_rig as run
 
     params, gains, used_from = ws.pick_up(params, gains, no_workspace=no_workspace)
-    ws.say_used(say, "plant", "gains", params=params, gains=gains, used_from=used_from)
+    ws.say_used(say, "plant", "gains", "controllers", params=params, gains=gains, used_from=used_from)
     check_watch_options(watch, port, speed)
     sc = ws.true_plant_scenario(scenario, plant, say)
     if watch:

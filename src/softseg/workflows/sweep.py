@@ -83,7 +83,7 @@ def sweep(*, controller: str | None = None, scenario: str | None = None, gains: 
     if not (controller and scenario):
         raise SoftsegError("sweep needs --controller and --scenario (or --summary FILE)")
     params, gains, used_from = ws.pick_up(params, gains, no_workspace=no_workspace)
-    ws.say_used(say, "plant", "gains", params=params, gains=gains, used_from=used_from)
+    ws.say_used(say, "plant", "gains", "controllers", params=params, gains=gains, used_from=used_from)
     chosen = ws.choose_box(box, params)
     say(f"box: {chosen.describe()}")
     sc = ws.true_plant_scenario(scenario, plant, say)
@@ -156,7 +156,7 @@ def envelope(*, gains: str | None = None, params: str | None = None, box: str | 
 
     say = say_to(say)
     params, gains, used_from = ws.pick_up(params, gains, no_workspace=no_workspace)
-    ws.say_used(say, "plant", "gains", params=params, gains=gains, used_from=used_from)
+    ws.say_used(say, "plant", "gains", "controllers", params=params, gains=gains, used_from=used_from)
     ws.check_workers(workers)
     chosen = ws.choose_box(box, params)
     env = load_envelope(envelope)

@@ -18,6 +18,7 @@ from typing import Any
 
 from softseg import ranges as R
 from softseg.errors import SoftsegError
+from softseg import accel
 from softseg.files import OUT_ROOT, default_out, file_sha256
 from softseg.ranges import Range
 
@@ -203,9 +204,13 @@ def pick_up(params: str | None, gains: str | None, *, no_workspace: bool = False
 
 def say_used(say: Say, *what: str, params: str | None = None, gains: str | None = None,
              used_from: dict[str, str] | None = None) -> None:
-    """The first lines of a command: the plant, box and gains files it uses, with short SHA-256s."""
+    """The first lines of a command: the plant, box and gains files it uses, with short SHA-256s, and (with
+    ``"controllers"``) whether the controllers run compiled or as pure Python (:func:`softseg.accel.describe`)."""
     src = {"plant": params, "box": params, "gains": gains}
     for key in what:
+        if key == "controllers":
+            say(f"controllers: {accel.describe()}")
+            continue
         path = src[key]
         if not path:
             say(f"{key}: {_DEFAULTS[key]}")
