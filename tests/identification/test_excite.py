@@ -202,7 +202,7 @@ def test_low_level_telemetry_is_refused_with_what_to_use(tmp_path):
 
 def test_trace_csv_is_refused_as_a_result_not_data(tmp_path):
     from softseg.design.identification import load_trials
-    from softseg.design.simulation.cosim import TRACE_COLUMNS
+    from softseg.realtime.columns import TRACE_COLUMNS
 
     f = tmp_path / "trace.csv"
     f.write_text(",".join(TRACE_COLUMNS) + "\n")

@@ -100,7 +100,8 @@ CLOSED_LOOP = r"""
 import dataclasses, json, sys
 import numpy as np
 from softseg import accel
-from softseg.design.simulation.cosim import CoSimulation, TABLE_RUNS, TRACE_COLUMNS
+from softseg.design.simulation.cosim import TABLE_RUNS, CoSimulation
+from softseg.realtime.columns import TRACE_COLUMNS
 from softseg.design.simulation.scenario import load_scenario
 sim = CoSimulation(sys.argv[1])
 out = {"status": accel.status()["modules"]}

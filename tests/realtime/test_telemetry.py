@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from softseg.realtime.telemetry import COLUMNS, TelemetryError, TelemetryWriter, read_telemetry, recover
+from softseg.realtime.columns import TELEMETRY_COLUMNS as COLUMNS
+from softseg.realtime.telemetry import TelemetryError, TelemetryWriter, read_telemetry, recover
 
 
 def test_rows_written_and_readable(tmp_path):
@@ -31,8 +32,8 @@ def test_rows_written_and_readable(tmp_path):
     assert len(rows) == n + 1
     assert float(rows[-1][0]) == (n - 1) * 0.01 and float(rows[1][4]) == 0.0 and rows[5][6] == "free"
     # the strict reader behind softseg identify --data takes it as it is
-    from softseg.design.identification import TELEMETRY_COLUMNS
     from softseg.design.identification.excitation import read_numeric_csv
+    from softseg.realtime.columns import TELEMETRY_COLUMNS
 
     cols, _ = read_numeric_csv(p, TELEMETRY_COLUMNS, min_rows=1, min_duration_s=0.0)
     assert len(cols["t_s"]) == n and cols["p_1_psi"][3] == 4.0

@@ -22,8 +22,9 @@ import time
 import pytest
 
 from softseg.errors import SoftsegError
+from softseg.realtime.columns import WATCH_FIELDS as FIELDS
 from softseg.realtime.telemetry import read_telemetry
-from softseg.realtime.watch import FIELDS, MAGIC, PACKET, WatchPublisher, pack_watch, unpack_watch
+from softseg.realtime.watch import MAGIC, PACKET, WatchPublisher, pack_watch, unpack_watch
 
 SHORT = """
 name = "watch-short"

@@ -12,9 +12,10 @@ import sys
 import numpy as np
 import pytest
 
-from softseg.design.simulation.cosim import TRACE_COLUMNS, run_cosim
+from softseg.design.simulation.cosim import run_cosim
 from softseg.design.simulation.scenario import PlantOverride, Sensor, load_scenario
 from softseg.plant_fmu import Parameters
+from softseg.realtime.columns import TRACE_COLUMNS
 from softseg.realtime.gains import Bounds
 
 P = Parameters()

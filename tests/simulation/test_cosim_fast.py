@@ -16,10 +16,11 @@ import numpy as np
 import pytest
 
 from softseg.design.simulation import fmu_instance
-from softseg.design.simulation.cosim import TRACE_COLUMNS, plant_parameters
+from softseg.design.simulation.cosim import plant_parameters
 from softseg.design.simulation.scenario import Obstacle, Sensor, load_scenario
 from softseg.errors import SoftsegError
 from softseg.plant_fmu import Parameters
+from softseg.realtime.columns import TRACE_COLUMNS
 from softseg.realtime.controllers import make_controller
 from softseg.realtime.gains import Gains
 from softseg.realtime.sensing import ThetaEstimator

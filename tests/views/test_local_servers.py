@@ -23,7 +23,8 @@ import pytest
 
 from softseg.design.localweb import REFUSED
 from softseg.live.stream import MAX_SEQ_GAP, UdpWatchReceiver, WatchBuffer
-from softseg.realtime.watch import FIELDS, pack_watch, unpack_watch
+from softseg.realtime.columns import WATCH_FIELDS as FIELDS
+from softseg.realtime.watch import pack_watch, unpack_watch
 
 pytest.importorskip("bokeh", reason="the live views need Bokeh (pip install 'softseg[live]'; the test extra has it)")
 

@@ -31,14 +31,13 @@ from softseg.errors import SoftsegError
 from softseg.files import csv_rows, decode_utf8, read_bytes
 from softseg.realtime.columns import TELEMETRY_COLUMNS
 
-__all__ = ["COLUMNS", "TelemetryError", "TelemetryWriter", "read_telemetry", "recover", "MAX_TELEMETRY_BYTES"]
+__all__ = ["TelemetryError", "TelemetryWriter", "read_telemetry", "recover", "MAX_TELEMETRY_BYTES"]
 
 #: The largest telemetry file read back [bytes] (a day at 120 Hz is ~1 GB of rows; the virtual rig's runs a few MB).
 MAX_TELEMETRY_BYTES = 1024 * 1024 * 1024
 
-#: The columns every telemetry file starts with (softseg.realtime.columns.TELEMETRY).
-#: The bend is in degrees in every file (as trace.csv and the draft's tables; docs/rig.md "The angle column").
-COLUMNS = TELEMETRY_COLUMNS
+# Every telemetry file starts with softseg.realtime.columns.TELEMETRY_COLUMNS; the bend is in degrees in every
+# file (as trace.csv and the draft's tables; docs/rig.md "The angle column").
 
 _STOP = object()
 
@@ -61,7 +60,7 @@ class TelemetryWriter:
     path
         The file; refused if it exists unless ``overwrite``.
     extra_columns
-        Names after :data:`COLUMNS`; every row has ``len(columns)`` values.
+        Names after :data:`TELEMETRY_COLUMNS`; every row has ``len(columns)`` values.
     flush_interval_s, fsync_interval_s
         How often the rows go to the kernel, and to the storage.
     max_queue
@@ -74,7 +73,7 @@ class TelemetryWriter:
                  overwrite: bool = False):
         self.path = os.fspath(path)
         extra = tuple(str(c) for c in extra_columns)
-        self.columns = COLUMNS + extra
+        self.columns = TELEMETRY_COLUMNS + extra
         bad = sorted({c for c in self.columns if self.columns.count(c) > 1 or not c or any(x in c for x in ',"\r\n')})
         if bad:
             raise TelemetryError(f"{self.path}: bad or repeated column name {bad[0]!r}")

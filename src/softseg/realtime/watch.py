@@ -7,8 +7,9 @@ non-blocking socket it never reads, counts what fails and never retries or waits
 
 Examples
 --------
->>> from softseg.realtime.watch import FIELDS, PACKET, pack_watch, unpack_watch
->>> values = {name: 0 for name, _ in FIELDS[2:]}
+>>> from softseg.realtime.columns import WATCH_FIELDS
+>>> from softseg.realtime.watch import PACKET, pack_watch, unpack_watch
+>>> values = {name: 0 for name, _ in WATCH_FIELDS[2:]}
 >>> values.update(t_s=1.25, theta_rad=0.1, mode="compliant", state="run")
 >>> d = unpack_watch(pack_watch(values))
 >>> d["t_s"], d["theta_rad"], d["mode"], d["state"], PACKET.size
@@ -24,7 +25,7 @@ import struct
 from softseg.realtime.columns import WATCH_COUNTERS, WATCH_FIELDS
 from softseg.realtime.link import sender_socket
 
-__all__ = ["FIELDS", "MAGIC", "MODES", "PACKET", "STATES", "LOW_STATES", "VERSION", "WatchPublisher",
+__all__ = ["MAGIC", "MODES", "PACKET", "STATES", "LOW_STATES", "VERSION", "WatchPublisher",
            "pack_watch", "unpack_watch"]
 
 MAGIC = b"SSWT"
@@ -39,9 +40,8 @@ COUNTERS = WATCH_COUNTERS
 
 #: (name, struct code) in datagram order (softseg.realtime.columns.WATCH: units and what each field is).  Angles
 #: [rad], torques [N.m], pressures [psi], times [s], [µs].
-FIELDS: tuple[tuple[str, str], ...] = WATCH_FIELDS
-PACKET = struct.Struct("<" + "".join(code for _, code in FIELDS))
-_NAMES = tuple(name for name, _ in FIELDS)
+PACKET = struct.Struct("<" + "".join(code for _, code in WATCH_FIELDS))
+_NAMES = tuple(name for name, _ in WATCH_FIELDS)
 _ENUMS = {"mode": MODES, "state": STATES, "low_state": LOW_STATES}
 _UNKNOWN = 255
 _MODE_CODE, _STATE_CODE, _LOW_CODE = ({v: i for i, v in enumerate(t)} for t in (MODES, STATES, LOW_STATES))
@@ -56,7 +56,7 @@ def _code(table: tuple[str, ...], value) -> int:
 
 
 def pack_watch(values: dict) -> bytes:
-    """The datagram of ``values`` (every name of :data:`FIELDS` after magic and version; enums as strings)."""
+    """The datagram of ``values`` (every name of :data:`WATCH_FIELDS` after magic and version; enums as strings)."""
     row = [MAGIC, VERSION]
     for name in _NAMES[2:]:
         v = values[name]
@@ -160,7 +160,7 @@ class WatchPublisher:
         else:
             target, dh, ev, u, ua = cmd.theta_target, cmd.delta_hat_nm, cmd.evidence_nm, cmd.u, cmd.u_applied
             sat = 1 if cmd.saturated else 0
-        # the tuple in FIELDS order, packed at once (a dict per period would double the cost)
+        # the tuple in WATCH_FIELDS order, packed at once (a dict per period would double the cost)
         data = PACKET.pack(
             MAGIC, VERSION, self.sent + self.errors, hl.t, frame_no, theta, ref, target, dh, ev, p[0], p[1], p[2],
             p_meas[0], p_meas[1], p_meas[2], u, ua, *self.limits, step_us, link_seq,

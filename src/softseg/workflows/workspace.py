@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from softseg import accel
 from softseg import ranges as R
 from softseg.errors import SoftsegError
-from softseg import accel
 from softseg.files import OUT_ROOT, default_out, file_sha256
 from softseg.ranges import Range
 

@@ -31,7 +31,6 @@ from softseg.design.identification.reduced_model import simulate_reduced
 from softseg.design.identification.trials import (
     MAX_GAP_PERIODS,
     RIG_DROPPED_STATES,
-    TELEMETRY_COLUMNS,
     Trial,
     check_trial,
     load_trials,
@@ -42,7 +41,6 @@ from softseg.design.identification.trials import (
 from softseg.realtime.params import ESTIMATED, UNITS, load_params
 
 __all__ = [
-    "TELEMETRY_COLUMNS",
     "ESTIMATED",
     "UNITS",
     "DEFAULT_SEARCH_BOX",

@@ -27,7 +27,7 @@ from softseg.files import atomic_dir, csv_rows, csv_text, decode_utf8, read_byte
 from softseg.plant_fmu import Parameters, segment_math
 from softseg.realtime.columns import SYNTHETIC_COLUMNS, TELEMETRY_COLUMNS
 
-__all__ = ["TELEMETRY_COLUMNS", "LEGACY_THETA", "SYNTHETIC_COLUMNS", "SAMPLE_RATE_RANGE_HZ", "MAX_TRIAL_BYTES",
+__all__ = ["LEGACY_THETA", "SYNTHETIC_COLUMNS", "SAMPLE_RATE_RANGE_HZ", "MAX_TRIAL_BYTES",
            "MAX_TRIAL_ROWS", "RIG_DROPPED_STATES", "MAX_GAP_PERIODS", "MIN_PIECE_ROWS", "Trial", "trial_label",
            "read_rig_trial", "load_trials", "check_trial", "write_trials", "provenance", "FmuPlayer",
            "synthetic_trials"]

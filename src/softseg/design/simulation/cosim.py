@@ -48,7 +48,7 @@ from softseg.realtime.gains import Gains, gains_hash, load_gains
 from softseg.realtime.params import load_params
 from softseg.realtime.sensing import ThetaEstimator
 
-__all__ = ["CoSimulation", "CosimResult", "TRACE_COLUMNS", "TABLE_RUNS", "plant_parameters", "run_cosim", "run_table",
+__all__ = ["CoSimulation", "CosimResult", "TABLE_RUNS", "plant_parameters", "run_cosim", "run_table",
            "default_cosim_dir"]
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")

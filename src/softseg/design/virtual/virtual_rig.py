@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softseg.design.simulation.cosim import TRACE_COLUMNS, CosimResult, CoSimulation, plant_parameters
+from softseg.design.simulation.cosim import CosimResult, CoSimulation, plant_parameters
 from softseg.design.simulation.metrics import compute_metrics, divergence
 from softseg.design.simulation.scenario import Scenario, load_scenario, scenario_to_dict
 from softseg.design.simulation.verdict import DETECTOR_CONTROLLERS, rig_failures, run_status, task_failures
@@ -31,7 +31,7 @@ from softseg.errors import SoftsegError
 from softseg.files import check_output_dir, default_out, toml_value
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
-from softseg.realtime.columns import MISMATCH_COLUMNS
+from softseg.realtime.columns import MISMATCH_COLUMNS, TRACE_COLUMNS
 from softseg.realtime.gains import load_gains
 from softseg.realtime.highlevel import EXIT_SAFE
 from softseg.realtime.link import create_key_file
