@@ -6,12 +6,8 @@ installed, ``systemd-analyze verify``) reads it, and the argument vectors ssh is
 
 from __future__ import annotations
 
-import os
 import shutil
-import socket
 import subprocess
-import sys
-import threading
 from pathlib import Path
 
 import pytest
@@ -19,127 +15,13 @@ import pytest
 from softseg.deploy.units import systemd_exec, unit_text
 from softseg.errors import SoftsegError
 from softseg.realtime import supervise
-from softseg.realtime.link import create_key_file
-from softseg.realtime.rigconfig import load_rig_config, rig_config_from_dict, rig_config_toml
+from softseg.realtime.rigconfig import load_rig_config, rig_config_toml
+from tests.support.hostile_rig import base_rig as _base
+from tests.support.hostile_rig import cfg as _cfg
+from tests.support.hostile_rig import rig_toml_text as _toml
 
 ROOT = Path(__file__).resolve().parents[2]
 SRC = ROOT / "src"
-CAL = {"p_max_psi": 25.0, "dac_vref_v": 3.3, "opamp_gain": 3.0303, "reg_volts_per_psi": 0.2, "reg_offset_v": 0.0,
-       "monitor_psi_per_volt": 25.0, "monitor_offset_v": 0.5}
-
-
-def _base() -> dict:
-    return {"name": "test rig", "i2c": {"calibration": dict(CAL)},
-            "safety": {"p_max_psi": 25.0, "p_safe_psi": 1.0, "watchdog_ms": 25.0}}
-
-
-def _cfg(**tables):
-    d = _base()
-    for k, v in tables.items():
-        if isinstance(v, dict):
-            d.setdefault(k, {}).update(v)
-        else:
-            d[k] = v
-    return rig_config_from_dict(d, "test-rig.toml")
-
-
-def _toml(d: dict) -> str:
-    """A rig.toml of ``d`` (tables one level deep, plus [i2c.calibration])."""
-    from softseg.files import toml_value
-
-    lines = [f"{k} = {toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    for table, vals in d.items():
-        if isinstance(vals, dict):
-            lines.append(f"[{table}]")
-            lines += [f"{k} = {toml_value(v)}" for k, v in vals.items() if not isinstance(v, dict)]
-            for sub, subvals in vals.items():
-                if isinstance(subvals, dict):
-                    lines.append(f"[{table}.{sub}]")
-                    lines += [f"{k} = {toml_value(v)}" for k, v in subvals.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _cli(*args, cwd=None, timeout=120):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
-    return subprocess.run([sys.executable, "-m", "softseg.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env=env, timeout=timeout)
-
-
-def _one_line_exit_2(r, *words):
-    err = r.stderr.strip()
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    assert len(err.splitlines()) == 1 and err.startswith("softseg: error:"), err
-    assert "Traceback" not in r.stdout + r.stderr
-    for w in words:
-        assert w in err, (w, err)
-    return err
-
-
-class BusServer:
-    """The emulated I2C bus (the virtual rig's) served on loopback, as ``[i2c] virtual_bus`` reaches it."""
-
-    def __init__(self):
-        from softseg.design.virtual.i2c_emulator import EmulatedBus
-
-        self.bus = EmulatedBus(dac_vref_v=CAL["dac_vref_v"], analog=lambda ain: 0.5)
-        for d in self.bus.dacs.values():
-            d.code = 4000                      # what a killed low level leaves behind: near full scale
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.05)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    @property
-    def address(self) -> str:
-        return f"127.0.0.1:{self.sock.getsockname()[1]}"
-
-    def _serve(self):
-        from softseg.realtime.remote_bus import serve_request
-
-        while not self.stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except (TimeoutError, OSError):
-                continue
-            reply = serve_request(self.bus, data)
-            if reply is not None:
-                self.sock.sendto(reply, addr)
-
-    def close(self):
-        self.stop.set()
-        self.thread.join(2.0)
-        self.sock.close()
-
-
-@pytest.fixture
-def bus_server():
-    s = BusServer()
-    yield s
-    s.close()
-
-
-def _closed_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rig_file(tmp_path: Path, **tables) -> Path:
-    d = _base()
-    d["link"] = {"key_file": str(tmp_path / "link.key")}
-    d["telemetry"] = {"low": str(tmp_path / "low.csv"), "high": str(tmp_path / "high.csv")}
-    d["low"] = {"bind": "127.0.0.1", "command_port": _closed_port()}
-    for k, v in tables.items():
-        d.setdefault(k, {})
-        d[k] = {**d[k], **v} if k != "i2c" else {**d[k], **v, "calibration": {**CAL, **v.get("calibration", {})}}
-    if not (tmp_path / "link.key").exists():
-        create_key_file(tmp_path / "link.key")
-    p = tmp_path / "rig.toml"
-    p.write_text(_toml(d))
-    return p
-
 
 # ---- systemd unit injection ------------------------------------------------------------------------
 

@@ -22,36 +22,13 @@ from softseg.errors import SoftsegError
 from softseg.realtime.link import KEY_MIN_ENTROPY_BITS, Command, LinkError, create_key_file, key_entropy_bits, load_key
 from softseg.realtime.rigconfig import rig_config_from_dict
 from tests.support.hostile_rig import BusServer, base_rig, closed_port, rig_file
+from tests.support.hostile_rig import cfg as _cfg
+from tests.support.hostile_rig import cli as _cli
+from tests.support.hostile_rig import one_line_exit_2 as _one_line_exit_2
 from tests.support.rig import CAL
 
 ROOT = Path(__file__).resolve().parents[2]
 SRC = ROOT / "src"
-
-
-def _cfg(**tables):
-    d = base_rig()
-    for k, v in tables.items():
-        if isinstance(v, dict):
-            d.setdefault(k, {}).update(v)
-        else:
-            d[k] = v
-    return rig_config_from_dict(d, "test-rig.toml")
-
-
-def _cli(*args, cwd=None, timeout=120):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
-    return subprocess.run([sys.executable, "-m", "softseg.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env=env, timeout=timeout)
-
-
-def _one_line_exit_2(r, *words):
-    err = r.stderr.strip()
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    assert len(err.splitlines()) == 1 and err.startswith("softseg: error:"), err
-    assert "Traceback" not in r.stdout + r.stderr
-    for w in words:
-        assert w in err, (w, err)
-    return err
 
 
 @pytest.fixture

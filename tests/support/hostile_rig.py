@@ -2,20 +2,55 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
 from softseg.realtime.link import create_key_file
+from softseg.realtime.rigconfig import rig_config_from_dict
 from tests.support.rig import CAL
 
-__all__ = ["base_rig", "rig_toml_text", "BusServer", "closed_port", "rig_file"]
+SRC = Path(__file__).resolve().parents[2] / "src"
+
+__all__ = ["base_rig", "cfg", "cli", "one_line_exit_2", "rig_toml_text", "BusServer", "closed_port", "rig_file"]
 
 
 def base_rig() -> dict:
     """The tables every test rig.toml starts from."""
     return {"name": "test rig", "i2c": {"calibration": dict(CAL)},
             "safety": {"p_max_psi": 25.0, "p_safe_psi": 1.0, "watchdog_ms": 25.0}}
+
+
+def cfg(**tables):
+    """A rig configuration: :func:`base_rig` with each table's keys (or a top-level value) given over it."""
+    d = base_rig()
+    for k, v in tables.items():
+        if isinstance(v, dict):
+            d.setdefault(k, {}).update(v)
+        else:
+            d[k] = v
+    return rig_config_from_dict(d, "test-rig.toml")
+
+
+def cli(*args, cwd=None, timeout=120):
+    """``python -m softseg.cli ARGS`` from this checkout: the completed process."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "softseg.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env=env, timeout=timeout)
+
+
+def one_line_exit_2(r, *words):
+    """The process exited 2 with one ``softseg: error:`` line holding every word (and no traceback)."""
+    err = r.stderr.strip()
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert len(err.splitlines()) == 1 and err.startswith("softseg: error:"), err
+    assert "Traceback" not in r.stdout + r.stderr
+    for w in words:
+        assert w in err, (w, err)
+    return err
 
 
 def rig_toml_text(d: dict) -> str:
