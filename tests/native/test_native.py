@@ -101,7 +101,10 @@ def test_the_period_helper_is_built_from_its_c_file_into_the_cache(cc, tmp_path)
     """``fmu_period.c`` (package data, not a string in the module) built into ``$SOFTSEG_ACCEL_DIR/native``."""
     from softseg.design.simulation import fmu_instance
 
-    assert fmu_instance.PERIOD_SOURCE == SRC / "softseg" / "design" / "simulation" / "fmu_period.c"
+    # the file beside the module (the checkout's, or the installed package's copy of it in CI's venv)
+    checkout = SRC / "softseg" / "design" / "simulation" / "fmu_period.c"
+    assert fmu_instance.PERIOD_SOURCE.name == "fmu_period.c"
+    assert fmu_instance.PERIOD_SOURCE.read_bytes() == checkout.read_bytes()
     assert "int softseg_period(const period_t *p, double t)" in fmu_instance.PERIOD_SOURCE.read_text()
     code = ("from softseg.design.simulation import fmu_instance as f; "
             "print(f._period_function() is not None)")
