@@ -1,8 +1,10 @@
-"""Shared fixtures: FMUs built once per session into a temporary folder."""
+"""Shared fixtures: FMUs built once per session into a temporary folder, the loopback rig (tests/support)."""
 
 from __future__ import annotations
 
 import pytest
+
+from tests.support.loopback import loopback  # noqa: F401  (a fixture: sshd and two 'Pis' on 127.0.0.1)
 
 
 @pytest.fixture(scope="session")

@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 
 from softseg.cli import main
-from tests.deploy.test_deploy import loopback  # noqa: F401  (the loopback rig fixture of the deploy tests, reused)
 
 ROOT = Path(__file__).resolve().parents[2]
 
