@@ -2,7 +2,7 @@
 
 One slow test (README's five-line lab procedure): a plant with non-default k, d, alpha is hidden
 in the FMU; the rig's own excite program records the trials; identification must find the hidden values
-within 2 %; the designed controller is deployed to the loopback rig of tests/deploy/test_deploy.py (sshd, two
+within 2 %; the designed controller is deployed to the loopback rig of tests/support/loopback.py (sshd, two
 folders as the Pis) and the deployed files then run on the lockstep virtual rig against the same plant,
 where they must track the reference as the offline co-simulation of the same gains and model does.
 """
