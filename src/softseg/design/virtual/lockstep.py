@@ -23,9 +23,9 @@ from pathlib import Path
 from softseg.design.simulation.cosim import CoSimulation, plant_parameters
 from softseg.design.simulation.scenario import MAX_DURATION_S, PlantOverride, Scenario, load_scenario
 from softseg.design.virtual.i2c_emulator import RigDevices, VirtualClock
-from softseg.design.virtual.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, check_run_inputs, rig_result, rig_toml_text
+from softseg.design.virtual.virtual_rig import FMU_RATE_HZ, FRAME_EVERY, prepare_run_folder, rig_result, rig_toml_text
 from softseg.errors import SoftsegError
-from softseg.files import check_output_dir, default_out
+from softseg.files import check_output_dir
 from softseg.plant_fmu import Parameters
 from softseg.realtime import natnet
 from softseg.realtime.excite import (
@@ -254,12 +254,7 @@ def run_lockstep_rig(scenario, *, duration_s: float | None = None, out_dir=None,
         raise SoftsegError(f"duration {dur:g} s must be > 0 and at most scenario {sc.name!r}'s {sc.duration_s:g} s")
     faults = dict(faults or {})
     link_faults = _link_faults(faults)
-    out = check_run_inputs(Path(out_dir).resolve() if out_dir is not None else
-                           default_out("rig", sc.name), gains, params)
-    out.mkdir(parents=True, exist_ok=True)
-    for name in ("link.key", "low.csv", "high.csv"):
-        (out / name).unlink(missing_ok=True)
-    create_key_file(out / "link.key")
+    out = prepare_run_folder(out_dir, sc.name, gains, params)
     rig_path = out / "rig.toml"
     # the ports are never opened: the network is in memory
     rig_path.write_text(rig_toml_text(out, low_port=9, mocap_port=9, data_port=9, controller=controller,

@@ -40,7 +40,7 @@ from softseg.realtime.remote_bus import serve_request
 from softseg.realtime.rigconfig import load_rig_config
 from softseg.realtime.telemetry import read_telemetry
 
-__all__ = ["VirtualRig", "run_virtual_rig", "rig_result", "rig_toml_text", "check_run_inputs"]
+__all__ = ["VirtualRig", "run_virtual_rig", "rig_result", "rig_toml_text", "prepare_run_folder"]
 
 _READ = ("theta", "theta_dot", "p_1_psi", "p_2_psi", "p_3_psi", "tip_x", "tip_y", "tip_z", "in_contact", "tau_ext")
 _WRITE = ("p_cmd_1_psi", "p_cmd_2_psi", "p_cmd_3_psi", "obstacle_present")
@@ -336,15 +336,22 @@ def build_trace(plant_rows, high_csv) -> dict:
     return trace
 
 
-def check_run_inputs(out: Path, gains, params) -> Path:
-    """A virtual rig's inputs read (and checked) before its folder is made: the gains and the params.toml the
-    two programs will read, and the output folder (an alpha of 1e308 in params.toml left a folder with a key,
-    a rig.toml and an empty telemetry file behind)."""
+def prepare_run_folder(out_dir, scenario_name: str, gains, params) -> Path:
+    """A virtual rig's folder (default ``./softseg-out/rig/<scenario>/``), made only after its inputs are read and
+    checked: the gains and the params.toml the two programs will read, and the folder itself (an alpha of 1e308
+    in params.toml left a folder with a key, a rig.toml and an empty telemetry file behind).  The last run's
+    key and telemetry go; a new link key is written."""
     if gains is not None:
         load_gains(gains)
     if params is not None:
         load_params(params)
-    return check_output_dir(out, "virtual rig's")
+    out = check_output_dir(Path(out_dir).resolve() if out_dir is not None else default_out("rig", scenario_name),
+                           "virtual rig's")
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("link.key", "low.csv", "high.csv"):
+        (out / name).unlink(missing_ok=True)
+    create_key_file(out / "link.key")
+    return out
 
 
 def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, controller: str = "smcwndos",
@@ -372,12 +379,7 @@ def run_virtual_rig(scenario, *, duration_s: float | None = None, out_dir=None, 
     dur = float(duration_s if duration_s is not None else sc.duration_s)
     if dur > sc.duration_s:
         raise SoftsegError(f"--duration-s {dur:g} is longer than scenario {sc.name!r} ({sc.duration_s:g} s)")
-    out = check_run_inputs(Path(out_dir).resolve() if out_dir is not None else
-                           default_out("rig", sc.name), gains, params)
-    out.mkdir(parents=True, exist_ok=True)
-    for name in ("link.key", "low.csv", "high.csv"):
-        (out / name).unlink(missing_ok=True)
-    create_key_file(out / "link.key")
+    out = prepare_run_folder(out_dir, sc.name, gains, params)
     low_port, mocap_port, data_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
     own_sim = sim is None
     sim = sim or CoSimulation(fmu)
